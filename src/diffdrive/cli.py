@@ -1,0 +1,146 @@
+"""The ``diffdrive`` command line: a thin layer over the library.
+
+Exit codes: 0 success, 2 invalid input (one line on stderr naming the file and key), 1 failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+from diffdrive.scenario import ScenarioError, load_scenario, preset_names, theory_warnings
+from diffdrive.sim.output import OutputExistsError
+
+
+class UsageError(Exception):
+    """Bad command-line input; exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        # one line, not a usage dump, like every other input error
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def default_out(name: str) -> Path:
+    """A fresh results folder: results/<name>-<timestamp>."""
+    return Path("results") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", type=Path, default=None, help="results folder (default results/…)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing results folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--json", action="store_true", help="print machine-readable output")
+
+
+def _scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="a preset name (see `diffdrive presets`) or a TOML file")
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="KEY=VALUE", help="override a scenario key, e.g. controller.C2=4")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="diffdrive", description=__doc__.splitlines()[0] if __doc__ else "")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("run", help="run one scenario and write metrics, trajectory, figures")
+    _scenario_args(p)
+    _common(p)
+    p.add_argument("--no-figures", action="store_true", help="skip the figures")
+
+    sub.add_parser("presets", help="list the shipped presets")
+
+    p = sub.add_parser("show", help="print a preset's TOML")
+    p.add_argument("name")
+    return parser
+
+
+def _warn_theory(scn: Any) -> None:
+    for w in theory_warnings(scn):
+        print(f"diffdrive: warning: {w}", file=sys.stderr)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from diffdrive.sim.engine import simulate
+    from diffdrive.sim.output import atomic_output, write_run
+    from diffdrive.sim.progress import progress_bar
+
+    scn = load_scenario(args.scenario, args.overrides)
+    _warn_theory(scn)
+    out = args.out or default_out(scn.name)
+    if out.exists() and not args.overwrite:
+        raise OutputExistsError(str(out))
+    with progress_bar(scn.steps + 1, f"run {scn.name}", disable=args.quiet) as bar:
+        res = simulate(scn, progress=bar)
+    metrics = res.member_metrics(0)
+    traj = res.member_trajectory(0)
+    with atomic_output(out, overwrite=args.overwrite) as tmp:
+        fig_fn = None
+        if not args.no_figures:
+            from diffdrive.viz.figures import run_figures
+
+            walls = res.extras.get("walls")
+
+            def fig_fn(folder: Path) -> Any:
+                return run_figures(traj, folder, scn.name, walls)
+
+        write_run(tmp, metrics, traj, scn.model_dump(mode="json"), fig_fn)
+    if args.json:
+        print(json.dumps({"out": str(out), "metrics": metrics}, indent=2, default=str))
+    else:
+        print(f"{scn.name}: status {metrics['status']}, "
+              f"final position error {metrics['final_position_error_m'] * 1000:.3f} mm, "
+              f"RMSE {metrics['rmse_position_error_m']:.4f} m, "
+              f"max |v_cmd| {metrics['max_abs_v_cmd']:.3f} m/s, "
+              f"max |tau| {metrics['max_abs_torque']:.2f} N m")
+        print(f"results: {out.resolve()}")
+    return 0
+
+
+def cmd_presets(args: argparse.Namespace) -> int:
+    for name in preset_names():
+        scn = load_scenario(name)
+        print(f"{name:<20} {scn.description}")
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from diffdrive.scenario import preset_text
+
+    if args.name not in preset_names():
+        raise ScenarioError(f"{args.name}: no such preset (presets: {', '.join(preset_names())})")
+    print(preset_text(args.name), end="")
+    return 0
+
+
+COMMANDS = {"run": cmd_run, "presets": cmd_presets, "show": cmd_show}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``diffdrive`` console script."""
+    try:
+        args = build_parser().parse_args(argv)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", category=RuntimeWarning)
+            return COMMANDS[args.command](args)
+    except (ScenarioError, UsageError) as exc:
+        print(f"diffdrive: error: {exc}", file=sys.stderr)
+        return 2
+    except OutputExistsError as exc:
+        print(f"diffdrive: error: {exc}: the output folder exists; pass --overwrite to replace "
+              "it", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("diffdrive: interrupted; no results were written", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,172 @@
+"""Load scenarios from presets or TOML files, apply ``--set`` overrides, report bad input.
+
+Every problem becomes a :class:`ScenarioError` whose one-line message names the file, the key, the
+value and what was expected; the CLI prints it and exits with code 2.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ValidationError
+
+from diffdrive.scenario.schema import Scenario
+
+
+class ScenarioError(ValueError):
+    """Invalid scenario input; ``str()`` is the one-line message for the user."""
+
+
+def preset_names() -> list[str]:
+    """Names of the shipped presets, sorted."""
+    root = resources.files("diffdrive.scenario") / "presets"
+    return sorted(p.name.removesuffix(".toml") for p in root.iterdir()
+                  if p.name.endswith(".toml"))
+
+
+def preset_text(name: str) -> str:
+    """The TOML text of a shipped preset."""
+    return (resources.files("diffdrive.scenario") / "presets" / f"{name}.toml").read_text()
+
+
+def _parse_value(raw: str) -> Any:
+    """Parse an override value as a TOML value; a bare word is a string."""
+    try:
+        return tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        return raw
+
+
+def _model_at(path: tuple[str, ...]) -> type[BaseModel] | None:
+    """The schema model that holds the keys under ``path`` (None if it is not a table)."""
+    from diffdrive.scenario import schema
+
+    model: type[BaseModel] = Scenario
+    for part in path:
+        field = model.model_fields.get(part)
+        if field is None:
+            return None
+        ann = field.annotation
+        if part == "reference":
+            return None  # a union; suggestions come from the chosen kind
+        cand = [a for a in getattr(ann, "__args__", (ann,)) if isinstance(a, type)
+                and issubclass(a, BaseModel)]
+        if not cand:
+            return None
+        model = cand[0]
+    _ = schema
+    return model
+
+
+def _suggest(loc: tuple[str, ...], data: dict[str, Any]) -> str:
+    """A "did you mean" hint for an unknown key."""
+    from diffdrive.scenario import schema
+
+    parent, key = loc[:-1], loc[-1]
+    if parent == ("reference",):
+        kind = data.get("reference", {}).get("kind", "line")
+        models = {"line": schema.LineReference, "circle": schema.CircleReference,
+                  "figure8": schema.Figure8Reference, "waypoints": schema.WaypointReference}
+        model: type[BaseModel] | None = models.get(kind)
+    else:
+        model = _model_at(parent)
+    if model is None:
+        return ""
+    close = difflib.get_close_matches(key, list(model.model_fields), n=1, cutoff=0.6)
+    if close:
+        return f"; did you mean '{'.'.join((*parent, close[0]))}'?"
+    return f"; known keys here: {', '.join(model.model_fields)}"
+
+
+def _format_error(source: str, err: Any, data: dict[str, Any]) -> str:
+    loc = tuple(str(p) for p in err["loc"])
+    # drop the discriminator tag pydantic puts in the location of a tagged union
+    if len(loc) >= 2 and loc[0] == "reference" and loc[1] in {"line", "circle", "figure8",
+                                                                "waypoints"}:
+        loc = (loc[0], *loc[2:])
+    key = ".".join(loc) if loc else "(top level)"
+    value = err.get("input")
+    if err["type"] == "extra_forbidden":
+        return f"{source}: unknown key '{key}'{_suggest(loc, data)}"
+    if err["type"] == "missing":
+        return f"{source}: key '{key}' is missing"
+    shown = repr(value) if not isinstance(value, dict) else "{…}"
+    if len(shown) > 60:
+        shown = shown[:57] + "..."
+    msg = err["msg"].removeprefix("Value error, ")
+    return f"{source}: key '{key}' = {shown}: expected {msg[0].lower()}{msg[1:]}"
+
+
+def set_key(data: dict[str, Any], dotted: str, value: Any) -> None:
+    """Set ``data['a']['b'] = value`` for ``dotted = 'a.b'``, creating tables as needed."""
+    parts = dotted.split(".")
+    node = data
+    for part in parts[:-1]:
+        nxt = node.setdefault(part, {})
+        if not isinstance(nxt, dict):
+            raise ScenarioError(f"--set {dotted}: '{part}' is a value, not a table")
+        node = nxt
+    node[parts[-1]] = value
+
+
+def _reject_non_finite(source: str, data: Any, path: str = "") -> None:
+    """TOML allows nan and inf; no scenario key accepts them."""
+    if isinstance(data, dict):
+        for k, v in data.items():
+            _reject_non_finite(source, v, f"{path}.{k}" if path else k)
+    elif isinstance(data, list):
+        for v in data:
+            _reject_non_finite(source, v, path)
+    elif isinstance(data, float) and not math.isfinite(data):
+        raise ScenarioError(f"{source}: key '{path}' = {data}: expected a finite number")
+
+
+def read_scenario_data(spec: str) -> tuple[dict[str, Any], str]:
+    """Read a preset name or a TOML path into a dict. Returns (data, source label)."""
+    path = Path(spec)
+    if spec in preset_names() and not path.exists():
+        return tomllib.loads(preset_text(spec)), f"preset '{spec}'"
+    if not path.exists():
+        names = ", ".join(preset_names())
+        raise ScenarioError(f"{spec}: no such file or preset (presets: {names})")
+    try:
+        return tomllib.loads(path.read_text()), str(path)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{path}: cannot read: {exc}") from None
+
+
+def validate(data: dict[str, Any], source: str) -> Scenario:
+    """Validate a scenario dict; raise ScenarioError with the first problem on one line."""
+    _reject_non_finite(source, data)
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as exc:
+        raise ScenarioError(_format_error(source, exc.errors()[0], data)) from None
+
+
+def load_scenario(spec: str, overrides: list[str] | None = None) -> Scenario:
+    """Load a preset or file and apply ``key.path=value`` overrides.
+
+    Args:
+        spec: a preset name (see :func:`preset_names`) or a path to a TOML file.
+        overrides: strings like ``"controller.C2=4"`` or ``"robot.initial_pose=[0, 2, 0]"``.
+    """
+    data, source = read_scenario_data(spec)
+    for item in overrides or []:
+        if "=" not in item:
+            raise ScenarioError(f"--set {item!r}: expected key.path=value")
+        key, raw = item.split("=", 1)
+        key = key.strip()
+        if not key:
+            raise ScenarioError(f"--set {item!r}: expected key.path=value")
+        set_key(data, key, _parse_value(raw.strip()))
+    if overrides:
+        source = f"{source} (with --set)"
+    return validate(data, source)

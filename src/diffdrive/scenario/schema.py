@@ -1,0 +1,162 @@
+"""The scenario schema: every key a scenario file may hold, with its type and range.
+
+The format is documented, with a commented example, in ``docs/scenario.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Positive = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+NonNegative = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+Vec2 = tuple[Finite, Finite]
+Vec3 = tuple[Finite, Finite, Finite]
+NonNeg3 = tuple[NonNegative, NonNegative, NonNegative]
+
+
+class Strict(BaseModel):
+    """Base: unknown keys are errors, values are validated on assignment too."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class RobotConfig(Strict):
+    preset: Literal["xu2020", "ucla-pset"] = "xu2020"
+    # Overrides of the preset's parameters; None keeps the preset's value.
+    m: Positive | None = None
+    I: Positive | None = None
+    l: Positive | None = None
+    r: Positive | None = None
+    wheel_rate_max: Positive | None = None
+    tau_max: Positive | None = None
+    initial_pose: Vec3 = (0.0, 0.0, 0.0)
+    initial_velocity: Vec2 = (0.0, 0.0)
+    # Standard deviation of the true initial pose about initial_pose, for Monte Carlo runs.
+    initial_pose_std: NonNeg3 = (0.0, 0.0, 0.0)
+    mode: Literal["dynamic", "kinematic"] = "dynamic"
+    integrator: Literal["auto", "rk4", "exact"] = "auto"
+    # Disturbances: τ_d per wheel [N m] (dynamic mode), and wheel slip as a fraction of each
+    # wheel's ground speed, drawn per wheel and per step.
+    torque_noise_std: NonNegative = 0.0
+    slip_std: NonNegative = 0.0
+
+
+class LineReference(Strict):
+    kind: Literal["line"] = "line"
+    start: Vec2 = (0.0, 0.0)
+    heading: Finite = 0.0
+    speed: Positive = 1.0
+
+
+class CircleReference(Strict):
+    kind: Literal["circle"] = "circle"
+    center: Vec2 = (0.0, 0.0)
+    radius: Positive = 2.0
+    speed: Positive = 1.0
+    phase: Finite = 0.0
+    clockwise: bool = False
+
+
+class Figure8Reference(Strict):
+    kind: Literal["figure8"] = "figure8"
+    center: Vec2 = (0.0, 0.0)
+    a: Positive = 3.0
+    b: Positive = 3.0
+    period: Positive = 30.0
+
+
+class WaypointReference(Strict):
+    kind: Literal["waypoints"] = "waypoints"
+    points: list[Vec2] = Field(min_length=2)
+    speed: Positive = 1.0
+
+
+ReferenceConfig = Annotated[
+    LineReference | CircleReference | Figure8Reference | WaypointReference,
+    Field(discriminator="kind"),
+]
+
+
+class ControllerConfig(Strict):
+    kinematic: Literal["bioinspired", "backstepping"] = "bioinspired"
+    dynamic: Literal["torque", "none"] = "torque"
+    C1: Finite = 5.0
+    C2: Finite = 5.0
+    C3: Finite = 2.0
+    A: Positive = 5.0
+    B: Positive = 3.0
+    D: Positive = 3.0
+    C4: Positive = 5.0
+    C5: Positive = 5.0
+    # Optional saturation of the kinematic command; None for none.
+    v_max: Positive | None = None
+    omega_max: Positive | None = None
+
+
+class ArenaConfig(Strict):
+    """Walls. A run whose robot leaves them ends with status "left_arena"."""
+
+    kind: Literal["rectangle", "polygon"] = "rectangle"
+    width: Positive = 0.5
+    height: Positive = 0.75
+    center: Vec2 = (0.0, 0.0)
+    vertices: list[Vec2] | None = None
+
+    @model_validator(mode="after")
+    def _polygon_needs_vertices(self) -> ArenaConfig:
+        if self.kind == "polygon" and (self.vertices is None or len(self.vertices) < 3):
+            raise ValueError("a polygon arena needs at least three vertices")
+        return self
+
+
+class Scenario(Strict):
+    name: str = "scenario"
+    description: str = ""
+    duration: Positive = 10.0
+    dt: Positive = 0.01
+    seed: Annotated[int, Field(ge=0)] = 0
+    robot: RobotConfig = RobotConfig()
+    reference: ReferenceConfig = LineReference()
+    controller: ControllerConfig = ControllerConfig()
+    arena: ArenaConfig | None = None
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Scenario:
+        if self.duration < self.dt:
+            raise ValueError(f"duration ({self.duration}) must be at least dt ({self.dt})")
+        steps = self.duration / self.dt
+        if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
+            raise ValueError(
+                f"duration ({self.duration}) must be a whole number of steps dt ({self.dt})"
+            )
+        if (self.robot.mode == "kinematic") != (self.controller.dynamic == "none"):
+            raise ValueError(
+                'robot.mode = "kinematic" goes with controller.dynamic = "none", '
+                'and robot.mode = "dynamic" with controller.dynamic = "torque"'
+            )
+        return self
+
+    @property
+    def steps(self) -> int:
+        """Number of plant steps; the run logs steps + 1 rows, t = 0 … duration."""
+        return int(round(self.duration / self.dt))
+
+
+def theory_warnings(s: Scenario) -> list[str]:
+    """Choices that are valid but void the Lyapunov argument of model.md §6."""
+    out = []
+    c = s.controller
+    if c.kinematic == "bioinspired" and not math.isclose(c.B, c.D):
+        out.append(f"controller.B ({c.B}) != controller.D ({c.D}): the Lyapunov argument "
+                   "for V1 needs B = D")
+    for key in ("C2", "C3"):
+        if getattr(c, key) <= 0.0:
+            out.append(f"controller.{key} = {getattr(c, key)} <= 0: V1 is no longer a Lyapunov "
+                       "function")
+    if c.kinematic == "backstepping" and c.C1 <= 0.0:
+        out.append(f"controller.C1 = {c.C1} <= 0: the conventional law does not converge")
+    return out
