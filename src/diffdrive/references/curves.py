@@ -96,7 +96,8 @@ class FigureEight(Reference):
         # v² = a²Ω² cos²u + b²Ω² cos²2u with u = Ωt; sample densely for a lower bound
         u = np.linspace(0.0, 2.0 * math.pi, 4001)
         v = self.Om * np.hypot(self.a * np.cos(u), self.b * np.cos(2 * u))
-        return float(v.min())
+        # the grid can miss the true minimum by a hair; the margin keeps this a lower bound
+        return 0.999 * float(v.min())
 
 
 class Waypoints(Reference):
@@ -136,4 +137,4 @@ class Waypoints(Reference):
     def min_speed(self) -> float:
         t = np.linspace(0.0, self.knots[-1], 2001)
         d1 = self.spline(t, 1)
-        return float(np.hypot(d1[:, 0], d1[:, 1]).min())
+        return 0.99 * float(np.hypot(d1[:, 0], d1[:, 1]).min())

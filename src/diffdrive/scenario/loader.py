@@ -17,6 +17,10 @@ from pydantic import BaseModel, ValidationError
 
 from diffdrive.scenario.schema import Scenario
 
+# Words users reach for, and the schema's (paper's) names for them.
+ALIASES = {"mass": "m", "inertia": "I", "radius": "r", "wheel_radius": "r", "half_track": "l",
+           "pose": "initial_pose", "velocity": "initial_velocity", "law": "kinematic"}
+
 
 class ScenarioError(ValueError):
     """Invalid scenario input; ``str()`` is the one-line message for the user."""
@@ -44,8 +48,6 @@ def _parse_value(raw: str) -> Any:
 
 def _model_at(path: tuple[str, ...]) -> type[BaseModel] | None:
     """The schema model that holds the keys under ``path`` (None if it is not a table)."""
-    from diffdrive.scenario import schema
-
     model: type[BaseModel] = Scenario
     for part in path:
         field = model.model_fields.get(part)
@@ -59,7 +61,6 @@ def _model_at(path: tuple[str, ...]) -> type[BaseModel] | None:
         if not cand:
             return None
         model = cand[0]
-    _ = schema
     return model
 
 
@@ -70,14 +71,15 @@ def _suggest(loc: tuple[str, ...], data: dict[str, Any]) -> str:
     parent, key = loc[:-1], loc[-1]
     if parent == ("reference",):
         kind = data.get("reference", {}).get("kind", "line")
-        models = {"line": schema.LineReference, "circle": schema.CircleReference,
+        models: dict[str, type[BaseModel]] = {"line": schema.LineReference, "circle": schema.CircleReference,
                   "figure8": schema.Figure8Reference, "waypoints": schema.WaypointReference}
         model: type[BaseModel] | None = models.get(kind)
     else:
         model = _model_at(parent)
     if model is None:
         return ""
-    close = difflib.get_close_matches(key, list(model.model_fields), n=1, cutoff=0.6)
+    close = [ALIASES[key]] if ALIASES.get(key) in model.model_fields else []
+    close = close or difflib.get_close_matches(key, list(model.model_fields), n=1, cutoff=0.6)
     if close:
         return f"; did you mean '{'.'.join((*parent, close[0]))}'?"
     return f"; known keys here: {', '.join(model.model_fields)}"

@@ -170,7 +170,7 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
         kept = np.asarray(keep, dtype=np.int64)
     rec = Recorder(N, T, dt, kept, extra_channels=fb.channels)
 
-    times = np.arange(T + 1) * dt
+    times: Array = np.arange(T + 1, dtype=np.float64) * np.float64(dt)
     R = ref(times)
     kinematic = s.robot.mode == "kinematic"
     integrator = s.robot.integrator

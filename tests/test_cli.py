@@ -1,0 +1,121 @@
+"""The command line: outputs, the output contract, and bad input (one line, exit 2)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+
+from diffdrive.cli import main
+from diffdrive.scenario import load_scenario, preset_names
+
+CONTRACT_COLUMNS = ["t", "x", "y", "theta", "v", "omega", "x_ref", "y_ref", "theta_ref", "e_D",
+                    "e_L", "e_theta", "v_cmd", "omega_cmd", "v_s", "tau_R", "tau_L", "V1"]
+CONTRACT_METRICS = ["status", "final_position_error_m", "rmse_position_error_m", "max_abs_v_cmd",
+                    "max_abs_omega_cmd", "max_abs_torque", "lyapunov_max_increase"]
+
+
+def test_run_writes_the_contract(tmp_path, capsys):
+    out = tmp_path / "r"
+    assert main(["run", "paper-straight", "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert str(out.resolve()) in printed and "final position error" in printed
+    m = json.loads((out / "metrics.json").read_text())
+    for k in CONTRACT_METRICS:
+        assert k in m
+    assert m["status"] == "ok" and m["final_position_error_m"] < 5e-3
+    with (out / "trajectory.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert set(CONTRACT_COLUMNS) <= set(rows[0])
+    assert len(rows) == 1001 and float(rows[-1]["t"]) == pytest.approx(10.0)
+    # the csv round-trips the metric exactly
+    assert float(rows[-1]["position_error"]) == m["final_position_error_m"]
+    figs = {p.name for p in (out / "figures").iterdir()}
+    assert {"path.png", "errors.png", "velocities.png", "torques.png", "lyapunov.png"} <= figs
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp left
+
+
+def test_set_overrides_and_json(tmp_path, capsys):
+    out = tmp_path / "r"
+    assert main(["run", "paper-straight", "--out", str(out), "--quiet", "--json", "--no-figures",
+                 "--set", "controller.kinematic=backstepping", "--set", "duration=2"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["metrics"]["status"] == "ok"
+    scn = json.loads((out / "scenario.json").read_text())
+    assert scn["controller"]["kinematic"] == "backstepping" and scn["duration"] == 2
+
+
+def test_existing_output_refused_then_overwritten(tmp_path, capsys):
+    out = tmp_path / "r"
+    args = ["run", "paper-straight", "--out", str(out), "--quiet", "--no-figures",
+            "--set", "duration=0.5"]
+    assert main(args) == 0
+    before = (out / "metrics.json").read_text()
+    assert main(args) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert (out / "metrics.json").read_text() == before
+    assert main([*args, "--overwrite"]) == 0
+
+
+def test_presets_lists_every_preset(capsys):
+    assert main(["presets"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == len(preset_names()) >= 4
+    assert any(line.startswith("paper-straight") for line in lines)
+
+
+@pytest.mark.parametrize("name", preset_names())
+def test_every_preset_validates(name):
+    assert load_scenario(name).steps > 0
+
+
+BAD = [
+    (["--set", "controller.C2=abc"], "controller.C2"),
+    (["--set", "dt=-0.01"], "dt"),
+    (["--set", "dt=0"], "dt"),
+    (["--set", "duration=nan"], "duration"),
+    (["--set", "robot.m=-1"], "robot.m"),
+    (["--set", "controller.kinematik=bioinspired"], "controller.kinematic"),
+    (["--set", "controller.kinematic=pid"], "controller.kinematic"),
+    (["--set", "robot.initial_pose=[0, 1]"], "robot.initial_pose"),
+    (["--set", "reference.kind=spiral"], "reference"),
+    (["--set", "reference.sped=2"], "reference.speed"),
+    (["--set", "duration=0.001"], "duration"),
+    (["--set", "robot.mode=kinematic"], "robot.mode"),
+    (["--set", "nokey"], "nokey"),
+]
+
+
+@pytest.mark.parametrize(("extra", "key"), BAD, ids=[b[1] + str(i) for i, b in enumerate(BAD)])
+def test_bad_input_is_one_line_exit_2(tmp_path, capsys, extra, key):
+    out = tmp_path / "never"
+    code = main(["run", "paper-straight", "--out", str(out), "--quiet", *extra])
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert len(err.splitlines()) == 1, err
+    assert key in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_bad_file(tmp_path, capsys):
+    f = tmp_path / "s.toml"
+    f.write_text("duration = 10\n[robot]\nmass = 3\n")
+    assert main(["run", str(f), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert str(f) in err and "robot.mass" in err and "did you mean 'robot.m'" in err
+    f.write_text("duration = [\n")
+    assert main(["run", str(f)]) == 2
+    assert "not valid TOML" in capsys.readouterr().err
+    assert main(["run", "no-such-preset"]) == 2
+
+
+def test_console_script_exit_code(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "diffdrive.cli", "run", "paper-straight",
+                        "--set", "dt=abc"], capture_output=True, text=True, cwd=tmp_path)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    p = subprocess.run([sys.executable, "-m", "diffdrive.cli", "frobnicate"],
+                       capture_output=True, text=True, cwd=tmp_path)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
