@@ -16,6 +16,7 @@ from typing import Any, NoReturn
 
 from diffdrive.scenario import ScenarioError, load_scenario, preset_names, theory_warnings
 from diffdrive.sim.output import OutputExistsError
+from diffdrive.studies.registry import STUDIES
 
 
 class UsageError(Exception):
@@ -54,6 +55,28 @@ def build_parser() -> argparse.ArgumentParser:
     _scenario_args(p)
     _common(p)
     p.add_argument("--no-figures", action="store_true", help="skip the figures")
+
+    p = sub.add_parser("montecarlo", help="N runs at once through the batched loop")
+    _scenario_args(p)
+    _common(p)
+    p.add_argument("--runs", type=int, default=100, help="number of runs (default 100)")
+    p.add_argument("--seed", type=int, default=None, help="base seed (default the scenario's)")
+    p.add_argument("--keep", type=int, default=50, help="runs whose trajectories are kept")
+
+    p = sub.add_parser("compare", help="run variants of a scenario on the same seeds")
+    _scenario_args(p)
+    _common(p)
+    p.add_argument("--vary", action="append", required=True, metavar="KEY=A,B[,C]",
+                   help="a key and its values, e.g. controller.kinematic=backstepping,bioinspired")
+    p.add_argument("--runs", type=int, default=20, help="runs per variant (default 20)")
+    p.add_argument("--seed", type=int, default=None, help="base seed (default the scenario's)")
+
+    p = sub.add_parser("study", help="the papers' studies: speed-jump, paper, pset-trials")
+    p.add_argument("name", choices=sorted(STUDIES), help="which study")
+    _common(p)
+    p.add_argument("--runs", type=int, default=None, help="Monte Carlo runs where it applies")
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="KEY=VALUE", help="override a scenario key of the study's scenarios")
 
     sub.add_parser("presets", help="list the shipped presets")
 
@@ -120,7 +143,91 @@ def cmd_show(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "presets": cmd_presets, "show": cmd_show}
+def _positive(name: str, value: int) -> None:
+    if value < 1:
+        raise UsageError(f"diffdrive: --{name} {value}: expected a positive whole number")
+
+
+def _prepare_out(args: argparse.Namespace, name: str) -> Path:
+    out: Path = args.out or default_out(name)
+    if out.exists() and not args.overwrite:
+        raise OutputExistsError(str(out))
+    return out
+
+
+def _finish(args: argparse.Namespace, out: Path, doc: dict[str, Any], text: str) -> None:
+    if args.json:
+        print(json.dumps({"out": str(out), **doc}, indent=2, default=str))
+    else:
+        print(text, end="" if text.endswith("\n") else "\n")
+        print(f"results: {out.resolve()}")
+
+
+def cmd_montecarlo(args: argparse.Namespace) -> int:
+    from diffdrive.sim.output import atomic_output
+    from diffdrive.sim.progress import progress_bar
+    from diffdrive.studies.montecarlo import run_montecarlo
+    from diffdrive.studies.outputs import montecarlo_text, write_montecarlo
+
+    _positive("runs", args.runs)
+    scn = load_scenario(args.scenario, args.overrides)
+    _warn_theory(scn)
+    out = _prepare_out(args, f"{scn.name}-mc")
+    with progress_bar(scn.steps + 1, f"montecarlo {scn.name} x{args.runs}",
+                      disable=args.quiet) as bar:
+        mc = run_montecarlo(scn, args.runs, args.seed, keep=args.keep, progress=bar)
+    with atomic_output(out, overwrite=args.overwrite) as tmp:
+        write_montecarlo(tmp, mc)
+    _finish(args, out, {"summary": mc.summary}, montecarlo_text(mc))
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from diffdrive.sim.output import atomic_output
+    from diffdrive.sim.progress import progress_bar
+    from diffdrive.studies.compare import build_variants, run_compare
+    from diffdrive.studies.outputs import compare_text, write_compare
+
+    _positive("runs", args.runs)
+    variants = build_variants(args.scenario, args.vary, args.overrides)
+    for v in variants:
+        _warn_theory(v.scenario)
+    base = variants[0].scenario
+    seed = base.seed if args.seed is None else args.seed
+    out = _prepare_out(args, f"{base.name}-compare")
+    total = (base.steps + 1) * len(variants)
+    with progress_bar(total, f"compare {base.name}", disable=args.quiet) as bar:
+        done = [0]
+
+        def per_variant(label: str) -> Any:
+            offset = done[0]
+            done[0] += base.steps + 1
+            return lambda k: bar(offset + k)
+
+        results = run_compare(variants, args.runs, seed, progress=per_variant)
+    with atomic_output(out, overwrite=args.overwrite) as tmp:
+        doc = write_compare(tmp, results, args.scenario)
+    _finish(args, out, doc, compare_text(results))
+    return 0
+
+
+def cmd_study(args: argparse.Namespace) -> int:
+    from diffdrive.sim.output import atomic_output
+
+    if args.runs is not None:
+        _positive("runs", args.runs)
+    study = STUDIES[args.name]
+    out = _prepare_out(args, args.name)
+    prepared = study.prepare(args)
+    result = study.run(prepared, args)
+    with atomic_output(out, overwrite=args.overwrite) as tmp:
+        doc = study.write(tmp, result)
+    _finish(args, out, doc, study.text(result))
+    return 0
+
+
+COMMANDS = {"run": cmd_run, "montecarlo": cmd_montecarlo, "compare": cmd_compare,
+            "study": cmd_study, "presets": cmd_presets, "show": cmd_show}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

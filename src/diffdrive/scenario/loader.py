@@ -71,8 +71,9 @@ def _suggest(loc: tuple[str, ...], data: dict[str, Any]) -> str:
     parent, key = loc[:-1], loc[-1]
     if parent == ("reference",):
         kind = data.get("reference", {}).get("kind", "line")
-        models: dict[str, type[BaseModel]] = {"line": schema.LineReference, "circle": schema.CircleReference,
-                  "figure8": schema.Figure8Reference, "waypoints": schema.WaypointReference}
+        models: dict[str, type[BaseModel]] = {
+            "line": schema.LineReference, "circle": schema.CircleReference,
+            "figure8": schema.Figure8Reference, "waypoints": schema.WaypointReference}
         model: type[BaseModel] | None = models.get(kind)
     else:
         model = _model_at(parent)

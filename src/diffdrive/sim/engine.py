@@ -121,7 +121,7 @@ class Result:
 
 def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
              initial_poses: Array | None = None, keep: Sequence[int] | int | None = None,
-             progress: Callable[[int], None] | None = None) -> Result:
+             progress: Callable[[int], None] | None = None, envelope: bool = False) -> Result:
     """Run the closed loop for a batch of members.
 
     Args:
@@ -131,6 +131,8 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
         keep: members whose full trajectories are kept: indices, a count (the first K), or None
             for all when N ≤ 64 and the first 64 otherwise. Metrics cover every member.
         progress: called with the number of steps done, now and then.
+        envelope: also record per-step 5/50/95 % quantiles of the position error over the batch
+            (``Result.extras["envelope"]``, (steps + 1, 3)).
     Returns:
         a :class:`Result`.
     """
@@ -168,7 +170,7 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
         kept = np.arange(min(N, keep))
     else:
         kept = np.asarray(keep, dtype=np.int64)
-    rec = Recorder(N, T, dt, kept, extra_channels=fb.channels)
+    rec = Recorder(N, T, dt, kept, extra_channels=fb.channels, envelope=envelope)
 
     times: Array = np.arange(T + 1, dtype=np.float64) * np.float64(dt)
     R = ref(times)
@@ -235,8 +237,13 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
             _stop(st, bad & st.alive, k + 1, "diverged", "estimate not finite or unbounded")
 
     metrics = rec.finish(st)
+    metrics.update(fb.metrics())
+    extras = fb.extras()
+    if rec.envelope is not None:
+        extras["envelope"] = rec.envelope
+        extras["t"] = times
     return Result(s, seeds, metrics, st.status, st.reason, rec.trajectories(), kept,
-                  extras=fb.extras())
+                  extras=extras)
 
 
 def _stop(st: LoopState, mask: NDArray[np.bool_], step: int, status: str, why: str) -> None:

@@ -35,6 +35,12 @@ class TrueStateFeedback:
                     alive: NDArray[np.bool_]) -> None:
         """Nothing to update."""
 
+    def accumulate(self, step: int, st: Any, alive: NDArray[np.bool_]) -> None:
+        """No estimation metrics."""
+
+    def metrics(self) -> dict[str, Array]:
+        return {}
+
     def failed(self) -> NDArray[np.bool_] | None:
         return None
 

@@ -50,8 +50,14 @@ def write_csv(path: Path, columns: dict[str, NDArray[Any]]) -> None:
         w = csv.writer(fh)
         w.writerow(names)
         for row in zip(*cols, strict=True):
-            w.writerow([repr(float(v)) if isinstance(v, float | np.floating) else v
-                        for v in row])
+            w.writerow([_cell(v) for v in row])
+
+
+def _cell(v: Any) -> Any:
+    """Floats at full precision; a non-finite value is an empty cell, never 'nan'."""
+    if isinstance(v, float | np.floating):
+        return repr(float(v)) if math.isfinite(v) else ""
+    return v
 
 
 @contextmanager

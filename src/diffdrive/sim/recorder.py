@@ -27,8 +27,10 @@ class Recorder:
     """Accumulates per-member metrics online and keeps trajectories for members ``kept``."""
 
     def __init__(self, n: int, steps: int, dt: float, kept: NDArray[np.int64],
-                 extra_channels: tuple[str, ...] = ()) -> None:
+                 extra_channels: tuple[str, ...] = (), envelope: bool = False) -> None:
         self.n, self.steps, self.dt = n, steps, dt
+        # per-step 5/50/95 % quantiles of the position error over the members still running
+        self.envelope = np.full((steps + 1, 3), np.nan) if envelope else None
         self.kept = kept
         self.channels = BASE_CHANNELS + tuple(extra_channels)
         self._traj = {c: np.zeros((steps + 1, len(kept))) for c in self.channels}
@@ -67,7 +69,9 @@ class Recorder:
         self.V1_prev = np.where(a, V1, self.V1_prev)
         self.last_unsettled = np.where(a & (pos_err > SETTLING_TOLERANCE_M), k,
                                        self.last_unsettled)
-        fb.accumulate(k, st, a) if hasattr(fb, "accumulate") else None
+        if self.envelope is not None and a.any():
+            self.envelope[k] = np.percentile(pos_err[a], [5.0, 50.0, 95.0])
+        fb.accumulate(k, st, a)
         if len(self.kept) == 0:
             return
         j = self.kept
@@ -98,7 +102,7 @@ class Recorder:
             "max_abs_torque": self.max_tau,
             "lyapunov_max_increase": np.where(np.isfinite(self.V1_max_inc), self.V1_max_inc,
                                               0.0),
-            "settling_time_s": np.where(settled, settle, np.nan_to_num(np.inf, posinf=-1.0)),
+            "settling_time_s": np.where(settled, settle, np.nan),  # NaN: never settled
             "v_s_min": self.v_s_min,
             "v_s_max": self.v_s_max,
             "steps_run": self.count,

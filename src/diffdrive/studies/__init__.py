@@ -1,0 +1,1 @@
+"""Studies built on the batched loop: Monte Carlo, comparisons, the papers' experiments."""

@@ -1,0 +1,93 @@
+"""Writing study results: summary.json, tables, figures, report."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from diffdrive.sim.output import write_csv, write_json
+from diffdrive.studies.compare import Variant, table_rows
+from diffdrive.studies.montecarlo import MonteCarlo
+from diffdrive.studies.tables import fmt, text, write_table
+
+SUMMARY_METRICS = ("final_position_error_m", "rmse_position_error_m", "max_abs_v_cmd",
+                   "max_abs_torque", "settling_time_s")
+
+
+def write_report_if_available(folder: Path, title: str) -> None:
+    """``report.html`` beside the results."""
+    try:
+        from diffdrive.report import write_report
+    except ImportError:  # TODO(report): remove once the report module lands
+        return
+    write_report(folder, title=title)
+
+
+def montecarlo_text(mc: MonteCarlo) -> str:
+    s = mc.summary
+    head = (f"{s['scenario']}: {s['runs']} runs from seed {s['seed']}, {s['failed']} failed "
+            f"{s['status_counts']}\n")
+    rows = [[m, *(s["metrics"][m][k] for k in ("mean", "std", "p5", "p50", "p95", "max"))]
+            for m in SUMMARY_METRICS + tuple(k for k in s["metrics"] if "estimation" in k)
+            if m in s["metrics"]]
+    return head + text(["metric", "mean", "std", "p5", "p50", "p95", "max"], rows)
+
+
+def write_montecarlo(folder: Path, mc: MonteCarlo, report: bool = True) -> None:
+    """summary.json, runs.csv, scenario.json, figures/ (spaghetti, envelope) and the report."""
+    from diffdrive.viz.study_figures import plot_envelopes, plot_spaghetti
+
+    r = mc.result
+    write_json(folder / "summary.json", mc.summary)
+    write_csv(folder / "runs.csv", mc.runs_table())
+    write_json(folder / "scenario.json", r.scenario.model_dump(mode="json"))
+    figs = folder / "figures"
+    figs.mkdir()
+    plot_spaghetti(r.trajectories, figs / "spaghetti.png",
+                   f"{r.scenario.name}: {len(r.kept)} of {r.n} runs", walls=r.extras.get("walls"))
+    plot_envelopes({r.scenario.name: (r.extras["t"], r.extras["envelope"])},
+                   figs / "error_envelope.png")
+    if report:
+        write_report_if_available(folder, f"Monte Carlo: {r.scenario.name}")
+
+
+def compare_text(results: Sequence[tuple[Variant, MonteCarlo]]) -> str:
+    header, rows = table_rows(results)
+    keep = [0, 1, 2] + [i for i, h in enumerate(header) if h.endswith("mean")]
+    return text([header[i] for i in keep], [[row[i] for i in keep] for row in rows])
+
+
+def write_compare(folder: Path, results: Sequence[tuple[Variant, MonteCarlo]],
+                  spec: str, report: bool = True) -> dict[str, Any]:
+    """Per-variant summaries, the side-by-side table (CSV and Markdown), overlaid figures."""
+    from diffdrive.viz.study_figures import (
+        plot_envelopes,
+        plot_overlaid_paths,
+        plot_overlaid_series,
+    )
+
+    header, rows = table_rows(results)
+    write_table(folder, "table", header, rows)
+    doc = {"scenario": spec, "variants": {v.label: {"overrides": v.overrides, **mc.summary}
+                                          for v, mc in results}}
+    write_json(folder / "summary.json", doc)
+    write_json(folder / "scenario.json", results[0][1].result.scenario.model_dump(mode="json"))
+    figs = folder / "figures"
+    figs.mkdir()
+    first = {v.label: mc.result.member_trajectory(0) for v, mc in results}
+    tr0 = next(iter(first.values()))
+    plot_overlaid_paths({k: (tr["x"], tr["y"]) for k, tr in first.items()},
+                        (tr0["x_ref"], tr0["y_ref"]), figs / "paths.png", "run 0 of each variant")
+    plot_envelopes({v.label: (mc.result.extras["t"], mc.result.extras["envelope"])
+                    for v, mc in results}, figs / "error_envelopes.png")
+    plot_overlaid_series({k: (tr["t"], tr["v_cmd"]) for k, tr in first.items()},
+                         figs / "v_cmd.png", "v_cmd [m/s]", "commanded speed, run 0")
+    plot_overlaid_series({k: (tr["t"], np.maximum(np.abs(tr["tau_R"]), np.abs(tr["tau_L"])))
+                          for k, tr in first.items()}, figs / "torque.png", "max |τ| [N m]",
+                         "largest wheel torque, run 0")
+    if report:
+        write_report_if_available(folder, f"Comparison: {spec}")
+    return {"table": [dict(zip(header, (fmt(c) for c in row), strict=True)) for row in rows]}

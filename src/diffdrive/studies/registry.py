@@ -1,0 +1,88 @@
+"""The named studies of ``diffdrive study NAME``.
+
+A study has four steps, so that the CLI validates everything before any work and writes all
+results atomically: ``prepare(args)`` (validate), ``run(prepared, args)``, ``write(folder,
+result) -> dict`` and ``text(result) -> str``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from diffdrive.scenario import load_scenario
+from diffdrive.sim.output import write_json
+from diffdrive.studies.tables import text, write_table
+
+
+class Study(Protocol):
+    def prepare(self, args: argparse.Namespace) -> Any: ...
+    def run(self, prepared: Any, args: argparse.Namespace) -> Any: ...
+    def write(self, folder: Path, result: Any) -> dict[str, Any]: ...
+    def text(self, result: Any) -> str: ...
+
+
+class SpeedJumpStudy:
+    """Peak |v_cmd|, peak torque and settling time against the initial error, both laws."""
+
+    def prepare(self, args: argparse.Namespace) -> Any:
+        load_scenario("speed-jump", args.overrides)  # validates the overrides
+        return None
+
+    def run(self, prepared: Any, args: argparse.Namespace) -> Any:
+        from diffdrive.studies.speed_jump import run_speed_jump
+
+        return run_speed_jump(overrides=args.overrides)
+
+    def write(self, folder: Path, result: Any) -> dict[str, Any]:
+        from diffdrive.studies.outputs import write_report_if_available
+        from diffdrive.viz.study_figures import plot_overlaid_paths, plot_sweep
+
+        header, rows = result.table()
+        write_table(folder, "table", header, rows)
+        c = result.scenario.controller
+        v_d = result.scenario.reference.speed
+        bio_peak = result.results["bioinspired"].metrics["max_abs_v_cmd"]
+        conv_peak = result.results["backstepping"].metrics["max_abs_v_cmd"]
+        doc = {
+            "initial_error_m": result.errors.tolist(),
+            "bound_B_plus_v_d": c.B + v_d,
+            "bioinspired_within_bound": bool(np.all(bio_peak <= c.B + v_d)),
+            "conventional_slope_per_m": float(np.polyfit(result.errors, conv_peak, 1)[0]),
+            "laws": {law: {k: r.metrics[k].tolist() for k in
+                           ("max_abs_v_cmd", "max_abs_torque", "settling_time_s",
+                            "final_position_error_m")} for law, r in result.results.items()},
+        }
+        write_json(folder / "summary.json", doc)
+        write_json(folder / "scenario.json", result.scenario.model_dump(mode="json"))
+        figs = folder / "figures"
+        figs.mkdir()
+        e = result.errors
+        plot_sweep(e, {law: r.metrics["max_abs_v_cmd"] for law, r in result.results.items()},
+                   figs / "peak_v_cmd.png", "initial error e_D(0) [m]", "peak |v_cmd| [m/s]",
+                   "speed jump: peak commanded speed", logy=True,
+                   bound=(c.B + v_d, "B + v_d"))
+        plot_sweep(e, {law: r.metrics["max_abs_torque"] for law, r in result.results.items()},
+                   figs / "peak_torque.png", "initial error e_D(0) [m]", "peak |τ| [N m]",
+                   "peak wheel torque", logy=True)
+        plot_sweep(e, {law: r.metrics["settling_time_s"] for law, r in result.results.items()},
+                   figs / "settling_time.png", "initial error e_D(0) [m]", "settling time [s]",
+                   "settling time (position error < 5 cm for good)")
+        j = len(e) // 2
+        trs = {law: r.member_trajectory(j) for law, r in result.results.items()}
+        tr0 = trs["bioinspired"]
+        plot_overlaid_paths({law: (tr["x"], tr["y"]) for law, tr in trs.items()},
+                            (tr0["x_ref"], tr0["y_ref"]), figs / "paths.png",
+                            f"initial error {e[j]:.2g} m")
+        write_report_if_available(folder, "Speed-jump study")
+        return doc
+
+    def text(self, result: Any) -> str:
+        header, rows = result.table()
+        return text(header, rows)
+
+
+STUDIES: dict[str, Study] = {"speed-jump": SpeedJumpStudy()}

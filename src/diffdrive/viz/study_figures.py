@@ -1,0 +1,138 @@
+"""Figures of batches: spaghetti paths, error envelopes, comparisons, sweeps."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from numpy.typing import NDArray  # noqa: E402
+
+from diffdrive.viz.figures import _save  # noqa: E402
+
+Array = NDArray[np.float64]
+
+
+def plot_spaghetti(traj: Mapping[str, Array], path: Path, title: str = "",
+                   max_paths: int = 100, walls: Array | None = None) -> Path:
+    """Paths of the kept runs over the reference. ``traj`` channels are (steps + 1, K)."""
+    fig, ax = plt.subplots(figsize=(6, 5))
+    if walls is not None:
+        w = np.vstack([walls, walls[:1]])
+        ax.plot(w[:, 0], w[:, 1], color="0.3", lw=2)
+    k = min(traj["x"].shape[1], max_paths)
+    for j in range(k):
+        ax.plot(traj["x"][:, j], traj["y"][:, j], color="C0", lw=0.6, alpha=0.35)
+    ax.plot(traj["x_ref"][:, 0], traj["y_ref"][:, 0], "k--", lw=1.4, label="reference")
+    ax.plot([], [], color="C0", label=f"{k} runs")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title or "paths")
+    return _save(fig, path)
+
+
+def plot_envelopes(curves: Mapping[str, tuple[Array, Array]], path: Path,
+                   title: str = "position error: median and 5–95 % band",
+                   ylabel: str = "position error [m]") -> Path:
+    """Median and 5–95 % band against t for one or more labelled batches.
+
+    Args:
+        curves: label → (t (T,), quantiles (T, 3) as p5, p50, p95).
+    """
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for i, (label, (t, q)) in enumerate(curves.items()):
+        ax.fill_between(t, q[:, 0], q[:, 2], color=f"C{i}", alpha=0.2)
+        ax.plot(t, q[:, 1], color=f"C{i}", lw=1.5, label=label)
+    ax.set_yscale("log")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title(title)
+    return _save(fig, path)
+
+
+def plot_overlaid_paths(paths: Mapping[str, tuple[Array, Array]], ref: tuple[Array, Array],
+                        path: Path, title: str = "") -> Path:
+    """One path per variant over the reference."""
+    fig, ax = plt.subplots(figsize=(6, 5))
+    ax.plot(ref[0], ref[1], "k--", lw=1.2, label="reference")
+    for i, (label, (x, y)) in enumerate(paths.items()):
+        ax.plot(x, y, color=f"C{i}", lw=1.4, label=label)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title or "paths")
+    return _save(fig, path)
+
+
+def plot_overlaid_series(series: Mapping[str, tuple[Array, Array]], path: Path, ylabel: str,
+                         title: str = "", logy: bool = False) -> Path:
+    """One time series per variant."""
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    for i, (label, (t, y)) in enumerate(series.items()):
+        ax.plot(t, y, color=f"C{i}", lw=1.3, label=label)
+    if logy:
+        ax.set_yscale("log")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title(title)
+    return _save(fig, path)
+
+
+def plot_sweep(x: Array, ys: Mapping[str, Array], path: Path, xlabel: str, ylabel: str,
+               title: str = "", logx: bool = True, logy: bool = False,
+               bound: tuple[float, str] | None = None) -> Path:
+    """Metric against a swept parameter, one line per variant, with an optional bound line."""
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for i, (label, y) in enumerate(ys.items()):
+        ax.plot(x, y, "o-", color=f"C{i}", lw=1.4, ms=4, label=label)
+    if bound is not None:
+        ax.axhline(bound[0], color="0.3", ls=":", lw=1.2, label=bound[1])
+    if logx:
+        ax.set_xscale("log")
+    if logy:
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title(title)
+    return _save(fig, path)
+
+
+def plot_consistency(t: Array, values: Mapping[str, Array], bounds: Mapping[str, tuple[float,
+                     float]], path: Path, title: str = "") -> Path:
+    """Run-averaged NEES / NIS against t with their two-sided 95 % χ² bounds.
+
+    Args:
+        t: (T,); values: name → (T,) averaged statistic; bounds: name → (lo, hi).
+    """
+    names: Sequence[str] = list(values)
+    fig, axes = plt.subplots(len(names), 1, figsize=(7, 2.6 * len(names)), sharex=True,
+                             squeeze=False)
+    for ax, name in zip(axes[:, 0], names, strict=True):
+        y = values[name]
+        lo, hi = bounds[name]
+        ax.plot(t, y, lw=1.0, label=name)
+        ax.axhline(lo, color="C3", ls="--", lw=1.0, label="95 % bounds")
+        ax.axhline(hi, color="C3", ls="--", lw=1.0)
+        inside = np.mean((y >= lo) & (y <= hi)) * 100 if y.size else 0.0
+        ax.set_ylabel(name)
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8, title=f"{inside:.0f} % of steps inside", title_fontsize=8)
+    axes[-1, 0].set_xlabel("t [s]")
+    axes[0, 0].set_title(title or "consistency")
+    return _save(fig, path)
