@@ -192,6 +192,7 @@ def run_baseline(
     kinematic: str = "bioinspired",
     noise: bool = True,
     reference: Callable[[float], Reference] = straight_line_reference,
+    normals: np.ndarray | None = None,
     **noise_kw: float,
 ) -> dict[str, np.ndarray]:
     """Run the closed loop for one robot and return per-step arrays.
@@ -212,6 +213,9 @@ def run_baseline(
         σ floored at :data:`SIGMA_FLOOR` so that they stay well-posed.
     reference:
         Callable ``t -> (x_d, y_d, θ_d, v_d, ω_d, v̇_d, ω̇_d)``; default "paper-straight".
+    normals:
+        Optional (steps, 7) standard normals used instead of the generator's draws, in the
+        same order (τ_d, β, γ); lets a test feed both loops identical noise.
     **noise_kw:
         Overrides of :data:`DEFAULT_NOISE`.
 
@@ -334,7 +338,8 @@ def run_baseline(
             break
 
         # Random draws, fixed order: τ_d (2), β (2), γ (3).
-        d_r, d_l, b_v, b_w, g_x, g_y, g_th = rng.standard_normal(7)
+        draw = rng.standard_normal(7) if normals is None else normals[k]
+        d_r, d_l, b_v, b_w, g_x, g_y, g_th = draw
 
         # 7. plant: V Euler with held accelerations, pose RK4 with V linear over the step
         tr_app = tau_r + s_tau * d_r

@@ -87,3 +87,23 @@ def test_dynamics_difference_turns_and_inverse():
     np.testing.assert_allclose(acc[0], [3.0 / 10.0, 1.0 * 1.0 / 0.1])
     back = torques_for_acceleration(acc[:, 0], acc[:, 1], p)
     np.testing.assert_allclose(back, tau, atol=1e-12)
+
+
+def test_arc_jacobians_match_finite_differences():
+    from diffdrive.models import arc_jacobians
+
+    rng = np.random.default_rng(2)
+    for w in (0.0, 1e-7, 0.3, -2.0):
+        pose = rng.normal(size=(1, 3))
+        v, dt, h = 0.7, 0.1, 1e-6
+        F, G = arc_jacobians(pose, np.array([v]), np.array([w]), dt)
+        for j in range(3):
+            d = np.zeros((1, 3))
+            d[0, j] = h
+            fd = (arc_step(pose + d, np.array([v]), np.array([w]), dt)
+                  - arc_step(pose - d, np.array([v]), np.array([w]), dt)) / (2 * h)
+            np.testing.assert_allclose(F[0, :, j], fd[0], atol=1e-8)
+        for j, (dv, dw) in enumerate(((h, 0.0), (0.0, h))):
+            fd = (arc_step(pose, np.array([v + dv]), np.array([w + dw]), dt)
+                  - arc_step(pose, np.array([v - dv]), np.array([w - dw]), dt)) / (2 * h)
+            np.testing.assert_allclose(G[0, :, j], fd[0], atol=1e-8)

@@ -2,6 +2,7 @@
 
 from diffdrive.models.dynamics import acceleration, input_matrix, torques_for_acceleration
 from diffdrive.models.kinematics import (
+    arc_jacobians,
     arc_step,
     body_to_wheels,
     limit_wheel_rates,
@@ -15,6 +16,7 @@ __all__ = [
     "PRESETS",
     "RobotParams",
     "acceleration",
+    "arc_jacobians",
     "arc_step",
     "body_to_wheels",
     "get_preset",

@@ -110,3 +110,36 @@ def limit_wheel_rates(V: Array, p: RobotParams) -> Array:
         return V
     wheels = np.clip(body_to_wheels(V, p), -p.wheel_rate_max, p.wheel_rate_max)
     return wheels_to_body(wheels, p)
+
+
+def arc_jacobians(pose: Array, v: Array, omega: Array, dt: float) -> tuple[Array, Array]:
+    """Analytic Jacobians of :func:`arc_step`, for an EKF.
+
+    With h = ω dt/2, s(h) = sin h / h, d = v dt s(h) and φ = θ + h, the step is
+    x' = x + d cos φ, y' = y + d sin φ, θ' = θ + 2h.
+
+    Args:
+        pose: (N, 3); v, omega: (N,).
+    Returns:
+        F = ∂(x', y', θ')/∂(x, y, θ), (N, 3, 3), and G = ∂(x', y', θ')/∂(v, ω), (N, 3, 2).
+    """
+    n = pose.shape[0]
+    h = 0.5 * omega * dt
+    small = np.abs(2.0 * h) < _SMALL_TURN
+    safe = np.where(small, 1.0, h)
+    s = np.where(small, 1.0 - h * h / 6.0, np.sin(safe) / safe)
+    ds = np.where(small, -h / 3.0, (safe * np.cos(safe) - np.sin(safe)) / safe**2)
+    d = v * dt * s
+    phi = pose[:, 2] + h
+    c, sn = np.cos(phi), np.sin(phi)
+    F = np.tile(np.eye(3), (n, 1, 1))
+    F[:, 0, 2] = -d * sn
+    F[:, 1, 2] = d * c
+    dd_dw = v * dt * ds * 0.5 * dt
+    G = np.zeros((n, 3, 2))
+    G[:, 0, 0] = dt * s * c
+    G[:, 1, 0] = dt * s * sn
+    G[:, 0, 1] = dd_dw * c - d * sn * 0.5 * dt
+    G[:, 1, 1] = dd_dw * sn + d * c * 0.5 * dt
+    G[:, 2, 1] = dt
+    return F, G

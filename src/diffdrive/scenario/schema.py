@@ -97,6 +97,59 @@ class ControllerConfig(Strict):
     omega_max: Positive | None = None
 
 
+Rate = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+
+
+class EncoderConfig(Strict):
+    """Wheel encoders, reported as body velocity (v, ω)."""
+
+    sigma_v: NonNegative = 0.02
+    sigma_omega: NonNegative = 0.02
+    rate_hz: Rate | None = None  # None: every step
+
+
+class PoseSensorConfig(Strict):
+    """A GPS-like pose sensor (x, y, θ)."""
+
+    enabled: bool = True
+    sigma_xy: NonNegative = 0.05
+    sigma_theta: NonNegative = 0.02
+    rate_hz: Rate | None = None
+
+
+class HeadingSensorConfig(Strict):
+    """An IMU absolute bearing; σ = 0.1° by default (the problem set's IMU)."""
+
+    enabled: bool = False
+    sigma: NonNegative = math.radians(0.1)
+    rate_hz: Rate | None = None
+
+
+class SensorsConfig(Strict):
+    encoders: EncoderConfig = EncoderConfig()
+    pose: PoseSensorConfig = PoseSensorConfig()
+    heading: HeadingSensorConfig = HeadingSensorConfig()
+
+
+class EstimationConfig(Strict):
+    """Seed 1's scheme: a KF on V from τ and the encoders, a UKF (or EKF) on P from V̂."""
+
+    enabled: bool = False
+    pose_filter: Literal["ukf", "ekf"] = "ukf"
+    # Merwe scaled sigma points (the problem set's α = 1e-3, β = 2, κ = 0)
+    alpha: Positive = 1e-3
+    beta: NonNegative = 2.0
+    kappa: Finite = 0.0
+    # Spread of the initial estimate's error about the nominal initial pose; P0 holds it plus
+    # robot.initial_pose_std², floored at initial_variance_floor.
+    initial_error_std: NonNeg3 = (0.0, 0.0, 0.0)
+    initial_variance_floor: Positive = 1e-4
+    # The UKF's process noise besides V̂'s own uncertainty: slip and model error, per step.
+    process_pose_std: NonNeg3 = (1e-3, 1e-3, 1e-3)
+    # The KF's assumed τ_d per wheel [N m]; None: the robot's true torque_noise_std.
+    torque_noise_std: NonNegative | None = None
+
+
 class ArenaConfig(Strict):
     """Walls. A run whose robot leaves them ends with status "left_arena"."""
 
@@ -123,6 +176,8 @@ class Scenario(Strict):
     reference: ReferenceConfig = LineReference()
     controller: ControllerConfig = ControllerConfig()
     arena: ArenaConfig | None = None
+    sensors: SensorsConfig = SensorsConfig()
+    estimation: EstimationConfig = EstimationConfig()
 
     @model_validator(mode="after")
     def _consistent(self) -> Scenario:
@@ -138,6 +193,17 @@ class Scenario(Strict):
                 'robot.mode = "kinematic" goes with controller.dynamic = "none", '
                 'and robot.mode = "dynamic" with controller.dynamic = "torque"'
             )
+        if self.controller.C2 == 0.0:
+            raise ValueError("controller.C2 must not be 0: V1 divides by it")
+        for name in ("encoders", "pose", "heading"):
+            rate = getattr(self.sensors, name).rate_hz
+            if rate is not None:
+                ratio = 1.0 / (rate * self.dt)
+                if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * max(ratio, 1.0):
+                    raise ValueError(f"sensors.{name}.rate_hz = {rate}: 1/rate must be a whole "
+                                     f"number of steps dt = {self.dt}")
+        if self.estimation.enabled and self.robot.mode == "kinematic":
+            raise ValueError("estimation (KF on V from τ) needs robot.mode = \"dynamic\"")
         return self
 
     @property

@@ -152,6 +152,7 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
     pose0 = np.tile(np.asarray(s.robot.initial_pose, float), (N, 1))
     if initial_poses is not None:
         pose0 = np.asarray(initial_poses, float).reshape(N, 3).copy()
+    nominal = pose0.copy()
     pose0 = pose0 + noise.initial[:, :3] * np.asarray(s.robot.initial_pose_std)
     st = LoopState(
         pose=pose0,
@@ -162,7 +163,7 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
         end_step=np.full(N, -1, dtype=np.int64),
         reason=[""] * N,
     )
-    fb.start(st.pose, st.V, noise.initial[:, 3:6])
+    fb.start(st.pose, st.V, noise.initial[:, 3:6], nominal)
 
     if keep is None:
         kept = np.arange(min(N, 64))

@@ -25,7 +25,7 @@ class TrueStateFeedback:
     noise_dim = 0
     channels: tuple[str, ...] = ()
 
-    def start(self, pose: Array, V: Array, eps0: Array) -> None:
+    def start(self, pose: Array, V: Array, eps0: Array, nominal: Array | None = None) -> None:
         """Nothing to initialise."""
 
     def estimate(self, pose: Array, V: Array) -> tuple[Array, Array]:
@@ -53,4 +53,8 @@ class TrueStateFeedback:
 
 def make_feedback(s: Scenario, p: RobotParams, n: int) -> Any:
     """The feedback the scenario asks for."""
+    if s.estimation.enabled:
+        from diffdrive.sim.estimator_feedback import EstimatorFeedback
+
+        return EstimatorFeedback(s, p, n)
     return TrueStateFeedback()

@@ -85,4 +85,36 @@ class SpeedJumpStudy:
         return text(header, rows)
 
 
-STUDIES: dict[str, Study] = {"speed-jump": SpeedJumpStudy()}
+class PsetStudy:
+    """Seed 2: the range-finder UKF (and EKF) in five noise trials."""
+
+    def prepare(self, args: argparse.Namespace) -> Any:
+        if args.overrides:
+            from diffdrive.scenario import ScenarioError
+
+            raise ScenarioError("study pset-trials: --set is not supported; its numbers are "
+                                "documented in docs/presets.md")
+        return None
+
+    def run(self, prepared: Any, args: argparse.Namespace) -> Any:
+        from diffdrive.studies.pset import run_study
+
+        return run_study(runs=args.runs or 50)
+
+    def write(self, folder: Path, result: Any) -> dict[str, Any]:
+        from diffdrive.studies import pset_outputs
+        from diffdrive.studies.outputs import write_report_if_available
+
+        summary, results = result
+        write_json(folder / "summary.json", summary)
+        pset_outputs.write(folder, summary, results)
+        write_report_if_available(folder, "Problem-set trials: range-finder UKF")
+        return {"summary": summary}
+
+    def text(self, result: Any) -> str:
+        from diffdrive.studies.pset_outputs import summary_text
+
+        return summary_text(result[0])
+
+
+STUDIES: dict[str, Study] = {"speed-jump": SpeedJumpStudy(), "pset-trials": PsetStudy()}

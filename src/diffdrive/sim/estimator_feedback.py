@@ -1,0 +1,285 @@
+"""Seed 1's estimated-feedback loop: a KF on V and a UKF (or EKF) on P, batched.
+
+Xu, Yang and Gadsden (2020) and model.md §7:
+
+- **KF on V = (v, ω).** Input τ, prediction V_{k+1} = V_k + Δt M⁻¹B̄ τ_k, measurement
+  z = V + β from the wheel encoders (H = I). Q = Δt² M⁻¹B̄ diag(σ_τ², σ_τ²) (M⁻¹B̄)ᵀ: the torque
+  disturbance τ_d mapped to the velocity.
+- **UKF on P = (x, y, θ).** Input V̂ (the KF's posterior), prediction
+  P_{k+1} = P_k + Δt (v̂ cos θ, v̂ sin θ, ω̂), measurement z = P + γ (pose sensor, h = I), and
+  optionally an absolute heading.
+- **How the UKF's process noise accounts for V̂'s uncertainty.** The prediction is linear in V̂
+  with G(θ) = Δt [[cos θ, 0], [sin θ, 0], [0, 1]], so an error δV with covariance P_V (the KF's
+  posterior covariance) enters the pose as G δV. The UKF's Q is therefore
+  Q_k = G(θ̂) P_V,k G(θ̂)ᵀ + diag(process_pose_std²), the second term for slip and model error.
+  Q changes every step with θ̂ and P_V.
+
+The controller computes its errors from P̂, and the torque law uses V̂.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from diffdrive.control.backstepping import wrap_angle
+from diffdrive.estimation import (
+    CovarianceError,
+    MerweScaledSigmaPoints,
+    angle_residual,
+    circular_mean,
+    ekf_predict,
+    ekf_update,
+    inv_spd,
+    kf_predict,
+    kf_update,
+    ukf_predict,
+    ukf_update,
+)
+from diffdrive.models import RobotParams, input_matrix
+from diffdrive.scenario.schema import Scenario
+
+Array = NDArray[np.float64]
+
+# Noise channels this feedback draws per step, in order (always drawn, see engine).
+ENCODER_DIM, POSE_DIM, HEADING_DIM = 2, 3, 1
+NOISE_DIM = ENCODER_DIM + POSE_DIM + HEADING_DIM
+# Floors of assumed noise: a filter told "no noise" would be singular.
+MIN_STD = 1e-6
+# An estimate this far from anything sensible counts as divergence.
+DIVERGENCE_M = 1e6
+
+_RES_POSE = angle_residual(2)
+_MEAN_POSE = circular_mean(2)
+_RES_HEADING = angle_residual(0)
+_MEAN_HEADING = circular_mean(0)
+
+CHANNELS = ("x_hat", "y_hat", "theta_hat", "v_hat", "omega_hat", "P_xx", "P_yy", "P_thth",
+            "P_xy", "P_vv", "P_ww", "nees")
+
+
+def fx_pose(sigmas: Array, dt: float, u: Array) -> Array:
+    """Euler step of the unicycle for sigma points (N, S, 3) with V̂ = u (N, 2)."""
+    v, w = u[:, None, 0], u[:, None, 1]
+    th = sigmas[..., 2]
+    return np.stack([sigmas[..., 0] + dt * v * np.cos(th), sigmas[..., 1] + dt * v * np.sin(th),
+                     th + dt * w], axis=-1)
+
+
+def hx_pose(sigmas: Array) -> Array:
+    return sigmas
+
+
+def hx_heading(sigmas: Array) -> Array:
+    return sigmas[..., 2:3]
+
+
+def _f_ekf(x: Array, u: Array, dt: float) -> Array:
+    return fx_pose(x[:, None, :], dt, u)[:, 0, :]
+
+
+def _F_ekf(x: Array, u: Array, dt: float) -> Array:
+    """∂f/∂P of the Euler unicycle step: the only non-trivial column is θ's."""
+    F = np.tile(np.eye(3), (x.shape[0], 1, 1))
+    F[:, 0, 2] = -dt * u[:, 0] * np.sin(x[:, 2])
+    F[:, 1, 2] = dt * u[:, 0] * np.cos(x[:, 2])
+    return F
+
+
+def _identity(x: Array) -> Array:
+    return x
+
+
+def _H_pose(x: Array) -> Array:
+    return np.broadcast_to(np.eye(3), (x.shape[0], 3, 3))
+
+
+def _heading(x: Array) -> Array:
+    return x[:, 2:3]
+
+
+def _H_heading(x: Array) -> Array:
+    return np.broadcast_to(np.array([[0.0, 0.0, 1.0]]), (x.shape[0], 1, 3))
+
+
+def _period(rate: float | None, dt: float) -> int:
+    return 1 if rate is None else int(round(1.0 / (rate * dt)))
+
+
+class EstimatorFeedback:
+    """KF on V + UKF/EKF on P for N members; the controller sees (P̂, V̂)."""
+
+    is_truth = False
+    noise_dim = NOISE_DIM
+    channels = CHANNELS
+
+    def __init__(self, s: Scenario, p: RobotParams, n: int) -> None:
+        self.s, self.p, self.n = s, p, n
+        e, sens = s.estimation, s.sensors
+        self.dt = s.dt
+        self.MB = input_matrix(p)
+        tq = s.robot.torque_noise_std if e.torque_noise_std is None else e.torque_noise_std
+        tq = max(tq, MIN_STD)
+        self.Q_kf = (s.dt**2) * self.MB @ np.diag([tq**2, tq**2]) @ self.MB.T + 1e-9 * np.eye(2)
+        self.B_kf = s.dt * self.MB
+        enc = sens.encoders
+        self.sig_enc = np.array([enc.sigma_v, enc.sigma_omega])
+        self.R_enc = np.diag(np.maximum(self.sig_enc, MIN_STD) ** 2)
+        ps = sens.pose
+        self.sig_pose = np.array([ps.sigma_xy, ps.sigma_xy, ps.sigma_theta])
+        self.R_pose = np.diag(np.maximum(self.sig_pose, MIN_STD) ** 2)
+        hs = sens.heading
+        self.R_head = np.array([[max(hs.sigma, MIN_STD) ** 2]])
+        self.per = {"enc": _period(enc.rate_hz, s.dt), "pose": _period(ps.rate_hz, s.dt),
+                    "head": _period(hs.rate_hz, s.dt)}
+        self.Q_slip = np.diag(np.asarray(e.process_pose_std) ** 2)
+        self.points = MerweScaledSigmaPoints(3, e.alpha, e.beta, e.kappa)
+        self.use_ekf = e.pose_filter == "ekf"
+        # online estimation metrics
+        self.sum_sq_pos = np.zeros(n)
+        self.max_pos = np.zeros(n)
+        self.sum_sq_th = np.zeros(n)
+        self.sum_nees = np.zeros(n)
+        self.sum_nis = np.zeros(n)
+        self.nis_count = np.zeros(n, dtype=np.int64)
+        self.count = np.zeros(n, dtype=np.int64)
+        self.repairs = np.zeros(n, dtype=np.int64)
+        self._nees = np.zeros(n)
+        self._bad = np.zeros(n, dtype=bool)
+
+    # -- life cycle -------------------------------------------------------------------------
+    def start(self, pose: Array, V: Array, eps0: Array, nominal: Array | None = None) -> None:
+        e = self.s.estimation
+        nominal = pose if nominal is None else nominal
+        self.x = nominal + eps0 * np.asarray(e.initial_error_std)
+        var0 = (np.asarray(self.s.robot.initial_pose_std) ** 2
+                + np.asarray(e.initial_error_std) ** 2)
+        self.P = np.tile(np.diag(np.maximum(var0, e.initial_variance_floor)), (self.n, 1, 1))
+        self.V = np.tile(np.asarray(self.s.robot.initial_velocity, float), (self.n, 1))
+        self.PV = np.tile(np.diag([e.initial_variance_floor] * 2), (self.n, 1, 1))
+
+    def estimate(self, pose: Array, V: Array) -> tuple[Array, Array]:
+        return self.x, self.V
+
+    def after_plant(self, step: int, pose: Array, V: Array, tau: Array, eps: Array,
+                    alive: NDArray[np.bool_]) -> None:
+        """Sensors on the new true state, then KF and UKF (or EKF) updates."""
+        enc_eps = eps[:, :ENCODER_DIM]
+        pose_eps = eps[:, ENCODER_DIM:ENCODER_DIM + POSE_DIM]
+        head_eps = eps[:, ENCODER_DIM + POSE_DIM:]
+        try:
+            kp = kf_predict(self.V, self.PV, np.eye(2), self.Q_kf, self.B_kf, tau, step=step)
+            Vx, PV = kp.x, kp.P
+            rep = kp.repaired.copy()
+            if step % self.per["enc"] == 0:
+                z = V + enc_eps * self.sig_enc
+                ku = kf_update(Vx, PV, z, np.eye(2), self.R_enc, step=step)
+                Vx, PV = ku.x, ku.P
+                rep |= ku.repaired
+            x, P = self._pose_predict(Vx, PV, step)
+            rep |= self._rep
+            if self.s.sensors.pose.enabled and step % self.per["pose"] == 0:
+                z = pose + pose_eps * self.sig_pose
+                z[:, 2] = wrap_angle(z[:, 2])
+                x, P, nis = self._pose_update(x, P, z, step)
+                rep |= self._rep
+                self.sum_nis += np.where(alive, nis, 0.0)
+                self.nis_count += alive
+            if self.s.sensors.heading.enabled and step % self.per["head"] == 0:
+                z = wrap_angle(pose[:, 2:3] + head_eps * np.sqrt(self.R_head[0, 0]))
+                x, P = self._heading_update(x, P, z, step)
+                rep |= self._rep
+        except CovarianceError as exc:
+            # a member's filter blew up: stop it, keep every estimate of this step unchanged
+            if exc.member is not None:
+                self._bad[exc.member] = True
+            else:
+                self._bad |= alive
+            return
+        keep = alive[:, None]
+        self.V = np.where(keep, Vx, self.V)
+        self.PV = np.where(keep[:, :, None], PV, self.PV)
+        self.x = np.where(keep, x, self.x)
+        self.P = np.where(keep[:, :, None], P, self.P)
+        self.repairs += rep & alive
+
+    def _pose_predict(self, Vx: Array, PV: Array, step: int) -> tuple[Array, Array]:
+        dt = self.dt
+        th = self.x[:, 2]
+        G = np.zeros((self.n, 3, 2))
+        G[:, 0, 0] = dt * np.cos(th)
+        G[:, 1, 0] = dt * np.sin(th)
+        G[:, 2, 1] = dt
+        Q = G @ PV @ np.swapaxes(G, 1, 2) + self.Q_slip
+        r: Any
+        if self.use_ekf:
+            r = ekf_predict(self.x, self.P, _f_ekf, _F_ekf, Q, fx_args={"u": Vx, "dt": dt},
+                            step=step)
+        else:
+            r = ukf_predict(self.x, self.P, fx_pose, self.points, dt, Q, fx_args={"u": Vx},
+                            x_mean_fn=_MEAN_POSE, residual_x=_RES_POSE, step=step)
+        self._rep = r.repaired
+        return r.x, r.P
+
+    def _pose_update(self, x: Array, P: Array, z: Array, step: int) -> tuple[Array, Array, Array]:
+        r: Any
+        if self.use_ekf:
+            r = ekf_update(x, P, z, _identity, _H_pose, self.R_pose, residual_z=_RES_POSE,
+                           step=step)
+        else:
+            r = ukf_update(x, P, z, hx_pose, self.points, self.R_pose, z_mean_fn=_MEAN_POSE,
+                           residual_x=_RES_POSE, residual_z=_RES_POSE, step=step)
+        self._rep = r.repaired
+        return r.x, r.P, r.nis
+
+    def _heading_update(self, x: Array, P: Array, z: Array, step: int) -> tuple[Array, Array]:
+        r: Any
+        if self.use_ekf:
+            r = ekf_update(x, P, z, _heading, _H_heading, self.R_head, residual_z=_RES_HEADING,
+                           step=step)
+        else:
+            r = ukf_update(x, P, z, hx_heading, self.points, self.R_head,
+                           z_mean_fn=_MEAN_HEADING, residual_x=_RES_POSE,
+                           residual_z=_RES_HEADING, step=step)
+        self._rep = r.repaired
+        return r.x, r.P
+
+    # -- metrics and logs -------------------------------------------------------------------
+    def accumulate(self, step: int, st: Any, alive: NDArray[np.bool_]) -> None:
+        err = self.x - st.pose
+        err[:, 2] = wrap_angle(err[:, 2])
+        d2 = err[:, 0] ** 2 + err[:, 1] ** 2
+        self._nees = np.einsum("ni,nij,nj->n", err, inv_spd(self.P), err)
+        self.sum_sq_pos += np.where(alive, d2, 0.0)
+        self.max_pos = np.where(alive, np.maximum(self.max_pos, np.sqrt(d2)), self.max_pos)
+        self.sum_sq_th += np.where(alive, err[:, 2] ** 2, 0.0)
+        self.sum_nees += np.where(alive, self._nees, 0.0)
+        self.count += alive
+
+    def log(self) -> dict[str, Array]:
+        P, PV = self.P, self.PV
+        return {"x_hat": self.x[:, 0], "y_hat": self.x[:, 1], "theta_hat": self.x[:, 2],
+                "v_hat": self.V[:, 0], "omega_hat": self.V[:, 1], "P_xx": P[:, 0, 0],
+                "P_yy": P[:, 1, 1], "P_thth": P[:, 2, 2], "P_xy": P[:, 0, 1],
+                "P_vv": PV[:, 0, 0], "P_ww": PV[:, 1, 1], "nees": self._nees}
+
+    def metrics(self) -> dict[str, Array]:
+        c = np.maximum(self.count, 1)
+        return {
+            "rmse_estimation_position_m": np.sqrt(self.sum_sq_pos / c),
+            "max_estimation_position_error_m": self.max_pos,
+            "rmse_estimation_heading_rad": np.sqrt(self.sum_sq_th / c),
+            "nees_mean": self.sum_nees / c,
+            "nis_mean": self.sum_nis / np.maximum(self.nis_count, 1),
+            "covariance_repairs": self.repairs,
+        }
+
+    def failed(self) -> NDArray[np.bool_] | None:
+        bad = self._bad | ~np.isfinite(self.x).all(axis=1) | (
+            np.abs(self.x[:, :2]).max(axis=1) > DIVERGENCE_M)
+        return bad if bad.any() else None
+
+    def extras(self) -> dict[str, Any]:
+        return {}

@@ -1,0 +1,128 @@
+"""Tables and figures of the problem-set study."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from diffdrive.control.backstepping import wrap_angle  # noqa: E402
+from diffdrive.studies.pset import TrialResult, nees_bounds  # noqa: E402
+from diffdrive.studies.tables import text, write_table  # noqa: E402
+from diffdrive.viz.figures import _save  # noqa: E402
+
+
+def table(summary: dict[str, Any]) -> tuple[list[str], list[list[object]]]:
+    """One row a (trial, filter): per-component RMSE, max |error|, NEES; pose NEES."""
+    header = ["trial", "filter"]
+    for c in ("x", "y", "theta"):
+        header += [f"{c} RMSE", f"{c} max|e|", f"{c} NEES"]
+    header += ["pose NEES", "95 % band", "max pos err t>=1s [mm]", "repairs", "left arena"]
+    rows: list[list[object]] = []
+    for t, v in summary["trials"].items():
+        for f in ("ukf", "ekf"):
+            d = v[f]
+            row: list[object] = [t, f.upper()]
+            for c in ("x", "y", "theta"):
+                row += [d[c]["rmse"], d[c]["max_abs"], d[c]["nees_mean"]]
+            lo, hi = d["pose"]["nees_bounds_95"]
+            row += [d["pose"]["nees_mean"], f"[{lo:.2f}, {hi:.2f}]",
+                    d["max_position_error_after_1s_m"] * 1e3, d["covariance_repairs"],
+                    v["left_arena"]]
+            rows.append(row)
+    return header, rows
+
+
+def summary_text(summary: dict[str, Any]) -> str:
+    header, rows = table(summary)
+    h = summary["headline"]
+    lines = [f"problem-set trials: {summary['runs']} runs each, seed {summary['seed']}"]
+    for t, v in summary["trials"].items():
+        lines.append(f"  trial {t}: {v['description']}; UKF {v['ukf']['pose']['verdict']}")
+    lines.append(f"UKF max position error from t = 1 s on: "
+                 f"{h['ukf_max_position_error_after_1s_m'] * 1e3:.1f} mm "
+                 f"({'under' if h['below_20mm_in_every_run'] else 'NOT under'} 20 mm in every run)")
+    return "\n".join(lines) + "\n" + text(header, rows)
+
+
+def plot_paths(tr: TrialResult, path: Path, runs: int = 5) -> Path:
+    """True and estimated paths of a few runs, with the arena."""
+    fig, ax = plt.subplots(figsize=(5, 6.5))
+    w = np.vstack([tr.extras["walls"], tr.extras["walls"][:1]])
+    ax.plot(w[:, 0], w[:, 1], color="0.2", lw=2.5, label="walls")
+    for j in range(min(runs, tr.truth.shape[1])):
+        a = tr.alive[:, j]
+        ax.plot(tr.truth[a, j, 0], tr.truth[a, j, 1], color="C0", lw=1.2,
+                label="true" if j == 0 else None)
+        x = tr.filters["ukf"].x
+        ax.plot(x[a, j, 0], x[a, j, 1], "--", color="C1", lw=1.0,
+                label="UKF estimate" if j == 0 else None)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper left")
+    ax.set_title(f"trial {tr.trial}: spiral in the 500 × 750 mm arena")
+    return _save(fig, path)
+
+
+def plot_errors(tr: TrialResult, path: Path, run: int = 0) -> Path:
+    """UKF and EKF errors of one run with their ±3σ bands."""
+    fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
+    a = tr.alive[:, run]
+    t = tr.t[a]
+    for i, (ax, lab) in enumerate(zip(axes, ("x [m]", "y [m]", "θ [rad]"), strict=True)):
+        for j, name in enumerate(("ukf", "ekf")):
+            f = tr.filters[name]
+            e = f.x[a, run, i] - tr.truth[a, run, i]
+            if i == 2:
+                e = wrap_angle(e)
+            s3 = 3 * np.sqrt(f.P[a, run, i, i])
+            ax.plot(t, e, color=f"C{j}", lw=1.0, label=f"{name.upper()} error")
+            ax.plot(t, s3, color=f"C{j}", lw=0.8, ls=":", label=f"{name.upper()} ±3σ")
+            ax.plot(t, -s3, color=f"C{j}", lw=0.8, ls=":")
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, ncol=2)
+    axes[-1].set_xlabel("t [s]")
+    axes[0].set_title(f"trial {tr.trial}, run {run}: estimation error and ±3σ")
+    return _save(fig, path)
+
+
+def plot_nees(results: dict[int, TrialResult], path: Path) -> Path:
+    """Run-averaged pose NEES against t for every trial, with the χ² band."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for k, (trial, tr) in enumerate(results.items()):
+        f = tr.filters["ukf"]
+        err = f.x - tr.truth
+        err[..., 2] = wrap_angle(err[..., 2])
+        nees = np.einsum("tni,tnij,tnj->tn", err[1:], np.linalg.inv(f.P[1:]), err[1:])
+        a = tr.alive[1:]
+        avg = np.where(a, nees, 0.0).sum(axis=1) / np.maximum(a.sum(axis=1), 1)
+        ax.semilogy(tr.t[1:], avg, color=f"C{k}", lw=1.0, label=f"trial {trial}")
+    lo, hi = nees_bounds(3, next(iter(results.values())).truth.shape[1])
+    ax.axhline(lo, color="k", ls="--", lw=1.0, label="95 % band (trial 5 matched)")
+    ax.axhline(hi, color="k", ls="--", lw=1.0)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("run-averaged pose NEES")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7, ncol=2)
+    ax.set_title("UKF consistency: NEES below the band = conservative")
+    return _save(fig, path)
+
+
+def write(folder: Path, summary: dict[str, Any], results: dict[int, TrialResult]) -> None:
+    """summary.json is written by the caller; this writes the table and the figures."""
+    header, rows = table(summary)
+    write_table(folder, "table", header, rows)
+    figs = folder / "figures"
+    figs.mkdir(exist_ok=True)
+    last = results[max(results)]
+    plot_paths(last, figs / "paths_trial5.png")
+    plot_errors(last, figs / "errors_trial5.png")
+    plot_nees(results, figs / "nees.png")
