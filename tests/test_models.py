@@ -30,7 +30,7 @@ def closed_form_arc(pose, v, w, t):
 @given(x=st.floats(-10, 10), y=st.floats(-10, 10), th=st.floats(-4, 4),
        v=st.floats(-3, 3), w=st.floats(-3, 3), dt=st.sampled_from([0.001, 0.01, 0.1]))
 def test_arc_step_matches_closed_form(x, y, th, v, w, dt):
-    if 0 < abs(w * dt) < 1e-3:  # the closed form loses digits there; the arc uses a series
+    if abs(w) * dt < 1e-3:  # the closed form loses digits there; the arc uses a series
         w = 0.0
     got = arc_step(np.array([[x, y, th]]), np.array([v]), np.array([w]), dt)[0]
     np.testing.assert_allclose(got, closed_form_arc((x, y, th), v, w, dt), atol=1e-12, rtol=0)

@@ -17,12 +17,10 @@ SUMMARY_METRICS = ("final_position_error_m", "rmse_position_error_m", "max_abs_v
                    "max_abs_torque", "settling_time_s")
 
 
-def write_report_if_available(folder: Path, title: str) -> None:
+def write_report_here(folder: Path, title: str) -> None:
     """``report.html`` beside the results."""
-    try:
-        from diffdrive.report import write_report
-    except ImportError:  # TODO(report): remove once the report module lands
-        return
+    from diffdrive.report import write_report
+
     write_report(folder, title=title)
 
 
@@ -51,7 +49,7 @@ def write_montecarlo(folder: Path, mc: MonteCarlo, report: bool = True) -> None:
     plot_envelopes({r.scenario.name: (r.extras["t"], r.extras["envelope"])},
                    figs / "error_envelope.png")
     if report:
-        write_report_if_available(folder, f"Monte Carlo: {r.scenario.name}")
+        write_report_here(folder, f"Monte Carlo: {r.scenario.name}")
 
 
 def compare_text(results: Sequence[tuple[Variant, MonteCarlo]]) -> str:
@@ -89,5 +87,5 @@ def write_compare(folder: Path, results: Sequence[tuple[Variant, MonteCarlo]],
                           for k, tr in first.items()}, figs / "torque.png", "max |τ| [N m]",
                          "largest wheel torque, run 0")
     if report:
-        write_report_if_available(folder, f"Comparison: {spec}")
+        write_report_here(folder, f"Comparison: {spec}")
     return {"table": [dict(zip(header, (fmt(c) for c in row), strict=True)) for row in rows]}

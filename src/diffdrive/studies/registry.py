@@ -38,7 +38,7 @@ class SpeedJumpStudy:
         return run_speed_jump(overrides=args.overrides)
 
     def write(self, folder: Path, result: Any) -> dict[str, Any]:
-        from diffdrive.studies.outputs import write_report_if_available
+        from diffdrive.studies.outputs import write_report_here
         from diffdrive.viz.study_figures import plot_overlaid_paths, plot_sweep
 
         header, rows = result.table()
@@ -77,7 +77,7 @@ class SpeedJumpStudy:
         plot_overlaid_paths({law: (tr["x"], tr["y"]) for law, tr in trs.items()},
                             (tr0["x_ref"], tr0["y_ref"]), figs / "paths.png",
                             f"initial error {e[j]:.2g} m")
-        write_report_if_available(folder, "Speed-jump study")
+        write_report_here(folder, "Speed-jump study")
         return doc
 
     def text(self, result: Any) -> str:
@@ -103,12 +103,12 @@ class PsetStudy:
 
     def write(self, folder: Path, result: Any) -> dict[str, Any]:
         from diffdrive.studies import pset_outputs
-        from diffdrive.studies.outputs import write_report_if_available
+        from diffdrive.studies.outputs import write_report_here
 
         summary, results = result
         write_json(folder / "summary.json", summary)
         pset_outputs.write(folder, summary, results)
-        write_report_if_available(folder, "Problem-set trials: range-finder UKF")
+        write_report_here(folder, "Problem-set trials: range-finder UKF")
         return {"summary": summary}
 
     def text(self, result: Any) -> str:
