@@ -54,7 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run one scenario and write metrics, trajectory, figures")
     _scenario_args(p)
     _common(p)
-    p.add_argument("--no-figures", action="store_true", help="skip the figures")
+    p.add_argument("--no-figures", action="store_true", help="skip the figures and the report")
+    p.add_argument("--animate", action="store_true", help="also write animation.gif")
 
     p = sub.add_parser("montecarlo", help="N runs at once through the batched loop")
     _scenario_args(p)
@@ -115,6 +116,17 @@ def cmd_run(args: argparse.Namespace) -> int:
                 return run_figures(traj, folder, scn.name, walls)
 
         write_run(tmp, metrics, traj, scn.model_dump(mode="json"), fig_fn)
+        if args.animate:
+            from diffdrive.sim.engine import robot_params
+            from diffdrive.viz.animation import animate
+
+            p = robot_params(scn)
+            animate(traj, tmp / "animation.gif", half_track=p.l, wheel_radius=p.r,
+                    walls=res.extras.get("walls"), title=scn.name)
+        if not args.no_figures:
+            from diffdrive.report import write_report
+
+            write_report(tmp, title=f"diffdrive run: {scn.name}")
     if args.json:
         print(json.dumps({"out": str(out), "metrics": metrics}, indent=2, default=str))
     else:
