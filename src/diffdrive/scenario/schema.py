@@ -146,6 +146,8 @@ class EstimationConfig(Strict):
     initial_variance_floor: Positive = 1e-4
     # The UKF's process noise besides V̂'s own uncertainty: slip and model error, per step.
     process_pose_std: NonNeg3 = (1e-3, 1e-3, 1e-3)
+    # V̂ fed to the pose filter: the step's trapezoid (V̂_k + V̂_{k+1})/2, or V̂_{k+1} alone.
+    velocity_input: Literal["midpoint", "posterior"] = "midpoint"
     # The KF's assumed τ_d per wheel [N m]; None: the robot's true torque_noise_std.
     torque_noise_std: NonNegative | None = None
 

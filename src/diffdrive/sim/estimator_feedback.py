@@ -7,7 +7,9 @@ Xu, Yang and Gadsden (2020) and model.md §7:
   disturbance τ_d mapped to the velocity.
 - **UKF on P = (x, y, θ).** Input V̂ (the KF's posterior), prediction
   P_{k+1} = P_k + Δt (v̂ cos θ, v̂ sin θ, ω̂), measurement z = P + γ (pose sensor, h = I), and
-  optionally an absolute heading.
+  optionally an absolute heading. By default V̂ here is the trapezoid (V̂_k + V̂_{k+1})/2, the
+  velocity the pose actually moved with over the step; ``velocity_input = "posterior"`` uses
+  V̂_{k+1} as the seed writes it, which lags by Δt/2 and makes the UKF optimistic.
 - **How the UKF's process noise accounts for V̂'s uncertainty.** The prediction is linear in V̂
   with G(θ) = Δt [[cos θ, 0], [sin θ, 0], [0, 1]], so an error δV with covariance P_V (the KF's
   posterior covariance) enters the pose as G δV. The UKF's Q is therefore
@@ -137,6 +139,7 @@ class EstimatorFeedback:
         self.Q_slip = np.diag(np.asarray(e.process_pose_std) ** 2)
         self.points = MerweScaledSigmaPoints(3, e.alpha, e.beta, e.kappa)
         self.use_ekf = e.pose_filter == "ekf"
+        self.midpoint = e.velocity_input == "midpoint"
         # online estimation metrics
         self.sum_sq_pos = np.zeros(n)
         self.max_pos = np.zeros(n)
@@ -178,7 +181,10 @@ class EstimatorFeedback:
                 ku = kf_update(Vx, PV, z, np.eye(2), self.R_enc, step=step)
                 Vx, PV = ku.x, ku.P
                 rep |= ku.repaired
-            x, P = self._pose_predict(Vx, PV, step)
+            # the pose moved with V's average over the step; the posterior V̂_{k+1} alone lags
+            # by Δt/2 and makes the UKF optimistic (NEES ≈ 4.7 instead of 3 on paper-straight)
+            V_in = 0.5 * (self.V + Vx) if self.midpoint else Vx
+            x, P = self._pose_predict(V_in, PV, step)
             rep |= self._rep
             if self.s.sensors.pose.enabled and step % self.per["pose"] == 0:
                 z = pose + pose_eps * self.sig_pose
