@@ -81,8 +81,8 @@ def test_midpoint_velocity_input_removes_the_lag():
     s = ["duration=4", "robot.slip_std=0", "sensors.pose.rate_hz=100"]
     seeds = derive_seeds(5, 30)
     mid = simulate(load_scenario("paper-straight-ukf", s), seeds=seeds, keep=0)
-    post = simulate(load_scenario("paper-straight-ukf", [*s, "estimation.velocity_input=posterior"]),
-                    seeds=seeds, keep=0)
+    posterior = load_scenario("paper-straight-ukf", [*s, "estimation.velocity_input=posterior"])
+    post = simulate(posterior, seeds=seeds, keep=0)
     assert mid.metrics["nees_mean"].mean() < post.metrics["nees_mean"].mean() - 0.5
 
 
