@@ -151,6 +151,12 @@ class EstimatorFeedback:
         self.repairs = np.zeros(n, dtype=np.int64)
         self._nees = np.zeros(n)
         self._bad = np.zeros(n, dtype=bool)
+        # per-step sums over the batch, for run-averaged NEES/NIS against χ² bounds
+        T = s.steps + 1
+        self.nees_t = np.zeros(T)
+        self.nees_n = np.zeros(T, dtype=np.int64)
+        self.nis_t = np.zeros(T)
+        self.nis_n = np.zeros(T, dtype=np.int64)
 
     # -- life cycle -------------------------------------------------------------------------
     def start(self, pose: Array, V: Array, eps0: Array, nominal: Array | None = None) -> None:
@@ -193,6 +199,8 @@ class EstimatorFeedback:
                 rep |= self._rep
                 self.sum_nis += np.where(alive, nis, 0.0)
                 self.nis_count += alive
+                self.nis_t[step] = np.sum(nis[alive])
+                self.nis_n[step] = int(alive.sum())
             if self.s.sensors.heading.enabled and step % self.per["head"] == 0:
                 z = wrap_angle(pose[:, 2:3] + head_eps * np.sqrt(self.R_head[0, 0]))
                 x, P = self._heading_update(x, P, z, step)
@@ -263,6 +271,8 @@ class EstimatorFeedback:
         self.sum_sq_th += np.where(alive, err[:, 2] ** 2, 0.0)
         self.sum_nees += np.where(alive, self._nees, 0.0)
         self.count += alive
+        self.nees_t[step] = np.sum(self._nees[alive])
+        self.nees_n[step] = int(alive.sum())
 
     def log(self) -> dict[str, Array]:
         P, PV = self.P, self.PV
@@ -288,4 +298,11 @@ class EstimatorFeedback:
         return bad if bad.any() else None
 
     def extras(self) -> dict[str, Any]:
-        return {}
+        """Run-averaged NEES (3 dof) and pose-sensor NIS (3 dof) per step, (steps + 1,)."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return {"consistency": {
+                "nees_avg": np.where(self.nees_n > 0, self.nees_t / np.maximum(self.nees_n, 1),
+                                     np.nan),
+                "nis_avg": np.where(self.nis_n > 0, self.nis_t / np.maximum(self.nis_n, 1),
+                                    np.nan),
+                "runs": int(self.nees_n.max()), "nees_dof": 3, "nis_dof": 3}}

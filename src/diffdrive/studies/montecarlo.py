@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from diffdrive.analysis.stats import summarize
+from diffdrive.analysis.stats import consistency_summary, summarize
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sim.engine import Result, simulate
 from diffdrive.sim.noise import derive_seeds
@@ -46,4 +46,6 @@ def run_montecarlo(scenario: Scenario, runs: int, seed: int | None = None, keep:
     summary = summarize(res.metrics, res.status)
     summary["seed"] = base
     summary["scenario"] = scenario.name
+    if "consistency" in res.extras:
+        summary["consistency"] = consistency_summary(res.extras["consistency"])
     return MonteCarlo(res, base, summary)

@@ -28,6 +28,12 @@ def montecarlo_text(mc: MonteCarlo) -> str:
     s = mc.summary
     head = (f"{s['scenario']}: {s['runs']} runs from seed {s['seed']}, {s['failed']} failed "
             f"{s['status_counts']}\n")
+    if "consistency" in s:
+        for key in ("nees", "nis"):
+            d = s["consistency"][key]
+            head += (f"  mean {key.upper()} {d['mean']:.3f} ({d['dof']} dof), 95 % band "
+                     f"[{d['band_95'][0]:.3f}, {d['band_95'][1]:.3f}], "
+                     f"{d['steps_inside'] * 100:.0f} % of steps inside\n")
     rows = [[m, *(s["metrics"][m][k] for k in ("mean", "std", "p5", "p50", "p95", "max"))]
             for m in SUMMARY_METRICS + tuple(k for k in s["metrics"] if "estimation" in k)
             if m in s["metrics"]]
@@ -48,8 +54,24 @@ def write_montecarlo(folder: Path, mc: MonteCarlo, report: bool = True) -> None:
                    f"{r.scenario.name}: {len(r.kept)} of {r.n} runs", walls=r.extras.get("walls"))
     plot_envelopes({r.scenario.name: (r.extras["t"], r.extras["envelope"])},
                    figs / "error_envelope.png")
+    if "consistency" in r.extras:
+        write_consistency_figure(figs / "consistency.png", r.extras["t"], mc.summary,
+                                 r.extras["consistency"])
     if report:
         write_report_here(folder, f"Monte Carlo: {r.scenario.name}")
+
+
+def write_consistency_figure(path: Path, t: Any, summary: dict[str, Any],
+                             c: dict[str, Any]) -> None:
+    """Run-averaged NEES and NIS against t with their χ² 95 % bands."""
+    from diffdrive.viz.study_figures import plot_consistency
+
+    cs = summary["consistency"]
+    plot_consistency(t, {"NEES (pose, 3 dof)": c["nees_avg"], "NIS (pose sensor, 3 dof)":
+                         c["nis_avg"]},
+                     {"NEES (pose, 3 dof)": tuple(cs["nees"]["band_95"]),
+                      "NIS (pose sensor, 3 dof)": tuple(cs["nis"]["band_95"])}, path,
+                     f"consistency over {cs['runs']} runs")
 
 
 def compare_text(results: Sequence[tuple[Variant, MonteCarlo]]) -> str:

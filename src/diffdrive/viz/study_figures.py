@@ -123,9 +123,10 @@ def plot_consistency(t: Array, values: Mapping[str, Array], bounds: Mapping[str,
     fig, axes = plt.subplots(len(names), 1, figsize=(7, 2.6 * len(names)), sharex=True,
                              squeeze=False)
     for ax, name in zip(axes[:, 0], names, strict=True):
-        y = values[name]
+        ok = np.isfinite(values[name])
+        y, tt = values[name][ok], t[ok]  # NIS exists only on steps with a measurement
         lo, hi = bounds[name]
-        ax.plot(t, y, lw=1.0, label=name)
+        ax.plot(tt, y, lw=1.0, label=name)
         ax.axhline(lo, color="C3", ls="--", lw=1.0, label="95 % bounds")
         ax.axhline(hi, color="C3", ls="--", lw=1.0)
         inside = np.mean((y >= lo) & (y <= hi)) * 100 if y.size else 0.0
