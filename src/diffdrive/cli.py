@@ -79,6 +79,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE", help="override a scenario key of the study's scenarios")
 
+    p = sub.add_parser("demo", help="the paper, speed-jump and pset-trials studies, one report")
+    _common(p)
+
+    p = sub.add_parser("report", help="write DIR/report.html for a results folder")
+    p.add_argument("folder", type=Path)
+    p.add_argument("--title", default=None)
+
     sub.add_parser("presets", help="list the shipped presets")
 
     p = sub.add_parser("show", help="print a preset's TOML")
@@ -238,7 +245,61 @@ def cmd_study(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "montecarlo": cmd_montecarlo, "compare": cmd_compare,
+def cmd_demo(args: argparse.Namespace) -> int:
+    """The README's main job: the studies on their shipped defaults and one report."""
+    from diffdrive.report import write_report
+    from diffdrive.sim.engine import robot_params, simulate
+    from diffdrive.sim.output import atomic_output, write_run
+    from diffdrive.viz.animation import animate
+    from diffdrive.viz.figures import run_figures
+
+    out = _prepare_out(args, "demo")
+    plain = argparse.Namespace(runs=None, overrides=[], quiet=args.quiet)
+    parts = [("paper", "paper"), ("speed-jump", "speed-jump"), ("pset-trials", "pset-trials")]
+    prepared = {name: STUDIES[name].prepare(plain) for name, _ in parts}
+    scn = load_scenario("paper-straight-ukf")
+    texts = []
+    t0 = time.perf_counter()
+    with atomic_output(out, overwrite=args.overwrite) as tmp:
+        # one run of the paper's scheme, with its animation
+        res = simulate(scn)
+        traj = res.member_trajectory(0)
+        run_dir = tmp / "run-paper-straight-ukf"
+        run_dir.mkdir()
+        write_run(run_dir, res.member_metrics(0), traj, scn.model_dump(mode="json"),
+                  lambda f: run_figures(traj, f, scn.name))
+        p = robot_params(scn)
+        animate(traj, run_dir / "animation.gif", half_track=p.l, wheel_radius=p.r,
+                title=scn.name)
+        for name, folder in parts:
+            if not args.quiet:
+                print(f"demo: {name} …", file=sys.stderr)
+            study = STUDIES[name]
+            result = study.run(prepared[name], plain)
+            sub = tmp / folder
+            sub.mkdir()
+            study.write(sub, result)
+            texts.append(f"== {name} ==\n{study.text(result)}")
+        report = write_report(tmp, title="diffdrive demo: the seeds' experiments")
+        report_name = report.name
+    elapsed = time.perf_counter() - t0
+    doc = {"report": str((out / report_name).resolve()), "seconds": elapsed}
+    _finish(args, out, doc, "\n".join(texts) + f"\ndemo finished in {elapsed:.1f} s\n"
+            f"report: {(out / report_name).resolve()}")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from diffdrive.report import write_report
+
+    if not args.folder.is_dir():
+        raise UsageError(f"diffdrive report: {args.folder}: no such results folder")
+    path = write_report(args.folder, title=args.title)
+    print(f"report: {path.resolve()}")
+    return 0
+
+
+COMMANDS = {"run": cmd_run, "demo": cmd_demo, "report": cmd_report, "montecarlo": cmd_montecarlo, "compare": cmd_compare,
             "study": cmd_study, "presets": cmd_presets, "show": cmd_show}
 
 

@@ -336,14 +336,16 @@ def render_page(folder: Path, title: str | None = None) -> str:
         name = top.scenario_name
         title = f"{folder.name} / {name}" if name and name != folder.name else folder.name
     stamp = datetime.now().astimezone().isoformat(sep=" ", timespec="seconds")
+    # results are written into a hidden temporary folder and renamed: do not show that name
+    folder_badge = ("" if folder.name.startswith(".")
+                    else f'<span class="badge">folder: {esc(folder.name)}</span>')
     return (
         "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
         f'<meta http-equiv="Content-Security-Policy" content="{CSP}">'
         '<meta name="viewport" content="width=device-width, initial-scale=1">'
         f'<meta name="generator" content="diffdrive {esc(__version__)}">'
         f"<title>{esc(title)}</title><style>{CSS}</style></head>\n<body>"
-        f'<header><h1>{esc(title)}</h1><p class="meta">{_badges(top)}'
-        f'<span class="badge">folder: {esc(folder.name)}</span></p></header>'
+        f'<header><h1>{esc(title)}</h1><p class="meta">{_badges(top)}{folder_badge}</p></header>'
         f'<nav class="toc" aria-label="contents"><strong>Contents</strong>{_toc(top)}</nav>'
         f"<main>{_render_section(top)}</main>"
         f"<footer>Generated {esc(stamp)} by diffdrive {esc(__version__)}. "

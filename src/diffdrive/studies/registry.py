@@ -117,4 +117,65 @@ class PsetStudy:
         return summary_text(result[0])
 
 
-STUDIES: dict[str, Study] = {"speed-jump": SpeedJumpStudy(), "pset-trials": PsetStudy()}
+PAPER_SCENARIOS = ("paper-straight-ukf", "paper-circle-ukf")
+PAPER_VARY = ("controller.kinematic=backstepping,bioinspired", "estimation.enabled=false,true")
+PAPER_METRICS = ("final_position_error_m", "rmse_position_error_m", "max_abs_v_cmd",
+                 "max_abs_torque", "rmse_estimation_position_m", "nees_mean")
+
+
+class PaperStudy:
+    """Seed 1's experiment: {backstepping, bioinspired} × {true state, KF+UKF}, on the
+    straight line and the circle, every variant on the same seeds and the same noise."""
+
+    def prepare(self, args: argparse.Namespace) -> Any:
+        from diffdrive.studies.compare import build_variants
+
+        return {spec: build_variants(spec, PAPER_VARY, args.overrides)
+                for spec in PAPER_SCENARIOS}
+
+    def run(self, prepared: Any, args: argparse.Namespace) -> Any:
+        from diffdrive.studies.compare import run_compare
+
+        runs = args.runs or 20
+        return {spec: run_compare(variants, runs, variants[0].scenario.seed)
+                for spec, variants in prepared.items()}
+
+    def rows(self, result: Any) -> tuple[list[str], list[list[object]]]:
+        header = ["scenario", "law", "feedback"]
+        for m in PAPER_METRICS:
+            header += [f"{m} mean", f"{m} p95"]
+        rows: list[list[object]] = []
+        for spec, res in result.items():
+            for v, mc in res:
+                law = v.scenario.controller.kinematic
+                fb = "KF+UKF" if v.scenario.estimation.enabled else "true state"
+                row: list[object] = [spec.removesuffix("-ukf"), law, fb]
+                for m in PAPER_METRICS:
+                    d = mc.summary["metrics"].get(m)
+                    row += [d["mean"], d["p95"]] if d else [float("nan")] * 2
+                rows.append(row)
+        return header, rows
+
+    def write(self, folder: Path, result: Any) -> dict[str, Any]:
+        from diffdrive.studies.outputs import write_compare, write_report_here
+
+        header, rows = self.rows(result)
+        write_table(folder, "table", header, rows)
+        doc: dict[str, Any] = {}
+        for spec, res in result.items():
+            sub = folder / spec.removesuffix("-ukf")
+            sub.mkdir()
+            write_compare(sub, res, spec, report=False)
+            doc[spec] = {v.label: mc.summary for v, mc in res}
+        write_json(folder / "summary.json", doc)
+        write_report_here(folder, "Paper study: backstepping vs bioinspired, true state vs KF+UKF")
+        return {"summary": doc}
+
+    def text(self, result: Any) -> str:
+        header, rows = self.rows(result)
+        keep = [0, 1, 2] + [i for i, h in enumerate(header) if h.endswith("mean")]
+        return text([header[i] for i in keep], [[r[i] for i in keep] for r in rows])
+
+
+STUDIES: dict[str, Study] = {"speed-jump": SpeedJumpStudy(), "pset-trials": PsetStudy(),
+                             "paper": PaperStudy()}
