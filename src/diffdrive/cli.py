@@ -293,14 +293,15 @@ def cmd_report(args: argparse.Namespace) -> int:
     from diffdrive.report import write_report
 
     if not args.folder.is_dir():
-        raise UsageError(f"diffdrive report: {args.folder}: no such results folder")
+        raise UsageError(f"report: {args.folder}: no such results folder")
     path = write_report(args.folder, title=args.title)
     print(f"report: {path.resolve()}")
     return 0
 
 
-COMMANDS = {"run": cmd_run, "demo": cmd_demo, "report": cmd_report, "montecarlo": cmd_montecarlo, "compare": cmd_compare,
-            "study": cmd_study, "presets": cmd_presets, "show": cmd_show}
+COMMANDS = {"run": cmd_run, "demo": cmd_demo, "report": cmd_report,
+            "montecarlo": cmd_montecarlo, "compare": cmd_compare, "study": cmd_study,
+            "presets": cmd_presets, "show": cmd_show}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
