@@ -1,0 +1,147 @@
+"""Monte Carlo, comparisons, the studies, the report in a real browser, and the demo."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from diffdrive.cli import main
+from diffdrive.scenario import load_scenario
+from diffdrive.sim.engine import simulate
+from diffdrive.sim.noise import derive_seeds
+from diffdrive.studies.montecarlo import run_montecarlo
+from tests.report.browser import SKIP_REASON, check_report_in_browser, find_chromium
+
+
+def test_montecarlo_200_equals_200_single_runs():
+    """Run i of a batch equals a single run with derived seed i.
+
+    The numpy path sums sigma points with BLAS kernels whose order depends on the batch
+    layout; with α = 1e-3 (W0 ≈ −10⁶) that shows at ~1e-11, hence the tolerance.
+    """
+    sets = ["duration=1", "robot.initial_pose_std=[0.3, 0.3, 0.2]"]
+    scn = load_scenario("paper-straight-ukf", sets)
+    mc = run_montecarlo(scn, 200, seed=7, keep=5)
+    seeds = derive_seeds(7, 200)
+    assert mc.result.seeds == seeds
+    for i in range(200):
+        one = simulate(load_scenario("paper-straight-ukf", [*sets, f"seed={seeds[i]}"]))
+        for k, v in one.metrics.items():
+            np.testing.assert_allclose(mc.result.metrics[k][i], v[0], rtol=1e-6, atol=1e-12,
+                                       err_msg=f"run {i}: {k}")
+        assert mc.result.status[i] == one.status[0]
+
+
+def test_derived_seeds_prefix_is_stable_and_distinct():
+    a, b = derive_seeds(3, 10), derive_seeds(3, 1000)
+    assert a == b[:10] and len(set(b)) == 1000
+    assert derive_seeds(4, 10) != a
+
+
+def test_montecarlo_cli_outputs(tmp_path, capsys):
+    out = tmp_path / "mc"
+    assert main(["montecarlo", "paper-straight-ukf", "--runs", "30", "--set", "duration=2",
+                 "--out", str(out), "--quiet", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    s = json.loads((out / "summary.json").read_text())
+    assert doc["summary"]["runs"] == s["runs"] == 30 and s["failed"] == 0
+    for m in ("final_position_error_m", "rmse_position_error_m", "max_abs_v_cmd",
+              "max_abs_omega_cmd", "max_abs_torque", "lyapunov_max_increase"):
+        assert set(s["metrics"][m]) == {"mean", "std", "p5", "p50", "p95", "max"}
+        d = s["metrics"][m]
+        assert d["p5"] <= d["p50"] <= d["p95"] <= d["max"]
+    assert s["status_counts"] == {"ok": 30}
+    lo, hi = s["consistency"]["nees"]["band_95"]
+    assert lo < 3 < hi
+    rows = (out / "runs.csv").read_text().splitlines()
+    assert len(rows) == 31 and rows[0].startswith("run,seed,status")
+    assert {p.name for p in (out / "figures").iterdir()} >= {"spaghetti.png",
+                                                             "error_envelope.png",
+                                                             "consistency.png"}
+
+
+def test_compare_identical_variants_are_identical(tmp_path):
+    # common random numbers: two variants that differ in nothing give the same numbers
+    from diffdrive.studies.compare import build_variants, run_compare
+
+    vs = build_variants("paper-straight-ukf", ["controller.C3=2,2.0"], ["duration=1"])
+    (_, a), (_, b) = run_compare(vs, 5, 0)
+    for k, v in a.result.metrics.items():
+        np.testing.assert_array_equal(v, b.result.metrics[k])
+
+
+def test_compare_cli_table(tmp_path, capsys):
+    out = tmp_path / "cmp"
+    assert main(["compare", "paper-straight", "--vary",
+                 "controller.kinematic=backstepping,bioinspired", "--runs", "3",
+                 "--set", "duration=3", "--out", str(out), "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "kinematic=backstepping" in text and "kinematic=bioinspired" in text
+    md = (out / "table.md").read_text()
+    assert md.count("\n") == 4 and "| variant |" in md
+    assert (out / "table.csv").exists() and (out / "report.html").exists()
+    assert main(["compare", "paper-straight", "--vary", "controller.kinematic=pid,bioinspired",
+                 "--out", str(tmp_path / "bad")]) == 2
+    assert not (tmp_path / "bad").exists()
+
+
+def test_speed_jump_study_claims():
+    from diffdrive.studies.speed_jump import run_speed_jump
+
+    sj = run_speed_jump(duration=4.0)
+    c = sj.scenario.controller
+    bound = c.B + sj.scenario.reference.speed
+    bio = sj.results["bioinspired"].metrics["max_abs_v_cmd"]
+    conv = sj.results["backstepping"].metrics["max_abs_v_cmd"]
+    assert sj.errors.min() == pytest.approx(0.1) and sj.errors.max() == pytest.approx(20.0)
+    assert np.all(bio <= bound)
+    # roughly linear growth: slope ≈ C1, and a straight line explains it
+    slope, icpt = np.polyfit(sj.errors, conv, 1)
+    assert slope == pytest.approx(c.C1, rel=0.1)
+    resid = conv - (slope * sj.errors + icpt)
+    assert 1 - resid.var() / conv.var() > 0.99
+
+
+def _browser_or_skip():
+    if find_chromium() is None:
+        pytest.skip(SKIP_REASON)
+
+
+def _assert_page_ok(html):
+    r = check_report_in_browser(html)
+    assert r["console_errors"] == [] and r["external_requests"] == []
+    assert r["images_total"] > 0
+    assert r["images_loaded"] == r["images_visible"] == r["images_total"]
+    assert r["screenshot_nonblank"]
+
+
+def test_report_from_run_in_browser(tmp_path):
+    _browser_or_skip()
+    out = tmp_path / "run"
+    assert main(["run", "paper-straight-ukf", "--set", "duration=2", "--out", str(out),
+                 "--quiet", "--animate"]) == 0
+    _assert_page_ok(out / "report.html")
+
+
+def test_report_from_compare_in_browser(tmp_path):
+    _browser_or_skip()
+    out = tmp_path / "cmp"
+    assert main(["compare", "paper-straight-ukf", "--vary", "estimation.pose_filter=ukf,ekf",
+                 "--runs", "4", "--set", "duration=2", "--out", str(out), "--quiet"]) == 0
+    _assert_page_ok(out / "report.html")
+
+
+def test_demo_from_the_console_script(tmp_path):
+    out = tmp_path / "demo"
+    p = subprocess.run([sys.executable, "-m", "diffdrive.cli", "demo", "--out", str(out),
+                        "--quiet"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert f"report: {(out / 'report.html').resolve()}" in p.stdout
+    for sub in ("paper", "pset-trials", "speed-jump", "run-paper-straight-ukf"):
+        assert (out / sub).is_dir()
+    if find_chromium() is not None:
+        _assert_page_ok(out / "report.html")
