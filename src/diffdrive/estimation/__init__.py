@@ -1,0 +1,101 @@
+"""Batched state estimators: KF, EKF, UKF (additive and augmented), numpy only.
+
+Every filter and pure function works on a leading batch axis N of independent filters
+(x: (N, n), P: (N, n, n)); unbatched input (x: (n,), P: (n, n)) gives unbatched output.
+Names and semantics follow FilterPy; the UKF equations are those of Wan & van der Merwe
+(2000). Modules:
+
+- :mod:`~diffdrive.estimation.ukf`: UKF classes and pure functions; the vectorised model
+  convention and the repair / error reporting are described there;
+- :mod:`~diffdrive.estimation.kf`, :mod:`~diffdrive.estimation.ekf`: linear and extended KF;
+- :mod:`~diffdrive.estimation.sigma_points`: Merwe and Julier points;
+- :mod:`~diffdrive.estimation.angles`: residual / mean / add hooks for angle components;
+- :mod:`~diffdrive.estimation.jacobians`: analytic Jacobians of the robot's Euler step;
+- :mod:`~diffdrive.estimation.linalg`: batched Cholesky, repair, small SPD solves.
+"""
+
+from diffdrive.estimation.ekf import ExtendedKalmanFilter, ekf_predict, ekf_update
+from diffdrive.estimation.jacobians import (
+    unicycle_jacobian_input,
+    unicycle_jacobian_state,
+    unicycle_step,
+    wheel_jacobian_input,
+    wheel_jacobian_state,
+    wheel_rate_jacobian,
+    wheel_step,
+    wheels_to_body,
+)
+from diffdrive.estimation.kf import KalmanFilter, KFPrediction, KFUpdate, kf_predict, kf_update
+from diffdrive.estimation.linalg import (
+    CovarianceError,
+    cholesky,
+    det_spd,
+    inv_spd,
+    is_positive_definite,
+    repair_covariance,
+    solve_spd,
+    symmetrize,
+)
+from diffdrive.estimation.sigma_points import (
+    JulierSigmaPoints,
+    MerweScaledSigmaPoints,
+    SigmaPoints,
+)
+from diffdrive.estimation.ukf import (
+    AugmentedUKFPrediction,
+    AugmentedUnscentedKalmanFilter,
+    UKFPrediction,
+    UKFUpdate,
+    UnscentedKalmanFilter,
+    angle_add,
+    angle_residual,
+    aukf_predict,
+    circular_mean,
+    ukf_predict,
+    ukf_update,
+    unscented_transform,
+    wrap_angle,
+)
+
+__all__ = [
+    "AugmentedUKFPrediction",
+    "AugmentedUnscentedKalmanFilter",
+    "CovarianceError",
+    "ExtendedKalmanFilter",
+    "JulierSigmaPoints",
+    "KFPrediction",
+    "KFUpdate",
+    "KalmanFilter",
+    "MerweScaledSigmaPoints",
+    "SigmaPoints",
+    "UKFPrediction",
+    "UKFUpdate",
+    "UnscentedKalmanFilter",
+    "angle_add",
+    "angle_residual",
+    "aukf_predict",
+    "cholesky",
+    "circular_mean",
+    "det_spd",
+    "ekf_predict",
+    "ekf_update",
+    "inv_spd",
+    "is_positive_definite",
+    "kf_predict",
+    "kf_update",
+    "repair_covariance",
+    "solve_spd",
+    "symmetrize",
+    "ukf_predict",
+    "ukf_update",
+    "unicycle_jacobian_input",
+    "unicycle_jacobian_state",
+    "unicycle_step",
+    "unscented_transform",
+    "wheel_jacobian_input",
+    "wheel_jacobian_state",
+    "wheel_rate_jacobian",
+    "wheel_step",
+    "wheels_to_body",
+    "wrap_angle",
+]
