@@ -48,6 +48,7 @@ SINGLE_MS = 50.0
 UKF_US = 1.0
 MEMORY_BYTES = 2.0**30
 MEMORY_N, MEMORY_KEEP = 10000, 50
+LIKE_FOR_LIKE = "sensors.pose.rate_hz=100"  # pose UKF update every step, as in the baseline
 
 RSS_METHOD = (
     "RSS: peak resident set (VmHWM) of the child process minus its resident set just before "
@@ -87,10 +88,11 @@ def _runner(engine: str) -> Callable[[Any, list[int], int | None], Any]:
     return run
 
 
-def _scenario(duration: float | None) -> Any:
+def _scenario(duration: float | None, overrides: Sequence[str] = ()) -> Any:
     from diffdrive.scenario import load_scenario
 
-    return load_scenario(SCENARIO, [f"duration={duration:g}"] if duration else None)
+    sets = [f"duration={duration:g}"] if duration else []
+    return load_scenario(SCENARIO, [*sets, *overrides] or None)
 
 
 # ----------------------------------------------------------------------------- memory probes
@@ -140,7 +142,8 @@ class RssProbe:
 
 
 def measure_closed_loop(n: int, engine: str, repeats: int, duration: float | None,
-                        keep: int, trace: bool = True) -> dict[str, Any]:
+                        keep: int, trace: bool = True,
+                        overrides: Sequence[str] = ()) -> dict[str, Any]:
     """Time ``repeats`` runs of N members (after an N = 1 warm-up), and their peak memory.
 
     With ``trace``, one more run under tracemalloc (not timed: tracing slows allocations).
@@ -148,7 +151,7 @@ def measure_closed_loop(n: int, engine: str, repeats: int, duration: float | Non
     from diffdrive.sim.noise import derive_seeds
 
     run = _runner(engine)
-    scen = _scenario(duration)
+    scen = _scenario(duration, overrides)
     seeds = derive_seeds(0, n)
     t0 = time.perf_counter()
     run(scen, seeds[:1], keep)  # warm-up: JIT compile (fast) or first-call costs (numpy)
@@ -172,7 +175,7 @@ def measure_closed_loop(n: int, engine: str, repeats: int, duration: float | Non
         "samples_s": samples, "median_s": statistics.median(samples), "warmup_s": warmup_s,
         "members_ok": alive_ok, "tracemalloc_peak_bytes": traced_peak,
         "rss_peak_bytes": rss.peak_kb * 1024, "rss_growth_bytes": rss.growth_kb * 1024,
-        "rss_reset": rss.reset,
+        "rss_reset": rss.reset, "overrides": list(overrides),
     }
 
 
@@ -201,7 +204,7 @@ def child_main(args: argparse.Namespace) -> int:
         out = measure_latency(engine, args.repeats, args.duration)
     else:
         out = measure_closed_loop(int(n_text), engine, args.repeats, args.duration, args.keep,
-                                  not args.no_trace)
+                                  not args.no_trace, args.set)
     print(MARK + json.dumps(out), flush=True)
     return 0
 
@@ -210,12 +213,15 @@ def child_main(args: argparse.Namespace) -> int:
 
 
 def run_child(spec: Sequence[str], repeats: int, duration: float | None = None,
-              keep: int = 0, trace: bool = True, timeout: float = 3600.0) -> dict[str, Any]:
+              keep: int = 0, trace: bool = True, overrides: Sequence[str] = (),
+              timeout: float = 3600.0) -> dict[str, Any]:
     """Run ``--one`` in a fresh interpreter; its result dict, or ``{"error": ...}``."""
     cmd = [sys.executable, "-m", "benchmarks.run", "--one", *spec, "--repeats", str(repeats),
            "--keep", str(keep)]
     if not trace:
         cmd.append("--no-trace")
+    for o in overrides:
+        cmd += ["--set", o]
     if duration:
         cmd += ["--duration", f"{duration:g}"]
     try:
@@ -440,6 +446,18 @@ def render(res: dict[str, Any]) -> str:
     parts.append(table(["engine", "N", "steps", "us/robot-step", "robot-steps/s",
                         "x FilterPy", "tracemalloc MB", "RSS growth MB"], rows))
     parts += ["", textwrap.fill("Memory: " + RSS_METHOD, 100)]
+    errs = [f"  {r['engine']} N={r['n']}: {r['error']}" for r in res["closed_loop"]
+            if "error" in r]
+    if errs:
+        parts += ["Pending (engine failed or missing):", *errs]
+
+    parts += ["", f"Like for like, largest N with {LIKE_FOR_LIKE}: the pose UKF updates every",
+              "step, as in the baseline (the preset's pose sensor runs at 10 Hz)"]
+    rows = [[r["engine"], str(r["n"]), "-", "pending", "-"] if "error" in r else
+            [r["engine"], str(r["n"]), f"{r['steps']}{'*' if r['scaled'] else ''}",
+             _f(r["us_per_robot_step"], ".3f"), _f(r["speedup"], ".1f")]
+            for r in res["like_for_like"]]
+    parts.append(table(["engine", "N", "steps", "us/robot-step", "x FilterPy"], rows))
 
     u = res["ukf_alone"]
     parts += ["", f"UKF alone (3-state pose, predict + 3-d update): FilterPy "
@@ -510,6 +528,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     ap.add_argument("--duration", type=float, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--keep", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--no-trace", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--set", action="append", default=[], help=argparse.SUPPRESS)
     return ap.parse_args(argv)
 
 
@@ -545,6 +564,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             say(f"closed loop: {eng} N={n} ({rep} repeats{f', duration={dur:g}' if dur else ''})")
             row = run_child([str(n), eng], rep, dur)
             res["closed_loop"].append(_loop_row(row | {"engine": eng, "n": n}, base))
+
+    # Like for like: the preset's pose sensor runs at 10 Hz, the baseline's UKF updates
+    # every step; the same row with the pose sensor at 100 Hz.
+    res["like_for_like"] = []
+    big = max(sizes)
+    for eng in engines:
+        rep, dur = loop_plan(big, eng, quick)
+        say(f"like for like: {eng} N={big}, {LIKE_FOR_LIKE}")
+        row = run_child([str(big), eng], rep, dur, trace=False, overrides=[LIKE_FOR_LIKE])
+        res["like_for_like"].append(_loop_row(row | {"engine": eng, "n": big}, base))
 
     u_steps, u_rep = (200, 3) if quick else (2000, 5)
     say("UKF alone")
