@@ -20,8 +20,9 @@ from tests.report.browser import SKIP_REASON, check_report_in_browser, find_chro
 def test_montecarlo_200_equals_200_single_runs():
     """Run i of a batch equals a single run with derived seed i.
 
-    The numpy path sums sigma points with BLAS kernels whose order depends on the batch
-    layout; with α = 1e-3 (W0 ≈ −10⁶) that shows at ~1e-11, hence the tolerance.
+    The numpy path's BLAS kernels sum in an order that depends on the batch layout. With
+    α = 1e-3 the sigma points sit 1e-5 from a mean of order 1, so the UKF's covariance
+    carries about ten significant digits, and a different order moves the last of them.
     """
     sets = ["duration=1", "robot.initial_pose_std=[0.3, 0.3, 0.2]"]
     scn = load_scenario("paper-straight-ukf", sets)
@@ -31,7 +32,7 @@ def test_montecarlo_200_equals_200_single_runs():
     for i in range(200):
         one = simulate(load_scenario("paper-straight-ukf", [*sets, f"seed={seeds[i]}"]))
         for k, v in one.metrics.items():
-            np.testing.assert_allclose(mc.result.metrics[k][i], v[0], rtol=1e-6, atol=1e-12,
+            np.testing.assert_allclose(mc.result.metrics[k][i], v[0], rtol=1e-9, atol=1e-12,
                                        err_msg=f"run {i}: {k}")
         assert mc.result.status[i] == one.status[0]
 

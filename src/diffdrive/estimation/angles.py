@@ -94,18 +94,27 @@ def circular_mean(indices: int | Sequence[int]) -> MeanFn:
     """Mean hook ``f(sigmas: (..., S, n), W: (S,)) -> (..., n)``.
 
     Weighted arithmetic mean, except for ``indices`` which get the circular mean
-    atan2(Σ Wₛ sin θₛ, Σ Wₛ cos θₛ) ∈ (−π, π]. Usable as ``x_mean_fn`` / ``z_mean_fn`` here
-    and in FilterPy.
+    atan2(Σ Wₛ sin θₛ, Σ Wₛ cos θₛ) ∈ (−π, π], both computed centred on the first point (the
+    same value in exact arithmetic, without the cancellation of a large negative W₀). Usable
+    as ``x_mean_fn`` / ``z_mean_fn`` here and in FilterPy.
     """
     idx = _index(indices)
 
     def mean(sigmas: Array, W: Array) -> Array:
+        # Centred on the first point (Σ W = 1): with α = 1e-3, W₀ ≈ −10⁶ and the plain sums
+        # cancel six digits away. For angles, atan2(Σ W sin δ, 1 − Σ W (1 − cos δ)) with
+        # δ = θ − θ₀ is the circular mean, rotated by θ₀, without that cancellation.
         sig = np.asarray(sigmas, dtype=np.float64)
         Wa = np.asarray(W, dtype=np.float64)
-        m = weighted_sum(Wa, sig)
+        if sig.ndim == 1:
+            return np.asarray(np.dot(Wa, sig))
+        s0 = sig[..., :1, :]
+        m = s0[..., 0, :] + weighted_sum(Wa[1:], sig[..., 1:, :] - s0)
         for i in idx:
-            ang = sig[..., i]
-            m[..., i] = np.arctan2(np.matmul(np.sin(ang), Wa), np.matmul(np.cos(ang), Wa))
+            d = sig[..., 1:, i] - s0[..., i]
+            num = np.matmul(np.sin(d), Wa[1:])
+            den = 1.0 - np.matmul(1.0 - np.cos(d), Wa[1:])
+            m[..., i] = wrap_angle(s0[..., 0, i] + np.arctan2(num, den))
         return m
 
     return mean

@@ -120,10 +120,23 @@ Model = Callable[..., Any]
 # ----------------------------------------------------------------------------- transform
 
 
+def centered_weighted_sum(Wm: Array, T: Array) -> Array:
+    """Σₛ Wₛ Tₛ written as T₀ + Σ_{s≥1} Wₛ (Tₛ − T₀), which is the same since Σ W = 1.
+
+    With α = 1e-3 the centre weight is W₀ ≈ −10⁶: the plain sum cancels terms of 10⁶ |T| and
+    loses six digits (its result then depends on the summation order, e.g. on the batch
+    layout). The centred form sums small deviations and keeps them.
+
+    T: (k, S, N) → (k, N).
+    """
+    T0 = T[:, 0, :]
+    return T0 + np.matmul(Wm[1:], T[:, 1:, :] - T0[:, None, :])
+
+
 def _mean_T(T: Array, Wm: Array, mean_fn: MeanFn | None) -> Array:
     """Weighted mean (k, N) of sigma points T: (k, S, N)."""
     if mean_fn is None:
-        return np.matmul(Wm, T)
+        return centered_weighted_sum(Wm, T)
     return tc.vec_T(mean_fn(tc.pts_N(T), Wm))
 
 

@@ -16,12 +16,47 @@ NonNegative = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
 Vec2 = tuple[Finite, Finite]
 Vec3 = tuple[Finite, Finite, Finite]
 NonNeg3 = tuple[NonNegative, NonNegative, NonNegative]
+Probability = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
 
 
 class Strict(BaseModel):
     """Base: unknown keys are errors, values are validated on assignment too."""
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class SlipEpisode(Strict):
+    """Extra slip in [t_start, t_end): the wheel's ground speed is scaled by 1 − fraction."""
+
+    t_start: NonNegative
+    t_end: NonNegative
+    fraction: Probability
+    wheel: Literal["left", "right", "both"] = "both"
+
+    @model_validator(mode="after")
+    def _ordered(self) -> SlipEpisode:
+        if self.t_end <= self.t_start:
+            raise ValueError(f"t_end ({self.t_end}) must come after t_start ({self.t_start})")
+        return self
+
+
+class StuckWheel(Strict):
+    """A wheel that does not turn in [t_start, t_end): the robot pivots about it."""
+
+    wheel: Literal["left", "right"]
+    t_start: NonNegative
+    t_end: NonNegative
+
+    @model_validator(mode="after")
+    def _ordered(self) -> StuckWheel:
+        if self.t_end <= self.t_start:
+            raise ValueError(f"t_end ({self.t_end}) must come after t_start ({self.t_start})")
+        return self
+
+
+class PlantFaults(Strict):
+    slip: list[SlipEpisode] = []
+    stuck: list[StuckWheel] = []
 
 
 class RobotConfig(Strict):
@@ -43,6 +78,7 @@ class RobotConfig(Strict):
     # wheel's ground speed, drawn per wheel and per step.
     torque_noise_std: NonNegative = 0.0
     slip_std: NonNegative = 0.0
+    faults: PlantFaults = PlantFaults()
 
 
 class LineReference(Strict):
@@ -100,12 +136,30 @@ class ControllerConfig(Strict):
 Rate = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 
 
+class SensorFaults(Strict):
+    """Faults of one sensor, drawn per member and per due measurement."""
+
+    # a due measurement is lost with this probability
+    dropout_prob: Probability = 0.0
+    # a burst of lost measurements starts with this probability per step, and lasts
+    # burst_mean_steps on average (geometric lengths)
+    burst_prob: Probability = 0.0
+    burst_mean_steps: Annotated[float, Field(ge=1.0, allow_inf_nan=False)] = 10.0
+    # an outlier replaces the noise with a spike of this size: "fixed" is outlier_size in a
+    # random direction (position only, for the pose sensor); "student_t" is outlier_size times
+    # Student-t(3) noise per component
+    outlier_prob: Probability = 0.0
+    outlier_size: NonNegative = 1.0
+    outlier_kind: Literal["fixed", "student_t"] = "fixed"
+
+
 class EncoderConfig(Strict):
     """Wheel encoders, reported as body velocity (v, ω)."""
 
     sigma_v: NonNegative = 0.02
     sigma_omega: NonNegative = 0.02
     rate_hz: Rate | None = None  # None: every step
+    faults: SensorFaults = SensorFaults()
 
 
 class PoseSensorConfig(Strict):
@@ -115,6 +169,7 @@ class PoseSensorConfig(Strict):
     sigma_xy: NonNegative = 0.05
     sigma_theta: NonNegative = 0.02
     rate_hz: Rate | None = None
+    faults: SensorFaults = SensorFaults()
 
 
 class HeadingSensorConfig(Strict):
@@ -123,6 +178,7 @@ class HeadingSensorConfig(Strict):
     enabled: bool = False
     sigma: NonNegative = math.radians(0.1)
     rate_hz: Rate | None = None
+    faults: SensorFaults = SensorFaults()
 
 
 class SensorsConfig(Strict):
@@ -148,6 +204,9 @@ class EstimationConfig(Strict):
     process_pose_std: NonNeg3 = (1e-3, 1e-3, 1e-3)
     # V̂ fed to the pose filter: the step's trapezoid (V̂_k + V̂_{k+1})/2, or V̂_{k+1} alone.
     velocity_input: Literal["midpoint", "posterior"] = "midpoint"
+    # NIS gate: a measurement whose NIS exceeds the χ²(dof) quantile of this probability is
+    # rejected (and counted); None turns gating off.
+    gate_prob: Annotated[float, Field(gt=0.5, lt=1.0)] | None = None
     # The KF's assumed τ_d per wheel [N m]; None: the robot's true torque_noise_std.
     torque_noise_std: NonNegative | None = None
 

@@ -39,6 +39,7 @@ from diffdrive.models import (
 from diffdrive.references import Reference
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sim.build import build_arena, build_reference
+from diffdrive.sim.faults import slip_factor, stuck_wheels
 from diffdrive.sim.noise import NoiseStream
 from diffdrive.sim.recorder import Recorder
 
@@ -146,7 +147,7 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
     arena = build_arena(s)
     dt, T = s.dt, s.steps
     c = s.controller
-    fb = make_feedback(s, p, N)
+    fb = make_feedback(s, p, N, seeds)
     noise = NoiseStream(seeds, PLANT_NOISE_DIM + fb.noise_dim, T + 1)
 
     pose0 = np.tile(np.asarray(s.robot.initial_pose, float), (N, 1))
@@ -181,6 +182,8 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
         integrator = "exact" if kinematic else "rk4"
     tq = s.robot.torque_noise_std
     slip = s.robot.slip_std
+    faults = s.robot.faults
+    has_stuck = bool(faults.stuck)
 
     for k in range(T + 1):
         t = times[k]
@@ -217,8 +220,20 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
             tau_d = tq * eps[:, 0:2]
             V_next = limit_wheel_rates(st.V + dt * acceleration(tau + tau_d, p), p)
             V_start = st.V
-        if slip > 0.0:
+        if has_stuck:
+            # a wheel that does not turn: its rate is 0, the other wheel keeps its own
+            stuck_l, stuck_r = stuck_wheels(faults, t)
+            if stuck_l or stuck_r:
+                wheels = body_to_wheels(V_next, p)
+                wheels[:, 0] = 0.0 if stuck_l else wheels[:, 0]
+                wheels[:, 1] = 0.0 if stuck_r else wheels[:, 1]
+                V_next = wheels_to_body(wheels, p)
+                V_start = V_next if kinematic else V_start
+        episode = slip_factor(faults, t)
+        if slip > 0.0 or episode is not None:
             factor = 1.0 + slip * eps[:, 2:4]
+            if episode is not None:
+                factor = factor * np.asarray(episode)
             V_start = wheels_to_body(body_to_wheels(V_start, p) * factor, p)
             V_move = wheels_to_body(body_to_wheels(V_next, p) * factor, p)
         else:

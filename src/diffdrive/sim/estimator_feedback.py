@@ -21,10 +21,12 @@ The controller computes its errors from P̂, and the torque law uses V̂.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.stats import chi2
 
 from diffdrive.control.backstepping import wrap_angle
 from diffdrive.estimation import (
@@ -42,6 +44,7 @@ from diffdrive.estimation import (
 )
 from diffdrive.models import RobotParams, input_matrix
 from diffdrive.scenario.schema import Scenario
+from diffdrive.sim.faults import FaultStream, SensorFaultModel
 
 Array = NDArray[np.float64]
 
@@ -117,7 +120,8 @@ class EstimatorFeedback:
     noise_dim = NOISE_DIM
     channels = CHANNELS
 
-    def __init__(self, s: Scenario, p: RobotParams, n: int) -> None:
+    def __init__(self, s: Scenario, p: RobotParams, n: int,
+                 seeds: Sequence[int] | None = None) -> None:
         self.s, self.p, self.n = s, p, n
         e, sens = s.estimation, s.sensors
         self.dt = s.dt
@@ -157,6 +161,17 @@ class EstimatorFeedback:
         self.nees_n = np.zeros(T, dtype=np.int64)
         self.nis_t = np.zeros(T)
         self.nis_n = np.zeros(T, dtype=np.int64)
+        # faults and the defences against them
+        self.f_enc = SensorFaultModel(sens.encoders.faults, ENCODER_DIM, n)
+        self.f_pose = SensorFaultModel(sens.pose.faults, POSE_DIM, n, position_only=True)
+        self.f_head = SensorFaultModel(sens.heading.faults, HEADING_DIM, n)
+        faulty = self.f_enc.active or self.f_pose.active or self.f_head.active
+        self.fault_stream = (FaultStream(seeds if seeds is not None else range(n),
+                                         (ENCODER_DIM, POSE_DIM, HEADING_DIM), s.steps + 1)
+                             if faulty else None)
+        self.gate = {d: float(chi2.ppf(e.gate_prob, d)) for d in (1, 2, 3)} \
+            if e.gate_prob is not None else None
+        self.rejected = np.zeros(n, dtype=np.int64)
 
     # -- life cycle -------------------------------------------------------------------------
     def start(self, pose: Array, V: Array, eps0: Array, nominal: Array | None = None) -> None:
@@ -178,13 +193,21 @@ class EstimatorFeedback:
         enc_eps = eps[:, :ENCODER_DIM]
         pose_eps = eps[:, ENCODER_DIM:ENCODER_DIM + POSE_DIM]
         head_eps = eps[:, ENCODER_DIM + POSE_DIM:]
+        fl = self.fault_stream.step() if self.fault_stream is not None else None
         try:
             kp = kf_predict(self.V, self.PV, np.eye(2), self.Q_kf, self.B_kf, tau, step=step)
             Vx, PV = kp.x, kp.P
             rep = kp.repaired.copy()
             if step % self.per["enc"] == 0:
                 z = V + enc_eps * self.sig_enc
-                ku = kf_update(Vx, PV, z, np.eye(2), self.R_enc, step=step)
+                got = None
+                if fl is not None:
+                    z, got = self.f_enc.apply(z, fl[0], alive)
+
+                def enc_update(mask: Any, Vx: Array = Vx, PV: Array = PV, z: Array = z) -> Any:
+                    return kf_update(Vx, PV, z, np.eye(2), self.R_enc, mask=mask, step=step)
+
+                ku = self._gated(enc_update, got, ENCODER_DIM, alive)
                 Vx, PV = ku.x, ku.P
                 rep |= ku.repaired
             # the pose moved with V's average over the step; the posterior V̂_{k+1} alone lags
@@ -194,17 +217,35 @@ class EstimatorFeedback:
             rep |= self._rep
             if self.s.sensors.pose.enabled and step % self.per["pose"] == 0:
                 z = pose + pose_eps * self.sig_pose
+                got = None
+                if fl is not None:
+                    z, got = self.f_pose.apply(z, fl[1], alive)
                 z[:, 2] = wrap_angle(z[:, 2])
-                x, P, nis = self._pose_update(x, P, z, step)
-                rep |= self._rep
-                self.sum_nis += np.where(alive, nis, 0.0)
-                self.nis_count += alive
-                self.nis_t[step] = np.sum(nis[alive])
-                self.nis_n[step] = int(alive.sum())
+
+                def pose_update(mask: Any, x: Array = x, P: Array = P, z: Array = z) -> Any:
+                    return self._pose_update(x, P, z, step, mask)
+
+                r = self._gated(pose_update, got, POSE_DIM, alive)
+                x, P, nis = r.x, r.P, r.nis
+                rep |= r.repaired
+                used = alive & r.measured
+                self.sum_nis += np.where(used, nis, 0.0)
+                self.nis_count += used
+                self.nis_t[step] = np.sum(nis[used])
+                self.nis_n[step] = int(used.sum())
             if self.s.sensors.heading.enabled and step % self.per["head"] == 0:
-                z = wrap_angle(pose[:, 2:3] + head_eps * np.sqrt(self.R_head[0, 0]))
-                x, P = self._heading_update(x, P, z, step)
-                rep |= self._rep
+                z = pose[:, 2:3] + head_eps * np.sqrt(self.R_head[0, 0])
+                got = None
+                if fl is not None:
+                    z, got = self.f_head.apply(z, fl[2], alive)
+                z = wrap_angle(z)
+
+                def head_update(mask: Any, x: Array = x, P: Array = P, z: Array = z) -> Any:
+                    return self._heading_update(x, P, z, step, mask)
+
+                r = self._gated(head_update, got, HEADING_DIM, alive)
+                x, P = r.x, r.P
+                rep |= r.repaired
         except CovarianceError as exc:
             # a member's filter blew up: stop it, keep every estimate of this step unchanged
             if exc.member is not None:
@@ -237,28 +278,34 @@ class EstimatorFeedback:
         self._rep = r.repaired
         return r.x, r.P
 
-    def _pose_update(self, x: Array, P: Array, z: Array, step: int) -> tuple[Array, Array, Array]:
-        r: Any
-        if self.use_ekf:
-            r = ekf_update(x, P, z, _identity, _H_pose, self.R_pose, residual_z=_RES_POSE,
-                           step=step)
-        else:
-            r = ukf_update(x, P, z, hx_pose, self.points, self.R_pose, z_mean_fn=_MEAN_POSE,
-                           residual_x=_RES_POSE, residual_z=_RES_POSE, step=step)
-        self._rep = r.repaired
-        return r.x, r.P, r.nis
+    def _gated(self, update: Any, got: NDArray[np.bool_] | None, dof: int,
+               alive: NDArray[np.bool_]) -> Any:
+        """Run ``update(mask)``; with a NIS gate, reject the members whose innovation is too
+        unlikely and run it again without them (they get a predict-only step)."""
+        r = update(got)
+        if self.gate is None:
+            return r
+        measured = r.measured
+        reject = measured & (r.nis > self.gate[dof])
+        if not reject.any():
+            return r
+        self.rejected += reject & alive
+        return update(measured & ~reject)
 
-    def _heading_update(self, x: Array, P: Array, z: Array, step: int) -> tuple[Array, Array]:
-        r: Any
+    def _pose_update(self, x: Array, P: Array, z: Array, step: int, mask: Any = None) -> Any:
         if self.use_ekf:
-            r = ekf_update(x, P, z, _heading, _H_heading, self.R_head, residual_z=_RES_HEADING,
-                           step=step)
-        else:
-            r = ukf_update(x, P, z, hx_heading, self.points, self.R_head,
-                           z_mean_fn=_MEAN_HEADING, residual_x=_RES_POSE,
-                           residual_z=_RES_HEADING, step=step)
-        self._rep = r.repaired
-        return r.x, r.P
+            return ekf_update(x, P, z, _identity, _H_pose, self.R_pose, residual_z=_RES_POSE,
+                              mask=mask, step=step)
+        return ukf_update(x, P, z, hx_pose, self.points, self.R_pose, z_mean_fn=_MEAN_POSE,
+                          residual_x=_RES_POSE, residual_z=_RES_POSE, mask=mask, step=step)
+
+    def _heading_update(self, x: Array, P: Array, z: Array, step: int, mask: Any = None) -> Any:
+        if self.use_ekf:
+            return ekf_update(x, P, z, _heading, _H_heading, self.R_head,
+                              residual_z=_RES_HEADING, mask=mask, step=step)
+        return ukf_update(x, P, z, hx_heading, self.points, self.R_head,
+                          z_mean_fn=_MEAN_HEADING, residual_x=_RES_POSE,
+                          residual_z=_RES_HEADING, mask=mask, step=step)
 
     # -- metrics and logs -------------------------------------------------------------------
     def accumulate(self, step: int, st: Any, alive: NDArray[np.bool_]) -> None:
@@ -290,6 +337,10 @@ class EstimatorFeedback:
             "nees_mean": self.sum_nees / c,
             "nis_mean": self.sum_nis / np.maximum(self.nis_count, 1),
             "covariance_repairs": self.repairs,
+            "dropouts": self.f_enc.dropouts + self.f_pose.dropouts + self.f_head.dropouts,
+            "outliers_injected": (self.f_enc.outliers + self.f_pose.outliers
+                                  + self.f_head.outliers),
+            "gate_rejections": self.rejected,
         }
 
     def failed(self) -> NDArray[np.bool_] | None:

@@ -51,10 +51,10 @@ class TrueStateFeedback:
         return {}
 
 
-def make_feedback(s: Scenario, p: RobotParams, n: int) -> Any:
+def make_feedback(s: Scenario, p: RobotParams, n: int, seeds: Any = None) -> Any:
     """The feedback the scenario asks for."""
     if s.estimation.enabled:
         from diffdrive.sim.estimator_feedback import EstimatorFeedback
 
-        return EstimatorFeedback(s, p, n)
+        return EstimatorFeedback(s, p, n, seeds)
     return TrueStateFeedback()
