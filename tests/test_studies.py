@@ -32,7 +32,9 @@ def test_montecarlo_200_equals_200_single_runs():
     for i in range(200):
         one = simulate(load_scenario("paper-straight-ukf", [*sets, f"seed={seeds[i]}"]))
         for k, v in one.metrics.items():
-            np.testing.assert_allclose(mc.result.metrics[k][i], v[0], rtol=1e-9, atol=1e-12,
+            # NEES and NIS invert P, which takes a further three digits
+            rtol = 1e-6 if k in ("nees_mean", "nis_mean") else 1e-9
+            np.testing.assert_allclose(mc.result.metrics[k][i], v[0], rtol=rtol, atol=1e-12,
                                        err_msg=f"run {i}: {k}")
         assert mc.result.status[i] == one.status[0]
 
