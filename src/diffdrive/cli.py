@@ -98,6 +98,11 @@ def _warn_theory(scn: Any) -> None:
         print(f"diffdrive: warning: {w}", file=sys.stderr)
 
 
+# Above this many rows a run streams its trajectory to disk and keeps a decimated copy.
+STREAM_ROWS = 100_000
+FIGURE_ROWS = 20_000
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from diffdrive.sim.engine import simulate
     from diffdrive.sim.output import atomic_output, write_run
@@ -108,11 +113,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = args.out or default_out(scn.name)
     if out.exists() and not args.overwrite:
         raise OutputExistsError(str(out))
-    with progress_bar(scn.steps + 1, f"run {scn.name}", disable=args.quiet) as bar:
-        res = simulate(scn, progress=bar)
-    metrics = res.member_metrics(0)
-    traj = res.member_trajectory(0)
+    rows = scn.steps + 1
     with atomic_output(out, overwrite=args.overwrite) as tmp:
+        stream = tmp / "trajectory.csv" if rows > STREAM_ROWS else None
+        decimate = -(-rows // FIGURE_ROWS) if stream is not None else 1
+        with progress_bar(rows, f"run {scn.name}", disable=args.quiet) as bar:
+            res = simulate(scn, progress=bar, stream_to=stream, decimate=decimate)
+        metrics = res.member_metrics(0)
+        traj = res.member_trajectory(0)
         fig_fn = None
         if not args.no_figures:
             from diffdrive.viz.figures import run_figures
@@ -122,7 +130,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             def fig_fn(folder: Path) -> Any:
                 return run_figures(traj, folder, scn.name, walls)
 
-        write_run(tmp, metrics, traj, scn.model_dump(mode="json"), fig_fn)
+        write_run(tmp, metrics, None if stream is not None else traj,
+                  scn.model_dump(mode="json"), fig_fn)
         if args.animate:
             from diffdrive.sim.engine import robot_params
             from diffdrive.viz.animation import animate

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -122,7 +123,8 @@ class Result:
 
 def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
              initial_poses: Array | None = None, keep: Sequence[int] | int | None = None,
-             progress: Callable[[int], None] | None = None, envelope: bool = False) -> Result:
+             progress: Callable[[int], None] | None = None, envelope: bool = False,
+             stream_to: Path | None = None, decimate: int = 1) -> Result:
     """Run the closed loop for a batch of members.
 
     Args:
@@ -134,6 +136,9 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
         progress: called with the number of steps done, now and then.
         envelope: also record per-step 5/50/95 % quantiles of the position error over the batch
             (``Result.extras["envelope"]``, (steps + 1, 3)).
+        stream_to: write the first kept member's rows to this CSV as the run goes, so that a
+            long run needs no memory for its trajectory.
+        decimate: keep every ``decimate``-th row in memory (the last row always).
     Returns:
         a :class:`Result`.
     """
@@ -172,10 +177,13 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
         kept = np.arange(min(N, keep))
     else:
         kept = np.asarray(keep, dtype=np.int64)
-    rec = Recorder(N, T, dt, kept, extra_channels=fb.channels, envelope=envelope)
+    rec = Recorder(N, T, dt, kept, extra_channels=fb.channels, envelope=envelope,
+                   stream_to=stream_to, decimate=decimate)
 
-    times: Array = np.arange(T + 1, dtype=np.float64) * np.float64(dt)
-    R = ref(times)
+    # the reference is evaluated block by block, so a long run needs no (steps,) arrays of it
+    block = 1024
+    R = ref(np.zeros(0))
+    k0 = -block
     kinematic = s.robot.mode == "kinematic"
     integrator = s.robot.integrator
     if integrator == "auto":
@@ -186,9 +194,13 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
     has_stuck = bool(faults.stuck)
 
     for k in range(T + 1):
-        t = times[k]
-        xd, yd, thd = R.x[k], R.y[k], R.theta[k]
-        vd, wd, vdd, wdd = R.v[k], R.omega[k], R.v_dot[k], R.omega_dot[k]
+        if k - k0 >= block:
+            k0 = k
+            R = ref(np.arange(k0, min(k0 + block, T + 1), dtype=np.float64) * np.float64(dt))
+        j = k - k0
+        t = k * dt
+        xd, yd, thd = R.x[j], R.y[j], R.theta[j]
+        vd, wd, vdd, wdd = R.v[j], R.omega[j], R.v_dot[j], R.omega_dot[j]
         pose_hat, V_hat = fb.estimate(st.pose, st.V)
         err = tracking_error(pose_hat, xd, yd, thd)
         v_s_used = st.v_s if c.kinematic == "bioinspired" else np.zeros(N)
@@ -257,7 +269,7 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
     extras = fb.extras()
     if rec.envelope is not None:
         extras["envelope"] = rec.envelope
-        extras["t"] = times
+        extras["t"] = np.arange(T + 1, dtype=np.float64) * np.float64(dt)
     return Result(s, seeds, metrics, st.status, st.reason, rec.trajectories(), kept,
                   extras=extras)
 

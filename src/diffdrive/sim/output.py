@@ -71,6 +71,9 @@ def atomic_output(out: Path, overwrite: bool = False) -> Iterator[Path]:
         raise OutputExistsError(str(out))
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp's 0700 would outlive the rename
     try:
         yield tmp
         if out.exists():
@@ -85,11 +88,14 @@ def atomic_output(out: Path, overwrite: bool = False) -> Iterator[Path]:
         raise
 
 
-def write_run(folder: Path, metrics: dict[str, Any], trajectory: dict[str, NDArray[Any]],
-              scenario: dict[str, Any], figures: Callable[[Path], Any] | None = None) -> None:
-    """The files of one run: metrics.json, trajectory.csv, scenario.json and figures/."""
+def write_run(folder: Path, metrics: dict[str, Any],
+              trajectory: dict[str, NDArray[Any]] | None, scenario: dict[str, Any],
+              figures: Callable[[Path], Any] | None = None) -> None:
+    """The files of one run: metrics.json, trajectory.csv (unless it was streamed already),
+    scenario.json and figures/."""
     write_json(folder / "metrics.json", metrics)
-    write_csv(folder / "trajectory.csv", trajectory)
+    if trajectory is not None:
+        write_csv(folder / "trajectory.csv", trajectory)
     write_json(folder / "scenario.json", scenario)
     if figures is not None:
         figures(folder / "figures")

@@ -5,6 +5,9 @@ Memory is O(N) for the metrics and O(steps · K) for the K kept trajectories, wh
 
 from __future__ import annotations
 
+import csv
+import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -23,17 +26,47 @@ BASE_CHANNELS = (
 SETTLING_TOLERANCE_M = 0.05
 
 
+class CsvSink:
+    """Rows of one member appended to a CSV in blocks: memory stays flat for any length."""
+
+    def __init__(self, path: Path, columns: tuple[str, ...], block: int = 2048) -> None:
+        self.fh = Path(path).open("w", newline="")
+        self.writer = csv.writer(self.fh)
+        self.writer.writerow(columns)
+        self.block = block
+        self.rows: list[list[float]] = []
+
+    def add(self, values: list[Any]) -> None:
+        self.rows.append([float(v) for v in values])
+        if len(self.rows) >= self.block:
+            self.flush()
+
+    def flush(self) -> None:
+        self.writer.writerows([[repr(v) if math.isfinite(v) else "" for v in r]
+                               for r in self.rows])
+        self.rows.clear()
+
+    def close(self) -> None:
+        self.flush()
+        self.fh.close()
+
+
 class Recorder:
     """Accumulates per-member metrics online and keeps trajectories for members ``kept``."""
 
     def __init__(self, n: int, steps: int, dt: float, kept: NDArray[np.int64],
-                 extra_channels: tuple[str, ...] = (), envelope: bool = False) -> None:
+                 extra_channels: tuple[str, ...] = (), envelope: bool = False,
+                 stream_to: Path | None = None, decimate: int = 1) -> None:
         self.n, self.steps, self.dt = n, steps, dt
+        self.decimate = max(1, int(decimate))
+        self.sink = CsvSink(stream_to, BASE_CHANNELS + tuple(extra_channels)) \
+            if stream_to is not None and len(kept) > 0 else None
         # per-step 5/50/95 % quantiles of the position error over the members still running
         self.envelope = np.full((steps + 1, 3), np.nan) if envelope else None
         self.kept = kept
         self.channels = BASE_CHANNELS + tuple(extra_channels)
-        self._traj = {c: np.zeros((steps + 1, len(kept))) for c in self.channels}
+        rows = steps // self.decimate + 1 + (1 if steps % self.decimate else 0)
+        self._traj = {c: np.zeros((rows, len(kept))) for c in self.channels}
         self.sum_sq = np.zeros(n)
         self.count = np.zeros(n, dtype=np.int64)
         self.peak_err = np.zeros(n)
@@ -85,11 +118,17 @@ class Recorder:
             "position_error": pos_err[j],
         }
         row.update({k2: v[j] for k2, v in fb.log().items()})
-        for c in self.channels:
-            self._traj[c][k] = row[c]
+        if self.sink is not None:
+            self.sink.add([row[c][0] for c in self.channels])
+        if k % self.decimate == 0 or k == self.steps:
+            r = k // self.decimate + (1 if k == self.steps and k % self.decimate else 0)
+            for c in self.channels:
+                self._traj[c][r] = row[c]
 
     def finish(self, st: Any) -> dict[str, Array]:
         """Per-member metrics, each (N,)."""
+        if self.sink is not None:
+            self.sink.close()
         cnt = np.maximum(self.count, 1)
         settle = np.where(self.last_unsettled < 0, 0.0, (self.last_unsettled + 1) * self.dt)
         settled = self.last_unsettled < self.steps
