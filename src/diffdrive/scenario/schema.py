@@ -110,6 +110,18 @@ class WaypointReference(Strict):
     points: list[Vec2] = Field(min_length=2)
     speed: Positive = 1.0
 
+    @model_validator(mode="after")
+    def _moving(self) -> WaypointReference:
+        for a, b in zip(self.points, self.points[1:], strict=False):
+            if a == b:
+                raise ValueError(f"points: consecutive waypoints must differ, {list(a)} repeats")
+        from diffdrive.references import Waypoints
+
+        if Waypoints(self.points, self.speed).min_speed <= 1e-6:
+            raise ValueError("points: the spline through these waypoints stops (v_d = 0), and "
+                             "backstepping needs v_d > 0")
+        return self
+
 
 ReferenceConfig = Annotated[
     LineReference | CircleReference | Figure8Reference | WaypointReference,

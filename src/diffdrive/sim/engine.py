@@ -107,7 +107,10 @@ class Result:
         out: dict[str, Any] = {"status": str(self.status[i])}
         for k, v in self.metrics.items():
             val = v[i]
-            out[k] = int(val) if np.issubdtype(v.dtype, np.integer) else float(val)
+            if np.issubdtype(v.dtype, np.integer):
+                out[k] = int(val)
+            else:  # a value that does not exist (never settled) is None, never NaN
+                out[k] = float(val) if np.isfinite(val) else None
         if self.reasons[i]:
             out["stop_reason"] = self.reasons[i]
         return out
