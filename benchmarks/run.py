@@ -23,6 +23,7 @@ import shlex
 import statistics
 import subprocess
 import sys
+import tempfile
 import textwrap
 import time
 import tracemalloc
@@ -48,6 +49,7 @@ SINGLE_MS = 50.0
 UKF_US = 1.0
 MEMORY_BYTES = 2.0**30
 MEMORY_N, MEMORY_KEEP = 10000, 50
+WARMUP_N = 256
 LIKE_FOR_LIKE = "sensors.pose.rate_hz=100"  # pose UKF update every step, as in the baseline
 
 RSS_METHOD = (
@@ -62,30 +64,39 @@ RSS_METHOD = (
 # ----------------------------------------------------------------------------- engine access
 
 
-def engines_available() -> list[str]:
-    """The engines ``simulate`` accepts: numpy always, fast when it has ``engine=``."""
+def _has_engine_arg() -> bool:
     from diffdrive.sim.engine import simulate
 
-    if "engine" in inspect.signature(simulate).parameters:
-        return ["numpy", "fast"]
-    return ["numpy"]
+    return "engine" in inspect.signature(simulate).parameters
+
+
+def _simulate_fast() -> Callable[..., Any] | None:
+    """``diffdrive.sim.fast.simulate_fast`` if the module exists (before ``engine=`` does)."""
+    try:
+        from diffdrive.sim.fast import simulate_fast
+    except ImportError:
+        return None
+    return simulate_fast
+
+
+def engines_available() -> list[str]:
+    """numpy always; fast when ``simulate`` has ``engine=`` or ``diffdrive.sim.fast`` exists."""
+    return ["numpy", "fast"] if _has_engine_arg() or _simulate_fast() else ["numpy"]
 
 
 def _runner(engine: str) -> Callable[[Any, list[int], int | None], Any]:
-    """``run(scenario, seeds, keep)`` calling ``simulate`` with ``engine=`` when it exists."""
+    """``run(scenario, seeds, keep)`` for one engine: ``simulate(..., engine=)`` if it exists."""
     from diffdrive.sim.engine import simulate as _simulate
 
     simulate: Callable[..., Any] = _simulate  # engine= may not exist yet
-    has_engine = "engine" in inspect.signature(simulate).parameters
-    if not has_engine and engine != "numpy":
-        raise SystemExit(f"engine {engine!r} not available (simulate has no engine=)")
-
-    def run(scenario: Any, seeds: list[int], keep: int | None) -> Any:
-        if has_engine:
-            return simulate(scenario, seeds=seeds, keep=keep, engine=engine)
-        return simulate(scenario, seeds=seeds, keep=keep)
-
-    return run
+    if _has_engine_arg():
+        return lambda sc, seeds, keep: simulate(sc, seeds=seeds, keep=keep, engine=engine)
+    if engine == "numpy":
+        return lambda sc, seeds, keep: simulate(sc, seeds=seeds, keep=keep)
+    fast = _simulate_fast()
+    if engine != "fast" or fast is None:
+        raise SystemExit(f"engine {engine!r} not available")
+    return lambda sc, seeds, keep: fast(sc, seeds=seeds, keep=keep)
 
 
 def _scenario(duration: float | None, overrides: Sequence[str] = ()) -> Any:
@@ -144,7 +155,7 @@ class RssProbe:
 def measure_closed_loop(n: int, engine: str, repeats: int, duration: float | None,
                         keep: int, trace: bool = True,
                         overrides: Sequence[str] = ()) -> dict[str, Any]:
-    """Time ``repeats`` runs of N members (after an N = 1 warm-up), and their peak memory.
+    """Time ``repeats`` runs of N members after a warm-up, and their peak memory.
 
     With ``trace``, one more run under tracemalloc (not timed: tracing slows allocations).
     """
@@ -154,7 +165,9 @@ def measure_closed_loop(n: int, engine: str, repeats: int, duration: float | Non
     scen = _scenario(duration, overrides)
     seeds = derive_seeds(0, n)
     t0 = time.perf_counter()
-    run(scen, seeds[:1], keep)  # warm-up: JIT compile (fast) or first-call costs (numpy)
+    # Warm-up (JIT compile or cache load, first-call costs); up to WARMUP_N members, so that a
+    # kernel kept for large batches (threaded) is loaded too.
+    run(scen, seeds[:WARMUP_N], keep)
     warmup_s = time.perf_counter() - t0
     samples: list[float] = []
     with RssProbe() as rss:
@@ -214,8 +227,11 @@ def child_main(args: argparse.Namespace) -> int:
 
 def run_child(spec: Sequence[str], repeats: int, duration: float | None = None,
               keep: int = 0, trace: bool = True, overrides: Sequence[str] = (),
-              timeout: float = 3600.0) -> dict[str, Any]:
-    """Run ``--one`` in a fresh interpreter; its result dict, or ``{"error": ...}``."""
+              env: dict[str, str] | None = None, timeout: float = 3600.0) -> dict[str, Any]:
+    """Run ``--one`` in a fresh interpreter; its result dict, or ``{"error": ...}``.
+
+    ``env``: variables added to the inherited environment (which is otherwise passed as is).
+    """
     cmd = [sys.executable, "-m", "benchmarks.run", "--one", *spec, "--repeats", str(repeats),
            "--keep", str(keep)]
     if not trace:
@@ -226,7 +242,7 @@ def run_child(spec: Sequence[str], repeats: int, duration: float | None = None,
         cmd += ["--duration", f"{duration:g}"]
     try:
         proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout,
-                              check=False)
+                              check=False, env={**os.environ, **(env or {})})
     except subprocess.TimeoutExpired:
         return {"error": f"timed out after {timeout:.0f} s"}
     for line in reversed(proc.stdout.splitlines()):
@@ -404,12 +420,14 @@ def build_verdicts(res: dict[str, Any], quick: bool) -> list[dict[str, Any]]:
                 f"closed-loop stretch [{eng}]", us <= LOOP_US_STRETCH and x >= LOOP_X_STRETCH,
                 f"{size}{tag}: {us:.2f} us/robot-step, {x:.0f}x "
                 f"(stretch <= {LOOP_US_STRETCH:g} us and >= {LOOP_X_STRETCH:g}x)"))
-        lat = [r for r in res["latency"] if r["engine"] == eng and "error" not in r]
+        lat = [r for r in res["latency"] if r["engine"] == eng and "error" not in r
+               and r.get("numba_cache") != "empty"]
         for r in lat:
             ms = r["median_s"] * 1e3
             out.append(verdict(f"single run [{eng}]", ms <= SINGLE_MS,
-                               f"N=1 x {r['steps']} steps: {ms:.1f} ms warm median "
-                               f"(target <= {SINGLE_MS:g} ms)"))
+                               f"N=1 x {r['steps']} steps: {ms:.1f} ms warm median, first call "
+                               f"in the process {r['cold_s'] * 1e3:.0f} ms "
+                               f"(target <= {SINGLE_MS:g} ms warm)"))
         mem = [r for r in res["memory"] if r["engine"] == eng and "error" not in r]
         for r in mem:
             mb = r["rss_peak_bytes"] / MB
@@ -470,7 +488,8 @@ def render(res: dict[str, Any]) -> str:
               "then the median of warm calls"]
     rows = [[r["engine"], "-", "-", "-", "-", r["error"][:60]] if "error" in r else
             [r["engine"], str(r["steps"]), _f(r["import_s"] * 1e3, ".0f"),
-             _f(r["cold_s"] * 1e3, ".1f"), _f(r["median_s"] * 1e3, ".1f"), ""]
+             _f(r["cold_s"] * 1e3, ".1f"), _f(r["median_s"] * 1e3, ".1f"),
+             "" if r["engine"] == "numpy" else f"numba cache {r['numba_cache']}"]
             for r in res["latency"]]
     parts.append(table(["engine", "steps", "import ms", "cold first call ms", "warm median ms",
                         "note"], rows))
@@ -592,7 +611,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     for eng in engines:
         say(f"single run: {eng}")
         r = run_child(["latency", eng], 3 if quick else 7, 2.0 if quick else None)
-        res["latency"].append(r | {"engine": eng})
+        res["latency"].append(r | {"engine": eng, "numba_cache": "as found"})
+        if eng == "fast" and not quick:  # the first call ever: compile into an empty cache
+            say("single run: fast, empty numba cache (JIT compile)")
+            with tempfile.TemporaryDirectory() as tmp:
+                r = run_child(["latency", eng], 3, env={"NUMBA_CACHE_DIR": tmp})
+            res["latency"].append(r | {"engine": eng, "numba_cache": "empty"})
 
     res["memory"] = []
     mem_n, mem_dur = (1000, 2.0) if quick else (MEMORY_N, None)
