@@ -377,7 +377,7 @@ def ukf_plan(n: int, quick: bool) -> tuple[int, int]:
     """(steps, repeats) of the UKF-alone timing at N."""
     if quick:
         return (100, 3)
-    return (50, 3) if n >= 10000 else (500, 5)
+    return (100, 5) if n >= 10000 else (500, 5)
 
 
 # ----------------------------------------------------------------------------- report
@@ -483,6 +483,12 @@ def render(res: dict[str, Any]) -> str:
     rows = [[r["impl"], str(r["n"]), str(r["steps"]), _f(r.get("us_per_filter_step"), ".3f"),
              _f(r.get("ratio"), ".1f")] for r in u["rows"]]
     parts.append(table(["impl", "N", "steps", "us/filter-step", "x FilterPy"], rows))
+    if not u["fast_kernel"]:
+        parts.append("(diffdrive.sim.fast has no public UKF-alone function: the numpy "
+                     "ukf_predict/ukf_update are timed)")
+    else:
+        parts.append(f"(diffdrive.sim.fast.{u['fast_kernel']} exists but is not timed here: "
+                     "only the numpy ukf_predict/ukf_update are)")
 
     parts += ["", "Single run (N=1, trajectory kept), fresh process: import, first call, "
               "then the median of warm calls"]
