@@ -78,6 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=None, help="Monte Carlo runs where it applies")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE", help="override a scenario key of the study's scenarios")
+    p.add_argument("--animate", action="store_true",
+                   help="pset-trials: animation.gif of trial 5 with walls and beams")
 
     p = sub.add_parser("demo", help="the paper, speed-jump and pset-trials studies, one report")
     _common(p)
@@ -263,7 +265,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from diffdrive.viz.figures import run_figures
 
     out = _prepare_out(args, "demo")
-    plain = argparse.Namespace(runs=None, overrides=[], quiet=args.quiet)
+    plain = argparse.Namespace(runs=None, overrides=[], quiet=args.quiet, animate=True)
     parts = [("paper", "paper"), ("speed-jump", "speed-jump"), ("pset-trials", "pset-trials")]
     prepared = {name: STUDIES[name].prepare(plain) for name, _ in parts}
     scn = load_scenario("paper-straight-ukf")

@@ -116,7 +116,26 @@ def plot_nees(results: dict[int, TrialResult], path: Path) -> Path:
     return _save(fig, path)
 
 
-def write(folder: Path, summary: dict[str, Any], results: dict[int, TrialResult]) -> None:
+def write_animation(tr: TrialResult, path: Path, run: int = 0) -> Path:
+    """Run ``run`` of a trial: the robot, the walls, both beams and the UKF's 2σ ellipse."""
+    from diffdrive.models import get_preset
+    from diffdrive.viz.animation import animate
+
+    a = tr.alive[:, run]
+    f = tr.filters["ukf"]
+    nan = np.full(int(a.sum()), np.nan)  # an open-loop spiral has no reference to show
+    traj = {"t": tr.t[a], "x": tr.truth[a, run, 0], "y": tr.truth[a, run, 1],
+            "theta": tr.truth[a, run, 2], "x_ref": nan, "y_ref": nan,
+            "x_hat": f.x[a, run, 0], "y_hat": f.x[a, run, 1], "theta_hat": f.x[a, run, 2],
+            "P_xx": f.P[a, run, 0, 0], "P_yy": f.P[a, run, 1, 1], "P_xy": f.P[a, run, 0, 1]}
+    p = get_preset("ucla-pset")
+    return animate(traj, path, half_track=p.l, wheel_radius=p.r, walls=tr.extras["walls"],
+                   beams={"angles": np.array([0.0, -np.pi / 2]), "ranges": tr.ranges[a, run]},
+                   title=f"trial {tr.trial}, run {run}")
+
+
+def write(folder: Path, summary: dict[str, Any], results: dict[int, TrialResult],
+          animation: bool = False) -> None:
     """summary.json is written by the caller; this writes the table and the figures."""
     header, rows = table(summary)
     write_table(folder, "table", header, rows)
@@ -126,3 +145,5 @@ def write(folder: Path, summary: dict[str, Any], results: dict[int, TrialResult]
     plot_paths(last, figs / "paths_trial5.png")
     plot_errors(last, figs / "errors_trial5.png")
     plot_nees(results, figs / "nees.png")
+    if animation:
+        write_animation(last, folder / "animation.gif")

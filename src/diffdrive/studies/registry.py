@@ -96,9 +96,12 @@ class PsetStudy:
                                 "documented in docs/presets.md")
         return None
 
+    animate = False
+
     def run(self, prepared: Any, args: argparse.Namespace) -> Any:
         from diffdrive.studies.pset import run_study
 
+        self.animate = bool(getattr(args, "animate", False))
         return run_study(runs=args.runs or 50)
 
     def write(self, folder: Path, result: Any) -> dict[str, Any]:
@@ -107,7 +110,7 @@ class PsetStudy:
 
         summary, results = result
         write_json(folder / "summary.json", summary)
-        pset_outputs.write(folder, summary, results)
+        pset_outputs.write(folder, summary, results, animation=self.animate)
         write_report_here(folder, "Problem-set trials: range-finder UKF")
         return {"summary": summary}
 
