@@ -248,8 +248,9 @@ def run_child(spec: Sequence[str], repeats: int, duration: float | None = None,
     for line in reversed(proc.stdout.splitlines()):
         if line.startswith(MARK):
             return dict(json.loads(line[len(MARK):]))
-    tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
-    return {"error": f"exit {proc.returncode}: " + " | ".join(tail)}
+    lines = [ln.strip() for ln in (proc.stderr or proc.stdout).splitlines()]
+    lines = [ln for ln in lines if ln.strip("^~ ")]  # drop traceback carets
+    return {"error": f"exit {proc.returncode}: " + (lines[-1] if lines else "no output")}
 
 
 def _fx_pose(s: np.ndarray, dt: float, u: np.ndarray) -> np.ndarray:
