@@ -127,7 +127,7 @@ class Result:
 def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
              initial_poses: Array | None = None, keep: Sequence[int] | int | None = None,
              progress: Callable[[int], None] | None = None, envelope: bool = False,
-             stream_to: Path | None = None, decimate: int = 1) -> Result:
+             stream_to: Path | None = None, decimate: int = 1, engine: str = "auto") -> Result:
     """Run the closed loop for a batch of members.
 
     Args:
@@ -142,9 +142,22 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
         stream_to: write the first kept member's rows to this CSV as the run goes, so that a
             long run needs no memory for its trajectory.
         decimate: keep every ``decimate``-th row in memory (the last row always).
+        engine: "auto" runs the compiled kernel of :mod:`diffdrive.sim.fast` when it covers
+            the scenario and this numpy loop (the reference) otherwise; "numpy" always runs
+            this loop; "fast" requires the kernel (ValueError if it does not cover it).
     Returns:
         a :class:`Result`.
     """
+    if engine not in ("auto", "numpy", "fast"):
+        raise ValueError(f"engine must be 'auto', 'numpy' or 'fast', not {engine!r}")
+    if engine != "numpy":
+        from diffdrive.sim import fast
+
+        if fast.supports(scenario):
+            return fast.simulate_fast(scenario, seeds, initial_poses, keep, progress, envelope,
+                                      stream_to, decimate)
+        if engine == "fast":
+            raise ValueError(f"the fast engine does not cover scenario '{scenario.name}'")
     from diffdrive.sim.feedback import make_feedback
 
     s = scenario
