@@ -18,11 +18,10 @@ from tests.report.browser import SKIP_REASON, check_report_in_browser, find_chro
 
 
 def test_montecarlo_200_equals_200_single_runs():
-    """Run i of a batch equals a single run with derived seed i.
+    """Run i of a batch equals a single run with derived seed i, to 1e-12.
 
-    The numpy path's BLAS kernels sum in an order that depends on the batch layout. With
-    α = 1e-3 the sigma points sit 1e-5 from a mean of order 1, so the UKF's covariance
-    carries about ten significant digits, and a different order moves the last of them.
+    The default engine is the compiled kernel: every member's arithmetic is the same scalar
+    code whatever the batch, so the numbers are bit-identical.
     """
     sets = ["duration=1", "robot.initial_pose_std=[0.3, 0.3, 0.2]"]
     scn = load_scenario("paper-straight-ukf", sets)
@@ -32,11 +31,24 @@ def test_montecarlo_200_equals_200_single_runs():
     for i in range(200):
         one = simulate(load_scenario("paper-straight-ukf", [*sets, f"seed={seeds[i]}"]))
         for k, v in one.metrics.items():
-            # NEES and NIS invert P, which takes a further three digits
-            rtol = 1e-6
-            np.testing.assert_allclose(mc.result.metrics[k][i], v[0], rtol=rtol, atol=1e-12,
+            np.testing.assert_allclose(mc.result.metrics[k][i], v[0], rtol=0, atol=1e-12,
                                        err_msg=f"run {i}: {k}")
         assert mc.result.status[i] == one.status[0]
+
+
+def test_numpy_engine_batch_equals_single_runs_to_its_precision():
+    """The numpy reference path: its BLAS kernels sum in an order that depends on the batch
+    layout. With α = 1e-3 the sigma points sit 1e-5 from a mean of order 1 and W₀ ≈ −10⁶, so
+    the last digits move: agreement is ~1e-9 relative (NEES, which inverts P, ~1e-6)."""
+    sets = ["duration=1", "robot.initial_pose_std=[0.3, 0.3, 0.2]"]
+    scn = load_scenario("paper-straight-ukf", sets)
+    seeds = derive_seeds(7, 20)
+    batch = simulate(scn, seeds=seeds, keep=0, engine="numpy")
+    for i in range(0, 20, 4):
+        one = simulate(scn, seeds=[seeds[i]], engine="numpy")
+        for k, v in one.metrics.items():
+            np.testing.assert_allclose(batch.metrics[k][i], v[0], rtol=1e-6, atol=1e-12,
+                                       err_msg=f"run {i}: {k}")
 
 
 def test_derived_seeds_prefix_is_stable_and_distinct():

@@ -189,70 +189,96 @@ class EstimatorFeedback:
 
     def after_plant(self, step: int, pose: Array, V: Array, tau: Array, eps: Array,
                     alive: NDArray[np.bool_]) -> None:
-        """Sensors on the new true state, then KF and UKF (or EKF) updates."""
+        """Sensors on the new true state, then KF and UKF (or EKF) updates.
+
+        A member whose filter fails (a typed CovarianceError naming it) is stopped, and the
+        step is redone for the others: one member's failure never freezes the batch. Stopped
+        members go through the filters on harmless stand-in values, which are discarded.
+        """
+        fl = self.fault_stream.step() if self.fault_stream is not None else None
+        for _ in range(8):
+            dead = ~alive | self._bad
+            saved = (self.x, self.P, self.V, self.PV)
+            if dead.any():
+                d1, d2 = dead[:, None], dead[:, None, None]
+                self.x = np.where(d1, 0.0, self.x)
+                self.P = np.where(d2, 1e-2 * np.eye(3), self.P)
+                self.V = np.where(d1, 0.0, self.V)
+                self.PV = np.where(d2, 1e-2 * np.eye(2), self.PV)
+                pose, V, tau = (np.where(d1, 0.0, a) for a in (pose, V, tau))
+            failed: int | None = -1
+            try:
+                self._filter_step(step, pose, V, tau, eps, alive & ~self._bad, fl)
+            except CovarianceError as exc:
+                failed = exc.member
+            if dead.any():  # stopped members keep their last estimates
+                self.x = np.where(d1, saved[0], self.x)
+                self.P = np.where(d2, saved[1], self.P)
+                self.V = np.where(d1, saved[2], self.V)
+                self.PV = np.where(d2, saved[3], self.PV)
+            if failed == -1:
+                return
+            if failed is None:
+                break
+            self._bad[failed] = True
+        self._bad |= alive
+
+    def _filter_step(self, step: int, pose: Array, V: Array, tau: Array, eps: Array,
+                     alive: NDArray[np.bool_], fl: list[Array] | None) -> None:
         enc_eps = eps[:, :ENCODER_DIM]
         pose_eps = eps[:, ENCODER_DIM:ENCODER_DIM + POSE_DIM]
         head_eps = eps[:, ENCODER_DIM + POSE_DIM:]
-        fl = self.fault_stream.step() if self.fault_stream is not None else None
-        try:
-            kp = kf_predict(self.V, self.PV, np.eye(2), self.Q_kf, self.B_kf, tau, step=step)
-            Vx, PV = kp.x, kp.P
-            rep = kp.repaired.copy()
-            if step % self.per["enc"] == 0:
-                z = V + enc_eps * self.sig_enc
-                got = None
-                if fl is not None:
-                    z, got = self.f_enc.apply(z, fl[0], alive)
+        kp = kf_predict(self.V, self.PV, np.eye(2), self.Q_kf, self.B_kf, tau, step=step)
+        Vx, PV = kp.x, kp.P
+        rep = kp.repaired.copy()
+        if step % self.per["enc"] == 0:
+            z = V + enc_eps * self.sig_enc
+            got = None
+            if fl is not None:
+                z, got = self.f_enc.apply(z, fl[0], alive)
 
-                def enc_update(mask: Any, Vx: Array = Vx, PV: Array = PV, z: Array = z) -> Any:
-                    return kf_update(Vx, PV, z, np.eye(2), self.R_enc, mask=mask, step=step)
+            def enc_update(mask: Any, Vx: Array = Vx, PV: Array = PV, z: Array = z) -> Any:
+                return kf_update(Vx, PV, z, np.eye(2), self.R_enc, mask=mask, step=step)
 
-                ku = self._gated(enc_update, got, ENCODER_DIM, alive)
-                Vx, PV = ku.x, ku.P
-                rep |= ku.repaired
-            # the pose moved with V's average over the step; the posterior V̂_{k+1} alone lags
-            # by Δt/2 and makes the UKF optimistic (NEES ≈ 4.7 instead of 3 on paper-straight)
-            V_in = 0.5 * (self.V + Vx) if self.midpoint else Vx
-            x, P = self._pose_predict(V_in, PV, step)
-            rep |= self._rep
-            if self.s.sensors.pose.enabled and step % self.per["pose"] == 0:
-                z = pose + pose_eps * self.sig_pose
-                got = None
-                if fl is not None:
-                    z, got = self.f_pose.apply(z, fl[1], alive)
-                z[:, 2] = wrap_angle(z[:, 2])
+            ku = self._gated(enc_update, got, ENCODER_DIM, alive)
+            Vx, PV = ku.x, ku.P
+            rep |= ku.repaired
+        # the pose moved with V's average over the step; the posterior V̂_{k+1} alone lags
+        # by Δt/2 and makes the UKF optimistic (NEES ≈ 4.7 instead of 3 on paper-straight)
+        V_in = 0.5 * (self.V + Vx) if self.midpoint else Vx
+        x, P = self._pose_predict(V_in, PV, step)
+        rep |= self._rep
+        if self.s.sensors.pose.enabled and step % self.per["pose"] == 0:
+            z = pose + pose_eps * self.sig_pose
+            got = None
+            if fl is not None:
+                z, got = self.f_pose.apply(z, fl[1], alive)
+            z[:, 2] = wrap_angle(z[:, 2])
 
-                def pose_update(mask: Any, x: Array = x, P: Array = P, z: Array = z) -> Any:
-                    return self._pose_update(x, P, z, step, mask)
+            def pose_update(mask: Any, x: Array = x, P: Array = P, z: Array = z) -> Any:
+                return self._pose_update(x, P, z, step, mask)
 
-                r = self._gated(pose_update, got, POSE_DIM, alive)
-                x, P, nis = r.x, r.P, r.nis
-                rep |= r.repaired
-                used = alive & r.measured
-                self.sum_nis += np.where(used, nis, 0.0)
-                self.nis_count += used
-                self.nis_t[step] = np.sum(nis[used])
-                self.nis_n[step] = int(used.sum())
-            if self.s.sensors.heading.enabled and step % self.per["head"] == 0:
-                z = pose[:, 2:3] + head_eps * np.sqrt(self.R_head[0, 0])
-                got = None
-                if fl is not None:
-                    z, got = self.f_head.apply(z, fl[2], alive)
-                z = wrap_angle(z)
+            r = self._gated(pose_update, got, POSE_DIM, alive)
+            x, P, nis = r.x, r.P, r.nis
+            rep |= r.repaired
+            used = alive & r.measured
+            self.sum_nis += np.where(used, nis, 0.0)
+            self.nis_count += used
+            self.nis_t[step] = np.sum(nis[used])
+            self.nis_n[step] = int(used.sum())
+        if self.s.sensors.heading.enabled and step % self.per["head"] == 0:
+            z = pose[:, 2:3] + head_eps * np.sqrt(self.R_head[0, 0])
+            got = None
+            if fl is not None:
+                z, got = self.f_head.apply(z, fl[2], alive)
+            z = wrap_angle(z)
 
-                def head_update(mask: Any, x: Array = x, P: Array = P, z: Array = z) -> Any:
-                    return self._heading_update(x, P, z, step, mask)
+            def head_update(mask: Any, x: Array = x, P: Array = P, z: Array = z) -> Any:
+                return self._heading_update(x, P, z, step, mask)
 
-                r = self._gated(head_update, got, HEADING_DIM, alive)
-                x, P = r.x, r.P
-                rep |= r.repaired
-        except CovarianceError as exc:
-            # a member's filter blew up: stop it, keep every estimate of this step unchanged
-            if exc.member is not None:
-                self._bad[exc.member] = True
-            else:
-                self._bad |= alive
-            return
+            r = self._gated(head_update, got, HEADING_DIM, alive)
+            x, P = r.x, r.P
+            rep |= r.repaired
         keep = alive[:, None]
         self.V = np.where(keep, Vx, self.V)
         self.PV = np.where(keep[:, :, None], PV, self.PV)
