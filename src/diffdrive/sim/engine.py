@@ -124,6 +124,31 @@ class Result:
         return {k: v[:, j] for k, v in self.trajectories.items()}
 
 
+def initial_conditions(s: Scenario, n: int, initial_poses: Array | None,
+                       noise: NoiseStream) -> tuple[Array, Array, Array]:
+    """True initial poses (N, 3), their nominal values (N, 3) and velocities (N, 2).
+
+    The true pose is the nominal one plus ``robot.initial_pose_std`` times the member's first
+    three initial normals; both engines start from here.
+    """
+    pose0 = np.tile(np.asarray(s.robot.initial_pose, float), (n, 1))
+    if initial_poses is not None:
+        pose0 = np.asarray(initial_poses, float).reshape(n, 3).copy()
+    nominal = pose0.copy()
+    pose0 = pose0 + noise.initial[:, :3] * np.asarray(s.robot.initial_pose_std)
+    V0 = np.tile(np.asarray(s.robot.initial_velocity, float), (n, 1))
+    return pose0, nominal, V0
+
+
+def kept_members(n: int, keep: Sequence[int] | int | None) -> NDArray[np.int64]:
+    """Indices of the members whose trajectories are kept (see :func:`simulate`)."""
+    if keep is None:
+        return np.arange(min(n, 64))
+    if isinstance(keep, int):
+        return np.arange(min(n, keep))
+    return np.asarray(keep, dtype=np.int64)
+
+
 def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
              initial_poses: Array | None = None, keep: Sequence[int] | int | None = None,
              progress: Callable[[int], None] | None = None, envelope: bool = False,
@@ -171,14 +196,10 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
     fb = make_feedback(s, p, N, seeds)
     noise = NoiseStream(seeds, PLANT_NOISE_DIM + fb.noise_dim, T + 1)
 
-    pose0 = np.tile(np.asarray(s.robot.initial_pose, float), (N, 1))
-    if initial_poses is not None:
-        pose0 = np.asarray(initial_poses, float).reshape(N, 3).copy()
-    nominal = pose0.copy()
-    pose0 = pose0 + noise.initial[:, :3] * np.asarray(s.robot.initial_pose_std)
+    pose0, nominal, V0 = initial_conditions(s, N, initial_poses, noise)
     st = LoopState(
         pose=pose0,
-        V=np.tile(np.asarray(s.robot.initial_velocity, float), (N, 1)),
+        V=V0,
         v_s=np.zeros(N),
         alive=np.ones(N, bool),
         status=np.full(N, "ok", dtype=object),
@@ -187,12 +208,7 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
     )
     fb.start(st.pose, st.V, noise.initial[:, 3:6], nominal)
 
-    if keep is None:
-        kept = np.arange(min(N, 64))
-    elif isinstance(keep, int):
-        kept = np.arange(min(N, keep))
-    else:
-        kept = np.asarray(keep, dtype=np.int64)
+    kept = kept_members(N, keep)
     rec = Recorder(N, T, dt, kept, extra_channels=fb.channels, envelope=envelope,
                    stream_to=stream_to, decimate=decimate)
 

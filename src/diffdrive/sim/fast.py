@@ -1415,7 +1415,13 @@ def simulate_fast(scenario: Scenario, seeds: Sequence[int] | None = None,
         ValueError: if :func:`supports` is False for the scenario.
     """
     from diffdrive.sim.build import build_reference
-    from diffdrive.sim.engine import PLANT_NOISE_DIM, Result, robot_params
+    from diffdrive.sim.engine import (
+        PLANT_NOISE_DIM,
+        Result,
+        initial_conditions,
+        kept_members,
+        robot_params,
+    )
     from diffdrive.sim.feedback import make_feedback
     from diffdrive.sim.noise import NoiseStream
     from diffdrive.sim.recorder import BASE_CHANNELS, CsvSink
@@ -1433,20 +1439,10 @@ def simulate_fast(scenario: Scenario, seeds: Sequence[int] | None = None,
     noise = NoiseStream(seeds, PLANT_NOISE_DIM + fb.noise_dim, T + 1)
 
     # initial conditions exactly as the numpy engine draws them
-    pose0 = np.tile(np.asarray(s.robot.initial_pose, float), (N, 1))
-    if initial_poses is not None:
-        pose0 = np.asarray(initial_poses, float).reshape(N, 3).copy()
-    nominal = pose0.copy()
-    pose0 = pose0 + noise.initial[:, :3] * np.asarray(s.robot.initial_pose_std)
-    V0 = np.tile(np.asarray(s.robot.initial_velocity, float), (N, 1))
+    pose0, nominal, V0 = initial_conditions(s, N, initial_poses, noise)
     fb.start(pose0, V0, noise.initial[:, 3:6], nominal)
 
-    if keep is None:
-        kept = np.arange(min(N, 64))
-    elif isinstance(keep, int):
-        kept = np.arange(min(N, keep))
-    else:
-        kept = np.asarray(keep, dtype=np.int64)
+    kept = kept_members(N, keep)
     slot = np.full(N, -1, dtype=np.int64)
     dups: list[tuple[int, int]] = []
     for jj, member in enumerate(kept.tolist()):
