@@ -112,6 +112,15 @@ def test_bad_file(tmp_path, capsys):
     assert main(["run", "no-such-preset"]) == 2
 
 
+def test_preset_name_wins_over_a_folder_of_that_name(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "paper-straight").mkdir()  # e.g. an old results folder
+    assert main(["run", "paper-straight", "--set", "duration=0.5", "--out", "o", "--quiet",
+                 "--no-figures"]) == 0
+    assert main(["run", str(tmp_path / "paper-straight"), "--out", "p"]) == 2
+    assert "is a folder" in capsys.readouterr().err
+
+
 def test_console_script_exit_code(tmp_path):
     p = subprocess.run([sys.executable, "-m", "diffdrive.cli", "run", "paper-straight",
                         "--set", "dt=abc"], capture_output=True, text=True, cwd=tmp_path)

@@ -175,7 +175,7 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 def _positive(name: str, value: int) -> None:
     if value < 1:
-        raise UsageError(f"diffdrive: --{name} {value}: expected a positive whole number")
+        raise UsageError(f"--{name} {value}: expected a positive whole number")
 
 
 def _prepare_out(args: argparse.Namespace, name: str) -> Path:

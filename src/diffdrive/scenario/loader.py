@@ -136,8 +136,10 @@ def _reject_non_finite(source: str, data: Any, path: str = "") -> None:
 def read_scenario_data(spec: str) -> tuple[dict[str, Any], str]:
     """Read a preset name or a TOML path into a dict. Returns (data, source label)."""
     path = Path(spec)
-    if spec in preset_names() and not path.exists():
+    if spec in preset_names() and not path.is_file():
         return tomllib.loads(preset_text(spec)), f"preset '{spec}'"
+    if path.is_dir():
+        raise ScenarioError(f"{spec}: is a folder; expected a preset name or a TOML file")
     if not path.exists():
         names = ", ".join(preset_names())
         raise ScenarioError(f"{spec}: no such file or preset (presets: {names})")
