@@ -332,6 +332,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("diffdrive: interrupted; no results were written", file=sys.stderr)
         return 130
+    except OSError as exc:  # e.g. an output folder that cannot be written
+        print(f"diffdrive: error: {exc.strerror or exc}: {exc.filename or ''}".rstrip(": "),
+              file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":
