@@ -243,15 +243,19 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 def cmd_study(args: argparse.Namespace) -> int:
     from diffdrive.sim.output import atomic_output
+    from diffdrive.sim.progress import progress_bar
 
     if args.runs is not None:
         _positive("runs", args.runs)
     study = STUDIES[args.name]
     out = _prepare_out(args, args.name)
     prepared = study.prepare(args)
-    result = study.run(prepared, args)
-    with atomic_output(out, overwrite=args.overwrite) as tmp:
-        doc = study.write(tmp, result)
+    with progress_bar(2, f"study {args.name}", disable=args.quiet, unit="stage") as bar:
+        result = study.run(prepared, args)
+        bar(1)
+        with atomic_output(out, overwrite=args.overwrite) as tmp:
+            doc = study.write(tmp, result)
+        bar(2)
     _finish(args, out, doc, study.text(result))
     return 0
 
@@ -261,6 +265,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from diffdrive.report import write_report
     from diffdrive.sim.engine import robot_params, simulate
     from diffdrive.sim.output import atomic_output, write_run
+    from diffdrive.sim.progress import progress_bar
     from diffdrive.viz.animation import animate
     from diffdrive.viz.figures import run_figures
 
@@ -282,16 +287,17 @@ def cmd_demo(args: argparse.Namespace) -> int:
         p = robot_params(scn)
         animate(traj, run_dir / "animation.gif", half_track=p.l, wheel_radius=p.r,
                 title=scn.name)
-        for name, folder in parts:
-            if not args.quiet:
-                print(f"demo: {name} …", file=sys.stderr)
-            study = STUDIES[name]
-            result = study.run(prepared[name], plain)
-            sub = tmp / folder
-            sub.mkdir()
-            study.write(sub, result)
-            texts.append(f"== {name} ==\n{study.text(result)}")
-        report = write_report(tmp, title="diffdrive demo: the seeds' experiments")
+        with progress_bar(len(parts) + 1, "demo", disable=args.quiet, unit="study") as bar:
+            for i, (name, folder) in enumerate(parts):
+                study = STUDIES[name]
+                result = study.run(prepared[name], plain)
+                sub = tmp / folder
+                sub.mkdir()
+                study.write(sub, result)
+                texts.append(f"== {name} ==\n{study.text(result)}")
+                bar(i + 1)
+            report = write_report(tmp, title="diffdrive demo: the seeds' experiments")
+            bar(len(parts) + 1)
         report_name = report.name
     elapsed = time.perf_counter() - t0
     doc = {"report": str((out / report_name).resolve()), "seconds": elapsed}

@@ -9,10 +9,11 @@ from tqdm import tqdm
 
 
 @contextmanager
-def progress_bar(total: int, desc: str, disable: bool = False) -> Iterator[Callable[[int], None]]:
+def progress_bar(total: int, desc: str, disable: bool = False,
+                 unit: str = "step") -> Iterator[Callable[[int], None]]:
     """Yield ``update(done)``; the bar shows only when the job takes more than a second."""
     bar = tqdm(total=total, desc=desc, disable=disable, mininterval=0.5, delay=1.0,
-               leave=False, unit="step")
+               leave=False, unit=unit)
     last = 0
 
     def update(done: int) -> None:
