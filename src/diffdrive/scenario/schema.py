@@ -25,33 +25,30 @@ class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
 
-class SlipEpisode(Strict):
-    """Extra slip in [t_start, t_end): the wheel's ground speed is scaled by 1 − fraction."""
+class TimeWindow(Strict):
+    """[t_start, t_end) in seconds, with t_end after t_start."""
 
     t_start: NonNegative
     t_end: NonNegative
+
+    @model_validator(mode="after")
+    def _ordered(self) -> TimeWindow:
+        if self.t_end <= self.t_start:
+            raise ValueError(f"t_end ({self.t_end}) must come after t_start ({self.t_start})")
+        return self
+
+
+class SlipEpisode(TimeWindow):
+    """Extra slip in [t_start, t_end): the wheel's ground speed is scaled by 1 − fraction."""
+
     fraction: Probability
     wheel: Literal["left", "right", "both"] = "both"
 
-    @model_validator(mode="after")
-    def _ordered(self) -> SlipEpisode:
-        if self.t_end <= self.t_start:
-            raise ValueError(f"t_end ({self.t_end}) must come after t_start ({self.t_start})")
-        return self
 
-
-class StuckWheel(Strict):
+class StuckWheel(TimeWindow):
     """A wheel that does not turn in [t_start, t_end): the robot pivots about it."""
 
     wheel: Literal["left", "right"]
-    t_start: NonNegative
-    t_end: NonNegative
-
-    @model_validator(mode="after")
-    def _ordered(self) -> StuckWheel:
-        if self.t_end <= self.t_start:
-            raise ValueError(f"t_end ({self.t_end}) must come after t_start ({self.t_start})")
-        return self
 
 
 class PlantFaults(Strict):

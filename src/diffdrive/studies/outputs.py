@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from diffdrive.report import write_report
 from diffdrive.sim.output import write_csv, write_json
 from diffdrive.studies.compare import Variant, table_rows
 from diffdrive.studies.montecarlo import MonteCarlo
@@ -15,13 +16,6 @@ from diffdrive.studies.tables import fmt, text, write_table
 
 SUMMARY_METRICS = ("final_position_error_m", "rmse_position_error_m", "max_abs_v_cmd",
                    "max_abs_torque", "settling_time_s")
-
-
-def write_report_here(folder: Path, title: str) -> None:
-    """``report.html`` beside the results."""
-    from diffdrive.report import write_report
-
-    write_report(folder, title=title)
 
 
 def montecarlo_text(mc: MonteCarlo) -> str:
@@ -58,7 +52,7 @@ def write_montecarlo(folder: Path, mc: MonteCarlo, report: bool = True) -> None:
         write_consistency_figure(figs / "consistency.png", r.extras["t"], mc.summary,
                                  r.extras["consistency"])
     if report:
-        write_report_here(folder, f"Monte Carlo: {r.scenario.name}")
+        write_report(folder, title=f"Monte Carlo: {r.scenario.name}")
 
 
 def write_consistency_figure(path: Path, t: Any, summary: dict[str, Any],
@@ -109,5 +103,5 @@ def write_compare(folder: Path, results: Sequence[tuple[Variant, MonteCarlo]],
                           for k, tr in first.items()}, figs / "torque.png", "max |τ| [N m]",
                          "largest wheel torque, run 0")
     if report:
-        write_report_here(folder, f"Comparison: {spec}")
+        write_report(folder, title=f"Comparison: {spec}")
     return {"table": [dict(zip(header, (fmt(c) for c in row), strict=True)) for row in rows]}

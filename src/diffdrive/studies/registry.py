@@ -38,7 +38,7 @@ class SpeedJumpStudy:
         return run_speed_jump(overrides=args.overrides)
 
     def write(self, folder: Path, result: Any) -> dict[str, Any]:
-        from diffdrive.studies.outputs import write_report_here
+        from diffdrive.report import write_report
         from diffdrive.viz.study_figures import plot_overlaid_paths, plot_sweep
 
         header, rows = result.table()
@@ -77,7 +77,7 @@ class SpeedJumpStudy:
         plot_overlaid_paths({law: (tr["x"], tr["y"]) for law, tr in trs.items()},
                             (tr0["x_ref"], tr0["y_ref"]), figs / "paths.png",
                             f"initial error {e[j]:.2g} m")
-        write_report_here(folder, "Speed-jump study")
+        write_report(folder, title="Speed-jump study")
         return doc
 
     def text(self, result: Any) -> str:
@@ -105,13 +105,13 @@ class PsetStudy:
         return run_study(runs=args.runs or 50)
 
     def write(self, folder: Path, result: Any) -> dict[str, Any]:
+        from diffdrive.report import write_report
         from diffdrive.studies import pset_outputs
-        from diffdrive.studies.outputs import write_report_here
 
         summary, results = result
         write_json(folder / "summary.json", summary)
         pset_outputs.write(folder, summary, results, animation=self.animate)
-        write_report_here(folder, "Problem-set trials: range-finder UKF")
+        write_report(folder, title="Problem-set trials: range-finder UKF")
         return {"summary": summary}
 
     def text(self, result: Any) -> str:
@@ -160,7 +160,8 @@ class PaperStudy:
         return header, rows
 
     def write(self, folder: Path, result: Any) -> dict[str, Any]:
-        from diffdrive.studies.outputs import write_compare, write_report_here
+        from diffdrive.report import write_report
+        from diffdrive.studies.outputs import write_compare
 
         header, rows = self.rows(result)
         write_table(folder, "table", header, rows)
@@ -171,7 +172,7 @@ class PaperStudy:
             write_compare(sub, res, spec, report=False)
             doc[spec] = {v.label: mc.summary for v, mc in res}
         write_json(folder / "summary.json", doc)
-        write_report_here(folder, "Paper study: backstepping vs bioinspired, true state vs KF+UKF")
+        write_report(folder, title="Paper study: backstepping vs bioinspired, true state vs KF+UKF")
         return {"summary": doc}
 
     def text(self, result: Any) -> str:

@@ -17,6 +17,17 @@ from diffdrive.viz.figures import _save  # noqa: E402
 Array = NDArray[np.float64]
 
 
+def _finish_paths(fig: plt.Figure, ax: plt.Axes, path: Path, title: str) -> Path:
+    """Equal axes in metres, grid, legend, title; then save."""
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title or "paths")
+    return _save(fig, path)
+
+
 def plot_spaghetti(traj: Mapping[str, Array], path: Path, title: str = "",
                    max_paths: int = 100, walls: Array | None = None) -> Path:
     """Paths of the kept runs over the reference. ``traj`` channels are (steps + 1, K)."""
@@ -29,13 +40,7 @@ def plot_spaghetti(traj: Mapping[str, Array], path: Path, title: str = "",
         ax.plot(traj["x"][:, j], traj["y"][:, j], color="C0", lw=0.6, alpha=0.35)
     ax.plot(traj["x_ref"][:, 0], traj["y_ref"][:, 0], "k--", lw=1.4, label="reference")
     ax.plot([], [], color="C0", label=f"{k} runs")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title(title or "paths")
-    return _save(fig, path)
+    return _finish_paths(fig, ax, path, title)
 
 
 def plot_envelopes(curves: Mapping[str, tuple[Array, Array]], path: Path,
@@ -66,13 +71,7 @@ def plot_overlaid_paths(paths: Mapping[str, tuple[Array, Array]], ref: tuple[Arr
     ax.plot(ref[0], ref[1], "k--", lw=1.2, label="reference")
     for i, (label, (x, y)) in enumerate(paths.items()):
         ax.plot(x, y, color=f"C{i}", lw=1.4, label=label)
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title(title or "paths")
-    return _save(fig, path)
+    return _finish_paths(fig, ax, path, title)
 
 
 def plot_overlaid_series(series: Mapping[str, tuple[Array, Array]], path: Path, ylabel: str,
