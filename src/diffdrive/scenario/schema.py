@@ -75,6 +75,9 @@ class RobotConfig(Strict):
     # wheel's ground speed, drawn per wheel and per step.
     torque_noise_std: NonNegative = 0.0
     slip_std: NonNegative = 0.0
+    # Motor noise on the wheel rates [rad/s] per wheel and step (kinematic mode): the wheels turn
+    # at (u + w_m)(1 + w_s) for a command u (the problem set's process noise).
+    wheel_rate_noise_std: NonNegative = 0.0
     faults: PlantFaults = PlantFaults()
 
 
@@ -120,14 +123,38 @@ class WaypointReference(Strict):
         return self
 
 
+class WheelRateReference(Strict):
+    """An open-loop wheel-rate programme (the problem set's spiral): rates piecewise linear in
+    time through (times, left, right), held beyond the last time. The reference path is the
+    noise-free motion under those rates from ``robot.initial_pose``."""
+
+    kind: Literal["wheel_rates"] = "wheel_rates"
+    times: list[NonNegative] = Field(default=[0.0, 10.0], min_length=1)
+    left: list[Finite] = Field(default=[0.0, 4.75], min_length=1)
+    right: list[Finite] = Field(default=[5.0, 5.0], min_length=1)
+
+    @model_validator(mode="after")
+    def _table(self) -> WheelRateReference:
+        n = len(self.times)
+        if len(self.left) != n or len(self.right) != n:
+            raise ValueError(f"times, left and right must have the same length, got {n}, "
+                             f"{len(self.left)} and {len(self.right)}")
+        for a, b in zip(self.times, self.times[1:], strict=False):
+            if b <= a:
+                raise ValueError(f"times must increase, {b} follows {a}")
+        return self
+
+
 ReferenceConfig = Annotated[
-    LineReference | CircleReference | Figure8Reference | WaypointReference,
+    LineReference | CircleReference | Figure8Reference | WaypointReference
+    | WheelRateReference,
     Field(discriminator="kind"),
 ]
 
 
 class ControllerConfig(Strict):
-    kinematic: Literal["bioinspired", "backstepping"] = "bioinspired"
+    # "feedforward" is open loop: (v_r, ω_r) = (v_d, ω_d), no feedback
+    kinematic: Literal["bioinspired", "backstepping", "feedforward"] = "bioinspired"
     dynamic: Literal["torque", "none"] = "torque"
     C1: Finite = 5.0
     C2: Finite = 5.0
@@ -163,11 +190,35 @@ class SensorFaults(Strict):
 
 
 class EncoderConfig(Strict):
-    """Wheel encoders, reported as body velocity (v, ω)."""
+    """Wheel encoders, reported as body velocity (v, ω); they feed the KF on V."""
 
+    enabled: bool = True
+    simulate_noise: bool = True
     sigma_v: NonNegative = 0.02
     sigma_omega: NonNegative = 0.02
     rate_hz: Rate | None = None  # None: every step
+    faults: SensorFaults = SensorFaults()
+
+
+class WheelRateConfig(Strict):
+    """Wheel-rate encoders (φ̇_L, φ̇_R) [rad/s]; they feed the KF on V."""
+
+    enabled: bool = False
+    simulate_noise: bool = True
+    sigma: NonNegative = 0.05
+    rate_hz: Rate | None = None
+    faults: SensorFaults = SensorFaults()
+
+
+class GyroConfig(Strict):
+    """A rate gyro on the body's ground yaw rate (slip included); it feeds the KF on V.
+    ``bias`` is a constant offset of the reading that the filter does not know."""
+
+    enabled: bool = False
+    simulate_noise: bool = True
+    sigma: NonNegative = 0.01
+    bias: Finite = 0.0
+    rate_hz: Rate | None = None
     faults: SensorFaults = SensorFaults()
 
 
@@ -175,6 +226,7 @@ class PoseSensorConfig(Strict):
     """A GPS-like pose sensor (x, y, θ)."""
 
     enabled: bool = True
+    simulate_noise: bool = True
     sigma_xy: NonNegative = 0.05
     sigma_theta: NonNegative = 0.02
     rate_hz: Rate | None = None
@@ -185,15 +237,37 @@ class HeadingSensorConfig(Strict):
     """An IMU absolute bearing; σ = 0.1° by default (the problem set's IMU)."""
 
     enabled: bool = False
+    simulate_noise: bool = True
     sigma: NonNegative = math.radians(0.1)
     rate_hz: Rate | None = None
     faults: SensorFaults = SensorFaults()
 
 
+class RangeFinderConfig(Strict):
+    """Laser range finders at the robot's centre on the arena's walls; σ(ρ) = hypot(sigma_abs,
+    sigma_rel ρ). Beams at or beyond max_range report max_range and are not used."""
+
+    enabled: bool = False
+    simulate_noise: bool = True
+    mount_angles: list[Finite] = Field(default=[0.0, -math.pi / 2], min_length=1, max_length=8)
+    sigma_abs: NonNegative = 0.001
+    sigma_rel: NonNegative = 0.03
+    max_range: Annotated[float, Field(gt=0.0)] = math.inf
+    rate_hz: Rate | None = None
+    faults: SensorFaults = SensorFaults()
+
+
+# the order in which sensors are measured, updated and laid out in the random rows
+SENSOR_ORDER = ("encoders", "wheel_rates", "gyro", "pose", "heading", "ranges")
+
+
 class SensorsConfig(Strict):
     encoders: EncoderConfig = EncoderConfig()
+    wheel_rates: WheelRateConfig = WheelRateConfig()
+    gyro: GyroConfig = GyroConfig()
     pose: PoseSensorConfig = PoseSensorConfig()
     heading: HeadingSensorConfig = HeadingSensorConfig()
+    ranges: RangeFinderConfig = RangeFinderConfig()
 
 
 class EstimationConfig(Strict):
@@ -218,6 +292,13 @@ class EstimationConfig(Strict):
     gate_prob: Annotated[float, Field(gt=0.5, lt=1.0)] | None = None
     # The KF's assumed τ_d per wheel [N m]; None: the robot's true torque_noise_std.
     torque_noise_std: NonNegative | None = None
+    # Kinematic mode: the pose filter's assumed motor noise and slip; None: the robot's.
+    wheel_rate_noise_std: NonNegative | None = None
+    slip_std: NonNegative | None = None
+    # How the UKF takes the process noise: "additive" (Q added to the predicted covariance),
+    # "augmented" (sigma points over [P; w], Wan & van der Merwe 2000); None: additive in
+    # dynamic mode, augmented in kinematic mode.
+    ukf_noise: Literal["additive", "augmented"] | None = None
 
 
 class ArenaConfig(Strict):
@@ -265,15 +346,18 @@ class Scenario(Strict):
             )
         if self.controller.C2 == 0.0:
             raise ValueError("controller.C2 must not be 0: V1 divides by it")
-        for name in ("encoders", "pose", "heading"):
+        for name in SENSOR_ORDER:
             rate = getattr(self.sensors, name).rate_hz
             if rate is not None:
                 ratio = 1.0 / (rate * self.dt)
                 if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * max(ratio, 1.0):
                     raise ValueError(f"sensors.{name}.rate_hz = {rate}: 1/rate must be a whole "
                                      f"number of steps dt = {self.dt}")
-        if self.estimation.enabled and self.robot.mode == "kinematic":
-            raise ValueError("estimation (KF on V from τ) needs robot.mode = \"dynamic\"")
+        if self.sensors.ranges.enabled and self.estimation.enabled and self.arena is None:
+            raise ValueError("sensors.ranges needs an [arena] whose walls the beams can hit")
+        if self.reference.kind == "wheel_rates" and self.controller.kinematic != "feedforward":
+            raise ValueError('reference.kind = "wheel_rates" is open loop: it needs '
+                             'controller.kinematic = "feedforward"')
         return self
 
     @property
