@@ -1,323 +1,312 @@
-"""Benchmark of the batched closed loop against the FilterPy baseline.
+"""Benchmark of the compiled closed loop against the FilterPy and JAX baselines.
 
-``python -m benchmarks.run [--quick] [--json PATH] [--sizes 1,10,100,1000,10000]``
+``python -m benchmarks.run [--quick] [--json PATH] [--sizes 1,100,1000,10000] [--no-jax]``
 
-In one run: the FilterPy loop (µs per robot-step), the engine on ``paper-straight-ukf`` for
-every batch size N and every engine ``simulate`` offers, the pose UKF alone, the latency of a
-single run, and the peak memory of 10⁴ runs × 1000 steps. Every engine measurement runs in a
-fresh child process (``--one N ENGINE``), so that its peak RSS is its own. Times are medians
-of repeats on a shared machine; the benchmark measures and always exits 0.
+In one run, each measurement in a fresh child process (``--child KIND``, printed with every
+row, so that a row can be rerun alone):
+
+1. the FilterPy loop (``baseline_filterpy.py``), µs per robot-step, in this process;
+2. the headline, **like for like**: ``paper-straight-ukf`` with the pose sensor at 100 Hz
+   (``--set sensors.pose.rate_hz=100``, so the pose UKF updates every step as the FilterPy
+   loop's does), µs per robot-step on **one thread** (``numba.set_num_threads(1)``) and on
+   all threads, for N in the sweep, and the ratio to the FilterPy loop;
+3. the JAX loop (``baseline_jax.py``) on the same sweep, one core (the child pins itself to
+   CPU 0 with ``sched_setaffinity``, as ``taskset -c 0`` does) and all cores, when jax is
+   importable;
+4. a scenario with every feature on (``benchmarks/every_feature.toml``): one warm single run
+   and µs per robot-step at N = 10 000;
+5. ``diffdrive study pset-trials --runs 50``, whole-process wall time;
+6. cold start: import and the first ``simulate`` call with an empty numba cache
+   (``NUMBA_CACHE_DIR`` set to a fresh temporary folder);
+7. memory: peak RSS (``resource.getrusage``) of a child running 10⁴ runs × 1000 steps.
+
+Times are medians of repeats on a shared machine. Every row that could not be measured
+carries an ``"error"``; the benchmark prints PASS/FAIL verdicts and always exits 0.
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import inspect
+import importlib.util
 import json
 import math
 import os
 import platform
 import resource
 import shlex
+import shutil
 import statistics
 import subprocess
 import sys
 import tempfile
-import textwrap
 import time
-import tracemalloc
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = "paper-straight-ukf"
+LIKE_FOR_LIKE = "sensors.pose.rate_hz=100"  # pose UKF update every step, as in the baseline
+EVERY_FEATURE = "benchmarks/every_feature.toml"
 DEFAULT_JSON = ROOT / "benchmarks" / "results.json"
-FULL_SIZES = (1, 10, 100, 1000, 10000)
+FULL_SIZES = (1, 100, 1000, 10000)
 QUICK_SIZES = (1, 100, 1000)
-UKF_SIZES = (1, 100, 10000)
-QUICK_UKF_SIZES = (1, 100)
+FULL_STEPS = 1000  # steps of paper-straight-ukf (10 s at dt = 0.01)
+QUICK_DURATION = 2.0  # s, 200 steps
 MARK = "BENCH-JSON "  # prefix of the child's result line on stdout
 MB = 2.0**20
-
-# Targets (µs per robot-step, × FilterPy, ms, µs per filter-step, bytes).
-LOOP_US, LOOP_X, LOOP_US_STRETCH, LOOP_X_STRETCH = 3.0, 100.0, 1.0, 300.0
-SINGLE_MS = 50.0
-UKF_US = 1.0
-MEMORY_BYTES = 2.0**30
+WARMUP_N = 256  # members of the untimed warm-up call (loads the threaded kernel too)
 MEMORY_N, MEMORY_KEEP = 10000, 50
-WARMUP_N = 256
-LIKE_FOR_LIKE = "sensors.pose.rate_hz=100"  # pose UKF update every step, as in the baseline
+PSET_RUNS = 50
+TIME_BUDGET_S = 40.0  # per row: no further repeats once the timed calls took this long
+QUICK_PSET_RUNS = 10
 
-RSS_METHOD = (
-    "RSS: peak resident set (VmHWM) of the child process minus its resident set just before "
-    "the timed runs, with the high-water mark reset through /proc/self/clear_refs after import "
-    "and warm-up (falls back to the monotone ru_maxrss if the reset is refused). "
-    "tracemalloc: peak of Python/numpy allocations during one extra run (numba's own "
-    "allocations are not traced, so for the fast engine only the RSS figure is complete)."
-)
-
-
-# ----------------------------------------------------------------------------- engine access
+# Targets
+HEADLINE_US, HEADLINE_X = 0.7, 300.0  # like for like, 1 thread, N = 10 000
+EVERY_SINGLE_MS, EVERY_US = 20.0, 2.0  # every-feature scenario
+PSET_BEFORE_S, PSET_FACTOR = 3.3, 5.0  # pset-trials --runs 50: >= 5x faster than 3.3 s
+COLD_S = 10.0
+MEMORY_BYTES = 2.0**30
 
 
-def _has_engine_arg() -> bool:
-    from diffdrive.sim.engine import simulate
-
-    return "engine" in inspect.signature(simulate).parameters
-
-
-def _simulate_fast() -> Callable[..., Any] | None:
-    """``diffdrive.sim.fast.simulate_fast`` if the module exists (before ``engine=`` does)."""
-    try:
-        from diffdrive.sim.fast import simulate_fast
-    except ImportError:
-        return None
-    return simulate_fast
-
-
-def engines_available() -> list[str]:
-    """numpy always; fast when ``simulate`` has ``engine=`` or ``diffdrive.sim.fast`` exists."""
-    return ["numpy", "fast"] if _has_engine_arg() or _simulate_fast() else ["numpy"]
-
-
-def _runner(engine: str) -> Callable[[Any, list[int], int | None], Any]:
-    """``run(scenario, seeds, keep)`` for one engine: ``simulate(..., engine=)`` if it exists."""
-    from diffdrive.sim.engine import simulate as _simulate
-
-    simulate: Callable[..., Any] = _simulate  # engine= may not exist yet
-    if _has_engine_arg():
-        return lambda sc, seeds, keep: simulate(sc, seeds=seeds, keep=keep, engine=engine)
-    if engine == "numpy":
-        return lambda sc, seeds, keep: simulate(sc, seeds=seeds, keep=keep)
-    fast = _simulate_fast()
-    if engine != "fast" or fast is None:
-        raise SystemExit(f"engine {engine!r} not available")
-    return lambda sc, seeds, keep: fast(sc, seeds=seeds, keep=keep)
-
-
-def _scenario(duration: float | None, overrides: Sequence[str] = ()) -> Any:
-    from diffdrive.scenario import load_scenario
-
-    sets = [f"duration={duration:g}"] if duration else []
-    return load_scenario(SCENARIO, [*sets, *overrides] or None)
-
-
-# ----------------------------------------------------------------------------- memory probes
-
-
-def _status_kb(key: str) -> int | None:
-    """A ``kB`` field of /proc/self/status (VmRSS, VmHWM), None where unavailable."""
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith(key + ":"):
-                    return int(line.split()[1])
-    except OSError:
-        pass
-    return None
-
-
-def _reset_hwm() -> bool:
-    """Reset the peak-RSS mark to the current RSS (Linux ≥ 4.0); False if refused."""
-    try:
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-        return True
-    except OSError:
-        return False
-
-
-def _peak_rss_kb() -> int:
-    hwm = _status_kb("VmHWM")
-    return hwm if hwm is not None else int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
-
-
-class RssProbe:
-    """Peak RSS of a block of work, and its growth over the RSS at the start."""
-
-    def __enter__(self) -> RssProbe:
-        self.reset = _reset_hwm()
-        self.start_kb = _status_kb("VmRSS") if self.reset else _peak_rss_kb()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.peak_kb = _peak_rss_kb()
-        self.growth_kb = max(0, self.peak_kb - (self.start_kb or 0))
+def say(msg: str) -> None:
+    """Progress on stderr (the tables go to stdout)."""
+    print(msg, file=sys.stderr, flush=True)
 
 
 # ----------------------------------------------------------------------------- child side
 
 
-def measure_closed_loop(n: int, engine: str, repeats: int, duration: float | None,
-                        keep: int, trace: bool = True,
-                        overrides: Sequence[str] = ()) -> dict[str, Any]:
-    """Time ``repeats`` runs of N members after a warm-up, and their peak memory.
+def _threads_all() -> int:
+    import numba
 
-    With ``trace``, one more run under tracemalloc (not timed: tracing slows allocations).
-    """
+    return int(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
+
+
+def _set_threads(spec: str) -> int:
+    """``"1"`` or ``"all"`` → numba.set_num_threads; the count in force."""
+    import numba
+
+    numba.set_num_threads(1 if spec == "1" else _threads_all())
+    return int(numba.get_num_threads())
+
+
+def _scenario(spec: str, duration: float | None, overrides: Sequence[str] = ()) -> Any:
+    from diffdrive.scenario import load_scenario
+
+    sets = [f"duration={duration:g}"] if duration else []
+    path = ROOT / spec
+    return load_scenario(str(path) if path.suffix == ".toml" else spec,
+                         [*sets, *overrides] or None)
+
+
+def _timed(fn: Any, repeats: int, budget_s: float = TIME_BUDGET_S
+           ) -> tuple[list[float], float, Any]:
+    """Wall times of up to ``repeats`` calls, process CPU time over wall time (≈ the threads
+    busy), and the last call's result. Stops early once the calls took ``budget_s`` (a slow
+    row gets fewer repeats; the row's ``repeats`` says how many)."""
+    samples: list[float] = []
+    cpu, out = 0.0, None
+    for _ in range(repeats):
+        if samples and sum(samples) > budget_s:
+            break
+        c0, t0 = time.process_time(), time.perf_counter()
+        out = fn()
+        samples.append(time.perf_counter() - t0)
+        cpu += time.process_time() - c0
+    return samples, cpu / max(sum(samples), 1e-12), out
+
+
+def _repeats(n: int, repeats: int) -> int:
+    """More repeats of the small, fast rows (they are the noisiest)."""
+    return max(repeats, 11) if n <= 1 else max(repeats, 5) if n <= 100 else repeats
+
+
+def child_loop(a: argparse.Namespace) -> dict[str, Any]:
+    """µs per robot-step of ``simulate`` (keep=0) for each N and thread setting."""
+    from diffdrive.sim.engine import simulate
     from diffdrive.sim.noise import derive_seeds
 
-    run = _runner(engine)
-    scen = _scenario(duration, overrides)
-    seeds = derive_seeds(0, n)
+    scen = _scenario(a.scenario, a.duration, a.set)
+    sizes = [int(s) for s in a.sizes.split(",")]
+    seeds = derive_seeds(0, max(sizes))
     t0 = time.perf_counter()
-    # Warm-up (JIT compile or cache load, first-call costs); up to WARMUP_N members, so that a
-    # kernel kept for large batches (threaded) is loaded too.
-    run(scen, seeds[:WARMUP_N], keep)
+    res = simulate(scen, seeds=seeds[:WARMUP_N], keep=0)
     warmup_s = time.perf_counter() - t0
-    samples: list[float] = []
-    with RssProbe() as rss:
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            res = run(scen, seeds, keep)
-            samples.append(time.perf_counter() - t0)
-    alive_ok = int(np.sum(np.asarray(res.status) == "ok"))
-    traced_peak = None
-    if trace:
-        tracemalloc.start()
-        run(scen, seeds, keep)
-        traced_peak = tracemalloc.get_traced_memory()[1]
-        tracemalloc.stop()
-    return {
-        "engine": engine, "n": n, "steps": int(scen.steps), "keep": keep, "repeats": repeats,
-        "duration_s": float(scen.duration) if hasattr(scen, "duration") else None,
-        "samples_s": samples, "median_s": statistics.median(samples), "warmup_s": warmup_s,
-        "members_ok": alive_ok, "tracemalloc_peak_bytes": traced_peak,
-        "rss_peak_bytes": rss.peak_kb * 1024, "rss_growth_bytes": rss.growth_kb * 1024,
-        "rss_reset": rss.reset, "overrides": list(overrides),
-    }
+    rows = []
+    for n in sizes:
+        for th in a.threads.split(","):
+            used = _set_threads(th)
+            rep = _repeats(n, a.repeats)
+            samples, ratio, res = _timed(lambda n=n: simulate(scen, seeds=seeds[:n], keep=0),
+                                         rep)
+            med = statistics.median(samples)
+            rows.append({
+                "n": n, "threads": th, "numba_threads": used, "steps": int(scen.steps),
+                "repeats": len(samples), "samples_s": samples, "median_s": med,
+                "us_per_robot_step": med / (n * scen.steps) * 1e6, "cpu_over_wall": ratio,
+                "members_ok": int(sum(str(x) == "ok" for x in res.status)),
+                "engine": str(getattr(res, "engine", "unknown")),
+            })
+    return {"scenario": a.scenario, "overrides": list(a.set), "steps": int(scen.steps),
+            "warmup_s": warmup_s, "rows": rows}
 
 
-def measure_latency(engine: str, repeats: int, duration: float | None) -> dict[str, Any]:
-    """A single run (N = 1, default keep): cold first call in this process, then warm median."""
+def child_single(a: argparse.Namespace) -> dict[str, Any]:
+    """A single run as a user makes it (one seed, default keep): first call, warm median."""
+    from diffdrive.sim.engine import simulate
+
+    scen = _scenario(a.scenario, a.duration, a.set)
+    _set_threads("all")
     t0 = time.perf_counter()
-    run = _runner(engine)
-    scen = _scenario(duration)
-    import_s = time.perf_counter() - t0
-    seeds = [int(scen.seed)]
+    res = simulate(scen)
+    first = time.perf_counter() - t0
+    samples, ratio, _ = _timed(lambda: simulate(scen), max(a.repeats, 7))
+    return {"scenario": a.scenario, "steps": int(scen.steps), "first_call_s": first,
+            "samples_s": samples, "median_s": statistics.median(samples),
+            "cpu_over_wall": ratio, "status": str(res.status[0]),
+            "engine": str(getattr(res, "engine", "unknown"))}
+
+
+def child_cold(a: argparse.Namespace) -> dict[str, Any]:
+    """Import and the first ``simulate`` call, then one warm call (run with a fresh cache)."""
     t0 = time.perf_counter()
-    run(scen, seeds, None)
-    cold = time.perf_counter() - t0
-    samples = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        run(scen, seeds, None)
-        samples.append(time.perf_counter() - t0)
-    return {"engine": engine, "steps": int(scen.steps), "import_s": import_s, "cold_s": cold,
-            "samples_s": samples, "median_s": statistics.median(samples)}
+    from diffdrive.sim.engine import simulate
+
+    scen = _scenario(a.scenario, a.duration, a.set)
+    t1 = time.perf_counter()
+    res = simulate(scen)
+    t2 = time.perf_counter()
+    simulate(scen)
+    t3 = time.perf_counter()
+    return {"scenario": a.scenario, "steps": int(scen.steps), "import_s": t1 - t0,
+            "first_call_s": t2 - t1, "import_and_first_s": t2 - t0, "warm_s": t3 - t2,
+            "numba_cache_dir": os.environ.get("NUMBA_CACHE_DIR"),
+            "status": str(res.status[0])}
 
 
-def child_main(args: argparse.Namespace) -> int:
-    n_text, engine = args.one
-    if n_text == "latency":
-        out = measure_latency(engine, args.repeats, args.duration)
-    else:
-        out = measure_closed_loop(int(n_text), engine, args.repeats, args.duration, args.keep,
-                                  not args.no_trace, args.set)
-    print(MARK + json.dumps(out), flush=True)
-    return 0
+def child_memory(a: argparse.Namespace) -> dict[str, Any]:
+    """Peak RSS of one run of N members (``ru_maxrss``, the whole process)."""
+    from diffdrive.sim.engine import simulate
+    from diffdrive.sim.noise import derive_seeds
+
+    scen = _scenario(a.scenario, a.duration, a.set)
+    n = int(a.sizes)
+    seeds = derive_seeds(0, n)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    t0 = time.perf_counter()
+    res = simulate(scen, seeds=seeds, keep=a.keep)
+    wall = time.perf_counter() - t0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    return {"n": n, "steps": int(scen.steps), "keep": a.keep, "median_s": wall,
+            "us_per_robot_step": wall / (n * scen.steps) * 1e6, "rss_peak_bytes": peak,
+            "rss_before_run_bytes": before,
+            "members_ok": int(sum(str(x) == "ok" for x in res.status))}
+
+
+def child_jax(a: argparse.Namespace) -> dict[str, Any]:
+    """The JAX loop on the sweep. ``--threads 1`` pins this process to CPU 0 before jax loads.
+
+    XLA's ``--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1`` was tried and
+    does not hold XLA:CPU to one core here (CPU/wall stays ≈ 1.8 at N = 10 000); the affinity
+    mask does (CPU/wall = 1.0), so that is what the 1-thread rows use.
+    """
+    if a.threads == "1" and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    from benchmarks.baseline_jax import jax_info, time_jax
+
+    sizes = [int(s) for s in a.sizes.split(",")]
+    steps = int(round((a.duration or FULL_STEPS * 0.01) / 0.01))
+    rows = time_jax(sizes, steps=steps, repeats=a.repeats, pose_rate_hz=100.0,
+                    chunk=min(250, steps))
+    for r in rows:
+        r["threads"] = a.threads
+    return {"info": jax_info(), "rows": rows}
+
+
+CHILDREN = {"loop": child_loop, "single": child_single, "cold": child_cold,
+            "memory": child_memory, "jax": child_jax}
 
 
 # ----------------------------------------------------------------------------- parent side
 
 
-def run_child(spec: Sequence[str], repeats: int, duration: float | None = None,
-              keep: int = 0, trace: bool = True, overrides: Sequence[str] = (),
-              env: dict[str, str] | None = None, timeout: float = 3600.0) -> dict[str, Any]:
-    """Run ``--one`` in a fresh interpreter; its result dict, or ``{"error": ...}``.
-
-    ``env``: variables added to the inherited environment (which is otherwise passed as is).
-    """
-    cmd = [sys.executable, "-m", "benchmarks.run", "--one", *spec, "--repeats", str(repeats),
-           "--keep", str(keep)]
-    if not trace:
-        cmd.append("--no-trace")
+def child_cmd(kind: str, scenario: str = SCENARIO, overrides: Sequence[str] = (),
+              sizes: str | None = None, threads: str | None = None, repeats: int = 3,
+              duration: float | None = None, keep: int = 0) -> list[str]:
+    cmd = ["-m", "benchmarks.run", "--child", kind, "--scenario", scenario]
     for o in overrides:
         cmd += ["--set", o]
+    if sizes:
+        cmd += ["--sizes", sizes]
+    if threads:
+        cmd += ["--threads", threads]
+    cmd += ["--repeats", str(repeats), "--keep", str(keep)]
     if duration:
         cmd += ["--duration", f"{duration:g}"]
+    return cmd
+
+
+def shell(cmd: Sequence[str], env: dict[str, str] | None = None) -> str:
+    """The command as one would type it from the repository root."""
+    pre = "".join(f"{k}={shlex.quote(v)} " for k, v in (env or {}).items())
+    words = ["python" if c == sys.executable else c for c in cmd]
+    return pre + " ".join(shlex.quote(w) for w in words)
+
+
+def run_child(cmd: Sequence[str], env: dict[str, str] | None = None,
+              timeout: float = 1800.0, shown_env: dict[str, str] | None = None) -> dict[str, Any]:
+    """Run ``python cmd`` from the repository root; its result dict, or ``{"error": ...}``.
+
+    Every result carries ``command`` (to rerun it) and ``process_wall_s``.
+    """
+    full = [sys.executable, *cmd]
+    info = {"command": shell(full, shown_env if shown_env is not None else env)}
+    t0 = time.perf_counter()
     try:
-        proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout,
+        proc = subprocess.run(full, cwd=ROOT, capture_output=True, text=True, timeout=timeout,
                               check=False, env={**os.environ, **(env or {})})
     except subprocess.TimeoutExpired:
-        return {"error": f"timed out after {timeout:.0f} s"}
+        return info | {"error": f"timed out after {timeout:.0f} s"}
+    info["process_wall_s"] = time.perf_counter() - t0
     for line in reversed(proc.stdout.splitlines()):
         if line.startswith(MARK):
-            return dict(json.loads(line[len(MARK):]))
+            return dict(json.loads(line[len(MARK):])) | info
     lines = [ln.strip() for ln in (proc.stderr or proc.stdout).splitlines()]
     lines = [ln for ln in lines if ln.strip("^~ ")]  # drop traceback carets
-    return {"error": f"exit {proc.returncode}: " + (lines[-1] if lines else "no output")}
+    return info | {"error": f"exit {proc.returncode}: " + (lines[-1] if lines else "no output")}
 
 
-def _fx_pose(s: np.ndarray, dt: float, u: np.ndarray) -> np.ndarray:
-    """Euler unicycle step for sigma points (N, S, 3) driven by u = (v, ω), (N, 2)."""
-    v, w = u[:, None, 0], u[:, None, 1]
-    th = s[..., 2]
-    return np.stack([s[..., 0] + dt * v * np.cos(th), s[..., 1] + dt * v * np.sin(th),
-                     th + dt * w], axis=-1)
+def diffdrive_cli() -> list[str]:
+    """The ``diffdrive`` command of this interpreter's environment."""
+    exe = Path(sys.executable).with_name("diffdrive")
+    if exe.exists():
+        return [str(exe)]
+    return [sys.executable, "-c", "import sys; from diffdrive.cli import main; sys.exit(main())"]
 
 
-def _hx_pose(s: np.ndarray) -> np.ndarray:
-    return s
-
-
-def ukf_alone_ours(n: int, steps: int, repeats: int) -> float:
-    """Median µs per filter-step (predict + update) of the batched 3-state pose UKF.
-
-    The same problem as ``ukf_alone_filterpy``: V̂ = (1, 0.1), Q = 1e-6 I, the default pose
-    sensor R, circular mean and wrapped residual on θ, measurements generated beforehand.
-    """
-    from benchmarks.baseline_filterpy import DEFAULT_NOISE
-    from diffdrive.estimation import (
-        MerweScaledSigmaPoints,
-        angle_residual,
-        circular_mean,
-        ukf_predict,
-        ukf_update,
-    )
-
-    dt = 0.01
-    sp, spt = DEFAULT_NOISE["sigma_p"], DEFAULT_NOISE["sigma_p_theta"]
-    R = np.diag([sp**2, sp**2, spt**2])
-    Q = np.broadcast_to(np.eye(3) * 1e-6, (n, 3, 3)).copy()
-    u = np.tile([1.0, 0.1], (n, 1))
-    points = MerweScaledSigmaPoints(3, alpha=1e-3, beta=2.0, kappa=0.0)
-    mean, res = circular_mean(2), angle_residual(2)
-    rng = np.random.default_rng(0)
-    p = np.array([0.0, 3.0, 0.0])
-    truth = np.empty((steps, 3))
-    for k in range(steps):
-        p = p + dt * np.array([math.cos(p[2]), math.sin(p[2]), 0.1])
-        truth[k] = p
-    zs = truth[:, None, :] + rng.standard_normal((steps, n, 3)) * np.array([sp, sp, spt])
+def measure_pset(runs: int, repeats: int, warm: bool) -> dict[str, Any]:
+    """Whole-process wall time of ``diffdrive study pset-trials --runs N`` (median)."""
     samples = []
-    for _ in range(repeats):
-        x = np.tile([0.0, 3.0, 0.0], (n, 1))
-        P = np.tile(np.eye(3) * 1e-4, (n, 1, 1))
-        t0 = time.perf_counter()
-        for k in range(steps):
-            pr = ukf_predict(x, P, _fx_pose, points, dt, Q, fx_args={"u": u}, x_mean_fn=mean,
-                             residual_x=res)
-            up = ukf_update(pr.x, pr.P, zs[k], _hx_pose, points, R, z_mean_fn=mean,
-                            residual_x=res, residual_z=res)
-            x, P = up.x, up.P
-        samples.append((time.perf_counter() - t0) / (steps * n) * 1e6)
-    return statistics.median(samples)
-
-
-def fast_ukf_kernel() -> str | None:
-    """Name of a batched pose-UKF step in ``diffdrive.sim.fast``, if the module offers one."""
-    try:
-        from diffdrive.sim import fast  # type: ignore[attr-defined]
-    except ImportError:
-        return None
-    names = [k for k in dir(fast) if "ukf" in k.lower() and callable(getattr(fast, k))
-             and not k.startswith("_")]
-    return names[0] if names else None
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [*diffdrive_cli(), "study", "pset-trials", "--runs", str(runs), "--out",
+               str(Path(tmp) / "out"), "--quiet", "--overwrite"]
+        shown = (f"diffdrive study pset-trials --runs {runs} --out /tmp/pset --quiet "
+                 "--overwrite")
+        for i in range(repeats + (1 if warm else 0)):
+            t0 = time.perf_counter()
+            proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1800,
+                                  check=False)
+            dt = time.perf_counter() - t0
+            if proc.returncode != 0:
+                lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+                return {"command": shown, "error": f"exit {proc.returncode}: "
+                        + (lines[-1] if lines else "no output")}
+            if i > 0 or not warm:
+                samples.append(dt)
+    return {"command": shown, "runs": runs, "repeats": repeats, "samples_s": samples,
+            "median_s": statistics.median(samples), "untimed_warmup": warm}
 
 
 def machine_info() -> dict[str, Any]:
@@ -331,6 +320,8 @@ def machine_info() -> dict[str, Any]:
                     break
     except OSError:
         pass
+    import numpy as np
+
     info: dict[str, Any] = {
         "platform": platform.platform(), "python": platform.python_version(), "cpu": cpu,
         "cores": os.cpu_count(),
@@ -338,9 +329,9 @@ def machine_info() -> dict[str, Any]:
         else None,
         "numpy": np.__version__,
     }
-    for mod in ("numba", "filterpy"):
+    for mod in ("numba", "filterpy", "jax"):
         try:
-            info[mod] = __import__(mod).__version__
+            info[mod] = __import__(mod).__version__ if importlib.util.find_spec(mod) else None
         except ImportError:
             info[mod] = None
     try:
@@ -349,36 +340,11 @@ def machine_info() -> dict[str, Any]:
         info["numba_threads"] = int(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
     except ImportError:
         pass
-    try:
-        from threadpoolctl import threadpool_info
-
-        info["blas_threads"] = [{"api": p.get("internal_api"), "threads": p.get("num_threads")}
-                                for p in threadpool_info()]
-    except ImportError:
-        info["blas_threads"] = "threadpoolctl not installed (skipped)"
     info["env"] = {k: os.environ[k] for k in ("OPENBLAS_CORETYPE", "OPENBLAS_NUM_THREADS",
                                               "OMP_NUM_THREADS", "MKL_NUM_THREADS",
-                                              "NUMBA_NUM_THREADS") if k in os.environ}
+                                              "NUMBA_NUM_THREADS", "XLA_FLAGS")
+                   if k in os.environ}
     return info
-
-
-# ----------------------------------------------------------------------------- plan
-
-
-def loop_plan(n: int, engine: str, quick: bool) -> tuple[int, float | None]:
-    """(repeats, duration override) for one table row."""
-    if quick:
-        return (2, 2.0)
-    if n >= 10000:
-        return (3, 2.0) if engine == "numpy" else (3, None)
-    return (5, None) if n <= 100 else (3, None)
-
-
-def ukf_plan(n: int, quick: bool) -> tuple[int, int]:
-    """(steps, repeats) of the UKF-alone timing at N."""
-    if quick:
-        return (100, 3)
-    return (100, 5) if n >= 10000 else (500, 5)
 
 
 # ----------------------------------------------------------------------------- report
@@ -403,119 +369,185 @@ def verdict(name: str, ok: bool, text: str) -> dict[str, Any]:
             + ("PASS" if ok else "FAIL")}
 
 
+def _row(rows: list[dict[str, Any]], n: int, threads: str) -> dict[str, Any] | None:
+    for r in rows:
+        if r["n"] == n and r["threads"] == threads:
+            return r
+    return None
+
+
 def build_verdicts(res: dict[str, Any], quick: bool) -> list[dict[str, Any]]:
-    """One verdict per target and engine; quick runs say that they are off the target size."""
+    """One verdict per target; a quick run says that it is off the target size."""
     out: list[dict[str, Any]] = []
     tag = " (quick run: reduced size)" if quick else ""
-    for eng in res["engines"]:
-        rows = [r for r in res["closed_loop"] if r["engine"] == eng and "error" not in r]
-        if rows:
-            r = max(rows, key=lambda r: r["n"])
+    loop = res["like_for_like"].get("rows", [])
+    if loop:
+        big = max(r["n"] for r in loop)
+        r = _row(loop, big, "1")
+        if r is not None:
             us, x = r["us_per_robot_step"], r["speedup"]
-            size = f"N={r['n']}{' x ' + str(r['steps']) + ' steps' if r['scaled'] else ''}"
-            out.append(verdict(
-                f"closed-loop [{eng}]", us <= LOOP_US and x >= LOOP_X,
-                f"{size}{tag}: {us:.2f} us/robot-step, {x:.0f}x FilterPy "
-                f"(target <= {LOOP_US:g} us and >= {LOOP_X:g}x)"))
-            out.append(verdict(
-                f"closed-loop stretch [{eng}]", us <= LOOP_US_STRETCH and x >= LOOP_X_STRETCH,
-                f"{size}{tag}: {us:.2f} us/robot-step, {x:.0f}x "
-                f"(stretch <= {LOOP_US_STRETCH:g} us and >= {LOOP_X_STRETCH:g}x)"))
-        lat = [r for r in res["latency"] if r["engine"] == eng and "error" not in r
-               and r.get("numba_cache") != "empty"]
-        for r in lat:
-            ms = r["median_s"] * 1e3
-            out.append(verdict(f"single run [{eng}]", ms <= SINGLE_MS,
-                               f"N=1 x {r['steps']} steps: {ms:.1f} ms warm median, first call "
-                               f"in the process {r['cold_s'] * 1e3:.0f} ms "
-                               f"(target <= {SINGLE_MS:g} ms warm)"))
-        mem = [r for r in res["memory"] if r["engine"] == eng and "error" not in r]
-        for r in mem:
-            mb = r["rss_peak_bytes"] / MB
-            out.append(verdict(f"memory [{eng}]", r["rss_peak_bytes"] < MEMORY_BYTES,
-                               f"N={r['n']} x {r['steps']} steps, keep={r['keep']}{tag}: "
-                               f"child peak RSS {mb:.0f} MB (target < 1024 MB)"))
-    ukf = [r for r in res["ukf_alone"]["rows"] if r.get("us_per_filter_step")]
-    if ukf:
-        big = max(r["n"] for r in ukf)
-        best = min((r for r in ukf if r["n"] == big), key=lambda r: r["us_per_filter_step"])
-        us = best["us_per_filter_step"]
-        out.append(verdict("UKF alone", us <= UKF_US,
-                           f"N={big} [{best['impl']}]{tag}: {us:.3f} us/filter-step "
-                           f"(target <= {UKF_US:g} us)"))
+            out.append(verdict("like-for-like per core", us <= HEADLINE_US and x >= HEADLINE_X,
+                               f"N={big}, 1 thread{tag}: {us:.3f} us/robot-step, {x:.0f}x "
+                               f"FilterPy (target <= {HEADLINE_US:g} us and >= "
+                               f"{HEADLINE_X:g}x)"))
+    jrows = res["jax"].get("rows", [])
+    if jrows:
+        for th in ("1", "all"):
+            pairs = [(r, j) for j in jrows if j["threads"] == th
+                     for r in [_row(loop, j["n"], th)] if r is not None]
+            if not pairs:
+                continue
+            worst = max(pairs, key=lambda p: p[0]["us_per_robot_step"]
+                        / p[1]["us_per_robot_step"])
+            ok = all(r["us_per_robot_step"] < j["us_per_robot_step"] for r, j in pairs)
+            ns = ",".join(str(j["n"]) for _, j in pairs)
+            out.append(verdict(f"ahead of JAX [{th} thread{'s' if th != '1' else ''}]", ok,
+                               f"N in {{{ns}}}{tag}: least ahead at N={worst[0]['n']}, "
+                               f"{worst[0]['us_per_robot_step']:.3f} vs JAX "
+                               f"{worst[1]['us_per_robot_step']:.3f} us/robot-step "
+                               "(target: faster at every N)"))
+    ev = res["every_feature"]
+    single = ev.get("single", {})
+    if "median_s" in single:
+        ms = single["median_s"] * 1e3
+        out.append(verdict("every-feature single run", ms <= EVERY_SINGLE_MS,
+                           f"N=1 x {single['steps']} steps{tag}: {ms:.2f} ms warm "
+                           f"(target <= {EVERY_SINGLE_MS:g} ms)"))
+    erows = ev.get("batch", {}).get("rows", [])
+    for th in ("1", "all"):
+        r = next((r for r in erows if r["threads"] == th), None)
+        if r is not None:
+            us = r["us_per_robot_step"]
+            out.append(verdict(f"every-feature batch [{th} thread{'s' if th != '1' else ''}]",
+                               us <= EVERY_US, f"N={r['n']}{tag}: {us:.3f} us/robot-step "
+                               f"(target <= {EVERY_US:g} us)"))
+    ps = res["pset_trials"]
+    if "median_s" in ps:
+        goal = PSET_BEFORE_S / PSET_FACTOR
+        out.append(verdict("pset-trials", ps["median_s"] <= goal,
+                           f"--runs {ps['runs']}{tag}: {ps['median_s']:.2f} s whole process "
+                           f"({PSET_BEFORE_S / ps['median_s']:.1f}x faster than "
+                           f"{PSET_BEFORE_S:g} s; target <= {goal:.2f} s)"))
+    cold = res["cold_start"]
+    if "import_and_first_s" in cold:
+        out.append(verdict("cold start", cold["import_and_first_s"] <= COLD_S,
+                           f"numba cache {cold.get('numba_cache', 'empty')}: import "
+                           f"{cold['import_s']:.2f} s + first call "
+                           f"{cold['first_call_s']:.2f} s = {cold['import_and_first_s']:.2f} s "
+                           f"(target <= {COLD_S:g} s)"))
+    mem = res["memory"]
+    if "rss_peak_bytes" in mem:
+        out.append(verdict("memory", mem["rss_peak_bytes"] < MEMORY_BYTES,
+                           f"N={mem['n']} x {mem['steps']} steps, keep={mem['keep']}{tag}: "
+                           f"peak RSS {mem['rss_peak_bytes'] / MB:.0f} MB (target < 1024 MB)"))
     return out
 
 
+def _loop_table(rows: list[dict[str, Any]], jax_rows: list[dict[str, Any]]) -> str:
+    out = []
+    for r in sorted(rows, key=lambda r: (r["threads"] != "1", r["n"])):
+        j = next((j for j in jax_rows if j["n"] == r["n"] and j["threads"] == r["threads"]),
+                 None)
+        out.append([f"{r['threads']} ({r['numba_threads']})", str(r["n"]), str(r["steps"]),
+                    _f(r["us_per_robot_step"], ".3f"), _f(1e6 / r["us_per_robot_step"], ".3g"),
+                    _f(r["speedup"], ".0f"), _f(r["cpu_over_wall"], ".2f"),
+                    _f(j["us_per_robot_step"], ".3f") if j else "-",
+                    _f(j["us_per_robot_step"] / r["us_per_robot_step"], ".2f") if j else "-"])
+    return table(["threads", "N", "steps", "us/robot-step", "robot-steps/s", "x FilterPy",
+                  "cpu/wall", "JAX us", "x JAX"], out)
+
+
 def render(res: dict[str, Any]) -> str:
-    b = res["baseline"]["us_per_robot_step"]
-    parts = [f"Benchmark of diffdrive, scenario {SCENARIO} (medians of repeats)", ""]
-    parts.append(f"FilterPy baseline (one robot, Python loop): {b:.1f} us per robot-step "
-                 f"(median of {res['baseline']['repeats']} x {res['baseline']['steps']} steps)")
-    parts += ["", "Closed loop (* = fewer steps than the scenario's 1000, "
-              "cost scaled per robot-step)"]
-    rows = []
-    for r in res["closed_loop"]:
-        if "error" in r:
-            rows.append([r["engine"], str(r["n"]), "-", "pending", "-", "-", "-", "-"])
-            continue
-        rows.append([r["engine"], str(r["n"]), f"{r['steps']}{'*' if r['scaled'] else ''}",
-                     _f(r["us_per_robot_step"], ".3f"), _f(r["robot_steps_per_s"], ".3g"),
-                     _f(r["speedup"], ".1f"), _f(r["tracemalloc_peak_mb"], ".1f"),
-                     _f(r["rss_growth_mb"], ".1f")])
-    parts.append(table(["engine", "N", "steps", "us/robot-step", "robot-steps/s",
-                        "x FilterPy", "tracemalloc MB", "RSS growth MB"], rows))
-    parts += ["", textwrap.fill("Memory: " + RSS_METHOD, 100)]
-    errs = [f"  {r['engine']} N={r['n']}: {r['error']}" for r in res["closed_loop"]
-            if "error" in r]
-    if errs:
-        parts += ["Pending (engine failed or missing):", *errs]
+    b = res["baseline"]
+    parts = [f"Benchmark of diffdrive ({'quick' if res['quick'] else 'full'} run), "
+             "medians of repeats", ""]
+    parts.append(f"FilterPy loop (one robot, Python, pose UKF update every step): "
+                 f"{b['us_per_robot_step']:.1f} us per robot-step (median of {b['repeats']} x "
+                 f"{b['steps']} steps)")
 
-    parts += ["", f"Like for like, largest N with {LIKE_FOR_LIKE}: the pose UKF updates every",
-              "step, as in the baseline (the preset's pose sensor runs at 10 Hz)"]
-    rows = [[r["engine"], str(r["n"]), "-", "pending", "-"] if "error" in r else
-            [r["engine"], str(r["n"]), f"{r['steps']}{'*' if r['scaled'] else ''}",
-             _f(r["us_per_robot_step"], ".3f"), _f(r["speedup"], ".1f")]
-            for r in res["like_for_like"]]
-    parts.append(table(["engine", "N", "steps", "us/robot-step", "x FilterPy"], rows))
-
-    u = res["ukf_alone"]
-    parts += ["", f"UKF alone (3-state pose, predict + 3-d update): FilterPy "
-              f"{u['filterpy_us']:.1f} us per filter-step"]
-    rows = [[r["impl"], str(r["n"]), str(r["steps"]), _f(r.get("us_per_filter_step"), ".3f"),
-             _f(r.get("ratio"), ".1f")] for r in u["rows"]]
-    parts.append(table(["impl", "N", "steps", "us/filter-step", "x FilterPy"], rows))
-    if not u["fast_kernel"]:
-        parts.append("(diffdrive.sim.fast has no public UKF-alone function: the numpy "
-                     "ukf_predict/ukf_update are timed)")
+    lf = res["like_for_like"]
+    jx = res["jax"]
+    jrows = jx.get("rows", [])
+    parts += ["", f"Like for like: {SCENARIO} --set {LIKE_FOR_LIKE}, metrics only (keep=0); "
+              "threads '1' = numba.set_num_threads(1)"]
+    if "error" in lf:
+        parts.append(f"  FAILED: {lf['error']}")
+        if jrows:
+            parts.append(table(["threads", "N", "steps", "JAX us/robot-step", "x FilterPy",
+                                "cpu/wall"],
+                               [[j["threads"], str(j["n"]), str(j["steps"]),
+                                 _f(j["us_per_robot_step"], ".3f"), _f(j["speedup"], ".0f"),
+                                 _f(j["cpu_over_wall"], ".2f")] for j in jrows]))
     else:
-        parts.append(f"(diffdrive.sim.fast.{u['fast_kernel']} exists but is not timed here: "
-                     "only the numpy ukf_predict/ukf_update are)")
+        parts.append(_loop_table(lf["rows"], jrows))
+        parts.append(f"command: {lf['command']}")
+    if "skipped" in jx:
+        parts.append(f"JAX: {jx['skipped']}")
+    elif "error" in jx:
+        parts.append(f"JAX FAILED: {jx['error']}")
+    else:
+        for c in jx.get("commands", []):
+            parts.append(f"JAX command: {c}")
+        parts.append("JAX 1 thread: the child pins itself to one CPU (sched_setaffinity, as "
+                     "taskset -c 0); the XLA flags alone do not hold it to one core")
 
-    parts += ["", "Single run (N=1, trajectory kept), fresh process: import, first call, "
-              "then the median of warm calls"]
-    rows = [[r["engine"], "-", "-", "-", "-", r["error"][:60]] if "error" in r else
-            [r["engine"], str(r["steps"]), _f(r["import_s"] * 1e3, ".0f"),
-             _f(r["cold_s"] * 1e3, ".1f"), _f(r["median_s"] * 1e3, ".1f"),
-             "" if r["engine"] == "numpy" else f"numba cache {r['numba_cache']}"]
-            for r in res["latency"]]
-    parts.append(table(["engine", "steps", "import ms", "cold first call ms", "warm median ms",
-                        "note"], rows))
+    if "rows" in res.get("preset", {}):
+        parts += ["", f"{SCENARIO} as shipped (pose sensor at 10 Hz)"]
+        parts.append(_loop_table(res["preset"]["rows"], []))
+        parts.append(f"command: {res['preset']['command']}")
+    elif "error" in res.get("preset", {}):
+        parts.append(f"{SCENARIO} as shipped FAILED: {res['preset']['error']}")
 
-    parts += ["", "Memory check (one run, fresh process)"]
-    rows = [[r["engine"], "-", "-", "-", "-", "-", r["error"][:60]] if "error" in r else
-            [r["engine"], str(r["n"]), str(r["steps"]), str(r["keep"]),
-             _f(r["rss_peak_bytes"] / MB, ".0f"), _f(r["rss_growth_bytes"] / MB, ".0f"),
-             _f(r["median_s"] / (r["n"] * r["steps"]) * 1e6, ".3f")] for r in res["memory"]]
-    parts.append(table(["engine", "N", "steps", "keep", "peak RSS MB", "RSS growth MB",
-                        "us/robot-step"], rows))
-    parts.append("(peak RSS: the whole child process, interpreter and libraries included)")
+    ev = res["every_feature"]
+    parts += ["", f"Every feature on ({EVERY_FEATURE}): ranges in a polygon arena, gyro, "
+              "dropouts, outliers, NIS gate, stuck wheel, slip episode"]
+    s = ev["single"]
+    if "error" in s:
+        parts.append(f"  single run FAILED: {s['error']}")
+    else:
+        parts.append(f"  single run (N=1, {s['steps']} steps, default keep): warm median "
+                     f"{s['median_s'] * 1e3:.2f} ms, first call in the process "
+                     f"{s['first_call_s'] * 1e3:.0f} ms, status {s['status']}")
+        parts.append(f"  command: {s['command']}")
+    bt = ev["batch"]
+    if "error" in bt:
+        parts.append(f"  batch FAILED: {bt['error']}")
+    else:
+        parts.append(_loop_table(bt["rows"], []))
+        parts.append(f"  command: {bt['command']}")
 
-    m = res["machine"]
-    parts += ["", f"Machine: {m['platform']}, Python {m['python']}", f"CPU: {m['cpu']}, "
-              f"{m['cores']} cores ({m['cores_usable']} usable); numpy {m['numpy']}, "
-              f"numba {m['numba']}, filterpy {m['filterpy']}",
-              f"BLAS threads: {m['blas_threads']}; env: {m['env']}",
-              f"Command: {res['command']}", f"Date: {res['date']}", ""]
+    ps = res["pset_trials"]
+    parts += ["", "diffdrive study pset-trials, whole process (subprocess wall time)"]
+    parts.append(f"  FAILED: {ps['error']}" if "error" in ps else
+                 f"  --runs {ps['runs']}: median {ps['median_s']:.2f} s of "
+                 f"{len(ps['samples_s'])} ({', '.join(f'{x:.2f}' for x in ps['samples_s'])})")
+    parts.append(f"  command: {ps['command']}")
+
+    c = res["cold_start"]
+    parts += ["", f"Cold start: fresh process, numba cache {c.get('numba_cache', 'empty')}, "
+              f"{SCENARIO} N=1"]
+    parts.append(f"  FAILED: {c['error']}" if "error" in c else
+                 f"  import {c['import_s']:.2f} s + first simulate {c['first_call_s']:.2f} s = "
+                 f"{c['import_and_first_s']:.2f} s (then a warm call "
+                 f"{c['warm_s'] * 1e3:.1f} ms; whole process {c['process_wall_s']:.2f} s)")
+    parts.append(f"  command: {c['command']}")
+
+    m = res["memory"]
+    parts += ["", "Memory: one run in a fresh process, peak RSS (ru_maxrss, whole process)"]
+    parts.append(f"  FAILED: {m['error']}" if "error" in m else
+                 f"  N={m['n']} x {m['steps']} steps, keep={m['keep']}: peak RSS "
+                 f"{m['rss_peak_bytes'] / MB:.0f} MB (before the run "
+                 f"{m['rss_before_run_bytes'] / MB:.0f} MB), "
+                 f"{m['us_per_robot_step']:.3f} us/robot-step")
+    parts.append(f"  command: {m['command']}")
+
+    mi = res["machine"]
+    parts += ["", f"Machine: {mi['platform']}, Python {mi['python']}", f"CPU: {mi['cpu']}, "
+              f"{mi['cores']} cores ({mi['cores_usable']} usable); numpy {mi['numpy']}, "
+              f"numba {mi['numba']} ({mi.get('numba_threads')} threads), filterpy "
+              f"{mi['filterpy']}, jax {mi['jax']}", f"env: {mi['env']}",
+              f"Command: {res['command']}", f"Date: {res['date']}",
+              f"Wall time of the benchmark: {res['wall_s']:.0f} s", ""]
     parts += [v["text"] for v in res["verdicts"]]
     return "\n".join(parts)
 
@@ -523,121 +555,144 @@ def render(res: dict[str, Any]) -> str:
 # ----------------------------------------------------------------------------- main
 
 
-def _loop_row(r: dict[str, Any], baseline_us: float) -> dict[str, Any]:
-    if "error" in r:
-        return r
-    us = r["median_s"] / (r["n"] * r["steps"]) * 1e6
-    r.update(us_per_robot_step=us, robot_steps_per_s=1e6 / us, speedup=baseline_us / us,
-             scaled=r["steps"] < FULL_STEPS,
-             tracemalloc_peak_mb=(r["tracemalloc_peak_bytes"] or 0) / MB,
-             rss_growth_mb=r["rss_growth_bytes"] / MB, rss_peak_mb=r["rss_peak_bytes"] / MB)
-    return r
-
-
-FULL_STEPS = 1000  # steps of paper-straight-ukf (10 s at dt = 0.01)
-
-
-def say(msg: str) -> None:
-    """Progress on stderr (the tables go to stdout)."""
-    print(msg, file=sys.stderr, flush=True)
-
-
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.run", description=__doc__.split(
-        "\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.run",
+                                 description=(__doc__ or "").split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="reduced set for the smoke test")
     ap.add_argument("--json", type=Path, default=DEFAULT_JSON, help="results file")
-    ap.add_argument("--sizes", help="comma-separated batch sizes")
-    ap.add_argument("--engines", help="comma-separated subset of the available engines")
-    ap.add_argument("--one", nargs=2, metavar=("N", "ENGINE"), help=argparse.SUPPRESS)
+    ap.add_argument("--sizes", help="comma-separated batch sizes of the sweep")
+    ap.add_argument("--no-jax", action="store_true", help="skip the JAX rows")
+    # child side (each row's command shows them)
+    ap.add_argument("--child", choices=sorted(CHILDREN), help=argparse.SUPPRESS)
+    ap.add_argument("--scenario", default=SCENARIO, help=argparse.SUPPRESS)
+    ap.add_argument("--set", action="append", default=[], help=argparse.SUPPRESS)
+    ap.add_argument("--threads", default="1,all", help=argparse.SUPPRESS)
     ap.add_argument("--repeats", type=int, default=3, help=argparse.SUPPRESS)
     ap.add_argument("--duration", type=float, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--keep", type=int, default=0, help=argparse.SUPPRESS)
-    ap.add_argument("--no-trace", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--set", action="append", default=[], help=argparse.SUPPRESS)
     return ap.parse_args(argv)
+
+
+def _with_speedup(block: dict[str, Any], base: float) -> dict[str, Any]:
+    for r in block.get("rows", []):
+        r["speedup"] = base / r["us_per_robot_step"]
+    return block
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
-    if args.one:
-        return child_main(args)
-    from benchmarks.baseline_filterpy import time_baseline, ukf_alone_filterpy
+    if args.child:
+        out = CHILDREN[args.child](args)
+        print(MARK + json.dumps(out), flush=True)
+        return 0
+    from benchmarks.baseline_filterpy import time_baseline
 
+    t_start = time.perf_counter()
     quick = bool(args.quick)
-    sizes = ([int(s) for s in args.sizes.split(",")] if args.sizes
-             else list(QUICK_SIZES if quick else FULL_SIZES))
-    engines = engines_available()
-    if args.engines:
-        engines = [e for e in args.engines.split(",") if e in engines]
+    sizes = args.sizes or ",".join(map(str, QUICK_SIZES if quick else FULL_SIZES))
+    dur = QUICK_DURATION if quick else None
+    rep = 2 if quick else 3
     res: dict[str, Any] = {
-        "scenario": SCENARIO, "quick": quick, "engines": engines, "sizes": sizes,
+        "quick": quick, "sizes": [int(s) for s in sizes.split(",")],
         "command": "python -m benchmarks.run" + "".join(
             " " + shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv)),
         "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
-        "machine": machine_info(), "memory_method": RSS_METHOD,
+        "machine": machine_info(),
     }
 
     b_steps, b_rep = (200, 3) if quick else (FULL_STEPS, 5)
-    say(f"FilterPy baseline: {b_rep} x {b_steps} steps")
+    say(f"FilterPy loop: {b_rep} x {b_steps} steps")
     base = time_baseline(steps=b_steps, repeats=b_rep)
-    res["baseline"] = {"us_per_robot_step": base, "steps": b_steps, "repeats": b_rep}
+    res["baseline"] = {"us_per_robot_step": base, "steps": b_steps, "repeats": b_rep,
+                       "command": "python -m benchmarks.baseline_filterpy"}
 
-    res["closed_loop"] = []
-    for eng in engines:
-        for n in sizes:
-            rep, dur = loop_plan(n, eng, quick)
-            say(f"closed loop: {eng} N={n} ({rep} repeats{f', duration={dur:g}' if dur else ''})")
-            row = run_child([str(n), eng], rep, dur)
-            res["closed_loop"].append(_loop_row(row | {"engine": eng, "n": n}, base))
+    say(f"like for like: {SCENARIO} --set {LIKE_FOR_LIKE}, N in {sizes}, 1 and all threads")
+    res["like_for_like"] = _with_speedup(run_child(child_cmd(
+        "loop", SCENARIO, [LIKE_FOR_LIKE], sizes, "1,all", rep, dur)), base)
 
-    # Like for like: the preset's pose sensor runs at 10 Hz, the baseline's UKF updates
-    # every step; the same row with the pose sensor at 100 Hz.
-    res["like_for_like"] = []
-    big = max(sizes)
-    for eng in engines:
-        rep, dur = loop_plan(big, eng, quick)
-        say(f"like for like: {eng} N={big}, {LIKE_FOR_LIKE}")
-        row = run_child([str(big), eng], rep, dur, trace=False, overrides=[LIKE_FOR_LIKE])
-        res["like_for_like"].append(_loop_row(row | {"engine": eng, "n": big}, base))
+    if not quick:
+        say(f"{SCENARIO} as shipped (pose 10 Hz), N in {sizes}")
+        res["preset"] = _with_speedup(run_child(child_cmd(
+            "loop", SCENARIO, [], sizes, "1,all", rep, dur)), base)
 
-    u_steps, u_rep = (200, 3) if quick else (2000, 5)
-    say("UKF alone")
-    fp = ukf_alone_filterpy(steps=u_steps, repeats=u_rep)
-    kernel = fast_ukf_kernel()
-    rows = []
-    for n in (QUICK_UKF_SIZES if quick else UKF_SIZES):
-        steps, rep = ukf_plan(n, quick)
-        us = ukf_alone_ours(n, steps, rep)
-        rows.append({"impl": "numpy", "n": n, "steps": steps, "repeats": rep,
-                     "us_per_filter_step": us, "ratio": fp / us})
-    res["ukf_alone"] = {"filterpy_us": fp, "filterpy_steps": u_steps, "rows": rows,
-                        "fast_kernel": kernel}
+    if args.no_jax:
+        res["jax"] = {"skipped": "skipped (--no-jax)"}
+    elif importlib.util.find_spec("jax") is None:
+        res["jax"] = {"skipped": "jax is not importable: JAX rows skipped "
+                                 "(pip install -e '.[bench]' installs it)"}
+    else:
+        res["jax"] = {"rows": [], "commands": []}
+        for th in ("1", "all"):
+            say(f"JAX loop, {th} thread(s), N in {sizes}")
+            r = run_child(child_cmd("jax", SCENARIO, [LIKE_FOR_LIKE], sizes, th, rep, dur))
+            res["jax"]["commands"].append(r["command"])
+            if "error" in r:
+                res["jax"]["error"] = r["error"]
+                break
+            res["jax"]["info_" + th] = r["info"]
+            res["jax"]["rows"] += r["rows"]
+        for r in res["jax"]["rows"]:
+            r["speedup"] = base / r["us_per_robot_step"]
 
-    res["latency"] = []
-    for eng in engines:
-        say(f"single run: {eng}")
-        r = run_child(["latency", eng], 3 if quick else 7, 2.0 if quick else None)
-        res["latency"].append(r | {"engine": eng, "numba_cache": "as found"})
-        if eng == "fast" and not quick:  # the first call ever: compile into an empty cache
-            say("single run: fast, empty numba cache (JIT compile)")
-            with tempfile.TemporaryDirectory() as tmp:
-                r = run_child(["latency", eng], 3, env={"NUMBA_CACHE_DIR": tmp})
-            res["latency"].append(r | {"engine": eng, "numba_cache": "empty"})
+    say(f"every feature: {EVERY_FEATURE}")
+    ev_n = "1000" if quick else "10000"
+    res["every_feature"] = {
+        "single": run_child(child_cmd("single", EVERY_FEATURE, [], None, None, 7, None)),
+        "batch": _with_speedup(run_child(child_cmd("loop", EVERY_FEATURE, [], ev_n, "1,all",
+                                                   rep, dur)), base),
+    }
 
-    res["memory"] = []
-    mem_n, mem_dur = (1000, 2.0) if quick else (MEMORY_N, None)
-    for eng in engines:
-        say(f"memory check: {eng} N={mem_n}")
-        r = run_child([str(mem_n), eng], 1, mem_dur, keep=MEMORY_KEEP, trace=False)
-        res["memory"].append(r | {"engine": eng, "n": mem_n})
+    runs = QUICK_PSET_RUNS if quick else PSET_RUNS
+    say(f"diffdrive study pset-trials --runs {runs}")
+    res["pset_trials"] = measure_pset(runs, 1 if quick else 3, warm=not quick)
 
+    if quick:  # a compile into an empty cache would take most of the smoke test's minute
+        say("start with the numba cache as found (quick run)")
+        res["cold_start"] = run_child(child_cmd("cold", SCENARIO)) | {"numba_cache": "as found"}
+    else:
+        say("cold start (empty numba cache)")
+        tmp = tempfile.mkdtemp(prefix="numba-cold-")
+        try:
+            res["cold_start"] = run_child(child_cmd("cold", SCENARIO),
+                                          env={"NUMBA_CACHE_DIR": tmp},
+                                          shown_env={"NUMBA_CACHE_DIR": "$(mktemp -d)"})
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        res["cold_start"]["numba_cache"] = "empty"
+
+    mem_n, mem_dur = (1000, QUICK_DURATION) if quick else (MEMORY_N, None)
+    say(f"memory: N={mem_n}")
+    res["memory"] = run_child(child_cmd("memory", SCENARIO, [], str(mem_n), None, 1, mem_dur,
+                                        keep=MEMORY_KEEP))
+
+    res["wall_s"] = time.perf_counter() - t_start
     res["verdicts"] = build_verdicts(res, quick)
+    res["errors"] = collect_errors(res)
     print(render(res))
+    for e in res["errors"]:
+        print(f"ERROR {e}")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(res, indent=2) + "\n")
     print(f"\nwrote {args.json}")
     return 0
+
+
+def collect_errors(res: dict[str, Any]) -> list[str]:
+    """Every row that failed, as ``section: message``."""
+    out = []
+
+    def walk(x: Any, path: str) -> None:
+        if isinstance(x, dict):
+            if "error" in x:
+                out.append(f"{path}: {x['error']}")
+            for k, v in x.items():
+                walk(v, f"{path}.{k}" if path else k)
+        elif isinstance(x, list):
+            for i, v in enumerate(x):
+                walk(v, f"{path}[{i}]")
+
+    walk({k: v for k, v in res.items() if k != "errors"}, "")
+    return out
 
 
 if __name__ == "__main__":

@@ -1,10 +1,13 @@
-"""Smoke test of ``python -m benchmarks.run --quick``: it runs, writes sane JSON, prints verdicts.
+"""Smoke test of ``python -m benchmarks.run --quick``: it runs, every row is measured, the JSON
+is consistent, verdicts are printed; and the JAX baseline agrees with the engine.
 
-No timing assertions: the benchmark measures, it does not assert.
+No timing assertions: the benchmark measures, it does not assert. But a row that failed to
+measure (an ``"error"`` anywhere in the results) fails the test.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 import subprocess
@@ -14,13 +17,16 @@ from typing import Any
 
 import pytest
 
-pytest.importorskip("filterpy")
-
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+HAVE_JAX = importlib.util.find_spec("jax") is not None
 
 
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, dict[str, Any]]:
+    pytest.importorskip("filterpy")
     out = tmp_path_factory.mktemp("bench") / "results.json"
     proc = subprocess.run(
         [sys.executable, "-m", "benchmarks.run", "--quick", "--json", str(out)],
@@ -31,50 +37,117 @@ def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, dict[str, 
 
 
 def _positive(x: Any) -> bool:
-    return isinstance(x, int | float) and math.isfinite(x) and x > 0
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) and x > 0
 
 
-def test_closed_loop_rows(quick_run: tuple[str, dict[str, Any]]) -> None:
-    _, res = quick_run
-    base = res["baseline"]["us_per_robot_step"]
-    assert _positive(base)
-    rows = res["closed_loop"]
-    assert {r["n"] for r in rows} == {1, 100, 1000}
-    assert "numpy" in {r["engine"] for r in rows}
+def _errors(x: Any, path: str = "") -> list[str]:
+    """Every ``"error"`` in the results, wherever it sits."""
+    if isinstance(x, dict):
+        own = [f"{path}: {x['error']}"] if "error" in x else []
+        return own + [e for k, v in x.items() for e in _errors(v, f"{path}.{k}")]
+    if isinstance(x, list):
+        return [e for i, v in enumerate(x) for e in _errors(v, f"{path}[{i}]")]
+    return []
+
+
+def test_no_row_failed(quick_run: tuple[str, dict[str, Any]]) -> None:
+    text, res = quick_run
+    errs = _errors({k: v for k, v in res.items() if k != "errors"})
+    assert not errs, errs
+    assert res["errors"] == []
+    assert "ERROR " not in text and "FAILED" not in text
+
+
+def _check_loop_rows(rows: list[dict[str, Any]], base: float, sizes: set[int]) -> None:
+    assert {(r["n"], r["threads"]) for r in rows} == {(n, t) for n in sizes
+                                                      for t in ("1", "all")}
     for r in rows:
-        if "error" in r:  # an engine that is still missing is reported, not fatal
-            assert r["engine"] != "numpy", r["error"]
-            continue
-        for key in ("us_per_robot_step", "robot_steps_per_s", "speedup", "steps",
-                    "rss_peak_mb", "tracemalloc_peak_mb"):
+        for key in ("us_per_robot_step", "speedup", "steps", "median_s", "cpu_over_wall"):
             assert _positive(r[key]), (key, r)
         us = r["median_s"] / (r["n"] * r["steps"]) * 1e6
         assert r["us_per_robot_step"] == pytest.approx(us, rel=1e-9)
         assert r["speedup"] == pytest.approx(base / r["us_per_robot_step"], rel=1e-9)
-        assert r["robot_steps_per_s"] == pytest.approx(1e6 / us, rel=1e-9)
+        assert r["members_ok"] == r["n"], r
+        if r["threads"] == "1":
+            assert r["numba_threads"] == 1
 
 
-def test_other_sections(quick_run: tuple[str, dict[str, Any]]) -> None:
+def test_like_for_like_rows(quick_run: tuple[str, dict[str, Any]]) -> None:
     _, res = quick_run
-    ukf = res["ukf_alone"]
-    assert _positive(ukf["filterpy_us"])
-    for r in ukf["rows"]:
-        assert _positive(r["us_per_filter_step"])
-        assert r["ratio"] == pytest.approx(ukf["filterpy_us"] / r["us_per_filter_step"])
-    for section in ("latency", "memory"):
-        ok = [r for r in res[section] if "error" not in r]
-        assert ok, res[section]
-        assert all(_positive(r["median_s"]) for r in ok)
-    assert all(_positive(r["rss_peak_bytes"]) for r in res["memory"] if "error" not in r)
+    base = res["baseline"]["us_per_robot_step"]
+    assert _positive(base)
+    lf = res["like_for_like"]
+    assert lf["overrides"] == ["sensors.pose.rate_hz=100"]
+    _check_loop_rows(lf["rows"], base, {1, 100, 1000})
+    assert lf["command"].startswith("python -m benchmarks.run --child loop")
+
+
+def test_jax_rows(quick_run: tuple[str, dict[str, Any]]) -> None:
+    text, res = quick_run
+    jx = res["jax"]
+    if not HAVE_JAX:
+        assert "skipped" in jx and "JAX: " in text
+        return
+    rows = jx["rows"]
+    assert {(r["n"], r["threads"]) for r in rows} == {(n, t) for n in (1, 100, 1000)
+                                                      for t in ("1", "all")}
+    for r in rows:
+        assert _positive(r["us_per_robot_step"]) and _positive(r["speedup"])
+    # one thread is one core: the child pinned itself before jax started
+    assert jx["info_1"]["affinity"] is None or len(jx["info_1"]["affinity"]) == 1
+    assert all(r["cpu_over_wall"] < 1.3 for r in rows if r["threads"] == "1"), rows
+
+
+def test_other_rows(quick_run: tuple[str, dict[str, Any]]) -> None:
+    _, res = quick_run
+    base = res["baseline"]["us_per_robot_step"]
+    ev = res["every_feature"]
+    assert _positive(ev["single"]["median_s"]) and ev["single"]["status"] == "ok"
+    rows = ev["batch"]["rows"]
+    assert {r["threads"] for r in rows} == {"1", "all"}
+    for r in rows:
+        assert _positive(r["us_per_robot_step"])
+        assert r["speedup"] == pytest.approx(base / r["us_per_robot_step"], rel=1e-9)
+    assert _positive(res["pset_trials"]["median_s"])
+    cold = res["cold_start"]
+    assert _positive(cold["import_s"]) and _positive(cold["first_call_s"])
+    assert cold["import_and_first_s"] == pytest.approx(cold["import_s"] + cold["first_call_s"])
+    mem = res["memory"]
+    assert _positive(mem["rss_peak_bytes"]) and mem["members_ok"] == mem["n"]
+    for sec in (res["like_for_like"], ev["single"], ev["batch"], cold, mem,
+                res["pset_trials"]):
+        assert sec["command"], sec
     assert res["machine"]["cpu"] and res["date"] and res["command"]
 
 
 def test_verdict_lines(quick_run: tuple[str, dict[str, Any]]) -> None:
     text, res = quick_run
     lines = [ln for ln in text.splitlines() if ln.startswith("VERDICT ")]
-    for target in ("closed-loop [numpy]", "single run [numpy]", "memory [numpy]",
-                   "UKF alone"):
+    targets = ["like-for-like per core", "every-feature single run",
+               "every-feature batch [1 thread]", "every-feature batch [all threads]",
+               "pset-trials", "cold start", "memory"]
+    if HAVE_JAX:
+        targets += ["ahead of JAX [1 thread]", "ahead of JAX [all threads]"]
+    for target in targets:
         assert any(ln.startswith(f"VERDICT {target}:") for ln in lines), target
     assert all(ln.endswith(("-> PASS", "-> FAIL")) for ln in lines)
     assert [v["text"] for v in res["verdicts"]] == lines
     assert "us/robot-step" in text and "x FilterPy" in text
+
+
+@pytest.mark.parametrize("pose_rate_hz", [None, 100.0])
+def test_jax_loop_agrees_with_engine(pose_rate_hz: float | None) -> None:
+    """Identical noise, 3 members, 200 steps: final x, y, θ and x̂ agree to rounding.
+
+    With α = 1e-3 the UKF weighs sigma-point deviations by ~1.7e5, which magnifies last-bit
+    differences; agreement is ~1e-9 here, the bound leaves a margin.
+    """
+    pytest.importorskip("jax")
+    from benchmarks.baseline_jax import check_against_engine
+
+    r = check_against_engine(n=3, steps=200, pose_rate_hz=pose_rate_hz)
+    assert r["status"] == ["ok"] * 3
+    assert r["max_abs_diff_pose"] < 1e-7, r
+    assert r["max_abs_diff_x_hat"] < 1e-7, r
+    # and the loop did something: the robot travelled along the line
+    assert all(row[0] > 1.0 for row in r["engine_final"])

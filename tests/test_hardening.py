@@ -149,12 +149,23 @@ def test_dropouts_and_outliers_with_and_without_gating():
 
 
 def test_faults_leave_the_ordinary_noise_unchanged():
-    # the fault stream is separate: with zero-probability faults the run is bit-identical
-    a = simulate(load_scenario("paper-straight-ukf", ["duration=1"]))
-    b = simulate(load_scenario("paper-straight-ukf", ["duration=1",
-                                                      "sensors.pose.faults.burst_prob=0.0"]))
+    # the fault stream is separate: faults that are switched on (so the fault stream is drawn
+    # every step) but harmless leave the run bit-identical. A zero-size outlier on every pose
+    # fix, and bursts on the heading sensor, which is off in this preset.
+    base = ["duration=1"]
+    harmless = ["sensors.pose.faults.outlier_prob=1.0", "sensors.pose.faults.outlier_size=0.0",
+                "sensors.heading.faults.burst_prob=0.5"]
+    a = simulate(load_scenario("paper-straight-ukf", base))
+    b = simulate(load_scenario("paper-straight-ukf", [*base, *harmless]))
+    assert a.metrics["outliers_injected"][0] == 0
+    assert b.metrics["outliers_injected"][0] == 10  # every one of the 10 pose fixes
     for k, v in a.trajectories.items():
-        np.testing.assert_array_equal(v, b.trajectories[k])
+        np.testing.assert_array_equal(v, b.trajectories[k], err_msg=k)
+    # and the comparison can fail: a 0.1 m outlier on every fix moves the estimate
+    c = simulate(load_scenario("paper-straight-ukf", [*base, *harmless[:1],
+                                                      "sensors.pose.faults.outlier_size=0.1"]))
+    assert not np.array_equal(a.trajectories["x_hat"], c.trajectories["x_hat"])
+    np.testing.assert_array_equal(a.trajectories["x_ref"], c.trajectories["x_ref"])
 
 
 def test_dropout_bursts_have_the_configured_length():

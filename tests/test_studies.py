@@ -79,14 +79,45 @@ def test_montecarlo_cli_outputs(tmp_path, capsys):
                                                              "consistency.png"}
 
 
-def test_compare_identical_variants_are_identical(tmp_path):
-    # common random numbers: two variants that differ in nothing give the same numbers
+def test_compare_variants_share_common_random_numbers():
+    """Two different variants see the same disturbances, run for run, and their outputs differ.
+
+    Visible at t = 0 (the drawn initial poses and initial estimates), in the dropouts (the fault
+    stream), and in the paired differences: variant a minus variant b on the same seeds varies
+    far less than a minus b on other seeds, because the noise cancels.
+    """
     from diffdrive.studies.compare import build_variants, run_compare
 
-    vs = build_variants("paper-straight-ukf", ["controller.C3=2,2.0"], ["duration=1"])
-    (_, a), (_, b) = run_compare(vs, 5, 0)
-    for k, v in a.result.metrics.items():
-        np.testing.assert_array_equal(v, b.result.metrics[k])
+    sets = ["duration=2", "robot.initial_pose_std=[0.2, 0.2, 0.1]",
+            "estimation.initial_error_std=[0.05, 0.05, 0.02]", "robot.torque_noise_std=0.5",
+            "sensors.pose.faults.dropout_prob=0.3"]
+    vs = build_variants("paper-straight-ukf", ["controller.C3=2,3"], sets)
+    runs = 8
+    (_, a), (_, b) = run_compare(vs, runs, 0)
+    ((_, other),) = run_compare(vs[1:], runs, 1)  # variant b on other seeds
+    assert a.result.seeds == b.result.seeds != other.result.seeds
+    start = ("x", "y", "theta", "x_hat", "y_hat", "theta_hat")
+    t0_a = np.array([[a.result.member_trajectory(i)[k][0] for k in start] for i in range(runs)])
+    t0_b = np.array([[b.result.member_trajectory(i)[k][0] for k in start] for i in range(runs)])
+    t0_o = np.array([[other.result.member_trajectory(i)[k][0] for k in start]
+                     for i in range(runs)])
+    np.testing.assert_array_equal(t0_a, t0_b)
+    assert (t0_a.std(axis=0) > 0.01).all()  # they were drawn: the runs differ
+    assert not np.allclose(t0_a, t0_o)
+    ma, mb, mo = a.result.metrics, b.result.metrics, other.result.metrics
+    np.testing.assert_array_equal(ma["dropouts"], mb["dropouts"])
+    assert len(set(ma["dropouts"].tolist())) > 1 and not np.array_equal(ma["dropouts"],
+                                                                        mo["dropouts"])
+    # the variants really differ
+    for i in range(runs):
+        w_a = a.result.member_trajectory(i)["omega_cmd"]
+        w_b = b.result.member_trajectory(i)["omega_cmd"]
+        assert np.abs(w_a - w_b).max() > 1e-3
+    assert not np.array_equal(ma["rmse_position_error_m"], mb["rmse_position_error_m"])
+    # paired differences: the shared noise cancels
+    for m in ("rmse_position_error_m", "max_abs_torque", "rmse_estimation_position_m"):
+        paired, unpaired = np.std(ma[m] - mb[m]), np.std(ma[m] - mo[m])
+        assert paired < 0.2 * unpaired, (m, paired, unpaired)
 
 
 def test_compare_cli_table(tmp_path, capsys):

@@ -1,11 +1,13 @@
 """The ``diffdrive`` command line: a thin layer over the library.
 
-Exit codes: 0 success, 2 invalid input (one line on stderr naming the file and key), 1 failure.
+Exit codes: 0 success, 2 invalid input (one line on stderr naming the file and key) or a run
+refused by the budget (one line naming --no-budget), 1 failure.
 """
 
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import sys
 import time
@@ -15,6 +17,8 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from diffdrive.scenario import ScenarioError, load_scenario, preset_names, theory_warnings
+from diffdrive.sim.budget import BudgetError, Work, work_for
+from diffdrive.sim.budget import check as check_budget
 from diffdrive.sim.output import OutputExistsError
 from diffdrive.studies.registry import STUDIES
 
@@ -41,6 +45,12 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print machine-readable output")
 
 
+def _budget_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--no-budget", action="store_true",
+                   help="run even if the estimated memory or time is over the budget "
+                        "(available memory, one day)")
+
+
 def _scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="a preset name (see `diffdrive presets`) or a TOML file")
     p.add_argument("--set", dest="overrides", action="append", default=[],
@@ -56,6 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.add_argument("--no-figures", action="store_true", help="skip the figures and the report")
     p.add_argument("--animate", action="store_true", help="also write animation.gif")
+    _budget_arg(p)
 
     p = sub.add_parser("montecarlo", help="N runs at once through the batched loop")
     _scenario_args(p)
@@ -63,6 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=100, help="number of runs (default 100)")
     p.add_argument("--seed", type=int, default=None, help="base seed (default the scenario's)")
     p.add_argument("--keep", type=int, default=50, help="runs whose trajectories are kept")
+    _budget_arg(p)
 
     p = sub.add_parser("compare", help="run variants of a scenario on the same seeds")
     _scenario_args(p)
@@ -71,6 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a key and its values, e.g. controller.kinematic=backstepping,bioinspired")
     p.add_argument("--runs", type=int, default=20, help="runs per variant (default 20)")
     p.add_argument("--seed", type=int, default=None, help="base seed (default the scenario's)")
+    _budget_arg(p)
 
     p = sub.add_parser("study", help="the papers' studies: speed-jump, paper, pset-trials")
     p.add_argument("name", choices=sorted(STUDIES), help="which study")
@@ -80,9 +93,11 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="KEY=VALUE", help="override a scenario key of the study's scenarios")
     p.add_argument("--animate", action="store_true",
                    help="pset-trials: animation.gif of trial 5 with walls and beams")
+    _budget_arg(p)
 
     p = sub.add_parser("demo", help="the paper, speed-jump and pset-trials studies, one report")
     _common(p)
+    _budget_arg(p)
 
     p = sub.add_parser("report", help="write DIR/report.html for a results folder")
     p.add_argument("folder", type=Path)
@@ -105,20 +120,31 @@ STREAM_ROWS = 100_000
 FIGURE_ROWS = 20_000
 
 
+def _num(value: float | None, spec: str, scale: float = 1.0) -> str:
+    """A metric for the summary line; a value that does not exist (a diverged run's) is '–'."""
+    return "–" if value is None else format(value * scale, spec)
+
+
+def _run_decimation(rows: int) -> int:
+    """Rows of a run kept in memory: all, or about FIGURE_ROWS when it streams to disk."""
+    return -(-rows // FIGURE_ROWS) if rows > STREAM_ROWS else 1
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from diffdrive.sim.engine import simulate
     from diffdrive.sim.output import atomic_output, write_run
     from diffdrive.sim.progress import progress_bar
 
     scn = load_scenario(args.scenario, args.overrides)
+    rows = scn.steps + 1
+    check_budget([work_for(scn, 1, decimate=_run_decimation(rows))], not args.no_budget)
     _warn_theory(scn)
     out = args.out or default_out(scn.name)
     if out.exists() and not args.overwrite:
         raise OutputExistsError(str(out))
-    rows = scn.steps + 1
     with atomic_output(out, overwrite=args.overwrite) as tmp:
         stream = tmp / "trajectory.csv" if rows > STREAM_ROWS else None
-        decimate = -(-rows // FIGURE_ROWS) if stream is not None else 1
+        decimate = _run_decimation(rows)
         with progress_bar(rows, f"run {scn.name}", disable=args.quiet) as bar:
             res = simulate(scn, progress=bar, stream_to=stream, decimate=decimate)
         metrics = res.member_metrics(0)
@@ -149,10 +175,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(json.dumps({"out": str(out), "metrics": metrics}, indent=2, default=str))
     else:
         print(f"{scn.name}: status {metrics['status']}, "
-              f"final position error {metrics['final_position_error_m'] * 1000:.3f} mm, "
-              f"RMSE {metrics['rmse_position_error_m']:.4f} m, "
-              f"max |v_cmd| {metrics['max_abs_v_cmd']:.3f} m/s, "
-              f"max |tau| {metrics['max_abs_torque']:.2f} N m")
+              f"final position error {_num(metrics['final_position_error_m'], '.3f', 1000)} mm, "
+              f"RMSE {_num(metrics['rmse_position_error_m'], '.4f')} m, "
+              f"max |v_cmd| {_num(metrics['max_abs_v_cmd'], '.3f')} m/s, "
+              f"max |tau| {_num(metrics['max_abs_torque'], '.2f')} N m")
         print(f"results: {out.resolve()}")
     return 0
 
@@ -178,6 +204,11 @@ def _positive(name: str, value: int) -> None:
         raise UsageError(f"--{name} {value}: expected a positive whole number")
 
 
+def _non_negative(name: str, value: int | None) -> None:
+    if value is not None and value < 0:
+        raise UsageError(f"--{name} {value}: expected a whole number >= 0")
+
+
 def _prepare_out(args: argparse.Namespace, name: str) -> Path:
     out: Path = args.out or default_out(name)
     if out.exists() and not args.overwrite:
@@ -200,7 +231,10 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
     from diffdrive.studies.outputs import montecarlo_text, write_montecarlo
 
     _positive("runs", args.runs)
+    _non_negative("keep", args.keep)
+    _non_negative("seed", args.seed)
     scn = load_scenario(args.scenario, args.overrides)
+    check_budget([work_for(scn, args.runs, keep=min(args.keep, args.runs))], not args.no_budget)
     _warn_theory(scn)
     out = _prepare_out(args, f"{scn.name}-mc")
     with progress_bar(scn.steps + 1, f"montecarlo {scn.name} x{args.runs}",
@@ -219,7 +253,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from diffdrive.studies.outputs import compare_text, write_compare
 
     _positive("runs", args.runs)
+    _non_negative("seed", args.seed)
     variants = build_variants(args.scenario, args.vary, args.overrides)
+    check_budget([work_for(v.scenario, args.runs, keep=min(args.runs, 20)) for v in variants],
+                 not args.no_budget)
     for v in variants:
         _warn_theory(v.scenario)
     base = variants[0].scenario
@@ -241,6 +278,38 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+# What the studies run, for the budget; the defaults mirror diffdrive.studies.registry.
+PAPER_RUNS, PAPER_KEEP = 20, 20
+SPEED_JUMP_POINTS = 12  # run_speed_jump's default sweep of initial errors
+PSET_RUNS = 50
+# pset-trials keeps every step of every run (truth, both filters' x and P, ranges, draws):
+# ~36 doubles a row measured, and ~40 µs per robot-step (two filters, numpy, small batches)
+PSET_ROW_DOUBLES = 48
+PSET_COST_S = 1e-4
+
+
+def _study_work(name: str, args: argparse.Namespace, prepared: Any) -> list[Work]:
+    """The batches ``diffdrive study NAME`` will run."""
+    if name == "paper":
+        runs = args.runs or PAPER_RUNS
+        return [work_for(v.scenario, runs, keep=min(runs, PAPER_KEEP))
+                for variants in prepared.values() for v in variants]
+    if name == "speed-jump":
+        from diffdrive.studies.speed_jump import LAWS, run_speed_jump
+
+        duration = inspect.signature(run_speed_jump).parameters["duration"].default
+        scn = load_scenario("speed-jump", [f"duration={duration}", *args.overrides])
+        return [work_for(scn, SPEED_JUMP_POINTS, keep=SPEED_JUMP_POINTS)] * len(LAWS)
+    if name == "pset-trials":
+        from diffdrive.studies.pset import TRIALS, PsetConfig
+
+        steps = PsetConfig().steps
+        per_run = (steps + 1) * PSET_ROW_DOUBLES * 8 + 8192
+        return [Work(args.runs or PSET_RUNS, steps, True, kept=0, member_bytes=per_run,
+                     cost_s=PSET_COST_S)] * len(TRIALS)
+    return []
+
+
 def cmd_study(args: argparse.Namespace) -> int:
     from diffdrive.sim.output import atomic_output
     from diffdrive.sim.progress import progress_bar
@@ -250,6 +319,7 @@ def cmd_study(args: argparse.Namespace) -> int:
     study = STUDIES[args.name]
     out = _prepare_out(args, args.name)
     prepared = study.prepare(args)
+    check_budget(_study_work(args.name, args, prepared), not args.no_budget)
     with progress_bar(2, f"study {args.name}", disable=args.quiet, unit="stage") as bar:
         result = study.run(prepared, args)
         bar(1)
@@ -274,6 +344,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     parts = [("paper", "paper"), ("speed-jump", "speed-jump"), ("pset-trials", "pset-trials")]
     prepared = {name: STUDIES[name].prepare(plain) for name, _ in parts}
     scn = load_scenario("paper-straight-ukf")
+    check_budget([work_for(scn, 1)] + [w for name, _ in parts
+                                       for w in _study_work(name, plain, prepared[name])],
+                 not args.no_budget)
     texts = []
     t0 = time.perf_counter()
     with atomic_output(out, overwrite=args.overwrite) as tmp:
@@ -331,6 +404,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ScenarioError, UsageError) as exc:
         print(f"diffdrive: error: {exc}", file=sys.stderr)
         return 2
+    except BudgetError as exc:
+        print(f"diffdrive: refused: {exc}", file=sys.stderr)
+        return 2
     except OutputExistsError as exc:
         print(f"diffdrive: error: {exc}: the output folder exists; pass --overwrite to replace "
               "it", file=sys.stderr)
@@ -338,6 +414,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("diffdrive: interrupted; no results were written", file=sys.stderr)
         return 130
+    except MemoryError:  # past the budget with --no-budget, or a machine busy elsewhere
+        print("diffdrive: error: out of memory; no results were written", file=sys.stderr)
+        return 1
     except OSError as exc:  # e.g. an output folder that cannot be written
         print(f"diffdrive: error: {exc.strerror or exc}: {exc.filename or ''}".rstrip(": "),
               file=sys.stderr)

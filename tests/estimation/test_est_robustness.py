@@ -55,12 +55,15 @@ def test_ten_thousand_random_steps_stay_symmetric_positive_definite():
     f.x = rng.normal(size=(N, 3))
     P0 = np.stack([np.diag([1e-10, 1.0, 1e-8]) for _ in range(N)])
     P0[0] = np.array([[1.0, 1 - 1e-12, 0], [1 - 1e-12, 1.0, 0], [0, 0, 1e-6]])  # rank ≈ 2
+    P0[N - 1] = np.diag([1.0, -1e-3, 1e-6])  # indefinite: the first predict must repair it
     f.P = P0
     f.Q = np.diag([1e-9, 1e-9, 1e-10])
     R = np.diag([1e-12, 1e-3, 1e-14])  # nearly singular
     for k in range(10_000):
         u = rng.normal(size=(N, 2)) * np.array([1.0, 3.0])
         f.predict(u=u)
+        if k == 0:
+            assert f.last_repaired.tolist() == [False] * (N - 1) + [True]
         if k % 3:
             z = f.x + rng.normal(size=(N, 3)) * 1e-3
             Rk = R if k % 2 else np.eye(3) * rng.uniform(1e-8, 1.0)
@@ -72,7 +75,11 @@ def test_ten_thousand_random_steps_stay_symmetric_positive_definite():
             assert np.isfinite(f.x).all()
     assert _is_spd(f.P)
     assert f.step == 10_000
-    assert f.repairs.dtype.kind == "i" and (f.repairs >= 0).all()
+    assert f.repairs.dtype.kind == "i"
+    # the indefinite member is repaired once, at the first predict, and never again; the
+    # near-singular but positive definite members (rank ≈ 2, R ~ 1e-14) never need one
+    assert f.repairs[N - 1] == 1
+    assert f.repairs[: N - 1].tolist() == [0] * (N - 1)
 
 
 @settings(max_examples=40, deadline=None)

@@ -18,6 +18,22 @@ Vec3 = tuple[Finite, Finite, Finite]
 NonNeg3 = tuple[NonNegative, NonNegative, NonNegative]
 Probability = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
 
+# Values that pass the type check but cannot run: every length, angle, speed, rate, gain and σ
+# (SI units) has |value| ≤ LIMIT, a thousand times the engine's divergence bound (1e6 m,
+# 1e6 m/s), so a start past that bound still runs (and diverges) while squares and products of
+# them stay far from float overflow. The table is in docs/scenario.md ("Limits").
+LIMIT = 1e9
+Bounded = Annotated[float, Field(ge=-LIMIT, le=LIMIT, allow_inf_nan=False)]
+BoundedPositive = Annotated[float, Field(gt=0.0, le=LIMIT, allow_inf_nan=False)]
+BoundedNonNegative = Annotated[float, Field(ge=0.0, le=LIMIT, allow_inf_nan=False)]
+Point = tuple[Bounded, Bounded]
+Pose = tuple[Bounded, Bounded, Bounded]
+Spread3 = tuple[BoundedNonNegative, BoundedNonNegative, BoundedNonNegative]
+# mass, inertia, half-track, wheel radius: the plant divides by m r and I r
+Physical = Annotated[float, Field(ge=1e-6, le=LIMIT, allow_inf_nan=False)]
+# steps of a run, and of a sensor's period: whole numbers a float holds exactly
+MAX_STEPS = 2**53
+
 
 class Strict(BaseModel):
     """Base: unknown keys are errors, values are validated on assignment too."""
@@ -59,56 +75,56 @@ class PlantFaults(Strict):
 class RobotConfig(Strict):
     preset: Literal["xu2020", "ucla-pset"] = "xu2020"
     # Overrides of the preset's parameters; None keeps the preset's value.
-    m: Positive | None = None
-    I: Positive | None = None
-    l: Positive | None = None
-    r: Positive | None = None
-    wheel_rate_max: Positive | None = None
-    tau_max: Positive | None = None
-    initial_pose: Vec3 = (0.0, 0.0, 0.0)
-    initial_velocity: Vec2 = (0.0, 0.0)
+    m: Physical | None = None
+    I: Physical | None = None
+    l: Physical | None = None
+    r: Physical | None = None
+    wheel_rate_max: BoundedPositive | None = None
+    tau_max: BoundedPositive | None = None
+    initial_pose: Pose = (0.0, 0.0, 0.0)
+    initial_velocity: Point = (0.0, 0.0)
     # Standard deviation of the true initial pose about initial_pose, for Monte Carlo runs.
-    initial_pose_std: NonNeg3 = (0.0, 0.0, 0.0)
+    initial_pose_std: Spread3 = (0.0, 0.0, 0.0)
     mode: Literal["dynamic", "kinematic"] = "dynamic"
     integrator: Literal["auto", "rk4", "exact"] = "auto"
     # Disturbances: τ_d per wheel [N m] (dynamic mode), and wheel slip as a fraction of each
     # wheel's ground speed, drawn per wheel and per step.
-    torque_noise_std: NonNegative = 0.0
-    slip_std: NonNegative = 0.0
+    torque_noise_std: BoundedNonNegative = 0.0
+    slip_std: BoundedNonNegative = 0.0
     # Motor noise on the wheel rates [rad/s] per wheel and step (kinematic mode): the wheels turn
     # at (u + w_m)(1 + w_s) for a command u (the problem set's process noise).
-    wheel_rate_noise_std: NonNegative = 0.0
+    wheel_rate_noise_std: BoundedNonNegative = 0.0
     faults: PlantFaults = PlantFaults()
 
 
 class LineReference(Strict):
     kind: Literal["line"] = "line"
-    start: Vec2 = (0.0, 0.0)
-    heading: Finite = 0.0
-    speed: Positive = 1.0
+    start: Point = (0.0, 0.0)
+    heading: Bounded = 0.0
+    speed: BoundedPositive = 1.0
 
 
 class CircleReference(Strict):
     kind: Literal["circle"] = "circle"
-    center: Vec2 = (0.0, 0.0)
-    radius: Positive = 2.0
-    speed: Positive = 1.0
-    phase: Finite = 0.0
+    center: Point = (0.0, 0.0)
+    radius: BoundedPositive = 2.0
+    speed: BoundedPositive = 1.0
+    phase: Bounded = 0.0
     clockwise: bool = False
 
 
 class Figure8Reference(Strict):
     kind: Literal["figure8"] = "figure8"
-    center: Vec2 = (0.0, 0.0)
-    a: Positive = 3.0
-    b: Positive = 3.0
-    period: Positive = 30.0
+    center: Point = (0.0, 0.0)
+    a: BoundedPositive = 3.0
+    b: BoundedPositive = 3.0
+    period: BoundedPositive = 30.0
 
 
 class WaypointReference(Strict):
     kind: Literal["waypoints"] = "waypoints"
-    points: list[Vec2] = Field(min_length=2)
-    speed: Positive = 1.0
+    points: list[Point] = Field(min_length=2)
+    speed: BoundedPositive = 1.0
 
     @model_validator(mode="after")
     def _moving(self) -> WaypointReference:
@@ -130,8 +146,8 @@ class WheelRateReference(Strict):
 
     kind: Literal["wheel_rates"] = "wheel_rates"
     times: list[NonNegative] = Field(default=[0.0, 10.0], min_length=1)
-    left: list[Finite] = Field(default=[0.0, 4.75], min_length=1)
-    right: list[Finite] = Field(default=[5.0, 5.0], min_length=1)
+    left: list[Bounded] = Field(default=[0.0, 4.75], min_length=1)
+    right: list[Bounded] = Field(default=[5.0, 5.0], min_length=1)
 
     @model_validator(mode="after")
     def _table(self) -> WheelRateReference:
@@ -156,17 +172,17 @@ class ControllerConfig(Strict):
     # "feedforward" is open loop: (v_r, ω_r) = (v_d, ω_d), no feedback
     kinematic: Literal["bioinspired", "backstepping", "feedforward"] = "bioinspired"
     dynamic: Literal["torque", "none"] = "torque"
-    C1: Finite = 5.0
-    C2: Finite = 5.0
-    C3: Finite = 2.0
-    A: Positive = 5.0
-    B: Positive = 3.0
-    D: Positive = 3.0
-    C4: Positive = 5.0
-    C5: Positive = 5.0
+    C1: Bounded = 5.0
+    C2: Bounded = 5.0
+    C3: Bounded = 2.0
+    A: BoundedPositive = 5.0
+    B: BoundedPositive = 3.0
+    D: BoundedPositive = 3.0
+    C4: BoundedPositive = 5.0
+    C5: BoundedPositive = 5.0
     # Optional saturation of the kinematic command; None for none.
-    v_max: Positive | None = None
-    omega_max: Positive | None = None
+    v_max: BoundedPositive | None = None
+    omega_max: BoundedPositive | None = None
 
 
 Rate = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
@@ -185,7 +201,7 @@ class SensorFaults(Strict):
     # random direction (position only, for the pose sensor); "student_t" is outlier_size times
     # Student-t(3) noise per component
     outlier_prob: Probability = 0.0
-    outlier_size: NonNegative = 1.0
+    outlier_size: BoundedNonNegative = 1.0
     outlier_kind: Literal["fixed", "student_t"] = "fixed"
 
 
@@ -194,8 +210,8 @@ class EncoderConfig(Strict):
 
     enabled: bool = True
     simulate_noise: bool = True
-    sigma_v: NonNegative = 0.02
-    sigma_omega: NonNegative = 0.02
+    sigma_v: BoundedNonNegative = 0.02
+    sigma_omega: BoundedNonNegative = 0.02
     rate_hz: Rate | None = None  # None: every step
     faults: SensorFaults = SensorFaults()
 
@@ -205,7 +221,7 @@ class WheelRateConfig(Strict):
 
     enabled: bool = False
     simulate_noise: bool = True
-    sigma: NonNegative = 0.05
+    sigma: BoundedNonNegative = 0.05
     rate_hz: Rate | None = None
     faults: SensorFaults = SensorFaults()
 
@@ -216,8 +232,8 @@ class GyroConfig(Strict):
 
     enabled: bool = False
     simulate_noise: bool = True
-    sigma: NonNegative = 0.01
-    bias: Finite = 0.0
+    sigma: BoundedNonNegative = 0.01
+    bias: Bounded = 0.0
     rate_hz: Rate | None = None
     faults: SensorFaults = SensorFaults()
 
@@ -227,8 +243,8 @@ class PoseSensorConfig(Strict):
 
     enabled: bool = True
     simulate_noise: bool = True
-    sigma_xy: NonNegative = 0.05
-    sigma_theta: NonNegative = 0.02
+    sigma_xy: BoundedNonNegative = 0.05
+    sigma_theta: BoundedNonNegative = 0.02
     rate_hz: Rate | None = None
     faults: SensorFaults = SensorFaults()
 
@@ -238,7 +254,7 @@ class HeadingSensorConfig(Strict):
 
     enabled: bool = False
     simulate_noise: bool = True
-    sigma: NonNegative = math.radians(0.1)
+    sigma: BoundedNonNegative = math.radians(0.1)
     rate_hz: Rate | None = None
     faults: SensorFaults = SensorFaults()
 
@@ -249,9 +265,9 @@ class RangeFinderConfig(Strict):
 
     enabled: bool = False
     simulate_noise: bool = True
-    mount_angles: list[Finite] = Field(default=[0.0, -math.pi / 2], min_length=1, max_length=8)
-    sigma_abs: NonNegative = 0.001
-    sigma_rel: NonNegative = 0.03
+    mount_angles: list[Bounded] = Field(default=[0.0, -math.pi / 2], min_length=1, max_length=8)
+    sigma_abs: BoundedNonNegative = 0.001
+    sigma_rel: BoundedNonNegative = 0.03
     max_range: Annotated[float, Field(gt=0.0)] = math.inf
     rate_hz: Rate | None = None
     faults: SensorFaults = SensorFaults()
@@ -276,25 +292,26 @@ class EstimationConfig(Strict):
     enabled: bool = False
     pose_filter: Literal["ukf", "ekf"] = "ukf"
     # Merwe scaled sigma points (the problem set's α = 1e-3, β = 2, κ = 0)
-    alpha: Positive = 1e-3
-    beta: NonNegative = 2.0
-    kappa: Finite = 0.0
+    # α in [1e-4, 1e3], β ≤ 1e3 and κ > −3: the weights stay finite (n + κ > 0 for n ≥ 3)
+    alpha: Annotated[float, Field(ge=1e-4, le=1e3, allow_inf_nan=False)] = 1e-3
+    beta: Annotated[float, Field(ge=0.0, le=1e3, allow_inf_nan=False)] = 2.0
+    kappa: Annotated[float, Field(gt=-3.0, le=1e3, allow_inf_nan=False)] = 0.0
     # Spread of the initial estimate's error about the nominal initial pose; P0 holds it plus
     # robot.initial_pose_std², floored at initial_variance_floor.
-    initial_error_std: NonNeg3 = (0.0, 0.0, 0.0)
-    initial_variance_floor: Positive = 1e-4
+    initial_error_std: Spread3 = (0.0, 0.0, 0.0)
+    initial_variance_floor: BoundedPositive = 1e-4
     # The UKF's process noise besides V̂'s own uncertainty: slip and model error, per step.
-    process_pose_std: NonNeg3 = (1e-3, 1e-3, 1e-3)
+    process_pose_std: Spread3 = (1e-3, 1e-3, 1e-3)
     # V̂ fed to the pose filter: the step's trapezoid (V̂_k + V̂_{k+1})/2, or V̂_{k+1} alone.
     velocity_input: Literal["midpoint", "posterior"] = "midpoint"
     # NIS gate: a measurement whose NIS exceeds the χ²(dof) quantile of this probability is
     # rejected (and counted); None turns gating off.
     gate_prob: Annotated[float, Field(gt=0.5, lt=1.0)] | None = None
     # The KF's assumed τ_d per wheel [N m]; None: the robot's true torque_noise_std.
-    torque_noise_std: NonNegative | None = None
+    torque_noise_std: BoundedNonNegative | None = None
     # Kinematic mode: the pose filter's assumed motor noise and slip; None: the robot's.
-    wheel_rate_noise_std: NonNegative | None = None
-    slip_std: NonNegative | None = None
+    wheel_rate_noise_std: BoundedNonNegative | None = None
+    slip_std: BoundedNonNegative | None = None
     # How the UKF takes the process noise: "additive" (Q added to the predicted covariance),
     # "augmented" (sigma points over [P; w], Wan & van der Merwe 2000); None: additive in
     # dynamic mode, augmented in kinematic mode.
@@ -305,10 +322,10 @@ class ArenaConfig(Strict):
     """Walls. A run whose robot leaves them ends with status "left_arena"."""
 
     kind: Literal["rectangle", "polygon"] = "rectangle"
-    width: Positive = 0.5
-    height: Positive = 0.75
-    center: Vec2 = (0.0, 0.0)
-    vertices: list[Vec2] | None = None
+    width: BoundedPositive = 0.5
+    height: BoundedPositive = 0.75
+    center: Point = (0.0, 0.0)
+    vertices: list[Point] | None = None
 
     @model_validator(mode="after")
     def _polygon_needs_vertices(self) -> ArenaConfig:
@@ -321,7 +338,7 @@ class Scenario(Strict):
     name: str = "scenario"
     description: str = ""
     duration: Positive = 10.0
-    dt: Positive = 0.01
+    dt: BoundedPositive = 0.01  # tiny dt and long durations are the run budget's to refuse
     seed: Annotated[int, Field(ge=0)] = 0
     robot: RobotConfig = RobotConfig()
     reference: ReferenceConfig = LineReference()
@@ -335,6 +352,9 @@ class Scenario(Strict):
         if self.duration < self.dt:
             raise ValueError(f"duration ({self.duration}) must be at least dt ({self.dt})")
         steps = self.duration / self.dt
+        if not steps <= MAX_STEPS:  # the run budget refuses long runs well before this
+            raise ValueError(f"duration ({self.duration}) / dt ({self.dt}) = {steps:.3g} steps: "
+                             "expected at most 2**53, the most a float counts exactly")
         if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
             raise ValueError(
                 f"duration ({self.duration}) must be a whole number of steps dt ({self.dt})"
@@ -349,10 +369,11 @@ class Scenario(Strict):
         for name in SENSOR_ORDER:
             rate = getattr(self.sensors, name).rate_hz
             if rate is not None:
-                ratio = 1.0 / (rate * self.dt)
-                if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * max(ratio, 1.0):
+                ratio = 1.0 / (rate * self.dt) if rate * self.dt > 0.0 else math.inf
+                if not ratio <= MAX_STEPS or round(ratio) < 1 or abs(
+                        ratio - round(ratio)) > 1e-9 * max(ratio, 1.0):
                     raise ValueError(f"sensors.{name}.rate_hz = {rate}: 1/rate must be a whole "
-                                     f"number of steps dt = {self.dt}")
+                                     f"number of steps dt = {self.dt}, at most 2**53")
         if self.sensors.ranges.enabled and self.estimation.enabled and self.arena is None:
             raise ValueError("sensors.ranges needs an [arena] whose walls the beams can hit")
         if self.reference.kind == "wheel_rates" and self.controller.kinematic != "feedforward":

@@ -1,11 +1,49 @@
-"""Turn scenario tables into model objects."""
+"""Setup of a run: the scenario turned into the loop's parameters, reference and arena.
+
+Everything the compiled loop (:mod:`diffdrive.sim.loop`) needs is built here once, from the
+scenario itself: the plant, the laws, every sensor with its noise, fault table and gate, and the
+filters' Q, R and sigma-point weights.
+"""
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
-from diffdrive.references import Circle, FigureEight, Reference, StraightLine, Waypoints
-from diffdrive.scenario.schema import Scenario
+import numpy as np
+from scipy.stats import chi2
+
+from diffdrive.control.kernels import LAWS, ControlParams
+from diffdrive.estimation.loop import ARC_WHEEL_RATES, EULER_VELOCITY
+from diffdrive.estimation.sigma_points import MerweScaledSigmaPoints
+from diffdrive.models import RobotParams, get_preset, input_matrix
+from diffdrive.models.kernels import PlantParams
+from diffdrive.references import (
+    Circle,
+    FigureEight,
+    Reference,
+    StraightLine,
+    Waypoints,
+    WheelRateProgramme,
+)
+from diffdrive.scenario.schema import SENSOR_ORDER, Scenario
+from diffdrive.sensors.kernels import HEADING, POSE, RANGES, RangeParams, SensorParams
+from diffdrive.sensors.walls import WallMap
+from diffdrive.sim.loop import Constants, EstimationParams, LoopParams
+
+# Floors of assumed noise: a filter told "no noise" would be singular.
+MIN_STD = 1e-6
+# normals per step: the plant's, then (with estimation) every sensor's
+PLANT_NOISE_DIM = 6
+SENSOR_DIMS = {"encoders": 2, "wheel_rates": 2, "gyro": 1, "pose": 3, "heading": 1}
+
+
+def robot_params(s: Scenario) -> RobotParams:
+    """The preset with the scenario's overrides applied."""
+    p = get_preset(s.robot.preset)
+    changes = {k: getattr(s.robot, k) for k in ("m", "I", "l", "r", "wheel_rate_max", "tau_max")
+               if getattr(s.robot, k) is not None}
+    return p.with_(**changes)
 
 
 def build_reference(s: Scenario) -> Reference:
@@ -17,17 +55,203 @@ def build_reference(s: Scenario) -> Reference:
         return Circle(r.center, r.radius, r.speed, r.phase, r.clockwise)
     if r.kind == "figure8":
         return FigureEight(r.center, r.a, r.b, r.period)
+    if r.kind == "wheel_rates":
+        p = robot_params(s)
+        return WheelRateProgramme(r.times, r.left, r.right, s.robot.initial_pose, p.l, p.r,
+                                  p.wheel_rate_max, s.dt)
     return Waypoints(r.points, r.speed)
 
 
-def build_arena(s: Scenario) -> Any:
+def build_arena(s: Scenario) -> WallMap | None:
     """The wall map, or None when the scenario has no arena."""
     if s.arena is None:
         return None
-    from diffdrive.sensors import WallMap
-
     a = s.arena
     if a.kind == "polygon":
         assert a.vertices is not None
         return WallMap.polygon(a.vertices)
     return WallMap.rectangle(a.width, a.height, a.center)
+
+
+def n_beams(s: Scenario) -> int:
+    return len(s.sensors.ranges.mount_angles)
+
+
+def noise_dim(s: Scenario) -> int:
+    """Normals per member and step (docs/step.md, Random numbers)."""
+    if not s.estimation.enabled:
+        return PLANT_NOISE_DIM
+    return PLANT_NOISE_DIM + sum(SENSOR_DIMS.values()) + n_beams(s)
+
+
+def fault_dim(d: int) -> int:
+    """Fault normals of a sensor of dimension d: 4 uniforms, d spike, 3 Student-t."""
+    return 4 + d + 3
+
+
+def sensor_dims(s: Scenario) -> list[int]:
+    return [SENSOR_DIMS.get(k, 0) or n_beams(s) for k in SENSOR_ORDER]
+
+
+def any_faults(s: Scenario) -> bool:
+    """Some sensor's faults are switched on (the fault stream is then drawn)."""
+    return s.estimation.enabled and any(
+        _faulty(getattr(s.sensors, k).faults) for k in SENSOR_ORDER)
+
+
+def _faulty(f: Any) -> bool:
+    return bool(f.dropout_prob > 0 or f.burst_prob > 0 or f.outlier_prob > 0)
+
+
+def _period(rate: float | None, dt: float) -> int:
+    return 1 if rate is None else int(round(1.0 / (rate * dt)))
+
+
+def _sensors(s: Scenario) -> tuple[SensorParams, ...]:
+    e = s.estimation
+    sens = s.sensors
+    out = []
+    col = PLANT_NOISE_DIM
+    fcol = 0
+    for name, dim in zip(SENSOR_ORDER, sensor_dims(s), strict=True):
+        c = getattr(sens, name)
+        if name == "encoders":
+            sig = [c.sigma_v, c.sigma_omega]
+        elif name == "wheel_rates":
+            sig = [c.sigma, c.sigma]
+        elif name == "pose":
+            sig = [c.sigma_xy, c.sigma_xy, c.sigma_theta]
+        elif name == "ranges":
+            sig = [0.0] * dim  # σ(ρ) comes from RangeParams
+        else:
+            sig = [c.sigma]
+        sigma = np.asarray(sig + [0.0, 0.0], float)[:3]
+        R_sigma = np.maximum(sigma, MIN_STD)
+        if not c.simulate_noise:
+            sigma = np.zeros_like(sigma)
+        f = c.faults
+        gate = math.inf if e.gate_prob is None else float(chi2.ppf(e.gate_prob, dim))
+        out.append(SensorParams(
+            enabled=bool(e.enabled and c.enabled), period=_period(c.rate_hz, s.dt), dim=dim,
+            sigma0=float(sigma[0]), sigma1=float(sigma[1]), sigma2=float(sigma[2]),
+            R0=float(R_sigma[0]), R1=float(R_sigma[1]), R2=float(R_sigma[2]),
+            bias=float(getattr(c, "bias", 0.0)), noise_col=col,
+            fault_col=fcol, faults_on=_faulty(f), dropout_prob=float(f.dropout_prob),
+            burst_prob=float(f.burst_prob), burst_leave=1.0 / float(f.burst_mean_steps),
+            outlier_prob=float(f.outlier_prob), outlier_size=float(f.outlier_size),
+            student_t=f.outlier_kind == "student_t", position_only=name == "pose", gate=gate))
+        col += dim
+        fcol += fault_dim(dim)
+    return tuple(out)
+
+
+def fault_row_dim(s: Scenario) -> int:
+    return sum(fault_dim(d) for d in sensor_dims(s))
+
+
+def _weights(n: int, e: Any) -> tuple[float, np.ndarray, np.ndarray]:
+    pts = MerweScaledSigmaPoints(n, e.alpha, e.beta, e.kappa)
+    return float(pts.scale), np.asarray(pts.Wm, float), np.asarray(pts.Wc, float)
+
+
+def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
+                stream: int) -> tuple[LoopParams, Constants]:
+    """The loop's constants, all from the scenario: its numbers and its arrays."""
+    rb = s.robot
+    kinematic = rb.mode == "kinematic"
+    integrator = rb.integrator
+    if integrator == "auto":
+        integrator = "exact" if kinematic else "rk4"
+    plant = PlantParams(
+        m=float(p.m), I=float(p.I), l=float(p.l), r=float(p.r),
+        wheel_rate_max=float(p.wheel_rate_max), tau_max=float(p.tau_max),
+        kinematic=kinematic, exact=integrator == "exact",
+        torque_std=float(rb.torque_noise_std), slip_std=float(rb.slip_std),
+        motor_std=float(rb.wheel_rate_noise_std),
+        slip_on=bool(rb.slip_std > 0.0 or rb.faults.slip))
+    c = s.controller
+    control = ControlParams(
+        law=LAWS[c.kinematic], C1=float(c.C1), C2=float(c.C2), C3=float(c.C3), A=float(c.A),
+        B=float(c.B), D=float(c.D), C4=float(c.C4), C5=float(c.C5),
+        v_max=math.inf if c.v_max is None else float(c.v_max),
+        omega_max=math.inf if c.omega_max is None else float(c.omega_max),
+        torque=not kinematic)
+    e = s.estimation
+    sens = _sensors(s)
+    # the velocity KF: Q_V = dt² M⁻¹B̄ diag(σ_τ², σ_τ²) (M⁻¹B̄)ᵀ + 1e-9 I
+    MB = input_matrix(p)
+    tq = max(rb.torque_noise_std if e.torque_noise_std is None else e.torque_noise_std, MIN_STD)
+    Q_V = (s.dt ** 2) * MB @ np.diag([tq ** 2, tq ** 2]) @ MB.T + 1e-9 * np.eye(2)
+    sm = max(rb.wheel_rate_noise_std if e.wheel_rate_noise_std is None
+             else e.wheel_rate_noise_std, MIN_STD)
+    ss = max(rb.slip_std if e.slip_std is None else e.slip_std, MIN_STD)
+    Q_w = np.diag([sm ** 2, sm ** 2, ss ** 2, ss ** 2])
+    augmented = (e.ukf_noise or ("augmented" if kinematic else "additive")) == "augmented"
+    nw = (4 if kinematic else 2) if (augmented and e.pose_filter == "ukf") else 0
+    c3, Wm3, Wc3 = _weights(3, e)
+    cA, WmA, WcA = _weights(3 + nw, e) if nw else (c3, Wm3, Wc3)
+    primary = -1
+    for kind in (POSE, RANGES, HEADING):
+        if sens[kind].enabled:
+            primary = kind
+            break
+    W = np.zeros((4, 15))
+    W[0, :7], W[1, :7] = Wm3, Wc3
+    W[2, :WmA.size], W[3, :WcA.size] = WmA, WcA
+    qp = np.asarray(e.process_pose_std, float) ** 2
+    Bv = s.dt * MB
+    est = EstimationParams(
+        on=bool(e.enabled), ekf=e.pose_filter == "ekf", nw=nw,
+        model=ARC_WHEEL_RATES if kinematic else EULER_VELOCITY,
+        midpoint=e.velocity_input == "midpoint", qv00=float(Q_V[0, 0]),
+        qv01=float(0.5 * (Q_V[0, 1] + Q_V[1, 0])), qv11=float(Q_V[1, 1]),
+        bv00=float(Bv[0, 0]), bv01=float(Bv[0, 1]), bv10=float(Bv[1, 0]),
+        bv11=float(Bv[1, 1]), qp0=float(qp[0]), qp1=float(qp[1]), qp2=float(qp[2]),
+        qw0=float(Q_w[0, 0]), qw1=float(Q_w[1, 1]), qw2=float(Q_w[2, 2]),
+        qw3=float(Q_w[3, 3]), c3=c3, cA=cA, primary=primary)
+    rs = s.sensors.ranges
+    arena = build_arena(s)
+    if arena is None:
+        starts = ends = normals = np.zeros((1, 2))
+        lengths = np.ones(1)
+        tol, cx, cy = 0.0, 0.0, 0.0
+    else:
+        starts, ends, normals = (np.ascontiguousarray(a, dtype=float)
+                                 for a in (arena.starts, arena.ends, arena.normals))
+        lengths = np.ascontiguousarray(np.hypot(*(arena.ends - arena.starts).T))
+        tol = 1e-12 * arena.scale
+        cx, cy = (float(v) for v in arena.vertices.mean(axis=0))
+    rng = RangeParams(
+        sigma_abs=float(rs.sigma_abs) if rs.simulate_noise else 0.0,
+        sigma_rel=float(rs.sigma_rel) if rs.simulate_noise else 0.0,
+        R_abs=max(float(rs.sigma_abs), MIN_STD), R_rel=float(rs.sigma_rel),
+        max_range=float(rs.max_range), tol=float(tol), cx=cx, cy=cy)
+    lp = LoopParams(dt=float(s.dt), steps=int(s.steps), plant=plant, control=control,
+                    est=est, sensors=sens, rng=rng, walls=arena is not None,
+                    envelope=bool(envelope), faults=any_faults(s), decimate=int(decimate),
+                    stream=int(stream))
+    cs = Constants(W=W, beams=np.asarray(rs.mount_angles, float), starts=starts.copy(),
+                   ends=ends.copy(), lengths=lengths, normals=normals.copy())
+    return lp, cs
+
+
+def plant_faults(s: Scenario, a: int, b: int) -> np.ndarray:
+    """(b − a, 4) per step k: left / right stuck (0 or 1) and the slip episodes' left / right
+    ground-speed factors at t = k dt."""
+    faults = s.robot.faults
+    out = np.zeros((b - a, 4))
+    out[:, 2:] = 1.0
+    if not faults.stuck and not faults.slip:
+        return out
+    t = np.arange(a, b) * s.dt
+    for e in faults.stuck:
+        on = (e.t_start <= t) & (t < e.t_end)
+        out[on, 0 if e.wheel == "left" else 1] = 1.0
+    for e in faults.slip:
+        on = (e.t_start <= t) & (t < e.t_end)
+        if e.wheel in ("left", "both"):
+            out[on, 2] *= 1.0 - e.fraction
+        if e.wheel in ("right", "both"):
+            out[on, 3] *= 1.0 - e.fraction
+    return out
+

@@ -1,79 +1,45 @@
-"""The closed loop, batched: one step function over a leading axis of N robots.
+"""``simulate``: the one driver of the closed loop.
 
-Per step k (t = k dt), for every member at once::
-
-    reference(t) → feedback (true state, or the estimators' P̂, V̂) → tracking errors
-      → kinematic law (v_r, ω_r, v̇_r, ω̇_r) → torque law → saturation → plant over dt
-      → shunting neuron over dt → sensors and estimators on the new state
-
-A single run is N = 1; Monte Carlo and comparisons use the same code.
+Setup (:mod:`diffdrive.sim.build`) → the compiled step loop over chunks of steps
+(:mod:`diffdrive.sim.loop`), fed per chunk with the reference, the members' random numbers and
+the plant-fault timeline → the metrics, trajectories and per-step batch statistics, gathered
+into a :class:`Result`. A single run is N = 1; Monte Carlo and comparisons use the same call.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from diffdrive.analysis.lyapunov import lyapunov_v1, lyapunov_v2
-from diffdrive.control import (
-    kinematic_command,
-    saturate,
-    shunting_step,
-    torque_law,
-    tracking_error,
-)
-from diffdrive.models import (
-    RobotParams,
-    acceleration,
-    arc_step,
-    body_to_wheels,
-    get_preset,
-    limit_wheel_rates,
-    rk4_step_linear_velocity,
-    wheels_to_body,
-)
-from diffdrive.references import Reference
 from diffdrive.scenario.schema import Scenario
-from diffdrive.sim.build import build_arena, build_reference
-from diffdrive.sim.faults import slip_factor, stuck_wheels
-from diffdrive.sim.noise import NoiseStream
-from diffdrive.sim.recorder import Recorder
+from diffdrive.sim import loop
+from diffdrive.sim.build import (
+    any_faults,
+    build_reference,
+    fault_row_dim,
+    loop_params,
+    noise_dim,
+    plant_faults,
+    robot_params,
+)
+from diffdrive.sim.noise import INITIAL_DIM, NoiseStream, fault_seeds
+from diffdrive.sim.recorder import BASE_CHANNELS, ESTIMATION_CHANNELS, CsvSink
 
 Array = NDArray[np.float64]
 
-# A state or velocity past these magnitudes counts as divergence (the loop has blown up).
-DIVERGENCE_POSITION_M = 1e6
-DIVERGENCE_VELOCITY = 1e6
+# Batches at least this large spread their members over numba.get_num_threads() threads.
+PARALLEL_MIN_MEMBERS = 64
+# The reference is evaluated in blocks of this many steps (no (steps,) arrays of it).
+REFERENCE_BLOCK = 1024
 
-# Noise channels drawn every step, in this order, whether or not they are switched on, so that
-# variants of one scenario see the same random numbers (common random numbers in comparisons).
-PLANT_NOISE_DIM = 4  # torque disturbance (2), wheel slip (2)
-
-
-def robot_params(s: Scenario) -> RobotParams:
-    """The preset with the scenario's overrides applied."""
-    p = get_preset(s.robot.preset)
-    changes = {k: getattr(s.robot, k) for k in ("m", "I", "l", "r", "wheel_rate_max", "tau_max")
-               if getattr(s.robot, k) is not None}
-    return p.with_(**changes)
-
-
-@dataclass
-class LoopState:
-    """Everything that evolves, for N members."""
-
-    pose: Array  # (N, 3) true pose
-    V: Array  # (N, 2) true body velocity
-    v_s: Array  # (N,) shunting neuron
-    alive: NDArray[np.bool_]  # (N,) still running
-    status: NDArray[np.object_]  # (N,) "ok" | "diverged" | "left_arena"
-    end_step: NDArray[np.int64]  # (N,) step at which a member stopped, -1 if it did not
-    reason: list[str] = field(default_factory=list)
+__all__ = ["Result", "initial_conditions", "kept_members", "robot_params", "simulate"]
 
 
 @dataclass
@@ -83,10 +49,13 @@ class Result:
     Attributes:
         scenario: the validated scenario.
         seeds: (N,) per-member seeds.
-        metrics: per-member metric arrays, each (N,); see :mod:`diffdrive.sim.recorder`.
-        status: (N,) status strings.
-        trajectories: channel → (steps + 1, K) for the K kept members.
+        metrics: per-member metric arrays, each (N,); see docs/step.md.
+        status: (N,) "ok" | "diverged" | "left_arena".
+        reasons: (N,) why a member stopped, "" if it did not.
+        trajectories: channel → (rows, K) for the K kept members.
         kept: (K,) indices of the kept members.
+        end_step: (N,) the step at which a member stopped, −1 if it ran to the end.
+        engine: which loop ran: "compiled" (the only one today).
     """
 
     scenario: Scenario
@@ -97,6 +66,8 @@ class Result:
     trajectories: dict[str, Array]
     kept: NDArray[np.int64]
     extras: dict[str, Any] = field(default_factory=dict)
+    end_step: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    engine: str = "compiled"
 
     @property
     def n(self) -> int:
@@ -116,7 +87,7 @@ class Result:
         return out
 
     def member_trajectory(self, i: int) -> dict[str, Array]:
-        """Channel → (steps + 1,) for kept member i (raises if it was not kept)."""
+        """Channel → (rows,) for kept member i (raises if it was not kept)."""
         where = np.flatnonzero(self.kept == i)
         if where.size == 0:
             raise KeyError(f"member {i} was not kept; kept: {self.kept[:10].tolist()}…")
@@ -125,17 +96,17 @@ class Result:
 
 
 def initial_conditions(s: Scenario, n: int, initial_poses: Array | None,
-                       noise: NoiseStream) -> tuple[Array, Array, Array]:
+                       initial: Array) -> tuple[Array, Array, Array]:
     """True initial poses (N, 3), their nominal values (N, 3) and velocities (N, 2).
 
     The true pose is the nominal one plus ``robot.initial_pose_std`` times the member's first
-    three initial normals; both engines start from here.
+    three initial normals (``initial``: (N, 8)).
     """
     pose0 = np.tile(np.asarray(s.robot.initial_pose, float), (n, 1))
     if initial_poses is not None:
         pose0 = np.asarray(initial_poses, float).reshape(n, 3).copy()
     nominal = pose0.copy()
-    pose0 = pose0 + noise.initial[:, :3] * np.asarray(s.robot.initial_pose_std)
+    pose0 = pose0 + initial[:, :3] * np.asarray(s.robot.initial_pose_std)
     V0 = np.tile(np.asarray(s.robot.initial_velocity, float), (n, 1))
     return pose0, nominal, V0
 
@@ -149,11 +120,80 @@ def kept_members(n: int, keep: Sequence[int] | int | None) -> NDArray[np.int64]:
     return np.asarray(keep, dtype=np.int64)
 
 
+def _state(s: Scenario, n: int, pose0: Array, nominal: Array, V0: Array,
+           initial: Array) -> loop.LoopState:
+    e = s.estimation
+    xh = nominal + initial[:, 3:6] * np.asarray(e.initial_error_std)
+    var0 = np.asarray(s.robot.initial_pose_std) ** 2 + np.asarray(e.initial_error_std) ** 2
+    P = np.tile(np.diag(np.maximum(var0, e.initial_variance_floor)), (n, 1, 1))
+    PV = np.tile(np.diag([e.initial_variance_floor] * 2), (n, 1, 1))
+    return loop.LoopState(
+        pose=np.ascontiguousarray(pose0), V=V0.copy(), Vg=V0.copy(), v_s=np.zeros(n),
+        xh=np.ascontiguousarray(xh), P=P, Vh=V0.copy(), PV=PV,
+        burst=np.zeros((n, 6), dtype=np.bool_), alive=np.ones(n, dtype=np.bool_),
+        status=np.zeros(n, dtype=np.int64), reason=np.zeros(n, dtype=np.int64),
+        end=np.full(n, -1, dtype=np.int64))
+
+
+def _accumulators(n: int) -> loop.Accumulators:
+    f = np.zeros
+    i = np.int64
+    return loop.Accumulators(
+        count=f(n, i), sum_sq=f(n), peak=f(n), final=f(n), max_v=f(n), max_w=f(n),
+        max_tau=f(n), v_s_min=f(n), v_s_max=f(n), V1_prev=np.full(n, np.nan),
+        V1_inc=np.full(n, -np.inf), last_unsettled=np.full(n, -1, i), e_count=f(n, i),
+        e_sum_sq=f(n), e_max=f(n), e_sum_th=f(n), e_sum_nees=f(n), nees_last=f(n),
+        nis_sum=f(n), nis_count=f(n, i), repairs=f(n, i), dropouts=f(n, i), outliers=f(n, i),
+        rejected=f(n, i))
+
+
+class _ReferenceBlocks:
+    """The reference in blocks of REFERENCE_BLOCK steps, handed out per chunk as (7, rows)."""
+
+    def __init__(self, ref: Any, steps: int, dt: float) -> None:
+        self.ref, self.steps, self.dt = ref, steps, dt
+        self.start = -1
+        self.values = np.zeros((7, 0))
+
+    def rows(self, a: int, b: int) -> Array:
+        out = np.empty((7, b - a))
+        k = a
+        while k < b:
+            start = k - k % REFERENCE_BLOCK
+            if start != self.start:
+                t = np.arange(start, min(start + REFERENCE_BLOCK, self.steps + 1),
+                              dtype=np.float64) * np.float64(self.dt)
+                R = self.ref(t)
+                self.values = np.stack([np.broadcast_to(np.asarray(v, float), t.shape)
+                                        for v in R])
+                self.start = start
+            take = min(b, start + self.values.shape[1]) - k
+            out[:, k - a:k - a + take] = self.values[:, k - start:k - start + take]
+            k += take
+        return out
+
+
+def _batch_sums(vals: Array, ok: NDArray[np.bool_]) -> tuple[Array, NDArray[np.int64]]:
+    """Per row, the sum of the values whose flag is set, and how many. vals, ok: (rows, N)."""
+    n = ok.sum(axis=1).astype(np.int64)
+    return np.where(ok, vals, 0.0).sum(axis=1), n
+
+
+def _percentiles(env: Array, k0: int, err: Array, ok: NDArray[np.bool_]) -> None:
+    """Envelope rows k0 … from a chunk's position errors (size, N) and alive flags."""
+    full = ok.all(axis=1)
+    rows = np.flatnonzero(full)
+    if rows.size:
+        env[k0 + rows] = np.percentile(err[rows], [5.0, 50.0, 95.0], axis=1).T
+    for r in np.flatnonzero(~full & ok.any(axis=1)):
+        env[k0 + r] = np.percentile(err[r][ok[r]], [5.0, 50.0, 95.0])
+
+
 def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
              initial_poses: Array | None = None, keep: Sequence[int] | int | None = None,
              progress: Callable[[int], None] | None = None, envelope: bool = False,
-             stream_to: Path | None = None, decimate: int = 1, engine: str = "auto") -> Result:
-    """Run the closed loop for a batch of members.
+             stream_to: Path | None = None, decimate: int = 1) -> Result:
+    """Run the closed loop for a batch of members (docs/step.md).
 
     Args:
         scenario: validated scenario.
@@ -167,165 +207,148 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
         stream_to: write the first kept member's rows to this CSV as the run goes, so that a
             long run needs no memory for its trajectory.
         decimate: keep every ``decimate``-th row in memory (the last row always).
-        engine: "auto" runs the compiled kernel of :mod:`diffdrive.sim.fast` when it covers
-            the scenario and this numpy loop (the reference) otherwise; "numpy" always runs
-            this loop; "fast" requires the kernel (ValueError if it does not cover it).
     Returns:
         a :class:`Result`.
     """
-    if engine not in ("auto", "numpy", "fast"):
-        raise ValueError(f"engine must be 'auto', 'numpy' or 'fast', not {engine!r}")
-    if engine != "numpy":
-        from diffdrive.sim import fast
-
-        if fast.supports(scenario):
-            return fast.simulate_fast(scenario, seeds, initial_poses, keep, progress, envelope,
-                                      stream_to, decimate)
-        if engine == "fast":
-            raise ValueError(f"the fast engine does not cover scenario '{scenario.name}'")
-    from diffdrive.sim.feedback import make_feedback
-
     s = scenario
     seeds = [s.seed] if seeds is None else [int(x) for x in seeds]
     N = len(seeds)
-    p = robot_params(s)
-    ref: Reference = build_reference(s)
-    arena = build_arena(s)
-    dt, T = s.dt, s.steps
-    c = s.controller
-    fb = make_feedback(s, p, N, seeds)
-    noise = NoiseStream(seeds, PLANT_NOISE_DIM + fb.noise_dim, T + 1)
-
-    pose0, nominal, V0 = initial_conditions(s, N, initial_poses, noise)
-    st = LoopState(
-        pose=pose0,
-        V=V0,
-        v_s=np.zeros(N),
-        alive=np.ones(N, bool),
-        status=np.full(N, "ok", dtype=object),
-        end_step=np.full(N, -1, dtype=np.int64),
-        reason=[""] * N,
-    )
-    fb.start(st.pose, st.V, noise.initial[:, 3:6], nominal)
+    T = s.steps
+    est = bool(s.estimation.enabled)
+    D = noise_dim(s)
+    noise = NoiseStream(seeds, D, T + 1)
+    pose0, nominal, V0 = initial_conditions(s, N, initial_poses, noise.initial)
 
     kept = kept_members(N, keep)
-    rec = Recorder(N, T, dt, kept, extra_channels=fb.channels, envelope=envelope,
-                   stream_to=stream_to, decimate=decimate)
-
-    # the reference is evaluated block by block, so a long run needs no (steps,) arrays of it
-    block = 1024
-    R = ref(np.zeros(0))
-    k0 = -block
-    kinematic = s.robot.mode == "kinematic"
-    integrator = s.robot.integrator
-    if integrator == "auto":
-        integrator = "exact" if kinematic else "rk4"
-    tq = s.robot.torque_noise_std
-    slip = s.robot.slip_std
-    faults = s.robot.faults
-    has_stuck = bool(faults.stuck)
-
-    for k in range(T + 1):
-        if k - k0 >= block:
-            k0 = k
-            R = ref(np.arange(k0, min(k0 + block, T + 1), dtype=np.float64) * np.float64(dt))
-        j = k - k0
-        t = k * dt
-        xd, yd, thd = R.x[j], R.y[j], R.theta[j]
-        vd, wd, vdd, wdd = R.v[j], R.omega[j], R.v_dot[j], R.omega_dot[j]
-        pose_hat, V_hat = fb.estimate(st.pose, st.V)
-        err = tracking_error(pose_hat, xd, yd, thd)
-        v_s_used = st.v_s if c.kinematic == "bioinspired" else np.zeros(N)
-        cmd = kinematic_command(c.kinematic, err, v_s_used, V_hat[:, 0], V_hat[:, 1], vd, wd,
-                                vdd, wdd, c.C1, c.C2, c.C3, c.A, c.B, c.D)
-        v_r = saturate(cmd.v_r, c.v_max if c.v_max is not None else np.inf)
-        w_r = saturate(cmd.omega_r, c.omega_max if c.omega_max is not None else np.inf)
-        if kinematic:
-            tau = np.zeros((N, 2))
+    slot = np.full(N, -1, dtype=np.int64)
+    dups: list[tuple[int, int]] = []
+    for jj, member in enumerate(kept.tolist()):
+        if not -N <= member < N:
+            raise IndexError(f"kept member {member} is out of range for {N} members")
+        member %= N
+        if slot[member] < 0:
+            slot[member] = jj
         else:
-            tau = saturate(torque_law(v_r, w_r, cmd.v_r_dot, cmd.omega_r_dot, V_hat[:, 0],
-                                      V_hat[:, 1], c.C4, c.C5, p), p.tau_max)
-        # the logged errors are the true ones; the controller acts on its own (estimated) view
-        true_err = err if fb.is_truth else tracking_error(st.pose, xd, yd, thd)
-        V1 = lyapunov_v1(true_err.e_D, true_err.e_L, true_err.e_theta, v_s_used, c.C2, c.B)
-        V2 = lyapunov_v2(V1, v_r - st.V[:, 0], w_r - st.V[:, 1])
-        eps = noise.step()
-        rec.record(k, t, st, (xd, yd, thd), true_err, v_r, w_r, tau, V1, V2, fb)
-        if progress is not None and k % 100 == 0:
-            progress(k)
-        if k == T:
-            break
+            dups.append((jj, int(slot[member])))
+    channels = BASE_CHANNELS + (ESTIMATION_CHANNELS if est else ())
+    dec = max(1, int(decimate))
+    rows = T // dec + 1 + (1 if T % dec else 0)
+    traj = np.zeros((len(channels), rows, len(kept)))
+    sink = CsvSink(stream_to, channels) if stream_to is not None and len(kept) > 0 else None
 
-        # plant over [t, t + dt] with the command held
-        if kinematic:
-            V_next = limit_wheel_rates(np.stack([v_r, w_r], axis=-1), p)
-            V_start = V_next
+    p = robot_params(s)
+    lp, cs = loop_params(s, p, envelope, dec, int(kept[0]) % N if sink is not None else -1)
+    st = _state(s, N, pose0, nominal, V0, noise.initial)
+    ac = _accumulators(N)
+
+    refs = _ReferenceBlocks(build_reference(s), T, s.dt)
+    chunk = noise.chunk
+    eps = np.empty((N, chunk, D))
+    faulty = any_faults(s)
+    fgens = [np.random.default_rng(f) for f in fault_seeds(seeds)] if faulty else []
+    DF = fault_row_dim(s)
+    feps = np.empty((N, chunk, DF)) if faulty else np.zeros((1, 1, 1))
+    per_step = envelope or est
+    stepf = np.zeros((3, chunk + 1, N) if per_step else (3, 1, 1))
+    stepok = np.zeros(stepf.shape, dtype=np.uint8)
+    sbuf = np.zeros((len(channels), chunk) if sink is not None else (1, 1))
+    env = np.full((T + 1, 3), np.nan) if envelope else None
+    nees_t, nis_t = np.zeros(T + 1), np.zeros(T + 1)
+    nees_n, nis_n = np.zeros(T + 1, dtype=np.int64), np.zeros(T + 1, dtype=np.int64)
+    threads = numba.get_num_threads() if N >= PARALLEL_MIN_MEMBERS else 1
+    bounds = np.linspace(0, N, threads + 1).astype(int)
+    pool = ThreadPoolExecutor(threads) if threads > 1 else None
+    for k0 in range(0, T + 1, chunk):
+        size = min(chunk, T + 1 - k0)
+        for i, gen in enumerate(noise.gens):
+            gen.standard_normal(out=eps[i, :size])
+        for i, gen in enumerate(fgens):
+            gen.standard_normal(out=feps[i, :size])
+        if per_step:
+            stepok[:] = 0
+        args = (k0, k0 + size, lp, cs, st, ac, refs.rows(k0, k0 + size), eps, feps,
+                plant_faults(s, k0, k0 + size), traj, slot, stepf, stepok, sbuf)
+        if pool is None:
+            loop.run_chunk(0, N, *args)
         else:
-            tau_d = tq * eps[:, 0:2]
-            V_next = limit_wheel_rates(st.V + dt * acceleration(tau + tau_d, p), p)
-            V_start = st.V
-        if has_stuck:
-            # a wheel that does not turn: its rate is 0, the other wheel keeps its own
-            stuck_l, stuck_r = stuck_wheels(faults, t)
-            if stuck_l or stuck_r:
-                wheels = body_to_wheels(V_next, p)
-                wheels[:, 0] = 0.0 if stuck_l else wheels[:, 0]
-                wheels[:, 1] = 0.0 if stuck_r else wheels[:, 1]
-                V_next = wheels_to_body(wheels, p)
-                V_start = V_next if kinematic else V_start
-        episode = slip_factor(faults, t)
-        if slip > 0.0 or episode is not None:
-            factor = 1.0 + slip * eps[:, 2:4]
-            if episode is not None:
-                factor = factor * np.asarray(episode)
-            V_start = wheels_to_body(body_to_wheels(V_start, p) * factor, p)
-            V_move = wheels_to_body(body_to_wheels(V_next, p) * factor, p)
-        else:
-            V_move = V_next
-        if integrator == "exact":
-            Vm = 0.5 * (V_start + V_move)
-            pose_next = arc_step(st.pose, Vm[:, 0], Vm[:, 1], dt)
-        else:
-            pose_next = rk4_step_linear_velocity(st.pose, V_start, V_move, dt)
-        v_s_next = (shunting_step(st.v_s, err.e_D, c.A, c.B, c.D, dt)
-                    if c.kinematic == "bioinspired" else st.v_s)
+            list(pool.map(lambda ab: loop.run_chunk(ab[0], ab[1], *args),
+                          zip(bounds[:-1], bounds[1:], strict=True)))
+        if env is not None:
+            _percentiles(env, k0, stepf[0, :size], stepok[0, :size].astype(bool))
+        if est:
+            ok = stepok.astype(bool)
+            nees_t[k0:k0 + size], nees_n[k0:k0 + size] = _batch_sums(stepf[1, :size],
+                                                                     ok[1, :size])
+            hi = min(k0 + size, T)  # the NIS of step k0 + r sits in row r
+            nis_t[k0 + 1:hi + 1], nis_n[k0 + 1:hi + 1] = _batch_sums(
+                stepf[2, 1:hi - k0 + 1], ok[2, 1:hi - k0 + 1])
+        if sink is not None:
+            for kk in range(size):
+                sink.add(sbuf[:, kk].tolist())
+        if progress is not None:
+            for k in range(k0 + (-k0) % 100, k0 + size, 100):
+                progress(k)
+    if pool is not None:
+        pool.shutdown()
+    if sink is not None:
+        sink.close()
+    for jj, first in dups:
+        traj[:, :, jj] = traj[:, :, first]
 
-        _advance(st, k + 1, pose_next, V_next, v_s_next, arena)
-        fb.after_plant(k + 1, st.pose, st.V, tau, eps[:, PLANT_NOISE_DIM:], st.alive)
-        bad = fb.failed()
-        if bad is not None:
-            _stop(st, bad & st.alive, k + 1, "diverged", "estimate not finite or unbounded")
-
-    metrics = rec.finish(st)
-    metrics.update(fb.metrics())
-    extras = fb.extras()
-    if rec.envelope is not None:
-        extras["envelope"] = rec.envelope
-        extras["t"] = np.arange(T + 1, dtype=np.float64) * np.float64(dt)
-    return Result(s, seeds, metrics, st.status, st.reason, rec.trajectories(), kept,
-                  extras=extras)
-
-
-def _stop(st: LoopState, mask: NDArray[np.bool_], step: int, status: str, why: str) -> None:
-    for i in np.flatnonzero(mask):
-        st.status[i] = status
-        st.end_step[i] = step
-        st.reason[i] = f"{why} at step {step}"
-    st.alive &= ~mask
+    status = np.array([loop.STATUSES[c] for c in st.status], dtype=object)
+    reasons = [f"{loop.REASONS[st.reason[m]]} at step {st.end[m]}" if st.status[m] else ""
+               for m in range(N)]
+    metrics = _metrics(ac, st, s, est)
+    extras: dict[str, Any] = {}
+    if est:
+        dof = lp.sensors[lp.est.primary].dim if lp.est.primary >= 0 else 0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            extras["consistency"] = {
+                "nees_avg": np.where(nees_n > 0, nees_t / np.maximum(nees_n, 1), np.nan),
+                "nis_avg": np.where(nis_n > 0, nis_t / np.maximum(nis_n, 1), np.nan),
+                "runs": int(nees_n.max()), "nees_dof": 3, "nis_dof": int(dof),
+                "nees_runs": nees_n, "nis_runs": nis_n}
+    if env is not None:
+        extras["envelope"] = env
+        extras["t"] = np.arange(T + 1, dtype=np.float64) * np.float64(s.dt)
+    trajectories = {name: traj[c] for c, name in enumerate(channels)}
+    return Result(s, seeds, metrics, status, reasons, trajectories, kept, extras=extras,
+                  end_step=st.end.copy())
 
 
-def _advance(st: LoopState, step: int, pose: Array, V: Array, v_s: Array,
-             arena: Any) -> None:
-    """Commit the new state for members still alive; stop those that diverge or leave."""
-    finite = np.isfinite(pose).all(axis=1) & np.isfinite(V).all(axis=1) & np.isfinite(v_s)
-    big = (np.abs(pose[:, :2]).max(axis=1) > DIVERGENCE_POSITION_M) | (
-        np.abs(V).max(axis=1) > DIVERGENCE_VELOCITY)
-    diverged = st.alive & (~finite | big)
-    _stop(st, diverged, step, "diverged", "state not finite or unbounded")
-    ok = st.alive[:, None]
-    st.pose = np.where(ok, pose, st.pose)
-    st.V = np.where(ok, V, st.V)
-    st.v_s = np.where(st.alive, v_s, st.v_s)
-    if arena is not None:
-        outside = st.alive & ~arena.contains(st.pose[:, :2])
-        _stop(st, outside, step, "left_arena", "robot outside the arena")
+def _metrics(ac: loop.Accumulators, st: loop.LoopState, s: Scenario,
+             est: bool) -> dict[str, NDArray[Any]]:
+    T = s.steps
+    cnt = np.maximum(ac.count, 1)
+    last = ac.last_unsettled
+    settle = np.where(last < 0, 0.0, (last + 1) * s.dt)
+    inc = ac.V1_inc
+    out: dict[str, NDArray[Any]] = {
+        "final_position_error_m": ac.final.copy(),
+        "rmse_position_error_m": np.sqrt(ac.sum_sq / cnt),
+        "peak_position_error_m": ac.peak.copy(),
+        "max_abs_v_cmd": ac.max_v.copy(),
+        "max_abs_omega_cmd": ac.max_w.copy(),
+        "max_abs_torque": ac.max_tau.copy(),
+        "lyapunov_max_increase": np.where(np.isfinite(inc), inc, 0.0),
+        "settling_time_s": np.where(last < T, settle, np.nan),
+        "v_s_min": ac.v_s_min.copy(),
+        "v_s_max": ac.v_s_max.copy(),
+        "steps_run": ac.count.copy(),
+    }
+    if est:
+        ec = np.maximum(ac.e_count, 1)
+        with np.errstate(invalid="ignore"):
+            out.update({
+                "rmse_estimation_position_m": np.sqrt(ac.e_sum_sq / ec),
+                "max_estimation_position_error_m": ac.e_max.copy(),
+                "rmse_estimation_heading_rad": np.sqrt(ac.e_sum_th / ec),
+                "nees_mean": ac.e_sum_nees / ec,
+                "nis_mean": np.where(ac.nis_count > 0,
+                                     ac.nis_sum / np.maximum(ac.nis_count, 1), np.nan),
+                "covariance_repairs": ac.repairs.copy(),
+                "dropouts": ac.dropouts.copy(),
+                "outliers_injected": ac.outliers.copy(),
+                "gate_rejections": ac.rejected.copy(),
+            })
+    return out

@@ -27,6 +27,12 @@ def derive_seeds(seed: int, runs: int) -> list[int]:
             for i in range(runs)]
 
 
+def fault_seeds(seeds: Sequence[int]) -> list[int]:
+    """A second, independent seed per member for its fault stream (docs/step.md)."""
+    return [int(np.random.SeedSequence([int(s), 0xFA]).generate_state(1, np.uint64)[0]
+                >> np.uint64(1)) for s in seeds]
+
+
 class NoiseStream:
     """Standard normals for N members: ``initial`` (N, INITIAL_DIM), then ``step()`` (N, dim)."""
 

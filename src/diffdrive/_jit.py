@@ -1,0 +1,37 @@
+"""The one way the package compiles its scalar kernels.
+
+Every layer writes its equations once, as scalar ``@kernel`` functions (``models/kernels.py``,
+``control/kernels.py``, ``sensors/kernels.py``, ``estimation/loop.py``). The compiled loop
+(``sim/loop.py``) calls them per member, and each layer's batched numpy-facing functions call
+the same kernels through a compiled loop over the batch axis.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import numba
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def kernel(f: F) -> F:
+    """``numba.njit`` with the on-disk cache and numpy's float semantics (x/0 → inf, no raise),
+    and without reference counting: a kernel computes on the arrays it is given, in place, and
+    allocates nothing. The atomic increments and decrements of array references that numba
+    emits otherwise cost more than the small algebra of one member's step."""
+    return numba.njit(cache=True, error_model="numpy",  # type: ignore[no-any-return]
+                      _nrt=False)(f)
+
+
+def allocating_kernel(f: F) -> F:
+    """:func:`kernel` with reference counting, for the few kernels that allocate arrays."""
+    return numba.njit(cache=True, error_model="numpy")(f)  # type: ignore[no-any-return]
+
+
+def kernel_nogil(f: F) -> F:
+    """:func:`allocating_kernel` that releases the GIL, so that Python threads can run it side
+    by side."""
+    return numba.njit(cache=True, error_model="numpy",  # type: ignore[no-any-return]
+                      nogil=True)(f)

@@ -1,0 +1,142 @@
+"""The control laws' equations, once, as scalar kernels (model.md §3–6; docs/step.md 3–8).
+
+- Conventional backstepping: Kanayama, Kimura, Miyazaki and Noguchi, "A stable tracking control
+  method for an autonomous mobile robot", ICRA 1990.
+- Bioinspired backstepping: Xu, Yang and Gadsden, IEEE Access 8 (2020) 125899, eq. 50, where
+  the term C1 e_D is replaced by the shunting neuron v_s (Grossberg's shunting model).
+
+The batched functions of :mod:`diffdrive.control.backstepping` and
+:mod:`diffdrive.control.torque` and the compiled loop call these.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+from diffdrive._jit import kernel
+from diffdrive.angles import wrap
+from diffdrive.models.kernels import clip, torques_for_acceleration
+
+# kinematic laws
+BIOINSPIRED, BACKSTEPPING, FEEDFORWARD = 0, 1, 2
+LAWS = {"bioinspired": BIOINSPIRED, "backstepping": BACKSTEPPING, "feedforward": FEEDFORWARD}
+
+
+class ControlParams(NamedTuple):
+    """Gains and limits of the kinematic and torque laws."""
+
+    law: int  # BIOINSPIRED | BACKSTEPPING | FEEDFORWARD
+    C1: float
+    C2: float
+    C3: float
+    A: float
+    B: float
+    D: float
+    C4: float
+    C5: float
+    v_max: float  # inf: no saturation
+    omega_max: float
+    torque: bool  # the torque law runs (dynamic mode)
+
+
+@kernel
+def tracking_error(x: float, y: float, th: float, x_d: float, y_d: float,
+                   th_d: float) -> tuple[float, float, float, float, float]:
+    """(e_x, e_y, e_D, e_L, e_θ): e_D = cos θ e_x + sin θ e_y, e_L = −sin θ e_x + cos θ e_y,
+    e_θ = wrap(θ_d − θ) (model.md §3)."""
+    c = math.cos(th)
+    s = math.sin(th)
+    ex = x_d - x
+    ey = y_d - y
+    return ex, ey, c * ex + s * ey, -s * ex + c * ey, wrap(th_d - th)
+
+
+@kernel
+def shunting_rate(v_s: float, e_D: float, A: float, B: float, D: float) -> float:
+    """v̇_s = −A v_s + (B − v_s) f(e_D) − (D + v_s) g(e_D), f = max(e, 0), g = max(−e, 0)
+    (model.md §4; the seed names both "f")."""
+    f = e_D if e_D > 0.0 else 0.0
+    g = -e_D if e_D < 0.0 else 0.0
+    return -A * v_s + (B - v_s) * f - (D + v_s) * g
+
+
+@kernel
+def shunting_step(v_s: float, e_D: float, A: float, B: float, D: float, dt: float) -> float:
+    """v_s over dt with e_D held, exactly: the ODE is then linear, v̇_s = −a v_s + (B f − D g)
+    with a = A + f + g, so v_s(dt) = v_∞ + (v_s − v_∞) e^{−a dt}, v_∞ = (B f − D g)/a ∈ [−D, B]:
+    a convex combination, so the shunting bound holds on every step."""
+    f = e_D if e_D > 0.0 else 0.0
+    g = -e_D if e_D < 0.0 else 0.0
+    a = A + f + g
+    v_inf = (B * f - D * g) / a
+    return v_inf + (v_s - v_inf) * math.exp(-a * dt)
+
+
+@kernel
+def kinematic_law(law: int, e_D: float, e_L: float, e_th: float, v_s: float, v: float,
+                  w: float, v_d: float, w_d: float, v_d_dot: float, w_d_dot: float,
+                  C1: float, C2: float, C3: float, A: float, B: float,
+                  D: float) -> tuple[float, float, float, float]:
+    """(v_r, ω_r, v̇_r, ω̇_r) of a kinematic law, the derivatives analytic (model.md §4–5).
+
+    v_r = lin + v_d cos e_θ with lin = v_s (bioinspired) or C1 e_D (conventional), and
+    ω_r = ω_d + C2 v_d e_L + C3 v_d sin e_θ. The derivatives use the error dynamics
+    ė_D = ω e_L − v + v_d cos e_θ, ė_L = −ω e_D + v_d sin e_θ, ė_θ = ω_d − ω with the
+    controller's (v, ω), and the neuron's own ODE: never a finite difference, which would
+    amplify estimate noise by 1/Δt. ``feedforward`` returns the reference's own signals.
+    """
+    if law == FEEDFORWARD:
+        return v_d, w_d, v_d_dot, w_d_dot
+    c = math.cos(e_th)
+    s = math.sin(e_th)
+    dD = w * e_L - v + v_d * c
+    dL = -w * e_D + v_d * s
+    dth = w_d - w
+    if law == BIOINSPIRED:
+        lin = v_s
+        lin_dot = shunting_rate(v_s, e_D, A, B, D)
+    else:
+        lin = C1 * e_D
+        lin_dot = C1 * dD
+    v_r = lin + v_d * c
+    w_r = w_d + C2 * v_d * e_L + C3 * v_d * s
+    v_r_dot = lin_dot + v_d_dot * c - v_d * s * dth
+    w_r_dot = w_d_dot + C2 * (v_d_dot * e_L + v_d * dL) + C3 * (v_d_dot * s + v_d * c * dth)
+    return v_r, w_r, v_r_dot, w_r_dot
+
+
+@kernel
+def torque_law(v_r: float, w_r: float, v_r_dot: float, w_r_dot: float, v: float, w: float,
+               C4: float, C5: float, m: float, I: float, l: float,
+               r: float) -> tuple[float, float]:
+    """(τ_R, τ_L) that make (v, ω) follow (v_r, ω_r): the torques of the accelerations
+    v̇_r + C4 (v_r − v), ω̇_r + C5 (ω_r − ω) (model.md §5), unsaturated."""
+    return torques_for_acceleration(v_r_dot + C4 * (v_r - v), w_r_dot + C5 * (w_r - w),
+                                    m, I, l, r)
+
+
+@kernel
+def lyapunov_v1(e_D: float, e_L: float, e_th: float, v_s: float, C2: float,
+                B: float) -> float:
+    """V1 = e_D²/2 + e_L²/2 + (1 − cos e_θ)/C2 + v_s²/(2B) (model.md §6)."""
+    return 0.5 * (e_D * e_D) + 0.5 * (e_L * e_L) + (1.0 - math.cos(e_th)) / C2 \
+        + (v_s * v_s) / (2.0 * B)
+
+
+@kernel
+def command(c: ControlParams, e_D: float, e_L: float, e_th: float, v_s: float, v: float,
+            w: float, v_d: float, w_d: float, v_d_dot: float, w_d_dot: float, m: float,
+            I: float, l: float, r: float, tau_max: float) -> tuple[float, float, float, float]:
+    """The whole controller: kinematic law, saturation, torque law, torque saturation.
+
+    Returns (v_r, ω_r, τ_R, τ_L); τ = 0 without the torque level.
+    """
+    v_r, w_r, v_rd, w_rd = kinematic_law(c.law, e_D, e_L, e_th, v_s, v, w, v_d, w_d, v_d_dot,
+                                         w_d_dot, c.C1, c.C2, c.C3, c.A, c.B, c.D)
+    v_r = clip(v_r, c.v_max)
+    w_r = clip(w_r, c.omega_max)
+    if not c.torque:
+        return v_r, w_r, 0.0, 0.0
+    tR, tL = torque_law(v_r, w_r, v_rd, w_rd, v, w, c.C4, c.C5, m, I, l, r)
+    return v_r, w_r, clip(tR, tau_max), clip(tL, tau_max)

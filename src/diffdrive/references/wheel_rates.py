@@ -1,0 +1,125 @@
+"""An open-loop wheel-rate programme as a reference (the problem set's spiral).
+
+The wheel rates are piecewise linear in time through a table and held beyond its ends. The
+reference signals are those of the noise-free robot under the programme: v_d, ω_d from the
+rates at t, v̇_d, ω̇_d from their slopes, and the pose integrated along exact arcs with the rates
+held over each step dt, from the start pose (so a noise-free run tracks it exactly).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from diffdrive._jit import kernel
+from diffdrive.models.kernels import arc_step, clip, wheels_to_body
+from diffdrive.references.base import Array, Reference, RefState
+
+
+@kernel
+def _integrate(x0: float, y0: float, th0: float, v: Array, w: Array, dt: float,
+               out: Array) -> None:
+    """out[k] = the pose after k arc steps of (v[j], ω[j]) held over [j dt, (j+1) dt)."""
+    x, y, th = x0, y0, th0
+    out[0, 0], out[0, 1], out[0, 2] = x, y, th
+    for k in range(1, out.shape[0]):
+        x, y, th = arc_step(x, y, th, v[k - 1], w[k - 1], dt)
+        out[k, 0], out[k, 1], out[k, 2] = x, y, th
+
+
+@kernel
+def _clip_all(a: Array, lim: float) -> None:
+    for k in range(a.shape[0]):
+        a[k] = clip(a[k], lim)
+
+
+class WheelRateProgramme(Reference):
+    """Wheel rates (φ̇_L, φ̇_R) through (times, left, right); the path from ``start``.
+
+    Args:
+        times, left, right: the table [s], [rad/s]; times increasing.
+        start: (x, y, θ) at t = 0.
+        l, r, wheel_rate_max: the robot's geometry and wheel-rate limit.
+        dt: the step over which the loop holds a command.
+    """
+
+    def __init__(self, times: Sequence[float], left: Sequence[float], right: Sequence[float],
+                 start: Sequence[float], l: float, r: float, wheel_rate_max: float,
+                 dt: float) -> None:
+        self.times = np.asarray(times, float)
+        self.left = np.asarray(left, float)
+        self.right = np.asarray(right, float)
+        self.start = tuple(float(a) for a in start)
+        self.l, self.r, self.rate_max, self.dt = float(l), float(r), float(wheel_rate_max), dt
+        self._path = np.zeros((1, 3))
+        self._path[0] = self.start
+
+    def derivatives(self, t: Array) -> tuple[Array, ...]:  # pragma: no cover - not a curve
+        raise NotImplementedError("a wheel-rate programme is not given by a curve")
+
+    def rates(self, t: Array) -> tuple[Array, Array, Array, Array]:
+        """(φ̇_L, φ̇_R) at t (limited) and their slopes (right-continuous, 0 outside the table)."""
+        tt = np.asarray(t, float)
+        left = np.interp(tt, self.times, self.left)
+        right = np.interp(tt, self.times, self.right)
+        left = np.atleast_1d(left)
+        right = np.atleast_1d(right)
+        _clip_all(left.reshape(-1), self.rate_max)
+        _clip_all(right.reshape(-1), self.rate_max)
+        left = left.reshape(tt.shape)
+        right = right.reshape(tt.shape)
+        seg = np.searchsorted(self.times, tt, side="right") - 1
+        inside = (seg >= 0) & (seg < len(self.times) - 1)
+        s = np.clip(seg, 0, max(len(self.times) - 2, 0))
+        if len(self.times) > 1:
+            span = self.times[s + 1] - self.times[s]
+            dl = np.where(inside, (self.left[s + 1] - self.left[s]) / span, 0.0)
+            dr = np.where(inside, (self.right[s + 1] - self.right[s]) / span, 0.0)
+        else:
+            dl = dr = np.zeros_like(tt)
+        return left, right, dl, dr
+
+    def _path_to(self, k_max: int) -> None:
+        """Extend the integrated path to step k_max."""
+        have = self._path.shape[0]
+        if k_max < have:
+            return
+        n = max(k_max + 1, 2 * have)
+        t = np.arange(n, dtype=np.float64) * np.float64(self.dt)
+        left, right, _, _ = self.rates(t)
+        v, w = _body(left, right, self.l, self.r)
+        out = np.zeros((n, 3))
+        _integrate(self.start[0], self.start[1], self.start[2], v, w, self.dt, out)
+        self._path = out
+
+    def __call__(self, t: Array | float) -> RefState:
+        tt = np.asarray(t, dtype=float)
+        left, right, dl, dr = self.rates(tt)
+        v, w = _body(left, right, self.l, self.r)
+        vd, wd = _body(dl, dr, self.l, self.r)
+        k = np.rint(tt / self.dt).astype(np.int64)
+        if k.size:
+            self._path_to(int(k.max()))
+        pose = self._path[k] if k.size else np.zeros((*tt.shape, 3))
+        return RefState(pose[..., 0], pose[..., 1], pose[..., 2], v, w, vd, wd)
+
+    @property
+    def min_speed(self) -> float:
+        return 0.0
+
+
+@kernel
+def _body_all(left: Array, right: Array, l: float, r: float, v: Array, w: Array) -> None:
+    for k in range(left.shape[0]):
+        v[k], w[k] = wheels_to_body(left[k], right[k], l, r)
+
+
+def _body(left: Array, right: Array, l: float, r: float) -> tuple[Array, Array]:
+    """Body velocities of wheel-rate arrays (any shape)."""
+    lf = np.ascontiguousarray(left, dtype=np.float64).reshape(-1)
+    rf = np.ascontiguousarray(right, dtype=np.float64).reshape(-1)
+    v = np.empty_like(lf)
+    w = np.empty_like(lf)
+    _body_all(lf, rf, l, r, v, w)
+    return v.reshape(np.shape(left)), w.reshape(np.shape(left))

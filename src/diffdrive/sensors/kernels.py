@@ -1,0 +1,268 @@
+"""The sensors' equations, once, as scalar kernels: ray casting on a polygon of walls, the
+range finders, the fault table of every sensor and the NIS gate (docs/step.md step 10).
+
+:class:`~diffdrive.sensors.WallMap`, :class:`~diffdrive.sensors.RangeFinders` and the compiled
+loop call these.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from diffdrive._jit import kernel
+
+Array = NDArray[np.float64]
+
+# sensor kinds, in the order they are measured and laid out in the random rows
+ENCODERS, WHEEL_RATES, GYRO, POSE, HEADING, RANGES = 0, 1, 2, 3, 4, 5
+SENSOR_KINDS = ("encoders", "wheel_rates", "gyro", "pose", "heading", "ranges")
+# Contact tolerance of the ray cast, relative to the map's size.
+CONTACT_RTOL = 1e-12
+# A point this far outside the walls still counts as inside (closed set, rounding).
+ARENA_ATOL = 1e-12
+
+
+class SensorParams(NamedTuple):
+    """One sensor of the loop: its rate, noise, faults and gate (scalars only, so that the
+    compiled loop copies it for free)."""
+
+    enabled: bool
+    period: int  # steps between two samples
+    dim: int
+    sigma0: float  # simulated noise σ per component (0 with simulate_noise = false)
+    sigma1: float
+    sigma2: float
+    R0: float  # the filter's assumed σ per component, floored
+    R1: float
+    R2: float
+    bias: float  # a constant offset of the reading (gyro)
+    noise_col: int  # first column of its normals in the step's random row
+    fault_col: int  # first column of its block in the fault row
+    faults_on: bool
+    dropout_prob: float
+    burst_prob: float
+    burst_leave: float  # 1 / burst_mean_steps
+    outlier_prob: float
+    outlier_size: float
+    student_t: bool
+    position_only: bool  # a fixed spike moves x, y only (the pose sensor)
+    gate: float  # χ²(dim) quantile of gate_prob; inf: no gate
+
+
+class RangeParams(NamedTuple):
+    """The range finders' noise (σ(ρ) = hypot(σ_abs, σ_rel ρ)) and the arena's scalars; the
+    beams' mount angles and the wall segments travel as arrays beside it."""
+
+    sigma_abs: float
+    sigma_rel: float
+    R_abs: float  # the filter's assumed noise
+    R_rel: float
+    max_range: float
+    tol: float  # contact tolerance of the ray cast
+    cx: float  # the walls' vertex centroid
+    cy: float
+
+
+@kernel
+def ray_cast(ox: float, oy: float, angle: float, starts: Array, ends: Array, lengths: Array,
+             tol: float) -> tuple[float, int, float]:
+    """Distance from (ox, oy) along ``angle`` to the first wall, the segment hit (−1: none) and
+    n·u of that segment (n its outward normal, u the beam direction).
+
+    Hits are decided from the side of the beam line on which each vertex lies, computed by the
+    same expression for both segments that share it, so a beam through a corner cannot slip
+    between them (watertight). A beam collinear with a segment ignores it. An origin on a wall
+    sees it at range 0 only if the beam points out through it.
+    """
+    ux = math.cos(angle)
+    uy = math.sin(angle)
+    best = math.inf
+    best_k = -1
+    best_nu = math.nan
+    K = starts.shape[0]
+    for k in range(K):
+        ax = starts[k, 0]
+        ay = starts[k, 1]
+        bx = ends[k, 0]
+        by = ends[k, 1]
+        c0 = (ax - ox) * uy - (ay - oy) * ux
+        c1 = (bx - ox) * uy - (by - oy) * ux
+        straddle = (c0 <= 0.0 and c1 >= 0.0) or (c0 >= 0.0 and c1 <= 0.0)
+        if not straddle or (c0 == 0.0 and c1 == 0.0):
+            continue
+        dc = c0 - c1  # = |e| (n·u)
+        s = c0 / dc
+        s = 0.0 if s < 0.0 else (1.0 if s > 1.0 else s)
+        qx = ax + s * (bx - ax)
+        qy = ay + s * (by - ay)
+        t = (qx - ox) * ux + (qy - oy) * uy
+        if t > tol or (t >= -tol and dc > 0.0):
+            t = t if t > 0.0 else 0.0
+            if t < best:
+                best = t
+                best_k = k
+                best_nu = dc / lengths[k]
+    return best, best_k, best_nu
+
+
+@kernel
+def ray_distance_jacobian(ox: float, oy: float, angle: float, starts: Array, ends: Array,
+                          lengths: Array, normals: Array, tol: float,
+                          out: Array) -> float:
+    """The ray distance and, into out (3,), its derivatives with respect to (x, y, angle):
+    ρ = n·(p_w − p)/(n·u) gives ∂ρ/∂x = −n_x/(n·u), ∂ρ/∂y = −n_y/(n·u),
+    ∂ρ/∂a = −ρ (n·u⊥)/(n·u), u⊥ = (−sin a, cos a). Zero where no wall is hit."""
+    d, k, nu = ray_cast(ox, oy, angle, starts, ends, lengths, tol)
+    if k < 0:
+        out[0] = 0.0
+        out[1] = 0.0
+        out[2] = 0.0
+        return d
+    nx = normals[k, 0]
+    ny = normals[k, 1]
+    inv = 1.0 / nu
+    out[0] = -nx * inv
+    out[1] = -ny * inv
+    out[2] = -d * (-nx * math.sin(angle) + ny * math.cos(angle)) * inv
+    return d
+
+
+@kernel
+def wall_distance(px: float, py: float, starts: Array, ends: Array,
+                  lengths: Array) -> tuple[float, float, float]:
+    """Distance from (px, py) to the nearest wall, and that nearest point."""
+    best = math.inf
+    bx_ = px
+    by_ = py
+    for k in range(starts.shape[0]):
+        ax = starts[k, 0]
+        ay = starts[k, 1]
+        ex = ends[k, 0] - ax
+        ey = ends[k, 1] - ay
+        s = ((px - ax) * ex + (py - ay) * ey) / (lengths[k] * lengths[k])
+        s = 0.0 if s < 0.0 else (1.0 if s > 1.0 else s)
+        qx = ax + s * ex
+        qy = ay + s * ey
+        d = math.hypot(px - qx, py - qy)
+        if d < best:
+            best = d
+            bx_ = qx
+            by_ = qy
+    return best, bx_, by_
+
+
+@kernel
+def contains(px: float, py: float, starts: Array, ends: Array, lengths: Array,
+             include_boundary: bool, atol: float) -> bool:
+    """Whether (px, py) lies inside the polygon: the even-odd rule with the half-open
+    convention (a_y > y) != (b_y > y); points within atol of a wall are include_boundary."""
+    d, _, _ = wall_distance(px, py, starts, ends, lengths)
+    if d <= atol:
+        return include_boundary
+    inside = False
+    for k in range(starts.shape[0]):
+        ax = starts[k, 0]
+        ay = starts[k, 1]
+        bx = ends[k, 0]
+        by = ends[k, 1]
+        if (ay > py) != (by > py):
+            x_cross = ax + (py - ay) * (bx - ax) / (by - ay)
+            if px < x_cross:
+                inside = not inside
+    return inside
+
+
+@kernel
+def inside_point(px: float, py: float, starts: Array, ends: Array, lengths: Array,
+                 cx: float, cy: float) -> tuple[float, float]:
+    """(px, py) itself when inside the walls, else the nearest wall point moved 1e-9 m toward
+    the centroid (cx, cy): the range model has no answer outside, and a filter's sigma point
+    needs one."""
+    if contains(px, py, starts, ends, lengths, True, ARENA_ATOL):
+        return px, py
+    _, qx, qy = wall_distance(px, py, starts, ends, lengths)
+    dx = cx - qx
+    dy = cy - qy
+    n = math.hypot(dx, dy)
+    if n > 0.0:
+        qx += 1e-9 * dx / n
+        qy += 1e-9 * dy / n
+    return qx, qy
+
+
+@kernel
+def ranges(x: float, y: float, th: float, beams: Array, starts: Array, ends: Array,
+           lengths: Array, rp: RangeParams, out: Array, o: int) -> None:
+    """Noise-free ranges of the beams (mount angles ``beams``) from the pose, into
+    out[o, 0:B] (not clipped to max_range)."""
+    px, py = inside_point(x, y, starts, ends, lengths, rp.cx, rp.cy)
+    for b in range(beams.shape[0]):
+        d, _, _ = ray_cast(px, py, th + beams[b], starts, ends, lengths, rp.tol)
+        out[o, b] = d
+
+
+@kernel
+def ranges_jacobian(x: float, y: float, th: float, beams: Array, starts: Array, ends: Array,
+                    lengths: Array, normals: Array, rp: RangeParams, out: Array, o: int,
+                    H: Array, J: Array) -> None:
+    """Ranges into out[o, 0:B] and their Jacobian rows into H[b, 0:3]; J (3,) scratch."""
+    px, py = inside_point(x, y, starts, ends, lengths, rp.cx, rp.cy)
+    for b in range(beams.shape[0]):
+        out[o, b] = ray_distance_jacobian(px, py, th + beams[b], starts, ends, lengths, normals,
+                                       rp.tol, J)
+        H[b, 0] = J[0]
+        H[b, 1] = J[1]
+        H[b, 2] = J[2]
+
+
+@kernel
+def range_sigma(rho: float, sigma_abs: float, sigma_rel: float) -> float:
+    """σ(ρ) = hypot(σ_abs, σ_rel ρ)."""
+    return math.hypot(sigma_abs, sigma_rel * rho)
+
+
+@kernel
+def normal_cdf(x: float) -> float:
+    """Φ(x), the standard normal CDF (uniforms from the fault stream's normals)."""
+    return 0.5 * math.erfc(-x / math.sqrt(2.0))
+
+
+@kernel
+def apply_faults(z: Array, d: int, fr: Array, o: int, sp: SensorParams,
+                 in_burst: bool) -> tuple[bool, bool, bool]:
+    """Dropouts, Gilbert–Elliott bursts and outliers of one due measurement z (d,), in place.
+
+    fr[o:]: the sensor's block of the fault row: 4 normals for the uniforms (drop, burst
+    start, burst end, outlier), d for the spike's direction, 3 for a Student-t denominator.
+    Returns (lost, outlier, in_burst after this sample).
+    """
+    if not sp.faults_on:
+        return False, False, in_burst
+    u_drop = normal_cdf(fr[o + 0])
+    if in_burst:
+        in_burst = not (normal_cdf(fr[o + 2]) < sp.burst_leave)
+    else:
+        in_burst = normal_cdf(fr[o + 1]) < sp.burst_prob
+    lost = u_drop < sp.dropout_prob or in_burst
+    out = (normal_cdf(fr[o + 3]) < sp.outlier_prob) and not lost
+    if out:
+        if sp.student_t:
+            chi = fr[o + 4 + d] * fr[o + 4 + d] + fr[o + 5 + d] * fr[o + 5 + d] + fr[o + 6 + d] * fr[o + 6 + d]
+            k = sp.outlier_size / math.sqrt(max(chi, 1e-300) / 3.0)
+            for a in range(d):
+                z[a] += k * fr[o + 4 + a]
+        else:
+            nrm = 0.0
+            for a in range(d):
+                if not (sp.position_only and a >= 2):
+                    nrm += fr[o + 4 + a] * fr[o + 4 + a]
+            nrm = math.sqrt(nrm)
+            if nrm > 0.0:
+                for a in range(d):
+                    if not (sp.position_only and a >= 2):
+                        z[a] += sp.outlier_size * fr[o + 4 + a] / nrm
+    return lost, out, in_burst

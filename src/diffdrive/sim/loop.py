@@ -1,0 +1,747 @@
+"""The closed loop, compiled: the one implementation of a step (docs/step.md).
+
+``run_chunk`` advances a range of members over a chunk of steps. Members are independent, so
+the engine runs disjoint ranges on threads (the kernel releases the GIL); a member's arithmetic
+is the same on any thread and in any batch, so results do not depend on N or on the thread
+count.
+
+Every equation is a layer's kernel: the plant (:mod:`diffdrive.models.kernels`), the laws
+(:mod:`diffdrive.control.kernels`), the sensors, their faults and the ray cast
+(:mod:`diffdrive.sensors.kernels`), the filters (:mod:`diffdrive.estimation.loop`). This module
+only composes them and accumulates the metrics. Setup is :mod:`diffdrive.sim.build`, the Python
+side :mod:`diffdrive.sim.engine`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from diffdrive._jit import allocating_kernel, kernel, kernel_nogil
+from diffdrive.angles import wrap
+from diffdrive.control.kernels import (
+    BIOINSPIRED,
+    ControlParams,
+    command,
+    lyapunov_v1,
+    shunting_step,
+    tracking_error,
+)
+from diffdrive.estimation.loop import (
+    ARC_WHEEL_RATES,
+    correct_joseph,
+    correct_unscented,
+    ekf_predict,
+    gain,
+    linear_innovation,
+    merwe_points,
+    nees,
+    points_mean,
+    repair,
+    ukf_innovation,
+    ukf_predict,
+)
+from diffdrive.models.kernels import (
+    PlantParams,
+    arc_jacobians,
+    body_to_wheels,
+    plant_step,
+    wheels_to_body,
+)
+from diffdrive.sensors.kernels import (
+    ARENA_ATOL,
+    ENCODERS,
+    GYRO,
+    HEADING,
+    POSE,
+    RANGES,
+    WHEEL_RATES,
+    RangeParams,
+    SensorParams,
+    apply_faults,
+    contains,
+    range_sigma,
+    ranges,
+    ranges_jacobian,
+)
+
+Array = NDArray[np.float64]
+
+# A state or estimate past these magnitudes counts as divergence.
+DIVERGENCE_POSITION_M = 1e6
+DIVERGENCE_VELOCITY = 1e6
+# A member has settled once its position error stays below this.
+SETTLING_TOLERANCE_M = 0.05
+# status and stop-reason codes
+OK, DIVERGED, LEFT_ARENA = 0, 1, 2
+STATUSES = ("ok", "diverged", "left_arena")
+REASONS = ("", "state not finite or unbounded", "robot outside the arena",
+           "estimate not finite or unbounded")
+# Trajectory rows: 20 base channels, then 14 of the estimators.
+N_BASE, N_EST = 20, 14
+
+
+class EstimationParams(NamedTuple):
+    """The loop's filters: what runs, and the constants built from the scenario (scalars; the
+    sigma-point weights travel as an array beside it)."""
+
+    on: bool
+    ekf: bool
+    nw: int  # augmented process noise dimension (0: additive)
+    model: int  # EULER_VELOCITY (dynamic) or ARC_WHEEL_RATES (kinematic)
+    midpoint: bool
+    qv00: float  # the velocity KF's process noise Q_V
+    qv01: float
+    qv11: float
+    bv00: float  # dt M⁻¹B̄
+    bv01: float
+    bv10: float
+    bv11: float
+    qp0: float  # diag of the additive pose process noise Q_p
+    qp1: float
+    qp2: float
+    qw0: float  # diag of the wheel-rate noise (m_L, m_R, s_L, s_R) (kinematic)
+    qw1: float
+    qw2: float
+    qw3: float
+    c3: float  # n + λ of the 3-state points
+    cA: float  # of the augmented points
+    primary: int  # the sensor whose NIS is reported (−1: none)
+
+
+class LoopParams(NamedTuple):
+    """Everything constant over a run that is a number (copied for free by the loop)."""
+
+    dt: float
+    steps: int
+    plant: PlantParams
+    control: ControlParams
+    est: EstimationParams
+    sensors: tuple[SensorParams, SensorParams, SensorParams, SensorParams, SensorParams,
+                   SensorParams]
+    rng: RangeParams
+    walls: bool  # an arena: leaving it stops the member
+    envelope: bool
+    faults: bool  # some sensor has faults: the fault rows are real
+    decimate: int
+    stream: int  # the member streamed to CSV, −1 for none
+
+
+class Constants(NamedTuple):
+    """The arrays that are constant over a run."""
+
+    W: Array  # (4, ≥ 15): W_m, W_c of the 3-state points, then of the augmented ones
+    beams: Array  # (B,) the range finders' mount angles
+    starts: Array  # (K, 2) wall segments, counter-clockwise
+    ends: Array  # (K, 2)
+    lengths: Array  # (K,)
+    normals: Array  # (K, 2) outward unit normals
+
+
+class LoopState(NamedTuple):
+    """Everything that evolves, for N members."""
+
+    pose: Array  # (N, 3) true pose
+    V: Array  # (N, 2) true velocity (the wheels' rotation)
+    Vg: Array  # (N, 2) ground velocity at the end of the last step (slip included)
+    v_s: Array  # (N,) shunting neuron
+    xh: Array  # (N, 3) pose estimate
+    P: Array  # (N, 3, 3)
+    Vh: Array  # (N, 2) velocity estimate
+    PV: Array  # (N, 2, 2)
+    burst: NDArray[np.bool_]  # (N, 6) in a burst of lost samples, per sensor
+    alive: NDArray[np.bool_]  # (N,)
+    status: NDArray[np.int64]  # (N,) OK | DIVERGED | LEFT_ARENA
+    reason: NDArray[np.int64]  # (N,) index into REASONS
+    end: NDArray[np.int64]  # (N,) step at which the member stopped, −1 if it did not
+
+
+class Accumulators(NamedTuple):
+    """Online metrics per member, O(N) memory (docs/step.md, Metrics)."""
+
+    count: NDArray[np.int64]
+    sum_sq: Array
+    peak: Array
+    final: Array
+    max_v: Array
+    max_w: Array
+    max_tau: Array
+    v_s_min: Array
+    v_s_max: Array
+    V1_prev: Array
+    V1_inc: Array
+    last_unsettled: NDArray[np.int64]
+    e_count: NDArray[np.int64]
+    e_sum_sq: Array
+    e_max: Array
+    e_sum_th: Array
+    e_sum_nees: Array
+    nees_last: Array
+    nis_sum: Array
+    nis_count: NDArray[np.int64]
+    repairs: NDArray[np.int64]
+    dropouts: NDArray[np.int64]
+    outliers: NDArray[np.int64]
+    rejected: NDArray[np.int64]
+
+
+class Scratch(NamedTuple):
+    """One member's scratch, allocated once per chunk; the helpers take its arrays as plain
+    arguments (a view created per call costs more than the arithmetic)."""
+
+    A: Array
+    B: Array
+    L: Array
+    T: Array
+    C: Array
+    K: Array
+    S: Array
+    SI: Array
+    H: Array
+    R: Array
+    X: Array
+    Y: Array
+    D: Array
+    Z: Array
+    DZ: Array
+    DX: Array
+    F: Array
+    G: Array
+    Q: Array
+    QW: Array
+    wv: Array
+    z: Array
+    zhat: Array
+    y: Array
+    e: Array
+    J: Array
+    row: Array
+    idx: Array
+    ang3: NDArray[np.bool_]
+    angm: NDArray[np.bool_]
+
+
+SCRATCH_DIM = 16
+GATED = 3  # a helper's return code: the gate rejected the measurement
+SKIPPED = 2  # nothing to use
+
+
+@allocating_kernel
+def _mat() -> Array:
+    return np.zeros((SCRATCH_DIM, SCRATCH_DIM))
+
+
+@allocating_kernel
+def _scratch() -> Scratch:
+    n = SCRATCH_DIM
+    return Scratch(_mat(), _mat(), _mat(), _mat(), _mat(), _mat(), _mat(), _mat(), _mat(),
+                   _mat(), _mat(), _mat(), _mat(), _mat(), _mat(), _mat(), _mat(), _mat(),
+                   _mat(), _mat(), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n),
+                   np.zeros(3), np.zeros(3), np.zeros(N_BASE + N_EST), np.zeros(n),
+                   np.array([False, False, True]), np.zeros(n, dtype=np.bool_))
+
+
+@kernel
+def _measure(kind: int, lp: LoopParams, sp: SensorParams, pose: Array, V: Array, Vg: Array,
+             eps: Array, beams: Array, starts: Array, ends: Array, lengths: Array,
+             z: Array, Y: Array) -> int:
+    """The due measurement of a sensor from the committed truth, noise included, into z.
+
+    Returns its dimension. Y: scratch for the ranges.
+    """
+    col = sp.noise_col
+    pl = lp.plant
+    if kind == ENCODERS:
+        z[0] = V[0] + sp.sigma0 * eps[col]
+        z[1] = V[1] + sp.sigma1 * eps[col + 1]
+        return 2
+    if kind == WHEEL_RATES:
+        left, right = body_to_wheels(V[0], V[1], pl.l, pl.r)
+        z[0] = left + sp.sigma0 * eps[col]
+        z[1] = right + sp.sigma1 * eps[col + 1]
+        return 2
+    if kind == GYRO:
+        z[0] = Vg[1] + sp.bias + sp.sigma0 * eps[col]
+        return 1
+    if kind == POSE:
+        z[0] = pose[0] + sp.sigma0 * eps[col]
+        z[1] = pose[1] + sp.sigma1 * eps[col + 1]
+        z[2] = pose[2] + sp.sigma2 * eps[col + 2]
+        return 3
+    if kind == HEADING:
+        z[0] = pose[2] + sp.sigma0 * eps[col]
+        return 1
+    rp = lp.rng
+    ranges(pose[0], pose[1], pose[2], beams, starts, ends, lengths, rp, Y, 0)
+    nb = beams.shape[0]
+    for b in range(nb):
+        rho = Y[0, b]
+        if rho >= rp.max_range:
+            z[b] = rp.max_range
+        else:
+            zb = rho + range_sigma(rho, rp.sigma_abs, rp.sigma_rel) * eps[col + b]
+            z[b] = min(max(zb, 0.0), rp.max_range)
+    return nb
+
+
+@kernel
+def _sigma_of(sp: SensorParams, a: int) -> float:
+    """The filter's assumed σ of component a."""
+    return sp.R0 if a == 0 else (sp.R1 if a == 1 else sp.R2)
+
+
+@kernel
+def _velocity_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Array, P: Array,
+                     z: Array, y: Array, H: Array, R: Array, S: Array, SI: Array, C: Array,
+                     K: Array, L: Array, T: Array, A: Array, B: Array) -> int:
+    """A KF update of V̂ from a wheel sensor's z: encoders H = I, wheel rates
+    H = [[1/r, −l/r], [1/r, l/r]], gyro H = [0, 1]. Returns the repair code, or GATED."""
+    pl = lp.plant
+    if kind == ENCODERS:
+        H[0, 0], H[0, 1], H[1, 0], H[1, 1] = 1.0, 0.0, 0.0, 1.0
+    elif kind == WHEEL_RATES:
+        H[0, 0], H[0, 1] = 1.0 / pl.r, -pl.l / pl.r
+        H[1, 0], H[1, 1] = 1.0 / pl.r, pl.l / pl.r
+    else:
+        H[0, 0], H[0, 1] = 0.0, 1.0
+    for a in range(m):
+        y[a] = z[a] - (H[a, 0] * x[0] + H[a, 1] * x[1])
+        for b in range(m):
+            R[a, b] = _sigma_of(sp, a) ** 2 if a == b else 0.0
+    rc, nis = linear_innovation(P, 2, H, m, R, y, S, SI, C, L, T)
+    if rc < 0:
+        return -1
+    if nis > sp.gate:
+        return GATED
+    gain(C, 2, SI, m, K)
+    rc2 = correct_joseph(x, P, 2, K, H, R, m, y, -1, A, B, L)
+    if rc2 < 0:
+        return -1
+    return 1 if (rc > 0 or rc2 > 0) else 0
+
+
+@kernel
+def _pose_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Array, P: Array,
+                 Wm: Array, Wc: Array, beams: Array, starts: Array, ends: Array,
+                 lengths: Array, normals: Array, w: Scratch) -> tuple[int, float]:
+    """An update of (x̂, P) from the pose, heading or range sensor's z (w.z, m values).
+
+    Saturated beams are dropped. Returns (repair code, SKIPPED or GATED; NIS).
+    """
+    est = lp.est
+    rp = lp.rng
+    z, zhat, y, idx, angm, R = w.z, w.zhat, w.y, w.idx, w.angm, w.R
+    # the used components, compacted into the first mu slots of z
+    mu = 0
+    for a in range(m):
+        if kind == RANGES and z[a] >= rp.max_range:
+            continue
+        idx[mu] = a
+        z[mu] = z[a]
+        mu += 1
+    if mu == 0:
+        return SKIPPED, math.nan
+    for a in range(mu):
+        angm[a] = (kind == POSE and a == 2) or kind == HEADING
+    if est.ekf:
+        H = w.H
+        for a in range(mu):
+            for b in range(3):
+                H[a, b] = 0.0
+        if kind == POSE:
+            H[0, 0], H[1, 1], H[2, 2] = 1.0, 1.0, 1.0
+            zhat[0], zhat[1], zhat[2] = x[0], x[1], x[2]
+        elif kind == HEADING:
+            H[0, 2] = 1.0
+            zhat[0] = x[2]
+        else:
+            ranges_jacobian(x[0], x[1], x[2], beams, starts, ends, lengths, normals, rp, w.DZ,
+                            0, w.T, w.J)
+            for a in range(mu):
+                b = int(idx[a])
+                zhat[a] = w.DZ[0, b]
+                for c in range(3):
+                    H[a, c] = w.T[b, c]
+        for a in range(mu):
+            d = z[a] - zhat[a]
+            y[a] = wrap(d) if angm[a] else d
+        _noise(kind, rp, sp, mu, zhat, idx, R)
+        rc, nis = linear_innovation(P, 3, H, mu, R, y, w.S, w.SI, w.C, w.L, w.T)
+        if rc < 0:
+            return -1, math.nan
+        if nis > sp.gate:
+            return GATED, math.nan
+        gain(w.C, 3, w.SI, mu, w.K)
+        rc2 = correct_joseph(x, P, 3, w.K, H, R, mu, y, 2, w.A, w.B, w.L)
+    else:
+        X, Y, Z = w.X, w.Y, w.Z
+        rc0 = merwe_points(x, P, 3, est.c3, w.L, w.A, X)
+        if rc0 < 0:
+            return -1, math.nan
+        for s in range(7):
+            if kind == POSE:
+                Y[s, 0], Y[s, 1], Y[s, 2] = X[s, 0], X[s, 1], X[s, 2]
+            elif kind == HEADING:
+                Y[s, 0] = X[s, 2]
+            else:
+                ranges(X[s, 0], X[s, 1], X[s, 2], beams, starts, ends, lengths, rp, Y, s)
+            for a in range(mu):
+                Z[s, a] = Y[s, int(idx[a])]
+        if kind == RANGES:  # R at the predicted ranges
+            points_mean(Z, 7, mu, Wm, angm, zhat)
+        _noise(kind, rp, sp, mu, zhat, idx, R)
+        rc, nis = ukf_innovation(x, X, 7, 3, Z, mu, z, R, Wm, Wc, w.ang3, angm, zhat, w.DX,
+                                 w.DZ, y, w.S, w.SI, w.C, w.L, w.T)
+        if rc < 0:
+            return -1, math.nan
+        if nis > sp.gate:
+            return GATED, math.nan
+        gain(w.C, 3, w.SI, mu, w.K)
+        rc2 = correct_unscented(x, P, 3, w.K, w.C, mu, y, 2, w.A, w.L)
+        rc = max(rc, rc0)
+    if rc2 < 0:
+        return -1, math.nan
+    return (1 if (rc > 0 or rc2 > 0) else 0), nis
+
+
+@kernel
+def _noise(kind: int, rp: RangeParams, sp: SensorParams, mu: int, zhat: Array, idx: Array,
+           R: Array) -> None:
+    """The filter's R for the used components: diag(R_σ²), or σ(ẑ)² for the ranges."""
+    for a in range(mu):
+        for b in range(mu):
+            R[a, b] = 0.0
+        if kind == RANGES:
+            R[a, a] = max(range_sigma(zhat[a], rp.R_abs, rp.R_rel), 1e-6) ** 2
+        else:
+            R[a, a] = _sigma_of(sp, int(idx[a])) ** 2
+
+
+@kernel
+def _gqg(G: Array, Qin: Array, nw: int, q0: float, q1: float, q2: float, out: Array) -> None:
+    """out = G Qin Gᵀ + diag(q0, q1, q2), (3, nw) · (nw, nw) · (nw, 3)."""
+    for a in range(3):
+        for b in range(3):
+            acc = 0.0
+            for p in range(nw):
+                gp = 0.0
+                for q in range(nw):
+                    gp += Qin[p, q] * G[b, q]
+                acc += G[a, p] * gp
+            out[a, b] = acc
+    out[0, 0] += q0
+    out[1, 1] += q1
+    out[2, 2] += q2
+
+
+@kernel
+def _diag_q(q0: float, q1: float, q2: float, out: Array) -> None:
+    for a in range(3):
+        for b in range(3):
+            out[a, b] = 0.0
+    out[0, 0], out[1, 1], out[2, 2] = q0, q1, q2
+
+
+@kernel
+def _pose_predict(lp: LoopParams, x: Array, P: Array, PV: Array, th_post: float, u0: float,
+                  u1: float, Wm3: Array, Wc3: Array, WmA: Array, WcA: Array,
+                  w: Scratch) -> int:
+    """The pose filter's time update (docs/step.md step 10): Q, then UKF or EKF."""
+    est = lp.est
+    pl = lp.plant
+    dt = lp.dt
+    Q, F, G, Qw = w.Q, w.F, w.G, w.QW
+    if not pl.kinematic:
+        if est.nw == 0:  # Q = G P_V Gᵀ + Q_p, G = dt [[cos θ̂, 0], [sin θ̂, 0], [0, 1]]
+            c = math.cos(th_post)
+            s = math.sin(th_post)
+            G[0, 0], G[0, 1], G[1, 0], G[1, 1], G[2, 0], G[2, 1] = dt * c, 0.0, dt * s, 0.0, \
+                0.0, dt
+            _gqg(G, PV, 2, est.qp0, est.qp1, est.qp2, Q)
+        else:
+            _diag_q(est.qp0, est.qp1, est.qp2, Q)
+            for a in range(2):
+                for b in range(2):
+                    Qw[a, b] = PV[a, b]
+    else:
+        for a in range(4):
+            for b in range(4):
+                Qw[a, b] = 0.0
+        Qw[0, 0], Qw[1, 1], Qw[2, 2], Qw[3, 3] = est.qw0, est.qw1, est.qw2, est.qw3
+        if est.nw == 0:  # Q = G_w Q_w G_wᵀ + Q_p, G_w = G_arc J_body [I, diag(u)]
+            v, om = wheels_to_body(u0, u1, pl.l, pl.r)
+            arc_jacobians(th_post, v, om, dt, F, G)
+            Gw = w.B
+            hr = 0.5 * pl.r
+            hw = pl.r / (2.0 * pl.l)
+            for a in range(3):
+                gl = G[a, 0] * hr - G[a, 1] * hw  # ∂/∂φ̇_L
+                gr = G[a, 0] * hr + G[a, 1] * hw  # ∂/∂φ̇_R
+                Gw[a, 0], Gw[a, 1], Gw[a, 2], Gw[a, 3] = gl, gr, gl * u0, gr * u1
+            _gqg(Gw, Qw, 4, est.qp0, est.qp1, est.qp2, Q)
+        else:
+            _diag_q(est.qp0, est.qp1, est.qp2, Q)
+    if est.ekf:
+        if pl.kinematic:
+            v, om = wheels_to_body(u0, u1, pl.l, pl.r)
+            arc_jacobians(x[2], v, om, dt, F, G)
+        else:
+            for a in range(3):
+                for b in range(3):
+                    F[a, b] = 1.0 if a == b else 0.0
+            F[0, 2] = -dt * u0 * math.sin(x[2])
+            F[1, 2] = dt * u0 * math.cos(x[2])
+        return ekf_predict(x, P, F, Q, est.model, u0, u1, pl.l, pl.r, dt, w.A, w.L, w.T)
+    if est.nw == 0:
+        return ukf_predict(x, P, Q, Qw, 0, est.model, u0, u1, pl.l, pl.r, dt, est.c3, Wm3, Wc3,
+                           w.ang3, w.wv, w.L, w.A, w.X, w.Y, w.D, w.e)
+    return ukf_predict(x, P, Q, Qw, est.nw, est.model, u0, u1, pl.l, pl.r, dt, est.cA, WmA,
+                       WcA, w.ang3, w.wv, w.L, w.A, w.X, w.Y, w.D, w.e)
+
+
+@kernel
+def _stop(status: NDArray[np.int64], reason: NDArray[np.int64], end: NDArray[np.int64],
+          alive: NDArray[np.bool_], i: int, code: int, why: int, step: int) -> None:
+    alive[i] = False
+    status[i] = code
+    reason[i] = why
+    end[i] = step
+
+
+@kernel
+def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: LoopState,
+                ac: Accumulators, ref: Array, eps: Array, feps: Array, pf: Array,
+                traj: Array, slot: NDArray[np.int64], stepf: Array,
+                stepok: NDArray[np.uint8], sbuf: Array, ws: Scratch) -> None:
+    """Steps k0 … k1 − 1 of member i (docs/step.md): record step k, then plant, neuron,
+    checks and filters to k + 1."""
+    j = slot[i]
+    if not st.alive[i] and j < 0:
+        return
+    T = lp.steps
+    dt = lp.dt
+    pl = lp.plant
+    c = lp.control
+    est = lp.est
+    nc = N_BASE + (N_EST if est.on else 0)
+    # the member's state as views, the constants and the scratch, unpacked once
+    pose = st.pose[i]
+    V = st.V[i]
+    Vg = st.Vg[i]
+    xh = st.xh[i]
+    P = st.P[i]
+    Vh = st.Vh[i]
+    PV = st.PV[i]
+    burst = st.burst[i]
+    alive_a, status, reason, end = st.alive, st.status, st.reason, st.end
+    W, beams, starts, ends, lengths, normals = cs.W, cs.beams, cs.starts, cs.ends, \
+        cs.lengths, cs.normals
+    Wm3, Wc3, WmA, WcA = W[0], W[1], W[2], W[3]
+    row, e, z = ws.row, ws.e, ws.z
+    for k in range(k0, k1):
+        kk = k - k0
+        alive = alive_a[i]
+        if not alive and j < 0:
+            return
+        if est.on:
+            px, py, pth, pv, pw = xh[0], xh[1], xh[2], Vh[0], Vh[1]
+        else:
+            px, py, pth, pv, pw = pose[0], pose[1], pose[2], V[0], V[1]
+        xd, yd, thd = ref[0, kk], ref[1, kk], ref[2, kk]
+        _, _, eD, eL, eth = tracking_error(px, py, pth, xd, yd, thd)
+        vs = st.v_s[i]
+        vs_u = vs if c.law == BIOINSPIRED else 0.0
+        v_r, w_r, tau_R, tau_L = command(c, eD, eL, eth, vs_u, pv, pw, ref[3, kk], ref[4, kk],
+                                         ref[5, kk], ref[6, kk], pl.m, pl.I, pl.l, pl.r,
+                                         pl.tau_max)
+        # step 6: record step k from the true state
+        x, y, th, v, w = pose[0], pose[1], pose[2], V[0], V[1]
+        ex, ey, teD, teL, teth = tracking_error(x, y, th, xd, yd, thd)
+        V1 = lyapunov_v1(teD, teL, teth, vs_u, c.C2, c.B)
+        V2 = V1 + 0.5 * ((v_r - v) * (v_r - v)) + 0.5 * ((w_r - w) * (w_r - w))
+        perr = math.hypot(ex, ey)
+        if alive:
+            ac.sum_sq[i] += perr * perr
+            ac.count[i] += 1
+            ac.peak[i] = _nmax(ac.peak[i], perr)
+            ac.final[i] = perr
+            ac.max_v[i] = _nmax(ac.max_v[i], abs(v_r))
+            ac.max_w[i] = _nmax(ac.max_w[i], abs(w_r))
+            ac.max_tau[i] = _nmax(ac.max_tau[i], _nmax(abs(tau_R), abs(tau_L)))
+            ac.v_s_min[i] = min(ac.v_s_min[i], vs)
+            ac.v_s_max[i] = max(ac.v_s_max[i], vs)
+            inc = V1 - ac.V1_prev[i]
+            if math.isfinite(inc):
+                ac.V1_inc[i] = max(ac.V1_inc[i], inc)
+            ac.V1_prev[i] = V1
+            if perr > SETTLING_TOLERANCE_M:
+                ac.last_unsettled[i] = k
+            if lp.envelope:
+                stepf[0, kk, i] = perr
+                stepok[0, kk, i] = 1
+        nv = 0.0
+        if est.on:
+            e[0] = xh[0] - x
+            e[1] = xh[1] - y
+            e[2] = wrap(xh[2] - th)
+            nv = nees(e, P, 3, ws.L, ws.A, ws.B)
+            ac.nees_last[i] = nv
+            if alive:
+                d2 = e[0] * e[0] + e[1] * e[1]
+                ac.e_sum_sq[i] += d2
+                ac.e_max[i] = _nmax(ac.e_max[i], math.sqrt(d2))
+                ac.e_sum_th[i] += e[2] * e[2]
+                ac.e_sum_nees[i] += nv
+                ac.e_count[i] += 1
+                stepf[1, kk, i] = nv
+                stepok[1, kk, i] = 1
+        keep_row = j >= 0 and (k % lp.decimate == 0 or k == T)
+        if keep_row or lp.stream == i:
+            row[0], row[1], row[2], row[3], row[4], row[5] = k * dt, x, y, th, v, w
+            row[6], row[7], row[8], row[9], row[10], row[11] = xd, yd, thd, teD, teL, teth
+            row[12], row[13], row[14], row[15], row[16] = v_r, w_r, vs, tau_R, tau_L
+            row[17], row[18], row[19] = V1, V2, perr
+            if est.on:
+                row[20], row[21], row[22], row[23], row[24] = xh[0], xh[1], xh[2], Vh[0], Vh[1]
+                row[25], row[26], row[27], row[28] = P[0, 0], P[1, 1], P[2, 2], P[0, 1]
+                row[29], row[30], row[31], row[32], row[33] = P[0, 2], P[1, 2], PV[0, 0], \
+                    PV[1, 1], nv
+            if keep_row:
+                r = k // lp.decimate + (1 if (k == T and k % lp.decimate != 0) else 0)
+                for a in range(nc):
+                    traj[a, r, j] = row[a]
+            if lp.stream == i:
+                for a in range(nc):
+                    sbuf[a, kk] = row[a]
+        if k == T or not alive:
+            continue
+        # step 7: the plant over [t_k, t_k+1), the command held
+        epsk = eps[i, kk]
+        xn, yn, thn, vn, wn, vgn, wgn, uL, uR = plant_step(
+            x, y, th, v, w, v_r, w_r, tau_R, tau_L, epsk, pf[kk, 0] != 0.0,
+            pf[kk, 1] != 0.0, pf[kk, 2], pf[kk, 3], pl, dt)
+        # step 8: the neuron with the controller's e_D held
+        vsn = shunting_step(vs, eD, c.A, c.B, c.D, dt) if c.law == BIOINSPIRED else vs
+        # step 9: checks
+        step = k + 1
+        finite = (math.isfinite(xn) and math.isfinite(yn) and math.isfinite(thn)
+                  and math.isfinite(vn) and math.isfinite(wn) and math.isfinite(vsn))
+        if not finite or max(abs(xn), abs(yn)) > DIVERGENCE_POSITION_M or max(
+                abs(vn), abs(wn)) > DIVERGENCE_VELOCITY:
+            _stop(status, reason, end, alive_a, i, DIVERGED, 1, step)
+            continue
+        pose[0], pose[1], pose[2] = xn, yn, thn
+        V[0], V[1] = vn, wn
+        Vg[0], Vg[1] = vgn, wgn
+        st.v_s[i] = vsn
+        if lp.walls and not contains(xn, yn, starts, ends, lengths, True, ARENA_ATOL):
+            _stop(status, reason, end, alive_a, i, LEFT_ARENA, 2, step)
+            continue
+        if not est.on:
+            continue
+        # step 10: sensors and filters at k + 1
+        fk = feps[i, kk] if lp.faults else feps[0, 0]
+        ok = True
+        repaired = False
+        nis_out = math.nan
+        th_post = xh[2]
+        if not pl.kinematic:  # KF on V: V̂ ← V̂ + dt M⁻¹B̄ τ, P_V ← P_V + Q_V (F = I)
+            v0, w0 = Vh[0], Vh[1]
+            Vh[0] = v0 + (est.bv00 * tau_R + est.bv01 * tau_L)
+            Vh[1] = w0 + (est.bv10 * tau_R + est.bv11 * tau_L)
+            PV[0, 0] += est.qv00
+            PV[0, 1] += est.qv01
+            PV[1, 0] += est.qv01
+            PV[1, 1] += est.qv11
+            rc = repair(PV, 2, ws.L) if (math.isfinite(Vh[0]) and math.isfinite(Vh[1])) \
+                else -1
+            ok = rc >= 0
+            repaired = rc > 0
+        else:  # the pose filter's input: the commanded wheel rates
+            v0, w0 = 0.0, 0.0
+            Vh[0], Vh[1] = wheels_to_body(uL, uR, pl.l, pl.r)
+        for kind in range(6):
+            if not ok:
+                break
+            if kind == POSE:  # the pose filter's time update, before its first sensor
+                if pl.kinematic:
+                    u0, u1 = uL, uR
+                elif est.midpoint:
+                    u0, u1 = 0.5 * (v0 + Vh[0]), 0.5 * (w0 + Vh[1])
+                else:
+                    u0, u1 = Vh[0], Vh[1]
+                rc = _pose_predict(lp, xh, P, PV, th_post, u0, u1, Wm3, Wc3, WmA, WcA, ws)
+                ok = rc >= 0
+                repaired = repaired or rc > 0
+                if not ok:
+                    break
+            sp = lp.sensors[kind]
+            if not sp.enabled or step % sp.period != 0 or (kind <= GYRO and pl.kinematic):
+                continue
+            m = _measure(kind, lp, sp, pose, V, Vg, epsk, beams, starts, ends, lengths, z,
+                         ws.Y)
+            if sp.faults_on:
+                lost, out, b = apply_faults(z, m, fk, sp.fault_col, sp, burst[kind])
+                burst[kind] = b
+                if out:
+                    ac.outliers[i] += 1
+                if lost:
+                    ac.dropouts[i] += 1
+                    continue
+            if kind == POSE:
+                z[2] = wrap(z[2])
+            elif kind == HEADING:
+                z[0] = wrap(z[0])
+            if kind <= GYRO:
+                rc = _velocity_update(kind, lp, sp, m, Vh, PV, z, ws.y, ws.H, ws.R, ws.S, ws.SI,
+                                      ws.C, ws.K, ws.L, ws.T, ws.A, ws.B)
+                nis = math.nan
+            else:
+                rc, nis = _pose_update(kind, lp, sp, m, xh, P, Wm3, Wc3, beams, starts, ends,
+                                       lengths, normals, ws)
+            if rc < 0:
+                ok = False
+            elif rc == GATED:
+                ac.rejected[i] += 1
+            elif rc < SKIPPED:
+                repaired = repaired or rc == 1
+                if kind == est.primary:
+                    nis_out = nis
+                    ac.nis_sum[i] += nis
+                    ac.nis_count[i] += 1
+        if ok and (not (math.isfinite(xh[0]) and math.isfinite(xh[1])
+                        and math.isfinite(xh[2]))
+                   or max(abs(xh[0]), abs(xh[1])) > DIVERGENCE_POSITION_M):
+            ok = False
+        if not ok:
+            _stop(status, reason, end, alive_a, i, DIVERGED, 3, step)
+            continue
+        if repaired:
+            ac.repairs[i] += 1
+        if nis_out == nis_out:
+            stepf[2, kk + 1, i] = nis_out
+            stepok[2, kk + 1, i] = 1
+
+
+@kernel
+def _nmax(a: float, b: float) -> float:
+    """np.maximum: NaN-propagating."""
+    if a != a or b != b:
+        return math.nan
+    return a if a >= b else b
+
+
+@kernel_nogil
+def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, cs: Constants,
+              st: LoopState, ac: Accumulators, ref: Array, eps: Array, feps: Array, pf: Array,
+              traj: Array, slot: NDArray[np.int64], stepf: Array, stepok: NDArray[np.uint8],
+              sbuf: Array) -> None:
+    """Steps k0 … k1 − 1 for members i0 … i1 − 1, one after the other. It releases the GIL,
+    so the engine runs disjoint ranges of members on threads."""
+    ws = _scratch()
+    for i in range(i0, i1):
+        _run_member(i, k0, k1, lp, cs, st, ac, ref, eps, feps, pf, traj, slot, stepf, stepok,
+                    sbuf, ws)
