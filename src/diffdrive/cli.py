@@ -282,10 +282,6 @@ def cmd_compare(args: argparse.Namespace) -> int:
 PAPER_RUNS, PAPER_KEEP = 20, 20
 SPEED_JUMP_POINTS = 12  # run_speed_jump's default sweep of initial errors
 PSET_RUNS = 50
-# pset-trials keeps every step of every run (truth, both filters' x and P, ranges, draws):
-# ~36 doubles a row measured, and ~40 µs per robot-step (two filters, numpy, small batches)
-PSET_ROW_DOUBLES = 48
-PSET_COST_S = 1e-4
 
 
 def _study_work(name: str, args: argparse.Namespace, prepared: Any) -> list[Work]:
@@ -301,12 +297,10 @@ def _study_work(name: str, args: argparse.Namespace, prepared: Any) -> list[Work
         scn = load_scenario("speed-jump", [f"duration={duration}", *args.overrides])
         return [work_for(scn, SPEED_JUMP_POINTS, keep=SPEED_JUMP_POINTS)] * len(LAWS)
     if name == "pset-trials":
-        from diffdrive.studies.pset import TRIALS, PsetConfig
+        from diffdrive.studies.pset import FILTERS, TRIALS, trial_scenario
 
-        steps = PsetConfig().steps
-        per_run = (steps + 1) * PSET_ROW_DOUBLES * 8 + 8192
-        return [Work(args.runs or PSET_RUNS, steps, True, kept=0, member_bytes=per_run,
-                     cost_s=PSET_COST_S)] * len(TRIALS)
+        runs = args.runs or PSET_RUNS
+        return [work_for(trial_scenario(t), runs, keep=runs) for t in TRIALS] * len(FILTERS)
     return []
 
 

@@ -21,8 +21,8 @@ landed, see tests/sim/test_engine_oracle.py):
 - steps_run is the number of recorded steps (T + 1 for a full run).
 - nis_mean averages the NIS of the primary sensor's applied updates (gated ones left out).
 - A burst's state advances only on the sensor's due, enabled measurements.
-- In kinematic mode with estimation V̂ is the last (v_r, ω_r) of step 4 (after v_max, before
-  the wheel-rate limit), literally; the engine uses the limited command (an xfail documents it).
+- In kinematic mode with estimation V̂ is the body velocity of the last command after the
+  wheel-rate limit (robot.initial_velocity before the first step).
 - Rows after a member stopped are NaN here (docs/step.md says nothing of them).
 """
 
@@ -507,7 +507,7 @@ def run_oracle(scenario: Any, seed: int, initial_pose: Any = None,
                                est.initial_variance_floor))
         Vh = np.asarray(s.robot.initial_velocity, float).copy()
         PV = est.initial_variance_floor * np.eye(2)
-        last_cmd = (0.0, 0.0)
+        last_cmd = (float(s.robot.initial_velocity[0]), float(s.robot.initial_velocity[1]))
         pose_filter = est.pose_filter
         ukf_noise = est.ukf_noise or ("additive" if dynamic else "augmented")
         Qp = np.diag(np.asarray(est.process_pose_std, float) ** 2)
@@ -713,7 +713,7 @@ def run_oracle(scenario: Any, seed: int, initial_pose: Any = None,
         kk = k + 1
         mrow = rows[k]
         frow = frows[k] if frows is not None else None
-        last_cmd = (vr, wr)
+        last_cmd = rb.limit(vr, wr)
 
         def due(name: str, kk: int = kk) -> bool:
             return bool(getattr(sen, name).enabled) and kk % period[name] == 0

@@ -367,10 +367,6 @@ def test_kinematic_estimated_backstepping():
     check(scenario("pset-trial-5", *KINEMATIC_LINE), [0, 1, 2], **UKF)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "engine vs docs/step.md step 2: 'In kinematic mode with estimation V̂ is the last command "
-    "(v_r, ω_r)'; the engine records (and feeds the law) the command after the wheel-rate "
-    "limit of step 7. Only v_hat / omega_hat differ (v̇_r is unused in kinematic mode)."))
 def test_kinematic_v_hat_is_the_last_command_beyond_the_wheel_rate_limit():
     """As test_kinematic_estimated_backstepping, but starting 0.1 m behind the line, so that
     C1 e_D asks for more than the wheel-rate limit allows: the first steps' command is

@@ -7,7 +7,6 @@ from diffdrive.models.kinematics import (
     body_to_wheels,
     limit_wheel_rates,
     rk4_step_linear_velocity,
-    unicycle_rates,
     wheels_to_body,
 )
 from diffdrive.models.params import PRESETS, RobotParams, get_preset
@@ -24,6 +23,5 @@ __all__ = [
     "limit_wheel_rates",
     "rk4_step_linear_velocity",
     "torques_for_acceleration",
-    "unicycle_rates",
     "wheels_to_body",
 ]

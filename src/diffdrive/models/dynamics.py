@@ -1,4 +1,5 @@
-"""Torque-level dynamics M V̇ = B̄ τ + τ_d (model.md §1; Xu et al. 2020, eq. 14 corrected).
+"""Torque-level dynamics M V̇ = B̄ τ + τ_d (model.md §1; Xu et al. 2020, eq. 14 corrected),
+batched over the kernels of :mod:`diffdrive.models.kernels`.
 
 v̇ = (τ_R + τ_L)/(m r), ω̇ = l (τ_R − τ_L)/(I r). The seed prints a sum for ω̇; it has to be the
 difference, or the robot could never turn.
@@ -7,42 +8,45 @@ difference, or the robot could never turn.
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
+from numba import guvectorize
+from numpy.typing import ArrayLike, NDArray
 
+from diffdrive._jit import kernel
+from diffdrive.models import kernels as k
 from diffdrive.models.params import RobotParams
 
 Array = NDArray[np.float64]
 
 
+@guvectorize(["void(f8[:], f8, f8, f8, f8, f8[:])"], "(m),(),(),(),()->(m)", cache=True)
+def _accel(tau, m, I, l, r, out):  # type: ignore[no-untyped-def]
+    out[0], out[1] = k.acceleration(tau[0], tau[1], m, I, l, r)
+
+
+@kernel
+def _torques(a_v: Array, a_w: Array, m: float, I: float, l: float, r: float,
+             out: Array) -> None:
+    for i in range(a_v.shape[0]):
+        out[i, 0], out[i, 1] = k.torques_for_acceleration(a_v[i], a_w[i], m, I, l, r)
+
+
 def input_matrix(p: RobotParams) -> Array:
-    """M⁻¹ B̄, mapping (τ_R, τ_L) to (v̇, ω̇). Shape (2, 2)."""
-    return np.array(
-        [[1.0 / (p.m * p.r), 1.0 / (p.m * p.r)], [p.l / (p.I * p.r), -p.l / (p.I * p.r)]]
-    )
+    """M⁻¹ B̄, mapping (τ_R, τ_L) to (v̇, ω̇), (2, 2): the accelerations of unit torques."""
+    return np.asarray(_accel(np.eye(2), p.m, p.I, p.l, p.r)).T
 
 
-def acceleration(tau: Array, p: RobotParams) -> Array:
-    """Body acceleration from wheel torques.
-
-    Args:
-        tau: (N, 2) as (τ_R, τ_L), disturbance included.
-    Returns:
-        (N, 2) (v̇, ω̇).
-    """
-    tr, tl = tau[..., 0], tau[..., 1]
-    return np.stack([(tr + tl) / (p.m * p.r), p.l * (tr - tl) / (p.I * p.r)], axis=-1)
+def acceleration(tau: ArrayLike, p: RobotParams) -> Array:
+    """Body acceleration (N, 2) (v̇, ω̇) from wheel torques (N, 2) as (τ_R, τ_L)."""
+    return np.asarray(_accel(np.asarray(tau, float), p.m, p.I, p.l, p.r))
 
 
-def torques_for_acceleration(a_v: Array, a_w: Array, p: RobotParams) -> Array:
-    """Inverse of :func:`acceleration`: the torques that give (v̇, ω̇) = (a_v, a_w).
+def torques_for_acceleration(a_v: ArrayLike, a_w: ArrayLike, p: RobotParams) -> Array:
+    """Inverse of :func:`acceleration`: the torques (N, 2) that give (v̇, ω̇) = (a_v, a_w).
 
     τ_R = (m r/2) a_v + (I r/(2 l)) a_w, τ_L = (m r/2) a_v − (I r/(2 l)) a_w.
-
-    Args:
-        a_v, a_w: (N,).
-    Returns:
-        (N, 2) as (τ_R, τ_L).
     """
-    lin = 0.5 * p.m * p.r * a_v
-    rot = p.I * p.r / (2.0 * p.l) * a_w
-    return np.stack([lin + rot, lin - rot], axis=-1)
+    av, aw = np.broadcast_arrays(np.asarray(a_v, float), np.asarray(a_w, float))
+    out = np.empty((av.size, 2))
+    _torques(np.ascontiguousarray(av).reshape(-1), np.ascontiguousarray(aw).reshape(-1), p.m,
+             p.I, p.l, p.r, out)
+    return out.reshape(*av.shape, 2)

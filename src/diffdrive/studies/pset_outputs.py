@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from diffdrive.control.backstepping import wrap_angle  # noqa: E402
+from diffdrive.angles import wrap_angle  # noqa: E402
 from diffdrive.studies.pset import TrialResult, nees_bounds  # noqa: E402
 from diffdrive.studies.tables import text, write_table  # noqa: E402
 from diffdrive.viz.figures import _save  # noqa: E402
@@ -98,10 +98,7 @@ def plot_nees(results: dict[int, TrialResult], path: Path) -> Path:
     """Run-averaged pose NEES against t for every trial, with the χ² band."""
     fig, ax = plt.subplots(figsize=(7, 4))
     for k, (trial, tr) in enumerate(results.items()):
-        f = tr.filters["ukf"]
-        err = f.x - tr.truth
-        err[..., 2] = wrap_angle(err[..., 2])
-        nees = np.einsum("tni,tnij,tnj->tn", err[1:], np.linalg.inv(f.P[1:]), err[1:])
+        nees = tr.filters["ukf"].nees[1:]
         a = tr.alive[1:]
         avg = np.where(a, nees, 0.0).sum(axis=1) / np.maximum(a.sum(axis=1), 1)
         ax.semilogy(tr.t[1:], avg, color=f"C{k}", lw=1.0, label=f"trial {trial}")
@@ -118,7 +115,8 @@ def plot_nees(results: dict[int, TrialResult], path: Path) -> Path:
 
 def write_animation(tr: TrialResult, path: Path, run: int = 0) -> Path:
     """Run ``run`` of a trial: the robot, the walls, both beams and the UKF's 2σ ellipse."""
-    from diffdrive.models import get_preset
+    from diffdrive.sensors import RangeFinders, WallMap
+    from diffdrive.sim.build import robot_params
     from diffdrive.viz.animation import animate
 
     a = tr.alive[:, run]
@@ -128,10 +126,12 @@ def write_animation(tr: TrialResult, path: Path, run: int = 0) -> Path:
             "theta": tr.truth[a, run, 2], "x_ref": nan, "y_ref": nan,
             "x_hat": f.x[a, run, 0], "y_hat": f.x[a, run, 1], "theta_hat": f.x[a, run, 2],
             "P_xx": f.P[a, run, 0, 0], "P_yy": f.P[a, run, 1, 1], "P_xy": f.P[a, run, 0, 1]}
-    p = get_preset("ucla-pset")
+    p = robot_params(tr.scenario)
+    angles = np.asarray(tr.scenario.sensors.ranges.mount_angles)
+    rf = RangeFinders(angles, WallMap(tr.extras["walls"]))
     return animate(traj, path, half_track=p.l, wheel_radius=p.r, walls=tr.extras["walls"],
-                   beams={"angles": np.array([0.0, -np.pi / 2]), "ranges": tr.ranges[a, run]},
-                   title=f"trial {tr.trial}, run {run}")
+                   beams={"angles": angles, "ranges": rf.h(tr.truth[a, run])},
+                   title=f"trial {tr.trial}, run {run} (beams at their true ranges)")
 
 
 def write(folder: Path, summary: dict[str, Any], results: dict[int, TrialResult],
