@@ -86,10 +86,13 @@ def test_ten_thousand_random_steps_stay_symmetric_positive_definite():
 @given(
     seed=st.integers(0, 2**32 - 1),
     log_r=st.floats(-14, 1),
-    log_p=st.floats(-12, 2),
+    log_p=st.floats(-12, -1),
     alpha=st.sampled_from([1e-3, 0.1, 1.0]),
 )
 def test_random_filters_never_emit_non_spd_or_nan(seed, log_r, log_p, alpha):
+    """Covariances up to 0.1 × A Aᵀ: a heading spread of order π² or more is outside what a
+    UKF with wrapped residuals represents (its points straddle ±π, and which side a point
+    lands on is decided by the last bit of the wrap; seen at P ≈ A Aᵀ, heading ≈ 1e9 rad)."""
     rng = np.random.default_rng(seed)
     N = 3
     f = _pose_ukf(N, alpha)

@@ -1,9 +1,12 @@
-"""Tracking errors and the kinematic backstepping laws (model.md §3–4).
+"""Tracking errors and the kinematic backstepping laws (model.md §3–4), batched.
 
 - Conventional backstepping: Kanayama, Kimura, Miyazaki and Noguchi, "A stable tracking control
   method for an autonomous mobile robot", ICRA 1990.
 - Bioinspired backstepping: Xu, Yang and Gadsden, IEEE Access 8 (2020) 125899, eq. 50, where the
   linear-velocity term C1 e_D is replaced by the shunting neuron v_s (Grossberg's shunting model).
+
+Each function broadcasts the scalar kernel of :mod:`diffdrive.control.kernels` over the batch
+axis, so these and the compiled loop run the same code.
 """
 
 from __future__ import annotations
@@ -11,14 +14,22 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
+
+from diffdrive._jit import kernel
+from diffdrive.angles import wrap_angle
+from diffdrive.control import kernels as k
 
 Array = NDArray[np.float64]
 
+__all__ = ["KinematicCommand", "TrackingError", "error_rates", "kinematic_command",
+           "shunting_rate", "shunting_step", "tracking_error", "wrap_angle"]
 
-def wrap_angle(a: Array) -> Array:
-    """Wrap angles to (−π, π]."""
-    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+
+def _flat(*arrays: ArrayLike) -> tuple[tuple[int, ...], list[Array]]:
+    """Broadcast to one shape; contiguous 1-D float copies for a kernel loop."""
+    b = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in arrays))
+    return b[0].shape, [np.ascontiguousarray(a).reshape(-1) for a in b]
 
 
 class TrackingError(NamedTuple):
@@ -31,52 +42,73 @@ class TrackingError(NamedTuple):
     e_theta: Array
 
 
-def tracking_error(pose: Array, x_d: Array | float, y_d: Array | float,
-                   theta_d: Array | float) -> TrackingError:
+@kernel
+def _tracking_error(x: Array, y: Array, th: Array, xd: Array, yd: Array, thd: Array,
+                    out: Array) -> None:
+    for i in range(x.shape[0]):
+        r = k.tracking_error(x[i], y[i], th[i], xd[i], yd[i], thd[i])
+        for j in range(5):
+            out[j, i] = r[j]
+
+
+def tracking_error(pose: ArrayLike, x_d: ArrayLike, y_d: ArrayLike,
+                   theta_d: ArrayLike) -> TrackingError:
     """e_D = cos θ e_x + sin θ e_y, e_L = −sin θ e_x + cos θ e_y, e_θ = wrap(θ_d − θ).
 
     Args:
         pose: (N, 3) pose used by the controller (true or estimated).
         x_d, y_d, theta_d: reference at this time, scalars or (N,).
     """
-    th = pose[..., 2]
-    c, s = np.cos(th), np.sin(th)
-    e_x = x_d - pose[..., 0]
-    e_y = y_d - pose[..., 1]
-    return TrackingError(e_x, e_y, c * e_x + s * e_y, -s * e_x + c * e_y,
-                         wrap_angle(theta_d - th))
+    p = np.asarray(pose, dtype=np.float64)
+    shape, a = _flat(p[..., 0], p[..., 1], p[..., 2], x_d, y_d, theta_d)
+    out = np.empty((5, a[0].size))
+    _tracking_error(*a, out)
+    return TrackingError(*(o.reshape(shape) for o in out))
 
 
-def error_rates(err: TrackingError, v: Array, omega: Array, v_d: Array | float,
-                omega_d: Array | float) -> tuple[Array, Array, Array]:
+@kernel
+def _error_rates(e_D: Array, e_L: Array, e_th: Array, v: Array, w: Array, v_d: Array,
+                 w_d: Array, out: Array) -> None:
+    for i in range(e_D.shape[0]):
+        out[0, i], out[1, i], out[2, i] = k.error_rates(e_D[i], e_L[i], e_th[i], v[i], w[i],
+                                                        v_d[i], w_d[i])
+
+
+def error_rates(err: TrackingError, v: ArrayLike, omega: ArrayLike, v_d: ArrayLike,
+                omega_d: ArrayLike) -> tuple[Array, Array, Array]:
     """ė_D = ω e_L − v + v_d cos e_θ, ė_L = −ω e_D + v_d sin e_θ, ė_θ = ω_d − ω (model.md §3)."""
-    return (
-        omega * err.e_L - v + v_d * np.cos(err.e_theta),
-        -omega * err.e_D + v_d * np.sin(err.e_theta),
-        omega_d - omega,
-    )
+    shape, a = _flat(err.e_D, err.e_L, err.e_theta, v, omega, v_d, omega_d)
+    out = np.empty((3, a[0].size))
+    _error_rates(*a, out)
+    return out[0].reshape(shape), out[1].reshape(shape), out[2].reshape(shape)
 
 
-def shunting_rate(v_s: Array, e_D: Array, A: float, B: float, D: float) -> Array:
-    """Shunting neuron: v̇_s = −A v_s + (B − v_s) f(e_D) − (D + v_s) g(e_D),
-    with f(e) = max(e, 0) and g(e) = max(−e, 0) (model.md §4; the seed names both "f")."""
-    f = np.maximum(e_D, 0.0)
-    g = np.maximum(-e_D, 0.0)
-    return -A * v_s + (B - v_s) * f - (D + v_s) * g
+@kernel
+def _shunting(v_s: Array, e_D: Array, A: float, B: float, D: float, dt: float,
+              out: Array) -> None:
+    for i in range(v_s.shape[0]):
+        out[i] = k.shunting_rate(v_s[i], e_D[i], A, B, D) if dt == 0.0 else \
+            k.shunting_step(v_s[i], e_D[i], A, B, D, dt)
 
 
-def shunting_step(v_s: Array, e_D: Array, A: float, B: float, D: float, dt: float) -> Array:
-    """Advance v_s over dt exactly, with e_D held (zero-order hold).
+def shunting_rate(v_s: ArrayLike, e_D: ArrayLike, A: float, B: float, D: float) -> Array:
+    """Shunting neuron: v̇_s = −A v_s + (B − v_s) f(e_D) − (D + v_s) g(e_D) (model.md §4)."""
+    shape, a = _flat(v_s, e_D)
+    out = np.empty(a[0].size)
+    _shunting(a[0], a[1], A, B, D, 0.0, out)
+    return out.reshape(shape)
 
-    With e_D fixed the neuron is linear: v̇_s = −a v_s + (B f − D g), a = A + f + g, so
-    v_s(dt) = v_∞ + (v_s − v_∞) e^{−a dt} with v_∞ = (B f − D g)/a ∈ [−D, B]. The new value is a
-    convex combination of v_s and v_∞, so the shunting bound v_s ∈ [−D, B] holds on every step.
-    """
-    f = np.maximum(e_D, 0.0)
-    g = np.maximum(-e_D, 0.0)
-    a = A + f + g
-    v_inf = (B * f - D * g) / a
-    return v_inf + (v_s - v_inf) * np.exp(-a * dt)
+
+def shunting_step(v_s: ArrayLike, e_D: ArrayLike, A: float, B: float, D: float,
+                  dt: float) -> Array:
+    """v_s over dt with e_D held, solved exactly (:func:`diffdrive.control.kernels.shunting_step`):
+    the shunting bound v_s ∈ [−D, B] holds on every step."""
+    if not dt > 0.0:
+        raise ValueError(f"dt must be positive, got {dt}")
+    shape, a = _flat(v_s, e_D)
+    out = np.empty(a[0].size)
+    _shunting(a[0], a[1], A, B, D, float(dt), out)
+    return out.reshape(shape)
 
 
 class KinematicCommand(NamedTuple):
@@ -88,39 +120,34 @@ class KinematicCommand(NamedTuple):
     omega_r_dot: Array
 
 
-def kinematic_command(kind: str, err: TrackingError, v_s: Array, v: Array, omega: Array,
-                      ref_v: Array | float, ref_omega: Array | float, ref_v_dot: Array | float,
-                      ref_omega_dot: Array | float, C1: float, C2: float, C3: float,
-                      A: float, B: float, D: float) -> KinematicCommand:
-    """Backstepping command (v_r, ω_r) and (v̇_r, ω̇_r) computed analytically.
+@kernel
+def _kinematic(law: int, e_D: Array, e_L: Array, e_th: Array, v_s: Array, v: Array, w: Array,
+               v_d: Array, w_d: Array, vdd: Array, wdd: Array, C1: float, C2: float,
+               C3: float, A: float, B: float, D: float, out: Array) -> None:
+    for i in range(e_D.shape[0]):
+        r = k.kinematic_law(law, e_D[i], e_L[i], e_th[i], v_s[i], v[i], w[i], v_d[i], w_d[i],
+                            vdd[i], wdd[i], C1, C2, C3, A, B, D)
+        for j in range(4):
+            out[j, i] = r[j]
 
-    - conventional ("backstepping"): v_r = C1 e_D + v_d cos e_θ
-    - "bioinspired": v_r = v_s + v_d cos e_θ
-    - both: ω_r = ω_d + C2 v_d e_L + C3 v_d sin e_θ
 
-    The derivatives use the error dynamics of model.md §3 with the measured (v, ω), the neuron's
-    own ODE for v̇_s, and the reference's v̇_d, ω̇_d, never a finite difference (which would amplify
-    estimate noise by 1/Δt; model.md §5).
+def kinematic_command(kind: str, err: TrackingError, v_s: ArrayLike, v: ArrayLike,
+                      omega: ArrayLike, ref_v: ArrayLike, ref_omega: ArrayLike,
+                      ref_v_dot: ArrayLike, ref_omega_dot: ArrayLike, C1: float, C2: float,
+                      C3: float, A: float, B: float, D: float) -> KinematicCommand:
+    """Backstepping command (v_r, ω_r) and (v̇_r, ω̇_r) computed analytically
+    (:func:`diffdrive.control.kernels.kinematic_law`).
 
     Args:
-        kind: "backstepping" or "bioinspired".
+        kind: "backstepping", "bioinspired" or "feedforward".
         err: tracking errors (N,).
-        v_s: (N,) neuron state (ignored for "backstepping").
+        v_s: (N,) neuron state (ignored unless "bioinspired").
         v, omega: (N,) velocity used by the controller (true or estimated).
     """
-    e_D, e_L, e_th = err.e_D, err.e_L, err.e_theta
-    c, s = np.cos(e_th), np.sin(e_th)
-    dD, dL, dth = error_rates(err, v, omega, ref_v, ref_omega)
-    if kind == "bioinspired":
-        lin = v_s
-        lin_dot = shunting_rate(v_s, e_D, A, B, D)
-    else:
-        lin = C1 * e_D
-        lin_dot = C1 * dD
-    v_r = lin + ref_v * c
-    omega_r = ref_omega + C2 * ref_v * e_L + C3 * ref_v * s
-    v_r_dot = lin_dot + ref_v_dot * c - ref_v * s * dth
-    omega_r_dot = (ref_omega_dot + C2 * (ref_v_dot * e_L + ref_v * dL)
-                   + C3 * (ref_v_dot * s + ref_v * c * dth))
-    return KinematicCommand(np.asarray(v_r), np.asarray(omega_r), np.asarray(v_r_dot),
-                            np.asarray(omega_r_dot))
+    if kind not in k.LAWS:
+        raise ValueError(f"unknown kinematic law {kind!r}; expected one of {sorted(k.LAWS)}")
+    shape, a = _flat(err.e_D, err.e_L, err.e_theta, v_s, v, omega, ref_v, ref_omega,
+                     ref_v_dot, ref_omega_dot)
+    out = np.empty((4, a[0].size))
+    _kinematic(k.LAWS[kind], *a, C1, C2, C3, A, B, D, out)
+    return KinematicCommand(*(o.reshape(shape) for o in out))

@@ -74,6 +74,13 @@ def shunting_step(v_s: float, e_D: float, A: float, B: float, D: float, dt: floa
 
 
 @kernel
+def error_rates(e_D: float, e_L: float, e_th: float, v: float, w: float, v_d: float,
+                w_d: float) -> tuple[float, float, float]:
+    """ė_D = ω e_L − v + v_d cos e_θ, ė_L = −ω e_D + v_d sin e_θ, ė_θ = ω_d − ω (model.md §3)."""
+    return w * e_L - v + v_d * math.cos(e_th), -w * e_D + v_d * math.sin(e_th), w_d - w
+
+
+@kernel
 def kinematic_law(law: int, e_D: float, e_L: float, e_th: float, v_s: float, v: float,
                   w: float, v_d: float, w_d: float, v_d_dot: float, w_d_dot: float,
                   C1: float, C2: float, C3: float, A: float, B: float,
@@ -90,9 +97,7 @@ def kinematic_law(law: int, e_D: float, e_L: float, e_th: float, v_s: float, v: 
         return v_d, w_d, v_d_dot, w_d_dot
     c = math.cos(e_th)
     s = math.sin(e_th)
-    dD = w * e_L - v + v_d * c
-    dL = -w * e_D + v_d * s
-    dth = w_d - w
+    dD, dL, dth = error_rates(e_D, e_L, e_th, v, w, v_d, w_d)
     if law == BIOINSPIRED:
         lin = v_s
         lin_dot = shunting_rate(v_s, e_D, A, B, D)
@@ -122,6 +127,12 @@ def lyapunov_v1(e_D: float, e_L: float, e_th: float, v_s: float, C2: float,
     """V1 = e_D²/2 + e_L²/2 + (1 − cos e_θ)/C2 + v_s²/(2B) (model.md §6)."""
     return 0.5 * (e_D * e_D) + 0.5 * (e_L * e_L) + (1.0 - math.cos(e_th)) / C2 \
         + (v_s * v_s) / (2.0 * B)
+
+
+@kernel
+def lyapunov_v2(V1: float, e_v: float, e_w: float) -> float:
+    """V2 = V1 + e_v²/2 + e_ω²/2, the torque layer added (model.md §6)."""
+    return V1 + 0.5 * (e_v * e_v) + 0.5 * (e_w * e_w)
 
 
 @kernel

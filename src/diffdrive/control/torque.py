@@ -1,4 +1,5 @@
-"""Torque controller (model.md §5; Xu et al. 2020, the dynamic layer of the scheme).
+"""Torque controller (model.md §5; Xu et al. 2020, the dynamic layer of the scheme), batched
+over :func:`diffdrive.control.kernels.torque_law`.
 
 τ_R = (m r/2)(v̇_r + C4 e_v) + (I r/(2 l))(ω̇_r + C5 e_ω)
 τ_L = (m r/2)(v̇_r + C4 e_v) − (I r/(2 l))(ω̇_r + C5 e_ω)
@@ -9,16 +10,27 @@ On the nominal model M V̇ = B̄ τ this gives ė_v = −C4 e_v and ė_ω = −C
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
-from diffdrive.models.dynamics import torques_for_acceleration
+from diffdrive._jit import kernel
+from diffdrive.control import kernels as k
+from diffdrive.control.backstepping import _flat
+from diffdrive.models.kernels import clip
 from diffdrive.models.params import RobotParams
 
 Array = NDArray[np.float64]
 
 
-def torque_law(v_r: Array, omega_r: Array, v_r_dot: Array, omega_r_dot: Array, v: Array,
-               omega: Array, C4: float, C5: float, p: RobotParams) -> Array:
+@kernel
+def _torque(v_r: Array, w_r: Array, vrd: Array, wrd: Array, v: Array, w: Array, C4: float,
+            C5: float, m: float, I: float, l: float, r: float, out: Array) -> None:
+    for i in range(v_r.shape[0]):
+        out[i, 0], out[i, 1] = k.torque_law(v_r[i], w_r[i], vrd[i], wrd[i], v[i], w[i], C4, C5,
+                                            m, I, l, r)
+
+
+def torque_law(v_r: ArrayLike, omega_r: ArrayLike, v_r_dot: ArrayLike, omega_r_dot: ArrayLike,
+               v: ArrayLike, omega: ArrayLike, C4: float, C5: float, p: RobotParams) -> Array:
     """Wheel torques that make (v, ω) follow (v_r, ω_r).
 
     Args:
@@ -27,12 +39,22 @@ def torque_law(v_r: Array, omega_r: Array, v_r_dot: Array, omega_r_dot: Array, v
     Returns:
         (N, 2) as (τ_R, τ_L), unsaturated.
     """
-    return torques_for_acceleration(v_r_dot + C4 * (v_r - v), omega_r_dot + C5 * (omega_r - omega),
-                                    p)
+    shape, a = _flat(v_r, omega_r, v_r_dot, omega_r_dot, v, omega)
+    out = np.empty((a[0].size, 2))
+    _torque(*a, C4, C5, p.m, p.I, p.l, p.r, out)
+    return out.reshape(*shape, 2)
 
 
-def saturate(x: Array, limit: float) -> Array:
-    """Clip to ±limit; an infinite limit is a no-op."""
-    if not np.isfinite(limit):
-        return x
-    return np.clip(x, -limit, limit)
+@kernel
+def _clip_all(x: Array, limit: float, out: Array) -> None:
+    for i in range(x.shape[0]):
+        out[i] = clip(x[i], limit)
+
+
+def saturate(x: ArrayLike, limit: float) -> Array:
+    """Clip to ±limit; an infinite limit is a no-op (:func:`diffdrive.models.kernels.clip`)."""
+    a = np.asarray(x, dtype=np.float64)
+    flat = np.ascontiguousarray(a).reshape(-1)
+    out = np.empty_like(flat)
+    _clip_all(flat, float(limit), out)
+    return out.reshape(a.shape)

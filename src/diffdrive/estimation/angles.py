@@ -11,6 +11,8 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from diffdrive.angles import wrap_angle
+
 __all__ = ["angle_add", "angle_residual", "circular_mean", "weighted_sum", "wrap_angle"]
 
 Array = NDArray[np.float64]
@@ -18,20 +20,6 @@ BinaryFn = Callable[[Array, Array], Array]
 MeanFn = Callable[[Array, Array], Array]
 
 _TWO_PI = 2.0 * np.pi
-
-
-def wrap_angle(a: ArrayLike) -> Array:
-    """Wrap angles (any shape) to the half-open interval (−π, π].
-
-    a + 2π·⌊(π − a)/2π⌋: a few cheap passes (``np.mod`` is several times slower).
-    """
-    x = np.asarray(a, dtype=np.float64)
-    k = np.subtract(np.pi, x, out=np.empty_like(x))
-    k *= 1.0 / _TWO_PI
-    np.floor(k, out=k)
-    k *= _TWO_PI
-    k += x
-    return k
 
 
 def _index(indices: int | Sequence[int]) -> list[int]:

@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from diffdrive.angles import wrap_angle
+
+from . import kernels as _k
 from .base import Sensor, as_last_dim, diag_cov
-from .util import wrap_angle
 
 __all__ = ["WheelEncoders", "WheelRateEncoders", "PoseSensor", "HeadingSensor", "Gyro"]
 
@@ -48,7 +50,12 @@ class _LinearGaussian(Sensor):
     def measure(self, state: ArrayLike, eps: ArrayLike) -> FloatArray:
         """Noisy measurement (N, D) from the state (N, S) and standard normals ``eps`` (N, D)."""
         z = self.h(state)
-        return z + self._sigma * self._check_eps(eps, z.shape[:-1])
+        e = self._check_eps(eps, z.shape[:-1])
+        flat = np.ascontiguousarray(z).reshape(-1, self.dim)
+        out = np.empty_like(flat)
+        _k.readings(flat, np.ascontiguousarray(self._sigma, dtype=np.float64),
+                    np.ascontiguousarray(e).reshape(-1, self.dim), out)
+        return out.reshape(z.shape)
 
     def R(self, state: ArrayLike) -> FloatArray:
         """Constant diagonal covariance, broadcast to (..., D, D) for a state of shape (..., S)."""

@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from diffdrive._jit import kernel
+from diffdrive.models.kernels import body_to_wheels
 
 Array = NDArray[np.float64]
 
@@ -266,3 +267,95 @@ def apply_faults(z: Array, d: int, fr: Array, o: int, sp: SensorParams,
                     if not (sp.position_only and a >= 2):
                         z[a] += sp.outlier_size * fr[o + 4 + a] / nrm
     return lost, out, in_burst
+
+
+@kernel
+def reading(value: float, sigma: float, eps: float) -> float:
+    """An additive-Gaussian sensor's reading: value + σ ε."""
+    return value + sigma * eps
+
+
+@kernel
+def range_reading(rho: float, eps: float, sigma_abs: float, sigma_rel: float,
+                  max_range: float) -> float:
+    """A range finder's reading: clip(ρ + σ(ρ) ε, 0, max_range), and max_range without noise
+    for a beam whose true range is at or beyond it (no return)."""
+    if rho >= max_range:
+        return max_range
+    return min(max(rho + range_sigma(rho, sigma_abs, sigma_rel) * eps, 0.0), max_range)
+
+
+@kernel
+def measure(kind: int, sp: SensorParams, rp: RangeParams, l: float, r: float, pose: Array,
+            V: Array, Vg: Array, eps: Array, beams: Array, starts: Array, ends: Array,
+            lengths: Array, z: Array, Y: Array) -> int:
+    """The measurement of sensor ``kind`` of the true state, noise included, into z (angles
+    not yet wrapped): encoders (v, ω) of V, wheel rates (φ̇_L, φ̇_R) of V, the gyro on the
+    ground yaw rate Vg[1] plus its bias, the pose, the heading, the ranges of the beams.
+
+    eps: the step's random row, the sensor's normals from ``sp.noise_col``. Y: (≥ 1, B)
+    scratch. Returns the measurement's dimension.
+    """
+    col = sp.noise_col
+    if kind == ENCODERS:
+        z[0] = reading(V[0], sp.sigma0, eps[col])
+        z[1] = reading(V[1], sp.sigma1, eps[col + 1])
+        return 2
+    if kind == WHEEL_RATES:
+        left, right = body_to_wheels(V[0], V[1], l, r)
+        z[0] = reading(left, sp.sigma0, eps[col])
+        z[1] = reading(right, sp.sigma1, eps[col + 1])
+        return 2
+    if kind == GYRO:
+        z[0] = reading(Vg[1] + sp.bias, sp.sigma0, eps[col])
+        return 1
+    if kind == POSE:
+        z[0] = reading(pose[0], sp.sigma0, eps[col])
+        z[1] = reading(pose[1], sp.sigma1, eps[col + 1])
+        z[2] = reading(pose[2], sp.sigma2, eps[col + 2])
+        return 3
+    if kind == HEADING:
+        z[0] = reading(pose[2], sp.sigma0, eps[col])
+        return 1
+    ranges(pose[0], pose[1], pose[2], beams, starts, ends, lengths, rp, Y, 0)
+    nb = beams.shape[0]
+    for b in range(nb):
+        z[b] = range_reading(Y[0, b], eps[col + b], rp.sigma_abs, rp.sigma_rel, rp.max_range)
+    return nb
+
+
+@kernel
+def readings(values: Array, sigma: Array, eps: Array, out: Array) -> None:
+    """:func:`reading` over (N, D) values with per-component σ (D,)."""
+    for i in range(values.shape[0]):
+        for j in range(values.shape[1]):
+            out[i, j] = reading(values[i, j], sigma[j], eps[i, j])
+
+
+@kernel
+def range_readings(rho: Array, eps: Array, sigma_abs: float, sigma_rel: float,
+                   max_range: float, out: Array) -> None:
+    """:func:`range_reading` over (M,) ranges."""
+    for i in range(rho.shape[0]):
+        out[i] = range_reading(rho[i], eps[i], sigma_abs, sigma_rel, max_range)
+
+
+@kernel
+def ray_casts(ox: Array, oy: Array, angle: Array, starts: Array, ends: Array, lengths: Array,
+              normals: Array, tol: float, dist: Array, seg: NDArray[np.int64],
+              jac: Array) -> None:
+    """:func:`ray_distance_jacobian` over M rays: distance, segment hit and (M, 3) Jacobian."""
+    for i in range(ox.shape[0]):
+        d, k, _ = ray_cast(ox[i], oy[i], angle[i], starts, ends, lengths, tol)
+        dist[i] = d
+        seg[i] = k
+        ray_distance_jacobian(ox[i], oy[i], angle[i], starts, ends, lengths, normals, tol,
+                              jac[i])
+
+
+@kernel
+def contains_all(px: Array, py: Array, starts: Array, ends: Array, lengths: Array,
+                 include_boundary: bool, atol: float, out: NDArray[np.bool_]) -> None:
+    """:func:`contains` over M points."""
+    for i in range(px.shape[0]):
+        out[i] = contains(px[i], py[i], starts, ends, lengths, include_boundary, atol)

@@ -7,6 +7,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from . import kernels as _k
 from .base import Sensor, as_last_dim, diag_cov
 from .walls import WallMap
 
@@ -98,7 +99,7 @@ class RangeFinders(Sensor):
     def sigma(self, ranges: ArrayLike) -> FloatArray:
         """Noise standard deviation (...) at the given ranges (...)."""
         r = np.asarray(ranges, dtype=np.float64)
-        return np.hypot(self.sigma_abs, self.sigma_rel * r)
+        return np.hypot(self.sigma_abs, self.sigma_rel * r)  # range_sigma, vectorised by numpy
 
     def measure(self, pose: ArrayLike, eps: ArrayLike) -> FloatArray:
         """Noisy ranges.
@@ -115,13 +116,14 @@ class RangeFinders(Sensor):
         ndarray, shape (N, B)
             ``clip(rho + sigma(rho) * eps, 0, max_range)``; saturated beams give ``max_range``.
         """
-        rho, saturated = self.h_flagged(pose)
+        rho, _ = self.h_flagged(pose)
         e = self._check_eps(eps, rho.shape[:-1])
-        # Saturated beams are excluded before the product so inf * 0 can never make a NaN.
-        live = ~saturated
-        rho_live = np.where(live, rho, 0.0)
-        z = rho_live + self.sigma(rho_live) * e
-        return np.where(live, np.clip(z, 0.0, self.max_range), rho)
+        flat = np.ascontiguousarray(rho).reshape(-1)
+        out = np.empty_like(flat)
+        # rho is already clipped to max_range, which range_reading treats as no return
+        _k.range_readings(flat, np.ascontiguousarray(e).reshape(-1), self.sigma_abs,
+                          self.sigma_rel, self.max_range, out)
+        return out.reshape(rho.shape)
 
     def R(self, pose: ArrayLike | None = None, *, ranges: ArrayLike | None = None) -> FloatArray:
         """Diagonal measurement covariance diag(sigma(rho)**2), shape (..., B, B).

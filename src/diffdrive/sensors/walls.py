@@ -20,6 +20,8 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from diffdrive.sensors import kernels as _k
+
 __all__ = ["WallMap"]
 
 FloatArray = NDArray[np.float64]
@@ -32,7 +34,7 @@ _CONTACT_RTOL = 1e-12
 
 
 def _cross(ax: FloatArray, ay: FloatArray, bx: FloatArray, by: FloatArray) -> FloatArray:
-    """z-component of the 2-D cross product a x b."""
+    """z-component of the 2-D cross product a x b (the polygon's orientation)."""
     return ax * by - ay * bx
 
 
@@ -86,6 +88,10 @@ class WallMap:
         self.scale: float = float(np.max(np.ptp(v, axis=0)))
         for a in (self.vertices, self.ends, self.normals, self._lengths):  # starts is vertices
             a.setflags(write=False)
+        # contiguous copies for the kernels
+        self._starts_c = np.ascontiguousarray(self.starts)
+        self._ends_c = np.ascontiguousarray(self.ends)
+        self._normals_c = np.ascontiguousarray(self.normals)
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -117,53 +123,25 @@ class WallMap:
         return len(self.vertices)
 
     # ------------------------------------------------------------------ ray casting
-    def _cast(
-        self, origin: ArrayLike, angle: ArrayLike
-    ) -> tuple[FloatArray, IntArray, FloatArray, FloatArray, FloatArray]:
-        """Core ray cast.
+    def _cast(self, origin: ArrayLike, angle: ArrayLike) -> tuple[FloatArray, IntArray, FloatArray]:
+        """Core ray cast (the kernel :func:`diffdrive.sensors.kernels.ray_cast`).
 
-        Returns distance (...), hit segment index (...; -1 if none), n.u of the hit segment (...;
-        n outward normal, u beam direction), and the beam direction components ux, uy (...).
+        Returns distance (...), hit segment index (...; -1 if none) and the Jacobian (..., 3)
+        of the distance with respect to (x, y, angle) (zero where nothing is hit).
         """
         o = np.asarray(origin, dtype=np.float64)
         a = np.asarray(angle, dtype=np.float64)
         if o.ndim < 1 or o.shape[-1] != 2:
             raise ValueError(f"origin must have shape (..., 2), got {o.shape}")
         shape = np.broadcast_shapes(o.shape[:-1], a.shape)
-        ox = np.broadcast_to(o[..., 0], shape)[..., None]  # (..., 1)
-        oy = np.broadcast_to(o[..., 1], shape)[..., None]
-        ux = np.broadcast_to(np.cos(a), shape)
-        uy = np.broadcast_to(np.sin(a), shape)
-        uxk, uyk = ux[..., None], uy[..., None]
-
-        # Side of the beam line for every vertex, (..., K); segment k uses c[k] and c[k+1], so a
-        # vertex shared by two segments is classified identically for both.
-        vx, vy = self.vertices[:, 0], self.vertices[:, 1]
-        c0 = _cross(vx - ox, vy - oy, uxk, uyk)
-        c1 = np.roll(c0, -1, axis=-1)
-        straddle = ((c0 <= 0.0) & (c1 >= 0.0)) | ((c0 >= 0.0) & (c1 <= 0.0))
-        straddle &= ~((c0 == 0.0) & (c1 == 0.0))  # collinear: the beam slides along the wall
-        dc = c0 - c1  # = cross(u, e) = |e| (n.u); nonzero wherever straddle holds
-
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = np.clip(np.where(straddle, c0 / np.where(straddle, dc, 1.0), 0.0), 0.0, 1.0)
-        ex = self.ends[:, 0] - vx
-        ey = self.ends[:, 1] - vy
-        qx = vx + s * ex  # hit point on the segment
-        qy = vy + s * ey
-        t = (qx - ox) * uxk + (qy - oy) * uyk  # signed distance along the beam
-
-        tol = _CONTACT_RTOL * self.scale
-        exiting = dc > 0.0  # beam leaves the interior through this segment
-        ok = straddle & ((t > tol) | ((t >= -tol) & exiting))
-        t_ok = np.where(ok, np.maximum(t, 0.0), np.inf)
-
-        idx = np.argmin(t_ok, axis=-1)
-        dist = np.take_along_axis(t_ok, idx[..., None], axis=-1)[..., 0]
-        hit = np.isfinite(dist)
-        ndotu = np.take_along_axis(dc, idx[..., None], axis=-1)[..., 0] / self._lengths[idx]
-        idx = np.where(hit, idx, -1)
-        return dist, idx, np.where(hit, ndotu, np.nan), ux, uy
+        ox, oy, aa = (np.ascontiguousarray(np.broadcast_to(v, shape)).reshape(-1)
+                      for v in (o[..., 0], o[..., 1], a))
+        dist = np.empty(ox.size)
+        seg = np.empty(ox.size, dtype=np.int64)
+        jac = np.empty((ox.size, 3))
+        _k.ray_casts(ox, oy, aa, self._starts_c, self._ends_c, self._lengths,
+                     self._normals_c, _CONTACT_RTOL * self.scale, dist, seg, jac)
+        return dist.reshape(shape), seg.reshape(shape).astype(np.intp), jac.reshape(*shape, 3)
 
     def ray_cast(self, origin: ArrayLike, angle: ArrayLike) -> tuple[FloatArray, IntArray]:
         """Distance to the nearest wall along each ray and the index of the wall hit.
@@ -182,7 +160,7 @@ class WallMap:
         segment : ndarray of int, shape (...)
             Index k of the wall segment hit (``starts[k] -> ends[k]``), -1 where none.
         """
-        dist, idx, _, _, _ = self._cast(origin, angle)
+        dist, idx, _ = self._cast(origin, angle)
         return dist, idx
 
     def ray_distance(self, origin: ArrayLike, angle: ArrayLike) -> FloatArray:
@@ -220,15 +198,8 @@ class WallMap:
         self, origin: ArrayLike, angle: ArrayLike
     ) -> tuple[FloatArray, FloatArray]:
         """Distance (...) and its Jacobian (..., 3) in one cast; see :meth:`range_jacobian`."""
-        dist, idx, ndotu, ux, uy = self._cast(origin, angle)
-        hit = idx >= 0
-        n = self.normals[np.where(hit, idx, 0)]  # (..., 2)
-        nx, ny = n[..., 0], n[..., 1]
-        # n.u is nonzero for every hit (the beam crosses the segment), so only misses need masking.
-        inv = np.where(hit, 1.0 / np.where(hit, ndotu, 1.0), 0.0)
-        rho = np.where(hit, dist, 0.0)
-        d_a = -rho * (-nx * uy + ny * ux) * inv
-        return dist, np.stack([-nx * inv, -ny * inv, d_a], axis=-1)
+        dist, _, jac = self._cast(origin, angle)
+        return dist, jac
 
     # ------------------------------------------------------------------ inside test
     def contains(
@@ -251,22 +222,12 @@ class WallMap:
         p = np.asarray(points, dtype=np.float64)
         if p.ndim < 1 or p.shape[-1] != 2:
             raise ValueError(f"points must have shape (..., 2), got {p.shape}")
-        px, py = p[..., 0:1], p[..., 1:2]  # (..., 1) against (K,)
-        ax, ay = self.starts[:, 0], self.starts[:, 1]
-        bx, by = self.ends[:, 0], self.ends[:, 1]
-        # Even-odd rule with the half-open convention (a_y > y) != (b_y > y): a horizontal ray to
-        # +x crossing exactly through a vertex is counted once.
-        spans = (ay > py) != (by > py)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x_cross = ax + (py - ay) * (bx - ax) / np.where(spans, by - ay, 1.0)
-        inside = (np.count_nonzero(spans & (px < x_cross), axis=-1) % 2) == 1
-
-        # Distance to each segment, to settle points on (or within atol of) a wall.
-        ex, ey = bx - ax, by - ay
-        s = np.clip(((px - ax) * ex + (py - ay) * ey) / (self._lengths**2), 0.0, 1.0)
-        dist = np.min(np.hypot(px - (ax + s * ex), py - (ay + s * ey)), axis=-1)
-        on_wall = dist <= atol
-        return np.where(on_wall, include_boundary, inside)
+        px = np.ascontiguousarray(p[..., 0]).reshape(-1)
+        py = np.ascontiguousarray(p[..., 1]).reshape(-1)
+        out = np.empty(px.size, dtype=np.bool_)
+        _k.contains_all(px, py, self._starts_c, self._ends_c, self._lengths,
+                        bool(include_boundary), float(atol), out)
+        return out.reshape(p.shape[:-1])
 
     def __repr__(self) -> str:
         return f"WallMap(vertices={self.vertices.tolist()!r})"

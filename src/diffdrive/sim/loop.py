@@ -27,6 +27,7 @@ from diffdrive.control.kernels import (
     ControlParams,
     command,
     lyapunov_v1,
+    lyapunov_v2,
     shunting_step,
     tracking_error,
 )
@@ -63,6 +64,7 @@ from diffdrive.sensors.kernels import (
     SensorParams,
     apply_faults,
     contains,
+    measure,
     range_sigma,
     ranges,
     ranges_jacobian,
@@ -242,49 +244,6 @@ def _scratch() -> Scratch:
                    _mat(), _mat(), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n),
                    np.zeros(3), np.zeros(3), np.zeros(N_BASE + N_EST), np.zeros(n),
                    np.array([False, False, True]), np.zeros(n, dtype=np.bool_))
-
-
-@kernel
-def _measure(kind: int, lp: LoopParams, sp: SensorParams, pose: Array, V: Array, Vg: Array,
-             eps: Array, beams: Array, starts: Array, ends: Array, lengths: Array,
-             z: Array, Y: Array) -> int:
-    """The due measurement of a sensor from the committed truth, noise included, into z.
-
-    Returns its dimension. Y: scratch for the ranges.
-    """
-    col = sp.noise_col
-    pl = lp.plant
-    if kind == ENCODERS:
-        z[0] = V[0] + sp.sigma0 * eps[col]
-        z[1] = V[1] + sp.sigma1 * eps[col + 1]
-        return 2
-    if kind == WHEEL_RATES:
-        left, right = body_to_wheels(V[0], V[1], pl.l, pl.r)
-        z[0] = left + sp.sigma0 * eps[col]
-        z[1] = right + sp.sigma1 * eps[col + 1]
-        return 2
-    if kind == GYRO:
-        z[0] = Vg[1] + sp.bias + sp.sigma0 * eps[col]
-        return 1
-    if kind == POSE:
-        z[0] = pose[0] + sp.sigma0 * eps[col]
-        z[1] = pose[1] + sp.sigma1 * eps[col + 1]
-        z[2] = pose[2] + sp.sigma2 * eps[col + 2]
-        return 3
-    if kind == HEADING:
-        z[0] = pose[2] + sp.sigma0 * eps[col]
-        return 1
-    rp = lp.rng
-    ranges(pose[0], pose[1], pose[2], beams, starts, ends, lengths, rp, Y, 0)
-    nb = beams.shape[0]
-    for b in range(nb):
-        rho = Y[0, b]
-        if rho >= rp.max_range:
-            z[b] = rp.max_range
-        else:
-            zb = rho + range_sigma(rho, rp.sigma_abs, rp.sigma_rel) * eps[col + b]
-            z[b] = min(max(zb, 0.0), rp.max_range)
-    return nb
 
 
 @kernel
@@ -561,7 +520,7 @@ def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: Loo
         x, y, th, v, w = pose[0], pose[1], pose[2], V[0], V[1]
         ex, ey, teD, teL, teth = tracking_error(x, y, th, xd, yd, thd)
         V1 = lyapunov_v1(teD, teL, teth, vs_u, c.C2, c.B)
-        V2 = V1 + 0.5 * ((v_r - v) * (v_r - v)) + 0.5 * ((w_r - w) * (w_r - w))
+        V2 = lyapunov_v2(V1, v_r - v, w_r - w)
         perr = math.hypot(ex, ey)
         if alive:
             ac.sum_sq[i] += perr * perr
@@ -681,8 +640,8 @@ def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: Loo
             sp = lp.sensors[kind]
             if not sp.enabled or step % sp.period != 0 or (kind <= GYRO and pl.kinematic):
                 continue
-            m = _measure(kind, lp, sp, pose, V, Vg, epsk, beams, starts, ends, lengths, z,
-                         ws.Y)
+            m = measure(kind, sp, lp.rng, pl.l, pl.r, pose, V, Vg, epsk, beams, starts, ends,
+                        lengths, z, ws.Y)
             if sp.faults_on:
                 lost, out, b = apply_faults(z, m, fk, sp.fault_col, sp, burst[kind])
                 burst[kind] = b
