@@ -7,6 +7,7 @@ import pytest
 
 from diffdrive.scenario import load_scenario
 from diffdrive.sim.engine import simulate
+from diffdrive.sim.build import noise_dim
 from diffdrive.sim.noise import NoiseStream, derive_seeds
 
 
@@ -29,7 +30,8 @@ def test_paper_circle_ukf_converges():
 def test_estimated_loop_matches_filterpy_baseline_on_identical_noise():
     """The batched KF + UKF loop against an independent FilterPy implementation.
 
-    Both loops see the same standard normals. They agree to ~1e-8 after 1000 closed-loop steps:
+    Both loops see the same standard normals. They agree to 2e-8 after 1000 closed-loop steps
+    (measured: 1.6e-8 on ω, 1e-8 on x̂):
     with α = 1e-3 the centre weight W0 ≈ −3·10⁵, so different but equivalent orderings of
     the sigma-point sums differ by ~1e-11 per step, and the closed loop carries that forward.
     """
@@ -38,14 +40,15 @@ def test_estimated_loop_matches_filterpy_baseline_on_identical_noise():
     s = load_scenario("paper-straight", ["estimation.enabled=true", "robot.torque_noise_std=0.5",
                                          "sensors.pose.sigma_theta=0.02",
                                          "estimation.velocity_input=posterior"])
-    ns = NoiseStream([s.seed], 10, s.steps + 1)
+    # docs/step.md's row layout: τ_d in columns 0-1, the encoders in 6-7, the pose in 11-13
+    ns = NoiseStream([s.seed], noise_dim(s), s.steps + 1)
     rows = np.array([ns.step()[0] for _ in range(s.steps + 1)])
-    normals = np.column_stack([rows[:, 0:2], rows[:, 4:6], rows[:, 6:9]])
+    normals = np.column_stack([rows[:, 0:2], rows[:, 6:8], rows[:, 11:14]])
     base = run_baseline(use_filters=True, noise=True, normals=normals)
     tr = simulate(s).member_trajectory(0)
     for k in ("x", "y", "theta", "v", "omega", "x_hat", "y_hat", "theta_hat", "v_hat",
               "omega_hat"):
-        np.testing.assert_allclose(tr[k], np.asarray(base[k]), atol=1e-6, rtol=0, err_msg=k)
+        np.testing.assert_allclose(tr[k], np.asarray(base[k]), atol=5e-8, rtol=0, err_msg=k)
 
 
 def test_estimation_columns_and_metrics():
@@ -104,11 +107,11 @@ def test_nees_is_consistent_when_the_noise_model_matches():
 
 @pytest.mark.parametrize("trial", [1, 2, 3, 4, 5])
 def test_pset_trials_headline_and_consistency(trial):
-    from diffdrive.studies.pset import PsetConfig, filter_summary, nees_bounds, run_trial
+    """The presets pset-trial-1..5 through simulate, 40 runs each on the presets' seeds."""
+    from diffdrive.studies.pset import filter_summary, nees_bounds, run_trial
 
-    cfg = PsetConfig()
-    tr = run_trial(trial, 40, 0, cfg)
-    ukf = filter_summary(tr, "ukf", cfg)
+    tr = run_trial(trial, 40)
+    ukf = filter_summary(tr, "ukf")
     # the write-up's headline: every run under 20 mm from t = 1 s on (a correct UKF: ~10 mm)
     assert ukf["max_position_error_after_1s_m"] < 0.020
     assert ukf["covariance_repairs"] == 0

@@ -320,27 +320,16 @@ def test_long_run_streams_with_flat_memory(tmp_path):
     assert Path(out / "figures" / "path.png").exists()
 
 
-def test_a_failing_filter_stops_only_its_member(monkeypatch):
-    """A CovarianceError naming member 1 stops member 1; the others run on unchanged."""
-    import diffdrive.sim.estimator_feedback as ef
-    from diffdrive.estimation import CovarianceError
-
+def test_a_diverging_member_stops_alone():
+    """Member 1 starts 3e6 m away, beyond the divergence bound: it stops as diverged at step 1,
+    and members 0 and 2 equal their own single runs bit for bit (estimation on)."""
     s = load_scenario("paper-straight-ukf", ["duration=1"])
     seeds = [1, 2, 3]
-    clean = simulate(s, seeds=seeds, keep=3, engine="numpy")
-    real = ef.kf_update
-
-    def flaky(*a, step=None, **kw):
-        if step is not None and step >= 5:
-            x = np.asarray(a[0]).copy()
-            if np.any(x[1] != 0.0):  # member 1 is live (a stopped one gets stand-in zeros)
-                raise CovarianceError("injected", step=step, member=1)
-        return real(*a, step=step, **kw)
-
-    monkeypatch.setattr(ef, "kf_update", flaky)
-    r = simulate(s, seeds=seeds, keep=3, engine="numpy")
+    poses = np.array([s.robot.initial_pose, (3e6, 0.0, 0.0), s.robot.initial_pose])
+    r = simulate(s, seeds=seeds, initial_poses=poses, keep=3)
     assert list(r.status) == ["ok", "diverged", "ok"]
-    assert "step 5" in r.reasons[1]
+    assert "step 1" in r.reasons[1]
     for i in (0, 2):
+        alone = simulate(s, seeds=[seeds[i]], keep=1)
         for k in ("x", "x_hat", "P_xx"):
-            np.testing.assert_array_equal(r.trajectories[k][:, i], clean.trajectories[k][:, i])
+            np.testing.assert_array_equal(r.trajectories[k][:, i], alone.trajectories[k][:, 0])

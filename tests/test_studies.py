@@ -36,19 +36,32 @@ def test_montecarlo_200_equals_200_single_runs():
         assert mc.result.status[i] == one.status[0]
 
 
-def test_numpy_engine_batch_equals_single_runs_to_its_precision():
-    """The numpy reference path: its BLAS kernels sum in an order that depends on the batch
-    layout. With α = 1e-3 the sigma points sit 1e-5 from a mean of order 1 and W₀ ≈ −10⁶, so
-    the last digits move: agreement is ~1e-9 relative (NEES, which inverts P, ~1e-6)."""
-    sets = ["duration=1", "robot.initial_pose_std=[0.3, 0.3, 0.2]"]
+def test_batch_of_every_size_and_thread_count_equals_single_runs_bit_for_bit():
+    """A member's arithmetic is the same whatever the batch (N = 1, 20 or 70, the last split
+    over threads) and whatever the thread count: bit-identical metrics and trajectories."""
+    import numba
+
+    sets = ["duration=1", "robot.initial_pose_std=[0.3, 0.3, 0.2]", "estimation.gate_prob=0.99",
+            "sensors.pose.faults.dropout_prob=0.2"]
     scn = load_scenario("paper-straight-ukf", sets)
-    seeds = derive_seeds(7, 20)
-    batch = simulate(scn, seeds=seeds, keep=0, engine="numpy")
-    for i in range(0, 20, 4):
-        one = simulate(scn, seeds=[seeds[i]], engine="numpy")
+    seeds = derive_seeds(7, 70)
+    big = simulate(scn, seeds=seeds, keep=[0, 33, 69])
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        serial = simulate(scn, seeds=seeds, keep=[0, 33, 69])
+    finally:
+        numba.set_num_threads(threads)
+    small = simulate(scn, seeds=seeds[:20], keep=0)
+    for j, i in enumerate((0, 33, 69)):
+        one = simulate(scn, seeds=[seeds[i]])
         for k, v in one.metrics.items():
-            np.testing.assert_allclose(batch.metrics[k][i], v[0], rtol=1e-6, atol=1e-12,
-                                       err_msg=f"run {i}: {k}")
+            assert np.array_equal(big.metrics[k][i], v[0], equal_nan=True), (i, k)
+            assert np.array_equal(serial.metrics[k][i], v[0], equal_nan=True), (i, k)
+            if i < 20:
+                assert np.array_equal(small.metrics[k][i], v[0], equal_nan=True), (i, k)
+        for k, v in one.trajectories.items():
+            assert np.array_equal(big.trajectories[k][:, j], v[:, 0], equal_nan=True), (i, k)
 
 
 def test_derived_seeds_prefix_is_stable_and_distinct():

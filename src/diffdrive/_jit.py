@@ -9,7 +9,7 @@ the same kernels through a compiled loop over the batch axis.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 import numba
 
@@ -21,17 +21,16 @@ def kernel(f: F) -> F:
     and without reference counting: a kernel computes on the arrays it is given, in place, and
     allocates nothing. The atomic increments and decrements of array references that numba
     emits otherwise cost more than the small algebra of one member's step."""
-    return numba.njit(cache=True, error_model="numpy",  # type: ignore[no-any-return]
-                      _nrt=False)(f)
+    opts: dict[str, Any] = {"cache": True, "error_model": "numpy", "_nrt": False}
+    return cast(F, numba.njit(**opts)(f))
 
 
 def allocating_kernel(f: F) -> F:
     """:func:`kernel` with reference counting, for the few kernels that allocate arrays."""
-    return numba.njit(cache=True, error_model="numpy")(f)  # type: ignore[no-any-return]
+    return cast(F, numba.njit(cache=True, error_model="numpy")(f))
 
 
 def kernel_nogil(f: F) -> F:
     """:func:`allocating_kernel` that releases the GIL, so that Python threads can run it side
     by side."""
-    return numba.njit(cache=True, error_model="numpy",  # type: ignore[no-any-return]
-                      nogil=True)(f)
+    return cast(F, numba.njit(cache=True, error_model="numpy", nogil=True)(f))

@@ -31,7 +31,7 @@ def lyapunov_v1(e_D: ArrayLike, e_L: ArrayLike, e_theta: ArrayLike, v_s: ArrayLi
     """V1 per member, (N,)."""
     shape, a = _flat(e_D, e_L, e_theta, v_s)
     out = np.empty(a[0].size)
-    _v1_all(*a, C2, B, out)
+    _v1_all(a[0], a[1], a[2], a[3], C2, B, out)
     return out.reshape(shape)
 
 
@@ -45,5 +45,5 @@ def lyapunov_v2(v1: ArrayLike, e_v: ArrayLike, e_omega: ArrayLike) -> Array:
     """V2 = V1 + ½ e_v² + ½ e_ω², (N,)."""
     shape, a = _flat(v1, e_v, e_omega)
     out = np.empty(a[0].size)
-    _v2_all(*a, out)
+    _v2_all(a[0], a[1], a[2], out)
     return out.reshape(shape)

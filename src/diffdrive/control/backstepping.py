@@ -29,7 +29,7 @@ __all__ = ["KinematicCommand", "TrackingError", "error_rates", "kinematic_comman
 def _flat(*arrays: ArrayLike) -> tuple[tuple[int, ...], list[Array]]:
     """Broadcast to one shape; contiguous 1-D float copies for a kernel loop."""
     b = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in arrays))
-    return b[0].shape, [np.ascontiguousarray(a).reshape(-1) for a in b]
+    return b[0].shape, [np.array(a, dtype=np.float64).reshape(-1) for a in b]
 
 
 class TrackingError(NamedTuple):
@@ -62,7 +62,7 @@ def tracking_error(pose: ArrayLike, x_d: ArrayLike, y_d: ArrayLike,
     p = np.asarray(pose, dtype=np.float64)
     shape, a = _flat(p[..., 0], p[..., 1], p[..., 2], x_d, y_d, theta_d)
     out = np.empty((5, a[0].size))
-    _tracking_error(*a, out)
+    _tracking_error(a[0], a[1], a[2], a[3], a[4], a[5], out)
     return TrackingError(*(o.reshape(shape) for o in out))
 
 
@@ -79,7 +79,7 @@ def error_rates(err: TrackingError, v: ArrayLike, omega: ArrayLike, v_d: ArrayLi
     """ė_D = ω e_L − v + v_d cos e_θ, ė_L = −ω e_D + v_d sin e_θ, ė_θ = ω_d − ω (model.md §3)."""
     shape, a = _flat(err.e_D, err.e_L, err.e_theta, v, omega, v_d, omega_d)
     out = np.empty((3, a[0].size))
-    _error_rates(*a, out)
+    _error_rates(a[0], a[1], a[2], a[3], a[4], a[5], a[6], out)
     return out[0].reshape(shape), out[1].reshape(shape), out[2].reshape(shape)
 
 
@@ -149,5 +149,6 @@ def kinematic_command(kind: str, err: TrackingError, v_s: ArrayLike, v: ArrayLik
     shape, a = _flat(err.e_D, err.e_L, err.e_theta, v_s, v, omega, ref_v, ref_omega,
                      ref_v_dot, ref_omega_dot)
     out = np.empty((4, a[0].size))
-    _kinematic(k.LAWS[kind], *a, C1, C2, C3, A, B, D, out)
+    _kinematic(k.LAWS[kind], a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], C1, C2,
+               C3, A, B, D, out)
     return KinematicCommand(*(o.reshape(shape) for o in out))

@@ -41,7 +41,7 @@ def torque_law(v_r: ArrayLike, omega_r: ArrayLike, v_r_dot: ArrayLike, omega_r_d
     """
     shape, a = _flat(v_r, omega_r, v_r_dot, omega_r_dot, v, omega)
     out = np.empty((a[0].size, 2))
-    _torque(*a, C4, C5, p.m, p.I, p.l, p.r, out)
+    _torque(a[0], a[1], a[2], a[3], a[4], a[5], C4, C5, p.m, p.I, p.l, p.r, out)
     return out.reshape(*shape, 2)
 
 

@@ -252,7 +252,8 @@ def apply_faults(z: Array, d: int, fr: Array, o: int, sp: SensorParams,
     out = (normal_cdf(fr[o + 3]) < sp.outlier_prob) and not lost
     if out:
         if sp.student_t:
-            chi = fr[o + 4 + d] * fr[o + 4 + d] + fr[o + 5 + d] * fr[o + 5 + d] + fr[o + 6 + d] * fr[o + 6 + d]
+            c0, c1, c2 = fr[o + 4 + d], fr[o + 5 + d], fr[o + 6 + d]
+            chi = c0 * c0 + c1 * c1 + c2 * c2
             k = sp.outlier_size / math.sqrt(max(chi, 1e-300) / 3.0)
             for a in range(d):
                 z[a] += k * fr[o + 4 + a]

@@ -107,7 +107,8 @@ def _period(rate: float | None, dt: float) -> int:
     return 1 if rate is None else int(round(1.0 / (rate * dt)))
 
 
-def _sensors(s: Scenario) -> tuple[SensorParams, ...]:
+def _sensors(s: Scenario) -> tuple[SensorParams, SensorParams, SensorParams, SensorParams,
+                                   SensorParams, SensorParams]:
     e = s.estimation
     sens = s.sensors
     out = []
@@ -142,7 +143,7 @@ def _sensors(s: Scenario) -> tuple[SensorParams, ...]:
             student_t=f.outlier_kind == "student_t", position_only=name == "pose", gate=gate))
         col += dim
         fcol += fault_dim(dim)
-    return tuple(out)
+    return tuple(out)  # type: ignore[return-value]
 
 
 def fault_row_dim(s: Scenario) -> int:
@@ -244,14 +245,14 @@ def plant_faults(s: Scenario, a: int, b: int) -> np.ndarray:
     if not faults.stuck and not faults.slip:
         return out
     t = np.arange(a, b) * s.dt
-    for e in faults.stuck:
-        on = (e.t_start <= t) & (t < e.t_end)
-        out[on, 0 if e.wheel == "left" else 1] = 1.0
-    for e in faults.slip:
-        on = (e.t_start <= t) & (t < e.t_end)
-        if e.wheel in ("left", "both"):
-            out[on, 2] *= 1.0 - e.fraction
-        if e.wheel in ("right", "both"):
-            out[on, 3] *= 1.0 - e.fraction
+    for st in faults.stuck:
+        on = (st.t_start <= t) & (t < st.t_end)
+        out[on, 0 if st.wheel == "left" else 1] = 1.0
+    for ep in faults.slip:
+        on = (ep.t_start <= t) & (t < ep.t_end)
+        if ep.wheel in ("left", "both"):
+            out[on, 2] *= 1.0 - ep.fraction
+        if ep.wheel in ("right", "both"):
+            out[on, 3] *= 1.0 - ep.fraction
     return out
 

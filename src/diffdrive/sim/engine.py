@@ -29,7 +29,7 @@ from diffdrive.sim.build import (
     plant_faults,
     robot_params,
 )
-from diffdrive.sim.noise import INITIAL_DIM, NoiseStream, fault_seeds
+from diffdrive.sim.noise import NoiseStream, fault_seeds
 from diffdrive.sim.recorder import BASE_CHANNELS, ESTIMATION_CHANNELS, CsvSink
 
 Array = NDArray[np.float64]
@@ -139,7 +139,7 @@ def _accumulators(n: int) -> loop.Accumulators:
     f = np.zeros
     i = np.int64
     return loop.Accumulators(
-        count=f(n, i), sum_sq=f(n), peak=f(n), final=f(n), max_v=f(n), max_w=f(n),
+        n_recorded=f(n, i), sum_sq=f(n), peak=f(n), final=f(n), max_v=f(n), max_w=f(n),
         max_tau=f(n), v_s_min=f(n), v_s_max=f(n), V1_prev=np.full(n, np.nan),
         V1_inc=np.full(n, -np.inf), last_unsettled=np.full(n, -1, i), e_count=f(n, i),
         e_sum_sq=f(n), e_max=f(n), e_sum_th=f(n), e_sum_nees=f(n), nees_last=f(n),
@@ -271,8 +271,10 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
         if pool is None:
             loop.run_chunk(0, N, *args)
         else:
-            list(pool.map(lambda ab: loop.run_chunk(ab[0], ab[1], *args),
-                          zip(bounds[:-1], bounds[1:], strict=True)))
+            futures = [pool.submit(loop.run_chunk, int(a), int(b), *args)
+                       for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+            for f in futures:
+                f.result()
         if env is not None:
             _percentiles(env, k0, stepf[0, :size], stepok[0, :size].astype(bool))
         if est:
@@ -319,7 +321,7 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
 def _metrics(ac: loop.Accumulators, st: loop.LoopState, s: Scenario,
              est: bool) -> dict[str, NDArray[Any]]:
     T = s.steps
-    cnt = np.maximum(ac.count, 1)
+    cnt = np.maximum(ac.n_recorded, 1)
     last = ac.last_unsettled
     settle = np.where(last < 0, 0.0, (last + 1) * s.dt)
     inc = ac.V1_inc
@@ -334,7 +336,7 @@ def _metrics(ac: loop.Accumulators, st: loop.LoopState, s: Scenario,
         "settling_time_s": np.where(last < T, settle, np.nan),
         "v_s_min": ac.v_s_min.copy(),
         "v_s_max": ac.v_s_max.copy(),
-        "steps_run": ac.count.copy(),
+        "steps_run": ac.n_recorded.copy(),
     }
     if est:
         ec = np.maximum(ac.e_count, 1)

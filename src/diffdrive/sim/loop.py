@@ -32,7 +32,6 @@ from diffdrive.control.kernels import (
     tracking_error,
 )
 from diffdrive.estimation.loop import (
-    ARC_WHEEL_RATES,
     correct_joseph,
     correct_unscented,
     ekf_predict,
@@ -48,7 +47,6 @@ from diffdrive.estimation.loop import (
 from diffdrive.models.kernels import (
     PlantParams,
     arc_jacobians,
-    body_to_wheels,
     plant_step,
     wheels_to_body,
 )
@@ -164,7 +162,7 @@ class LoopState(NamedTuple):
 class Accumulators(NamedTuple):
     """Online metrics per member, O(N) memory (docs/step.md, Metrics)."""
 
-    count: NDArray[np.int64]
+    n_recorded: NDArray[np.int64]
     sum_sq: Array
     peak: Array
     final: Array
@@ -524,7 +522,7 @@ def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: Loo
         perr = math.hypot(ex, ey)
         if alive:
             ac.sum_sq[i] += perr * perr
-            ac.count[i] += 1
+            ac.n_recorded[i] += 1
             ac.peak[i] = _nmax(ac.peak[i], perr)
             ac.final[i] = perr
             ac.max_v[i] = _nmax(ac.max_v[i], abs(v_r))

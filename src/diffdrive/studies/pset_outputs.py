@@ -128,7 +128,7 @@ def write_animation(tr: TrialResult, path: Path, run: int = 0) -> Path:
             "P_xx": f.P[a, run, 0, 0], "P_yy": f.P[a, run, 1, 1], "P_xy": f.P[a, run, 0, 1]}
     p = robot_params(tr.scenario)
     angles = np.asarray(tr.scenario.sensors.ranges.mount_angles)
-    rf = RangeFinders(angles, WallMap(tr.extras["walls"]))
+    rf = RangeFinders(tuple(angles.tolist()), WallMap(tr.extras["walls"]))
     return animate(traj, path, half_track=p.l, wheel_radius=p.r, walls=tr.extras["walls"],
                    beams={"angles": angles, "ranges": rf.h(tr.truth[a, run])},
                    title=f"trial {tr.trial}, run {run} (beams at their true ranges)")
