@@ -21,6 +21,36 @@ def kernel(f: F) -> F:
     and without reference counting: a kernel computes on the arrays it is given, in place, and
     allocates nothing. The atomic increments and decrements of array references that numba
     emits otherwise cost more than the small algebra of one member's step."""
+    opts: dict[str, Any] = {"cache": True, "error_model": "numpy", "_nrt": False,
+                            "no_cpython_wrapper": True, "no_cfunc_wrapper": True}
+    return cast(F, numba.njit(**opts)(f))
+
+
+def typed_kernel(signature: str) -> Callable[[F], F]:
+    """:func:`kernel` compiled for one signature only. Without it numba compiles a version for
+    every integer constant a caller passes (``Literal[int](3)``, ``Literal[int](2)``, …), which
+    multiplies the compile time of the small dense algebra."""
+
+    def deco(f: F) -> F:
+        opts: dict[str, Any] = {"cache": True, "error_model": "numpy", "_nrt": False,
+                                "no_cpython_wrapper": True, "no_cfunc_wrapper": True}
+        return cast(F, numba.njit(signature, **opts)(f))
+
+    return deco
+
+
+# signature pieces of typed_kernel: C-contiguous float and bool arrays, integers, floats
+M2 = "float64[:, ::1]"
+V1 = "float64[::1]"
+B1 = "boolean[::1]"
+I8 = "int64"
+F8 = "float64"
+
+
+def entry(f: F) -> F:
+    """:func:`kernel` that Python calls: the batched loops over a layer's kernels. Plain
+    kernels get no CPython wrapper, whose unboxing code for NamedTuple arguments costs more
+    compile time than the kernel itself."""
     opts: dict[str, Any] = {"cache": True, "error_model": "numpy", "_nrt": False}
     return cast(F, numba.njit(**opts)(f))
 

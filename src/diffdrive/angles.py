@@ -8,13 +8,13 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from diffdrive._jit import kernel
+from diffdrive._jit import entry
 
 TWO_PI = 2.0 * math.pi
 _INV_TWO_PI = 1.0 / TWO_PI
 
 
-@kernel
+@entry
 def wrap(a: float) -> float:
     """a + 2π ⌊(π − a)/2π⌋, in (−π, π]: wrap(π) = wrap(−π) = π.
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from diffdrive._jit import kernel
+from diffdrive._jit import entry
 from diffdrive.control.backstepping import _flat
 from diffdrive.control.kernels import lyapunov_v1 as _v1
 from diffdrive.control.kernels import lyapunov_v2 as _v2
@@ -19,7 +19,7 @@ from diffdrive.control.kernels import lyapunov_v2 as _v2
 Array = NDArray[np.float64]
 
 
-@kernel
+@entry
 def _v1_all(e_D: Array, e_L: Array, e_th: Array, v_s: Array, C2: float, B: float,
             out: Array) -> None:
     for i in range(e_D.shape[0]):
@@ -35,7 +35,7 @@ def lyapunov_v1(e_D: ArrayLike, e_L: ArrayLike, e_theta: ArrayLike, v_s: ArrayLi
     return out.reshape(shape)
 
 
-@kernel
+@entry
 def _v2_all(v1: Array, e_v: Array, e_w: Array, out: Array) -> None:
     for i in range(v1.shape[0]):
         out[i] = _v2(v1[i], e_v[i], e_w[i])

@@ -16,7 +16,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from diffdrive._jit import kernel
+from diffdrive._jit import entry
 from diffdrive.angles import wrap_angle
 from diffdrive.control import kernels as k
 
@@ -42,7 +42,7 @@ class TrackingError(NamedTuple):
     e_theta: Array
 
 
-@kernel
+@entry
 def _tracking_error(x: Array, y: Array, th: Array, xd: Array, yd: Array, thd: Array,
                     out: Array) -> None:
     for i in range(x.shape[0]):
@@ -66,7 +66,7 @@ def tracking_error(pose: ArrayLike, x_d: ArrayLike, y_d: ArrayLike,
     return TrackingError(*(o.reshape(shape) for o in out))
 
 
-@kernel
+@entry
 def _error_rates(e_D: Array, e_L: Array, e_th: Array, v: Array, w: Array, v_d: Array,
                  w_d: Array, out: Array) -> None:
     for i in range(e_D.shape[0]):
@@ -83,7 +83,7 @@ def error_rates(err: TrackingError, v: ArrayLike, omega: ArrayLike, v_d: ArrayLi
     return out[0].reshape(shape), out[1].reshape(shape), out[2].reshape(shape)
 
 
-@kernel
+@entry
 def _shunting(v_s: Array, e_D: Array, A: float, B: float, D: float, dt: float,
               out: Array) -> None:
     for i in range(v_s.shape[0]):
@@ -120,7 +120,7 @@ class KinematicCommand(NamedTuple):
     omega_r_dot: Array
 
 
-@kernel
+@entry
 def _kinematic(law: int, e_D: Array, e_L: Array, e_th: Array, v_s: Array, v: Array, w: Array,
                v_d: Array, w_d: Array, vdd: Array, wdd: Array, C1: float, C2: float,
                C3: float, A: float, B: float, D: float, out: Array) -> None:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from diffdrive._jit import kernel
+from diffdrive._jit import entry
 from diffdrive.control import kernels as k
 from diffdrive.control.backstepping import _flat
 from diffdrive.models.kernels import clip
@@ -21,7 +21,7 @@ from diffdrive.models.params import RobotParams
 Array = NDArray[np.float64]
 
 
-@kernel
+@entry
 def _torque(v_r: Array, w_r: Array, vrd: Array, wrd: Array, v: Array, w: Array, C4: float,
             C5: float, m: float, I: float, l: float, r: float, out: Array) -> None:
     for i in range(v_r.shape[0]):
@@ -45,7 +45,7 @@ def torque_law(v_r: ArrayLike, omega_r: ArrayLike, v_r_dot: ArrayLike, omega_r_d
     return out.reshape(*shape, 2)
 
 
-@kernel
+@entry
 def _clip_all(x: Array, limit: float, out: Array) -> None:
     for i in range(x.shape[0]):
         out[i] = clip(x[i], limit)

@@ -17,7 +17,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from diffdrive._jit import kernel
+from diffdrive._jit import B1, F8, I8, M2, V1, typed_kernel
 from diffdrive.angles import wrap
 from diffdrive.models.kernels import arc_step, wheels_to_body
 
@@ -33,7 +33,7 @@ MAX_ESCALATIONS = 6
 EULER_VELOCITY, ARC_WHEEL_RATES = 0, 1
 
 
-@kernel
+@typed_kernel(f"boolean({M2}, {I8}, {M2})")
 def cholesky(A: Array, n: int, L: Array) -> bool:
     """Lower Cholesky factor of A[:n, :n] (its lower triangle read) into L; False unless PD."""
     for i in range(n):
@@ -52,7 +52,7 @@ def cholesky(A: Array, n: int, L: Array) -> bool:
     return True
 
 
-@kernel
+@typed_kernel(f"void({M2}, {I8})")
 def symmetrize(A: Array, n: int) -> None:
     """A ← (A + Aᵀ)/2 in place."""
     for i in range(n):
@@ -62,7 +62,7 @@ def symmetrize(A: Array, n: int) -> None:
             A[j, i] = s
 
 
-@kernel
+@typed_kernel(f"boolean({M2}, {I8}, {I8})")
 def all_finite(A: Array, n: int, m: int) -> bool:
     for i in range(n):
         for j in range(m):
@@ -71,7 +71,7 @@ def all_finite(A: Array, n: int, m: int) -> bool:
     return True
 
 
-@kernel
+@typed_kernel(f"void({M2}, {I8}, {M2}, {I8})")
 def jacobi_eigen(A: Array, n: int, V: Array, vo: int) -> None:
     """Eigen-decomposition of the symmetric A[:n, :n] in place by cyclic Jacobi rotations: A
     becomes diag(λ), the eigenvectors (columns) go to V[vo:vo + n, 0:n]."""
@@ -116,7 +116,7 @@ def jacobi_eigen(A: Array, n: int, V: Array, vo: int) -> None:
                     V[vo + k, q] = s * vkp + c * vkq
 
 
-@kernel
+@typed_kernel(f"int64({M2}, {I8}, {M2})")
 def repair(A: Array, n: int, L: Array) -> int:
     """Symmetrise A in place and factor it into L; clip its eigenvalues if it is not PD.
 
@@ -151,7 +151,7 @@ def repair(A: Array, n: int, L: Array) -> int:
     return -1
 
 
-@kernel
+@typed_kernel(f"void({M2}, {I8}, {M2}, {M2})")
 def inverse_from_cholesky(L: Array, n: int, out: Array, tmp: Array) -> None:
     """(L Lᵀ)⁻¹ = L⁻ᵀ L⁻¹ into out; tmp (≥ n × n) holds L⁻¹."""
     for j in range(n):  # L⁻¹ column by column, forward substitution
@@ -172,7 +172,7 @@ def inverse_from_cholesky(L: Array, n: int, out: Array, tmp: Array) -> None:
             out[j, i] = acc
 
 
-@kernel
+@typed_kernel(f"int64({V1}, {M2}, {I8}, {F8}, {M2}, {M2}, {M2})")
 def merwe_points(x: Array, P: Array, n: int, c: float, L: Array, A: Array, X: Array) -> int:
     """Merwe scaled sigma points of (x, P) into X (2n + 1, ≥ n): X₀ = x, X_i = x + L_i,
     X_{n+i} = x − L_i, L the lower factor of c P with c = n + λ (Wan & van der Merwe 2000).
@@ -194,7 +194,7 @@ def merwe_points(x: Array, P: Array, n: int, c: float, L: Array, A: Array, X: Ar
     return rc
 
 
-@kernel
+@typed_kernel(f"void({M2}, {I8}, {I8}, {V1}, {B1}, {V1})")
 def points_mean(X: Array, S: int, n: int, Wm: Array, angles: NDArray[np.bool_],
                 out: Array) -> None:
     """Weighted mean of S points (S, ≥ n), centred on the first: X₀ + Σ_{s≥1} W_s (X_s − X₀)
@@ -218,7 +218,7 @@ def points_mean(X: Array, S: int, n: int, Wm: Array, angles: NDArray[np.bool_],
             out[i] = x0 + acc
 
 
-@kernel
+@typed_kernel(f"void({M2}, {I8}, {I8}, {V1}, {B1}, {M2})")
 def residuals(X: Array, S: int, n: int, mean: Array, angles: NDArray[np.bool_],
               out: Array) -> None:
     """out[s] = X[s] − mean, angle components wrapped."""
@@ -228,7 +228,7 @@ def residuals(X: Array, S: int, n: int, mean: Array, angles: NDArray[np.bool_],
             out[s, i] = wrap(d) if angles[i] else d
 
 
-@kernel
+@typed_kernel(f"void({I8}, {M2}, {I8}, {I8}, {F8}, {F8}, {F8}, {F8}, {F8}, {M2}, {I8})")
 def motion(model: int, X: Array, s: int, nw: int, u0: float, u1: float, l: float, r: float,
            dt: float, out: Array, o: int) -> None:
     """The pose filter's process model for the point X[s, 0:3] with process noise
@@ -256,7 +256,8 @@ def motion(model: int, X: Array, s: int, nw: int, u0: float, u1: float, l: float
         out[o, 0], out[o, 1], out[o, 2] = arc_step(X[s, 0], X[s, 1], X[s, 2], v, om, dt)
 
 
-@kernel
+@typed_kernel(f"int64({V1}, {M2}, {M2}, {M2}, {I8}, {I8}, {F8}, {F8}, {F8}, {F8}, {F8}, {F8}, "
+              f"{V1}, {V1}, {B1}, {V1}, {M2}, {M2}, {M2}, {M2}, {M2}, {V1})")
 def ukf_predict(x: Array, P: Array, Q: Array, Qw: Array, nw: int, model: int, u0: float,
                 u1: float, l: float, r: float, dt: float, c: float, Wm: Array, Wc: Array,
                 ang: NDArray[np.bool_], wk: Array, L: Array, A: Array, X: Array,
@@ -309,7 +310,22 @@ def ukf_predict(x: Array, P: Array, Q: Array, Qw: Array, nw: int, model: int, u0
     return 1 if (rc > 0 or rc2 > 0) else 0
 
 
-@kernel
+@typed_kernel(f"Tuple((int64, float64))({M2}, {I8}, {M2}, {M2}, {M2}, {V1})")
+def _inverse_and_nis(Sm: Array, m: int, Sinv: Array, L: Array, tmp: Array,
+                     y: Array) -> tuple[int, float]:
+    rc = repair(Sm, m, L)
+    if rc < 0:
+        return -1, math.nan
+    inverse_from_cholesky(L, m, Sinv, tmp)
+    nis = 0.0
+    for i in range(m):
+        for j in range(m):
+            nis += y[i] * Sinv[i, j] * y[j]
+    return rc, nis
+
+
+@typed_kernel(f"Tuple((int64, float64))({V1}, {M2}, {I8}, {I8}, {M2}, {I8}, {V1}, {M2}, {V1}, "
+              f"{V1}, {B1}, {B1}, {V1}, {M2}, {M2}, {V1}, {M2}, {M2}, {M2}, {M2}, {M2})")
 def ukf_innovation(x: Array, X: Array, S: int, n: int, Z: Array, m: int, z: Array,
                    R: Array, Wm: Array, Wc: Array, ang_x: NDArray[np.bool_],
                    ang_z: NDArray[np.bool_], zhat: Array, dX: Array, dZ: Array, y: Array,
@@ -338,21 +354,8 @@ def ukf_innovation(x: Array, X: Array, S: int, n: int, Z: Array, m: int, z: Arra
     return _inverse_and_nis(Sm, m, Sinv, L, tmp, y)
 
 
-@kernel
-def _inverse_and_nis(Sm: Array, m: int, Sinv: Array, L: Array, tmp: Array,
-                     y: Array) -> tuple[int, float]:
-    rc = repair(Sm, m, L)
-    if rc < 0:
-        return -1, math.nan
-    inverse_from_cholesky(L, m, Sinv, tmp)
-    nis = 0.0
-    for i in range(m):
-        for j in range(m):
-            nis += y[i] * Sinv[i, j] * y[j]
-    return rc, nis
-
-
-@kernel
+@typed_kernel(f"Tuple((int64, float64))({M2}, {I8}, {M2}, {I8}, {M2}, {V1}, {M2}, {M2}, {M2}, "
+              f"{M2}, {M2})")
 def linear_innovation(P: Array, n: int, H: Array, m: int, R: Array, y: Array, Sm: Array,
                       Sinv: Array, C: Array, L: Array, tmp: Array) -> tuple[int, float]:
     """Innovation covariance of a (linearised) update: C = P Hᵀ, S = H C + R, its inverse and
@@ -372,7 +375,7 @@ def linear_innovation(P: Array, n: int, H: Array, m: int, R: Array, y: Array, Sm
     return _inverse_and_nis(Sm, m, Sinv, L, tmp, y)
 
 
-@kernel
+@typed_kernel(f"void({M2}, {I8}, {M2}, {I8}, {M2})")
 def gain(C: Array, n: int, Sinv: Array, m: int, K: Array) -> None:
     """K = C S⁻¹ (n × m)."""
     for i in range(n):
@@ -383,7 +386,7 @@ def gain(C: Array, n: int, Sinv: Array, m: int, K: Array) -> None:
             K[i, j] = acc
 
 
-@kernel
+@typed_kernel(f"int64({V1}, {M2}, {I8}, {M2}, {M2}, {I8}, {V1}, {I8}, {M2}, {M2})")
 def correct_unscented(x: Array, P: Array, n: int, K: Array, C: Array, m: int, y: Array,
                       angle_index: int, A: Array, L: Array) -> int:
     """x ← x + K y, P ← P − K Cᵀ (repaired if needed); the angle component wrapped."""
@@ -412,7 +415,7 @@ def correct_unscented(x: Array, P: Array, n: int, K: Array, C: Array, m: int, y:
     return rc
 
 
-@kernel
+@typed_kernel(f"int64({V1}, {M2}, {I8}, {M2}, {M2}, {M2}, {I8}, {V1}, {I8}, {M2}, {M2}, {M2})")
 def correct_joseph(x: Array, P: Array, n: int, K: Array, H: Array, R: Array, m: int,
                    y: Array, angle_index: int, A: Array, B: Array, L: Array) -> int:
     """x ← x + K y, P ← (I − K H) P (I − K H)ᵀ + K R Kᵀ (Joseph form, repaired if needed)."""
@@ -453,7 +456,8 @@ def correct_joseph(x: Array, P: Array, n: int, K: Array, H: Array, R: Array, m: 
     return repair(P, n, L)
 
 
-@kernel
+@typed_kernel(f"int64({V1}, {M2}, {M2}, {M2}, {I8}, {F8}, {F8}, {F8}, {F8}, {F8}, {M2}, {M2}, "
+              f"{M2})")
 def ekf_predict(x: Array, P: Array, F: Array, Q: Array, model: int, u0: float, u1: float,
                 l: float, r: float, dt: float, A: Array, L: Array, tmp: Array) -> int:
     """EKF time update in place: x ← f(x, u), P ← F P Fᵀ + Q with F = ∂f/∂x at the posterior
@@ -488,7 +492,7 @@ def ekf_predict(x: Array, P: Array, F: Array, Q: Array, model: int, u0: float, u
     return rc
 
 
-@kernel
+@typed_kernel(f"float64({V1}, {M2}, {I8}, {M2}, {M2}, {M2})")
 def nees(e: Array, P: Array, n: int, L: Array, tmp: Array, Pinv: Array) -> float:
     """eᵀ P⁻¹ e (NaN if P is not positive definite)."""
     for i in range(n):

@@ -11,7 +11,7 @@ import numpy as np
 from numba import guvectorize
 from numpy.typing import ArrayLike, NDArray
 
-from diffdrive._jit import kernel
+from diffdrive._jit import entry
 from diffdrive.models import kernels as k
 from diffdrive.models.params import RobotParams
 
@@ -23,7 +23,7 @@ def _accel(tau, m, I, l, r, out):  # type: ignore[no-untyped-def]
     out[0], out[1] = k.acceleration(tau[0], tau[1], m, I, l, r)
 
 
-@kernel
+@entry
 def _torques(a_v: Array, a_w: Array, m: float, I: float, l: float, r: float,
              out: Array) -> None:
     for i in range(a_v.shape[0]):

@@ -11,7 +11,7 @@ import numpy as np
 from numba import guvectorize
 from numpy.typing import ArrayLike, NDArray
 
-from diffdrive._jit import kernel
+from diffdrive._jit import entry
 from diffdrive.models import kernels as k
 from diffdrive.models.params import RobotParams
 
@@ -44,7 +44,7 @@ def _limit(V, l, r, rate_max, out):  # type: ignore[no-untyped-def]
     out[0], out[1] = k.limit_wheel_rates(V[0], V[1], l, r, rate_max)
 
 
-@kernel
+@entry
 def _arc_jac(th: Array, v: Array, w: Array, dt: float, F: Array, G: Array) -> None:
     for i in range(th.shape[0]):
         k.arc_jacobians(th[i], v[i], w[i], dt, F[i], G[i])

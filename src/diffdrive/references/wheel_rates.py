@@ -12,12 +12,12 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from diffdrive._jit import kernel
+from diffdrive._jit import entry
 from diffdrive.models.kernels import arc_step, clip, wheels_to_body
 from diffdrive.references.base import Array, Reference, RefState
 
 
-@kernel
+@entry
 def _integrate(x0: float, y0: float, th0: float, v: Array, w: Array, dt: float,
                out: Array) -> None:
     """out[k] = the pose after k arc steps of (v[j], ω[j]) held over [j dt, (j+1) dt)."""
@@ -28,7 +28,7 @@ def _integrate(x0: float, y0: float, th0: float, v: Array, w: Array, dt: float,
         out[k, 0], out[k, 1], out[k, 2] = x, y, th
 
 
-@kernel
+@entry
 def _clip_all(a: Array, lim: float) -> None:
     for k in range(a.shape[0]):
         a[k] = clip(a[k], lim)
@@ -109,7 +109,7 @@ class WheelRateProgramme(Reference):
         return 0.0
 
 
-@kernel
+@entry
 def _body_all(left: Array, right: Array, l: float, r: float, v: Array, w: Array) -> None:
     for k in range(left.shape[0]):
         v[k], w[k] = wheels_to_body(left[k], right[k], l, r)

@@ -13,7 +13,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from diffdrive._jit import kernel
+from diffdrive._jit import entry, kernel
 from diffdrive.models.kernels import body_to_wheels
 
 Array = NDArray[np.float64]
@@ -325,7 +325,7 @@ def measure(kind: int, sp: SensorParams, rp: RangeParams, l: float, r: float, po
     return nb
 
 
-@kernel
+@entry
 def readings(values: Array, sigma: Array, eps: Array, out: Array) -> None:
     """:func:`reading` over (N, D) values with per-component σ (D,)."""
     for i in range(values.shape[0]):
@@ -333,7 +333,7 @@ def readings(values: Array, sigma: Array, eps: Array, out: Array) -> None:
             out[i, j] = reading(values[i, j], sigma[j], eps[i, j])
 
 
-@kernel
+@entry
 def range_readings(rho: Array, eps: Array, sigma_abs: float, sigma_rel: float,
                    max_range: float, out: Array) -> None:
     """:func:`range_reading` over (M,) ranges."""
@@ -341,7 +341,7 @@ def range_readings(rho: Array, eps: Array, sigma_abs: float, sigma_rel: float,
         out[i] = range_reading(rho[i], eps[i], sigma_abs, sigma_rel, max_range)
 
 
-@kernel
+@entry
 def ray_casts(ox: Array, oy: Array, angle: Array, starts: Array, ends: Array, lengths: Array,
               normals: Array, tol: float, dist: Array, seg: NDArray[np.int64],
               jac: Array) -> None:
@@ -354,7 +354,7 @@ def ray_casts(ox: Array, oy: Array, angle: Array, starts: Array, ends: Array, le
                               jac[i])
 
 
-@kernel
+@entry
 def contains_all(px: Array, py: Array, starts: Array, ends: Array, lengths: Array,
                  include_boundary: bool, atol: float, out: NDArray[np.bool_]) -> None:
     """:func:`contains` over M points."""

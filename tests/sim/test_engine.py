@@ -1,0 +1,93 @@
+"""The one driver: every preset and every feature on the compiled loop, and what it reports."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from diffdrive.cli import main
+from diffdrive.scenario import load_scenario, preset_names
+from diffdrive.sim.engine import simulate
+
+
+@pytest.mark.parametrize("name", preset_names())
+def test_every_preset_runs_on_the_compiled_loop(name, tmp_path):
+    """`diffdrive run` on each shipped preset (shortened to 1 s) ends ok on the one engine."""
+    s = load_scenario(name, ["duration=1"])
+    r = simulate(s)
+    assert r.engine == "compiled"
+    assert r.status[0] in ("ok", "left_arena"), r.reasons
+    out = tmp_path / name
+    assert main(["run", name, "--set", "duration=1", "--out", str(out), "--quiet"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["status"] == str(r.status[0])
+
+
+def test_every_feature_scenario_exercises_every_feature():
+    """The every-feature preset: range finders on a polygon, the gyro in the KF, dropouts,
+    bursts, outliers, the NIS gate, a stuck wheel and a slip episode, all on, all counted."""
+    s = load_scenario("every-feature")
+    assert s.arena is not None and s.arena.kind == "polygon"
+    assert s.sensors.ranges.enabled and s.sensors.gyro.enabled
+    assert s.estimation.gate_prob is not None and s.robot.faults.stuck and s.robot.faults.slip
+    r = simulate(s, seeds=list(range(8)))
+    assert r.engine == "compiled"
+    assert (r.status == "ok").all(), r.reasons
+    m = r.metrics
+    assert (m["dropouts"] > 0).all() and (m["outliers_injected"] > 0).all()
+    assert (m["gate_rejections"] > 0).all()
+    assert np.isfinite(m["rmse_estimation_position_m"]).all()
+    # the stuck left wheel (9.5-9.6 s): the true ω jumps while v drops (pivot on the wheel)
+    tr = r.member_trajectory(0)
+    k = int(round(9.55 / s.dt))
+    assert abs(tr["omega"][k]) > 10 * abs(tr["omega"][k - 100])
+
+
+def _without_faults(s, **estimation):
+    """The scenario with no sensor or plant faults and the estimation keys changed."""
+    nof = s.sensors.encoders.faults.model_construct()
+    sens = s.sensors.model_copy(update={k: getattr(s.sensors, k).model_copy(
+        update={"faults": nof}) for k in ("encoders", "gyro", "pose", "ranges")})
+    robot = s.robot.model_copy(update={"faults": s.robot.faults.model_copy(
+        update={"slip": [], "stuck": []})})
+    return s.model_copy(update={"robot": robot, "sensors": sens, "estimation":
+                                s.estimation.model_copy(update=estimation)})
+
+
+@pytest.mark.parametrize("pose_filter", ["ukf", "ekf"])
+@pytest.mark.parametrize("pose_sensor", [True, False])
+def test_range_finders_in_a_polygon_are_consistent(pose_filter, pose_sensor):
+    """Four beams on the pentagon of the every-feature preset, the gyro in the KF, no faults:
+    over 20 runs the mean NEES lies in the χ²(3) band of the run average and the mean NIS of
+    the primary sensor in its χ²(dof) band (the pose sensor's 3, or the ranges' 4 when the pose
+    sensor is off). Measured: NEES 3.27 / 2.63, NIS 3.04 / 4.07."""
+    from scipy.stats import chi2
+
+    base = _without_faults(load_scenario("every-feature"), gate_prob=None,
+                           pose_filter=pose_filter)
+    s = base.model_copy(update={"sensors": base.sensors.model_copy(update={
+        "pose": base.sensors.pose.model_copy(update={"enabled": pose_sensor})})})
+    n = 20
+    r = simulate(s, seeds=list(range(n)))
+    assert (r.status == "ok").all()
+    dof = r.extras["consistency"]["nis_dof"]
+    assert dof == (3 if pose_sensor else 4)
+    for key, d in (("nees_mean", 3), ("nis_mean", dof)):
+        lo, hi = chi2.ppf([0.025, 0.975], d * n) / n
+        assert lo < r.metrics[key].mean() < hi, (key, r.metrics[key].mean(), lo, hi)
+
+
+def test_gyro_and_wheel_rate_encoders_feed_the_velocity_kf():
+    """With the encoders off, the KF on V still converges on the gyro and wheel-rate
+    encoders: its ω̂ error is a fraction of the gyro's σ, and switching them off too leaves V̂
+    open loop, with a far larger error."""
+    base = ["duration=3", "sensors.encoders.enabled=false"]
+    on = simulate(load_scenario("paper-straight-ukf", [*base, "sensors.gyro.enabled=true",
+                                                       "sensors.wheel_rates.enabled=true"]),
+                  seeds=[4])
+    off = simulate(load_scenario("paper-straight-ukf", base), seeds=[4])
+    err_on = np.abs(on.trajectories["omega_hat"][:, 0] - on.trajectories["omega"][:, 0])
+    err_off = np.abs(off.trajectories["omega_hat"][:, 0] - off.trajectories["omega"][:, 0])
+    assert err_on[100:].mean() < 0.01
+    assert err_off[100:].mean() > 5 * err_on[100:].mean()
