@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from diffdrive.scenario import load_scenario
-from diffdrive.sim.engine import simulate
 from diffdrive.sim.build import noise_dim
+from diffdrive.sim.engine import simulate
 from diffdrive.sim.noise import NoiseStream, derive_seeds
 
 
