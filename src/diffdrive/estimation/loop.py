@@ -494,15 +494,16 @@ def ekf_predict(x: Array, P: Array, F: Array, Q: Array, model: int, u0: float, u
 
 @typed_kernel(f"float64({V1}, {M2}, {I8}, {M2}, {M2}, {M2})")
 def nees(e: Array, P: Array, n: int, L: Array, tmp: Array, Pinv: Array) -> float:
-    """eᵀ P⁻¹ e (NaN if P is not positive definite)."""
-    for i in range(n):
-        for j in range(n):
-            tmp[i, j] = P[i, j]
-    if not cholesky(tmp, n, L):
+    """eᵀ P⁻¹ e = |L⁻¹ e|² with P = L Lᵀ, by forward substitution (NaN if P is not positive
+    definite). tmp, Pinv: unused scratch, kept for the signature's callers."""
+    if not cholesky(P, n, L):
         return math.nan
-    inverse_from_cholesky(L, n, Pinv, tmp)
     acc = 0.0
-    for i in range(n):
-        for j in range(n):
-            acc += e[i] * Pinv[i, j] * e[j]
+    for i in range(n):  # w = L⁻¹ e, row by row; tmp[0] holds w
+        s = e[i]
+        for k in range(i):
+            s -= L[i, k] * tmp[0, k]
+        w = s / L[i, i]
+        tmp[0, i] = w
+        acc += w * w
     return acc
