@@ -21,7 +21,7 @@ def wrap(a: float) -> float:
     The two folds catch the last-bit roundings of the product that would land on −π or just
     above π.
     """
-    w = a + math.floor((math.pi - a) * _INV_TWO_PI) * TWO_PI
+    w = a + np.floor((math.pi - a) * _INV_TWO_PI) * TWO_PI  # float floor: math.floor is int
     if w <= -math.pi:
         w += TWO_PI
     elif w > math.pi:

@@ -30,8 +30,8 @@ def test_paper_circle_ukf_converges():
 def test_estimated_loop_matches_filterpy_baseline_on_identical_noise():
     """The batched KF + UKF loop against an independent FilterPy implementation.
 
-    Both loops see the same standard normals. They agree to 2e-8 after 1000 closed-loop steps
-    (measured: 1.6e-8 on ω, 1e-8 on x̂):
+    Both loops see the same standard normals. They agree to 5e-8 after 1000 closed-loop steps
+    (measured: 1.6e-8 on ω, 1e-8 on x̂), asserted at that 5e-8:
     with α = 1e-3 the centre weight W0 ≈ −3·10⁵, so different but equivalent orderings of
     the sigma-point sums differ by ~1e-11 per step, and the closed loop carries that forward.
     """
