@@ -35,7 +35,40 @@ EULER_VELOCITY, ARC_WHEEL_RATES = 0, 1
 
 @typed_kernel(f"boolean({M2}, {I8}, {M2})")
 def cholesky(A: Array, n: int, L: Array) -> bool:
-    """Lower Cholesky factor of A[:n, :n] (its lower triangle read) into L; False unless PD."""
+    """Lower Cholesky factor of A[:n, :n] (its lower triangle read) into L; False unless PD.
+
+    n ≤ 3 (the pose, V and most measurements) take the same formulas written out, without the
+    loops' bookkeeping: the loop spends a fifth of its time here.
+    """
+    if n <= 3:
+        d0 = A[0, 0]
+        if not d0 > 0.0:  # also NaN
+            return False
+        l00 = math.sqrt(d0)
+        L[0, 0] = l00
+        if n == 1:
+            return True
+        l10 = A[1, 0] / l00
+        d1 = A[1, 1] - l10 * l10
+        if not d1 > 0.0:
+            return False
+        l11 = math.sqrt(d1)
+        L[0, 1] = 0.0
+        L[1, 0] = l10
+        L[1, 1] = l11
+        if n == 2:
+            return True
+        l20 = A[2, 0] / l00
+        l21 = (A[2, 1] - l20 * l10) / l11
+        d2 = A[2, 2] - l20 * l20 - l21 * l21
+        if not d2 > 0.0:
+            return False
+        L[0, 2] = 0.0
+        L[1, 2] = 0.0
+        L[2, 0] = l20
+        L[2, 1] = l21
+        L[2, 2] = math.sqrt(d2)
+        return True
     for i in range(n):
         for j in range(i + 1):
             s = A[i, j]
