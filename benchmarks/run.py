@@ -13,7 +13,7 @@ row, so that a row can be rerun alone):
 3. the JAX loop (``baseline_jax.py``) on the same sweep, one core (the child pins itself to
    CPU 0 with ``sched_setaffinity``, as ``taskset -c 0`` does) and all cores, when jax is
    importable;
-4. a scenario with every feature on (``benchmarks/every_feature.toml``): one warm single run
+4. a scenario with every feature on (the preset ``every-feature``): one warm single run
    and µs per robot-step at N = 10 000;
 5. ``diffdrive study pset-trials --runs 50``, whole-process wall time;
 6. cold start: import and the first ``simulate`` call with an empty numba cache
@@ -48,7 +48,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = "paper-straight-ukf"
 LIKE_FOR_LIKE = "sensors.pose.rate_hz=100"  # pose UKF update every step, as in the baseline
-EVERY_FEATURE = "benchmarks/every_feature.toml"
+EVERY_FEATURE = "every-feature"  # the shipped preset
 DEFAULT_JSON = ROOT / "benchmarks" / "results.json"
 FULL_SIZES = (1, 100, 1000, 10000)
 QUICK_SIZES = (1, 100, 1000)
