@@ -45,7 +45,7 @@ class NoiseStream:
         self.initial: NDArray[np.float64] = np.stack(
             [g.standard_normal(INITIAL_DIM) for g in self.gens]) if n else np.zeros((0, 8))
         per_step = max(1, n * max(dim, 1) * 8)
-        self.chunk = int(max(1, min(steps, max_chunk_bytes // per_step, 500)))
+        self.chunk = int(max(1, min(steps, max_chunk_bytes // per_step, 4096)))
         self._buf = np.zeros((n, 0, dim))
         self._pos = 0
         self._drawn = 0
