@@ -86,6 +86,10 @@ BAD = [
     (["--set", "duration=0.001"], "duration"),
     (["--set", "robot.mode=kinematic"], "robot.mode"),
     (["--set", "nokey"], "nokey"),
+    # the wheel-rate reference: its keys are named without the union's tag
+    (["--set", "reference.kind=wheel_rates"], "unknown key 'reference.start'; known keys here"),
+    (["--set", "reference={kind='wheel_rates', tims=[0, 1]}"], "did you mean 'reference.times'"),
+    (["--set", "reference={kind='wheel_rates'}"], "controller.kinematic = \"feedforward\""),
 ]
 
 

@@ -73,7 +73,8 @@ def _suggest(loc: tuple[str, ...], data: dict[str, Any]) -> str:
         kind = data.get("reference", {}).get("kind", "line")
         models: dict[str, type[BaseModel]] = {
             "line": schema.LineReference, "circle": schema.CircleReference,
-            "figure8": schema.Figure8Reference, "waypoints": schema.WaypointReference}
+            "figure8": schema.Figure8Reference, "waypoints": schema.WaypointReference,
+            "wheel_rates": schema.WheelRateReference}
         model: type[BaseModel] | None = models.get(kind)
     else:
         model = _model_at(parent)
@@ -90,7 +91,7 @@ def _format_error(source: str, err: Any, data: dict[str, Any]) -> str:
     loc = tuple(str(p) for p in err["loc"])
     # drop the discriminator tag pydantic puts in the location of a tagged union
     if len(loc) >= 2 and loc[0] == "reference" and loc[1] in {"line", "circle", "figure8",
-                                                                "waypoints"}:
+                                                                "waypoints", "wheel_rates"}:
         loc = (loc[0], *loc[2:])
     key = ".".join(loc) if loc else "(top level)"
     value = err.get("input")
