@@ -20,9 +20,13 @@ def kernel(f: F) -> F:
     """``numba.njit`` with the on-disk cache and numpy's float semantics (x/0 → inf, no raise),
     and without reference counting: a kernel computes on the arrays it is given, in place, and
     allocates nothing. The atomic increments and decrements of array references that numba
-    emits otherwise cost more than the small algebra of one member's step."""
+    emits otherwise cost more than the small algebra of one member's step.
+
+    Every kernel keeps its CPython wrapper, so that it can be called from Python too (without
+    one, a call from Python crashes the interpreter); the wrappers cost about 3 s of the first
+    compile."""
     opts: dict[str, Any] = {"cache": True, "error_model": "numpy", "_nrt": False,
-                            "no_cpython_wrapper": True, "no_cfunc_wrapper": True}
+                            "no_cfunc_wrapper": True}
     return cast(F, numba.njit(**opts)(f))
 
 
@@ -33,7 +37,7 @@ def typed_kernel(signature: str) -> Callable[[F], F]:
 
     def deco(f: F) -> F:
         opts: dict[str, Any] = {"cache": True, "error_model": "numpy", "_nrt": False,
-                                "no_cpython_wrapper": True, "no_cfunc_wrapper": True}
+                                "no_cfunc_wrapper": True}
         return cast(F, numba.njit(signature, **opts)(f))
 
     return deco
@@ -48,11 +52,9 @@ F8 = "float64"
 
 
 def entry(f: F) -> F:
-    """:func:`kernel` that Python calls: the batched loops over a layer's kernels. Plain
-    kernels get no CPython wrapper, whose unboxing code for NamedTuple arguments costs more
-    compile time than the kernel itself."""
-    opts: dict[str, Any] = {"cache": True, "error_model": "numpy", "_nrt": False}
-    return cast(F, numba.njit(**opts)(f))
+    """:func:`kernel` meant to be called from Python: the batched loops over a layer's
+    kernels (the same compilation; the name says what the function is for)."""
+    return kernel(f)
 
 
 def allocating_kernel(f: F) -> F:

@@ -186,7 +186,31 @@ def repair(A: Array, n: int, L: Array) -> int:
 
 @typed_kernel(f"void({M2}, {I8}, {M2}, {M2})")
 def inverse_from_cholesky(L: Array, n: int, out: Array, tmp: Array) -> None:
-    """(L Lᵀ)⁻¹ = L⁻ᵀ L⁻¹ into out; tmp (≥ n × n) holds L⁻¹."""
+    """(L Lᵀ)⁻¹ = L⁻ᵀ L⁻¹ into out; tmp (≥ n × n) holds L⁻¹ (n ≤ 3 written out, as in
+    :func:`cholesky`)."""
+    if n <= 3:
+        a = 1.0 / L[0, 0]  # L⁻¹ = [[a, 0, 0], [b, c, 0], [d, e, f]]
+        if n == 1:
+            out[0, 0] = a * a
+            return
+        c = 1.0 / L[1, 1]
+        b = -L[1, 0] * a * c
+        if n == 2:
+            out[0, 0] = a * a + b * b
+            out[0, 1] = b * c
+            out[1, 0] = b * c
+            out[1, 1] = c * c
+            return
+        f = 1.0 / L[2, 2]
+        e = -L[2, 1] * c * f
+        d = -(L[2, 0] * a + L[2, 1] * b) * f
+        out[0, 0] = a * a + b * b + d * d
+        out[1, 1] = c * c + e * e
+        out[2, 2] = f * f
+        out[0, 1] = out[1, 0] = b * c + d * e
+        out[0, 2] = out[2, 0] = d * f
+        out[1, 2] = out[2, 1] = e * f
+        return
     for j in range(n):  # L⁻¹ column by column, forward substitution
         for i in range(n):
             if i < j:
