@@ -30,13 +30,14 @@ OPTION = "--no-budget"
 #: Seconds a command may take by the estimate.
 TIME_LIMIT_S = 86_400.0
 
-#: Seconds per robot-step per core (conservative: the compiled kernel measures ~0.4 µs on two
-#: cores with estimation, the numpy engine ~1.5 µs at large N; docs/performance.md).
+#: Seconds per robot-step per core (conservative: the compiled loop measures about 1.7 µs per
+#: core with estimation and the pose UKF at every step, about 0.2 µs without;
+#: docs/performance.md).
 COST_ESTIMATION_S = 5e-6
 COST_TRUE_STATE_S = 2e-6
 
-#: Bytes of state per member, metrics and random generators included (measured ~4.1 kB with
-#: estimation and ~2.3 kB without, numpy engine, peak).
+#: Bytes of state per member, metrics and random generators included (conservative: 10⁴
+#: members with estimation add about 78 MB of peak RSS, one 64 MB chunk of normals included).
 MEMBER_BYTES_ESTIMATION = 8192
 MEMBER_BYTES_TRUE_STATE = 4096
 
