@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from diffdrive.scenario.schema import Scenario
+from diffdrive.sensors.kernels import SENSOR_KINDS
 from diffdrive.sim import loop
 from diffdrive.sim.build import (
     any_faults,
@@ -309,6 +310,8 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
                 "nees_avg": np.where(nees_n > 0, nees_t / np.maximum(nees_n, 1), np.nan),
                 "nis_avg": np.where(nis_n > 0, nis_t / np.maximum(nis_n, 1), np.nan),
                 "runs": int(nees_n.max()), "nees_dof": 3, "nis_dof": int(dof),
+                "nis_sensor": (SENSOR_KINDS[lp.est.primary] if lp.est.primary >= 0
+                               else "none"),
                 "nees_runs": nees_n, "nis_runs": nis_n}
     if env is not None:
         extras["envelope"] = env

@@ -61,10 +61,11 @@ def write_consistency_figure(path: Path, t: Any, summary: dict[str, Any],
     from diffdrive.viz.study_figures import plot_consistency
 
     cs = summary["consistency"]
-    plot_consistency(t, {"NEES (pose, 3 dof)": c["nees_avg"], "NIS (pose sensor, 3 dof)":
-                         c["nis_avg"]},
+    # the NIS is the primary pose-filter sensor's: the pose sensor, else the ranges or heading
+    nis = f"NIS ({c.get('nis_sensor', 'pose')}, {c['nis_dof']} dof)"
+    plot_consistency(t, {"NEES (pose, 3 dof)": c["nees_avg"], nis: c["nis_avg"]},
                      {"NEES (pose, 3 dof)": tuple(cs["nees"]["band_95"]),
-                      "NIS (pose sensor, 3 dof)": tuple(cs["nis"]["band_95"])}, path,
+                      nis: tuple(cs["nis"]["band_95"])}, path,
                      f"consistency over {cs['runs']} runs")
 
 
