@@ -231,10 +231,12 @@ def test_paper_straight_ekf():
 
 def test_paper_straight_ukf_alpha_one_agrees_to_rounding():
     """The same loop with α = 1 (no large weights), and per-member initial poses given to
-    simulate: tolerance 1e-12 (observed 6.5e-14), which shows that the looser UKF tolerances
-    are the α = 1e-3 magnification and nothing else."""
+    simulate: tolerance 5e-12 (observed 1.2e-12, on lyapunov_max_increase), which shows that
+    the looser UKF tolerances are the α = 1e-3 magnification and nothing else. (The engine
+    takes the circular mean of symmetric sigma points as their centre, exactly; the oracle
+    evaluates the atan2 form, equal up to rounding.)"""
     scn = scenario("paper-straight-ukf", "duration=2", "estimation.alpha=1.0")
-    check(scn, [0, 1], 1e-12, initial_poses=np.array([[0.0, 3.0, 0.0], [0.5, 3.5, 0.2]]))
+    check(scn, [0, 1], 5e-12, initial_poses=np.array([[0.0, 3.0, 0.0], [0.5, 3.5, 0.2]]))
 
 
 def test_paper_circle_ukf_gyro_wheel_rates_heading():

@@ -313,6 +313,43 @@ def motion(model: int, X: Array, s: int, nw: int, u0: float, u1: float, l: float
         out[o, 0], out[o, 1], out[o, 2] = arc_step(X[s, 0], X[s, 1], X[s, 2], v, om, dt)
 
 
+@typed_kernel(f"void({V1}, {M2}, {F8}, {F8}, {F8}, {V1}, {M2}, {M2}, {V1})")
+def _euler_symmetric(x: Array, L: Array, u0: float, u1: float, dt: float, Wm: Array, X: Array,
+                     Y: Array, m_out: Array) -> None:
+    """:func:`motion` (EULER_VELOCITY, no noise) of the 7 Merwe points of the pose, and their
+    mean, by two identities of the symmetric points X_{1+k}, X_{4+k} = x ± L_k:
+
+    - their headings are θ₀ ± δ_k with δ_k = L[2, k], so cos and sin follow by angle addition
+      from those of θ₀ and δ_k (4 sincos instead of 7);
+    - the moved headings θ₀ ± δ_k + dt ω are symmetric about θ₀ + dt ω, so their circular mean
+      is exactly that (Σ W sin(±δ_k) = 0): no trigonometry for the mean.
+    """
+    c0 = math.cos(x[2])
+    s0 = math.sin(x[2])
+    a = dt * u0
+    b = dt * u1
+    Y[0, 0] = X[0, 0] + a * c0
+    Y[0, 1] = X[0, 1] + a * s0
+    Y[0, 2] = X[0, 2] + b
+    for k in range(3):
+        ck = math.cos(L[2, k])
+        sk = math.sin(L[2, k])
+        p = 1 + k
+        q = 4 + k
+        Y[p, 0] = X[p, 0] + a * (c0 * ck - s0 * sk)  # cos(θ₀ + δ)
+        Y[p, 1] = X[p, 1] + a * (s0 * ck + c0 * sk)  # sin(θ₀ + δ)
+        Y[p, 2] = X[p, 2] + b
+        Y[q, 0] = X[q, 0] + a * (c0 * ck + s0 * sk)  # cos(θ₀ − δ)
+        Y[q, 1] = X[q, 1] + a * (s0 * ck - c0 * sk)  # sin(θ₀ − δ)
+        Y[q, 2] = X[q, 2] + b
+    for i in range(2):  # linear components: the centred weighted mean of points_mean
+        acc = 0.0
+        for s in range(1, 7):
+            acc += Wm[s] * (Y[s, i] - Y[0, i])
+        m_out[i] = Y[0, i] + acc
+    m_out[2] = wrap(Y[0, 2])
+
+
 @typed_kernel(f"int64({V1}, {M2}, {M2}, {M2}, {I8}, {I8}, {F8}, {F8}, {F8}, {F8}, {F8}, {F8}, "
               f"{V1}, {V1}, {B1}, {V1}, {M2}, {M2}, {M2}, {M2}, {M2}, {V1})")
 def ukf_predict(x: Array, P: Array, Q: Array, Qw: Array, nw: int, model: int, u0: float,
@@ -344,9 +381,12 @@ def ukf_predict(x: Array, P: Array, Q: Array, Qw: Array, nw: int, model: int, u0
     rc = merwe_points(wk, D, n, c, L, A, X)
     if rc < 0:
         return rc
-    for s in range(S):
-        motion(model, X, s, nw, u0, u1, l, r, dt, Y, s)
-    points_mean(Y, S, 3, Wm, ang, m_out)
+    if nw == 0 and model == EULER_VELOCITY:
+        _euler_symmetric(x, L, u0, u1, dt, Wm, X, Y, m_out)
+    else:
+        for s in range(S):
+            motion(model, X, s, nw, u0, u1, l, r, dt, Y, s)
+        points_mean(Y, S, 3, Wm, ang, m_out)
     if not (math.isfinite(m_out[0]) and math.isfinite(m_out[1]) and math.isfinite(m_out[2])):
         return -1
     residuals(Y, S, 3, m_out, ang, D)
@@ -382,15 +422,32 @@ def _inverse_and_nis(Sm: Array, m: int, Sinv: Array, L: Array, tmp: Array,
 
 
 @typed_kernel(f"Tuple((int64, float64))({V1}, {M2}, {I8}, {I8}, {M2}, {I8}, {V1}, {M2}, {V1}, "
-              f"{V1}, {B1}, {B1}, {V1}, {M2}, {M2}, {V1}, {M2}, {M2}, {M2}, {M2}, {M2})")
+              f"{V1}, {B1}, {B1}, {V1}, {M2}, {M2}, {V1}, {M2}, {M2}, {M2}, {M2}, {M2}, "
+              f"boolean)")
 def ukf_innovation(x: Array, X: Array, S: int, n: int, Z: Array, m: int, z: Array,
                    R: Array, Wm: Array, Wc: Array, ang_x: NDArray[np.bool_],
                    ang_z: NDArray[np.bool_], zhat: Array, dX: Array, dZ: Array, y: Array,
-                   Sm: Array, Sinv: Array, C: Array, L: Array, tmp: Array) -> tuple[int, float]:
+                   Sm: Array, Sinv: Array, C: Array, L: Array, tmp: Array,
+                   symmetric: bool) -> tuple[int, float]:
     """Innovation of an unscented update from points X (S, n) around x and their measurements
     Z (S, m): ẑ, y = z − ẑ, S = Σ W_c (Z − ẑ)(Z − ẑ)ᵀ + R and its inverse, the cross-covariance
-    C = Σ W_c (X − x)(Z − ẑ)ᵀ. Returns (repair code of S, NIS = yᵀ S⁻¹ y)."""
-    points_mean(Z, S, m, Wm, ang_z, zhat)
+    C = Σ W_c (X − x)(Z − ẑ)ᵀ. Returns (repair code of S, NIS = yᵀ S⁻¹ y).
+
+    ``symmetric``: the measured angles of the points are symmetric about the first point's (a
+    heading measured directly from Merwe points), so their circular mean is that angle itself
+    (Σ W sin(±δ) = 0), computed without trigonometry.
+    """
+    if symmetric:
+        for i in range(m):
+            if ang_z[i]:
+                zhat[i] = wrap(Z[0, i])
+            else:  # the centred weighted mean of points_mean
+                acc = 0.0
+                for s in range(1, S):
+                    acc += Wm[s] * (Z[s, i] - Z[0, i])
+                zhat[i] = Z[0, i] + acc
+    else:
+        points_mean(Z, S, m, Wm, ang_z, zhat)
     residuals(Z, S, m, zhat, ang_z, dZ)
     residuals(X, S, n, x, ang_x, dX)
     for i in range(m):

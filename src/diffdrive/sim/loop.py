@@ -351,7 +351,7 @@ def _pose_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Array, 
             points_mean(Z, 7, mu, Wm, angm, zhat)
         _noise(kind, rp, sp, mu, zhat, idx, R)
         rc, nis = ukf_innovation(x, X, 7, 3, Z, mu, z, R, Wm, Wc, w.ang3, angm, zhat, w.DX,
-                                 w.DZ, y, w.S, w.SI, w.C, w.L, w.T)
+                                 w.DZ, y, w.S, w.SI, w.C, w.L, w.T, kind != RANGES)
         if rc < 0:
             return -1, math.nan
         if nis > sp.gate:
