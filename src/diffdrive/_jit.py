@@ -12,8 +12,13 @@ from collections.abc import Callable
 from typing import Any, TypeVar, cast
 
 import numba
+import numpy as np
 
 F = TypeVar("F", bound=Callable[..., Any])
+
+# the options of every kernel (see kernel)
+_KERNEL_OPTIONS: dict[str, Any] = {"cache": True, "error_model": "numpy", "_nrt": False,
+                                   "no_cfunc_wrapper": True}
 
 
 def kernel(f: F) -> F:
@@ -25,9 +30,7 @@ def kernel(f: F) -> F:
     Every kernel keeps its CPython wrapper, so that it can be called from Python too (without
     one, a call from Python crashes the interpreter); the wrappers cost about 3 s of the first
     compile."""
-    opts: dict[str, Any] = {"cache": True, "error_model": "numpy", "_nrt": False,
-                            "no_cfunc_wrapper": True}
-    return cast(F, numba.njit(**opts)(f))
+    return cast(F, numba.njit(**_KERNEL_OPTIONS)(f))
 
 
 def typed_kernel(signature: str) -> Callable[[F], F]:
@@ -36,11 +39,16 @@ def typed_kernel(signature: str) -> Callable[[F], F]:
     multiplies the compile time of the small dense algebra."""
 
     def deco(f: F) -> F:
-        opts: dict[str, Any] = {"cache": True, "error_model": "numpy", "_nrt": False,
-                                "no_cfunc_wrapper": True}
-        return cast(F, numba.njit(signature, **opts)(f))
+        return cast(F, numba.njit(signature, **_KERNEL_OPTIONS)(f))
 
     return deco
+
+
+def flat_args(*arrays: Any) -> tuple[tuple[int, ...], list[Any]]:
+    """The arguments of a batched kernel loop: broadcast to one shape, then contiguous 1-D
+    float64 copies. Returns (the broadcast shape, the flat arrays)."""
+    b = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in arrays))
+    return b[0].shape, [np.array(a, dtype=np.float64).reshape(-1) for a in b]
 
 
 # signature pieces of typed_kernel: C-contiguous float and bool arrays, integers, floats

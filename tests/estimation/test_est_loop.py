@@ -33,7 +33,7 @@ def test_cholesky_inverse_and_nees_match_lapack(n, seed):
     np.testing.assert_allclose(out[:n, :n], np.linalg.inv(S), rtol=1e-11, atol=1e-12)
     e = np.zeros(16)
     e[:n] = np.random.default_rng(seed + 10).normal(size=n)
-    nees = L.nees(e, _pad(S), n, Lm, tmp, tmp2)
+    nees = L.nees(e, _pad(S), n, Lm, tmp)
     assert nees == pytest.approx(float(e[:n] @ np.linalg.solve(S, e[:n])), rel=1e-11)
 
 

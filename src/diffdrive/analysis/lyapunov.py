@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from diffdrive._jit import entry
-from diffdrive.control.backstepping import _flat
+from diffdrive._jit import flat_args as _flat
 from diffdrive.control.kernels import lyapunov_v1 as _v1
 from diffdrive.control.kernels import lyapunov_v2 as _v2
 

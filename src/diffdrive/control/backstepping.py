@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from diffdrive._jit import entry
+from diffdrive._jit import flat_args as _flat
 from diffdrive.angles import wrap_angle
 from diffdrive.control import kernels as k
 
@@ -24,12 +25,6 @@ Array = NDArray[np.float64]
 
 __all__ = ["KinematicCommand", "TrackingError", "error_rates", "kinematic_command",
            "shunting_rate", "shunting_step", "tracking_error", "wrap_angle"]
-
-
-def _flat(*arrays: ArrayLike) -> tuple[tuple[int, ...], list[Array]]:
-    """Broadcast to one shape; contiguous 1-D float copies for a kernel loop."""
-    b = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in arrays))
-    return b[0].shape, [np.array(a, dtype=np.float64).reshape(-1) for a in b]
 
 
 class TrackingError(NamedTuple):

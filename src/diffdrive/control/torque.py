@@ -13,9 +13,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from diffdrive._jit import entry
+from diffdrive._jit import flat_args as _flat
 from diffdrive.control import kernels as k
-from diffdrive.control.backstepping import _flat
-from diffdrive.models.kernels import clip
+from diffdrive.models.kinematics import clip
 from diffdrive.models.params import RobotParams
 
 Array = NDArray[np.float64]
@@ -45,16 +45,6 @@ def torque_law(v_r: ArrayLike, omega_r: ArrayLike, v_r_dot: ArrayLike, omega_r_d
     return out.reshape(*shape, 2)
 
 
-@entry
-def _clip_all(x: Array, limit: float, out: Array) -> None:
-    for i in range(x.shape[0]):
-        out[i] = clip(x[i], limit)
-
-
 def saturate(x: ArrayLike, limit: float) -> Array:
-    """Clip to ±limit; an infinite limit is a no-op (:func:`diffdrive.models.kernels.clip`)."""
-    a = np.asarray(x, dtype=np.float64)
-    flat = np.ascontiguousarray(a).reshape(-1)
-    out = np.empty_like(flat)
-    _clip_all(flat, float(limit), out)
-    return out.reshape(a.shape)
+    """Clip to ±limit; an infinite limit is a no-op (:func:`diffdrive.models.kinematics.clip`)."""
+    return clip(x, limit)

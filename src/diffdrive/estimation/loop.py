@@ -251,16 +251,23 @@ def merwe_points(x: Array, P: Array, n: int, c: float, L: Array, A: Array, X: Ar
     return rc
 
 
-@typed_kernel(f"void({M2}, {I8}, {I8}, {V1}, {B1}, {V1})")
+@typed_kernel(f"void({M2}, {I8}, {I8}, {V1}, {B1}, {V1}, boolean)")
 def points_mean(X: Array, S: int, n: int, Wm: Array, angles: NDArray[np.bool_],
-                out: Array) -> None:
+                out: Array, symmetric: bool) -> None:
     """Weighted mean of S points (S, ≥ n), centred on the first: X₀ + Σ_{s≥1} W_s (X_s − X₀)
     for linear components, wrap(θ₀ + atan2(Σ W_s sin δ_s, 1 − Σ W_s (1 − cos δ_s))) with
     δ_s = θ_s − θ₀ for angles. Centring keeps the digits that W₀ ≈ −10⁶ (α = 1e-3) would cancel
-    in the plain sum, and equals it because Σ W = 1 (docs/model.md)."""
+    in the plain sum, and equals it because Σ W = 1 (docs/model.md).
+
+    ``symmetric``: the angles are symmetric about the first point's (Merwe points moved or
+    measured alike), so their circular mean is that angle itself (Σ W sin(±δ) = 0), taken
+    without trigonometry.
+    """
     for i in range(n):
         x0 = X[0, i]
-        if angles[i]:
+        if angles[i] and symmetric:
+            out[i] = wrap(x0)
+        elif angles[i]:
             ss = 0.0
             sc = 0.0
             for s in range(1, S):
@@ -313,17 +320,13 @@ def motion(model: int, X: Array, s: int, nw: int, u0: float, u1: float, l: float
         out[o, 0], out[o, 1], out[o, 2] = arc_step(X[s, 0], X[s, 1], X[s, 2], v, om, dt)
 
 
-@typed_kernel(f"void({V1}, {M2}, {F8}, {F8}, {F8}, {V1}, {M2}, {M2}, {V1})")
-def _euler_symmetric(x: Array, L: Array, u0: float, u1: float, dt: float, Wm: Array, X: Array,
-                     Y: Array, m_out: Array) -> None:
-    """:func:`motion` (EULER_VELOCITY, no noise) of the 7 Merwe points of the pose, and their
-    mean, by two identities of the symmetric points X_{1+k}, X_{4+k} = x ± L_k:
-
-    - their headings are θ₀ ± δ_k with δ_k = L[2, k], so cos and sin follow by angle addition
-      from those of θ₀ and δ_k (4 sincos instead of 7);
-    - the moved headings θ₀ ± δ_k + dt ω are symmetric about θ₀ + dt ω, so their circular mean
-      is exactly that (Σ W sin(±δ_k) = 0): no trigonometry for the mean.
-    """
+@typed_kernel(f"void({V1}, {M2}, {F8}, {F8}, {F8}, {M2}, {M2})")
+def _euler_symmetric(x: Array, L: Array, u0: float, u1: float, dt: float, X: Array,
+                     Y: Array) -> None:
+    """:func:`motion` (EULER_VELOCITY, no noise) of the 7 Merwe points of the pose: their
+    headings are θ₀ ± δ_k (X_{1+k}, X_{4+k} = x ± L_k, δ_k = L[2, k]), so cos and sin follow by
+    angle addition from those of θ₀ and δ_k (4 sincos instead of 7). The moved headings stay
+    symmetric about θ₀ + dt ω (see ``points_mean(symmetric=True)``)."""
     c0 = math.cos(x[2])
     s0 = math.sin(x[2])
     a = dt * u0
@@ -342,12 +345,6 @@ def _euler_symmetric(x: Array, L: Array, u0: float, u1: float, dt: float, Wm: Ar
         Y[q, 0] = X[q, 0] + a * (c0 * ck + s0 * sk)  # cos(θ₀ − δ)
         Y[q, 1] = X[q, 1] + a * (s0 * ck - c0 * sk)  # sin(θ₀ − δ)
         Y[q, 2] = X[q, 2] + b
-    for i in range(2):  # linear components: the centred weighted mean of points_mean
-        acc = 0.0
-        for s in range(1, 7):
-            acc += Wm[s] * (Y[s, i] - Y[0, i])
-        m_out[i] = Y[0, i] + acc
-    m_out[2] = wrap(Y[0, 2])
 
 
 @typed_kernel(f"int64({V1}, {M2}, {M2}, {M2}, {I8}, {I8}, {F8}, {F8}, {F8}, {F8}, {F8}, {F8}, "
@@ -365,28 +362,25 @@ def ukf_predict(x: Array, P: Array, Q: Array, Qw: Array, nw: int, model: int, u0
     """
     n = 3 + nw
     S = 2 * n + 1
-    for i in range(n):
+    for i in range(n):  # the (augmented) mean and covariance, in wk and D
         wk[i] = x[i] if i < 3 else 0.0
         for j in range(n):
             if i < 3 and j < 3:
-                A[i, j] = P[i, j]
+                D[i, j] = P[i, j]
             elif i >= 3 and j >= 3:
-                A[i, j] = Qw[i - 3, j - 3]
+                D[i, j] = Qw[i - 3, j - 3]
             else:
-                A[i, j] = 0.0
-    # merwe_points reads P from its own argument: pass the augmented covariance through D
-    for i in range(n):
-        for j in range(n):
-            D[i, j] = A[i, j]
+                D[i, j] = 0.0
     rc = merwe_points(wk, D, n, c, L, A, X)
     if rc < 0:
         return rc
-    if nw == 0 and model == EULER_VELOCITY:
-        _euler_symmetric(x, L, u0, u1, dt, Wm, X, Y, m_out)
+    symmetric = nw == 0 and model == EULER_VELOCITY
+    if symmetric:
+        _euler_symmetric(x, L, u0, u1, dt, X, Y)
     else:
         for s in range(S):
             motion(model, X, s, nw, u0, u1, l, r, dt, Y, s)
-        points_mean(Y, S, 3, Wm, ang, m_out)
+    points_mean(Y, S, 3, Wm, ang, m_out, symmetric)
     if not (math.isfinite(m_out[0]) and math.isfinite(m_out[1]) and math.isfinite(m_out[2])):
         return -1
     residuals(Y, S, 3, m_out, ang, D)
@@ -433,21 +427,10 @@ def ukf_innovation(x: Array, X: Array, S: int, n: int, Z: Array, m: int, z: Arra
     Z (S, m): ẑ, y = z − ẑ, S = Σ W_c (Z − ẑ)(Z − ẑ)ᵀ + R and its inverse, the cross-covariance
     C = Σ W_c (X − x)(Z − ẑ)ᵀ. Returns (repair code of S, NIS = yᵀ S⁻¹ y).
 
-    ``symmetric``: the measured angles of the points are symmetric about the first point's (a
-    heading measured directly from Merwe points), so their circular mean is that angle itself
-    (Σ W sin(±δ) = 0), computed without trigonometry.
+    ``symmetric``: the measured angles are symmetric about the first point's (a heading read
+    directly off Merwe points), passed on to :func:`points_mean`.
     """
-    if symmetric:
-        for i in range(m):
-            if ang_z[i]:
-                zhat[i] = wrap(Z[0, i])
-            else:  # the centred weighted mean of points_mean
-                acc = 0.0
-                for s in range(1, S):
-                    acc += Wm[s] * (Z[s, i] - Z[0, i])
-                zhat[i] = Z[0, i] + acc
-    else:
-        points_mean(Z, S, m, Wm, ang_z, zhat)
+    points_mean(Z, S, m, Wm, ang_z, zhat, symmetric)
     residuals(Z, S, m, zhat, ang_z, dZ)
     residuals(X, S, n, x, ang_x, dX)
     for i in range(m):
@@ -606,10 +589,10 @@ def ekf_predict(x: Array, P: Array, F: Array, Q: Array, model: int, u0: float, u
     return rc
 
 
-@typed_kernel(f"float64({V1}, {M2}, {I8}, {M2}, {M2}, {M2})")
-def nees(e: Array, P: Array, n: int, L: Array, tmp: Array, Pinv: Array) -> float:
+@typed_kernel(f"float64({V1}, {M2}, {I8}, {M2}, {M2})")
+def nees(e: Array, P: Array, n: int, L: Array, tmp: Array) -> float:
     """eᵀ P⁻¹ e = |L⁻¹ e|² with P = L Lᵀ, by forward substitution (NaN if P is not positive
-    definite). tmp, Pinv: unused scratch, kept for the signature's callers."""
+    definite); tmp's first row holds L⁻¹ e."""
     if not cholesky(P, n, L):
         return math.nan
     acc = 0.0

@@ -11,7 +11,7 @@ import numpy as np
 from numba import guvectorize
 from numpy.typing import ArrayLike, NDArray
 
-from diffdrive._jit import entry
+from diffdrive._jit import entry, flat_args
 from diffdrive.models import kernels as k
 from diffdrive.models.params import RobotParams
 
@@ -45,8 +45,7 @@ def torques_for_acceleration(a_v: ArrayLike, a_w: ArrayLike, p: RobotParams) -> 
 
     τ_R = (m r/2) a_v + (I r/(2 l)) a_w, τ_L = (m r/2) a_v − (I r/(2 l)) a_w.
     """
-    av, aw = np.broadcast_arrays(np.asarray(a_v, float), np.asarray(a_w, float))
+    shape, (av, aw) = flat_args(a_v, a_w)
     out = np.empty((av.size, 2))
-    _torques(np.ascontiguousarray(av).reshape(-1), np.ascontiguousarray(aw).reshape(-1), p.m,
-             p.I, p.l, p.r, out)
-    return out.reshape(*av.shape, 2)
+    _torques(av, aw, p.m, p.I, p.l, p.r, out)
+    return out.reshape(*shape, 2)

@@ -11,7 +11,7 @@ import numpy as np
 from numba import guvectorize
 from numpy.typing import ArrayLike, NDArray
 
-from diffdrive._jit import entry
+from diffdrive._jit import entry, flat_args
 from diffdrive.models import kernels as k
 from diffdrive.models.params import RobotParams
 
@@ -48,6 +48,22 @@ def _limit(V, l, r, rate_max, out):  # type: ignore[no-untyped-def]
 def _arc_jac(th: Array, v: Array, w: Array, dt: float, F: Array, G: Array) -> None:
     for i in range(th.shape[0]):
         k.arc_jacobians(th[i], v[i], w[i], dt, F[i], G[i])
+
+
+@entry
+def _clip_all(x: Array, limit: float, out: Array) -> None:
+    for i in range(x.shape[0]):
+        out[i] = k.clip(x[i], limit)
+
+
+def clip(x: ArrayLike, limit: float) -> Array:
+    """x clipped to ±limit, any shape (:func:`diffdrive.models.kernels.clip`: an infinite limit
+    is a no-op, NaN stays NaN)."""
+    a = np.asarray(x, dtype=np.float64)
+    flat = np.ascontiguousarray(a).reshape(-1)
+    out = np.empty_like(flat)
+    _clip_all(flat, float(limit), out)
+    return out.reshape(a.shape)
 
 
 def _f(a: ArrayLike) -> Array:
@@ -102,8 +118,7 @@ def arc_jacobians(pose: ArrayLike, v: ArrayLike, omega: ArrayLike,
     Returns:
         F = ∂(x', y', θ')/∂(x, y, θ), (N, 3, 3), and G = ∂(x', y', θ')/∂(v, ω), (N, 3, 2).
     """
-    th, vv, ww = (np.ascontiguousarray(a).reshape(-1) for a in np.broadcast_arrays(
-        _f(pose)[..., 2], _f(v), _f(omega)))
+    _, (th, vv, ww) = flat_args(_f(pose)[..., 2], v, omega)
     F = np.zeros((th.size, 3, 3))
     G = np.zeros((th.size, 3, 2))
     _arc_jac(th, vv, ww, float(dt), F, G)

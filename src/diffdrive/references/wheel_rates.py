@@ -13,7 +13,9 @@ from collections.abc import Sequence
 import numpy as np
 
 from diffdrive._jit import entry
-from diffdrive.models.kernels import arc_step, clip, wheels_to_body
+from diffdrive.models.kernels import arc_step
+from diffdrive.models.kinematics import clip, wheels_to_body
+from diffdrive.models.params import RobotParams
 from diffdrive.references.base import Array, Reference, RefState
 
 
@@ -28,30 +30,23 @@ def _integrate(x0: float, y0: float, th0: float, v: Array, w: Array, dt: float,
         out[k, 0], out[k, 1], out[k, 2] = x, y, th
 
 
-@entry
-def _clip_all(a: Array, lim: float) -> None:
-    for k in range(a.shape[0]):
-        a[k] = clip(a[k], lim)
-
-
 class WheelRateProgramme(Reference):
     """Wheel rates (φ̇_L, φ̇_R) through (times, left, right); the path from ``start``.
 
     Args:
         times, left, right: the table [s], [rad/s]; times increasing.
         start: (x, y, θ) at t = 0.
-        l, r, wheel_rate_max: the robot's geometry and wheel-rate limit.
+        p: the robot (its l, r and wheel-rate limit).
         dt: the step over which the loop holds a command.
     """
 
     def __init__(self, times: Sequence[float], left: Sequence[float], right: Sequence[float],
-                 start: Sequence[float], l: float, r: float, wheel_rate_max: float,
-                 dt: float) -> None:
+                 start: Sequence[float], p: RobotParams, dt: float) -> None:
         self.times = np.asarray(times, float)
         self.left = np.asarray(left, float)
         self.right = np.asarray(right, float)
         self.start = tuple(float(a) for a in start)
-        self.l, self.r, self.rate_max, self.dt = float(l), float(r), float(wheel_rate_max), dt
+        self.p, self.dt = p, dt
         self._path = np.zeros((1, 3))
         self._path[0] = self.start
 
@@ -61,14 +56,8 @@ class WheelRateProgramme(Reference):
     def rates(self, t: Array) -> tuple[Array, Array, Array, Array]:
         """(φ̇_L, φ̇_R) at t (limited) and their slopes (right-continuous, 0 outside the table)."""
         tt = np.asarray(t, float)
-        left = np.interp(tt, self.times, self.left)
-        right = np.interp(tt, self.times, self.right)
-        left = np.atleast_1d(left)
-        right = np.atleast_1d(right)
-        _clip_all(left.reshape(-1), self.rate_max)
-        _clip_all(right.reshape(-1), self.rate_max)
-        left = left.reshape(tt.shape)
-        right = right.reshape(tt.shape)
+        left = clip(np.interp(tt, self.times, self.left), self.p.wheel_rate_max)
+        right = clip(np.interp(tt, self.times, self.right), self.p.wheel_rate_max)
         seg = np.searchsorted(self.times, tt, side="right") - 1
         inside = (seg >= 0) & (seg < len(self.times) - 1)
         s = np.clip(seg, 0, max(len(self.times) - 2, 0))
@@ -88,7 +77,7 @@ class WheelRateProgramme(Reference):
         n = max(k_max + 1, 2 * have)
         t = np.arange(n, dtype=np.float64) * np.float64(self.dt)
         left, right, _, _ = self.rates(t)
-        v, w = _body(left, right, self.l, self.r)
+        v, w = self._body(left, right)
         out = np.zeros((n, 3))
         _integrate(self.start[0], self.start[1], self.start[2], v, w, self.dt, out)
         self._path = out
@@ -96,30 +85,19 @@ class WheelRateProgramme(Reference):
     def __call__(self, t: Array | float) -> RefState:
         tt = np.asarray(t, dtype=float)
         left, right, dl, dr = self.rates(tt)
-        v, w = _body(left, right, self.l, self.r)
-        vd, wd = _body(dl, dr, self.l, self.r)
+        v, w = self._body(left, right)
+        vd, wd = self._body(dl, dr)
         k = np.rint(tt / self.dt).astype(np.int64)
         if k.size:
             self._path_to(int(k.max()))
         pose = self._path[k] if k.size else np.zeros((*tt.shape, 3))
         return RefState(pose[..., 0], pose[..., 1], pose[..., 2], v, w, vd, wd)
 
+    def _body(self, left: Array, right: Array) -> tuple[Array, Array]:
+        """(v, ω) of wheel-rate arrays (any shape), by the robot's wheel model."""
+        V = wheels_to_body(np.stack([left, right], axis=-1), self.p)
+        return V[..., 0], V[..., 1]
+
     @property
     def min_speed(self) -> float:
         return 0.0
-
-
-@entry
-def _body_all(left: Array, right: Array, l: float, r: float, v: Array, w: Array) -> None:
-    for k in range(left.shape[0]):
-        v[k], w[k] = wheels_to_body(left[k], right[k], l, r)
-
-
-def _body(left: Array, right: Array, l: float, r: float) -> tuple[Array, Array]:
-    """Body velocities of wheel-rate arrays (any shape)."""
-    lf = np.ascontiguousarray(left, dtype=np.float64).reshape(-1)
-    rf = np.ascontiguousarray(right, dtype=np.float64).reshape(-1)
-    v = np.empty_like(lf)
-    w = np.empty_like(lf)
-    _body_all(lf, rf, l, r, v, w)
-    return v.reshape(np.shape(left)), w.reshape(np.shape(left))

@@ -118,18 +118,25 @@ def ray_distance_jacobian(ox: float, oy: float, angle: float, starts: Array, end
     ρ = n·(p_w − p)/(n·u) gives ∂ρ/∂x = −n_x/(n·u), ∂ρ/∂y = −n_y/(n·u),
     ∂ρ/∂a = −ρ (n·u⊥)/(n·u), u⊥ = (−sin a, cos a). Zero where no wall is hit."""
     d, k, nu = ray_cast(ox, oy, angle, starts, ends, lengths, tol)
+    _hit_jacobian(d, k, nu, angle, normals, out)
+    return d
+
+
+@kernel
+def _hit_jacobian(d: float, k: int, nu: float, angle: float, normals: Array,
+                  out: Array) -> None:
+    """The derivatives of :func:`ray_distance_jacobian` from a cast's (distance, segment, n·u)."""
     if k < 0:
         out[0] = 0.0
         out[1] = 0.0
         out[2] = 0.0
-        return d
+        return
     nx = normals[k, 0]
     ny = normals[k, 1]
     inv = 1.0 / nu
     out[0] = -nx * inv
     out[1] = -ny * inv
     out[2] = -d * (-nx * math.sin(angle) + ny * math.cos(angle)) * inv
-    return d
 
 
 @kernel
@@ -334,6 +341,13 @@ def readings(values: Array, sigma: Array, eps: Array, out: Array) -> None:
 
 
 @entry
+def range_sigmas(rho: Array, sigma_abs: float, sigma_rel: float, out: Array) -> None:
+    """:func:`range_sigma` over (M,) ranges."""
+    for i in range(rho.shape[0]):
+        out[i] = range_sigma(rho[i], sigma_abs, sigma_rel)
+
+
+@entry
 def range_readings(rho: Array, eps: Array, sigma_abs: float, sigma_rel: float,
                    max_range: float, out: Array) -> None:
     """:func:`range_reading` over (M,) ranges."""
@@ -347,11 +361,10 @@ def ray_casts(ox: Array, oy: Array, angle: Array, starts: Array, ends: Array, le
               jac: Array) -> None:
     """:func:`ray_distance_jacobian` over M rays: distance, segment hit and (M, 3) Jacobian."""
     for i in range(ox.shape[0]):
-        d, k, _ = ray_cast(ox[i], oy[i], angle[i], starts, ends, lengths, tol)
+        d, k, nu = ray_cast(ox[i], oy[i], angle[i], starts, ends, lengths, tol)
         dist[i] = d
         seg[i] = k
-        ray_distance_jacobian(ox[i], oy[i], angle[i], starts, ends, lengths, normals, tol,
-                              jac[i])
+        _hit_jacobian(d, k, nu, angle[i], normals, jac[i])
 
 
 @entry

@@ -99,7 +99,10 @@ class RangeFinders(Sensor):
     def sigma(self, ranges: ArrayLike) -> FloatArray:
         """Noise standard deviation (...) at the given ranges (...)."""
         r = np.asarray(ranges, dtype=np.float64)
-        return np.hypot(self.sigma_abs, self.sigma_rel * r)  # range_sigma, vectorised by numpy
+        flat = np.ascontiguousarray(r).reshape(-1)
+        out = np.empty_like(flat)
+        _k.range_sigmas(flat, self.sigma_abs, self.sigma_rel, out)
+        return out.reshape(r.shape)
 
     def measure(self, pose: ArrayLike, eps: ArrayLike) -> FloatArray:
         """Noisy ranges.

@@ -57,8 +57,7 @@ def build_reference(s: Scenario) -> Reference:
         return FigureEight(r.center, r.a, r.b, r.period)
     if r.kind == "wheel_rates":
         p = robot_params(s)
-        return WheelRateProgramme(r.times, r.left, r.right, s.robot.initial_pose, p.l, p.r,
-                                  p.wheel_rate_max, s.dt)
+        return WheelRateProgramme(r.times, r.left, r.right, s.robot.initial_pose, p, s.dt)
     return Waypoints(r.points, r.speed)
 
 

@@ -348,7 +348,7 @@ def _pose_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Array, 
             for a in range(mu):
                 Z[s, a] = Y[s, int(idx[a])]
         if kind == RANGES:  # R at the predicted ranges
-            points_mean(Z, 7, mu, Wm, angm, zhat)
+            points_mean(Z, 7, mu, Wm, angm, zhat, False)
         _noise(kind, rp, sp, mu, zhat, idx, R)
         rc, nis = ukf_innovation(x, X, 7, 3, Z, mu, z, R, Wm, Wc, w.ang3, angm, zhat, w.DX,
                                  w.DZ, y, w.S, w.SI, w.C, w.L, w.T, kind != RANGES)
@@ -544,7 +544,7 @@ def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: Loo
             e[0] = xh[0] - x
             e[1] = xh[1] - y
             e[2] = wrap(xh[2] - th)
-            nv = nees(e, P, 3, ws.L, ws.A, ws.B)
+            nv = nees(e, P, 3, ws.L, ws.A)
             ac.nees_last[i] = nv
             if alive:
                 d2 = e[0] * e[0] + e[1] * e[1]

@@ -34,6 +34,7 @@ from diffdrive.analysis.stats import chi2_band
 from diffdrive.angles import wrap_angle
 from diffdrive.scenario import load_scenario
 from diffdrive.scenario.schema import Scenario
+from diffdrive.sim.build import build_arena
 from diffdrive.sim.engine import Result, simulate
 from diffdrive.sim.noise import derive_seeds
 
@@ -107,12 +108,10 @@ def run_trial(trial: int, runs: int, seed: int | None = None,
     end = first.end_step[None, :]
     alive = (end < 0) | (k < end)
     left = first.status == "left_arena"
-    a = s.arena
-    assert a is not None
-    hw, hh = a.width / 2, a.height / 2
-    walls = np.array([(-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh)]) + np.asarray(a.center)
+    arena = build_arena(s)
+    assert arena is not None
     return TrialResult(trial, s, truth, tr["t"][:, 0], {f: _trace(r) for f, r in results.items()},
-                       left.astype(bool), alive, results, {"walls": walls})
+                       left.astype(bool), alive, results, {"walls": arena.vertices})
 
 
 def nees_bounds(dof: int, runs: int, p: float = 0.95) -> tuple[float, float]:
