@@ -14,19 +14,26 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
 from diffdrive._jit import kernel
 from diffdrive.angles import wrap
+from diffdrive.components import KINEMATIC_SIGNATURE, TORQUE_SIGNATURE
 from diffdrive.models.kernels import clip, torques_for_acceleration
 
-# kinematic laws
-BIOINSPIRED, BACKSTEPPING, FEEDFORWARD = 0, 1, 2
+Array = NDArray[np.float64]
+
+# kinematic laws; USER: a user's law (diffdrive.components)
+BIOINSPIRED, BACKSTEPPING, FEEDFORWARD, USER = 0, 1, 2, 3
 LAWS = {"bioinspired": BIOINSPIRED, "backstepping": BACKSTEPPING, "feedforward": FEEDFORWARD}
 
 
 class ControlParams(NamedTuple):
     """Gains and limits of the kinematic and torque laws."""
 
-    law: int  # BIOINSPIRED | BACKSTEPPING | FEEDFORWARD
+    law: int  # BIOINSPIRED | BACKSTEPPING | FEEDFORWARD | USER
     C1: float
     C2: float
     C3: float
@@ -38,6 +45,7 @@ class ControlParams(NamedTuple):
     v_max: float  # inf: no saturation
     omega_max: float
     torque: bool  # the torque law runs (dynamic mode)
+    user_torque: bool  # a user's compiled torque law replaces the built-in one
 
 
 @kernel
@@ -135,19 +143,52 @@ def lyapunov_v2(V1: float, e_v: float, e_w: float) -> float:
     return V1 + 0.5 * (e_v * e_v) + 0.5 * (e_w * e_w)
 
 
-@kernel
-def command(c: ControlParams, e_D: float, e_L: float, e_th: float, v_s: float, v: float,
-            w: float, v_d: float, w_d: float, v_d_dot: float, w_d_dot: float, m: float,
-            I: float, l: float, r: float, tau_max: float) -> tuple[float, float, float, float]:
-    """The whole controller: kinematic law, saturation, torque law, torque saturation.
+def _no_kinematic_law(t: float, e_D: float, e_L: float, e_th: float, v_d: float, w_d: float,
+                      v_d_dot: float, w_d_dot: float, v: float, w: float, state: Array,
+                      params: Array, dt: float) -> tuple[float, float, float, float]:
+    return math.nan, math.nan, math.nan, math.nan
 
-    Returns (v_r, ω_r, τ_R, τ_L); τ = 0 without the torque level.
-    """
-    v_r, w_r, v_rd, w_rd = kinematic_law(c.law, e_D, e_L, e_th, v_s, v, w, v_d, w_d, v_d_dot,
-                                         w_d_dot, c.C1, c.C2, c.C3, c.A, c.B, c.D)
-    v_r = clip(v_r, c.v_max)
-    w_r = clip(w_r, c.omega_max)
+
+def _no_torque_law(t: float, v_r: float, w_r: float, v_r_dot: float, w_r_dot: float, v: float,
+                   w: float, state: Array, params: Array, robot: Array,
+                   dt: float) -> tuple[float, float]:
+    return math.nan, math.nan
+
+
+# The function pointers the loop is given when no user law is set: the loop then compiles once
+# for the pointer's type, whichever law a run uses.
+NO_KINEMATIC_LAW = numba.cfunc(KINEMATIC_SIGNATURE, cache=True)(_no_kinematic_law)
+NO_TORQUE_LAW = numba.cfunc(TORQUE_SIGNATURE, cache=True)(_no_torque_law)
+
+
+@kernel
+def kinematic_command(c: ControlParams, kin: object, t: float, e_D: float, e_L: float,
+                      e_th: float, v_s: float, v: float, w: float, v_d: float, w_d: float,
+                      v_d_dot: float, w_d_dot: float, state: Array, params: Array,
+                      dt: float) -> tuple[float, float, float, float]:
+    """The kinematic level: a built-in law, or the user's compiled ``kin`` (which updates its
+    ``state`` in place), then the saturation of (v_r, ω_r). Returns (v_r, ω_r, v̇_r, ω̇_r)."""
+    if c.law == USER:
+        v_r, w_r, v_rd, w_rd = kin(t, e_D, e_L, e_th, v_d, w_d, v_d_dot,  # type: ignore[operator]
+                                   w_d_dot, v, w, state, params, dt)
+    else:
+        v_r, w_r, v_rd, w_rd = kinematic_law(c.law, e_D, e_L, e_th, v_s, v, w, v_d, w_d,
+                                             v_d_dot, w_d_dot, c.C1, c.C2, c.C3, c.A, c.B, c.D)
+    return clip(v_r, c.v_max), clip(w_r, c.omega_max), v_rd, w_rd
+
+
+@kernel
+def dynamic_command(c: ControlParams, tq: object, t: float, v_r: float, w_r: float,
+                    v_rd: float, w_rd: float, v: float, w: float, state: Array, params: Array,
+                    robot: Array, dt: float) -> tuple[float, float]:
+    """The torque level: the built-in law or the user's compiled ``tq``, then the torque
+    saturation. robot: (m, I, l, r, τ_max). Returns (τ_R, τ_L); 0 without the torque level."""
     if not c.torque:
-        return v_r, w_r, 0.0, 0.0
-    tR, tL = torque_law(v_r, w_r, v_rd, w_rd, v, w, c.C4, c.C5, m, I, l, r)
-    return v_r, w_r, clip(tR, tau_max), clip(tL, tau_max)
+        return 0.0, 0.0
+    if c.user_torque:
+        tR, tL = tq(t, v_r, w_r, v_rd, w_rd, v, w, state, params, robot,  # type: ignore[operator]
+                    dt)
+    else:
+        tR, tL = torque_law(v_r, w_r, v_rd, w_rd, v, w, c.C4, c.C5, robot[0], robot[1],
+                            robot[2], robot[3])
+    return clip(tR, robot[4]), clip(tL, robot[4])

@@ -175,7 +175,7 @@ def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
         B=float(c.B), D=float(c.D), C4=float(c.C4), C5=float(c.C5),
         v_max=math.inf if c.v_max is None else float(c.v_max),
         omega_max=math.inf if c.omega_max is None else float(c.omega_max),
-        torque=not kinematic)
+        torque=not kinematic, user_torque=False)
     e = s.estimation
     sens = _sensors(s)
     # the velocity KF: Q_V = dt² M⁻¹B̄ diag(σ_τ², σ_τ²) (M⁻¹B̄)ᵀ + 1e-9 I

@@ -18,6 +18,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from diffdrive.control.kernels import NO_KINEMATIC_LAW, NO_TORQUE_LAW
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sensors.kernels import SENSOR_KINDS
 from diffdrive.sim import loop
@@ -243,6 +244,8 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
     ac = _accumulators(N)
 
     refs = _ReferenceBlocks(build_reference(s), T, s.dt)
+    laws = (NO_KINEMATIC_LAW, NO_TORQUE_LAW, np.zeros((N, 1)), np.zeros(1), np.zeros((N, 1)),
+            np.zeros(1), np.array([p.m, p.I, p.l, p.r, p.tau_max], dtype=np.float64))
     chunk = noise.chunk
     eps = np.empty((N, chunk, D))
     faulty = any_faults(s)
@@ -268,7 +271,7 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
         if per_step:
             stepok[:] = 0
         args = (k0, k0 + size, lp, cs, st, ac, refs.rows(k0, k0 + size), eps, feps,
-                plant_faults(s, k0, k0 + size), traj, slot, stepf, stepok, sbuf)
+                plant_faults(s, k0, k0 + size), traj, slot, stepf, stepok, sbuf, *laws)
         if pool is None:
             loop.run_chunk(0, N, *args)
         else:

@@ -25,7 +25,8 @@ from diffdrive.angles import wrap
 from diffdrive.control.kernels import (
     BIOINSPIRED,
     ControlParams,
-    command,
+    dynamic_command,
+    kinematic_command,
     lyapunov_v1,
     lyapunov_v2,
     shunting_step,
@@ -469,218 +470,337 @@ def _stop(status: NDArray[np.int64], reason: NDArray[np.int64], end: NDArray[np.
 
 
 @kernel
-def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: LoopState,
-                ac: Accumulators, ref: Array, eps: Array, feps: Array, pf: Array,
-                traj: Array, slot: NDArray[np.int64], stepf: Array,
-                stepok: NDArray[np.uint8], sbuf: Array, ws: Scratch) -> None:
-    """Steps k0 … k1 − 1 of member i (docs/step.md): record step k, then plant, neuron,
-    checks and filters to k + 1."""
+def _errors(i: int, kk: int, lp: LoopParams, st: LoopState,
+            ref: Array) -> tuple[float, float, float, float, float]:
+    """Step 3: (e_D, e_L, e_θ) of the feedback state (the estimate, or the truth), and the
+    feedback velocity (v, ω)."""
+    if lp.est.on:
+        px, py, pth, pv, pw = st.xh[i, 0], st.xh[i, 1], st.xh[i, 2], st.Vh[i, 0], st.Vh[i, 1]
+    else:
+        px, py, pth, pv, pw = st.pose[i, 0], st.pose[i, 1], st.pose[i, 2], st.V[i, 0], \
+            st.V[i, 1]
+    _, _, eD, eL, eth = tracking_error(px, py, pth, ref[0, kk], ref[1, kk], ref[2, kk])
+    return eD, eL, eth, pv, pw
+
+
+@kernel
+def _control(i: int, k: int, kk: int, lp: LoopParams, st: LoopState, ref: Array, kin: object,
+             tq: object, ks: Array, kp: Array, ts: Array, tp: Array,
+             robot: Array) -> tuple[float, float, float, float, float]:
+    """Steps 3–5: the errors, the kinematic level, the torque level. Returns
+    (e_D, v_r, ω_r, τ_R, τ_L)."""
+    c = lp.control
+    t = k * lp.dt
+    eD, eL, eth, pv, pw = _errors(i, kk, lp, st, ref)
+    vs_u = st.v_s[i] if c.law == BIOINSPIRED else 0.0
+    v_r, w_r, v_rd, w_rd = kinematic_command(c, kin, t, eD, eL, eth, vs_u, pv, pw, ref[3, kk],
+                                             ref[4, kk], ref[5, kk], ref[6, kk], ks[i], kp,
+                                             lp.dt)
+    tau_R, tau_L = dynamic_command(c, tq, t, v_r, w_r, v_rd, w_rd, pv, pw, ts[i], tp, robot,
+                                   lp.dt)
+    return eD, v_r, w_r, tau_R, tau_L
+
+
+@kernel
+def _record(i: int, k: int, kk: int, lp: LoopParams, st: LoopState, ac: Accumulators,
+            ref: Array, v_r: float, w_r: float, tau_R: float, tau_L: float, traj: Array,
+            slot: NDArray[np.int64], stepf: Array, stepok: NDArray[np.uint8], sbuf: Array,
+            ws: Scratch) -> None:
+    """Step 6: step k of the true state into the metrics, the trajectory and the stream."""
     j = slot[i]
-    if not st.alive[i] and j < 0:
-        return
     T = lp.steps
     dt = lp.dt
-    pl = lp.plant
     c = lp.control
     est = lp.est
     nc = N_BASE + (N_EST if est.on else 0)
-    # the member's state as views, the constants and the scratch, unpacked once
-    pose = st.pose[i]
-    V = st.V[i]
-    Vg = st.Vg[i]
+    alive = st.alive[i]
+    pose, V, xh, P, Vh, PV = st.pose[i], st.V[i], st.xh[i], st.P[i], st.Vh[i], st.PV[i]
+    row, e = ws.row, ws.e
+    xd, yd, thd = ref[0, kk], ref[1, kk], ref[2, kk]
+    vs = st.v_s[i]
+    vs_u = vs if c.law == BIOINSPIRED else 0.0
+    x, y, th, v, w = pose[0], pose[1], pose[2], V[0], V[1]
+    ex, ey, teD, teL, teth = tracking_error(x, y, th, xd, yd, thd)
+    V1 = lyapunov_v1(teD, teL, teth, vs_u, c.C2, c.B)
+    V2 = lyapunov_v2(V1, v_r - v, w_r - w)
+    perr = math.hypot(ex, ey)
+    if alive:
+        ac.sum_sq[i] += perr * perr
+        ac.n_recorded[i] += 1
+        ac.peak[i] = _nmax(ac.peak[i], perr)
+        ac.final[i] = perr
+        ac.max_v[i] = _nmax(ac.max_v[i], abs(v_r))
+        ac.max_w[i] = _nmax(ac.max_w[i], abs(w_r))
+        ac.max_tau[i] = _nmax(ac.max_tau[i], _nmax(abs(tau_R), abs(tau_L)))
+        ac.v_s_min[i] = min(ac.v_s_min[i], vs)
+        ac.v_s_max[i] = max(ac.v_s_max[i], vs)
+        inc = V1 - ac.V1_prev[i]
+        if math.isfinite(inc):
+            ac.V1_inc[i] = max(ac.V1_inc[i], inc)
+        ac.V1_prev[i] = V1
+        if perr > SETTLING_TOLERANCE_M:
+            ac.last_unsettled[i] = k
+        if lp.envelope:
+            stepf[0, kk, i] = perr
+            stepok[0, kk, i] = 1
+    nv = 0.0
+    if est.on:
+        e[0] = xh[0] - x
+        e[1] = xh[1] - y
+        e[2] = wrap(xh[2] - th)
+        nv = nees(e, P, 3, ws.L, ws.A)
+        ac.nees_last[i] = nv
+        if alive:
+            d2 = e[0] * e[0] + e[1] * e[1]
+            ac.e_sum_sq[i] += d2
+            ac.e_max[i] = _nmax(ac.e_max[i], math.sqrt(d2))
+            ac.e_sum_th[i] += e[2] * e[2]
+            ac.e_sum_nees[i] += nv
+            ac.e_count[i] += 1
+            stepf[1, kk, i] = nv
+            stepok[1, kk, i] = 1
+    keep_row = j >= 0 and (k % lp.decimate == 0 or k == T)
+    if keep_row or lp.stream == i:
+        row[0], row[1], row[2], row[3], row[4], row[5] = k * dt, x, y, th, v, w
+        row[6], row[7], row[8], row[9], row[10], row[11] = xd, yd, thd, teD, teL, teth
+        row[12], row[13], row[14], row[15], row[16] = v_r, w_r, vs, tau_R, tau_L
+        row[17], row[18], row[19] = V1, V2, perr
+        if est.on:
+            row[20], row[21], row[22], row[23], row[24] = xh[0], xh[1], xh[2], Vh[0], Vh[1]
+            row[25], row[26], row[27], row[28] = P[0, 0], P[1, 1], P[2, 2], P[0, 1]
+            row[29], row[30], row[31], row[32], row[33] = P[0, 2], P[1, 2], PV[0, 0], \
+                PV[1, 1], nv
+        if keep_row:
+            r = k // lp.decimate + (1 if (k == T and k % lp.decimate != 0) else 0)
+            for a in range(nc):
+                traj[a, r, j] = row[a]
+        if lp.stream == i:
+            for a in range(nc):
+                sbuf[a, kk] = row[a]
+
+
+@kernel
+def _model_plant(i: int, kk: int, lp: LoopParams, st: LoopState, eps: Array, pf: Array,
+                 v_r: float, w_r: float, tau_R: float,
+                 tau_L: float) -> tuple[float, float, float, float, float, float, float, float,
+                                        float]:
+    """Step 7: the model plant over [t_k, t_k+1), the command held."""
+    return plant_step(st.pose[i, 0], st.pose[i, 1], st.pose[i, 2], st.V[i, 0], st.V[i, 1],
+                      v_r, w_r, tau_R, tau_L, eps[i, kk], pf[kk, 0] != 0.0, pf[kk, 1] != 0.0,
+                      pf[kk, 2], pf[kk, 3], lp.plant, lp.dt)
+
+
+@kernel
+def _accept(i: int, step: int, lp: LoopParams, cs: Constants, st: LoopState, eD: float,
+            xn: float, yn: float, thn: float, vn: float, wn: float, vgn: float,
+            wgn: float) -> bool:
+    """Steps 8–9: the neuron with the controller's e_D held, then the checks; the new state is
+    kept if the member lives on. Returns whether it does."""
+    c = lp.control
+    vs = st.v_s[i]
+    vsn = shunting_step(vs, eD, c.A, c.B, c.D, lp.dt) if c.law == BIOINSPIRED else vs
+    finite = (math.isfinite(xn) and math.isfinite(yn) and math.isfinite(thn)
+              and math.isfinite(vn) and math.isfinite(wn) and math.isfinite(vsn))
+    if not finite or max(abs(xn), abs(yn)) > DIVERGENCE_POSITION_M or max(
+            abs(vn), abs(wn)) > DIVERGENCE_VELOCITY:
+        _stop(st.status, st.reason, st.end, st.alive, i, DIVERGED, 1, step)
+        return False
+    st.pose[i, 0], st.pose[i, 1], st.pose[i, 2] = xn, yn, thn
+    st.V[i, 0], st.V[i, 1] = vn, wn
+    st.Vg[i, 0], st.Vg[i, 1] = vgn, wgn
+    st.v_s[i] = vsn
+    if lp.walls and not contains(xn, yn, cs.starts, cs.ends, cs.lengths, True, ARENA_ATOL):
+        _stop(st.status, st.reason, st.end, st.alive, i, LEFT_ARENA, 2, step)
+        return False
+    return True
+
+
+# codes of a sensor's slot in a step's readings
+NOT_DUE, READING, LOST = 0, 1, 2
+
+
+@kernel
+def _measure_all(i: int, step: int, kk: int, lp: LoopParams, cs: Constants, st: LoopState,
+                 ac: Accumulators, eps: Array, feps: Array, Zm: Array,
+                 code: NDArray[np.int64], ws: Scratch) -> None:
+    """Step 10's readings at step + 1 of every sensor due, faults applied, angles wrapped:
+    Zm (6, ≥ 8) rows per sensor kind, code (6,) NOT_DUE | READING | LOST."""
+    pl = lp.plant
+    fk = feps[i, kk] if lp.faults else feps[0, 0]
+    z = ws.z
+    for kind in range(6):
+        code[kind] = NOT_DUE
+        sp = lp.sensors[kind]
+        if not sp.enabled or step % sp.period != 0 or (kind <= GYRO and pl.kinematic):
+            continue
+        m = measure(kind, sp, lp.rng, pl.l, pl.r, st.pose[i], st.V[i], st.Vg[i], eps[i, kk],
+                    cs.beams, cs.starts, cs.ends, cs.lengths, z, ws.Y)
+        if sp.faults_on:
+            lost, out, b = apply_faults(z, m, fk, sp.fault_col, sp, st.burst[i, kind])
+            st.burst[i, kind] = b
+            if out:
+                ac.outliers[i] += 1
+            if lost:
+                ac.dropouts[i] += 1
+                code[kind] = LOST
+                continue
+        if kind == POSE:
+            z[2] = wrap(z[2])
+        elif kind == HEADING:
+            z[0] = wrap(z[0])
+        for a in range(m):
+            Zm[kind, a] = z[a]
+        code[kind] = READING
+
+
+@kernel
+def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm: Array,
+                     code: NDArray[np.int64], uL: float, uR: float, tau_R: float,
+                     tau_L: float, ws: Scratch) -> tuple[int, float, float]:
+    """Step 10, the velocity level: the KF on V̂ (predict from τ, update from the wheel
+    sensors), or in kinematic mode V̂ from the commanded wheel rates. Returns (−1 failed, 0, or
+    1 repaired; V̂ before the step)."""
+    pl = lp.plant
+    est = lp.est
+    Vh, PV = st.Vh[i], st.PV[i]
+    if pl.kinematic:
+        Vh[0], Vh[1] = wheels_to_body(uL, uR, pl.l, pl.r)
+        return 0, 0.0, 0.0
+    # KF on V: V̂ ← V̂ + dt M⁻¹B̄ τ, P_V ← P_V + Q_V (F = I)
+    v0, w0 = Vh[0], Vh[1]
+    Vh[0] = v0 + (est.bv00 * tau_R + est.bv01 * tau_L)
+    Vh[1] = w0 + (est.bv10 * tau_R + est.bv11 * tau_L)
+    PV[0, 0] += est.qv00
+    PV[0, 1] += est.qv01
+    PV[1, 0] += est.qv01
+    PV[1, 1] += est.qv11
+    rc = repair(PV, 2, ws.L) if (math.isfinite(Vh[0]) and math.isfinite(Vh[1])) else -1
+    if rc < 0:
+        return -1, v0, w0
+    repaired = rc > 0
+    z = ws.z
+    for kind in range(GYRO + 1):
+        if code[kind] != READING:
+            continue
+        sp = lp.sensors[kind]
+        for a in range(sp.dim):
+            z[a] = Zm[kind, a]
+        rc = _velocity_update(kind, lp, sp, sp.dim, Vh, PV, z, ws.y, ws.H, ws.R, ws.S, ws.SI,
+                              ws.C, ws.K, ws.L, ws.T, ws.A, ws.B)
+        if rc < 0:
+            return -1, v0, w0
+        if rc == GATED:
+            ac.rejected[i] += 1
+        else:
+            repaired = repaired or rc == 1
+    return (1 if repaired else 0), v0, w0
+
+
+@kernel
+def pose_input(lp: LoopParams, st: LoopState, i: int, uL: float, uR: float, v0: float,
+               w0: float) -> tuple[float, float]:
+    """The pose filter's input: the commanded wheel rates (kinematic mode), else V̂'s
+    trapezoid (V̂_k + V̂_k+1)/2 or V̂_k+1 (``estimation.velocity_input``)."""
+    if lp.plant.kinematic:
+        return uL, uR
+    if lp.est.midpoint:
+        return 0.5 * (v0 + st.Vh[i, 0]), 0.5 * (w0 + st.Vh[i, 1])
+    return st.Vh[i, 0], st.Vh[i, 1]
+
+
+@kernel
+def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accumulators,
+                 Zm: Array, code: NDArray[np.int64], uL: float, uR: float, v0: float,
+                 w0: float, ws: Scratch) -> tuple[int, float]:
+    """Step 10, the pose level: the UKF or EKF's time update, then its updates from the pose,
+    heading and range sensors. Returns (−1 failed, 0, or 1 repaired; the NIS of the primary
+    sensor, NaN if none)."""
+    est = lp.est
+    xh, P = st.xh[i], st.P[i]
+    W = cs.W
+    u0, u1 = pose_input(lp, st, i, uL, uR, v0, w0)
+    rc = _pose_predict(lp, xh, P, st.PV[i], xh[2], u0, u1, W[0], W[1], W[2], W[3], ws)
+    if rc < 0:
+        return -1, math.nan
+    repaired = rc > 0
+    nis_out = math.nan
+    z = ws.z
+    for kind in range(POSE, RANGES + 1):
+        if code[kind] != READING:
+            continue
+        sp = lp.sensors[kind]
+        for a in range(sp.dim):
+            z[a] = Zm[kind, a]
+        rc, nis = _pose_update(kind, lp, sp, sp.dim, xh, P, W[0], W[1], cs.beams, cs.starts,
+                               cs.ends, cs.lengths, cs.normals, ws)
+        if rc < 0:
+            return -1, math.nan
+        if rc == GATED:
+            ac.rejected[i] += 1
+        elif rc < SKIPPED:
+            repaired = repaired or rc == 1
+            if kind == est.primary:
+                nis_out = nis
+                ac.nis_sum[i] += nis
+                ac.nis_count[i] += 1
+    return (1 if repaired else 0), nis_out
+
+
+@kernel
+def _estimate_end(i: int, step: int, kk: int, st: LoopState, ac: Accumulators, rc: int,
+                  nis_out: float, stepf: Array, stepok: NDArray[np.uint8]) -> None:
+    """Step 10's end: a failed or unbounded estimate stops the member; repairs and the NIS
+    are counted."""
     xh = st.xh[i]
-    P = st.P[i]
-    Vh = st.Vh[i]
-    PV = st.PV[i]
-    burst = st.burst[i]
-    alive_a, status, reason, end = st.alive, st.status, st.reason, st.end
-    W, beams, starts, ends, lengths, normals = cs.W, cs.beams, cs.starts, cs.ends, \
-        cs.lengths, cs.normals
-    Wm3, Wc3, WmA, WcA = W[0], W[1], W[2], W[3]
-    row, e, z = ws.row, ws.e, ws.z
+    if rc >= 0 and (not (math.isfinite(xh[0]) and math.isfinite(xh[1])
+                         and math.isfinite(xh[2]))
+                    or max(abs(xh[0]), abs(xh[1])) > DIVERGENCE_POSITION_M):
+        rc = -1
+    if rc < 0:
+        _stop(st.status, st.reason, st.end, st.alive, i, DIVERGED, 3, step)
+        return
+    if rc > 0:
+        ac.repairs[i] += 1
+    if nis_out == nis_out:
+        stepf[2, kk + 1, i] = nis_out
+        stepok[2, kk + 1, i] = 1
+
+
+@kernel
+def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: LoopState,
+                ac: Accumulators, ref: Array, eps: Array, feps: Array, pf: Array,
+                traj: Array, slot: NDArray[np.int64], stepf: Array,
+                stepok: NDArray[np.uint8], sbuf: Array, ws: Scratch, kin: object, tq: object,
+                ks: Array, kp: Array, ts: Array, tp: Array, robot: Array, Zm: Array,
+                code: NDArray[np.int64]) -> None:
+    """Steps k0 … k1 − 1 of member i (docs/step.md): the command, record step k, then plant,
+    neuron, checks and filters to k + 1."""
+    j = slot[i]
+    T = lp.steps
     for k in range(k0, k1):
         kk = k - k0
-        alive = alive_a[i]
-        if not alive and j < 0:
+        if not st.alive[i] and j < 0:
             return
-        if est.on:
-            px, py, pth, pv, pw = xh[0], xh[1], xh[2], Vh[0], Vh[1]
-        else:
-            px, py, pth, pv, pw = pose[0], pose[1], pose[2], V[0], V[1]
-        xd, yd, thd = ref[0, kk], ref[1, kk], ref[2, kk]
-        _, _, eD, eL, eth = tracking_error(px, py, pth, xd, yd, thd)
-        vs = st.v_s[i]
-        vs_u = vs if c.law == BIOINSPIRED else 0.0
-        v_r, w_r, tau_R, tau_L = command(c, eD, eL, eth, vs_u, pv, pw, ref[3, kk], ref[4, kk],
-                                         ref[5, kk], ref[6, kk], pl.m, pl.I, pl.l, pl.r,
-                                         pl.tau_max)
-        # step 6: record step k from the true state
-        x, y, th, v, w = pose[0], pose[1], pose[2], V[0], V[1]
-        ex, ey, teD, teL, teth = tracking_error(x, y, th, xd, yd, thd)
-        V1 = lyapunov_v1(teD, teL, teth, vs_u, c.C2, c.B)
-        V2 = lyapunov_v2(V1, v_r - v, w_r - w)
-        perr = math.hypot(ex, ey)
-        if alive:
-            ac.sum_sq[i] += perr * perr
-            ac.n_recorded[i] += 1
-            ac.peak[i] = _nmax(ac.peak[i], perr)
-            ac.final[i] = perr
-            ac.max_v[i] = _nmax(ac.max_v[i], abs(v_r))
-            ac.max_w[i] = _nmax(ac.max_w[i], abs(w_r))
-            ac.max_tau[i] = _nmax(ac.max_tau[i], _nmax(abs(tau_R), abs(tau_L)))
-            ac.v_s_min[i] = min(ac.v_s_min[i], vs)
-            ac.v_s_max[i] = max(ac.v_s_max[i], vs)
-            inc = V1 - ac.V1_prev[i]
-            if math.isfinite(inc):
-                ac.V1_inc[i] = max(ac.V1_inc[i], inc)
-            ac.V1_prev[i] = V1
-            if perr > SETTLING_TOLERANCE_M:
-                ac.last_unsettled[i] = k
-            if lp.envelope:
-                stepf[0, kk, i] = perr
-                stepok[0, kk, i] = 1
-        nv = 0.0
-        if est.on:
-            e[0] = xh[0] - x
-            e[1] = xh[1] - y
-            e[2] = wrap(xh[2] - th)
-            nv = nees(e, P, 3, ws.L, ws.A)
-            ac.nees_last[i] = nv
-            if alive:
-                d2 = e[0] * e[0] + e[1] * e[1]
-                ac.e_sum_sq[i] += d2
-                ac.e_max[i] = _nmax(ac.e_max[i], math.sqrt(d2))
-                ac.e_sum_th[i] += e[2] * e[2]
-                ac.e_sum_nees[i] += nv
-                ac.e_count[i] += 1
-                stepf[1, kk, i] = nv
-                stepok[1, kk, i] = 1
-        keep_row = j >= 0 and (k % lp.decimate == 0 or k == T)
-        if keep_row or lp.stream == i:
-            row[0], row[1], row[2], row[3], row[4], row[5] = k * dt, x, y, th, v, w
-            row[6], row[7], row[8], row[9], row[10], row[11] = xd, yd, thd, teD, teL, teth
-            row[12], row[13], row[14], row[15], row[16] = v_r, w_r, vs, tau_R, tau_L
-            row[17], row[18], row[19] = V1, V2, perr
-            if est.on:
-                row[20], row[21], row[22], row[23], row[24] = xh[0], xh[1], xh[2], Vh[0], Vh[1]
-                row[25], row[26], row[27], row[28] = P[0, 0], P[1, 1], P[2, 2], P[0, 1]
-                row[29], row[30], row[31], row[32], row[33] = P[0, 2], P[1, 2], PV[0, 0], \
-                    PV[1, 1], nv
-            if keep_row:
-                r = k // lp.decimate + (1 if (k == T and k % lp.decimate != 0) else 0)
-                for a in range(nc):
-                    traj[a, r, j] = row[a]
-            if lp.stream == i:
-                for a in range(nc):
-                    sbuf[a, kk] = row[a]
-        if k == T or not alive:
+        eD, v_r, w_r, tau_R, tau_L = _control(i, k, kk, lp, st, ref, kin, tq, ks, kp, ts, tp,
+                                              robot)
+        _record(i, k, kk, lp, st, ac, ref, v_r, w_r, tau_R, tau_L, traj, slot, stepf, stepok,
+                sbuf, ws)
+        if k == T or not st.alive[i]:
             continue
-        # step 7: the plant over [t_k, t_k+1), the command held
-        epsk = eps[i, kk]
-        xn, yn, thn, vn, wn, vgn, wgn, uL, uR = plant_step(
-            x, y, th, v, w, v_r, w_r, tau_R, tau_L, epsk, pf[kk, 0] != 0.0,
-            pf[kk, 1] != 0.0, pf[kk, 2], pf[kk, 3], pl, dt)
-        # step 8: the neuron with the controller's e_D held
-        vsn = shunting_step(vs, eD, c.A, c.B, c.D, dt) if c.law == BIOINSPIRED else vs
-        # step 9: checks
+        xn, yn, thn, vn, wn, vgn, wgn, uL, uR = _model_plant(i, kk, lp, st, eps, pf, v_r, w_r,
+                                                             tau_R, tau_L)
         step = k + 1
-        finite = (math.isfinite(xn) and math.isfinite(yn) and math.isfinite(thn)
-                  and math.isfinite(vn) and math.isfinite(wn) and math.isfinite(vsn))
-        if not finite or max(abs(xn), abs(yn)) > DIVERGENCE_POSITION_M or max(
-                abs(vn), abs(wn)) > DIVERGENCE_VELOCITY:
-            _stop(status, reason, end, alive_a, i, DIVERGED, 1, step)
+        if not _accept(i, step, lp, cs, st, eD, xn, yn, thn, vn, wn, vgn, wgn):
             continue
-        pose[0], pose[1], pose[2] = xn, yn, thn
-        V[0], V[1] = vn, wn
-        Vg[0], Vg[1] = vgn, wgn
-        st.v_s[i] = vsn
-        if lp.walls and not contains(xn, yn, starts, ends, lengths, True, ARENA_ATOL):
-            _stop(status, reason, end, alive_a, i, LEFT_ARENA, 2, step)
+        if not lp.est.on:
             continue
-        if not est.on:
-            continue
-        # step 10: sensors and filters at k + 1
-        fk = feps[i, kk] if lp.faults else feps[0, 0]
-        ok = True
-        repaired = False
-        nis_out = math.nan
-        th_post = xh[2]
-        if not pl.kinematic:  # KF on V: V̂ ← V̂ + dt M⁻¹B̄ τ, P_V ← P_V + Q_V (F = I)
-            v0, w0 = Vh[0], Vh[1]
-            Vh[0] = v0 + (est.bv00 * tau_R + est.bv01 * tau_L)
-            Vh[1] = w0 + (est.bv10 * tau_R + est.bv11 * tau_L)
-            PV[0, 0] += est.qv00
-            PV[0, 1] += est.qv01
-            PV[1, 0] += est.qv01
-            PV[1, 1] += est.qv11
-            rc = repair(PV, 2, ws.L) if (math.isfinite(Vh[0]) and math.isfinite(Vh[1])) \
-                else -1
-            ok = rc >= 0
-            repaired = rc > 0
-        else:  # the pose filter's input: the commanded wheel rates
-            v0, w0 = 0.0, 0.0
-            Vh[0], Vh[1] = wheels_to_body(uL, uR, pl.l, pl.r)
-        for kind in range(6):
-            if not ok:
-                break
-            if kind == POSE:  # the pose filter's time update, before its first sensor
-                if pl.kinematic:
-                    u0, u1 = uL, uR
-                elif est.midpoint:
-                    u0, u1 = 0.5 * (v0 + Vh[0]), 0.5 * (w0 + Vh[1])
-                else:
-                    u0, u1 = Vh[0], Vh[1]
-                rc = _pose_predict(lp, xh, P, PV, th_post, u0, u1, Wm3, Wc3, WmA, WcA, ws)
-                ok = rc >= 0
-                repaired = repaired or rc > 0
-                if not ok:
-                    break
-            sp = lp.sensors[kind]
-            if not sp.enabled or step % sp.period != 0 or (kind <= GYRO and pl.kinematic):
-                continue
-            m = measure(kind, sp, lp.rng, pl.l, pl.r, pose, V, Vg, epsk, beams, starts, ends,
-                        lengths, z, ws.Y)
-            if sp.faults_on:
-                lost, out, b = apply_faults(z, m, fk, sp.fault_col, sp, burst[kind])
-                burst[kind] = b
-                if out:
-                    ac.outliers[i] += 1
-                if lost:
-                    ac.dropouts[i] += 1
-                    continue
-            if kind == POSE:
-                z[2] = wrap(z[2])
-            elif kind == HEADING:
-                z[0] = wrap(z[0])
-            if kind <= GYRO:
-                rc = _velocity_update(kind, lp, sp, m, Vh, PV, z, ws.y, ws.H, ws.R, ws.S, ws.SI,
-                                      ws.C, ws.K, ws.L, ws.T, ws.A, ws.B)
-                nis = math.nan
-            else:
-                rc, nis = _pose_update(kind, lp, sp, m, xh, P, Wm3, Wc3, beams, starts, ends,
-                                       lengths, normals, ws)
-            if rc < 0:
-                ok = False
-            elif rc == GATED:
-                ac.rejected[i] += 1
-            elif rc < SKIPPED:
-                repaired = repaired or rc == 1
-                if kind == est.primary:
-                    nis_out = nis
-                    ac.nis_sum[i] += nis
-                    ac.nis_count[i] += 1
-        if ok and (not (math.isfinite(xh[0]) and math.isfinite(xh[1])
-                        and math.isfinite(xh[2]))
-                   or max(abs(xh[0]), abs(xh[1])) > DIVERGENCE_POSITION_M):
-            ok = False
-        if not ok:
-            _stop(status, reason, end, alive_a, i, DIVERGED, 3, step)
-            continue
-        if repaired:
-            ac.repairs[i] += 1
-        if nis_out == nis_out:
-            stepf[2, kk + 1, i] = nis_out
-            stepok[2, kk + 1, i] = 1
+        _measure_all(i, step, kk, lp, cs, st, ac, eps, feps, Zm, code, ws)
+        rc, v0, w0 = _velocity_filter(i, lp, st, ac, Zm, code, uL, uR, tau_R, tau_L, ws)
+        nis = math.nan
+        if rc >= 0:
+            rc2, nis = _pose_filter(i, lp, cs, st, ac, Zm, code, uL, uR, v0, w0, ws)
+            rc = rc2 if rc2 < 0 else max(rc, rc2)
+        _estimate_end(i, step, kk, st, ac, rc, nis, stepf, stepok)
 
 
 @kernel
@@ -695,10 +815,19 @@ def _nmax(a: float, b: float) -> float:
 def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, cs: Constants,
               st: LoopState, ac: Accumulators, ref: Array, eps: Array, feps: Array, pf: Array,
               traj: Array, slot: NDArray[np.int64], stepf: Array, stepok: NDArray[np.uint8],
-              sbuf: Array) -> None:
+              sbuf: Array, kin: object, tq: object, ks: Array, kp: Array, ts: Array,
+              tp: Array, robot: Array) -> None:
     """Steps k0 … k1 − 1 for members i0 … i1 − 1, one after the other. It releases the GIL,
-    so the engine runs disjoint ranges of members on threads."""
+    so the engine runs disjoint ranges of members on threads.
+
+    kin, tq: the user's compiled kinematic and torque laws (function pointers of
+    :data:`diffdrive.components.KINEMATIC_SIGNATURE` / ``TORQUE_SIGNATURE``; placeholders
+    when the built-in laws run); ks, ts: (N, S) their states; kp, tp: their parameters;
+    robot: (m, I, l, r, τ_max).
+    """
     ws = _scratch()
+    Zm = np.zeros((6, SCRATCH_DIM))
+    code = np.zeros(6, dtype=np.int64)
     for i in range(i0, i1):
         _run_member(i, k0, k1, lp, cs, st, ac, ref, eps, feps, pf, traj, slot, stepf, stepok,
-                    sbuf, ws)
+                    sbuf, ws, kin, tq, ks, kp, ts, tp, robot, Zm, code)
