@@ -29,8 +29,11 @@ Shapes are per batch of N members. docs/api.md has a worked example of each.
 
 from __future__ import annotations
 
+import importlib
+import importlib.metadata
 from collections.abc import Callable
-from typing import NamedTuple, Protocol, runtime_checkable
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 from numba import types
@@ -191,3 +194,200 @@ class Plant(Protocol):
     def reset(self, pose: Array, V: Array) -> None: ...
 
     def step(self, k: int, cmd: Array, faults: Array, eps: Array) -> PlantStep: ...
+
+
+# ----------------------------------------------------------------------------------------------
+# Declaring and resolving components
+
+SLOTS = ("kinematic", "dynamic", "pose_estimator", "velocity_estimator", "reference", "plant")
+# Entry-point group under which packages register components by name.
+ENTRY_POINT_GROUP = "diffdrive.components"
+_SIGNATURES = {"kinematic": KINEMATIC_SIGNATURE, "dynamic": TORQUE_SIGNATURE}
+
+
+class ComponentError(ValueError):
+    """A component reference that cannot be used; the message is one line."""
+
+
+@dataclass(frozen=True)
+class Component:
+    """A user's component, as the loop sees it.
+
+    Attributes:
+        slot: one of :data:`SLOTS`.
+        target: the law (a function), or for the other slots a factory called with a
+            :class:`Context` that returns the object.
+        params: the parameter names in the order a compiled law receives them, with defaults.
+        state_size: floats of per-member state a law keeps (the loop carries them).
+        initial_state: (n, params) → (n, state_size) initial state; zeros when None.
+        name: how the scenario named it.
+    """
+
+    slot: str
+    target: Any
+    params: dict[str, float] = field(default_factory=dict)
+    state_size: int = 0
+    initial_state: Callable[[int, Array], Array] | None = None
+    name: str = ""
+
+    @property
+    def compiled(self) -> bool:
+        """A numba function (or C callback) for a law slot: it runs on the compiled loop."""
+        return self.slot in _SIGNATURES and _is_numba(self.target)
+
+    def pointer(self) -> Any:
+        """The law as a function pointer of its slot's signature (compiled laws only)."""
+        return _pointer(self.target, self.slot)
+
+    def parameter_vector(self, given: dict[str, float], where: str) -> Array:
+        """The parameters in declared order: the defaults updated by ``given``."""
+        unknown = sorted(set(given) - set(self.params))
+        if unknown and self.params:
+            raise ComponentError(f"{where}: unknown parameter {unknown[0]!r} of {self.name!r}; "
+                                 f"it takes {sorted(self.params)}")
+        values = dict(self.params)
+        values.update(given)
+        return np.array([float(v) for v in values.values()], dtype=np.float64)
+
+    def states(self, n: int, params: Array) -> Array:
+        """(n, max(state_size, 1)) initial states (a placeholder column when stateless)."""
+        if self.initial_state is None:
+            return np.zeros((n, max(self.state_size, 1)))
+        out = np.asarray(self.initial_state(n, params), dtype=np.float64)
+        return np.ascontiguousarray(out.reshape(n, -1))
+
+
+@dataclass(frozen=True)
+class Context:
+    """What a component factory is given: the validated scenario, the batch size, the
+    component's own parameters (``params``) and the robot's (m, I, l, r, τ_max)."""
+
+    scenario: Any
+    n: int
+    params: dict[str, float]
+    robot: Array
+    dt: float
+    seeds: list[int]
+
+
+def _declare(slot: str) -> Callable[..., Callable[[Any], Component]]:
+    def declare(params: dict[str, float] | None = None, state_size: int = 0,
+                initial_state: Callable[[int, Array], Array] | None = None,
+                name: str = "") -> Callable[[Any], Component]:
+        def wrap(target: Any) -> Component:
+            return Component(slot, target, dict(params or {}), int(state_size), initial_state,
+                             name or getattr(target, "__name__", slot))
+        return wrap
+    declare.__doc__ = f"Declare a {slot} component: its parameters with defaults and state."
+    return declare
+
+
+kinematic_law = _declare("kinematic")
+torque_law = _declare("dynamic")
+pose_estimator = _declare("pose_estimator")
+velocity_estimator = _declare("velocity_estimator")
+reference = _declare("reference")
+plant = _declare("plant")
+
+
+def _is_numba(f: Any) -> bool:
+    from numba.core.ccallback import CFunc
+    from numba.core.registry import CPUDispatcher
+
+    return isinstance(f, CPUDispatcher | CFunc)
+
+
+_POINTERS: dict[tuple[int, str], Any] = {}
+
+
+def _pointer(f: Any, slot: str) -> Any:
+    """A numba function as a C callback of the slot's signature (compiled once per process,
+    and cached on disk), which the compiled loop calls through a pointer."""
+    import numba
+    from numba.core.ccallback import CFunc
+
+    if isinstance(f, CFunc):
+        return f
+    key = (id(f), slot)
+    if key not in _POINTERS:
+        _POINTERS[key] = (f, numba.cfunc(_SIGNATURES[slot], cache=True)(f.py_func))
+    return _POINTERS[key][1]
+
+
+def is_reference(name: str) -> bool:
+    """A scenario value that names a component rather than a built-in."""
+    return ":" in name
+
+
+def resolve(name: str, slot: str) -> Component:
+    """The component a scenario names: ``"package.module:attribute"`` or an entry point of
+    :data:`ENTRY_POINT_GROUP`. Raises :class:`ComponentError` (one line)."""
+    if ":" in name:
+        module, _, attr = name.partition(":")
+        try:
+            mod = importlib.import_module(module)
+        except Exception as exc:  # ImportError, or the module's own error
+            raise ComponentError(f"cannot import module {module!r} ({type(exc).__name__}: "
+                                 f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+        obj: Any = mod
+        for part in attr.split("."):
+            if not hasattr(obj, part):
+                raise ComponentError(f"module {module!r} has no attribute {attr!r}")
+            obj = getattr(obj, part)
+    else:
+        eps = [ep for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP)
+               if ep.name == name]
+        if not eps:
+            raise ComponentError(f"{name!r} is neither a built-in, nor 'module:attribute', nor "
+                                 f"a registered {ENTRY_POINT_GROUP!r} entry point")
+        try:
+            obj = eps[0].load()
+        except Exception as exc:
+            raise ComponentError(f"entry point {name!r} does not load ({exc})") from None
+    comp = obj if isinstance(obj, Component) else Component(slot, obj, name=name)
+    if comp.slot != slot:
+        raise ComponentError(f"{name!r} is a {comp.slot} component, not a {slot} one")
+    if not callable(comp.target):
+        raise ComponentError(f"{name!r} is not callable")
+    return Component(comp.slot, comp.target, comp.params, comp.state_size, comp.initial_state,
+                     name)
+
+
+def check_law(comp: Component, params: Array, robot: Array) -> None:
+    """A dry call of a law with N = 1 (zeros in, finite shapes out). Raises
+    :class:`ComponentError` naming what was expected."""
+    S = max(comp.state_size, 1)
+    state = comp.states(1, params)
+    if state.shape != (1, S) and comp.state_size:
+        raise ComponentError(f"initial_state gave shape {state.shape}, expected (1, {S})")
+    if comp.compiled:
+        try:
+            f = comp.pointer()
+        except Exception as exc:
+            first = str(exc).strip().splitlines()
+            raise ComponentError(f"does not compile for the documented {comp.slot} signature "
+                                 f"({first[-1] if first else type(exc).__name__})") from None
+        try:
+            if comp.slot == "kinematic":
+                out = f(0.0, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0, state[0], params, 0.01)
+            else:
+                out = f(0.0, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0, state[0], params, robot, 0.01)
+        except Exception as exc:
+            raise ComponentError(f"a dry call failed ({type(exc).__name__}: {exc})") from None
+        return
+    try:
+        if comp.slot == "kinematic":
+            out = comp.target(0.0, np.zeros((1, 3)), np.array([[0.1, 0.0, 0.0, 0.0]]),
+                              np.zeros((1, 2)), state, params, 0.01)
+            want = (1, 4)
+        else:
+            out = comp.target(0.0, np.array([[0.1, 0.0, 0.0, 0.0]]), np.zeros((1, 2)), state,
+                              params, robot, 0.01)
+            want = (1, 2)
+    except Exception as exc:
+        raise ComponentError(f"a dry call with N = 1 failed ({type(exc).__name__}: "
+                             f"{str(exc).splitlines()[0] if str(exc) else ''}); the "
+                             f"{comp.slot} protocol is in docs/api.md") from None
+    shape = np.shape(out)
+    if shape != want:
+        raise ComponentError(f"a dry call with N = 1 returned shape {shape}, expected {want}")

@@ -174,7 +174,14 @@ def kinematic_command(c: ControlParams, kin: object, t: float, e_D: float, e_L: 
     else:
         v_r, w_r, v_rd, w_rd = kinematic_law(c.law, e_D, e_L, e_th, v_s, v, w, v_d, w_d,
                                              v_d_dot, w_d_dot, c.C1, c.C2, c.C3, c.A, c.B, c.D)
-    return clip(v_r, c.v_max), clip(w_r, c.omega_max), v_rd, w_rd
+    v_r, w_r = saturate_command(c, v_r, w_r)
+    return v_r, w_r, v_rd, w_rd
+
+
+@kernel
+def saturate_command(c: ControlParams, v_r: float, w_r: float) -> tuple[float, float]:
+    """(v_r, ω_r) clipped to ``controller.v_max`` / ``omega_max``."""
+    return clip(v_r, c.v_max), clip(w_r, c.omega_max)
 
 
 @kernel

@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
@@ -33,6 +33,29 @@ Spread3 = tuple[BoundedNonNegative, BoundedNonNegative, BoundedNonNegative]
 Physical = Annotated[float, Field(ge=1e-6, le=LIMIT, allow_inf_nan=False)]
 # steps of a run, and of a sensor's period: whole numbers a float holds exactly
 MAX_STEPS = 2**53
+# a user component's parameters (diffdrive.components), by name
+ComponentParams = dict[str, Bounded]
+
+
+def component_name(value: str, builtins: tuple[str, ...], slot: str) -> str:
+    """A built-in's name, or a user component the loop can load (``"module:attribute"`` or a
+    registered entry point): resolved and dry-called here, so that a bad reference fails at
+    load time with one line."""
+    if value in builtins:
+        return value
+    from diffdrive.components import ComponentError, check_law, resolve
+
+    try:
+        comp = resolve(value, slot)
+        if slot in ("kinematic", "dynamic"):
+            import numpy as np
+
+            check_law(comp, comp.parameter_vector({}, slot),
+                      np.array([10.0, 1.0, 0.25, 0.05, 100.0]))
+    except ComponentError as exc:
+        raise ValueError(f"{value!r}: {exc} (expected one of {list(builtins)}, or a component "
+                         "'module:attribute')") from None
+    return value
 
 
 class Strict(BaseModel):
@@ -95,6 +118,14 @@ class RobotConfig(Strict):
     # at (u + w_m)(1 + w_s) for a command u (the problem set's process noise).
     wheel_rate_noise_std: BoundedNonNegative = 0.0
     faults: PlantFaults = PlantFaults()
+    # "model": the project's own plant; or a user's plant component (diffdrive.components)
+    plant: str = "model"
+    plant_params: ComponentParams = {}
+
+    @field_validator("plant")
+    @classmethod
+    def _plant(cls, v: str) -> str:
+        return component_name(v, ("model",), "plant")
 
 
 class LineReference(Strict):
@@ -161,17 +192,38 @@ class WheelRateReference(Strict):
         return self
 
 
+class CustomReference(Strict):
+    """A user's reference component: ``function`` is ``"module:attribute"`` (or a registered
+    name) of a factory that returns t (T,) → (x_d, y_d, θ_d, v_d, ω_d, v̇_d, ω̇_d)."""
+
+    kind: Literal["custom"] = "custom"
+    function: str
+    params: ComponentParams = {}
+
+    @field_validator("function")
+    @classmethod
+    def _function(cls, v: str) -> str:
+        return component_name(v, (), "reference")
+
+
 ReferenceConfig = Annotated[
     LineReference | CircleReference | Figure8Reference | WaypointReference
-    | WheelRateReference,
+    | WheelRateReference | CustomReference,
     Field(discriminator="kind"),
 ]
 
 
+KINEMATIC_LAWS = ("bioinspired", "backstepping", "feedforward")
+DYNAMIC_LAWS = ("torque", "none")
+
+
 class ControllerConfig(Strict):
-    # "feedforward" is open loop: (v_r, ω_r) = (v_d, ω_d), no feedback
-    kinematic: Literal["bioinspired", "backstepping", "feedforward"] = "bioinspired"
-    dynamic: Literal["torque", "none"] = "torque"
+    # "feedforward" is open loop: (v_r, ω_r) = (v_d, ω_d), no feedback; or a user's law
+    # ("module:attribute", diffdrive.components) with its parameters in [controller.params]
+    kinematic: str = "bioinspired"
+    dynamic: str = "torque"
+    params: ComponentParams = {}
+    dynamic_params: ComponentParams = {}
     C1: Bounded = 5.0
     C2: Bounded = 5.0
     C3: Bounded = 2.0
@@ -183,6 +235,16 @@ class ControllerConfig(Strict):
     # Optional saturation of the kinematic command; None for none.
     v_max: BoundedPositive | None = None
     omega_max: BoundedPositive | None = None
+
+    @field_validator("kinematic")
+    @classmethod
+    def _kinematic(cls, v: str) -> str:
+        return component_name(v, KINEMATIC_LAWS, "kinematic")
+
+    @field_validator("dynamic")
+    @classmethod
+    def _dynamic(cls, v: str) -> str:
+        return component_name(v, DYNAMIC_LAWS, "dynamic")
 
 
 Rate = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
@@ -290,7 +352,12 @@ class EstimationConfig(Strict):
     """Seed 1's scheme: a KF on V from τ and the encoders, a UKF (or EKF) on P from V̂."""
 
     enabled: bool = False
-    pose_filter: Literal["ukf", "ekf"] = "ukf"
+    # or a user's pose estimator ("module:attribute", diffdrive.components)
+    pose_filter: str = "ukf"
+    # the KF on V, or a user's velocity estimator
+    velocity_filter: str = "kf"
+    # the user estimators' parameters
+    params: ComponentParams = {}
     # Merwe scaled sigma points (the problem set's α = 1e-3, β = 2, κ = 0)
     # α in [1e-4, 1e3], β ≤ 1e3 and κ > −3: the weights stay finite (n + κ > 0 for n ≥ 3)
     alpha: Annotated[float, Field(ge=1e-4, le=1e3, allow_inf_nan=False)] = 1e-3
@@ -316,6 +383,16 @@ class EstimationConfig(Strict):
     # "augmented" (sigma points over [P; w], Wan & van der Merwe 2000); None: additive in
     # dynamic mode, augmented in kinematic mode.
     ukf_noise: Literal["additive", "augmented"] | None = None
+
+    @field_validator("pose_filter")
+    @classmethod
+    def _pose_filter(cls, v: str) -> str:
+        return component_name(v, ("ukf", "ekf"), "pose_estimator")
+
+    @field_validator("velocity_filter")
+    @classmethod
+    def _velocity_filter(cls, v: str) -> str:
+        return component_name(v, ("kf",), "velocity_estimator")
 
 
 class ArenaConfig(Strict):

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 from scipy.stats import chi2
 
-from diffdrive.control.kernels import LAWS, ControlParams
+from diffdrive.control.kernels import LAWS, USER, ControlParams
 from diffdrive.estimation.loop import ARC_WHEEL_RATES, EULER_VELOCITY
 from diffdrive.estimation.sigma_points import MerweScaledSigmaPoints
 from diffdrive.models import RobotParams, get_preset, input_matrix
@@ -21,7 +21,6 @@ from diffdrive.models.kernels import PlantParams
 from diffdrive.references import (
     Circle,
     FigureEight,
-    Reference,
     StraightLine,
     Waypoints,
     WheelRateProgramme,
@@ -46,9 +45,17 @@ def robot_params(s: Scenario) -> RobotParams:
     return p.with_(**changes)
 
 
-def build_reference(s: Scenario) -> Reference:
-    """The reference trajectory the scenario names."""
+def build_reference(s: Scenario, seeds: list[int] | None = None) -> Any:
+    """The reference trajectory the scenario names: t (T,) → the seven (T,) signals."""
     r = s.reference
+    if r.kind == "custom":
+        from diffdrive.components import Component, Context, resolve
+        from diffdrive.sim.plug import robot_vector
+
+        comp: Component = resolve(r.function, "reference")
+        seeds = [s.seed] if seeds is None else seeds
+        return comp.target(Context(s, len(seeds), dict(r.params),
+                                   robot_vector(robot_params(s)), float(s.dt), list(seeds)))
     if r.kind == "line":
         return StraightLine(r.start, r.heading, r.speed)
     if r.kind == "circle":
@@ -171,8 +178,8 @@ def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
         slip_on=bool(rb.slip_std > 0.0 or rb.faults.slip))
     c = s.controller
     control = ControlParams(
-        law=LAWS[c.kinematic], C1=float(c.C1), C2=float(c.C2), C3=float(c.C3), A=float(c.A),
-        B=float(c.B), D=float(c.D), C4=float(c.C4), C5=float(c.C5),
+        law=LAWS.get(c.kinematic, USER), C1=float(c.C1), C2=float(c.C2), C3=float(c.C3),
+        A=float(c.A), B=float(c.B), D=float(c.D), C4=float(c.C4), C5=float(c.C5),
         v_max=math.inf if c.v_max is None else float(c.v_max),
         omega_max=math.inf if c.omega_max is None else float(c.omega_max),
         torque=not kinematic, user_torque=False)

@@ -18,7 +18,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from diffdrive.control.kernels import NO_KINEMATIC_LAW, NO_TORQUE_LAW
+from diffdrive.control.kernels import USER
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sensors.kernels import SENSOR_KINDS
 from diffdrive.sim import loop
@@ -32,6 +32,7 @@ from diffdrive.sim.build import (
     robot_params,
 )
 from diffdrive.sim.noise import NoiseStream, fault_seeds
+from diffdrive.sim.plug import build_plug, measurement_models, robot_vector
 from diffdrive.sim.recorder import BASE_CHANNELS, ESTIMATION_CHANNELS, CsvSink
 
 Array = NDArray[np.float64]
@@ -41,7 +42,7 @@ PARALLEL_MIN_MEMBERS = 64
 # The reference is evaluated in blocks of this many steps (no (steps,) arrays of it).
 REFERENCE_BLOCK = 1024
 
-__all__ = ["Result", "initial_conditions", "kept_members", "robot_params", "simulate"]
+__all__ = ["Batch", "Result", "initial_conditions", "kept_members", "robot_params", "simulate"]
 
 
 @dataclass
@@ -57,7 +58,9 @@ class Result:
         trajectories: channel → (rows, K) for the K kept members.
         kept: (K,) indices of the kept members.
         end_step: (N,) the step at which a member stopped, −1 if it ran to the end.
-        engine: which loop ran: "compiled" (the only one today).
+        engine: which loop ran: "compiled", or "python" (the step-by-step loop that runs
+            users' Python components through the same stage kernels).
+        engine_reason: why the run is not on the compiled loop ("" if it is).
     """
 
     scenario: Scenario
@@ -70,6 +73,7 @@ class Result:
     extras: dict[str, Any] = field(default_factory=dict)
     end_step: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
     engine: str = "compiled"
+    engine_reason: str = ""
 
     @property
     def n(self) -> int:
@@ -194,7 +198,8 @@ def _percentiles(env: Array, k0: int, err: Array, ok: NDArray[np.bool_]) -> None
 def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
              initial_poses: Array | None = None, keep: Sequence[int] | int | None = None,
              progress: Callable[[int], None] | None = None, envelope: bool = False,
-             stream_to: Path | None = None, decimate: int = 1) -> Result:
+             stream_to: Path | None = None, decimate: int = 1,
+             components: dict[str, Any] | None = None) -> Result:
     """Run the closed loop for a batch of members (docs/step.md).
 
     Args:
@@ -209,119 +214,292 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
         stream_to: write the first kept member's rows to this CSV as the run goes, so that a
             long run needs no memory for its trajectory.
         decimate: keep every ``decimate``-th row in memory (the last row always).
+        components: users' components given as objects, slot → object (see
+            :mod:`diffdrive.components`), beside those the scenario names.
     Returns:
-        a :class:`Result`.
+        a :class:`Result`; ``Result.engine`` names the loop that ran and
+        ``Result.engine_reason`` why it was not the compiled one.
     """
-    s = scenario
-    seeds = [s.seed] if seeds is None else [int(x) for x in seeds]
-    N = len(seeds)
-    T = s.steps
-    est = bool(s.estimation.enabled)
-    D = noise_dim(s)
-    noise = NoiseStream(seeds, D, T + 1)
-    pose0, nominal, V0 = initial_conditions(s, N, initial_poses, noise.initial)
-
-    kept = kept_members(N, keep)
-    slot = np.full(N, -1, dtype=np.int64)
-    dups: list[tuple[int, int]] = []
-    for jj, member in enumerate(kept.tolist()):
-        if not -N <= member < N:
-            raise IndexError(f"kept member {member} is out of range for {N} members")
-        member %= N
-        if slot[member] < 0:
-            slot[member] = jj
+    b = Batch(scenario, seeds, initial_poses, keep, envelope, stream_to, decimate, components)
+    for k0 in range(0, b.T + 1, b.chunk):
+        size = b.load_chunk(k0)
+        if b.plug.engine == "compiled":
+            b.compiled_chunk()
         else:
-            dups.append((jj, int(slot[member])))
-    channels = BASE_CHANNELS + (ESTIMATION_CHANNELS if est else ())
-    dec = max(1, int(decimate))
-    rows = T // dec + 1 + (1 if T % dec else 0)
-    traj = np.zeros((len(channels), rows, len(kept)))
-    sink = CsvSink(stream_to, channels) if stream_to is not None and len(kept) > 0 else None
+            for kk in range(size):
+                b.python_step(kk)
+        b.close_chunk(progress)
+    return b.result()
 
-    p = robot_params(s)
-    lp, cs = loop_params(s, p, envelope, dec, int(kept[0]) % N if sink is not None else -1)
-    st = _state(s, N, pose0, nominal, V0, noise.initial)
-    ac = _accumulators(N)
 
-    refs = _ReferenceBlocks(build_reference(s), T, s.dt)
-    laws = (NO_KINEMATIC_LAW, NO_TORQUE_LAW, np.zeros((N, 1)), np.zeros(1), np.zeros((N, 1)),
-            np.zeros(1), np.array([p.m, p.I, p.l, p.r, p.tau_max], dtype=np.float64))
-    chunk = noise.chunk
-    eps = np.empty((N, chunk, D))
-    faulty = any_faults(s)
-    fgens = [np.random.default_rng(f) for f in fault_seeds(seeds)] if faulty else []
-    DF = fault_row_dim(s)
-    feps = np.empty((N, chunk, DF)) if faulty else np.zeros((1, 1, 1))
-    per_step = envelope or est
-    stepf = np.zeros((3, chunk + 1, N) if per_step else (3, 1, 1))
-    stepok = np.zeros(stepf.shape, dtype=np.uint8)
-    sbuf = np.zeros((len(channels), chunk) if sink is not None else (1, 1))
-    env = np.full((T + 1, 3), np.nan) if envelope else None
-    nees_t, nis_t = np.zeros(T + 1), np.zeros(T + 1)
-    nees_n, nis_n = np.zeros(T + 1, dtype=np.int64), np.zeros(T + 1, dtype=np.int64)
-    threads = numba.get_num_threads() if N >= PARALLEL_MIN_MEMBERS else 1
-    bounds = np.linspace(0, N, threads + 1).astype(int)
-    pool = ThreadPoolExecutor(threads) if threads > 1 else None
-    for k0 in range(0, T + 1, chunk):
-        size = min(chunk, T + 1 - k0)
-        for i, gen in enumerate(noise.gens):
-            gen.standard_normal(out=eps[i, :size])
-        for i, gen in enumerate(fgens):
-            gen.standard_normal(out=feps[i, :size])
-        if per_step:
-            stepok[:] = 0
-        args = (k0, k0 + size, lp, cs, st, ac, refs.rows(k0, k0 + size), eps, feps,
-                plant_faults(s, k0, k0 + size), traj, slot, stepf, stepok, sbuf, *laws)
-        if pool is None:
-            loop.run_chunk(0, N, *args)
+class Batch:
+    """One batch run: its setup, its state, and the two ways to advance it: a chunk of steps
+    on the compiled loop, or one step from Python through the same stage kernels (for users'
+    Python components, and for environments that set the command themselves)."""
+
+    def __init__(self, scenario: Scenario, seeds: Sequence[int] | None = None,
+                 initial_poses: Array | None = None,
+                 keep: Sequence[int] | int | None = None, envelope: bool = False,
+                 stream_to: Path | None = None, decimate: int = 1,
+                 components: dict[str, Any] | None = None) -> None:
+        s = self.s = scenario
+        self.seeds = seeds = [s.seed] if seeds is None else [int(x) for x in seeds]
+        N = self.N = len(seeds)
+        T = self.T = s.steps
+        est = self.est = bool(s.estimation.enabled)
+        D = self.D = noise_dim(s)
+        noise = self.noise = NoiseStream(seeds, D, T + 1)
+        pose0, nominal, V0 = initial_conditions(s, N, initial_poses, noise.initial)
+
+        kept = self.kept = kept_members(N, keep)
+        slot = self.slot = np.full(N, -1, dtype=np.int64)
+        self.dups: list[tuple[int, int]] = []
+        for jj, member in enumerate(kept.tolist()):
+            if not -N <= member < N:
+                raise IndexError(f"kept member {member} is out of range for {N} members")
+            member %= N
+            if slot[member] < 0:
+                slot[member] = jj
+            else:
+                self.dups.append((jj, int(slot[member])))
+        self.channels = BASE_CHANNELS + (ESTIMATION_CHANNELS if est else ())
+        dec = max(1, int(decimate))
+        rows = T // dec + 1 + (1 if T % dec else 0)
+        self.traj = np.zeros((len(self.channels), rows, len(kept)))
+        self.sink = CsvSink(stream_to, self.channels) if stream_to is not None and len(
+            kept) > 0 else None
+
+        p = self.p = robot_params(s)
+        self.plug = build_plug(s, p, seeds, components)
+        lp, cs = loop_params(s, p, envelope, dec, int(kept[0]) % N if self.sink is not None
+                             else -1)
+        if self.plug.kin is not None:
+            lp = lp._replace(control=lp.control._replace(law=USER))
+        if self.plug.tq is not None and self.plug.tq.compiled:
+            lp = lp._replace(control=lp.control._replace(user_torque=True))
+        self.lp, self.cs = lp, cs
+        self.st = _state(s, N, pose0, nominal, V0, noise.initial)
+        self.ac = _accumulators(N)
+        self.robot = robot_vector(p)
+        pl = self.plug
+        kin, tq = pl.pointers()
+        self.laws = (kin, tq, pl.ks, pl.kp, pl.ts, pl.tp, self.robot)
+        if pl.plant is not None:
+            pl.plant.reset(self.st.pose.copy(), self.st.V.copy())
+        if pl.pose_est is not None:
+            pl.pose_est.reset(self.st.xh.copy(), self.st.P.copy())
+        if pl.vel_est is not None:
+            pl.vel_est.reset(self.st.Vh.copy(), self.st.PV.copy())
+        self.models = measurement_models(s, lp.sensors, lp.rng, p) if (
+            pl.pose_est is not None or pl.vel_est is not None) else []
+
+        self.refs = _ReferenceBlocks(build_reference(s, seeds), T, s.dt)
+        chunk = self.chunk = noise.chunk
+        self.eps = np.empty((N, chunk, D))
+        faulty = any_faults(s)
+        self.fgens = [np.random.default_rng(f) for f in fault_seeds(seeds)] if faulty else []
+        self.feps = np.empty((N, chunk, fault_row_dim(s))) if faulty else np.zeros((1, 1, 1))
+        self.per_step = envelope or est
+        self.stepf = np.zeros((3, chunk + 1, N) if self.per_step else (3, 1, 1))
+        self.stepok = np.zeros(self.stepf.shape, dtype=np.uint8)
+        self.sbuf = np.zeros((len(self.channels), chunk) if self.sink is not None else (1, 1))
+        self.env = np.full((T + 1, 3), np.nan) if envelope else None
+        self.nees_t, self.nis_t = np.zeros(T + 1), np.zeros(T + 1)
+        self.nees_n = np.zeros(T + 1, dtype=np.int64)
+        self.nis_n = np.zeros(T + 1, dtype=np.int64)
+        threads = numba.get_num_threads() if N >= PARALLEL_MIN_MEMBERS else 1
+        self.bounds = np.linspace(0, N, threads + 1).astype(int)
+        self.pool = ThreadPoolExecutor(threads) if threads > 1 else None
+        # the step-by-step loop's rows (docs/api.md, Components)
+        self.E = np.zeros((N, 5))
+        self.CMD = np.zeros((N, 6))
+        self.PS = np.zeros((N, 9))
+        self.Zm = np.zeros((N, 6, loop.SCRATCH_DIM))
+        self.code = np.zeros((N, 6), dtype=np.int64)
+        self.VO = np.zeros((N, 3))
+        self.PO = np.zeros((N, 2))
+        self.U = np.zeros((N, 2))
+        self.k0 = 0
+        self.size = 0
+
+    def load_chunk(self, k0: int) -> int:
+        """Draw the random numbers and the reference of steps k0 … (a chunk); its size."""
+        self.k0 = k0
+        size = self.size = min(self.chunk, self.T + 1 - k0)
+        for i, gen in enumerate(self.noise.gens):
+            gen.standard_normal(out=self.eps[i, :size])
+        for i, gen in enumerate(self.fgens):
+            gen.standard_normal(out=self.feps[i, :size])
+        if self.per_step:
+            self.stepok[:] = 0
+        self.ref = self.refs.rows(k0, k0 + size)
+        self.pf = plant_faults(self.s, k0, k0 + size)
+        return size
+
+    def compiled_chunk(self) -> None:
+        """The loaded chunk on the compiled loop, member ranges on threads."""
+        args = (self.k0, self.k0 + self.size, self.lp, self.cs, self.st, self.ac, self.ref,
+                self.eps, self.feps, self.pf, self.traj, self.slot, self.stepf, self.stepok,
+                self.sbuf, *self.laws)
+        if self.pool is None:
+            loop.run_chunk(0, self.N, *args)
         else:
-            futures = [pool.submit(loop.run_chunk, int(a), int(b), *args)
-                       for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+            futures = [self.pool.submit(loop.run_chunk, int(a), int(b), *args)
+                       for a, b in zip(self.bounds[:-1], self.bounds[1:], strict=True)]
             for f in futures:
                 f.result()
-        if env is not None:
-            _percentiles(env, k0, stepf[0, :size], stepok[0, :size].astype(bool))
-        if est:
-            ok = stepok.astype(bool)
-            nees_t[k0:k0 + size], nees_n[k0:k0 + size] = _batch_sums(stepf[1, :size],
-                                                                     ok[1, :size])
-            hi = min(k0 + size, T)  # the NIS of step k0 + r sits in row r
-            nis_t[k0 + 1:hi + 1], nis_n[k0 + 1:hi + 1] = _batch_sums(
-                stepf[2, 1:hi - k0 + 1], ok[2, 1:hi - k0 + 1])
-        if sink is not None:
+
+    def errors(self, kk: int) -> Array:
+        """(N, 5) (e_D, e_L, e_θ, v, ω) of row kk of the loaded chunk, from the feedback state."""
+        loop.stage_errors(0, self.N, kk, self.lp, self.st, self.ref, self.E)
+        return self.E
+
+    def python_step(self, kk: int, command: Array | None = None) -> None:
+        """Step k0 + kk from Python: the stages of run_chunk, with the user's Python
+        components in their slots. ``command`` (N, 2): (v_r, ω_r) set by the caller (an
+        environment's policy) instead of the kinematic law, or (N, 4) with the torques."""
+        lp, st, ac, pl, N = self.lp, self.st, self.ac, self.plug, self.N
+        k = self.k0 + kk
+        t = k * lp.dt
+        E, CMD = self.errors(kk), self.CMD
+        given = command is not None or pl.kin_python
+        if command is not None:
+            c = np.asarray(command, dtype=np.float64)
+            CMD[:, :2] = c[:, :2]
+            CMD[:, 2:4] = 0.0
+        elif pl.kin_python:
+            assert pl.kin is not None
+            ref = np.ascontiguousarray(np.broadcast_to(self.ref[3:7, kk], (N, 4)))
+            CMD[:, :4] = pl.kin.target(t, E[:, :3].copy(), ref, E[:, 3:5].copy(), pl.ks,
+                                       pl.kp, lp.dt)
+        torques_given = command is not None and np.shape(command)[1] == 4
+        torque_here = lp.control.torque and not pl.tq_python and not torques_given
+        loop.stage_command(0, N, k, kk, lp, st, self.ref, *self.laws[:6], self.robot, E, CMD,
+                           given, torque_here)
+        if lp.control.torque and not torque_here:
+            if torques_given:
+                CMD[:, 4:6] = np.asarray(command, dtype=np.float64)[:, 2:4]
+            else:
+                assert pl.tq is not None
+                CMD[:, 4:6] = pl.tq.target(t, CMD[:, :4].copy(), E[:, 3:5].copy(), pl.ts,
+                                           pl.tp, self.robot, lp.dt)
+            loop.stage_torque_limits(0, N, self.robot, CMD)
+        loop.stage_record(0, N, k, kk, lp, st, ac, self.ref, CMD, self.traj, self.slot,
+                          self.stepf, self.stepok, self.sbuf)
+        if k == self.T:
+            return
+        step = k + 1
+        if pl.plant is not None:
+            out = pl.plant.step(k, CMD[:, [0, 1, 4, 5]], self.pf[kk], self.eps[:, kk])
+            self.PS[:, 0:3], self.PS[:, 3:5], self.PS[:, 5:7] = out.pose, out.V, out.Vg
+            self.PS[:, 7:9] = out.u
+        else:
+            loop.stage_model_plant(0, N, kk, lp, st, self.eps, self.pf, CMD, self.PS)
+        loop.stage_accept(0, N, step, lp, self.cs, st, E, self.PS)
+        if not self.est:
+            return
+        loop.stage_measure(0, N, step, kk, lp, self.cs, st, ac, self.eps, self.feps, self.Zm,
+                           self.code)
+        if pl.vel_est is not None and not lp.plant.kinematic:
+            self._user_filter(pl.vel_est, step, range(0, 3), CMD[:, 4:6].copy(), None,
+                              st.Vh, st.PV, self.VO)
+        else:
+            loop.stage_velocity(0, N, lp, st, ac, self.Zm, self.code, CMD, self.PS, self.VO)
+        if pl.pose_est is not None:
+            loop.stage_pose_input(0, N, lp, st, self.PS, self.VO, self.U)
+            if lp.plant.kinematic:
+                e = lp.est
+                Qu = np.tile(np.diag([e.qw0, e.qw1, e.qw2, e.qw3]), (N, 1, 1))
+            else:
+                Qu = st.PV.copy()
+            self._user_filter(pl.pose_est, step, range(3, 6), self.U.copy(), Qu, st.xh, st.P,
+                              self.PO)
+            self.PO[:, 1] = np.nan
+        else:
+            loop.stage_pose(0, N, lp, self.cs, st, ac, self.Zm, self.code, self.PS, self.VO,
+                            self.PO)
+        loop.stage_end(0, N, step, kk, st, ac, self.VO, self.PO, self.stepf, self.stepok)
+
+    def _user_filter(self, f: Any, step: int, kinds: range, u: Array, Qu: Array | None,
+                     x: Array, P: Array, out: Array) -> None:
+        """A user's estimator through one step: predict, an update per sensor with readings,
+        then its estimate into the loop's state (living members). out[:, 0]: −1 a non-finite
+        estimate, 1 some update repaired its covariance, else 0."""
+        alive = self.st.alive.copy()
+        if Qu is None:
+            out[:, 1:3] = x  # V̂ before the step (the pose filter's midpoint input)
+            f.predict(step, u, self.lp.dt)
+        else:
+            f.predict(step, u, Qu, self.lp.dt)
+        repaired = np.zeros(self.N, dtype=bool)
+        for kind in kinds:
+            have = (self.code[:, kind] == loop.READING) & alive
+            if not have.any():
+                continue
+            m = self.lp.sensors[kind].dim
+            rc = np.asarray(f.update(step, self.Zm[:, kind, :m].copy(), have,
+                                     self.models[kind]), dtype=np.int64)
+            self.ac.rejected[have & (rc == 3)] += 1
+            repaired |= have & (rc == 1)
+        xs, Ps = np.asarray(f.x, dtype=np.float64), np.asarray(f.P, dtype=np.float64)
+        x[alive] = xs[alive]
+        P[alive] = Ps[alive]
+        finite = np.isfinite(xs).all(axis=1) & np.isfinite(Ps).all(axis=(1, 2))
+        out[:, 0] = np.where(finite, repaired.astype(np.float64), -1.0)
+
+    def close_chunk(self, progress: Callable[[int], None] | None = None) -> None:
+        """The loaded chunk's per-step statistics, stream rows and progress."""
+        k0, size = self.k0, self.size
+        if self.env is not None:
+            _percentiles(self.env, k0, self.stepf[0, :size],
+                         self.stepok[0, :size].astype(bool))
+        if self.est:
+            ok = self.stepok.astype(bool)
+            self.nees_t[k0:k0 + size], self.nees_n[k0:k0 + size] = _batch_sums(
+                self.stepf[1, :size], ok[1, :size])
+            hi = min(k0 + size, self.T)  # the NIS of step k0 + r sits in row r
+            self.nis_t[k0 + 1:hi + 1], self.nis_n[k0 + 1:hi + 1] = _batch_sums(
+                self.stepf[2, 1:hi - k0 + 1], ok[2, 1:hi - k0 + 1])
+        if self.sink is not None:
             for kk in range(size):
-                sink.add(sbuf[:, kk].tolist())
+                self.sink.add(self.sbuf[:, kk].tolist())
         if progress is not None:
             for k in range(k0 + (-k0) % 100, k0 + size, 100):
                 progress(k)
-    if pool is not None:
-        pool.shutdown()
-    if sink is not None:
-        sink.close()
-    for jj, first in dups:
-        traj[:, :, jj] = traj[:, :, first]
 
-    status = np.array([loop.STATUSES[c] for c in st.status], dtype=object)
-    reasons = [f"{loop.REASONS[st.reason[m]]} at step {st.end[m]}" if st.status[m] else ""
-               for m in range(N)]
-    metrics = _metrics(ac, st, s, est)
-    extras: dict[str, Any] = {}
-    if est:
-        dof = lp.sensors[lp.est.primary].dim if lp.est.primary >= 0 else 0
-        with np.errstate(invalid="ignore", divide="ignore"):
-            extras["consistency"] = {
-                "nees_avg": np.where(nees_n > 0, nees_t / np.maximum(nees_n, 1), np.nan),
-                "nis_avg": np.where(nis_n > 0, nis_t / np.maximum(nis_n, 1), np.nan),
-                "runs": int(nees_n.max()), "nees_dof": 3, "nis_dof": int(dof),
-                "nis_sensor": (SENSOR_KINDS[lp.est.primary] if lp.est.primary >= 0
-                               else "none"),
-                "nees_runs": nees_n, "nis_runs": nis_n}
-    if env is not None:
-        extras["envelope"] = env
-        extras["t"] = np.arange(T + 1, dtype=np.float64) * np.float64(s.dt)
-    trajectories = {name: traj[c] for c, name in enumerate(channels)}
-    return Result(s, seeds, metrics, status, reasons, trajectories, kept, extras=extras,
-                  end_step=st.end.copy())
+    def result(self) -> Result:
+        """The run's :class:`Result` (closes the stream and the threads)."""
+        s, st, lp, N, T = self.s, self.st, self.lp, self.N, self.T
+        if self.pool is not None:
+            self.pool.shutdown()
+        if self.sink is not None:
+            self.sink.close()
+        traj = self.traj
+        for jj, first in self.dups:
+            traj[:, :, jj] = traj[:, :, first]
+        status = np.array([loop.STATUSES[c] for c in st.status], dtype=object)
+        reasons = [f"{loop.REASONS[st.reason[m]]} at step {st.end[m]}" if st.status[m] else ""
+                   for m in range(N)]
+        metrics = _metrics(self.ac, st, s, self.est)
+        extras: dict[str, Any] = {}
+        if self.est:
+            dof = lp.sensors[lp.est.primary].dim if lp.est.primary >= 0 else 0
+            nees_t, nees_n, nis_t, nis_n = self.nees_t, self.nees_n, self.nis_t, self.nis_n
+            with np.errstate(invalid="ignore", divide="ignore"):
+                extras["consistency"] = {
+                    "nees_avg": np.where(nees_n > 0, nees_t / np.maximum(nees_n, 1), np.nan),
+                    "nis_avg": np.where(nis_n > 0, nis_t / np.maximum(nis_n, 1), np.nan),
+                    "runs": int(nees_n.max()), "nees_dof": 3, "nis_dof": int(dof),
+                    "nis_sensor": (SENSOR_KINDS[lp.est.primary] if lp.est.primary >= 0
+                                   else "none"),
+                    "nees_runs": nees_n, "nis_runs": nis_n}
+        if self.env is not None:
+            extras["envelope"] = self.env
+            extras["t"] = np.arange(T + 1, dtype=np.float64) * np.float64(s.dt)
+        trajectories = {name: traj[c] for c, name in enumerate(self.channels)}
+        return Result(s, self.seeds, metrics, status, reasons, trajectories, self.kept,
+                      extras=extras, end_step=st.end.copy(), engine=self.plug.engine,
+                      engine_reason=self.plug.reason)
 
 
 def _metrics(ac: loop.Accumulators, st: loop.LoopState, s: Scenario,

@@ -29,6 +29,7 @@ from diffdrive.control.kernels import (
     kinematic_command,
     lyapunov_v1,
     lyapunov_v2,
+    saturate_command,
     shunting_step,
     tracking_error,
 )
@@ -48,6 +49,7 @@ from diffdrive.estimation.loop import (
 from diffdrive.models.kernels import (
     PlantParams,
     arc_jacobians,
+    clip,
     plant_step,
     wheels_to_body,
 )
@@ -831,3 +833,142 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, cs: Constants,
     for i in range(i0, i1):
         _run_member(i, k0, k1, lp, cs, st, ac, ref, eps, feps, pf, traj, slot, stepf, stepok,
                     sbuf, ws, kin, tq, ks, kp, ts, tp, robot, Zm, code)
+
+
+# ----------------------------------------------------------------------------------------------
+# The stages over a batch, for the step-by-step loop that runs users' Python components
+# (sim/engine.py). Each calls, per member, the same stage kernel as run_chunk.
+
+# columns of the command rows CMD (N, 6) and of the plant rows PS (N, 9)
+CMD_COLUMNS = ("v_r", "omega_r", "v_r_dot", "omega_r_dot", "tau_R", "tau_L")
+PS_COLUMNS = ("x", "y", "theta", "v", "omega", "v_ground", "omega_ground", "u_L", "u_R")
+
+
+@kernel_nogil
+def stage_errors(i0: int, i1: int, kk: int, lp: LoopParams, st: LoopState, ref: Array,
+                 E: Array) -> None:
+    """E (N, 5): (e_D, e_L, e_θ) and the feedback (v, ω) of members i0 … i1 − 1."""
+    for i in range(i0, i1):
+        E[i, 0], E[i, 1], E[i, 2], E[i, 3], E[i, 4] = _errors(i, kk, lp, st, ref)
+
+
+@kernel_nogil
+def stage_command(i0: int, i1: int, k: int, kk: int, lp: LoopParams, st: LoopState,
+                  ref: Array, kin: object, tq: object, ks: Array, kp: Array, ts: Array,
+                  tp: Array, robot: Array, E: Array, CMD: Array, given: bool,
+                  torque_here: bool) -> None:
+    """CMD (N, 6) = (v_r, ω_r, v̇_r, ω̇_r, τ_R, τ_L). With ``given``, CMD[:, :4] holds a
+    Python law's command: it is saturated here; else the kinematic level runs here. With
+    ``torque_here`` the torque level runs here (else a Python torque law follows)."""
+    c = lp.control
+    t = k * lp.dt
+    for i in range(i0, i1):
+        if given:
+            CMD[i, 0], CMD[i, 1] = saturate_command(c, CMD[i, 0], CMD[i, 1])
+        else:
+            vs_u = st.v_s[i] if c.law == BIOINSPIRED else 0.0
+            CMD[i, 0], CMD[i, 1], CMD[i, 2], CMD[i, 3] = kinematic_command(
+                c, kin, t, E[i, 0], E[i, 1], E[i, 2], vs_u, E[i, 3], E[i, 4], ref[3, kk],
+                ref[4, kk], ref[5, kk], ref[6, kk], ks[i], kp, lp.dt)
+        if torque_here:
+            CMD[i, 4], CMD[i, 5] = dynamic_command(c, tq, t, CMD[i, 0], CMD[i, 1], CMD[i, 2],
+                                                   CMD[i, 3], E[i, 3], E[i, 4], ts[i], tp,
+                                                   robot, lp.dt)
+
+
+@kernel_nogil
+def stage_torque_limits(i0: int, i1: int, robot: Array, CMD: Array) -> None:
+    """A Python torque law's CMD[:, 4:6] saturated at τ_max, as the built-in one's."""
+    for i in range(i0, i1):
+        CMD[i, 4], CMD[i, 5] = clip(CMD[i, 4], robot[4]), clip(CMD[i, 5], robot[4])
+
+
+@kernel_nogil
+def stage_record(i0: int, i1: int, k: int, kk: int, lp: LoopParams, st: LoopState,
+                 ac: Accumulators, ref: Array, CMD: Array, traj: Array,
+                 slot: NDArray[np.int64], stepf: Array, stepok: NDArray[np.uint8],
+                 sbuf: Array) -> None:
+    ws = _scratch()
+    for i in range(i0, i1):
+        if st.alive[i] or slot[i] >= 0:
+            _record(i, k, kk, lp, st, ac, ref, CMD[i, 0], CMD[i, 1], CMD[i, 4], CMD[i, 5],
+                    traj, slot, stepf, stepok, sbuf, ws)
+
+
+@kernel_nogil
+def stage_model_plant(i0: int, i1: int, kk: int, lp: LoopParams, st: LoopState, eps: Array,
+                      pf: Array, CMD: Array, PS: Array) -> None:
+    """PS (N, 9): the model plant's next state of the living members (PS_COLUMNS)."""
+    for i in range(i0, i1):
+        if st.alive[i]:
+            (PS[i, 0], PS[i, 1], PS[i, 2], PS[i, 3], PS[i, 4], PS[i, 5], PS[i, 6], PS[i, 7],
+             PS[i, 8]) = _model_plant(i, kk, lp, st, eps, pf, CMD[i, 0], CMD[i, 1], CMD[i, 4],
+                                      CMD[i, 5])
+
+
+@kernel_nogil
+def stage_accept(i0: int, i1: int, step: int, lp: LoopParams, cs: Constants, st: LoopState,
+                 E: Array, PS: Array) -> None:
+    for i in range(i0, i1):
+        if st.alive[i]:
+            _accept(i, step, lp, cs, st, E[i, 0], PS[i, 0], PS[i, 1], PS[i, 2], PS[i, 3],
+                    PS[i, 4], PS[i, 5], PS[i, 6])
+
+
+@kernel_nogil
+def stage_measure(i0: int, i1: int, step: int, kk: int, lp: LoopParams, cs: Constants,
+                  st: LoopState, ac: Accumulators, eps: Array, feps: Array, Zm: Array,
+                  code: NDArray[np.int64]) -> None:
+    """Zm (N, 6, 16), code (N, 6): every sensor's reading at ``step`` (see _measure_all)."""
+    ws = _scratch()
+    for i in range(i0, i1):
+        if st.alive[i]:
+            _measure_all(i, step, kk, lp, cs, st, ac, eps, feps, Zm[i], code[i], ws)
+        else:
+            code[i, :] = NOT_DUE
+
+
+@kernel_nogil
+def stage_velocity(i0: int, i1: int, lp: LoopParams, st: LoopState, ac: Accumulators,
+                   Zm: Array, code: NDArray[np.int64], CMD: Array, PS: Array,
+                   VO: Array) -> None:
+    """VO (N, 3): the velocity level's code and V̂ before the step (see _velocity_filter)."""
+    ws = _scratch()
+    for i in range(i0, i1):
+        if st.alive[i]:
+            rc, VO[i, 1], VO[i, 2] = _velocity_filter(i, lp, st, ac, Zm[i], code[i], PS[i, 7],
+                                                      PS[i, 8], CMD[i, 4], CMD[i, 5], ws)
+            VO[i, 0] = rc
+
+
+@kernel_nogil
+def stage_pose(i0: int, i1: int, lp: LoopParams, cs: Constants, st: LoopState,
+               ac: Accumulators, Zm: Array, code: NDArray[np.int64], PS: Array, VO: Array,
+               PO: Array) -> None:
+    """PO (N, 2): the pose level's code and NIS (see _pose_filter)."""
+    ws = _scratch()
+    for i in range(i0, i1):
+        if st.alive[i] and VO[i, 0] >= 0:
+            rc, PO[i, 1] = _pose_filter(i, lp, cs, st, ac, Zm[i], code[i], PS[i, 7], PS[i, 8],
+                                        VO[i, 1], VO[i, 2], ws)
+            PO[i, 0] = rc
+
+
+@kernel_nogil
+def stage_pose_input(i0: int, i1: int, lp: LoopParams, st: LoopState, PS: Array, VO: Array,
+                     U: Array) -> None:
+    """U (N, 2): the pose filter's input (see pose_input)."""
+    for i in range(i0, i1):
+        U[i, 0], U[i, 1] = pose_input(lp, st, i, PS[i, 7], PS[i, 8], VO[i, 1], VO[i, 2])
+
+
+@kernel_nogil
+def stage_end(i0: int, i1: int, step: int, kk: int, st: LoopState, ac: Accumulators,
+              VO: Array, PO: Array, stepf: Array, stepok: NDArray[np.uint8]) -> None:
+    for i in range(i0, i1):
+        if st.alive[i]:
+            rc = int(VO[i, 0])
+            if rc >= 0:
+                rc2 = int(PO[i, 0])
+                rc = rc2 if rc2 < 0 else max(rc, rc2)
+            _estimate_end(i, step, kk, st, ac, rc, PO[i, 1], stepf, stepok)

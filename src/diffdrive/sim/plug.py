@@ -1,0 +1,180 @@
+"""Users' components resolved for one run, and which loop runs them.
+
+The compiled loop runs the built-in components and users' compiled laws (function pointers);
+anything else (a Python law, estimator, plant) runs on the step-by-step loop of
+:mod:`diffdrive.sim.engine`, which calls the same stage kernels. ``Plug.engine`` names the loop
+and ``Plug.reason`` says why it is not the compiled one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from diffdrive.components import (
+    Component,
+    Context,
+    MeasurementModel,
+    is_reference,
+    resolve,
+)
+from diffdrive.control.kernels import NO_KINEMATIC_LAW, NO_TORQUE_LAW
+from diffdrive.models import RobotParams
+from diffdrive.scenario.schema import Scenario
+from diffdrive.sensors.kernels import SENSOR_KINDS, RangeParams, SensorParams
+
+Array = NDArray[np.float64]
+
+
+@dataclass
+class Plug:
+    """The components of one run.
+
+    Attributes:
+        kin, tq: the user's kinematic / torque law (None: built-in).
+        kp, tp: their parameter vectors; ks, ts: (N, S) their states.
+        pose_est, vel_est, plant: the user's objects (None: built-in).
+        engine: "compiled" or "python"; reason: why not compiled ("" if compiled).
+    """
+
+    kin: Component | None = None
+    tq: Component | None = None
+    kp: Array = field(default_factory=lambda: np.zeros(1))
+    tp: Array = field(default_factory=lambda: np.zeros(1))
+    ks: Array = field(default_factory=lambda: np.zeros((1, 1)))
+    ts: Array = field(default_factory=lambda: np.zeros((1, 1)))
+    pose_est: Any = None
+    vel_est: Any = None
+    plant: Any = None
+    reasons: list[str] = field(default_factory=list)
+
+    @property
+    def engine(self) -> str:
+        return "python" if self.reasons else "compiled"
+
+    @property
+    def reason(self) -> str:
+        return "; ".join(self.reasons)
+
+    @property
+    def kin_python(self) -> bool:
+        return self.kin is not None and not self.kin.compiled
+
+    @property
+    def tq_python(self) -> bool:
+        return self.tq is not None and not self.tq.compiled
+
+    def pointers(self) -> tuple[Any, Any]:
+        """The function pointers the compiled stages call (placeholders for built-ins and
+        Python laws)."""
+        kin = self.kin.pointer() if self.kin is not None and self.kin.compiled \
+            else NO_KINEMATIC_LAW
+        tq = self.tq.pointer() if self.tq is not None and self.tq.compiled else NO_TORQUE_LAW
+        return kin, tq
+
+
+def robot_vector(p: RobotParams) -> Array:
+    """(m, I, l, r, τ_max), what a torque law is given."""
+    return np.array([p.m, p.I, p.l, p.r, p.tau_max], dtype=np.float64)
+
+
+def build_plug(s: Scenario, p: RobotParams, seeds: list[int],
+               given: dict[str, Any] | None = None) -> Plug:
+    """Resolve the scenario's component references (and ``given`` objects, slot → object,
+    from the Python API) into a :class:`Plug` for N = len(seeds) members."""
+    n = len(seeds)
+    given = dict(given or {})
+    out = Plug()
+    robot = robot_vector(p)
+    c = s.controller
+
+    def law(slot: str, name: str, params: dict[str, float]) -> tuple[Component | None, Array,
+                                                                     Array]:
+        obj = given.pop(slot, None)
+        if obj is None and not is_reference(name) and name in ("bioinspired", "backstepping",
+                                                                 "feedforward", "torque",
+                                                                 "none"):
+            return None, np.zeros(1), np.zeros((n, 1))
+        comp = obj if isinstance(obj, Component) else (
+            Component(slot, obj, name=getattr(obj, "__name__", slot)) if obj is not None
+            else resolve(name, slot))
+        key = "params" if slot == "kinematic" else "dynamic_params"
+        vec = comp.parameter_vector(params, f"controller.{key}")
+        if vec.size == 0:
+            vec = np.zeros(1)
+        if not comp.compiled:
+            out.reasons.append(f"the {slot} law {comp.name!r} is plain Python")
+        return comp, vec, comp.states(n, vec)
+
+    out.kin, out.kp, out.ks = law("kinematic", c.kinematic, dict(c.params))
+    out.tq, out.tp, out.ts = law("dynamic", c.dynamic, dict(c.dynamic_params))
+
+    def obj(slot: str, name: str, builtins: tuple[str, ...], params: dict[str, float]) -> Any:
+        thing = given.pop(slot, None)
+        if thing is None:
+            if name in builtins:
+                return None
+            thing = resolve(name, slot)
+        factory = thing.target if isinstance(thing, Component) else thing
+        label = thing.name if isinstance(thing, Component) else getattr(thing, "__name__",
+                                                                         slot)
+        made = factory(Context(s, n, dict(params), robot, float(s.dt), list(seeds)))
+        out.reasons.append(f"the {slot.replace('_', ' ')} {label!r} is a Python component")
+        return made
+
+    e = s.estimation
+    if e.enabled:
+        out.pose_est = obj("pose_estimator", e.pose_filter, ("ukf", "ekf"), dict(e.params))
+        out.vel_est = obj("velocity_estimator", e.velocity_filter, ("kf",), dict(e.params))
+    out.plant = obj("plant", s.robot.plant, ("model",), dict(s.robot.plant_params))
+    if given:
+        raise ValueError(f"unknown component slot(s) {sorted(given)}")
+    return out
+
+
+def measurement_models(s: Scenario, sensors: tuple[SensorParams, ...], rng: RangeParams,
+                       p: RobotParams) -> list[MeasurementModel]:
+    """What a user's estimator is told of each sensor (SENSOR_KINDS order)."""
+    from diffdrive.models.kinematics import body_to_wheels
+    from diffdrive.sensors.range_finder import RangeFinders
+    from diffdrive.sim.build import MIN_STD, build_arena
+
+    out = []
+    arena = build_arena(s)
+    for kind, sp in zip(SENSOR_KINDS, sensors, strict=True):
+        R = np.array([sp.R0, sp.R1, sp.R2])[:max(sp.dim, 1)]
+        ang = np.zeros(max(sp.dim, 1), dtype=bool)
+
+        def const(z: Array, R: Array = R) -> Array:
+            return np.broadcast_to(R, np.shape(z)).copy()
+
+        h: Any
+        sigma: Any = const
+        if kind == "encoders":
+            h = lambda V: np.asarray(V, float)[..., :2].copy()  # noqa: E731
+        elif kind == "wheel_rates":
+            h = lambda V: body_to_wheels(V, p)  # noqa: E731
+        elif kind == "gyro":
+            h = lambda V: np.asarray(V, float)[..., 1:2].copy()  # noqa: E731
+        elif kind == "pose":
+            h = lambda x: np.asarray(x, float)[..., :3].copy()  # noqa: E731
+            ang = np.array([False, False, True])
+        elif kind == "heading":
+            h = lambda x: np.asarray(x, float)[..., 2:3].copy()  # noqa: E731
+            ang = np.array([True])
+        else:
+            if arena is None:
+                out.append(MeasurementModel(kind, sp.dim, lambda x: np.zeros((0,)), const,
+                                            ang, rng.max_range))
+                continue
+            rf = RangeFinders(s.sensors.ranges.mount_angles, arena, rng.max_range,
+                              rng.R_abs, rng.R_rel)
+            h = rf.h
+
+            def sigma(z: Array, rf: RangeFinders = rf) -> Array:
+                return np.maximum(rf.sigma(z), MIN_STD)
+        out.append(MeasurementModel(kind, sp.dim, h, sigma, ang, rng.max_range))
+    return out
