@@ -132,3 +132,63 @@ def test_console_script_exit_code(tmp_path):
     p = subprocess.run([sys.executable, "-m", "diffdrive.cli", "frobnicate"],
                        capture_output=True, text=True, cwd=tmp_path)
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
+
+
+SLIDING = "diffdrive.examples.sliding_mode:sliding_mode"
+
+
+def _write_law_scenario(path, law):
+    path.write_text(f'[robot]\ninitial_pose = [0.0, 3.0, 0.0]\n[reference]\nkind = "line"\n'
+                    f'start = [0.0, 4.0]\n[controller]\nkinematic = "{law}"\n'
+                    f'[controller.params]\nQ1 = 1.5\n')
+
+
+def test_a_user_law_in_a_toml_runs_through_every_command(tmp_path, capsys):
+    """The sliding-mode law named in a TOML, compiled and plain-Python: run, montecarlo,
+    compare and their reports, the same numbers from both loops."""
+    out = {}
+    for form in ("numba", "python"):
+        scn = tmp_path / f"{form}.toml"
+        _write_law_scenario(scn, SLIDING + ("_py" if form == "python" else ""))
+        assert main(["run", str(scn), "--set", "duration=2", "--out", str(tmp_path / form),
+                     "--quiet"]) == 0
+        assert main(["montecarlo", str(scn), "--set", "duration=2", "--runs", "3", "--out",
+                     str(tmp_path / f"{form}-mc"), "--quiet"]) == 0
+        out[form] = json.loads((tmp_path / form / "metrics.json").read_text())
+        with open(tmp_path / f"{form}-mc" / "runs.csv") as fh:
+            out[form + "-mc"] = list(csv.DictReader(fh))
+        assert (tmp_path / form / "report.html").exists()
+        assert (tmp_path / f"{form}-mc" / "report.html").exists()
+    printed = capsys.readouterr().out
+    assert "engine: python (the kinematic law" in printed
+    assert out["numba"]["engine"] == "compiled" and out["python"]["engine"] == "python"
+    for key, value in out["numba"].items():
+        if isinstance(value, float):
+            assert out["python"][key] == pytest.approx(value, rel=1e-12, abs=1e-12), key
+    for a, b in zip(out["numba-mc"], out["python-mc"], strict=True):
+        for key in a:
+            if key not in ("status", "run", "seed") and a[key] != "":
+                assert float(b[key]) == pytest.approx(float(a[key]), rel=1e-12, abs=1e-12)
+            else:
+                assert a[key] == b[key]
+    assert main(["compare", str(tmp_path / "numba.toml"), "--set", "duration=2", "--vary",
+                 f"controller.kinematic={SLIDING},{SLIDING}_py,bioinspired", "--runs", "3",
+                 "--out", str(tmp_path / "cmp"), "--quiet", "--json"]) == 0
+    printed = capsys.readouterr()
+    assert "controller.params ['Q1'] is not used" in printed.err  # by the built-in law
+    assert (tmp_path / "cmp" / "report.html").exists()
+    table = json.loads(printed.out)["table"]
+    assert len(table) == 3
+    numba_row, python_row = ({k: v for k, v in row.items() if k != "variant"}
+                             for row in table[:2])
+    assert numba_row == python_row
+
+
+def test_the_cli_warns_of_an_inconsistent_estimator(tmp_path, capsys):
+    assert main(["run", "paper-straight-ukf", "--set", "estimation.gate_prob=0.99", "--set",
+                 "robot.torque_noise_std=3.0", "--set", "estimation.torque_noise_std=0.01",
+                 "--out", str(tmp_path / "r"), "--quiet", "--no-figures"]) == 0
+    printed = capsys.readouterr().out
+    assert "warning: estimator inconsistent" in printed
+    metrics = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    assert metrics["estimator_inconsistent"] == 1 and metrics["warnings"]

@@ -179,6 +179,10 @@ def cmd_run(args: argparse.Namespace) -> int:
               f"RMSE {_num(metrics['rmse_position_error_m'], '.4f')} m, "
               f"max |v_cmd| {_num(metrics['max_abs_v_cmd'], '.3f')} m/s, "
               f"max |tau| {_num(metrics['max_abs_torque'], '.2f')} N m")
+        if metrics.get("engine_reason"):
+            print(f"engine: {metrics['engine']} ({metrics['engine_reason']})")
+        for w in metrics.get("warnings", []):
+            print(f"warning: {w}")
         print(f"results: {out.resolve()}")
     return 0
 

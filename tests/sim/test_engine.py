@@ -91,3 +91,23 @@ def test_gyro_and_wheel_rate_encoders_feed_the_velocity_kf():
     err_off = np.abs(off.trajectories["omega_hat"][:, 0] - off.trajectories["omega"][:, 0])
     assert err_on[100:].mean() < 0.01
     assert err_off[100:].mean() > 5 * err_on[100:].mean()
+
+
+def test_an_inconsistent_filter_is_flagged_and_a_consistent_one_is_not() -> None:
+    """The estimator-health bounds (docs/step.md): a KF told of 1/300 of the torque noise
+    gates nearly every reading away and drifts metres off; it must not report a clean run."""
+    from diffdrive.sim.engine import GATED_BOUND, NEES_BOUND_PER_DOF
+
+    bad = simulate(load_scenario("paper-straight-ukf", [
+        "estimation.gate_prob=0.99", "robot.torque_noise_std=3.0",
+        "estimation.torque_noise_std=0.01"]))
+    m = bad.member_metrics(0)
+    assert m["status"] == "ok" and m["final_position_error_m"] > 1.0  # the run itself ends
+    assert m["estimator_inconsistent"] == 1
+    assert m["nees_mean"] > NEES_BOUND_PER_DOF * 3
+    assert m["gate_rejections"] > GATED_BOUND * m["filter_updates"]
+    assert len(m["warnings"]) == 1 and "rejected by the gate" in m["warnings"][0]
+    for name in ("paper-straight-ukf", "pset-trial-1", "pset-trial-5"):
+        good = simulate(load_scenario(name), seeds=list(range(20)))
+        assert not good.metrics["estimator_inconsistent"].any(), name
+        assert "warnings" not in good.member_metrics(0)

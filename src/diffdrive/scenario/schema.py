@@ -246,6 +246,21 @@ class ControllerConfig(Strict):
     def _dynamic(cls, v: str) -> str:
         return component_name(v, DYNAMIC_LAWS, "dynamic")
 
+    @model_validator(mode="after")
+    def _law_params(self) -> ControllerConfig:
+        from diffdrive.components import ComponentError, resolve
+
+        for name, builtins, slot, params, key in (
+                (self.kinematic, KINEMATIC_LAWS, "kinematic", self.params, "params"),
+                (self.dynamic, DYNAMIC_LAWS, "dynamic", self.dynamic_params, "dynamic_params")):
+            if name in builtins:
+                continue  # theory_warnings says that the params are unused
+            try:
+                resolve(name, slot).parameter_vector(dict(params), key)
+            except ComponentError as exc:
+                raise ValueError(str(exc)) from None
+        return self
+
 
 Rate = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 
@@ -475,6 +490,11 @@ def theory_warnings(s: Scenario) -> list[str]:
         if getattr(c, key) <= 0.0:
             out.append(f"controller.{key} = {getattr(c, key)} <= 0: V1 is no longer a Lyapunov "
                        "function")
+    for name, builtins, key in ((c.kinematic, KINEMATIC_LAWS, "params"),
+                                (c.dynamic, DYNAMIC_LAWS, "dynamic_params")):
+        if name in builtins and getattr(c, key):
+            out.append(f"controller.{key} {sorted(getattr(c, key))} is not used: the built-in "
+                       f"law {name!r} takes its gains from controller.C1 … C5")
     if c.kinematic == "backstepping" and c.C1 <= 0.0:
         out.append(f"controller.C1 = {c.C1} <= 0: the conventional law does not converge")
     return out

@@ -39,6 +39,11 @@ Array = NDArray[np.float64]
 
 # Batches at least this large spread their members over numba.get_num_threads() threads.
 PARALLEL_MIN_MEMBERS = 64
+# Estimator health (docs/step.md, Metrics): a run whose time-averaged NEES exceeds this many
+# times its 3 degrees of freedom, or whose filters rejected more than this fraction of the
+# readings offered to them, is flagged ``estimator_inconsistent`` and warned about.
+NEES_BOUND_PER_DOF = 10.0
+GATED_BOUND = 0.5
 # The reference is evaluated in blocks of this many steps (no (steps,) arrays of it).
 REFERENCE_BLOCK = 1024
 
@@ -90,7 +95,28 @@ class Result:
                 out[k] = float(val) if np.isfinite(val) else None
         if self.reasons[i]:
             out["stop_reason"] = self.reasons[i]
+        out["engine"] = self.engine
+        if self.engine_reason:
+            out["engine_reason"] = self.engine_reason
+        warnings = self.warnings(i)
+        if warnings:
+            out["warnings"] = warnings
         return out
+
+    def warnings(self, i: int) -> list[str]:
+        """What is wrong with member i's run although it completed: an inconsistent estimator
+        (the bounds NEES_BOUND_PER_DOF and GATED_BOUND, docs/step.md)."""
+        m = self.metrics
+        if "estimator_inconsistent" not in m or not m["estimator_inconsistent"][i]:
+            return []
+        nees = float(m["nees_mean"][i])
+        rej, upd = int(m["gate_rejections"][i]), int(m["filter_updates"][i])
+        why = []
+        if not nees <= NEES_BOUND_PER_DOF * 3:
+            why.append(f"mean NEES {nees:.4g} > {NEES_BOUND_PER_DOF * 3:g} (10 x its 3 dof)")
+        if rej > GATED_BOUND * max(upd, 1):
+            why.append(f"{rej} of {upd} readings rejected by the gate (> {GATED_BOUND:.0%})")
+        return ["estimator inconsistent: " + ", ".join(why)]
 
     def member_trajectory(self, i: int) -> dict[str, Array]:
         """Channel → (rows,) for kept member i (raises if it was not kept)."""
@@ -150,7 +176,7 @@ def _accumulators(n: int) -> loop.Accumulators:
         V1_inc=np.full(n, -np.inf), last_unsettled=np.full(n, -1, i), e_count=f(n, i),
         e_sum_sq=f(n), e_max=f(n), e_sum_th=f(n), e_sum_nees=f(n), nees_last=f(n),
         nis_sum=f(n), nis_count=f(n, i), repairs=f(n, i), dropouts=f(n, i), outliers=f(n, i),
-        rejected=f(n, i))
+        rejected=f(n, i), updates=f(n, i))
 
 
 class _ReferenceBlocks:
@@ -439,6 +465,7 @@ class Batch:
             m = self.lp.sensors[kind].dim
             rc = np.asarray(f.update(step, self.Zm[:, kind, :m].copy(), have,
                                      self.models[kind]), dtype=np.int64)
+            self.ac.updates[have] += 1
             self.ac.rejected[have & (rc == 3)] += 1
             repaired |= have & (rc == 1)
         xs, Ps = np.asarray(f.x, dtype=np.float64), np.asarray(f.P, dtype=np.float64)
@@ -536,5 +563,10 @@ def _metrics(ac: loop.Accumulators, st: loop.LoopState, s: Scenario,
                 "dropouts": ac.dropouts.copy(),
                 "outliers_injected": ac.outliers.copy(),
                 "gate_rejections": ac.rejected.copy(),
+                "filter_updates": ac.updates.copy(),
             })
+        nees = out["nees_mean"]
+        gated = ac.rejected / np.maximum(ac.updates, 1)
+        out["estimator_inconsistent"] = ((nees > NEES_BOUND_PER_DOF * 3)
+                                         | (gated > GATED_BOUND)).astype(np.int64)
     return out

@@ -189,6 +189,7 @@ class Accumulators(NamedTuple):
     dropouts: NDArray[np.int64]
     outliers: NDArray[np.int64]
     rejected: NDArray[np.int64]
+    updates: NDArray[np.int64]  # readings offered to a filter (used or rejected)
 
 
 class Scratch(NamedTuple):
@@ -685,6 +686,7 @@ def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm
         if code[kind] != READING:
             continue
         sp = lp.sensors[kind]
+        ac.updates[i] += 1
         for a in range(sp.dim):
             z[a] = Zm[kind, a]
         rc = _velocity_update(kind, lp, sp, sp.dim, Vh, PV, z, ws.y, ws.H, ws.R, ws.S, ws.SI,
@@ -731,6 +733,7 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
         if code[kind] != READING:
             continue
         sp = lp.sensors[kind]
+        ac.updates[i] += 1
         for a in range(sp.dim):
             z[a] = Zm[kind, a]
         rc, nis = _pose_update(kind, lp, sp, sp.dim, xh, P, W[0], W[1], cs.beams, cs.starts,

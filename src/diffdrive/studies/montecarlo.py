@@ -46,6 +46,9 @@ def run_montecarlo(scenario: Scenario, runs: int, seed: int | None = None, keep:
     summary = summarize(res.metrics, res.status)
     summary["seed"] = base
     summary["scenario"] = scenario.name
+    summary["engine"] = res.engine
+    if res.engine_reason:
+        summary["engine_reason"] = res.engine_reason
     if "consistency" in res.extras:
         summary["consistency"] = consistency_summary(res.extras["consistency"])
     return MonteCarlo(res, base, summary)

@@ -22,6 +22,12 @@ def montecarlo_text(mc: MonteCarlo) -> str:
     s = mc.summary
     head = (f"{s['scenario']}: {s['runs']} runs from seed {s['seed']}, {s['failed']} failed "
             f"{s['status_counts']}\n")
+    if s.get("engine_reason"):
+        head += f"  engine: {s['engine']} ({s['engine_reason']})\n"
+    bad = s["metrics"].get("estimator_inconsistent")
+    if bad and bad["mean"] > 0:
+        head += (f"  warning: the estimator is inconsistent in {bad['mean'] * 100:.0f} % of "
+                 "the runs (NEES or gate rejections beyond their bounds, docs/step.md)\n")
     if "consistency" in s:
         for key in ("nees", "nis"):
             d = s["consistency"][key]
