@@ -33,6 +33,13 @@ def kernel(f: F) -> F:
     return cast(F, numba.njit(**_KERNEL_OPTIONS)(f))
 
 
+def stage_kernel(f: F) -> F:
+    """:func:`kernel` inlined into its callers at numba's IR level: the loop's stages
+    (sim/loop.py) are written as separate functions, but each takes the run's large tuples of
+    parameters and arrays, which a call would pass by value every step."""
+    return cast(F, numba.njit(inline="always", **_KERNEL_OPTIONS)(f))
+
+
 def typed_kernel(signature: str) -> Callable[[F], F]:
     """:func:`kernel` compiled for one signature only. Without it numba compiles a version for
     every integer constant a caller passes (``Literal[int](3)``, ``Literal[int](2)``, …), which

@@ -319,7 +319,8 @@ class Batch:
         self.models = measurement_models(s, lp.sensors, lp.rng, p) if (
             pl.pose_est is not None or pl.vel_est is not None) else []
 
-        self.refs = _ReferenceBlocks(build_reference(s, seeds), T, s.dt)
+        ref = pl.reference if pl.reference is not None else build_reference(s, seeds)
+        self.refs = _ReferenceBlocks(ref, T, s.dt)
         chunk = self.chunk = noise.chunk
         self.eps = np.empty((N, chunk, D))
         faulty = any_faults(s)

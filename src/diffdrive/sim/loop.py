@@ -20,7 +20,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from diffdrive._jit import allocating_kernel, kernel, kernel_nogil
+from diffdrive._jit import allocating_kernel, kernel, kernel_nogil, stage_kernel
 from diffdrive.angles import wrap
 from diffdrive.control.kernels import (
     BIOINSPIRED,
@@ -472,7 +472,7 @@ def _stop(status: NDArray[np.int64], reason: NDArray[np.int64], end: NDArray[np.
     end[i] = step
 
 
-@kernel
+@stage_kernel
 def _errors(i: int, kk: int, lp: LoopParams, st: LoopState,
             ref: Array) -> tuple[float, float, float, float, float]:
     """Step 3: (e_D, e_L, e_θ) of the feedback state (the estimate, or the truth), and the
@@ -486,7 +486,7 @@ def _errors(i: int, kk: int, lp: LoopParams, st: LoopState,
     return eD, eL, eth, pv, pw
 
 
-@kernel
+@stage_kernel
 def _control(i: int, k: int, kk: int, lp: LoopParams, st: LoopState, ref: Array, kin: object,
              tq: object, ks: Array, kp: Array, ts: Array, tp: Array,
              robot: Array) -> tuple[float, float, float, float, float]:
@@ -504,7 +504,7 @@ def _control(i: int, k: int, kk: int, lp: LoopParams, st: LoopState, ref: Array,
     return eD, v_r, w_r, tau_R, tau_L
 
 
-@kernel
+@stage_kernel
 def _record(i: int, k: int, kk: int, lp: LoopParams, st: LoopState, ac: Accumulators,
             ref: Array, v_r: float, w_r: float, tau_R: float, tau_L: float, traj: Array,
             slot: NDArray[np.int64], stepf: Array, stepok: NDArray[np.uint8], sbuf: Array,
@@ -582,7 +582,7 @@ def _record(i: int, k: int, kk: int, lp: LoopParams, st: LoopState, ac: Accumula
                 sbuf[a, kk] = row[a]
 
 
-@kernel
+@stage_kernel
 def _model_plant(i: int, kk: int, lp: LoopParams, st: LoopState, eps: Array, pf: Array,
                  v_r: float, w_r: float, tau_R: float,
                  tau_L: float) -> tuple[float, float, float, float, float, float, float, float,
@@ -593,7 +593,7 @@ def _model_plant(i: int, kk: int, lp: LoopParams, st: LoopState, eps: Array, pf:
                       pf[kk, 2], pf[kk, 3], lp.plant, lp.dt)
 
 
-@kernel
+@stage_kernel
 def _accept(i: int, step: int, lp: LoopParams, cs: Constants, st: LoopState, eD: float,
             xn: float, yn: float, thn: float, vn: float, wn: float, vgn: float,
             wgn: float) -> bool:
@@ -622,7 +622,7 @@ def _accept(i: int, step: int, lp: LoopParams, cs: Constants, st: LoopState, eD:
 NOT_DUE, READING, LOST = 0, 1, 2
 
 
-@kernel
+@stage_kernel
 def _measure_all(i: int, step: int, kk: int, lp: LoopParams, cs: Constants, st: LoopState,
                  ac: Accumulators, eps: Array, feps: Array, Zm: Array,
                  code: NDArray[np.int64], ws: Scratch) -> None:
@@ -656,7 +656,7 @@ def _measure_all(i: int, step: int, kk: int, lp: LoopParams, cs: Constants, st: 
         code[kind] = READING
 
 
-@kernel
+@stage_kernel
 def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm: Array,
                      code: NDArray[np.int64], uL: float, uR: float, tau_R: float,
                      tau_L: float, ws: Scratch) -> tuple[int, float, float]:
@@ -700,7 +700,7 @@ def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm
     return (1 if repaired else 0), v0, w0
 
 
-@kernel
+@stage_kernel
 def pose_input(lp: LoopParams, st: LoopState, i: int, uL: float, uR: float, v0: float,
                w0: float) -> tuple[float, float]:
     """The pose filter's input: the commanded wheel rates (kinematic mode), else V̂'s
@@ -712,7 +712,7 @@ def pose_input(lp: LoopParams, st: LoopState, i: int, uL: float, uR: float, v0: 
     return st.Vh[i, 0], st.Vh[i, 1]
 
 
-@kernel
+@stage_kernel
 def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accumulators,
                  Zm: Array, code: NDArray[np.int64], uL: float, uR: float, v0: float,
                  w0: float, ws: Scratch) -> tuple[int, float]:
@@ -751,7 +751,7 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
     return (1 if repaired else 0), nis_out
 
 
-@kernel
+@stage_kernel
 def _estimate_end(i: int, step: int, kk: int, st: LoopState, ac: Accumulators, rc: int,
                   nis_out: float, stepf: Array, stepok: NDArray[np.uint8]) -> None:
     """Step 10's end: a failed or unbounded estimate stops the member; repairs and the NIS

@@ -49,6 +49,7 @@ class Plug:
     pose_est: Any = None
     vel_est: Any = None
     plant: Any = None
+    reference: Any = None  # a reference given as an object: t → the seven signals
     reasons: list[str] = field(default_factory=list)
 
     @property
@@ -130,6 +131,11 @@ def build_plug(s: Scenario, p: RobotParams, seeds: list[int],
         out.pose_est = obj("pose_estimator", e.pose_filter, ("ukf", "ekf"), dict(e.params))
         out.vel_est = obj("velocity_estimator", e.velocity_filter, ("kf",), dict(e.params))
     out.plant = obj("plant", s.robot.plant, ("model",), dict(s.robot.plant_params))
+    if "reference" in given:  # sampled ahead of the steps: the compiled loop keeps it
+        thing = given.pop("reference")
+        factory = thing.target if isinstance(thing, Component) else thing
+        params = dict(getattr(s.reference, "params", {}) or {})
+        out.reference = factory(Context(s, n, params, robot, float(s.dt), list(seeds)))
     if given:
         raise ValueError(f"unknown component slot(s) {sorted(given)}")
     return out
