@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
+from diffdrive import __version__
 from diffdrive.scenario import ScenarioError, load_scenario, preset_names, theory_warnings
 from diffdrive.sim.budget import BudgetError, Work, work_for
 from diffdrive.sim.budget import check as check_budget
@@ -59,6 +60,8 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="diffdrive", description=__doc__.splitlines()[0] if __doc__ else "")
+    parser.add_argument("--version", action="version", version=f"diffdrive {__version__}",
+                        help="print the version and exit")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("run", help="run one scenario and write metrics, trajectory, figures")
@@ -100,13 +103,13 @@ def build_parser() -> argparse.ArgumentParser:
     _budget_arg(p)
 
     p = sub.add_parser("report", help="write DIR/report.html for a results folder")
-    p.add_argument("folder", type=Path)
-    p.add_argument("--title", default=None)
+    p.add_argument("folder", type=Path, help="a results folder written by diffdrive")
+    p.add_argument("--title", default=None, help="the page title (default from the folder)")
 
     sub.add_parser("presets", help="list the shipped presets")
 
     p = sub.add_parser("show", help="print a preset's TOML")
-    p.add_argument("name")
+    p.add_argument("name", help="a preset name (see `diffdrive presets`)")
     return parser
 
 

@@ -16,8 +16,8 @@ landed, see tests/sim/test_engine_oracle.py):
   max_range: docs/step.md names ρ_b, the schema says a beam that reports max_range is not used.
 - lyapunov_max_increase is the largest V1_k − V1_{k−1} even when negative; 0 only with a single
   recorded step.
-- settling_time_s is NaN only when the error is above 5 cm at step T itself; a member that
-  stopped earlier gets (its last step above + 1)·dt.
+- settling_time_s is NaN when the error is above 5 cm at step T itself or the member stopped
+  early; otherwise t_k of its last step k above 5 cm (0 if none).
 - steps_run is the number of recorded steps (T + 1 for a full run).
 - nis_mean averages the NIS of the primary sensor's applied updates (gated ones left out).
 - A burst's state advances only on the sensor's due, enabled measurements.
@@ -916,13 +916,11 @@ def run_oracle(scenario: Any, seed: int, initial_pose: Any = None,
 
     # ---- metrics
     n = acc["n"]
-    if acc["last_above"] < 0:
-        settle = 0.0
-    elif acc["last_above"] == T:
-        # "NaN if still above at T" is about step T itself (module doc)
+    if status != "ok" or acc["last_above"] == T:
+        # never settled: stopped early, or still above the band at step T
         settle = math.nan
-    else:
-        settle = (acc["last_above"] + 1) * dt
+    else:  # t of the last step above the band; 0 if none
+        settle = max(acc["last_above"], 0) * dt
     metrics = {"rmse_position_error_m": math.sqrt(acc["sq"] / n),
                "peak_position_error_m": acc["peak"],
                "final_position_error_m": acc["final"],

@@ -91,3 +91,56 @@ def test_gyro_and_wheel_rate_encoders_feed_the_velocity_kf():
     err_off = np.abs(off.trajectories["omega_hat"][:, 0] - off.trajectories["omega"][:, 0])
     assert err_on[100:].mean() < 0.01
     assert err_off[100:].mean() > 5 * err_on[100:].mean()
+
+
+SETTLE_BAND_M = 0.05  # docs/scenario.md: the settling band of the position error
+
+
+def _settling_from_trajectory(traj: dict[str, np.ndarray], stopped: bool) -> float:
+    """The settling time recomputed from the recorded rows alone: the first t_k after which
+    every recorded position error (from x, y and the reference) stays within the band, i.e. t
+    of the last row above it (0 if none); NaN if the last row is above it or the run stopped."""
+    err = np.hypot(traj["x"] - traj["x_ref"], traj["y"] - traj["y_ref"])
+    above = np.flatnonzero(err > SETTLE_BAND_M)
+    if stopped or (above.size and above[-1] == err.size - 1):
+        return float("nan")
+    return float(traj["t"][above[-1]]) if above.size else 0.0
+
+
+@pytest.mark.parametrize("arena, wall_at_4m", [
+    # walls far away: only the member started outside them stops (at its first step)
+    (["arena.width=60", "arena.height=40", "arena.center=[5, 4]"], False),
+    # a wall at x = 4 m: members stop there, one after its error settled within the band
+    (["arena.width=8", "arena.height=40", "arena.center=[0, 4]"], True),
+])
+def test_settling_time_is_the_first_time_after_which_the_error_stays_in_its_band(arena,
+                                                                                 wall_at_4m):
+    """settling_time_s against an independent computation from each member's recorded
+    trajectory, to the step: 0 for an error never above 5 cm, t of the last step above it for
+    one that settles, null (NaN) for one still above at the end and for one that stopped early,
+    even at its first step (which used to report one step, 0.01 s)."""
+    s = load_scenario("paper-straight", ["duration=6", "robot.initial_velocity=[1.0, 0.0]",
+                                         *arena])
+    poses = np.array([[0.0, 4.0, 0.0],      # on the line at speed: never above the band
+                      [0.0, 3.0, 0.0],      # the paper's 1 m offset: settles at 4.38 s
+                      [0.0, 3.6, 0.5],      # settles at 2.16 s
+                      [0.0, -14.0, 0.0],    # 18 m off: still above the band at t = 6 s
+                      [100.0, 4.0, 0.0]])   # outside the walls: stops at once
+    res = simulate(s, seeds=[0] * len(poses), initial_poses=poses)
+    got = res.metrics["settling_time_s"]
+    want = np.array([_settling_from_trajectory(res.member_trajectory(i), res.end_step[i] >= 0)
+                     for i in range(len(poses))])
+    np.testing.assert_array_equal(got, want)
+    assert res.status[4] == "left_arena" and res.end_step[4] <= 1 and np.isnan(got[4])
+    assert np.isnan(got[3])
+    if not wall_at_4m:  # members that settle, one never above the band
+        assert (res.status[:4] == "ok").all()
+        assert got[0] == 0.0 and 0.5 < got[2] < got[1] < 6.0
+    else:  # member 2 is within the band when it hits the wall: it never settled
+        assert res.status[2] == "left_arena" and np.isnan(got[2])
+        traj = res.member_trajectory(2)
+        err = np.hypot(traj["x"] - traj["x_ref"], traj["y"] - traj["y_ref"])
+        k = int(res.end_step[2])
+        assert k > 300 and (err[k - 100:k] < SETTLE_BAND_M).all()
+    # metrics.json: a settling time that does not exist is null
+    assert res.member_metrics(4)["settling_time_s"] is None

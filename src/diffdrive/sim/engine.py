@@ -12,7 +12,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numba
 import numpy as np
@@ -32,6 +32,9 @@ from diffdrive.sim.build import (
 )
 from diffdrive.sim.noise import NoiseStream, fault_seeds
 from diffdrive.sim.recorder import BASE_CHANNELS, ESTIMATION_CHANNELS, CsvSink
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 Array = NDArray[np.float64]
 
@@ -94,6 +97,21 @@ class Result:
             raise KeyError(f"member {i} was not kept; kept: {self.kept[:10].tolist()}…")
         j = int(where[0])
         return {k: v[:, j] for k, v in self.trajectories.items()}
+
+    def to_dataframe(self, format: Literal["long", "wide"] = "long") -> pd.DataFrame:  # noqa: A002
+        """The kept members' trajectories as a pandas DataFrame, "long" (one row a member and
+        step) or "wide" (one row a step, columns (channel, member)); needs the pandas extra.
+        See :func:`diffdrive.sim.frames.trajectory_frame`."""
+        from diffdrive.sim.frames import trajectory_frame
+
+        return trajectory_frame(self, format)
+
+    def metrics_frame(self) -> pd.DataFrame:
+        """Every member's metrics as a pandas DataFrame, one row a member; needs the pandas
+        extra. See :func:`diffdrive.sim.frames.metrics_frame`."""
+        from diffdrive.sim.frames import metrics_frame
+
+        return metrics_frame(self)
 
 
 def initial_conditions(s: Scenario, n: int, initial_poses: Array | None,
@@ -325,8 +343,12 @@ def _metrics(ac: loop.Accumulators, st: loop.LoopState, s: Scenario,
              est: bool) -> dict[str, NDArray[Any]]:
     T = s.steps
     cnt = np.maximum(ac.n_recorded, 1)
+    # Settling time: the first t_k after which every recorded error is within the band, i.e.
+    # t of the last step above it (0 if none). None exists (NaN) if the error is above it at
+    # the last step T, or if the member stopped early: it never settled over the whole run.
     last = ac.last_unsettled
-    settle = np.where(last < 0, 0.0, (last + 1) * s.dt)
+    never = (last >= T) | (st.end >= 0)
+    settle = np.where(never, np.nan, np.maximum(last, 0) * s.dt)
     inc = ac.V1_inc
     out: dict[str, NDArray[Any]] = {
         "final_position_error_m": ac.final.copy(),
@@ -336,7 +358,7 @@ def _metrics(ac: loop.Accumulators, st: loop.LoopState, s: Scenario,
         "max_abs_omega_cmd": ac.max_w.copy(),
         "max_abs_torque": ac.max_tau.copy(),
         "lyapunov_max_increase": np.where(np.isfinite(inc), inc, 0.0),
-        "settling_time_s": np.where(last < T, settle, np.nan),
+        "settling_time_s": settle,
         "v_s_min": ac.v_s_min.copy(),
         "v_s_max": ac.v_s_max.copy(),
         "steps_run": ac.n_recorded.copy(),

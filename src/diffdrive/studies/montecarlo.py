@@ -16,6 +16,7 @@ import numpy as np
 from diffdrive.analysis.stats import consistency_summary, summarize
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sim.engine import Result, simulate
+from diffdrive.sim.frames import metric_columns
 from diffdrive.sim.noise import derive_seeds
 
 
@@ -29,11 +30,7 @@ class MonteCarlo:
 
     def runs_table(self) -> dict[str, Any]:
         """Columns of ``runs.csv``: one row a run."""
-        r = self.result
-        cols: dict[str, Any] = {"run": np.arange(r.n), "seed": np.asarray(r.seeds, dtype=object),
-                                "status": r.status}
-        cols.update(r.metrics)
-        return cols
+        return {"run": np.arange(self.result.n), **metric_columns(self.result)}
 
 
 def run_montecarlo(scenario: Scenario, runs: int, seed: int | None = None, keep: int = 50,
