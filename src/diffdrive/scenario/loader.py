@@ -101,8 +101,9 @@ def _format_error(source: str, err: Any, data: dict[str, Any]) -> str:
         return f"{source}: key '{key}' is missing"
     if not loc or isinstance(value, dict) and err["type"] == "value_error":
         # a check across keys: its message names them
-        where = f"[{key}] " if loc else ""
-        return f"{source}: {where}{err['msg'].removeprefix('Value error, ')}"
+        msg = err["msg"].removeprefix("Value error, ")
+        where = f"[{key}] " if loc and not msg.startswith(key) else ""
+        return f"{source}: {where}{msg}"
     shown = repr(value) if not isinstance(value, dict) else "{…}"
     if len(shown) > 60:
         shown = shown[:57] + "..."

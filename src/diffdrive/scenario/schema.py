@@ -285,6 +285,22 @@ class SensorsConfig(Strict):
     heading: HeadingSensorConfig = HeadingSensorConfig()
     ranges: RangeFinderConfig = RangeFinderConfig()
 
+    @model_validator(mode="after")
+    def _keys_of_a_sensor_left_off(self) -> SensorsConfig:
+        # A sensor that is off by default ignores its keys: setting them without saying
+        # `enabled` is almost always a forgotten `enabled = true`, which would pass silently.
+        for name in SENSOR_ORDER:
+            sub = getattr(self, name)
+            given = sorted(sub.model_fields_set - {"enabled"})
+            if not sub.enabled and "enabled" not in sub.model_fields_set and given:
+                value = getattr(sub, given[0])
+                shown = " = {…}" if isinstance(value, BaseModel) else f" = {value!r}"
+                raise ValueError(
+                    f"sensors.{name}.{given[0]}{shown} is set for a sensor that is off by "
+                    f"default, so it would be ignored: expected sensors.{name}.enabled = true "
+                    "(or = false to keep it off)")
+        return self
+
 
 class EstimationConfig(Strict):
     """Seed 1's scheme: a KF on V from τ and the encoders, a UKF (or EKF) on P from V̂."""
@@ -331,7 +347,19 @@ class ArenaConfig(Strict):
     def _polygon_needs_vertices(self) -> ArenaConfig:
         if self.kind == "polygon" and (self.vertices is None or len(self.vertices) < 3):
             raise ValueError("a polygon arena needs at least three vertices")
+        if self.kind == "rectangle" and self.vertices is not None:
+            shown = repr([list(v) for v in self.vertices])
+            shown = shown if len(shown) <= 40 else shown[:37] + "..."
+            raise ValueError(f'arena.vertices = {shown} is for kind = "polygon": expected a '
+                             'rectangle arena\'s width, height and center, or kind = "polygon"')
         return self
+
+    def describe(self) -> str:
+        """The walls in words, for messages."""
+        if self.kind == "polygon":
+            return f"the polygon {[list(v) for v in self.vertices or []]}"
+        return (f"the {self.width:g} x {self.height:g} m rectangle about "
+                f"({self.center[0]:g}, {self.center[1]:g})")
 
 
 class Scenario(Strict):
@@ -376,6 +404,16 @@ class Scenario(Strict):
                                      f"number of steps dt = {self.dt}, at most 2**53")
         if self.sensors.ranges.enabled and self.estimation.enabled and self.arena is None:
             raise ValueError("sensors.ranges needs an [arena] whose walls the beams can hit")
+        if self.arena is not None:
+            from diffdrive.sensors.walls import WallMap
+
+            a = self.arena
+            walls = (WallMap.polygon(a.vertices) if a.kind == "polygon" and a.vertices
+                     else WallMap.rectangle(a.width, a.height, a.center))
+            x, y = self.robot.initial_pose[:2]
+            if not walls.contains([x, y]):  # the loop would stop it at once, "left_arena"
+                raise ValueError(f"robot.initial_pose ({x:g}, {y:g}) is outside the arena, "
+                                 f"{a.describe()}: expected a start inside the walls")
         if self.reference.kind == "wheel_rates" and self.controller.kinematic != "feedforward":
             raise ValueError('reference.kind = "wheel_rates" is open loop: it needs '
                              'controller.kinematic = "feedforward"')
