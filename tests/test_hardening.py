@@ -154,7 +154,7 @@ def test_faults_leave_the_ordinary_noise_unchanged():
     # fix, and bursts on the heading sensor, which is off in this preset.
     base = ["duration=1"]
     harmless = ["sensors.pose.faults.outlier_prob=1.0", "sensors.pose.faults.outlier_size=0.0",
-                "sensors.heading.faults.burst_prob=0.5"]
+                "sensors.heading.enabled=false", "sensors.heading.faults.burst_prob=0.5"]
     a = simulate(load_scenario("paper-straight-ukf", base))
     b = simulate(load_scenario("paper-straight-ukf", [*base, *harmless]))
     assert a.metrics["outliers_injected"][0] == 0
