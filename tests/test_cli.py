@@ -132,3 +132,48 @@ def test_console_script_exit_code(tmp_path):
     p = subprocess.run([sys.executable, "-m", "diffdrive.cli", "frobnicate"],
                        capture_output=True, text=True, cwd=tmp_path)
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
+
+
+def _actions(parser):
+    """Every (command path, argparse action) of the parser and its subcommands."""
+    import argparse
+
+    out = []
+    stack = [((), parser)]
+    while stack:
+        path, p = stack.pop()
+        for a in p._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                helps = {c.dest: c.help for c in a._choices_actions}
+                for name, sub in a.choices.items():
+                    out.append(((*path, name), helps.get(name)))
+                    stack.append(((*path, name), sub))
+            elif not isinstance(a, argparse._HelpAction):
+                out.append(((*path, a.dest), a.help))
+    return out
+
+
+def test_help_covers_every_argument_and_command():
+    """Each command and each argument of every command, including ones added later, has a
+    help text that `--help` prints."""
+    import argparse
+
+    from diffdrive.cli import build_parser
+
+    parser = build_parser()
+    actions = _actions(parser)
+    assert len(actions) > 30
+    missing = [" ".join(path) for path, h in actions if not h or h == argparse.SUPPRESS]
+    assert not missing, f"no help text: {missing}"
+
+
+def test_version(capsys):
+    from diffdrive import __version__
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"diffdrive {__version__}"
+    import importlib.metadata
+
+    assert __version__ == importlib.metadata.version("diffdrive")  # one source: pyproject reads it

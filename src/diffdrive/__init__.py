@@ -11,11 +11,10 @@ from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
 
+__all__ = ["MonteCarlo", "Result", "Scenario", "ScenarioError", "Variant", "__version__",
+           "compare", "load", "montecarlo", "presets", "simulate"]
 # the names of diffdrive.api served from here
-_API = ("MonteCarlo", "Result", "Scenario", "ScenarioError", "Variant", "compare", "load",
-        "montecarlo", "presets", "simulate")
-
-__all__ = ["__version__", *_API]
+_API = frozenset(__all__) - {"__version__"}
 
 if TYPE_CHECKING:
     from diffdrive.api import (
