@@ -111,7 +111,39 @@ def test_every_code_block_runs(doc, tmp_path, monkeypatch):
         assert (tmp_path / name).is_file(), f"{doc} did not write {name}"
         with Image.open(tmp_path / name) as im:  # a real image, not an empty file
             assert im.format == "PNG" and min(im.size) >= 100, (name, im.format, im.size)
-            assert len(set(im.convert("L").getdata())) > 2, f"{name} is blank"
+            lo, hi = im.convert("L").getextrema()
+            assert hi - lo > 50, f"{name} is blank"
     import matplotlib.pyplot as plt
 
     plt.close("all")
+
+
+def test_the_documented_simulate_signature_is_the_code_s():
+    """docs/api.md writes simulate's full signature out; it must be the function's."""
+    import inspect
+
+    from diffdrive.sim.engine import simulate
+
+    m = re.search(r"`(simulate\(scenario[^`]*\))`", (ROOT / "docs/api.md").read_text())
+    assert m, "docs/api.md does not give simulate's signature"
+    doc = m.group(1).replace("\n", " ")
+    code = "simulate(" + ", ".join(
+        p.name if p.default is inspect.Parameter.empty else f"{p.name}={p.default!r}"
+        for p in inspect.signature(simulate).parameters.values()) + ")"
+    assert " ".join(doc.split()) == code
+
+
+def test_the_readme_names_the_commands_that_take_the_output_options():
+    """README: "The commands that run or write results (`run`, …) take `--out DIR`, …"."""
+    import argparse
+
+    from diffdrive.cli import build_parser
+
+    m = re.search(r"The commands that run or write results \(([^)]*)\) take\s+`--out DIR`, "
+                  r"`--overwrite`, `--quiet` and `--json`", (ROOT / "README.md").read_text())
+    assert m, "README.md no longer says which commands take --out"
+    named = set(re.findall(r"`(\w+)`", m.group(1)))
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    having = {name for name, p in sub.choices.items()
+              if {"--out", "--overwrite", "--quiet", "--json"} <= set(p._option_string_actions)}
+    assert named == having
