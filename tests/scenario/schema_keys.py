@@ -40,6 +40,8 @@ def range_text(node: dict[str, Any], defs: dict[str, Any]) -> str:
             ("]", node["maximum"]) if "maximum" in node else (")", math.inf)
         text = f"{lo[0]}{_num(lo[1])}, {_num(hi[1])}{hi[0]}"
         return text + (" integer" if t == "integer" else "")
+    if t == "object" and isinstance(node.get("additionalProperties"), dict):
+        return f"table of {range_text(node['additionalProperties'], defs)}"
     if t == "array":
         if "prefixItems" in node:
             items = {range_text(p, defs) for p in node["prefixItems"]}

@@ -138,3 +138,14 @@ def test_the_example_says_where_it_departs_from_the_defaults():
             assert _same(value, default), f"{key} = {raw} differs from the default {default!r}"
         checked += 1
     assert checked > 40
+
+
+def test_the_readme_lists_the_sensors_a_scenario_accepts():
+    from diffdrive.scenario.schema import SENSOR_ORDER, SensorsConfig
+
+    readme = (DOC.parents[1] / "README.md").read_text()
+    m = re.search(r"^- \*\*Sensors\*\* \(the `\[sensors\.\*\]` tables of a scenario\):(.*?)"
+                  r"(?=^- \*\*)", readme, re.S | re.M)
+    assert m, "README.md's sensor bullet has moved"
+    named = re.findall(r"\(`(\w+)`\)", m.group(1))
+    assert sorted(named) == sorted(SensorsConfig.model_fields) == sorted(SENSOR_ORDER)
