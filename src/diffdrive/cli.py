@@ -83,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a key and its values, e.g. controller.kinematic=backstepping,bioinspired")
     p.add_argument("--runs", type=int, default=20, help="runs per variant (default 20)")
     p.add_argument("--seed", type=int, default=None, help="base seed (default the scenario's)")
+    p.add_argument("--baseline", default=None, metavar="NAME",
+                   help="the variant the others are paired against, by its value (e.g. "
+                        "backstepping) or KEY=VALUE (default the first)")
     _budget_arg(p)
 
     p = sub.add_parser("study", help="the papers' studies: speed-jump, paper, pset-trials")
@@ -249,12 +252,13 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
 def cmd_compare(args: argparse.Namespace) -> int:
     from diffdrive.sim.output import atomic_output
     from diffdrive.sim.progress import progress_bar
-    from diffdrive.studies.compare import build_variants, run_compare
+    from diffdrive.studies.compare import build_variants, pick_baseline, run_compare
     from diffdrive.studies.outputs import compare_text, write_compare
 
     _positive("runs", args.runs)
     _non_negative("seed", args.seed)
     variants = build_variants(args.scenario, args.vary, args.overrides)
+    baseline = pick_baseline(variants, args.baseline)
     check_budget([work_for(v.scenario, args.runs, keep=min(args.runs, 20)) for v in variants],
                  not args.no_budget)
     for v in variants:
@@ -273,8 +277,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
         results = run_compare(variants, args.runs, seed, progress=per_variant)
     with atomic_output(out, overwrite=args.overwrite) as tmp:
-        doc = write_compare(tmp, results, args.scenario)
-    _finish(args, out, doc, compare_text(results))
+        doc = write_compare(tmp, results, args.scenario, baseline=baseline)
+    _finish(args, out, doc, compare_text(results, baseline))
     return 0
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from typing import Any
 
@@ -51,4 +52,60 @@ def consistency_summary(c: dict[str, Any]) -> dict[str, Any]:
         out[key] = {"dof": dof, "mean": float(v.mean()) if v.size else float("nan"),
                     "band_95": [lo, hi],
                     "steps_inside": float(np.mean((v >= lo) & (v <= hi))) if v.size else 0.0}
+    return out
+
+
+PAIRED_CI = "t interval on the paired differences, 95 %"
+PAIRED_TEST = "Wilcoxon signed-rank, two-sided (zero differences dropped)"
+
+
+def _t_interval(mean: float, se: float, dof: float) -> tuple[float, float]:
+    from scipy.stats import t
+
+    if not (dof > 0 and math.isfinite(se)):
+        return (float("nan"), float("nan"))
+    h = float(t.ppf(0.975, dof)) * se
+    return (mean - h, mean + h)
+
+
+def paired_difference(variant: NDArray[Any], baseline: NDArray[Any]) -> dict[str, Any]:
+    """Run-by-run difference ``variant − baseline`` of one metric on shared seeds.
+
+    Pairs where either value is not finite (a run that never settled) are left out and counted
+    in ``n_dropped``. Every metric compared is lower-is-better, so a *win* is a run where the
+    variant is lower than the baseline. Keys: n, n_dropped, mean_diff, ci95 (paired t),
+    relative (mean_diff over the baseline's mean), wins, losses, ties, p_value (Wilcoxon
+    signed-rank), and ci95_unpaired (Welch's t on the two samples as if independent), which
+    shows what the pairing gains.
+    """
+    from scipy.stats import wilcoxon
+
+    a = np.asarray(variant, dtype=float)
+    b = np.asarray(baseline, dtype=float)
+    ok = np.isfinite(a) & np.isfinite(b)
+    a, b = a[ok], b[ok]
+    d = a - b
+    n = int(d.size)
+    nan = float("nan")
+    out: dict[str, Any] = {"n": n, "n_dropped": int(ok.size - n), "mean_diff": nan,
+                           "ci95": [nan, nan], "relative": nan, "wins": int(np.sum(d < 0)),
+                           "losses": int(np.sum(d > 0)), "ties": int(np.sum(d == 0)),
+                           "p_value": nan, "ci95_unpaired": [nan, nan]}
+    if n == 0:
+        return out
+    mean = float(d.mean())
+    out["mean_diff"] = mean
+    base_mean = float(b.mean())
+    out["relative"] = mean / base_mean if base_mean != 0 else nan
+    if n > 1:
+        out["ci95"] = list(_t_interval(mean, float(d.std(ddof=1)) / math.sqrt(n), n - 1))
+        va, vb = float(a.var(ddof=1)) / n, float(b.var(ddof=1)) / n
+        se = math.sqrt(va + vb)
+        # Welch–Satterthwaite degrees of freedom
+        dof = (va + vb) ** 2 / (va**2 / (n - 1) + vb**2 / (n - 1)) if va + vb > 0 else 0.0
+        out["ci95_unpaired"] = list(_t_interval(mean, se, dof))
+    if np.any(d != 0):
+        out["p_value"] = float(wilcoxon(d[d != 0]).pvalue)  # exact for small n without ties
+    else:
+        out["p_value"] = 1.0  # identical in every run: no evidence of a difference
     return out

@@ -38,6 +38,9 @@ def _clean(obj: Any) -> Any:
     return obj
 
 
+json_ready = _clean  # for callers that print JSON themselves (the CLI's --json)
+
+
 def write_json(path: Path, data: Any) -> None:
     path.write_text(json.dumps(_clean(data), indent=2, sort_keys=False) + "\n")
 

@@ -9,8 +9,8 @@ from typing import Any
 import numpy as np
 
 from diffdrive.report import write_report
-from diffdrive.sim.output import write_csv, write_json
-from diffdrive.studies.compare import Variant, table_rows
+from diffdrive.sim.output import json_ready, write_csv, write_json
+from diffdrive.studies.compare import Variant, disturbances, paired_table, table_rows
 from diffdrive.studies.montecarlo import MonteCarlo
 from diffdrive.studies.tables import fmt, text, write_table
 
@@ -69,15 +69,41 @@ def write_consistency_figure(path: Path, t: Any, summary: dict[str, Any],
                      f"consistency over {cs['runs']} runs")
 
 
-def compare_text(results: Sequence[tuple[Variant, MonteCarlo]]) -> str:
+PAIRED_COLUMNS = ("variant", "metric", "n", "mean_diff", "ci95_lo", "ci95_hi", "relative",
+                  "wins", "losses", "ties", "p_value", "ci95_unpaired_lo", "ci95_unpaired_hi",
+                  "n_dropped")
+
+
+def paired_columns(paired: dict[str, Any]) -> dict[str, list[Any]]:
+    """The paired rows as the columns of ``paired.csv`` (the CIs split into lo and hi)."""
+    flat = [{**r, "ci95_lo": r["ci95"][0], "ci95_hi": r["ci95"][1],
+             "ci95_unpaired_lo": r["ci95_unpaired"][0],
+             "ci95_unpaired_hi": r["ci95_unpaired"][1]} for r in paired["rows"]]
+    return {c: [r[c] for r in flat] for c in PAIRED_COLUMNS}
+
+
+def compare_text(results: Sequence[tuple[Variant, MonteCarlo]], baseline: int = 0) -> str:
+    """The paired differences first (by how much, how often, how sure), then the means."""
     header, rows = table_rows(results)
     keep = [0, 1, 2] + [i for i, h in enumerate(header) if h.endswith("mean")]
-    return text([header[i] for i in keep], [[row[i] for i in keep] for row in rows])
+    out = ""
+    if len(results) > 1:
+        p = paired_table(results, baseline)
+        out += (f"paired against {p['baseline']} ({p['difference']}; CI: {p['ci']}; "
+                f"p: {p['test']})\n")
+        out += text(["variant", "metric", "mean diff", "95 % CI", "wins/losses/ties", "p"],
+                    [[r["variant"], r["metric"], r["mean_diff"],
+                      f"[{fmt(r['ci95'][0])}, {fmt(r['ci95'][1])}]",
+                      f"{r['wins']}/{r['losses']}/{r['ties']}", r["p_value"]]
+                     for r in p["rows"]]) + "\n"
+    return out + text([header[i] for i in keep], [[row[i] for i in keep] for row in rows])
 
 
 def write_compare(folder: Path, results: Sequence[tuple[Variant, MonteCarlo]],
-                  spec: str, report: bool = True) -> dict[str, Any]:
-    """Per-variant summaries, the side-by-side table (CSV and Markdown), overlaid figures."""
+                  spec: str, report: bool = True, baseline: int = 0) -> dict[str, Any]:
+    """Per-variant runs.csv (variants/<slug>/), the paired differences against the baseline
+    (paired.csv, and in summary.json), the side-by-side table (CSV and Markdown), overlaid
+    figures. Returns the numbers for ``--json``."""
     from diffdrive.viz.study_figures import (
         plot_envelopes,
         plot_overlaid_paths,
@@ -86,8 +112,18 @@ def write_compare(folder: Path, results: Sequence[tuple[Variant, MonteCarlo]],
 
     header, rows = table_rows(results)
     write_table(folder, "table", header, rows)
-    doc = {"scenario": spec, "variants": {v.label: {"overrides": v.overrides, **mc.summary}
-                                          for v, mc in results}}
+    for v, mc in results:
+        sub = folder / "variants" / v.slug
+        sub.mkdir(parents=True)
+        write_csv(sub / "runs.csv", mc.runs_table())
+    doc: dict[str, Any] = {
+        "scenario": spec, "baseline": results[baseline][0].label,
+        "disturbances": disturbances(results[0][0].scenario),
+        "variants": {v.label: {"overrides": v.overrides, "runs_csv": f"variants/{v.slug}/runs.csv",
+                               **mc.summary} for v, mc in results}}
+    if len(results) > 1:
+        doc["paired"] = paired_table(results, baseline)
+        write_csv(folder / "paired.csv", paired_columns(doc["paired"]))
     write_json(folder / "summary.json", doc)
     write_json(folder / "scenario.json", results[0][1].result.scenario.model_dump(mode="json"))
     figs = folder / "figures"
@@ -105,4 +141,6 @@ def write_compare(folder: Path, results: Sequence[tuple[Variant, MonteCarlo]],
                          "largest wheel torque, run 0")
     if report:
         write_report(folder, title=f"Comparison: {spec}")
-    return {"table": [dict(zip(header, (fmt(c) for c in row), strict=True)) for row in rows]}
+    table = [dict(zip(header, row, strict=True)) for row in rows]
+    return json_ready({"table": table, "baseline": doc["baseline"],
+                       "paired": doc.get("paired")})
