@@ -1,42 +1,121 @@
-"""Text formatting for the report: values, table cells, captions, and the TOML-like echo."""
+"""Text for the report: numbers formatted by what they mean, human labels of the metrics,
+captions, and the TOML-like echo of a scenario.
+
+One place decides how a quantity reads: a position error of 0.0142 m is "14.2 mm", a speed
+"1.18 m/s", a count "20", a p-value "2e-15". Tables put the unit in the column header and format
+a whole column in one unit, so a column reads down.
+"""
 
 from __future__ import annotations
 
 import json
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 from typing import Any
 
-# (text, numeric): numeric cells are right-aligned.
-Cell = tuple[str, bool]
-
-SIG_DIGITS = 4
 MAX_INLINE_ITEMS = 20
 _BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
 
 
-def is_scalar(v: Any) -> bool:
-    return v is None or isinstance(v, str | int | float | bool)
+@dataclass(frozen=True)
+class Quantity:
+    """How a metric reads: its label, the unit its value is stored in, and whether it is a
+    length shown in mm when small."""
+
+    label: str
+    unit: str = ""
+    integer: bool = False
 
 
-def fmt_number(v: float | int) -> str:
-    """4 significant digits for floats; integers (and bools) exactly."""
+# The metrics of metrics.json / summary.json, by name. A metric missing here gets a label from
+# its name (suffix _m → metres, _s → seconds, _rad → radians).
+METRICS: dict[str, Quantity] = {
+    "final_position_error_m": Quantity("final position error", "m"),
+    "rmse_position_error_m": Quantity("RMS position error", "m"),
+    "peak_position_error_m": Quantity("peak position error", "m"),
+    "max_abs_v_cmd": Quantity("peak commanded speed", "m/s"),
+    "max_abs_omega_cmd": Quantity("peak commanded turn rate", "rad/s"),
+    "max_abs_torque": Quantity("peak wheel torque", "N m"),
+    "lyapunov_max_increase": Quantity("largest rise of V1"),
+    "settling_time_s": Quantity("settling time", "s"),
+    "v_s_min": Quantity("neuron state v_s, min"),
+    "v_s_max": Quantity("neuron state v_s, max"),
+    "steps_run": Quantity("steps run", integer=True),
+    "rmse_estimation_position_m": Quantity("RMS estimation error, position", "m"),
+    "max_estimation_position_error_m": Quantity("peak estimation error, position", "m"),
+    "rmse_estimation_heading_rad": Quantity("RMS estimation error, heading", "rad"),
+    "nees_mean": Quantity("mean NEES (pose)"),
+    "nis_mean": Quantity("mean NIS"),
+    "covariance_repairs": Quantity("covariance repairs", integer=True),
+    "dropouts": Quantity("dropouts", integer=True),
+    "outliers_injected": Quantity("outliers injected", integer=True),
+    "gate_rejections": Quantity("gate rejections", integer=True),
+}
+_SUFFIX_UNITS = (("_m", "m"), ("_s", "s"), ("_rad", "rad"))
+
+
+def quantity(name: str) -> Quantity:
+    """The label and unit of a metric (or of any column name)."""
+    if name in METRICS:
+        return METRICS[name]
+    for suffix, unit in _SUFFIX_UNITS:
+        if name.endswith(suffix):
+            return Quantity(name[: -len(suffix)].replace("_", " "), unit)
+    return Quantity(name.replace("_", " "))
+
+
+def display_unit(unit: str, values: Iterable[Any]) -> tuple[str, float]:
+    """(unit shown, factor from the stored unit): lengths under a metre are shown in mm."""
+    if unit != "m":
+        return unit, 1.0
+    finite = [abs(float(v)) for v in values if isinstance(v, int | float)
+              and not isinstance(v, bool) and math.isfinite(v)]
+    return ("mm", 1e3) if finite and max(finite) < 1.0 else ("m", 1.0)
+
+
+def fmt_number(v: float | int, digits: int = 3) -> str:
+    """A number for a reader: integers exactly, floats to ``digits`` significant figures,
+    thousands without an exponent, tiny values with one."""
     if isinstance(v, bool):
-        return "true" if v else "false"
+        return "yes" if v else "no"
     if isinstance(v, int):
         return str(v)
     if math.isnan(v):
-        return "nan"
+        return "–"
     if math.isinf(v):
-        return "inf" if v > 0 else "−inf"
-    return f"{v:.{SIG_DIGITS}g}"
+        return "∞" if v > 0 else "−∞"
+    if v == 0:
+        return "0"
+    a = abs(v)
+    if a >= 10 ** digits:
+        return f"{v:,.0f}".replace(",", " ").replace("-", "−")
+    if a < 1e-3:
+        return f"{v:.{max(digits - 1, 1)}e}".replace("-", "−")
+    return f"{v:.{digits}g}".replace("-", "−")
+
+
+def fmt_quantity(v: Any, unit: str, with_unit: bool = True) -> str:
+    """``0.0142, "m"`` → ``14.2 mm``; ``1.18, "m/s"`` → ``1.18 m/s``; None → ``–``."""
+    if v is None or isinstance(v, str):
+        return "–" if v is None else v
+    shown, factor = display_unit(unit, [v])
+    text = fmt_number(float(v) * factor)
+    return f"{text} {shown}" if with_unit and shown else text
+
+
+def fmt_p(p: Any) -> str:
+    """A p-value: two figures, and a floor rather than a spurious tiny number."""
+    if p is None or not isinstance(p, int | float) or not math.isfinite(p):
+        return "–"
+    return "< 0.001" if p < 1e-3 else f"{p:.2g}"
 
 
 def fmt_value(v: Any) -> str:
-    """A JSON value as short readable text (numbers rounded, strings as they are)."""
+    """Any JSON value as short readable text (numbers by :func:`fmt_number`)."""
     if v is None:
-        return "—"  # JSON null: the results writer stores non-finite floats as null
+        return "–"  # JSON null: the results writer stores non-finite floats as null
     if isinstance(v, bool | int | float):
         return fmt_number(v)
     if isinstance(v, str):
@@ -49,30 +128,28 @@ def fmt_value(v: Any) -> str:
     return text if len(text) <= 300 else text[:300] + " …"
 
 
-def cell(v: Any) -> Cell:
-    """A JSON value as a table cell."""
-    numeric = isinstance(v, int | float) and not isinstance(v, bool)
-    return fmt_value(v), numeric
-
-
-def cell_from_text(s: str) -> Cell:
-    """A CSV or Markdown cell: numbers are reformatted to 4 significant digits, integers and
-    anything else kept as written."""
+def fmt_text_cell(s: str) -> str:
+    """A CSV cell: numbers reformatted, integers and anything else as written."""
     t = s.strip()
-    if not t:
-        return "", False
     try:
         int(t)
-        return t, True
+        return t
     except ValueError:
         pass
+    if "_" in t:  # float() accepts "1_000"; a cell like that is a label, not a number
+        return t
     try:
-        f = float(t)
+        return fmt_number(float(t))
     except ValueError:
-        return t, False
-    if "_" in t:  # float() accepts "1_000"; a table cell like that is a label, not a number
-        return t, False
-    return fmt_number(f), True
+        return t
+
+
+def is_number_text(s: str) -> bool:
+    try:
+        float(s.replace("−", "-").replace(" ", ""))
+        return "_" not in s
+    except ValueError:
+        return False
 
 
 def caption_from_name(stem: str) -> str:

@@ -163,7 +163,7 @@ def run_study(runs: int = 50, seed: int | None = None, trials: Sequence[int] = (
               overrides: Sequence[str] = ()) -> tuple[dict[str, Any], dict[int, TrialResult]]:
     """All trials; returns (summary keyed by trial, raw results)."""
     results = {t: run_trial(t, runs, seed, overrides) for t in trials}
-    summary: dict[str, Any] = {"runs": runs, "seed": seed, "scenarios": {
+    summary: dict[str, Any] = {"study": "pset-trials", "runs": runs, "seed": seed, "scenarios": {
         str(t): f"pset-trial-{t}" for t in trials}, "trials": {}}
     for t, tr in results.items():
         summary["trials"][str(t)] = {
@@ -175,5 +175,6 @@ def run_study(runs: int = 50, seed: int | None = None, trials: Sequence[int] = (
     summary["headline"] = {
         "ukf_max_position_error_after_1s_m": ukf_max,
         "below_20mm_in_every_run": bool(ukf_max < HEADLINE_M),
+        "claim_m": HEADLINE_M, "after_s": HEADLINE_AFTER_S,
     }
     return summary, results

@@ -48,6 +48,7 @@ class SpeedJumpStudy:
         bio_peak = result.results["bioinspired"].metrics["max_abs_v_cmd"]
         conv_peak = result.results["backstepping"].metrics["max_abs_v_cmd"]
         doc = {
+            "study": "speed-jump",
             "initial_error_m": result.errors.tolist(),
             "bound_B_plus_v_d": c.B + v_d,
             "bioinspired_within_bound": bool(np.all(bio_peak <= c.B + v_d)),
@@ -122,6 +123,7 @@ class PsetStudy:
 
 PAPER_SCENARIOS = ("paper-straight-ukf", "paper-circle-ukf")
 PAPER_VARY = ("controller.kinematic=backstepping,bioinspired", "estimation.enabled=false,true")
+PAPER_LABELS = {"paper-straight-ukf": "Straight line", "paper-circle-ukf": "Circle"}
 PAPER_METRICS = ("final_position_error_m", "rmse_position_error_m", "max_abs_v_cmd",
                  "max_abs_torque", "rmse_estimation_position_m", "nees_mean")
 
@@ -144,15 +146,18 @@ class PaperStudy:
                 for spec, variants in prepared.items()}
 
     def rows(self, result: Any) -> tuple[list[str], list[list[object]]]:
-        header = ["scenario", "law", "feedback"]
+        from diffdrive.studies.compare import disturbances, feedback_label
+
+        header = ["scenario", "law", "feedback", "plant noise"]
         for m in PAPER_METRICS:
             header += [f"{m} mean", f"{m} p95"]
         rows: list[list[object]] = []
         for spec, res in result.items():
             for v, mc in res:
                 law = v.scenario.controller.kinematic
-                fb = "KF+UKF" if v.scenario.estimation.enabled else "true state"
-                row: list[object] = [spec.removesuffix("-ukf"), law, fb]
+                # what ran: the feedback and the plant's noise, which stays on without the filter
+                row: list[object] = [spec.removesuffix("-ukf"), law, feedback_label(v.scenario),
+                                     disturbances(v.scenario)]
                 for m in PAPER_METRICS:
                     d = mc.summary["metrics"].get(m)
                     row += [d["mean"], d["p95"]] if d else [float("nan")] * 2
@@ -161,23 +166,33 @@ class PaperStudy:
 
     def write(self, folder: Path, result: Any) -> dict[str, Any]:
         from diffdrive.report import write_report
+        from diffdrive.studies.compare import disturbances, feedback_label
         from diffdrive.studies.outputs import write_compare
 
         header, rows = self.rows(result)
         write_table(folder, "table", header, rows)
-        doc: dict[str, Any] = {}
+        scenarios: dict[str, Any] = {}
         for spec, res in result.items():
             sub = folder / spec.removesuffix("-ukf")
             sub.mkdir()
             write_compare(sub, res, spec, report=False)
-            doc[spec] = {v.label: mc.summary for v, mc in res}
+            scn = res[0][0].scenario
+            scenarios[spec] = {
+                "label": PAPER_LABELS.get(spec, spec), "folder": sub.name,
+                "bound_B_plus_v_d": scn.controller.B + scn.reference.speed,
+                "disturbances": disturbances(scn),
+                "variants": {v.label: {"law": v.scenario.controller.kinematic,
+                                       "estimated": v.scenario.estimation.enabled,
+                                       "feedback": feedback_label(v.scenario), **mc.summary}
+                             for v, mc in res}}
+        doc: dict[str, Any] = {"study": "paper", "scenarios": scenarios}
         write_json(folder / "summary.json", doc)
         write_report(folder, title="Paper study: backstepping vs bioinspired, true state vs KF+UKF")
         return {"summary": doc}
 
     def text(self, result: Any) -> str:
         header, rows = self.rows(result)
-        keep = [0, 1, 2] + [i for i, h in enumerate(header) if h.endswith("mean")]
+        keep = [0, 1, 2, 3] + [i for i, h in enumerate(header) if h.endswith("mean")]
         return text([header[i] for i in keep], [[r[i] for i in keep] for r in rows])
 
 
