@@ -13,12 +13,12 @@ from matplotlib.figure import Figure
 
 RUN_METRICS: dict[str, Any] = {
     "status": "ok",
-    "rms_position_error": 0.0123456789,
-    "peak_position_error": 1.23456,
-    "final_position_error": 3.2e-7,
-    "steps": 2000,
-    "settling_time": None,
-    "max_torque": 12.5,
+    "rmse_position_error_m": 0.0123456789,
+    "peak_position_error_m": 1.23456,
+    "final_position_error_m": 3.2e-7,
+    "steps_run": 2000,
+    "settling_time_s": None,
+    "max_abs_torque": 12.5,
 }
 
 RUN_SCENARIO: dict[str, Any] = {
@@ -32,14 +32,18 @@ RUN_SCENARIO: dict[str, Any] = {
 }
 
 SUMMARY: dict[str, Any] = {
-    "n_trials": 120,
+    "runs": 120,
+    "failed": 2,
     "status_counts": {"ok": 118, "diverged": 2},
     "metrics": {
-        "rms_position_error": {"mean": 0.0456789, "std": 0.0123456, "p5": 0.0201,
-                               "p50": 0.044444, "p95": 0.07777777, "max": 0.0999999},
-        "peak_position_error": {"mean": 1.5, "std": 0.25, "p5": 1.1, "p50": 1.49,
-                                "p95": 1.91, "max": 2.3456789},
+        "rmse_position_error_m": {"mean": 0.0456789, "std": 0.0123456, "p5": 0.0201,
+                                  "p50": 0.044444, "p95": 0.07777777, "max": 0.0999999},
+        "peak_position_error_m": {"mean": 1.5, "std": 0.25, "p5": 1.1, "p50": 1.49,
+                                  "p95": 1.91, "max": 2.3456789},
+        "final_position_error_m": {"mean": 0.0031, "std": 0.001, "p5": 0.002, "p50": 0.003,
+                                   "p95": 0.0049, "max": 0.006},
     },
+    "scenario": "circle-demo",
 }
 
 TABLE_MD = """# Monte Carlo summary
@@ -91,7 +95,7 @@ def make_study(folder: Path, n_runs_rows: int = 120) -> Path:
     (folder / "table.md").write_text(TABLE_MD)
     with (folder / "runs.csv").open("w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["member", "status", "rms_position_error"])
+        w.writerow(["run", "status", "rmse_position_error_m"])
         for i in range(n_runs_rows):
             w.writerow([i, "ok", 0.01 + 1e-4 * i])
     png(folder / "figures" / "error_envelope.png", "envelope", seed=5)

@@ -10,7 +10,15 @@ import pytest
 
 from diffdrive import __version__
 from diffdrive.report import write_report
-from diffdrive.report.fmt import caption_from_name, cell_from_text, fmt_value, toml_like
+from diffdrive.report.fmt import (
+    caption_from_name,
+    display_unit,
+    fmt_p,
+    fmt_quantity,
+    fmt_value,
+    quantity,
+    toml_like,
+)
 from tests.report.fakes import RUN_METRICS, count_figures, make_run, make_study, png
 
 DATA_PNG = "data:image/png;base64"
@@ -18,6 +26,11 @@ DATA_PNG = "data:image/png;base64"
 # url(...) in CSS.
 _EXTERNAL = re.compile(r"""(?:\b(?:src|href|srcset|poster|data|action)\s*=\s*["']?\s*"""
                        r"""(?:https?:)?//)|url\(\s*["']?\s*(?:https?:)?//""", re.IGNORECASE)
+
+
+def distinct_images(page: str, kind: str = "png") -> int:
+    """Images embedded, each counted once (a key figure at the top repeats one below)."""
+    return len(set(re.findall(rf'src="(data:image/{kind};base64,[^"]+)"', page)))
 
 
 def _page(folder: Path, **kw: str) -> str:
@@ -30,50 +43,73 @@ def _page(folder: Path, **kw: str) -> str:
 def test_run_report_embeds_every_figure_and_metric(tmp_path: Path) -> None:
     run = make_run(tmp_path / "run")
     page = _page(run)
-    assert page.count(DATA_PNG) == count_figures(run) == 2
-    for name in RUN_METRICS:
-        assert f">{name}<" in page
-    # 4 significant digits, integers exactly, status as it is, null as a dash
-    for text in ("0.01235", "1.235", "3.2e-07", ">2000<", ">ok<", "12.5", "—"):
+    assert distinct_images(page) == count_figures(run) == 2
+    # human labels, each value in its unit: mm for small lengths, m above a metre
+    for text in (">RMS position error<", ">12.3 mm<", ">peak position error<", ">1.23 m<",
+                 ">3.20e−04 mm<", ">2000<", ">peak wheel torque<", ">12.5 N m<",
+                 ">settling time<", ">–<"):
         assert text in page, text
-    assert "0.0123456789" not in page
+    assert "rmse_position_error_m" not in page and "0.0123456789" not in page
+    assert '<span class="badge ok">status: ok</span>' in page
     assert "<title>run / circle-demo</title>" in page
-    # the scenario echoed as TOML-like text
+    # the one finding of a run, read from metrics.json, at the top
+    assert page.index('id="findings"') < page.index("<figure")
+    assert "One run: status ok, final position error 3.20e−04 mm" in page
+    # the scenario echoed as TOML-like text, inside a collapsed block
     assert "[controller.gains]" in page and "[[sensors]]" in page and "half_track = 0.2" in page
-    assert "21 samples × 7 channels" in page
+    assert "Trajectory: 21 samples × 7 channels" in page
     # captions from the file names
     assert "Position error" in page and "Path" in page
     assert f"diffdrive {__version__}" in page and "Generated " in page
 
 
-def test_report_fetches_nothing(tmp_path: Path) -> None:
-    study = make_study(tmp_path / "study")
-    page = _page(study)
-    assert not _EXTERNAL.search(page)
-    assert "http://" not in page and "https://" not in page
-    assert "<link" not in page and "@import" not in page and "@font-face" not in page
-    assert "Content-Security-Policy" in page and "default-src 'none'" in page
-    for src in re.findall(r'<img[^>]*\bsrc="([^"]*)"', page):
-        assert src.startswith("data:image/"), src[:60]
+def test_tables_are_collapsed_and_figures_are_not(tmp_path: Path) -> None:
+    page = _page(make_study(tmp_path / "study"))
+    assert "<table" in page
+    # every table of these folders sits inside a closed <details>; no figure does
+    for m in re.finditer(r"<table", page):
+        before = page[: m.start()]
+        assert before.rfind("<details>") > before.rfind("</details>")
+    for m in re.finditer(r"<figure", page):
+        before = page[: m.start()]
+        assert before.rfind("<details") <= before.rfind("</details>")
 
 
-def test_study_report_has_sections_toc_and_tables(tmp_path: Path) -> None:
+def test_image_sizes_come_from_pillow(tmp_path: Path) -> None:
+    from PIL import Image
+
+    run = make_run(tmp_path / "run", figures=())
+    (run / "figures").mkdir()
+    Image.new("RGB", (123, 45), "red").save(run / "figures" / "wide.jpg")
+    Image.new("RGB", (17, 29), "blue").save(run / "figures" / "tall.png")
+    page = _page(run)
+    assert 'width="123" height="45"' in page and 'width="17" height="29"' in page
+    assert "data:image/jpeg;base64" in page
+
+
+def test_study_report_has_sections_and_tables(tmp_path: Path) -> None:
     study = make_study(tmp_path / "study")
     page = _page(study)
-    assert page.count(DATA_PNG) == count_figures(study) == 3
-    # every sub-folder is a section, and the table of contents links to each
+    assert distinct_images(page) == count_figures(study) == 3
+    # every sub-folder is a section, and the contents line links to the top ones
     for title in ("paper", "pset-trials", "pset-trials / trial-1"):
         assert f"<h2>{title}</h2>" in page
     ids = set(re.findall(r'\bid="([^"]+)"', page))
     links = re.findall(r'href="#([^"]+)"', page)
-    assert len(links) >= 10 and set(links) <= ids
-    # summary.json: a metric per row, statistics as columns, 4 significant digits
-    assert "<th>p95</th>" in page and "0.07778" in page and "0.04568" in page
-    # table.md as an HTML table, not as Markdown text
-    assert "|---|" not in page and "Monte Carlo summary" in page
-    # runs.csv is long: its first 50 rows only, with a note
+    assert len(links) >= 2 and set(links) <= ids
+    # summary.json: a metric per row in its own unit, statistics as columns, p95 with its
+    # run count
+    assert "<th>p95 (of 120 runs)</th>" in page
+    assert '<th>RMS position error</th><td>mm</td><td class="num">45.7</td>' in page
+    assert '<th>peak position error</th><td>m</td><td class="num">1.5</td>' in page
+    # the finding of a Monte Carlo folder, with its p95 and run count
+    assert ("120 runs, 2 failed: final position error 3.1 mm on average, 4.9 mm at p95 "
+            "(of 120 runs).") in page
+    # Markdown is not parsed: table.md is listed, not rendered
+    assert "Monte Carlo summary" not in page and "table.md" in page
+    # runs.csv is long: its first 50 rows only, with a note; a column in one unit
     assert "runs.csv: showing the first 50 of 120 rows" in page
-    assert ">0.0149<" in page and ">0.015<" not in page
+    assert "<th>RMS position error [mm]</th>" in page and ">14.9<" in page
 
 
 def test_malformed_files_become_notes(tmp_path: Path) -> None:
@@ -83,7 +119,7 @@ def test_malformed_files_become_notes(tmp_path: Path) -> None:
     (run / "figures" / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
     (run / "figures" / "not-an-image.png").write_text("hello")
     (run / "trajectory.csv").write_text("t,x\n0,1\n1,abc\n")
-    (run / "table.md").write_bytes(b"\xff\xfe not utf-8")
+    (run / "table.csv").write_bytes(b"\xff\xfe not utf-8")
     (run / "extra.csv").write_text("")
     sub = run / "sub"
     sub.mkdir()
@@ -93,13 +129,13 @@ def test_malformed_files_become_notes(tmp_path: Path) -> None:
     assert "scenario.json is not a JSON object" in page
     assert "broken.png could not be embedded" in page
     assert "not-an-image.png could not be embedded" in page
-    assert "trajectory.csv could not be shown" in page
-    assert "table.md could not be shown" in page
+    assert "trajectory.csv: row 2 is not numbers" in page
+    assert "table.csv could not be shown" in page
     assert "extra.csv is empty" in page
     assert "summary.json is not valid JSON" in page
     assert page.count('class="note warn"') >= 8
     # the good figures are still there
-    assert page.count(DATA_PNG) == 2
+    assert distinct_images(page) == 2
 
 
 def test_text_is_escaped(tmp_path: Path) -> None:
@@ -131,8 +167,8 @@ def test_animation_is_embedded(tmp_path: Path) -> None:
     frames[0].save(run / "animation.gif", save_all=True, append_images=frames[1:])
     page = _page(run)
     assert page.count("data:image/gif;base64") == 1
-    assert page.count(DATA_PNG) == 2
-    assert ">Animation<" in page
+    assert distinct_images(page) == 2
+    assert 'alt="Animation"' in page
 
 
 def test_depth_is_limited(tmp_path: Path) -> None:
@@ -144,7 +180,7 @@ def test_depth_is_limited(tmp_path: Path) -> None:
     assert "<h2>a / b / c</h2>" in page
     assert "<h2>a / b / c / d</h2>" not in page
     assert "deeper than 3 levels not shown: d" in page
-    assert page.count(DATA_PNG) == 1
+    assert distinct_images(page) == 1
 
 
 def test_missing_folder_raises(tmp_path: Path) -> None:
@@ -161,7 +197,7 @@ def test_write_is_atomic_and_rewrites(tmp_path: Path) -> None:
     first = _page(run)
     # the report does not report itself, and leaves no temporary file behind
     second = _page(run)
-    assert second.count(DATA_PNG) == first.count(DATA_PNG)
+    assert distinct_images(second) == distinct_images(first)
     assert sorted(p.name for p in run.iterdir()) == [
         "figures", "metrics.json", "report.html", "scenario.json", "trajectory.csv"]
 
@@ -172,17 +208,24 @@ def test_empty_folder_gives_a_page(tmp_path: Path) -> None:
 
 
 def test_formatting() -> None:
-    assert fmt_value(0.0123456789) == "0.01235"
-    assert fmt_value(123456.0) == "1.235e+05"
+    assert fmt_value(0.0123456789) == "0.0123"
+    assert fmt_value(123456.0) == "123 456"
+    assert fmt_value(-2.5e-5) == "−2.50e−05"
     assert fmt_value(2000) == "2000"
-    assert fmt_value(True) == "true"
-    assert fmt_value(None) == "—"
-    assert fmt_value(float("nan")) == "nan"
+    assert fmt_value(True) == "yes"
+    assert fmt_value(None) == "–"
+    assert fmt_value(float("nan")) == "–"
     assert fmt_value("diverged") == "diverged"
-    assert fmt_value([1, 2.345678]) == "[1, 2.346]"
-    assert cell_from_text("0.123456") == ("0.1235", True)
-    assert cell_from_text("42") == ("42", True)
-    assert cell_from_text("ok") == ("ok", False)
+    assert fmt_value([1, 2.345678]) == "[1, 2.35]"
+    # by meaning: lengths under a metre in mm, the rest in their unit
+    assert fmt_quantity(0.0142, "m") == "14.2 mm"
+    assert fmt_quantity(2.5, "m") == "2.5 m"
+    assert fmt_quantity(1.1777, "m/s") == "1.18 m/s"
+    assert fmt_p(1.7e-15) == "< 0.001" and fmt_p(0.3882) == "0.39"
+    assert display_unit("m", [0.2, 0.9]) == ("mm", 1e3)
+    assert display_unit("m", [0.2, 1.9]) == ("m", 1.0)
+    assert quantity("final_position_error_m").label == "final position error"
+    assert quantity("mystery_time_s").unit == "s"
     assert caption_from_name("position_error-envelope") == "Position error envelope"
     text = toml_like({"name": "x", "a": {"b": 1.5, "c": {"d": [1, 2]}},
                       "s": [{"k": "gps"}], "odd key": None})

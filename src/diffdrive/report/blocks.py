@@ -197,9 +197,10 @@ def _number(v: Any) -> float | int | None:
 
 
 def csv_table(path: Path, caption: str | None = None) -> Table:
-    """A CSV file as a table (its first SHOWN_ROWS rows when it is long)."""
+    """A CSV file as a table (its first SHOWN_ROWS rows when it is long; runs.csv, one row a
+    run, always its first SHOWN_ROWS)."""
     cols, n = read_csv_columns(path, MAX_TABLE_ROWS)
-    if n > MAX_TABLE_ROWS:
+    if n > (SHOWN_ROWS if path.name == "runs.csv" else MAX_TABLE_ROWS):
         cols = {k: v[:SHOWN_ROWS] for k, v in cols.items()}
     labels = [k for k in cols if k in ("variant", "metric", "status", "law", "filter")]
     t = columns_table(cols, caption or path.name, total=n, label_columns=labels)

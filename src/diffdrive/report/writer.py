@@ -418,8 +418,8 @@ def _build(ctx: _Context, folder: Path, depth: int) -> Section:
         else:
             sec.figures.append(ctx.figure(p))
 
-    shown = {p.name for p in images} | skip | {p.name for p in files.values()
-                                               if p.suffix.lower() in (".csv", ".json")}
+    shown = {p.name for p in images} | KNOWN | {p.name for p in files.values() if p.name not in
+                                                 skip and p.suffix.lower() in (".csv", ".json")}
     other = [p.name for p in files.values() if p.name not in shown]
     sub_dirs: list[Path] = []
     for d in dirs:
