@@ -55,10 +55,36 @@ HARNESS = """<script>(function () {
     });
     var ext = performance.getEntriesByType('resource').map(function (e) { return e.name; })
       .filter(function (n) { return n.indexOf('data:') !== 0; });
+    // the first screen: what a reader sees before scrolling, the top SCREEN_W x SCREEN_H px
+    // of the page as laid out at that width (the screenshot's window)
+    var vw = SCREEN_W, vh = SCREEN_H;
+    function onFirstScreen(el) {
+      var r = el.getBoundingClientRect();
+      return r.width > 0 && r.height > 0 && r.top < vh && r.bottom > 0 && r.left < vw &&
+             r.right > 0;
+    }
+    var f = document.getElementById('findings');
+    var fr = f ? f.getBoundingClientRect() : null;
+    var first = {viewport: [window.innerWidth, vh], findings: !!(f && onFirstScreen(f)),
+                 findings_top: fr ? fr.top : null, findings_bottom: fr ? fr.bottom : null,
+                 findings_items: f ? f.querySelectorAll('li').length : 0,
+                 figures: vis.filter(function (i) {
+                   return i.complete && i.naturalWidth > 0 && onFirstScreen(i); }).length};
+    // raw key=value labels in the text a reader sees, as laid out, and with every
+    // collapsed block opened (a click away is still visible)
+    var raw = /[A-Za-z_][A-Za-z0-9_.-]*=[^\\s=]+/g;
+    var text = document.body ? document.body.innerText : '';
+    var closed = text.match(raw) || [];
+    var details = Array.prototype.slice.call(document.querySelectorAll('details'));
+    var was = details.map(function (d) { return d.open; });
+    details.forEach(function (d) { d.open = true; });
+    var opened = (document.body ? document.body.innerText : '').match(raw) || [];
+    details.forEach(function (d, i) { d.open = was[i]; });
     document.documentElement.setAttribute('MARK', JSON.stringify({
       images_total: imgs.length, images_loaded: ok.length, images_visible: vis.length,
       errors: errs, external_requests: ext, title: document.title,
-      body_text_length: (document.body ? document.body.innerText.length : 0)}));
+      body_text_length: text.length, first_screen: first,
+      raw_labels: closed.slice(0, 20), raw_labels_open: opened.slice(0, 20)}));
   }
   function rec(m) { errs.push(String(m).slice(0, 500)); if (loaded) publish(); }
   var oe = console.error;
@@ -103,12 +129,15 @@ def find_chromium() -> str | None:
     return None
 
 
-def inject_harness(page: str) -> str:
-    """The page with the harness as the first thing in <head>, before any other script."""
+def inject_harness(page: str, screen: tuple[int, int] = (1200, 3000)) -> str:
+    """The page with the harness as the first thing in <head>, before any other script;
+    ``screen`` is the (width, height) of the first screen it reports on."""
+    harness = HARNESS.replace("SCREEN_W", str(int(screen[0]))).replace("SCREEN_H",
+                                                                         str(int(screen[1])))
     m = re.search(r"<head\b[^>]*>", page, flags=re.IGNORECASE)
     if m:
-        return page[: m.end()] + HARNESS + page[m.end():]
-    return HARNESS + page
+        return page[: m.end()] + harness + page[m.end():]
+    return harness + page
 
 
 def screenshot_is_nonblank(png: Path) -> bool:
@@ -152,7 +181,10 @@ def check_report_in_browser(html_path: Path | str, *, workdir: Path | None = Non
     Keys: images_total, images_loaded (naturalWidth > 0), images_visible (laid out with a size
     and not hidden), console_errors (list of messages), console_messages (every console
     line), external_requests (non-data: resources the page fetched), screenshot_path,
-    screenshot_nonblank, title, body_text_length. Raises RuntimeError if there is no browser
+    screenshot_nonblank, title, body_text_length; first_screen (in ``window``: whether the
+    #findings block is on it, its top and bottom, its item count, the figures on it);
+    raw_labels and raw_labels_open (``key=value`` strings in the visible text, as laid out
+    and with every <details> opened). Raises RuntimeError if there is no browser
     or it gave no result; ``workdir`` (default a new temporary folder) keeps the copy, the
     profile and the screenshot.
     """
@@ -163,11 +195,13 @@ def check_report_in_browser(html_path: Path | str, *, workdir: Path | None = Non
     work.mkdir(parents=True, exist_ok=True)
     page = work / "page" / "report.html"
     page.parent.mkdir(exist_ok=True)
-    page.write_text(inject_harness(Path(html_path).read_text(encoding="utf-8")),
+    page.write_text(inject_harness(Path(html_path).read_text(encoding="utf-8"), window),
                     encoding="utf-8")
     url = page.resolve().as_uri()
 
-    dom = _run(binary, [f"--virtual-time-budget={budget_ms}", "--dump-dom", url], work, timeout)
+    w, h = window
+    dom = _run(binary, [f"--virtual-time-budget={budget_ms}", f"--window-size={w},{h}",
+                        "--dump-dom", url], work, timeout)
     m = re.search(MARK + r'="([^"]*)"', dom.stdout)
     if m is None:
         tail = "\n".join(dom.stderr.splitlines()[-15:])
@@ -177,7 +211,6 @@ def check_report_in_browser(html_path: Path | str, *, workdir: Path | None = Non
     messages, log_errors = _console(dom.stderr)
 
     shot = work / "screenshot.png"
-    w, h = window
     res = _run(binary, [f"--virtual-time-budget={budget_ms}", f"--screenshot={shot}",
                         f"--window-size={w},{h}", url], work, timeout)
     if not shot.exists():
@@ -197,4 +230,7 @@ def check_report_in_browser(html_path: Path | str, *, workdir: Path | None = Non
         "screenshot_nonblank": screenshot_is_nonblank(shot),
         "title": found["title"],
         "body_text_length": int(found["body_text_length"]),
+        "first_screen": found["first_screen"],
+        "raw_labels": list(found["raw_labels"]),
+        "raw_labels_open": list(found["raw_labels_open"]),
     }

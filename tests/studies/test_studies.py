@@ -194,10 +194,8 @@ def test_report_from_compare_in_browser(tmp_path):
     _assert_page_ok(out / "report.html")
 
 
-def test_demo_from_the_console_script(tmp_path):
-    out = tmp_path / "demo"
-    p = subprocess.run([sys.executable, "-m", "diffdrive.cli", "demo", "--out", str(out),
-                        "--quiet"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+def test_demo_from_the_console_script(demo_folder):
+    out, p = demo_folder
     assert p.returncode == 0, p.stderr[-2000:]
     assert f"report: {(out / 'report.html').resolve()}" in p.stdout
     for sub in ("paper", "pset-trials", "speed-jump", "run-paper-straight-ukf"):
