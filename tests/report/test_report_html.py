@@ -19,7 +19,7 @@ from diffdrive.report.fmt import (
     quantity,
     toml_like,
 )
-from tests.report.fakes import RUN_METRICS, count_figures, make_run, make_study, png
+from tests.report.fakes import count_figures, make_run, make_study, png
 
 DATA_PNG = "data:image/png;base64"
 # Any attribute that makes the browser fetch: src, href, srcset, poster, data, action, and

@@ -20,6 +20,7 @@ import tempfile
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from datetime import datetime
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -155,6 +156,14 @@ def _guard(render: Callable[[], list[Block]], what: str) -> list[Block]:
         return [Note(f"{what} could not be shown: {describe_error(exc)}")]
 
 
+def _csv_blocks(path: Path, caption: str | None = None) -> list[Block]:
+    return [csv_table(path, caption)]
+
+
+def _json_file_blocks(path: Path) -> list[Block]:
+    return json_blocks(read_json(path), path.name)
+
+
 # ----------------------------------------------------------------------------- known kinds
 
 
@@ -240,8 +249,8 @@ def _compare_section(ctx: _Context, sec: Section, folder: Path, s: Mapping[str, 
                                            f"{label}: per-run metrics across the batch")]
         rel = v.get("runs_csv")
         if isinstance(rel, str) and (folder / rel).is_file():
-            blocks += _guard(lambda p=folder / rel, lab=label: [csv_table(  # type: ignore[misc]
-                p, f"{lab}: one row a run (runs.csv)")], rel)
+            blocks += _guard(partial(_csv_blocks, folder / rel,
+                                     f"{label}: one row a run (runs.csv)"), rel)
         sec.details.append(Details(f"{label}: statistics and runs", blocks))
 
 
@@ -397,10 +406,10 @@ def _build(ctx: _Context, folder: Path, depth: int) -> Section:
             continue
         if p.suffix.lower() == ".csv":
             sec.details.append(Details(f"Table: {p.name}", _guard(
-                lambda p=p: [csv_table(p)], p.name)))  # type: ignore[misc]
+                partial(_csv_blocks, p), p.name)))
         elif p.suffix.lower() == ".json":
             sec.details.append(Details(f"Data: {p.name}", _guard(
-                lambda p=p: json_blocks(read_json(p), p.name), p.name)))  # type: ignore[misc]
+                partial(_json_file_blocks, p), p.name)))
 
     fig_files: list[Path] = []
     fig_dir = folder / "figures"

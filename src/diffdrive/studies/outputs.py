@@ -74,12 +74,12 @@ PAIRED_COLUMNS = ("variant", "metric", "n", "mean_diff", "ci95_lo", "ci95_hi", "
                   "n_dropped")
 
 
-def paired_columns(paired: dict[str, Any]) -> dict[str, list[Any]]:
+def paired_columns(paired: dict[str, Any]) -> dict[str, Any]:
     """The paired rows as the columns of ``paired.csv`` (the CIs split into lo and hi)."""
     flat = [{**r, "ci95_lo": r["ci95"][0], "ci95_hi": r["ci95"][1],
              "ci95_unpaired_lo": r["ci95_unpaired"][0],
              "ci95_unpaired_hi": r["ci95_unpaired"][1]} for r in paired["rows"]]
-    return {c: [r[c] for r in flat] for c in PAIRED_COLUMNS}
+    return {c: np.asarray([r[c] for r in flat], dtype=object) for c in PAIRED_COLUMNS}
 
 
 def compare_text(results: Sequence[tuple[Variant, MonteCarlo]], baseline: int = 0) -> str:
@@ -130,7 +130,7 @@ def write_compare(folder: Path, results: Sequence[tuple[Variant, MonteCarlo]],
     figs.mkdir()
     first = {v.label: mc.result.member_trajectory(0) for v, mc in results}
     tr0 = next(iter(first.values()))
-    plot_overlaid_paths({k: (tr["x"], tr["y"]) for k, tr in first.items()},
+    plot_overlaid_paths({k: (tr["x"], tr["y"], tr["theta"]) for k, tr in first.items()},
                         (tr0["x_ref"], tr0["y_ref"]), figs / "paths.png", "run 0 of each variant")
     plot_envelopes({v.label: (mc.result.extras["t"], mc.result.extras["envelope"])
                     for v, mc in results}, figs / "error_envelopes.png")

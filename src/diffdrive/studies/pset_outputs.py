@@ -14,7 +14,7 @@ import numpy as np  # noqa: E402
 from diffdrive.angles import wrap_angle  # noqa: E402
 from diffdrive.studies.pset import TrialResult, nees_bounds  # noqa: E402
 from diffdrive.studies.tables import text, write_table  # noqa: E402
-from diffdrive.viz.figures import _save  # noqa: E402
+from diffdrive.viz.figures import _save, draw_robots, error_limits  # noqa: E402
 
 
 def table(summary: dict[str, Any]) -> tuple[list[str], list[list[object]]]:
@@ -57,11 +57,15 @@ def plot_paths(tr: TrialResult, path: Path, runs: int = 5) -> Path:
     ax.plot(w[:, 0], w[:, 1], color="0.2", lw=2.5, label="walls")
     for j in range(min(runs, tr.truth.shape[1])):
         a = tr.alive[:, j]
-        ax.plot(tr.truth[a, j, 0], tr.truth[a, j, 1], color="C0", lw=1.2,
+        # the true path wide and pale, the estimate thin and dashed on top: both visible
+        ax.plot(tr.truth[a, j, 0], tr.truth[a, j, 1], color="C0", lw=3.0, alpha=0.45,
                 label="true" if j == 0 else None)
         x = tr.filters["ukf"].x
         ax.plot(x[a, j, 0], x[a, j, 1], "--", color="C1", lw=1.0,
                 label="UKF estimate" if j == 0 else None)
+    a0 = tr.alive[:, 0]
+    draw_robots(ax, tr.truth[a0, 0, 0], tr.truth[a0, 0, 1], tr.truth[a0, 0, 2], color="C0",
+                count=7, size=0.035)
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
@@ -72,25 +76,35 @@ def plot_paths(tr: TrialResult, path: Path, runs: int = 5) -> Path:
 
 
 def plot_errors(tr: TrialResult, path: Path, run: int = 0) -> Path:
-    """UKF and EKF errors of one run with their ±3σ bands."""
-    fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
+    """UKF and EKF errors of one run with their ±3σ bands, side by side (small multiples:
+    the two filters agree to a fraction of a millimetre, so overlaid they would hide each
+    other), in mm and mrad on axes that fit the errors."""
+    fig, axes = plt.subplots(3, 2, figsize=(9, 6.5), sharex=True, sharey="row")
     a = tr.alive[:, run]
     t = tr.t[a]
-    for i, (ax, lab) in enumerate(zip(axes, ("x [m]", "y [m]", "θ [rad]"), strict=True)):
+    labels = ("x error [mm]", "y error [mm]", "θ error [mrad]")
+    for i in range(3):
+        errs = []
         for j, name in enumerate(("ukf", "ekf")):
+            ax = axes[i, j]
             f = tr.filters[name]
             e = f.x[a, run, i] - tr.truth[a, run, i]
             if i == 2:
                 e = wrap_angle(e)
             s3 = 3 * np.sqrt(f.P[a, run, i, i])
-            ax.plot(t, e, color=f"C{j}", lw=1.0, label=f"{name.upper()} error")
-            ax.plot(t, s3, color=f"C{j}", lw=0.8, ls=":", label=f"{name.upper()} ±3σ")
-            ax.plot(t, -s3, color=f"C{j}", lw=0.8, ls=":")
-        ax.set_ylabel(lab)
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7, ncol=2)
-    axes[-1].set_xlabel("t [s]")
-    axes[0].set_title(f"trial {tr.trial}, run {run}: estimation error and ±3σ")
+            ax.fill_between(t, -s3 * 1e3, s3 * 1e3, color=f"C{j}", alpha=0.2, label="±3σ")
+            ax.plot(t, e * 1e3, color=f"C{j}", lw=1.0, label="estimate − truth")
+            ax.axhline(0.0, color="0.5", lw=0.6)
+            ax.grid(alpha=0.3)
+            errs.append(e * 1e3)
+            if i == 0:
+                ax.set_title(f"{name.upper()}", fontsize=10)
+                ax.legend(fontsize=7, loc="upper right")
+        axes[i, 0].set_ylabel(labels[i])
+        axes[i, 0].set_ylim(*error_limits(*errs))
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    fig.suptitle(f"trial {tr.trial}, run {run}: estimation error and ±3σ", fontsize=11)
     return _save(fig, path)
 
 

@@ -75,7 +75,7 @@ class SpeedJumpStudy:
         j = len(e) // 2
         trs = {law: r.member_trajectory(j) for law, r in result.results.items()}
         tr0 = trs["bioinspired"]
-        plot_overlaid_paths({law: (tr["x"], tr["y"]) for law, tr in trs.items()},
+        plot_overlaid_paths({law: (tr["x"], tr["y"], tr["theta"]) for law, tr in trs.items()},
                             (tr0["x_ref"], tr0["y_ref"]), figs / "paths.png",
                             f"initial error {e[j]:.2g} m")
         write_report(folder, title="Speed-jump study")

@@ -21,6 +21,51 @@ def _save(fig: plt.Figure, path: Path) -> Path:
     return path
 
 
+# Overlap-aware styles: the first line widest and solid, each later one narrower and dashed,
+# so a line drawn on top of an identical one leaves the one below visible at its edges.
+WIDTHS = (3.2, 2.2, 1.5, 1.0)
+DASHES = ("-", "--", "-.", ":")
+
+
+def line_style(i: int) -> dict[str, object]:
+    """matplotlib keywords of the i-th of several lines that may coincide."""
+    return {"color": f"C{i}", "lw": WIDTHS[min(i, len(WIDTHS) - 1)],
+            "ls": DASHES[i % len(DASHES)], "alpha": 0.9}
+
+
+def draw_robots(ax: plt.Axes, x: Array, y: Array, theta: Array, color: str = "C0",
+                count: int = 8, size: float | None = None) -> None:
+    """The robot drawn at ``count`` instants along its path: a triangle pointing along θ.
+
+    size: the triangle's length [m]; default 4 % of the path's extent, so it reads at any
+    scale."""
+    from matplotlib.patches import Polygon
+
+    ok = np.isfinite(x) & np.isfinite(y) & np.isfinite(theta)
+    idx = np.flatnonzero(ok)
+    if idx.size == 0:
+        return
+    if size is None:
+        extent = max(float(np.ptp(x[ok])), float(np.ptp(y[ok])), 1e-3)
+        size = 0.04 * extent
+    shape = np.array([[0.6, 0.0], [-0.4, 0.35], [-0.4, -0.35]]) * size
+    for k in idx[np.linspace(0, idx.size - 1, count).round().astype(int)]:
+        c, sn = np.cos(theta[k]), np.sin(theta[k])
+        pts = shape @ np.array([[c, sn], [-sn, c]]) + (x[k], y[k])
+        ax.add_patch(Polygon(pts, closed=True, facecolor=color, edgecolor="k", lw=0.6,
+                             alpha=0.85, zorder=5))
+
+
+def error_limits(*errors: Array, floor: float = 1e-6) -> tuple[float, float]:
+    """Symmetric y-limits that show the error itself: a little over its 99.5th percentile
+    of |e|, so a covariance band a hundred times wider does not flatten it to a line."""
+    vals = np.concatenate([np.abs(np.asarray(e, dtype=float)).ravel() for e in errors])
+    vals = vals[np.isfinite(vals)]
+    top = float(np.percentile(vals, 99.5)) if vals.size else 1.0
+    top = max(top * 1.3, floor)
+    return -top, top
+
+
 def plot_path(tr: dict[str, Array], path: Path, title: str = "",
               walls: Array | None = None) -> Path:
     """The robot path over the reference (and the estimate, when there is one)."""
@@ -28,10 +73,11 @@ def plot_path(tr: dict[str, Array], path: Path, title: str = "",
     if walls is not None:
         w = np.vstack([walls, walls[:1]])
         ax.plot(w[:, 0], w[:, 1], color="0.3", lw=2, label="walls")
-    ax.plot(tr["x_ref"], tr["y_ref"], "k--", lw=1.2, label="reference")
-    ax.plot(tr["x"], tr["y"], color="C0", lw=1.6, label="robot")
-    if "x_hat" in tr:
-        ax.plot(tr["x_hat"], tr["y_hat"], color="C1", lw=1.0, alpha=0.8, label="estimate")
+    ax.plot(tr["x_ref"], tr["y_ref"], color="0.35", ls=":", lw=1.4, label="reference")
+    ax.plot(tr["x"], tr["y"], color="C0", lw=3.0, alpha=0.55, label="robot (true)")
+    if "x_hat" in tr:  # thin and dashed on top of the wide true path: both stay visible
+        ax.plot(tr["x_hat"], tr["y_hat"], color="C1", lw=1.0, ls="--", label="estimate")
+    draw_robots(ax, tr["x"], tr["y"], tr["theta"], color="C0")
     ax.plot(tr["x"][0], tr["y"][0], "o", color="C0", ms=6, label="start")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
@@ -49,10 +95,13 @@ def plot_errors(tr: dict[str, Array], path: Path) -> Path:
                               ("e_D [m]", "e_L [m]", "e_θ [rad]"), strict=True):
         ax.plot(tr["t"], tr[key], lw=1.4)
         ax.axhline(0.0, color="0.5", lw=0.8)
+        # linear within ±1 mm (or mrad), logarithmic beyond: the first second's metre and the
+        # millimetre that remains are both readable
+        ax.set_yscale("symlog", linthresh=1e-3)
         ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
+        ax.grid(alpha=0.3, which="both")
     axes[-1].set_xlabel("t [s]")
-    axes[0].set_title("tracking errors in the robot frame")
+    axes[0].set_title("tracking errors in the robot frame (linear within ±1e-3, log beyond)")
     return _save(fig, path)
 
 
@@ -102,20 +151,22 @@ def plot_lyapunov(tr: dict[str, Array], path: Path) -> Path:
 def plot_estimation(tr: dict[str, Array], path: Path) -> Path:
     """Estimation errors with ±3σ bands from the filter's covariance."""
     fig, axes = plt.subplots(3, 1, figsize=(7, 6), sharex=True)
-    names = (("x", "x_hat", "P_xx", "x [m]"), ("y", "y_hat", "P_yy", "y [m]"),
-             ("theta", "theta_hat", "P_thth", "θ [rad]"))
-    for ax, (k, kh, pk, label) in zip(axes, names, strict=True):
+    names = (("x", "x_hat", "P_xx", "x [mm]", 1e3), ("y", "y_hat", "P_yy", "y [mm]", 1e3),
+             ("theta", "theta_hat", "P_thth", "θ [mrad]", 1e3))
+    for ax, (k, kh, pk, label, scale) in zip(axes, names, strict=True):
         e = tr[kh] - tr[k]
         if k == "theta":
             e = np.pi - np.mod(np.pi - e, 2 * np.pi)
         s3 = 3.0 * np.sqrt(np.maximum(tr[pk], 0.0))
-        ax.fill_between(tr["t"], -s3, s3, color="C1", alpha=0.25, label="±3σ")
-        ax.plot(tr["t"], e, lw=1.0, label="estimate − truth")
+        ax.fill_between(tr["t"], -s3 * scale, s3 * scale, color="C1", alpha=0.25, label="±3σ")
+        ax.plot(tr["t"], e * scale, lw=1.0, label="estimate − truth")
+        ax.axhline(0.0, color="0.5", lw=0.6)
+        ax.set_ylim(*error_limits(e * scale))
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    axes[0].legend(fontsize=8, loc="upper right")
     axes[-1].set_xlabel("t [s]")
-    axes[0].set_title("estimation error")
+    axes[0].set_title("estimation error (axes fit the error; the ±3σ band may run off them)")
     return _save(fig, path)
 
 

@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
-from diffdrive.viz.figures import _save  # noqa: E402
+from diffdrive.viz.figures import _save, draw_robots, line_style  # noqa: E402
 
 Array = NDArray[np.float64]
 
@@ -40,6 +40,8 @@ def plot_spaghetti(traj: Mapping[str, Array], path: Path, title: str = "",
         ax.plot(traj["x"][:, j], traj["y"][:, j], color="C0", lw=0.6, alpha=0.35)
     ax.plot(traj["x_ref"][:, 0], traj["y_ref"][:, 0], "k--", lw=1.4, label="reference")
     ax.plot([], [], color="C0", label=f"{k} runs")
+    if "theta" in traj and k:
+        draw_robots(ax, traj["x"][:, 0], traj["y"][:, 0], traj["theta"][:, 0], color="C0")
     return _finish_paths(fig, ax, path, title)
 
 
@@ -48,38 +50,60 @@ def plot_envelopes(curves: Mapping[str, tuple[Array, Array]], path: Path,
                    ylabel: str = "position error [m]") -> Path:
     """Median and 5–95 % band against t for one or more labelled batches.
 
+    With several batches the bands would hide one another, so each gets its own panel (small
+    multiples on a shared log axis), with the other batches' medians drawn thin and grey.
+
     Args:
         curves: label → (t (T,), quantiles (T, 3) as p5, p50, p95).
     """
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for i, (label, (t, q)) in enumerate(curves.items()):
-        ax.fill_between(t, q[:, 0], q[:, 2], color=f"C{i}", alpha=0.2)
-        ax.plot(t, q[:, 1], color=f"C{i}", lw=1.5, label=label)
-    ax.set_yscale("log")
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel(ylabel)
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
-    ax.set_title(title)
+    n = len(curves)
+    cols = 1 if n == 1 else 2
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(7 if n == 1 else 10, 4 if n == 1 else
+                                                  2.8 * rows + 0.6),
+                             sharex=True, sharey=True, squeeze=False)
+    items = list(curves.items())
+    for i, (label, (t, q)) in enumerate(items):
+        ax = axes[i // cols, i % cols]
+        for j, (other, (t2, q2)) in enumerate(items):
+            if j != i:
+                ax.plot(t2, q2[:, 1], color="0.6", lw=0.8,
+                        label="the others' medians" if j == (1 if i == 0 else 0) else None)
+        ax.fill_between(t, q[:, 0], q[:, 2], color=f"C{i}", alpha=0.25, label="5–95 %")
+        ax.plot(t, q[:, 1], color=f"C{i}", lw=1.6, label="median")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3, which="both")
+        ax.set_title(label, fontsize=9)
+        ax.legend(fontsize=7, loc="upper right")
+        if i % cols == 0:
+            ax.set_ylabel(ylabel)
+    for k in range(n, rows * cols):
+        axes[k // cols, k % cols].set_visible(False)
+    for ax in axes[-1, :]:
+        ax.set_xlabel("t [s]")
+    fig.suptitle(title, fontsize=11)
     return _save(fig, path)
 
 
-def plot_overlaid_paths(paths: Mapping[str, tuple[Array, Array]], ref: tuple[Array, Array],
+def plot_overlaid_paths(paths: Mapping[str, tuple[Array, ...]], ref: tuple[Array, Array],
                         path: Path, title: str = "") -> Path:
-    """One path per variant over the reference."""
+    """One path per variant over the reference; (x, y, θ) paths get the robot drawn along
+    them. Later variants are drawn narrower and dashed, so coinciding paths stay visible."""
     fig, ax = plt.subplots(figsize=(6, 5))
-    ax.plot(ref[0], ref[1], "k--", lw=1.2, label="reference")
-    for i, (label, (x, y)) in enumerate(paths.items()):
-        ax.plot(x, y, color=f"C{i}", lw=1.4, label=label)
+    ax.plot(ref[0], ref[1], color="0.35", ls=":", lw=1.4, label="reference")
+    for i, (label, xy) in enumerate(paths.items()):
+        ax.plot(xy[0], xy[1], label=label, **line_style(i))  # type: ignore[arg-type]
+        if len(xy) > 2:
+            draw_robots(ax, xy[0], xy[1], xy[2], color=f"C{i}", count=6)
     return _finish_paths(fig, ax, path, title)
 
 
 def plot_overlaid_series(series: Mapping[str, tuple[Array, Array]], path: Path, ylabel: str,
                          title: str = "", logy: bool = False) -> Path:
-    """One time series per variant."""
+    """One time series per variant, overlap-aware (see :func:`line_style`)."""
     fig, ax = plt.subplots(figsize=(7, 3.8))
     for i, (label, (t, y)) in enumerate(series.items()):
-        ax.plot(t, y, color=f"C{i}", lw=1.3, label=label)
+        ax.plot(t, y, label=label, **line_style(i))  # type: ignore[arg-type]
     if logy:
         ax.set_yscale("log")
     ax.set_xlabel("t [s]")
