@@ -420,7 +420,8 @@ def _build(ctx: _Context, folder: Path, depth: int) -> Section:
         except OSError as exc:
             sec.notes.append(Note(f"figures/ could not be listed: {describe_error(exc)}"))
     images = [p for p in files.values() if p.suffix.lower() in IMAGE_SUFFIXES]
-    for p in images + fig_files:
+    # the paths first: they say what happened; then the rest in name order
+    for p in sorted(images + fig_files, key=lambda p: not p.name.startswith(("path", "spag"))):
         if p.name == ANIMATION:
             if sec.animation is None:
                 sec.animation = ctx.figure(p)

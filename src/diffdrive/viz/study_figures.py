@@ -65,7 +65,7 @@ def plot_envelopes(curves: Mapping[str, tuple[Array, Array]], path: Path,
     items = list(curves.items())
     for i, (label, (t, q)) in enumerate(items):
         ax = axes[i // cols, i % cols]
-        for j, (other, (t2, q2)) in enumerate(items):
+        for j, (_, (t2, q2)) in enumerate(items):
             if j != i:
                 ax.plot(t2, q2[:, 1], color="0.6", lw=0.8,
                         label="the others' medians" if j == (1 if i == 0 else 0) else None)
