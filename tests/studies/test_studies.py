@@ -137,7 +137,12 @@ def test_compare_cli_table(tmp_path, capsys):
                  "controller.kinematic=backstepping,bioinspired", "--runs", "3",
                  "--set", "duration=3", "--out", str(out), "--quiet"]) == 0
     text = capsys.readouterr().out
-    assert "kinematic=backstepping" in text and "kinematic=bioinspired" in text
+    # the variants by what ran, and the paired differences first
+    assert "paired against backstepping" in text
+    assert text.index("paired against") < text.index("runs  failed")
+    lines = text.splitlines()
+    assert any(ln.startswith("backstepping ") for ln in lines)
+    assert any(ln.startswith("bioinspired ") for ln in lines)
     md = (out / "table.md").read_text()
     assert md.count("\n") == 4 and "| variant |" in md
     assert (out / "table.csv").exists() and (out / "report.html").exists()
