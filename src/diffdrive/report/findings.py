@@ -151,12 +151,17 @@ def _compare(rel: Path, s: Mapping[str, Any]) -> Iterator[Finding]:
         if d is None:
             continue
         lo, hi = r["ci95"]
-        word = "lower" if d < 0 else "higher"
+        ci = f"95 % CI {fmt_quantity(lo, q.unit)} to {fmt_quantity(hi, q.unit)}"
+        runs = (f"lower in {r['wins']} of {r['n']} paired runs, p {fmt_p(r['p_value'])} "
+                "(Wilcoxon)")
+        if lo is not None and hi is not None and lo < 0 < hi:
+            what = (f"no clear difference in {q.label}: {'+' if d > 0 else '−'}"
+                    f"{fmt_quantity(abs(d), q.unit)} on average ({ci}), {runs}.")
+        else:
+            word = "lower" if d < 0 else "higher"
+            what = f"{q.label} {word} by {fmt_quantity(abs(d), q.unit)} ({ci}), {runs}."
         yield Finding(
-            text=(f"{r['variant']} against {base}: {q.label} {word} by "
-                  f"{fmt_quantity(abs(d), q.unit)} (95 % CI {fmt_quantity(lo, q.unit)} to "
-                  f"{fmt_quantity(hi, q.unit)}), lower in {r['wins']} of {r['n']} paired runs, "
-                  f"p {fmt_p(r['p_value'])} (Wilcoxon)."),
+            text=f"{r['variant']} against {base}: {what}",
             value=f"{'−' if d < 0 else '+'}{fmt_quantity(abs(d), q.unit)}", claim=None,
             passed=None, source=str(rel / "summary.json"),
             figure=str(rel / "figures" / "error_envelopes.png"))

@@ -1,0 +1,41 @@
+"""The findings rules on hand-made summaries: the sentence follows the numbers."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from diffdrive.report import render_page
+from diffdrive.report.findings import collect
+
+
+def _row(metric: str, d: float, lo: float, hi: float, wins: int) -> dict:
+    return {"variant": "bioinspired", "metric": metric, "n": 50, "mean_diff": d,
+            "ci95": [lo, hi], "wins": wins, "losses": 50 - wins, "ties": 0, "p_value": 0.39,
+            "relative": 0.01, "ci95_unpaired": [lo * 10, hi * 10], "n_dropped": 0}
+
+
+def test_compare_findings_say_by_how_much_or_no_clear_difference(tmp_path: Path) -> None:
+    summary = {"scenario": "paper-straight-ukf", "baseline": "backstepping",
+               "variants": {"backstepping": {"runs": 50}, "bioinspired": {"runs": 50}},
+               "paired": {"baseline": "backstepping", "rows": [
+                   _row("final_position_error_m", 2.1e-4, -1.9e-4, 6.1e-4, 23),
+                   _row("max_abs_v_cmd", -1.384, -1.394, -1.375, 50)]}}
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    found, problems = collect(tmp_path)
+    assert problems == []
+    texts = [f.text for f in found]
+    assert texts == [
+        "bioinspired against backstepping: no clear difference in final position error: "
+        "+0.21 mm on average (95 % CI −0.19 mm to 0.61 mm), lower in 23 of 50 paired runs, "
+        "p 0.39 (Wilcoxon).",
+        "bioinspired against backstepping: peak commanded speed lower by 1.38 m/s (95 % CI "
+        "−1.39 m/s to −1.38 m/s), lower in 50 of 50 paired runs, p 0.39 (Wilcoxon)."]
+    assert all(f.passed is None for f in found)  # no source claim to hold them against
+
+
+def test_a_summary_missing_a_number_is_a_note(tmp_path: Path) -> None:
+    (tmp_path / "summary.json").write_text(json.dumps({"study": "speed-jump", "laws": {}}))
+    found, problems = collect(tmp_path)
+    assert found == [] and len(problems) == 1 and "could not be read" in problems[0]
+    assert "a finding could not be read" in render_page(tmp_path)
