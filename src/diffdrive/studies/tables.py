@@ -3,25 +3,19 @@
 from __future__ import annotations
 
 import csv
-import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from diffdrive.report.fmt import fmt_number
+
 
 def fmt(v: Any) -> str:
-    """A number in 4 significant digits; anything else as text."""
+    """A number in 4 significant digits (the report's one number formatter); anything else
+    as text."""
     if isinstance(v, bool) or not isinstance(v, int | float):
         return str(v)
-    if isinstance(v, int):
-        return str(v)
-    if not math.isfinite(v):
-        return "–"
-    if v == 0.0:
-        return "0"
-    if 1e-3 <= abs(v) < 1e5:
-        return f"{v:.4g}"
-    return f"{v:.3e}"
+    return fmt_number(v, digits=4)
 
 
 def markdown(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
