@@ -90,6 +90,10 @@ def build_variants(spec: str, vary: Sequence[str], overrides: Sequence[str]) -> 
         scn = load_scenario(spec, [*overrides, *sets])
         label = ", ".join(value_label(k, v, scn) for k, v in combo)
         variants.append(Variant(label, sets, scn))
+    labels = [v.label for v in variants]
+    for v in variants:  # two values that read the same (true, True): say what was set
+        if labels.count(v.label) > 1:
+            v.label = " ".join(s.replace("=", " = ") for s in v.overrides)
     return variants
 
 

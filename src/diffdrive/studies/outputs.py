@@ -9,10 +9,11 @@ from typing import Any
 import numpy as np
 
 from diffdrive.report import write_report
+from diffdrive.report.fmt import fmt_p, fmt_quantity, quantity
 from diffdrive.sim.output import json_ready, write_csv, write_json
 from diffdrive.studies.compare import Variant, disturbances, paired_table, table_rows
 from diffdrive.studies.montecarlo import MonteCarlo
-from diffdrive.studies.tables import fmt, text, write_table
+from diffdrive.studies.tables import text, write_table
 
 SUMMARY_METRICS = ("final_position_error_m", "rmse_position_error_m", "max_abs_v_cmd",
                    "max_abs_torque", "settling_time_s")
@@ -91,11 +92,15 @@ def compare_text(results: Sequence[tuple[Variant, MonteCarlo]], baseline: int = 
         p = paired_table(results, baseline)
         out += (f"paired against {p['baseline']} ({p['difference']}; CI: {p['ci']}; "
                 f"p: {p['test']})\n")
-        out += text(["variant", "metric", "mean diff", "95 % CI", "wins/losses/ties", "p"],
-                    [[r["variant"], r["metric"], r["mean_diff"],
-                      f"[{fmt(r['ci95'][0])}, {fmt(r['ci95'][1])}]",
-                      f"{r['wins']}/{r['losses']}/{r['ties']}", r["p_value"]]
-                     for r in p["rows"]]) + "\n"
+        prows = []
+        for r in p["rows"]:
+            q = quantity(r["metric"])
+            lo, hi = r["ci95"]
+            prows.append([r["variant"], q.label, fmt_quantity(r["mean_diff"], q.unit),
+                         f"{fmt_quantity(lo, q.unit)} to {fmt_quantity(hi, q.unit)}",
+                         f"{r['wins']}/{r['losses']}/{r['ties']}", fmt_p(r["p_value"])])
+        out += text(["variant", "metric", "mean diff", "95 % CI", "lower/higher/tied", "p"],
+                    prows) + "\n"
     return out + text([header[i] for i in keep], [[row[i] for i in keep] for row in rows])
 
 
@@ -112,15 +117,19 @@ def write_compare(folder: Path, results: Sequence[tuple[Variant, MonteCarlo]],
 
     header, rows = table_rows(results)
     write_table(folder, "table", header, rows)
+    slugs: list[str] = []
     for v, mc in results:
-        sub = folder / "variants" / v.slug
+        slug = v.slug if v.slug not in slugs else f"{v.slug}-{len(slugs)}"  # never overwrite
+        slugs.append(slug)
+        sub = folder / "variants" / slug
         sub.mkdir(parents=True)
         write_csv(sub / "runs.csv", mc.runs_table())
     doc: dict[str, Any] = {
         "scenario": spec, "baseline": results[baseline][0].label,
         "disturbances": disturbances(results[0][0].scenario),
-        "variants": {v.label: {"overrides": v.overrides, "runs_csv": f"variants/{v.slug}/runs.csv",
-                               **mc.summary} for v, mc in results}}
+        "variants": {v.label: {"overrides": v.overrides, "runs_csv": f"variants/{slug}/runs.csv",
+                               **mc.summary} for (v, mc), slug in zip(results, slugs,
+                                                                       strict=True)}}
     if len(results) > 1:
         doc["paired"] = paired_table(results, baseline)
         write_csv(folder / "paired.csv", paired_columns(doc["paired"]))
