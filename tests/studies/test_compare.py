@@ -97,3 +97,17 @@ def test_baseline_names_a_variant_or_exits_2(tmp_path, capsys):
     doc = json.loads(capsys.readouterr().out)
     assert doc["baseline"] == "backstepping"
     assert [r["variant"] for r in doc["paired"]["rows"]] == ["bioinspired"] * 6
+
+
+def test_the_report_shows_the_paired_table_first(bio_vs_backstepping):
+    out, doc = bio_vs_backstepping
+    page = (out / "report.html").read_text(encoding="utf-8")
+    paired = page.index("By how much: each variant minus backstepping")
+    assert page.index('id="findings"') < paired < page.index("Side by side: mean")
+    section = page[page.index('<section class="folder"'):]
+    assert section.index("By how much") < section.index("<figure")
+    assert section.index("By how much") < section.index("<details")
+    # the numbers in the page are compare's, in their units
+    r = next(r for r in doc["paired"]["rows"] if r["metric"] == "max_abs_v_cmd")
+    assert f"<td class=\"num\">{r['mean_diff']:.3g}".replace("-", "−") in page
+    assert "peak commanded speed [m/s]" in page and "50 / 0 / 0" in page
