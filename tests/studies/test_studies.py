@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -139,7 +137,12 @@ def test_compare_cli_table(tmp_path, capsys):
                  "controller.kinematic=backstepping,bioinspired", "--runs", "3",
                  "--set", "duration=3", "--out", str(out), "--quiet"]) == 0
     text = capsys.readouterr().out
-    assert "kinematic=backstepping" in text and "kinematic=bioinspired" in text
+    # the variants by what ran, and the paired differences first
+    assert "paired against backstepping" in text
+    assert text.index("paired against") < text.index("runs  failed")
+    lines = text.splitlines()
+    assert any(ln.startswith("backstepping ") for ln in lines)
+    assert any(ln.startswith("bioinspired ") for ln in lines)
     md = (out / "table.md").read_text()
     assert md.count("\n") == 4 and "| variant |" in md
     assert (out / "table.csv").exists() and (out / "report.html").exists()
@@ -194,10 +197,8 @@ def test_report_from_compare_in_browser(tmp_path):
     _assert_page_ok(out / "report.html")
 
 
-def test_demo_from_the_console_script(tmp_path):
-    out = tmp_path / "demo"
-    p = subprocess.run([sys.executable, "-m", "diffdrive.cli", "demo", "--out", str(out),
-                        "--quiet"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+def test_demo_from_the_console_script(demo_folder):
+    out, p = demo_folder
     assert p.returncode == 0, p.stderr[-2000:]
     assert f"report: {(out / 'report.html').resolve()}" in p.stdout
     for sub in ("paper", "pset-trials", "speed-jump", "run-paper-straight-ukf"):

@@ -9,10 +9,11 @@ from typing import Any
 import numpy as np
 
 from diffdrive.report import write_report
-from diffdrive.sim.output import write_csv, write_json
-from diffdrive.studies.compare import Variant, table_rows
+from diffdrive.report.fmt import fmt_p, fmt_quantity, quantity
+from diffdrive.sim.output import json_ready, write_csv, write_json
+from diffdrive.studies.compare import Variant, disturbances, paired_table, table_rows
 from diffdrive.studies.montecarlo import MonteCarlo
-from diffdrive.studies.tables import fmt, text, write_table
+from diffdrive.studies.tables import text, write_table
 
 SUMMARY_METRICS = ("final_position_error_m", "rmse_position_error_m", "max_abs_v_cmd",
                    "max_abs_torque", "settling_time_s")
@@ -75,15 +76,45 @@ def write_consistency_figure(path: Path, t: Any, summary: dict[str, Any],
                      f"consistency over {cs['runs']} runs")
 
 
-def compare_text(results: Sequence[tuple[Variant, MonteCarlo]]) -> str:
+PAIRED_COLUMNS = ("variant", "metric", "n", "mean_diff", "ci95_lo", "ci95_hi", "relative",
+                  "wins", "losses", "ties", "p_value", "ci95_unpaired_lo", "ci95_unpaired_hi",
+                  "n_dropped")
+
+
+def paired_columns(paired: dict[str, Any]) -> dict[str, Any]:
+    """The paired rows as the columns of ``paired.csv`` (the CIs split into lo and hi)."""
+    flat = [{**r, "ci95_lo": r["ci95"][0], "ci95_hi": r["ci95"][1],
+             "ci95_unpaired_lo": r["ci95_unpaired"][0],
+             "ci95_unpaired_hi": r["ci95_unpaired"][1]} for r in paired["rows"]]
+    return {c: np.asarray([r[c] for r in flat], dtype=object) for c in PAIRED_COLUMNS}
+
+
+def compare_text(results: Sequence[tuple[Variant, MonteCarlo]], baseline: int = 0) -> str:
+    """The paired differences first (by how much, how often, how sure), then the means."""
     header, rows = table_rows(results)
     keep = [0, 1, 2] + [i for i, h in enumerate(header) if h.endswith("mean")]
-    return text([header[i] for i in keep], [[row[i] for i in keep] for row in rows])
+    out = ""
+    if len(results) > 1:
+        p = paired_table(results, baseline)
+        out += (f"paired against {p['baseline']} ({p['difference']}; CI: {p['ci']}; "
+                f"p: {p['test']})\n")
+        prows = []
+        for r in p["rows"]:
+            q = quantity(r["metric"])
+            lo, hi = r["ci95"]
+            prows.append([r["variant"], q.label, fmt_quantity(r["mean_diff"], q.unit),
+                         f"{fmt_quantity(lo, q.unit)} to {fmt_quantity(hi, q.unit)}",
+                         f"{r['wins']}/{r['losses']}/{r['ties']}", fmt_p(r["p_value"])])
+        out += text(["variant", "metric", "mean diff", "95 % CI", "lower/higher/tied", "p"],
+                    prows) + "\n"
+    return out + text([header[i] for i in keep], [[row[i] for i in keep] for row in rows])
 
 
 def write_compare(folder: Path, results: Sequence[tuple[Variant, MonteCarlo]],
-                  spec: str, report: bool = True) -> dict[str, Any]:
-    """Per-variant summaries, the side-by-side table (CSV and Markdown), overlaid figures."""
+                  spec: str, report: bool = True, baseline: int = 0) -> dict[str, Any]:
+    """Per-variant runs.csv (variants/<slug>/), the paired differences against the baseline
+    (paired.csv, and in summary.json), the side-by-side table (CSV and Markdown), overlaid
+    figures. Returns the numbers for ``--json``."""
     from diffdrive.viz.study_figures import (
         plot_envelopes,
         plot_overlaid_paths,
@@ -92,15 +123,29 @@ def write_compare(folder: Path, results: Sequence[tuple[Variant, MonteCarlo]],
 
     header, rows = table_rows(results)
     write_table(folder, "table", header, rows)
-    doc = {"scenario": spec, "variants": {v.label: {"overrides": v.overrides, **mc.summary}
-                                          for v, mc in results}}
+    slugs: list[str] = []
+    for v, mc in results:
+        slug = v.slug if v.slug not in slugs else f"{v.slug}-{len(slugs)}"  # never overwrite
+        slugs.append(slug)
+        sub = folder / "variants" / slug
+        sub.mkdir(parents=True)
+        write_csv(sub / "runs.csv", mc.runs_table())
+    doc: dict[str, Any] = {
+        "scenario": spec, "baseline": results[baseline][0].label,
+        "disturbances": disturbances(results[0][0].scenario),
+        "variants": {v.label: {"overrides": v.overrides, "runs_csv": f"variants/{slug}/runs.csv",
+                               **mc.summary} for (v, mc), slug in zip(results, slugs,
+                                                                       strict=True)}}
+    if len(results) > 1:
+        doc["paired"] = paired_table(results, baseline)
+        write_csv(folder / "paired.csv", paired_columns(doc["paired"]))
     write_json(folder / "summary.json", doc)
     write_json(folder / "scenario.json", results[0][1].result.scenario.model_dump(mode="json"))
     figs = folder / "figures"
     figs.mkdir()
     first = {v.label: mc.result.member_trajectory(0) for v, mc in results}
     tr0 = next(iter(first.values()))
-    plot_overlaid_paths({k: (tr["x"], tr["y"]) for k, tr in first.items()},
+    plot_overlaid_paths({k: (tr["x"], tr["y"], tr["theta"]) for k, tr in first.items()},
                         (tr0["x_ref"], tr0["y_ref"]), figs / "paths.png", "run 0 of each variant")
     plot_envelopes({v.label: (mc.result.extras["t"], mc.result.extras["envelope"])
                     for v, mc in results}, figs / "error_envelopes.png")
@@ -111,4 +156,6 @@ def write_compare(folder: Path, results: Sequence[tuple[Variant, MonteCarlo]],
                          "largest wheel torque, run 0")
     if report:
         write_report(folder, title=f"Comparison: {spec}")
-    return {"table": [dict(zip(header, (fmt(c) for c in row), strict=True)) for row in rows]}
+    table = [dict(zip(header, row, strict=True)) for row in rows]
+    return json_ready({"table": table, "baseline": doc["baseline"],
+                       "paired": doc.get("paired")})
