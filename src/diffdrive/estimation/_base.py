@@ -103,7 +103,10 @@ class Batched:
 
     Stored component-major as ``_name: (*shape, N)`` (see ``_tcore``). Reading returns the
     (N, *shape) view (batched filter) or member 0 (unbatched filter, shape ``shape``), both
-    views, so in-place edits work. Writing broadcasts the value to (N, *shape) and copies.
+    writable views, so in-place edits (``f.P *= 2``, ``f.x[0] = 1``) reach the filter.
+    Writing broadcasts the value to (N, *shape) and always copies, so the filter owns its
+    arrays: editing the assigned array afterwards does not change the filter. A scalar
+    assigned to a square matrix attribute means scalar·I (the rule of Q and R).
     """
 
     def __init__(self, shape: Callable[[Any], tuple[int, ...]], doc: str = "") -> None:
@@ -123,6 +126,8 @@ class Batched:
     def __set__(self, obj: Any, value: ArrayLike) -> None:
         shape = self._shape(obj)
         a = np.asarray(value, dtype=np.float64)
+        if a.ndim == 0 and len(shape) == 2 and shape[0] == shape[1]:
+            a = a * np.eye(shape[0])
         if not obj._batched and a.shape != shape and a.size == math.prod(shape):
             a = a.reshape(shape)  # e.g. a FilterPy-style column vector (n, 1)
         try:
@@ -131,8 +136,40 @@ class Batched:
             raise ValueError(
                 f"{self.name} must broadcast to {(obj.batch, *shape)}, got {a.shape}"
             ) from exc
-        obj.__dict__[self.attr] = np.ascontiguousarray(np.moveaxis(b, 0, -1), dtype=np.float64)
+        # np.array copies: a contiguous broadcast view (N = 1) would otherwise be stored as
+        # is, read-only and aliasing the caller's array.
+        obj.__dict__[self.attr] = np.array(np.moveaxis(b, 0, -1), dtype=np.float64, order="C")
         obj._on_set(self.name)
+
+
+class Owned:
+    """Descriptor for a model matrix (F, H, B): stored as a float copy, so the filter owns it.
+
+    Reading returns the stored array itself (writable: in-place edits reach the filter);
+    writing copies (editing the assigned array afterwards does not). ``None`` is allowed
+    when ``optional``.
+    """
+
+    def __init__(self, optional: bool = False, doc: str = "") -> None:
+        self.optional = optional
+        self.__doc__ = doc
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+        self.attr = "_" + name
+
+    def __get__(self, obj: Any, objtype: Any = None) -> Any:
+        if obj is None:
+            return self
+        return obj.__dict__[self.attr]
+
+    def __set__(self, obj: Any, value: ArrayLike | None) -> None:
+        if value is None:
+            if not self.optional:
+                raise ValueError(f"{self.name} must not be None")
+            obj.__dict__[self.attr] = None
+            return
+        obj.__dict__[self.attr] = np.array(value, dtype=np.float64)
 
 
 class FilterBase:

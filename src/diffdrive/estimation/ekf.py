@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from diffdrive.estimation import _tcore as tc
-from diffdrive.estimation._base import FilterBase, as_batch_z, as_cov, as_mask
+from diffdrive.estimation._base import FilterBase, Owned, as_batch_z, as_cov, as_mask
 from diffdrive.estimation._tcore import CovarianceError
 from diffdrive.estimation.kf import (
     Correction,
@@ -207,11 +207,14 @@ class ExtendedKalmanFilter(FilterBase):
     plain subtraction).
     """
 
+    F = Owned(doc="Jacobian of the last predict (n, n) or (N, n, n)")
+    H = Owned(doc="Jacobian of the last update (m, n) or (N, m, n)")
+
     def __init__(self, dim_x: int, dim_z: int, dim_u: int = 0, batch: int | None = None) -> None:
         super().__init__(dim_x, dim_z, batch)
         self.dim_u = int(dim_u)
-        self.F: Array = np.eye(dim_x)
-        self.H: Array = np.zeros((dim_z, dim_x))
+        self.F = np.eye(dim_x)
+        self.H = np.zeros((dim_z, dim_x))
         self.residual_z: BinaryFn | None = None
 
     def predict(

@@ -21,6 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 from diffdrive.estimation import _tcore as tc
 from diffdrive.estimation._base import (
     FilterBase,
+    Owned,
     as_batch_vec,
     as_batch_z,
     as_cov,
@@ -235,12 +236,16 @@ class KalmanFilter(FilterBase):
     P_prior, x_post, P_post). Without ``batch`` the leading N is dropped.
     """
 
+    F = Owned(doc="state transition (n, n) or (N, n, n)")
+    B = Owned(optional=True, doc="control matrix (n, k) or (N, n, k), or None")
+    H = Owned(doc="measurement matrix (m, n) or (N, m, n)")
+
     def __init__(self, dim_x: int, dim_z: int, dim_u: int = 0, batch: int | None = None) -> None:
         super().__init__(dim_x, dim_z, batch)
         self.dim_u = int(dim_u)
-        self.F: Array = np.eye(dim_x)
-        self.B: Array | None = np.zeros((dim_x, dim_u)) if dim_u > 0 else None
-        self.H: Array = np.zeros((dim_z, dim_x))
+        self.F = np.eye(dim_x)
+        self.B = np.zeros((dim_x, dim_u)) if dim_u > 0 else None
+        self.H = np.zeros((dim_z, dim_x))
 
     def predict(
         self,
