@@ -40,6 +40,7 @@ from diffdrive.estimation.sigma_points import (
     JulierSigmaPoints,
     MerweScaledSigmaPoints,
     SigmaPoints,
+    SimplexSigmaPoints,
 )
 from diffdrive.estimation.ukf import (
     AugmentedUKFPrediction,
@@ -68,6 +69,7 @@ __all__ = [
     "KalmanFilter",
     "MerweScaledSigmaPoints",
     "SigmaPoints",
+    "SimplexSigmaPoints",
     "UKFPrediction",
     "UKFUpdate",
     "UnscentedKalmanFilter",

@@ -1,16 +1,18 @@
 """Sigma points for the unscented transform, batched.
 
-Same weights and point ordering as FilterPy's ``MerweScaledSigmaPoints`` and
-``JulierSigmaPoints``: point 0 is the mean, points 1..n are x + (row k of U), points n+1..2n
-are x − (row k of U), where U is the *upper* Cholesky factor of c·P (UᵀU = c·P), i.e. row k of
-U is column k of the lower factor. Here the lower factor comes from
-:func:`diffdrive.estimation.linalg.cholesky` (closed form for n <= 3, repaired if P is not
-positive definite).
+Same weights and point ordering as FilterPy's ``MerweScaledSigmaPoints``,
+``JulierSigmaPoints`` and ``SimplexSigmaPoints``. For the first two, point 0 is the mean,
+points 1..n are x + (row k of U), points n+1..2n are x − (row k of U), where U is the *upper*
+Cholesky factor of c·P (UᵀU = c·P), i.e. row k of U is column k of the lower factor. Here the
+lower factor comes from :func:`diffdrive.estimation.linalg.cholesky` (closed form for n <= 3,
+repaired if P is not positive definite). Simplex points (n + 1 of them, none at the mean) are
+x + L cⱼ with the columns cⱼ of a fixed simplex matrix (Julier 2003).
 
 References: S. J. Julier and J. K. Uhlmann, "A New Extension of the Kalman Filter to
 Nonlinear Systems", Proc. SPIE 3068 (1997); E. A. Wan and R. van der Merwe, "The Unscented
 Kalman Filter for Nonlinear Estimation", IEEE AS-SPCC (2000); R. van der Merwe, PhD thesis
-(2004).
+(2004); S. J. Julier, "The spherical simplex unscented transformation", Proc. American
+Control Conference (2003).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from diffdrive.estimation import _tcore as tc
 
-__all__ = ["JulierSigmaPoints", "MerweScaledSigmaPoints", "SigmaPoints"]
+__all__ = ["JulierSigmaPoints", "MerweScaledSigmaPoints", "SigmaPoints", "SimplexSigmaPoints"]
 
 Array = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -52,6 +54,9 @@ class SigmaPoints:
 
     Wm: Array
     Wc: Array
+    #: Points are x, x ± oₖ with equal weights beyond the centre (Merwe, Julier): the UKF's
+    #: cross covariance may then use the offsets directly. False for other point sets.
+    symmetric: bool = True
 
     def __init__(
         self,
@@ -73,6 +78,10 @@ class SigmaPoints:
     def num_sigmas(self) -> int:
         """Number of sigma points, 2n + 1."""
         return 2 * self.n + 1
+
+    def assemble_T(self, xT: Array, OT: Array, add: BinaryFn | None) -> Array:
+        """Points (k, num_sigmas, N) from means xT: (k, N) and square-root columns OT: (k, k, N)."""
+        return assemble_T(xT, OT, add)
 
     def offsets_T(
         self, PT: Array, step: int | None = None, sqrt: SqrtFn | None = None
@@ -154,7 +163,7 @@ class SigmaPoints:
             raise ValueError(f"P must end in ({self.n}, {self.n}), got {Pb.shape}")
         PT = tc.mat_T(np.broadcast_to(Pb, (N, self.n, self.n)))
         OT, repaired = self.offsets_T(PT, step, sqrt)
-        T = assemble_T(tc.vec_T(xb), OT, add if add is not None else self._add_hook)
+        T = self.assemble_T(tc.vec_T(xb), OT, add if add is not None else self._add_hook)
         return np.ascontiguousarray(tc.pts_N(T)), repaired
 
     def sigma_points(self, x: ArrayLike, P: ArrayLike) -> Array:
@@ -297,3 +306,74 @@ class JulierSigmaPoints(SigmaPoints):
 
     def __repr__(self) -> str:
         return f"JulierSigmaPoints(n={self.n}, kappa={self.kappa})"
+
+
+def simplex_matrix(n: int) -> Array:
+    """The (n, n+1) matrix whose columns are the unit offsets of the simplex points.
+
+    Julier (2003), the spherical simplex set built up dimension by dimension, scaled so that
+    its columns have sample covariance I under the weights 1/(n+1): for the columns cⱼ,
+    Σⱼ cⱼ = 0 and Σⱼ cⱼcⱼᵀ / (n+1) = I.
+    """
+    lam = n / (n + 1.0)
+    C = np.array([[-1.0, 1.0]]) / np.sqrt(2.0 * lam)
+    for d in range(2, n + 1):
+        r = 1.0 / np.sqrt(lam * d * (d + 1))
+        row = np.full((1, d + 1), r)
+        row[0, -1] = -d * r
+        C = np.vstack([np.hstack([C, np.zeros((d - 1, 1))]), row])
+    return np.asarray(np.sqrt(n) * C, dtype=np.float64)
+
+
+class SimplexSigmaPoints(SigmaPoints):
+    """Spherical simplex sigma points (Julier 2003): n + 1 points, weights 1/(n + 1).
+
+    Points are x + L cⱼ, j = 0..n, for the lower Cholesky factor L of P and the columns cⱼ
+    of :func:`simplex_matrix`; none sits at the mean. Same points and order as FilterPy's
+    ``SimplexSigmaPoints`` (whose ``alpha`` is stored but, as there, unused).
+
+    Parameters
+    ----------
+    n : int
+        State dimension.
+    alpha : float
+        Kept for FilterPy compatibility; does not change the points.
+    sqrt_method, subtract :
+        See :class:`SigmaPoints`; ``subtract(x, -d)`` forms the points.
+    """
+
+    symmetric = False
+
+    def __init__(
+        self,
+        n: int,
+        alpha: float = 1.0,
+        sqrt_method: SqrtFn | None = None,
+        subtract: BinaryFn | None = None,
+    ) -> None:
+        super().__init__(n, sqrt_method, subtract)
+        self.alpha = float(alpha)
+        self.Wm = np.full(self.n + 1, 1.0 / (self.n + 1))
+        self.Wc = self.Wm
+        self._C = simplex_matrix(self.n)
+
+    @property
+    def scale(self) -> float:
+        return 1.0
+
+    def num_sigmas(self) -> int:
+        """Number of sigma points, n + 1."""
+        return self.n + 1
+
+    def assemble_T(self, xT: Array, OT: Array, add: BinaryFn | None) -> Array:
+        k = xT.shape[0]
+        # offsets d_j = L c_j; for an augmented state the simplex has the full dimension
+        C = self._C if k == self.n else simplex_matrix(k)
+        DT = np.einsum("ikn,kj->ijn", OT, C)  # (k, k+1, N)
+        if add is None:
+            return np.ascontiguousarray(xT[:, None, :] + DT)
+        rest = np.asarray(add(xT.T[:, None, :], DT.transpose(2, 1, 0)), dtype=np.float64)
+        return np.ascontiguousarray(rest.transpose(2, 1, 0))
+
+    def __repr__(self) -> str:
+        return f"SimplexSigmaPoints(n={self.n}, alpha={self.alpha})"

@@ -90,7 +90,7 @@ from diffdrive.estimation._base import (
 )
 from diffdrive.estimation._tcore import CovarianceError
 from diffdrive.estimation.angles import angle_add, angle_residual, circular_mean, wrap_angle
-from diffdrive.estimation.sigma_points import BinaryFn, SigmaPoints, SqrtFn, assemble_T
+from diffdrive.estimation.sigma_points import BinaryFn, SigmaPoints, SqrtFn
 
 __all__ = [
     "AugmentedUKFPrediction",
@@ -329,7 +329,7 @@ def _sigmas_T(
     else:
         OT, rep = points.offsets_T(PT, step, sqrt)
     add = state_add if state_add is not None else points._add_hook
-    return assemble_T(xT, OT, add), rep, OT
+    return points.assemble_T(xT, OT, add), rep, OT
 
 
 def _predict_core(
@@ -407,6 +407,7 @@ def _update_core(
         and residual_x is None
         and state_add is None
         and points.subtract is None
+        and points.symmetric
         and np.all(Wc[1:] == Wc[1])
     ):
         K_ = OT.shape[1]
@@ -657,10 +658,12 @@ def _augmented_sigmas_T(
         o += q
     xa = np.zeros((dim, N))
     xa[:n] = xT
-    T = assemble_T(xa, OT, None)
+    T = points.assemble_T(xa, OT, None)
     add = state_add if state_add is not None else points._add_hook
-    if add is not None:
-        T[:n] = assemble_T(xT, OT[:n], add)
+    if add is not None and points.symmetric:
+        T[:n] = points.assemble_T(xT, OT[:n], add)
+    elif add is not None:  # simplex offsets mix all components: add the state part to x
+        T[:n] = tc.pts_T(add(xT.T[:, None, :], tc.pts_N(T[:n] - xT[:, None, :])))
     return T, rep
 
 
