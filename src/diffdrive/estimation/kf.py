@@ -101,11 +101,23 @@ def correct_core(
     RT: Array,
     mask: BoolArray | None,
     step: int | None,
+    MT: Array | None = None,
 ) -> Correction:
-    """Joseph-form correction given the innovation yT: (m, N), H: (m, n) or (m, n, N)."""
+    """Joseph-form correction given the innovation yT: (m, N), H: (m, n) or (m, n, N).
+
+    ``MT`` (n, m[, N]): cross covariance E[e⁻ vᵀ] of the prior error and the measurement
+    noise (correlated noise; Simon, *Optimal State Estimation*, 2006, §7.1). Then
+    S = H P Hᵀ + H M + Mᵀ Hᵀ + R, K = (P Hᵀ + M) S⁻¹ and the Joseph form gains the terms
+    −(I − K H) M Kᵀ − K Mᵀ (I − K H)ᵀ, which keeps it valid for any gain.
+    """
     n, N = xT.shape
     PHT = tc.mm_t(PT, H)  # P Hᵀ (n, m, N)
-    ST, SIT, repS = tc.inv_repair(tc.mm(H, PHT) + tc.bcast(RT), step)
+    S_raw = tc.mm(H, PHT) + tc.bcast(RT)
+    if MT is not None:
+        HM = tc.mm(H, MT)
+        S_raw = S_raw + HM + HM.swapaxes(0, 1)
+        PHT = PHT + tc.bcast(MT)
+    ST, SIT, repS = tc.inv_repair(S_raw, step)
     KT = tc.mm(PHT, SIT)
     measured = np.ones(N, dtype=bool) if mask is None else mask
     if mask is not None:
@@ -114,6 +126,9 @@ def correct_core(
     x_new = xT + tc.mv(KT, yT)
     I_KH = tc.bcast(np.eye(n)) - tc.mm(KT, H)
     P_new = tc.mm_t(tc.mm(I_KH, PT), I_KH) + tc.mm_t(tc.mm(KT, RT), KT)
+    if MT is not None:
+        C = tc.mm_t(tc.mm(I_KH, MT), KT)  # (I − K H) M Kᵀ
+        P_new = P_new - C - C.swapaxes(0, 1)
     tc.check_finite(x_new, "updated state", step)
     P_new, _, rep = tc.chol_repair(P_new, step)
     if mask is not None:
@@ -239,6 +254,7 @@ class KalmanFilter(FilterBase):
     F = Owned(doc="state transition (n, n) or (N, n, n)")
     B = Owned(optional=True, doc="control matrix (n, k) or (N, n, k), or None")
     H = Owned(doc="measurement matrix (m, n) or (N, m, n)")
+    M = Owned(doc="process-measurement cross covariance (n, m) or (N, n, m), for update_correlated")
 
     def __init__(self, dim_x: int, dim_z: int, dim_u: int = 0, batch: int | None = None) -> None:
         super().__init__(dim_x, dim_z, batch)
@@ -246,6 +262,7 @@ class KalmanFilter(FilterBase):
         self.F = np.eye(dim_x)
         self.B = np.zeros((dim_x, dim_u)) if dim_u > 0 else None
         self.H = np.zeros((dim_z, dim_x))
+        self.M = np.zeros((dim_x, dim_z))
 
     def predict(
         self,
@@ -289,6 +306,7 @@ class KalmanFilter(FilterBase):
         R: ArrayLike | None = None,
         H: ArrayLike | None = None,
         mask: ArrayLike | None = None,
+        M: ArrayLike | None = None,
     ) -> None:
         """Joseph-form measurement update.
 
@@ -302,11 +320,15 @@ class KalmanFilter(FilterBase):
             Overrides ``self.H``.
         mask : (N,) bool, optional
             Members with a measurement (others keep the prior; y = 0, K = 0, nis = 0).
+        M : (n, m) or (N, n, m), optional
+            Cross covariance of the prior error and the measurement noise (correlated
+            noise, see :func:`correct_core`); None: uncorrelated.
         """
         if z is None:
             self._no_measurement()
             return
         N, n, m = self.batch, self.dim_x, self.dim_z
+        MT = None if M is None else self._mat_T(M, n, m, "M")
         HT = self._mat_T(self.H if H is None else H, m, n, "H")
         RT = self._cov_T(self.R if R is None else R, m, "R")
         zb = as_batch_z(z, m, N)
@@ -316,9 +338,21 @@ class KalmanFilter(FilterBase):
             zT = np.where(mk, zT, 0.0)
         xT = self.__dict__["_x"]
         try:
-            r = correct_core(xT, self.__dict__["_P"], zT - tc.mv(HT, xT), HT, RT, mk, self.step)
+            r = correct_core(
+                xT, self.__dict__["_P"], zT - tc.mv(HT, xT), HT, RT, mk, self.step, MT
+            )
         except CovarianceError as exc:
             raise self._wrap_error(exc, self.step) from None
         self._store_innovation(zb, r.y, r.S, r.SI, r.K, r.nis, r.measured)
         self._commit_post(r.x, r.P)
         self._record(r.repaired)
+
+    def update_correlated(
+        self,
+        z: ArrayLike | None,
+        R: ArrayLike | None = None,
+        H: ArrayLike | None = None,
+        mask: ArrayLike | None = None,
+    ) -> None:
+        """:meth:`update` with the cross covariance ``self.M`` of process and measurement noise."""
+        self.update(z, R=R, H=H, mask=mask, M=self.M)
