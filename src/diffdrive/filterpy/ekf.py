@@ -154,28 +154,14 @@ class ExtendedKalmanFilter(Owns, Likelihood):
     def predict_update(
         self, z: Any, HJacobian: Any, Hx: Any, args: Any = (), hx_args: Any = (), u: Any = 0
     ) -> None:
-        """Predict with F (x ← F x + B u, not ``predict_x``) and update; H is evaluated before
-        the predict, at the last posterior, as in FilterPy."""
-        n, m = self.dim_x, self.dim_z
-        if np.isscalar(z) and m == 1:
-            z = np.asarray([z], float)
-        H = matrix(HJacobian(self.x, *as_tuple(args)), m, n, "HJacobian(x)")
-        bu = _bu(self.B, u, n)
-        xp, Pp, rep = predict_core(
-            flat(self.x, n, "x")[:, None], self._P_mat()[:, :, None], matrix(self.F, n, n, "F"),
-            sym_T(added_cov(self.Q, n, "Q")), bu, self._step + 1,
-        )
-        self._step += 1
-        self.x = _shape_like(xp[:, 0], self.x)
-        self.P = Pp[:, :, 0]
-        self.x_prior, self.P_prior = np.copy(self.x), np.copy(self.P)
-        y = np.asarray(z, dtype=np.float64) - np.asarray(Hx(self.x, *as_tuple(hx_args)))
-        r = correct_core(
-            xp, Pp, flat(y, m, "residual")[:, None], H, sym_T(arg_cov(self.R, m, "R")), None,
-            self._step,
-        )
-        self._commit(r, _shape_like(r.y[:, 0], y), z)
-        self._count(bool(rep[0] or r.repaired[0]))
+        """``predict(u)`` then ``update(z, HJacobian, Hx, args=args, hx_args=hx_args)``.
+
+        H is evaluated at the prior, as in separate calls (FilterPy 2.0.0 evaluated it at the
+        previous posterior and stored that posterior as ``x_prior``; later releases agree
+        with separate calls). ``z=None``: the predict only; the hooks are not called.
+        """
+        self.predict(u)
+        self.update(z, HJacobian, Hx, args=args, hx_args=hx_args)
 
     def __repr__(self) -> str:
         keys = ("x", "P", "x_prior", "P_prior", "F", "Q", "R", "K", "y", "S", "z", "repairs")

@@ -524,18 +524,18 @@ def batch_filter(
 
 
 def rts_smoother(Xs: Any, Ps: Any, Fs: Any, Qs: Any) -> tuple[Array, Array, Array, Array]:
-    """FilterPy's procedural RTS smoother → (x, P, K, Pp).
+    """Procedural RTS smoother → (x, P, K, Pp), the same as ``KalmanFilter.rts_smoother``.
 
-    Note FilterPy's convention here (unlike ``KalmanFilter.rts_smoother``): ``Fs[k]``,
-    ``Qs[k]`` map step k to k+1.
+    ``Fs[k]``, ``Qs[k]`` map step k−1 to k, as ``batch_filter`` uses them. (FilterPy 2.0.0's
+    procedural form read ``Fs[k]`` as the map from k to k+1; its later releases agree with the
+    method, and so does this one.)
     """
     Xa = np.asarray(Xs, dtype=np.float64)
     if len(Xa) != len(Ps):
         raise ValueError("length of Xs and Ps must be the same")
     T, n = Xa.shape[0], Xa.shape[1]
-    F = np.stack([matrix(f, n, n, "F") for f in Fs])
-    Q = np.stack([added_cov(q, n, "Q") for q in Qs])
-    # the batched smoother's entry k maps k−1 to k: shift by one
-    r = _rts(Xa.reshape(T, n), Ps, np.concatenate([F[:1], F[:-1]])[:T],
-             np.concatenate([Q[:1], Q[:-1]])[:T])
+    r = _rts(
+        Xa.reshape(T, n), Ps, np.stack([matrix(F, n, n, "F") for F in seq(Fs, T)]),
+        np.stack([added_cov(Q, n, "Q") for Q in seq(Qs, T)]),
+    )
     return r.x.reshape(Xa.shape), r.P, r.K, r.P_pred

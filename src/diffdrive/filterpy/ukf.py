@@ -304,13 +304,15 @@ class UnscentedKalmanFilter(Owns, Likelihood):
     ) -> tuple[Array, Array]:
         """Predict and update over a sequence (``None``: no measurement) → (means, covs)."""
         try:
-            z0 = zs[0]
+            z0 = next((z for z in zs if z is not None), None)  # the first measurement
         except TypeError:
             raise TypeError("zs must be list-like") from None
-        if self._dim_z == 1:
-            if not (is_scalar(z0) or (np.ndim(z0) == 1 and len(z0) == 1) or z0 is None):
+        if z0 is None:
+            pass
+        elif self._dim_z == 1:
+            if not (is_scalar(z0) or (np.ndim(z0) == 1 and len(z0) == 1)):
                 raise TypeError("zs must be a list of scalars or 1D, 1 element arrays")
-        elif z0 is not None and len(z0) != self._dim_z:
+        elif len(z0) != self._dim_z:
             raise TypeError(f"each element in zs must be a 1D array of length {self._dim_z}")
         T = len(zs)
         Rs = [self.R] * T if Rs is None else seq(Rs, T)
