@@ -186,6 +186,8 @@ class Likelihood:
         if not self._updated:
             return LOG_MIN
         y, S, SI = self._innovation()
+        if not tc.det(S)[0] > 0.0:  # e.g. S = 0 before any update: FilterPy's −inf
+            return -math.inf
         return float(loglik(S, tc.quad(y, SI), np.ones(1, dtype=bool))[0])
 
     @property
