@@ -8,7 +8,8 @@ Names and semantics follow FilterPy; the UKF equations are those of Wan & van de
 - :mod:`~diffdrive.estimation.ukf`: UKF classes and pure functions; the vectorised model
   convention and the repair / error reporting are described there;
 - :mod:`~diffdrive.estimation.kf`, :mod:`~diffdrive.estimation.ekf`: linear and extended KF;
-- :mod:`~diffdrive.estimation.sigma_points`: Merwe and Julier points;
+- :mod:`~diffdrive.estimation.sigma_points`: Merwe, Julier and simplex points;
+- :mod:`~diffdrive.estimation.smoothers`: RTS, unscented RTS and fixed-lag smoothers;
 - :mod:`~diffdrive.estimation.angles`: residual / mean / add hooks for angle components;
 - :mod:`~diffdrive.estimation.jacobians`: analytic Jacobians of the robot's Euler step;
 - :mod:`~diffdrive.estimation.linalg`: batched Cholesky, repair, small SPD solves.
@@ -42,6 +43,12 @@ from diffdrive.estimation.sigma_points import (
     SigmaPoints,
     SimplexSigmaPoints,
 )
+from diffdrive.estimation.smoothers import (
+    FixedLagSmoother,
+    SmootherResult,
+    rts_smoother,
+    urts_smoother,
+)
 from diffdrive.estimation.ukf import (
     AugmentedUKFPrediction,
     AugmentedUnscentedKalmanFilter,
@@ -63,6 +70,7 @@ __all__ = [
     "AugmentedUnscentedKalmanFilter",
     "CovarianceError",
     "ExtendedKalmanFilter",
+    "FixedLagSmoother",
     "JulierSigmaPoints",
     "KFPrediction",
     "KFUpdate",
@@ -70,6 +78,7 @@ __all__ = [
     "MerweScaledSigmaPoints",
     "SigmaPoints",
     "SimplexSigmaPoints",
+    "SmootherResult",
     "UKFPrediction",
     "UKFUpdate",
     "UnscentedKalmanFilter",
@@ -86,6 +95,7 @@ __all__ = [
     "kf_predict",
     "kf_update",
     "repair_covariance",
+    "rts_smoother",
     "solve_spd",
     "symmetrize",
     "ukf_predict",
@@ -94,6 +104,7 @@ __all__ = [
     "unicycle_jacobian_state",
     "unicycle_step",
     "unscented_transform",
+    "urts_smoother",
     "wheel_jacobian_input",
     "wheel_jacobian_state",
     "wheel_rate_jacobian",
