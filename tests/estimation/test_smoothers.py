@@ -31,7 +31,8 @@ R = np.array([[0.4]])
 
 def data(seed=0):
     rng = np.random.default_rng(seed)
-    return rng.normal(size=(T, N, 1)) + np.arange(T)[:, None, None] * 0.05 * np.arange(1, N + 1)[None, :, None]
+    drift = np.arange(T)[:, None, None] * 0.05 * np.arange(1, N + 1)[None, :, None]
+    return rng.normal(size=(T, N, 1)) + drift
 
 
 def filtered(zs, Fs=None):

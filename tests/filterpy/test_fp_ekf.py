@@ -37,7 +37,7 @@ def radar_filter(mod, dt):
 
 def test_radar_example():
     dt = 0.05
-    np.random.seed(7)
+    np.random.seed(7)  # noqa: NPY002 - FilterPy's RadarSim draws from the global generator
     radar = RadarSim(dt, pos=0.0, vel=100.0, alt=1000.0)
     ours, theirs = radar_filter(ddk, dt), radar_filter(fpk, dt)
     for k in range(60):

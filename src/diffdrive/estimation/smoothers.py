@@ -49,6 +49,7 @@ __all__ = ["FixedLagSmoother", "SmootherResult", "rts_smoother", "urts_smoother"
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
 Model = Callable[..., Any]
 #: Component-major per-step value: k → shared (p, q), per member (p, q, N), or None.
 StepFn = Callable[[int], Array | None]
@@ -148,7 +149,7 @@ def _result(
 def _backward(
     xT: Array,
     PT: Array,
-    predict: Callable[[int, Array, Array], tuple[Array, Array, Array, Array]],
+    predict: Callable[[int, Array, Array], tuple[Array, Array, Array, BoolArray]],
     residual_x: BinaryFn | None = None,
 ) -> tuple[Array, Array, Array, Array, IntArray]:
     """The RTS backward pass shared by both smoothers, component-major.
@@ -176,7 +177,7 @@ def _backward(
 def _rts_T(
     xT: Array, PT: Array, F_at: StepFn, Q_at: StepFn, Bu_at: Callable[[int], Array | None]
 ) -> tuple[Array, Array, Array, Array, IntArray]:
-    def predict(k: int, x: Array, P: Array) -> tuple[Array, Array, Array, Array]:
+    def predict(k: int, x: Array, P: Array) -> tuple[Array, Array, Array, BoolArray]:
         F = F_at(k + 1)
         assert F is not None
         xp, Pp, rep = predict_core(x, P, F, Q_at(k + 1), Bu_at(k + 1), k + 1)
@@ -228,7 +229,9 @@ def rts_smoother(
     Bu_at: Callable[[int], Array | None] = lambda k: None  # noqa: E731
     if Bs is not None and us is not None:
         u_at = _per_step_vec(us, N, T)
-        k_u = np.shape(u_at(0))[1]
+        u0 = u_at(0)
+        assert u0 is not None
+        k_u = u0.shape[1]
         B_at = _per_step(Bs, N, T, n, k_u, "Bs")
 
         def Bu_at(k: int) -> Array | None:
@@ -309,7 +312,7 @@ def urts_smoother(
     u_at = _per_step_vec(us, N, T)
     base = dict(fx_args or {})
 
-    def predict(k: int, x: Array, P: Array) -> tuple[Array, Array, Array, Array]:
+    def predict(k: int, x: Array, P: Array) -> tuple[Array, Array, Array, BoolArray]:
         args = base
         u = u_at(k + 1)
         if u is not None:

@@ -370,7 +370,7 @@ class KalmanFilter(Owns, Likelihood):
 
     @alpha.setter
     def alpha(self, value: float) -> None:
-        if not np.isscalar(value) or value < 1:
+        if not is_scalar(value) or float(value) < 1.0:
             raise ValueError("alpha must be a float greater than 1")
         self._alpha_sq = float(value) ** 2
 

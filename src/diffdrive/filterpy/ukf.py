@@ -229,7 +229,9 @@ class UnscentedKalmanFilter(Owns, Likelihood):
         self.repairs += int(repaired)
 
     # -- FilterPy's API ---------------------------------------------------------------------
-    def predict(self, dt: Any = None, UT: Any = None, fx: Hook | None = None, **fx_args: Any) -> None:
+    def predict(
+        self, dt: Any = None, UT: Any = None, fx: Hook | None = None, **fx_args: Any
+    ) -> None:
         """Unscented time update with additive ``Q``; ``sigmas_f`` ← points of the prior."""
         _no_ut(UT)
         n = self._dim_x
