@@ -60,3 +60,12 @@ def test_scalar_covariances_mean_scalar_identity():
     np.testing.assert_array_equal(f.Q, 0.5 * np.eye(2))
     p = kf_predict(np.zeros(2), 4.0, np.eye(2), 0.5)
     np.testing.assert_array_equal(p.P, 4.5 * np.eye(2))
+
+
+def test_a_column_state_is_one_member_in_the_pure_functions():
+    F = np.array([[1.0, 0.1], [0.0, 1.0]])
+    col = kf_predict(np.array([[1.0], [2.0]]), np.eye(2), F, np.eye(2) * 0.1)
+    row = kf_predict(np.array([1.0, 2.0]), np.eye(2), F, np.eye(2) * 0.1)
+    np.testing.assert_array_equal(col.x, row.x)
+    np.testing.assert_array_equal(col.P, row.P)
+    assert col.x.shape == (2,)

@@ -143,7 +143,11 @@ def _unbatch(t: Any, batched: bool) -> Any:
 
 def _state(x: ArrayLike, P: ArrayLike) -> tuple[Array, Array, bool, int, int]:
     xa = np.asarray(x, dtype=np.float64)
-    xb, batched = as_batch_vec(xa, xa.shape[-1] if xa.ndim else 1, "x")
+    Pa = np.asarray(P, dtype=np.float64)
+    n = Pa.shape[-1] if Pa.ndim >= 2 else (xa.shape[-1] if xa.ndim else 1)
+    if n > 1 and xa.shape == (n, 1):
+        xa = xa[:, 0]  # a FilterPy-style column state of one member, not N = n members
+    xb, batched = as_batch_vec(xa, n, "x")
     N, n = xb.shape
     Pb = np.broadcast_to(as_cov(P, n, N, "P"), (N, n, n))
     return tc.vec_T(xb), tc.mat_T(Pb), batched, N, n
