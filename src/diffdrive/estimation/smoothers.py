@@ -388,7 +388,7 @@ class FixedLagSmoother(KalmanFilter):
         for steps without a measurement.
         """
         n = self.dim_x
-        FT = self._mat_T(self.F if F is None else F, n, n, "F")
+        FT = np.array(self._mat_T(self.F if F is None else F, n, n, "F"))  # not a view of F
         QT = self._cov_T(self.Q if Q is None else Q, n, "Q")
         Bm = self.B if B is None else B
         BuT = None

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import sys
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -152,7 +152,7 @@ def seq(v: Any, n: int) -> list[Any]:
     """A per-step list from None-or-list (FilterPy's ``Fs``, ``Qs``, ... arguments)."""
     if v is None:
         return [None] * n
-    out = list(v) if isinstance(v, Iterable) and not isinstance(v, np.ndarray) else list(v)
+    out = list(v)
     if len(out) != n:
         raise ValueError(f"expected {n} entries, got {len(out)}")
     return out

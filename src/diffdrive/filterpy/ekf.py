@@ -122,9 +122,15 @@ class ExtendedKalmanFilter(Owns, Likelihood):
         self.x = _shape_like(x, self.x)
 
     def predict(self, u: Any = 0) -> None:
-        """``predict_x(u)``, then P ← F P Fᵀ + Q with ``self.F`` (the Jacobian)."""
-        P, rep = self._predict_P()  # F P Fᵀ + Q does not depend on x
+        """``predict_x(u)``, then P ← F P Fᵀ + Q with ``self.F`` (the Jacobian), in FilterPy's
+        order (a ``predict_x`` override may set ``self.F``)."""
+        x_before = np.copy(self.x)
         self.predict_x(u)
+        try:
+            P, rep = self._predict_P()
+        except Exception:
+            self.x = x_before  # a failed predict leaves the filter as it was
+            raise
         self._step += 1
         self.P = P
         self.x_prior = np.copy(self.x)
