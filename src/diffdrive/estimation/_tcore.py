@@ -150,9 +150,13 @@ def wouter(A: Array, W: Array, B: Array) -> Array:
 
 def check_finite(A: Array, what: str, step: int | None = None) -> None:
     """Raise :class:`CovarianceError` if any member (last axis) of A is non-finite."""
-    with np.errstate(over="ignore", invalid="ignore"):
-        if np.isfinite(np.sum(A)):  # fast path: a finite sum implies finite entries
+    if A.size <= 1024:  # small (few members): a direct test is cheaper than an errstate
+        if np.isfinite(A).all():
             return
+    else:
+        with np.errstate(over="ignore", invalid="ignore"):
+            if np.isfinite(np.sum(A)):  # fast path: a finite sum implies finite entries
+                return
     finite = np.isfinite(A).reshape(-1, A.shape[-1]).all(axis=0)
     if not finite.all():
         member = int(np.flatnonzero(~finite)[0])
