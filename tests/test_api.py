@@ -44,7 +44,7 @@ def test_load_takes_overrides_like_set():
 def test_compare_runs_the_variants_on_the_same_seeds():
     pairs = dd.compare("paper-straight", vary=["controller.kinematic=bioinspired,backstepping"],
                        runs=3, set=["duration=0.5"])
-    assert [v.label for v, _ in pairs] == ["kinematic=bioinspired", "kinematic=backstepping"]
+    assert [v.label for v, _ in pairs] == ["bioinspired", "backstepping"]
     (_, a), (_, b) = pairs
     assert a.result.seeds == b.result.seeds and a.seed == 0  # the scenario's seed
     assert a.result.scenario.duration == 0.5
