@@ -184,9 +184,8 @@ class Plant(Protocol):
     step's standard normals (docs/step.md, random-row layout), so that a plant can reuse the
     model plant's disturbance columns on common random numbers.
 
-    A plant may also define ``ranges(beams (B,), max_range) -> (N, B)``: the true distances
-    along the beams from the current poses; the range finders then use it instead of the
-    map's ray cast.
+    The sensors read the state the plant returns; the range finders are cast on the
+    scenario's arena from the plant's true pose (a plant's own walls must be that arena).
     """
 
     kinematic: bool
