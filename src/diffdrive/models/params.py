@@ -49,6 +49,17 @@ PRESETS: dict[str, RobotParams] = {
         r=0.020,
         wheel_rate_max=130.0 * 2.0 * math.pi / 60.0,
     ),
+    # ROBOTIS TurtleBot3 Burger (e-Manual, "Specifications"): wheel radius 33 mm, wheel
+    # separation 160 mm, about 1 kg, 0.22 m/s and 2.84 rad/s at most; I assumed a solid block of
+    # its 138 mm x 178 mm footprint; 1.4 N m the XL430-W250 servo's stall torque at 11.1 V.
+    "turtlebot3-burger": RobotParams(
+        m=1.0,
+        I=1.0 * (0.138**2 + 0.178**2) / 12.0,
+        l=0.080,
+        r=0.033,
+        wheel_rate_max=0.22 / 0.033,
+        tau_max=1.4,
+    ),
 }
 
 

@@ -1,0 +1,316 @@
+"""The MuJoCo plant: N robots stepped by ``mujoco.rollout`` under the loop's controllers,
+sensors and estimators (the :class:`diffdrive.components.Plant` protocol; docs/model.md, "The
+MuJoCo plant").
+
+What the plant supplies, and where from:
+
+* pose (x, y, θ): the chassis body (its yaw for θ);
+* V = (v, ω): the wheel joints' rates through the wheel kinematics, so encoders see slip;
+* Vg: the body's ground velocity (forward speed and yaw rate), what a gyro sees;
+* ranges: ``mj_multiRay`` from the chassis' axle centre against the arena's walls (their own
+  geom group, the robot excluded).
+
+The command is held over the control step's ``dt / timestep`` physics steps. Every member is
+one rollout from its own full physics state with a zero solver warm start, so its result does
+not depend on N, on the thread count or on the other members, to the last bit.
+
+Faults map to physics and, being on the scenario's timeline, to every member alike: a stuck
+wheel is its joint locked by a damping far above any motor torque (MuJoCo integrates damping
+implicitly, so this is stable); a slip episode scales
+that wheel's friction coefficient by its factor (1 − fraction) over the window.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from diffdrive.components import PlantStep
+from diffdrive.models.params import RobotParams
+from diffdrive.plants.mjcf import WALL_GROUP, MujocoOptions, MujocoTrapWarning, build_mjcf, check
+
+if TYPE_CHECKING:
+    from diffdrive.sensors.walls import WallMap
+
+__all__ = ["MujocoPlant", "import_mujoco"]
+
+Array = NDArray[np.float64]
+_LOCK = 1e9  # damping [N m s/rad] of a locked wheel joint (integrated implicitly)
+
+
+def import_mujoco() -> Any:
+    """Import mujoco, or fail with one line saying how to get it."""
+    try:
+        import mujoco
+        import mujoco.rollout  # noqa: F401
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ImportError("robot.plant = \"mujoco\" needs the mujoco package: "
+                          "pip install 'diffdrive[mujoco]'") from exc
+    return mujoco
+
+
+def _yaw(q: Array) -> Array:
+    """Yaw of unit quaternions (..., 4) = (w, x, y, z)."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+class MujocoPlant:
+    """N differential-drive robots in MuJoCo.
+
+    Args:
+        robot: the robot's parameters; m and I are its effective inertia (mjcf module).
+        opts: the physics settings.
+        dt: the control step [s], a whole number of ``opts.timestep``.
+        n: the number of members N.
+        kinematic: wheel-rate commands through velocity servos (else torques).
+        walls: the arena, for :meth:`ranges`.
+        torque_std, motor_std: the model plant's τ_d and motor-noise σ, applied from the same
+            columns of eps (docs/step.md) so that both plants see the same disturbances.
+        threads: rollout threads; None: all cores.
+    """
+
+    def __init__(self, robot: RobotParams, opts: MujocoOptions, dt: float, n: int, *,
+                 kinematic: bool = False, walls: WallMap | None = None,
+                 torque_std: float = 0.0, motor_std: float = 0.0,
+                 threads: int | None = None) -> None:
+        mj = import_mujoco()
+        check(robot, opts, dt)
+        self._mj = mj
+        self.robot, self.opts, self.dt, self.n = robot, opts, float(dt), int(n)
+        self.kinematic = kinematic
+        self.torque_std, self.motor_std = float(torque_std), float(motor_std)
+        self.nsub = int(round(dt / opts.timestep))
+        verts = None if walls is None else walls.vertices
+        if opts.mjcf is not None:
+            self.model = mj.MjModel.from_xml_path(opts.mjcf)
+            self.model.opt.timestep = opts.timestep
+        else:
+            self.model = mj.MjModel.from_xml_string(build_mjcf(robot, opts, kinematic=kinematic,
+                                                               walls=verts))
+        m = self.model
+        jid = [mj.mj_name2id(m, mj.mjtObj.mjOBJ_JOINT, j) for j in opts.joints]
+        aid = [mj.mj_name2id(m, mj.mjtObj.mjOBJ_ACTUATOR, a) for a in opts.actuators]
+        bid = mj.mj_name2id(m, mj.mjtObj.mjOBJ_BODY, opts.chassis_body)
+        if min(jid) < 0 or min(aid) < 0 or bid < 0:
+            raise ValueError(f"robot.mujoco: the model needs joints {opts.joints}, actuators "
+                             f"{opts.actuators} and a body {opts.chassis_body!r}")
+        self._body = bid
+        self._act = np.array(aid)  # (right, left)
+        self._wq = np.array([m.jnt_qposadr[j] for j in jid])
+        self._wv = np.array([m.jnt_dofadr[j] for j in jid])
+        self._wgeom = [int(np.flatnonzero(m.geom_bodyid == m.jnt_bodyid[j])[0]) for j in jid]
+        self._mu0 = m.geom_friction[self._wgeom, 0].copy()
+        self._damp0 = m.dof_damping[self._wv].copy()
+        # the chassis' joints: a free joint, or planar slides x, y (z) and a yaw hinge
+        root = m.body_jntadr[bid]
+        self._free = m.jnt_type[root] == mj.mjtJoint.mjJNT_FREE
+        self._rq = m.jnt_qposadr[root]
+        self._rv = m.jnt_dofadr[root]
+        names = [mj.mj_id2name(m, mj.mjtObj.mjOBJ_JOINT, root + i) for i in range(
+            m.body_jntnum[bid])]
+        if not self._free:
+            try:
+                self._px, self._py, self._pyaw = (m.jnt_qposadr[root + names.index(s)]
+                                                  for s in ("x", "y", "yaw"))
+            except ValueError as exc:
+                raise ValueError("robot.mujoco: a planar chassis needs joints named x, y and "
+                                 "yaw") from exc
+        self.nstate = mj.mj_stateSize(m, mj.mjtState.mjSTATE_FULLPHYSICS.value)
+        self._qpos0 = 1 + 0  # qpos starts after the time in the full-physics state
+        self._qvel0 = 1 + m.nq
+        self.threads = int(threads if threads is not None else (os.cpu_count() or 1))
+        self._datas = [mj.MjData(m) for _ in range(max(1, self.threads))]
+        self._pool = mj.rollout.Rollout(nthread=self.threads if self.threads > 1 else 0)
+        self._ray_data = mj.MjData(m)
+        mj.mj_kinematics(m, self._ray_data)  # the walls are static: place them once
+        self.sink, self.caster_load = self._settle()
+        if self.sink > 1e-3 * robot.r:
+            warnings.warn(f"robot.mujoco.solref = {opts.solref_used()}: the wheels sink "
+                          f"{self.sink * 1e3:.3g} mm under the robot's weight, so they roll on "
+                          f"a radius {self.sink / robot.r:.2%} short of r; expected a time "
+                          f"constant near 2 × timestep", MujocoTrapWarning, stacklevel=2)
+        if self.caster_load > 0.1:
+            warnings.warn(f"robot.mujoco: the casters carry {self.caster_load:.0%} of the "
+                          f"weight at rest, so the wheels' traction is that much less; expected "
+                          f"a stiffer solref or com_offset toward the axle",
+                          MujocoTrapWarning, stacklevel=2)
+        self._warm = np.zeros((self.n, m.nv))
+        self._ctrl = np.zeros((self.n, 1, m.nu))
+        self.state = np.zeros((self.n, self.nstate))
+        self.saturated = np.zeros(self.n, dtype=np.int64)  # steps at the motor's envelope
+        self._k = 0
+
+    def _settle(self, seconds: float = 0.5) -> tuple[float, float]:
+        """Rest one robot on the ground; return how deep its wheels sink [m] and the casters'
+        share of the normal load, both read from MuJoCo's contacts."""
+        mj, m = self._mj, self.model
+        d = mj.MjData(m)
+        for _ in range(int(round(seconds / self.opts.timestep))):
+            mj.mj_step(m, d)
+        wheel_bodies = {int(m.geom_bodyid[g]) for g in self._wgeom}
+        sink, wheel_f, other_f = 0.0, 0.0, 0.0
+        f6 = np.zeros(6)
+        for c in range(d.ncon):
+            con = d.contact[c]
+            mj.mj_contactForce(m, d, c, f6)
+            bodies = {int(m.geom_bodyid[con.geom1]), int(m.geom_bodyid[con.geom2])}
+            if bodies & wheel_bodies:
+                sink = max(sink, -float(con.dist))
+                wheel_f += f6[0]
+            else:
+                other_f += f6[0]
+        total = wheel_f + other_f
+        return sink, (other_f / total if total > 0.0 else 0.0)
+
+    def close(self) -> None:
+        """Stop the rollout threads."""
+        self._pool.close()
+
+    # ------------------------------------------------------------------ state
+    def reset(self, pose: Array, V: Array) -> None:
+        """Place the N robots at pose (N, 3), at rest on the ground with body velocity V (N, 2)
+        and rolling wheels."""
+        mj, m = self._mj, self.model
+        d = self._datas[0]
+        pose = np.asarray(pose, dtype=np.float64).reshape(self.n, 3)
+        V = np.asarray(V, dtype=np.float64).reshape(self.n, 2)
+        r, l = self.robot.r, self.robot.l
+        for i in range(self.n):
+            mj.mj_resetData(m, d)
+            x, y, th = pose[i]
+            v, w = V[i]
+            if self._free:
+                a = self._rq
+                d.qpos[a:a + 3] = (x, y, r)
+                d.qpos[a + 3:a + 7] = (math.cos(th / 2), 0.0, 0.0, math.sin(th / 2))
+                b = self._rv
+                d.qvel[b:b + 3] = (v * math.cos(th), v * math.sin(th), 0.0)
+                d.qvel[b + 5] = w
+            else:
+                d.qpos[self._px], d.qpos[self._py], d.qpos[self._pyaw] = x, y, th
+                dv = {int(m.jnt_qposadr[j]): int(m.jnt_dofadr[j]) for j in range(m.njnt)}
+                d.qvel[dv[self._px]] = v * math.cos(th)
+                d.qvel[dv[self._py]] = v * math.sin(th)
+                d.qvel[dv[self._pyaw]] = w
+            d.qvel[self._wv[0]] = (v + l * w) / r
+            d.qvel[self._wv[1]] = (v - l * w) / r
+            mj.mj_getState(m, d, self.state[i], mj.mjtState.mjSTATE_FULLPHYSICS.value)
+        self.saturated[:] = 0
+        self._k = 0
+
+    def _read(self) -> tuple[Array, Array, Array]:
+        """pose (N, 3), V (N, 2) from the wheels, Vg (N, 2) from the body."""
+        q = self.state[:, self._qpos0:self._qpos0 + self.model.nq]
+        qd = self.state[:, self._qvel0:self._qvel0 + self.model.nv]
+        if self._free:
+            a, b = self._rq, self._rv
+            x, y, th = q[:, a], q[:, a + 1], _yaw(q[:, a + 3:a + 7])
+            quat = q[:, a + 3:a + 7]
+            # the free joint's angular velocity is in the body frame: the world yaw rate is the
+            # z row of the rotation times it
+            w0, x0, y0, z0 = quat.T
+            rz = np.stack([2 * (x0 * z0 - w0 * y0), 2 * (y0 * z0 + w0 * x0),
+                           1 - 2 * (x0 * x0 + y0 * y0)], axis=1)
+            wg = np.einsum("ij,ij->i", rz, qd[:, b + 3:b + 6])
+            vg = qd[:, b] * np.cos(th) + qd[:, b + 1] * np.sin(th)
+        else:
+            m = self.model
+            dof = {int(m.jnt_qposadr[j]): int(m.jnt_dofadr[j]) for j in range(m.njnt)}
+            x, y, th = q[:, self._px], q[:, self._py], q[:, self._pyaw]
+            th = np.arctan2(np.sin(th), np.cos(th))
+            vg = qd[:, dof[self._px]] * np.cos(th) + qd[:, dof[self._py]] * np.sin(th)
+            wg = qd[:, dof[self._pyaw]]
+        r, l = self.robot.r, self.robot.l
+        phr, phl = qd[:, self._wv[0]], qd[:, self._wv[1]]
+        V = np.stack([0.5 * r * (phr + phl), 0.5 * r * (phr - phl) / l], axis=1)
+        return np.stack([x, y, th], axis=1), V, np.stack([vg, wg], axis=1)
+
+    # ------------------------------------------------------------------ one control step
+    def _faults(self, faults: Array) -> None:
+        m = self.model
+        for w, (stuck, slip) in enumerate(((faults[1], faults[3]), (faults[0], faults[2]))):
+            m.dof_damping[self._wv[w]] = _LOCK if stuck else self._damp0[w]
+            f = slip if slip > 0.0 else 1.0
+            m.geom_friction[self._wgeom[w], 0] = self._mu0[w] * f
+
+    def step(self, k: int, cmd: Array, faults: Array, eps: Array) -> PlantStep:
+        """One control step for the N members.
+
+        Args:
+            k: the step index.
+            cmd: (N, 4) = (v_r, ω_r, τ_R, τ_L).
+            faults: (4,) = (left stuck, right stuck, left slip factor, right slip factor).
+            eps: (N, ≥ 6) the step's standard normals (τ_d in 0, 1; motor noise in 4, 5; the
+                slip columns 2, 3 are unused: the slip is the friction's).
+        Returns:
+            the state at the end of the step; u = (u_L, u_R) the commanded wheel rates after
+            the limit (kinematic mode, else zeros).
+        """
+        mj = self._mj
+        r, l = self.robot.r, self.robot.l
+        u = np.zeros((self.n, 2))
+        qd = self.state[:, self._qvel0:self._qvel0 + self.model.nv]
+        phr, phl = qd[:, self._wv[0]], qd[:, self._wv[1]]
+        if self.kinematic:
+            lim = self.robot.wheel_rate_max
+            uL = np.clip((cmd[:, 0] - l * cmd[:, 1]) / r, -lim, lim)
+            uR = np.clip((cmd[:, 0] + l * cmd[:, 1]) / r, -lim, lim)
+            u = np.stack([uL, uR], axis=1)
+            self._ctrl[:, 0, 0] = uR + self.motor_std * eps[:, 5]
+            self._ctrl[:, 0, 1] = uL + self.motor_std * eps[:, 4]
+        else:
+            tau = cmd[:, 2:4] + self.torque_std * eps[:, 0:2]
+            if self.opts.motor == "dc":
+                ts, w0 = self.opts.stall_torque, self.opts.no_load_speed
+                # the voltage fraction that gives the commanded torque at the current rate
+                volt = np.stack([(tau[:, 0] + ts * phr / w0) / ts,
+                                 (tau[:, 1] + ts * phl / w0) / ts], axis=1)
+                self.saturated += np.any(np.abs(volt) > 1.0, axis=1)
+                self._ctrl[:, 0, :] = np.clip(volt, -1.0, 1.0)
+            else:
+                tm = self.robot.tau_max
+                self.saturated += np.any(np.abs(tau) > tm, axis=1)
+                self._ctrl[:, 0, :] = np.clip(tau, -tm, tm)
+        self._faults(np.asarray(faults, dtype=np.float64))
+        out, _ = self._pool.rollout(self.model, self._datas, self.state, self._ctrl,
+                                    nstep=self.nsub, initial_warmstart=self._warm)
+        self.state = np.ascontiguousarray(out[:, -1, :])
+        self._k = k + 1
+        pose, V, Vg = self._read()
+        return PlantStep(pose, V, Vg, u)
+
+    # ------------------------------------------------------------------ sensors
+    def ranges(self, beams: Array, max_range: float) -> Array:
+        """True distances (N, B) along the beams (B,) (mount angles from the heading) from the
+        axle centres to the walls, clipped to max_range (no wall: max_range)."""
+        mj, m, d = self._mj, self.model, self._ray_data
+        beams = np.asarray(beams, dtype=np.float64)
+        B = len(beams)
+        pose, _, _ = self._read()
+        group = np.zeros(6, dtype=np.uint8)
+        group[WALL_GROUP] = 1
+        out = np.empty((self.n, B))
+        vec = np.zeros((B, 3))
+        gid = np.zeros(B, dtype=np.int32)
+        dist = np.zeros(B)
+        z = self.robot.r
+        cutoff = max_range if math.isfinite(max_range) else mj.mjMAXVAL
+        for i in range(self.n):
+            a = pose[i, 2] + beams
+            vec[:, 0], vec[:, 1] = np.cos(a), np.sin(a)
+            pnt = np.array([pose[i, 0], pose[i, 1], z])
+            mj.mj_multiRay(m, d, pnt, vec.reshape(-1), group, True, -1, gid, dist, None, B,
+                           cutoff)
+            out[i] = np.where(dist < 0.0, max_range, np.minimum(dist, max_range))
+        return out
+
+    @property
+    def pose(self) -> Array:
+        """(N, 3) the current true poses."""
+        return self._read()[0]

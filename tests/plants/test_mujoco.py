@@ -1,0 +1,208 @@
+"""The MuJoCo plant against MuJoCo's own numbers (mj_fullM, mj_ray), the model plant on short
+open-loop horizons where the physics must agree, and its invariants (N, threads, traps)."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+import mujoco  # noqa: E402
+
+from diffdrive.models import kernels as mk  # noqa: E402
+from diffdrive.models.params import get_preset  # noqa: E402
+from diffdrive.plants.mjcf import MujocoOptions, MujocoTrapWarning, build_mjcf, check  # noqa: E402
+from diffdrive.plants.mujoco import MujocoPlant  # noqa: E402
+from diffdrive.sensors import WallMap  # noqa: E402
+
+NONE = np.array([0.0, 0.0, 1.0, 1.0])  # no stuck wheel, no slip episode
+PENTAGON = np.array([(0.0, 0.0), (2.0, 0.1), (1.6, 0.9), (2.2, 1.8), (1.0, 1.3), (0.2, 2.0),
+                     (0.5, 1.0), (-0.3, 0.6)])  # non-convex, three reflex vertices
+
+
+def _run(plant: MujocoPlant, cmd: np.ndarray, steps: int, faults: np.ndarray = NONE,
+         eps: np.ndarray | None = None):
+    n = plant.n
+    plant.reset(np.zeros((n, 3)), np.zeros((n, 2)))
+    e = np.zeros((n, 15)) if eps is None else eps
+    out = None
+    for k in range(steps):
+        out = plant.step(k, cmd, faults, e)
+    return out
+
+
+@pytest.mark.parametrize("preset", ["xu2020", "ucla-pset", "turtlebot3-burger"])
+def test_effective_inertia_is_robotparams_by_mj_fullM(preset: str) -> None:
+    """Gᵀ M G over the rolling map (v, ω) → q̇ is diag(m, I), M from MuJoCo's mj_fullM."""
+    rb = get_preset(preset)
+    m = mujoco.MjModel.from_xml_string(build_mjcf(rb, MujocoOptions()))
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    M = np.zeros((m.nv, m.nv))
+    mujoco.mj_fullM(m, d, M)
+    G = np.zeros((m.nv, 2))  # q = (x, y, z, yaw, φ_R, φ_L) at θ = 0
+    G[0, 0], G[3, 1] = 1.0, 1.0
+    G[4] = (1 / rb.r, rb.l / rb.r)
+    G[5] = (1 / rb.r, -rb.l / rb.r)
+    np.testing.assert_allclose(G.T @ M @ G, np.diag([rb.m, rb.I]), rtol=1e-12, atol=1e-15)
+
+
+def test_ranges_match_wallmap_over_1000_poses() -> None:
+    walls = WallMap.polygon(PENTAGON[::-1])  # given clockwise: WallMap re-orients
+    rng = np.random.default_rng(3)
+    pts = []
+    while len(pts) < 1000:  # poses inside the arena
+        p = rng.uniform((-0.3, 0.0), (2.2, 2.0))
+        if walls.contains(p[None])[0]:
+            pts.append(p)
+    pose = np.column_stack([np.array(pts), rng.uniform(-math.pi, math.pi, 1000)])
+    plant = MujocoPlant(get_preset("ucla-pset"), MujocoOptions(), 0.01, 1000, walls=walls,
+                        threads=1)
+    plant.reset(pose, np.zeros((1000, 2)))
+    beams = np.array([0.0, 0.5 * math.pi, -2.0, 3.0])
+    got = plant.ranges(beams, math.inf)
+    want = walls.ray_distance(pose[:, None, :2], pose[:, 2:3] + beams)
+    assert np.max(np.abs(got - want)) < 1e-9
+    # clipped beyond max_range
+    assert np.all(plant.ranges(beams, 0.3) <= 0.3)
+
+
+def test_straight_and_spin_agree_with_plant_step() -> None:
+    """Constant torques from rest for 1 s: the model plant is exact for these, so the physics
+    must agree (no lateral force, no slip below the friction limit)."""
+    rb = get_preset("xu2020")
+    pp = mk.PlantParams(rb.m, rb.I, rb.l, rb.r, math.inf, math.inf, False, False, 0.0, 0.0,
+                        0.0, False)
+    for tau in ((1.0, 1.0), (0.5, -0.5), (0.7, 0.4)):
+        plant = MujocoPlant(rb, MujocoOptions(), 0.01, 1, threads=1)
+        got = _run(plant, np.array([[0.0, 0.0, *tau]]), 100)
+        x = y = th = v = w = 0.0
+        for _ in range(100):
+            x, y, th, v, w, *_ = mk.plant_step(x, y, th, v, w, 0.0, 0.0, tau[0], tau[1],
+                                               np.zeros(6), False, False, 1.0, 1.0, pp, 0.01)
+        # pure straight and pure spin to 3e-4 (the wheels creep under traction); combined, the wheels' lateral creep under the
+        # centripetal load costs a few 0.1 % (halving with the timestep)
+        tol = 3e-4 if tau[0] * tau[1] < 0 or tau[0] == tau[1] else 5e-3
+        np.testing.assert_allclose(got.V[0], (v, w), rtol=tol, atol=1e-6)
+        np.testing.assert_allclose(got.Vg[0], (v, w), rtol=tol, atol=1e-6)
+        dth = (got.pose[0, 2] - th + math.pi) % (2 * math.pi) - math.pi
+        assert abs(dth) < 10 * tol * max(1.0, abs(th))
+
+
+def test_results_do_not_depend_on_n_or_threads() -> None:
+    rb = get_preset("turtlebot3-burger")
+    rng = np.random.default_rng(1)
+    cmd = np.column_stack([np.zeros((7, 2)), rng.uniform(-0.05, 0.05, (7, 2))])
+    runs = []
+    for n, th in ((7, 1), (7, 2)):
+        plant = MujocoPlant(rb, MujocoOptions(), 0.01, n, threads=th)
+        runs.append(_run(plant, cmd[:n], 30).pose)
+    alone = MujocoPlant(rb, MujocoOptions(), 0.01, 1, threads=1)
+    runs.append(_run(alone, cmd[3:4], 30).pose)
+    assert np.array_equal(runs[0], runs[1])
+    assert np.array_equal(runs[0][3], runs[2][0])
+
+
+def test_stuck_wheel_locks_and_slip_episode_shows_on_encoders() -> None:
+    rb = get_preset("xu2020")
+    plant = MujocoPlant(rb, MujocoOptions(), 0.01, 1, threads=1)
+    s = _run(plant, np.array([[0.0, 0.0, 2.0, 2.0]]), 50, faults=np.array([1.0, 0.0, 1.0, 1.0]))
+    left = (s.V[0, 0] - rb.l * s.V[0, 1]) / rb.r
+    assert abs(left) < 1e-3  # the left wheel does not turn: the robot pivots about it
+    assert s.V[0, 1] > 0.01 and s.Vg[0, 0] == pytest.approx(rb.l * s.Vg[0, 1], rel=5e-2)
+    # almost no friction on both wheels while torque is applied: the wheels spin, the body not
+    s = _run(plant, np.array([[0.0, 0.0, 20.0, 20.0]]), 50,
+             faults=np.array([0.0, 0.0, 0.01, 0.01]))
+    assert s.V[0, 0] > 5.0 * s.Vg[0, 0]
+
+
+def test_dc_motor_saturates_at_no_load_speed() -> None:
+    rb = get_preset("turtlebot3-burger")
+    o = MujocoOptions(motor="dc", stall_torque=1.4, no_load_speed=rb.wheel_rate_max)
+    plant = MujocoPlant(rb, o, 0.01, 1, threads=1)
+    s = _run(plant, np.array([[0.0, 0.0, 1.4, 1.4]]), 300)
+    assert s.V[0, 0] / rb.r == pytest.approx(rb.wheel_rate_max, rel=1e-2)
+    assert s.V[0, 0] / rb.r < rb.wheel_rate_max
+    assert plant.saturated[0] > 100  # the envelope, not the command, set the torque
+
+
+# ----------------------------------------------------------------------------- traps
+def test_dt_must_be_whole_physics_steps() -> None:
+    with pytest.raises(ValueError, match="whole number"):
+        check(get_preset("xu2020"), MujocoOptions(timestep=0.003), 0.01)
+
+
+def test_solref_below_two_timesteps_is_refused_because_mujoco_raises_it() -> None:
+    rb = get_preset("xu2020")
+    with pytest.raises(ValueError, match="silently raised"):
+        check(rb, MujocoOptions(solref=(0.001, 1.0)), 0.01)
+    # the reason: MuJoCo runs 0.5 × timestep exactly as 2 × timestep
+    out = []
+    for tc in (0.0005, 0.002):
+        m = mujoco.MjModel.from_xml_string(build_mjcf(rb, MujocoOptions(solref=(tc, 1.0))))
+        d = mujoco.MjData(m)
+        for _ in range(300):
+            mujoco.mj_step(m, d)
+        out.append(d.qpos.copy())
+    assert np.array_equal(out[0], out[1])
+
+
+def test_slip_std_and_high_com_are_refused() -> None:
+    rb = get_preset("xu2020")
+    with pytest.raises(ValueError, match="slip_std"):
+        check(rb, MujocoOptions(), 0.01, slip_std=0.01)
+    with pytest.raises(ValueError, match="flips"):
+        check(rb, MujocoOptions(body="free", com_height=rb.r), 0.01)
+
+
+def test_com_at_axle_height_flips_a_free_robot() -> None:
+    """Why the check: with no casters and the centre of mass on the axle, the motors'
+    reaction turns the chassis over; below the axle it hangs like a pendulum."""
+    rb = get_preset("turtlebot3-burger")
+    tilt = []
+    for h in (0.2 * rb.r, 1.0 * rb.r):
+        o = MujocoOptions(body="free", com_height=h)
+        m = mujoco.MjModel.from_xml_string(build_mjcf(rb, o))
+        d = mujoco.MjData(m)
+        d.ctrl[:] = 0.05
+        up = 1.0
+        for _ in range(1000):
+            mujoco.mj_step(m, d)
+            up = min(up, 1 - 2 * (d.qpos[4] ** 2 + d.qpos[5] ** 2))  # chassis z · world z
+        tilt.append(up)
+    assert tilt[0] > 0.9 and tilt[1] < 0.0
+
+
+def test_soft_solref_warns_that_wheels_sink() -> None:
+    rb = get_preset("turtlebot3-burger")
+    with pytest.warns(MujocoTrapWarning, match="sink"):
+        MujocoPlant(rb, MujocoOptions(solref=(0.02, 1.0)), 0.01, 1, threads=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        p = MujocoPlant(rb, MujocoOptions(), 0.01, 1, threads=1)
+    assert p.sink < 1e-3 * rb.r
+
+
+def test_casters_on_the_ground_take_the_load_and_warn() -> None:
+    rb = get_preset("xu2020")
+    with pytest.warns(MujocoTrapWarning, match="casters carry"):
+        p = MujocoPlant(rb, MujocoOptions(body="free", casters=True, caster_clearance=0.0),
+                        0.01, 1, threads=1)
+    assert p.caster_load > 0.5
+
+
+def test_cylinder_wheels_warn_and_scrub() -> None:
+    """On a turn the cylinder's two rim contacts resist the yaw: its heading falls behind the
+    sphere's (and the model's), and the gap grows with time."""
+    rb = get_preset("turtlebot3-burger")
+    cmd = np.array([[0.0, 0.0, 0.02, -0.02]])
+    with pytest.warns(MujocoTrapWarning, match="cylinder"):
+        cyl = MujocoPlant(rb, MujocoOptions(wheel="cylinder"), 0.01, 1, threads=1)
+    sph = MujocoPlant(rb, MujocoOptions(), 0.01, 1, threads=1)
+    gaps = []
+    for steps in (20, 60):
+        gaps.append(abs(_run(sph, cmd, steps).V[0, 1] - _run(cyl, cmd, steps).V[0, 1]))
+    assert gaps[1] > gaps[0] > 0.0
