@@ -83,8 +83,8 @@ def test_straight_and_spin_agree_with_plant_step() -> None:
         for _ in range(100):
             x, y, th, v, w, *_ = mk.plant_step(x, y, th, v, w, 0.0, 0.0, tau[0], tau[1],
                                                np.zeros(6), False, False, 1.0, 1.0, pp, 0.01)
-        # pure straight and pure spin to 3e-4 (the wheels creep under traction); combined, the wheels' lateral creep under the
-        # centripetal load costs a few 0.1 % (halving with the timestep)
+        # pure straight and pure spin to 3e-4 (the wheels creep under traction); combined, the
+        # lateral creep under the centripetal load costs a few 0.1 % (halving with the timestep)
         tol = 3e-4 if tau[0] * tau[1] < 0 or tau[0] == tau[1] else 5e-3
         np.testing.assert_allclose(got.V[0], (v, w), rtol=tol, atol=1e-6)
         np.testing.assert_allclose(got.Vg[0], (v, w), rtol=tol, atol=1e-6)

@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from diffdrive.models.params import RobotParams
 
-__all__ = ["PRESETS", "MujocoOptions", "MujocoTrapWarning", "WALL_GROUP", "build_mjcf", "check",
+__all__ = ["PRESETS", "MujocoOptions", "options_from", "MujocoTrapWarning", "WALL_GROUP", "build_mjcf", "check",
            "wheel_masses"]
 
 WALL_GROUP = 3  # the walls' geom group: rays see only it, so they never hit the robot
@@ -283,3 +283,14 @@ PRESETS: dict[str, MujocoOptions] = {
     "turtlebot3-burger": MujocoOptions(motor="dc", stall_torque=1.4,
                                        no_load_speed=0.22 / 0.033),
 }
+
+
+def options_from(preset: str, table: object | None) -> MujocoOptions:
+    """The preset's MuJoCo form with the set keys of a ``[robot.mujoco]`` table
+    (scenario.schema.MujocoConfig) applied."""
+    base = PRESETS.get(preset, MujocoOptions())
+    if table is None:
+        return base
+    fields = set(MujocoOptions.__dataclass_fields__)
+    changes = {k: v for k, v in vars(table).items() if v is not None and k in fields}
+    return replace(base, **changes)

@@ -252,7 +252,6 @@ class MujocoPlant:
             the state at the end of the step; u = (u_L, u_R) the commanded wheel rates after
             the limit (kinematic mode, else zeros).
         """
-        mj = self._mj
         r, l = self.robot.r, self.robot.l
         u = np.zeros((self.n, 2))
         qd = self.state[:, self._qvel0:self._qvel0 + self.model.nv]

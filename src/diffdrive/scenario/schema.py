@@ -72,8 +72,43 @@ class PlantFaults(Strict):
     stuck: list[StuckWheel] = []
 
 
+class MujocoConfig(Strict):
+    """The ``[robot.mujoco]`` table: the physics plant's settings (docs/model.md, "The MuJoCo
+    plant"). A key left unset takes the robot preset's MuJoCo form (plants/mjcf.py)."""
+
+    timestep: BoundedPositive | None = None
+    body: Literal["planar", "free"] | None = None
+    casters: bool | None = None
+    caster_clearance: BoundedNonNegative | None = None
+    wheel: Literal["sphere", "cylinder"] | None = None
+    wheel_mass: BoundedPositive | None = None
+    friction: tuple[BoundedNonNegative, BoundedNonNegative, BoundedNonNegative] | None = None
+    solref: tuple[BoundedPositive, BoundedPositive] | None = None
+    solimp: tuple[Probability, Probability, BoundedPositive, Probability,
+                  BoundedPositive] | None = None
+    cone: Literal["elliptic", "pyramidal"] | None = None
+    impratio: BoundedPositive | None = None
+    integrator: Literal["Euler", "implicit", "implicitfast", "RK4"] | None = None
+    iterations: Annotated[int, Field(ge=1, le=10_000)] | None = None
+    tolerance: BoundedNonNegative | None = None
+    com_height: Bounded | None = None
+    com_offset: Bounded | None = None
+    motor: Literal["ideal", "dc"] | None = None
+    stall_torque: BoundedPositive | None = None
+    no_load_speed: BoundedPositive | None = None
+    servo_gain: BoundedPositive | None = None
+    mjcf: str | None = None
+    joints: tuple[str, str] | None = None
+    actuators: tuple[str, str] | None = None
+    chassis_body: str | None = None
+    threads: Annotated[int, Field(ge=1, le=4096)] | None = None
+
+
 class RobotConfig(Strict):
-    preset: Literal["xu2020", "ucla-pset"] = "xu2020"
+    preset: Literal["xu2020", "ucla-pset", "turtlebot3-burger"] = "xu2020"
+    # The plant: diffdrive's own equations, or MuJoCo's physics under the same loop.
+    plant: Literal["model", "mujoco"] = "model"
+    mujoco: MujocoConfig = MujocoConfig()
     # Overrides of the preset's parameters; None keeps the preset's value.
     m: Physical | None = None
     I: Physical | None = None
@@ -95,6 +130,14 @@ class RobotConfig(Strict):
     # at (u + w_m)(1 + w_s) for a command u (the problem set's process noise).
     wheel_rate_noise_std: BoundedNonNegative = 0.0
     faults: PlantFaults = PlantFaults()
+
+    @model_validator(mode="after")
+    def _physics(self) -> RobotConfig:
+        if self.plant == "mujoco" and self.slip_std > 0.0:
+            raise ValueError(f"slip_std = {self.slip_std} has no meaning on plant = \"mujoco\": "
+                             "the slip comes from friction; expected 0 (set mujoco.friction or "
+                             "a slip episode)")
+        return self
 
 
 class LineReference(Strict):
@@ -364,6 +407,14 @@ class Scenario(Strict):
                 'robot.mode = "kinematic" goes with controller.dynamic = "none", '
                 'and robot.mode = "dynamic" with controller.dynamic = "torque"'
             )
+        if self.robot.plant == "mujoco":
+            from diffdrive.plants.mjcf import options_from
+
+            ts = options_from(self.robot.preset, self.robot.mujoco).timestep
+            n = self.dt / ts
+            if abs(n - round(n)) > 1e-9 * max(1.0, n) or round(n) < 1:
+                raise ValueError(f"robot.mujoco.timestep = {ts}: dt = {self.dt} is {n:.6g} "
+                                 f"physics steps; expected a whole number")
         if self.controller.C2 == 0.0:
             raise ValueError("controller.C2 must not be 0: V1 divides by it")
         for name in SENSOR_ORDER:
