@@ -29,8 +29,8 @@ from numpy.typing import NDArray
 
 from diffdrive.models.params import RobotParams
 
-__all__ = ["PRESETS", "MujocoOptions", "options_from", "MujocoTrapWarning", "WALL_GROUP", "build_mjcf", "check",
-           "wheel_masses"]
+__all__ = ["PRESETS", "WALL_GROUP", "MujocoOptions", "MujocoTrapWarning", "build_mjcf",
+           "check", "options_from", "wheel_masses"]
 
 WALL_GROUP = 3  # the walls' geom group: rays see only it, so they never hit the robot
 GRAVITY = 9.81
@@ -79,7 +79,7 @@ class MujocoOptions:
     wheel_mass: float | None = None
     friction: tuple[float, float, float] = (1.0, 0.0, 0.0)
     solref: tuple[float, float] | None = None
-    solimp: tuple[float, float, float, float, float] = (0.95, 0.99, 0.001, 0.5, 2.0)
+    solimp: tuple[float, float, float, float, float] = (0.99, 0.999, 0.001, 0.5, 2.0)
     cone: Literal["elliptic", "pyramidal"] = "elliptic"
     impratio: float = 10.0
     integrator: Literal["Euler", "implicit", "implicitfast", "RK4"] = "implicitfast"

@@ -37,7 +37,7 @@ from diffdrive.plants.mjcf import WALL_GROUP, MujocoOptions, MujocoTrapWarning, 
 if TYPE_CHECKING:
     from diffdrive.sensors.walls import WallMap
 
-__all__ = ["MujocoPlant", "import_mujoco"]
+__all__ = ["MujocoPlant", "from_context", "import_mujoco"]
 
 Array = NDArray[np.float64]
 _LOCK = 1e9  # damping [N m s/rad] of a locked wheel joint (integrated implicitly)
@@ -144,6 +144,7 @@ class MujocoPlant:
         self._ctrl = np.zeros((self.n, 1, m.nu))
         self.state = np.zeros((self.n, self.nstate))
         self.saturated = np.zeros(self.n, dtype=np.int64)  # steps at the motor's envelope
+        self.max_slip = np.zeros(self.n)
         self._k = 0
 
     def _settle(self, seconds: float = 0.5) -> tuple[float, float]:
@@ -202,6 +203,7 @@ class MujocoPlant:
             d.qvel[self._wv[1]] = (v - l * w) / r
             mj.mj_getState(m, d, self.state[i], mj.mjtState.mjSTATE_FULLPHYSICS.value)
         self.saturated[:] = 0
+        self.max_slip[:] = 0.0
         self._k = 0
 
     def _read(self) -> tuple[Array, Array, Array]:
@@ -282,6 +284,7 @@ class MujocoPlant:
         self.state = np.ascontiguousarray(out[:, -1, :])
         self._k = k + 1
         pose, V, Vg = self._read()
+        np.maximum(self.max_slip, np.abs(V[:, 0] - Vg[:, 0]), out=self.max_slip)
         return PlantStep(pose, V, Vg, u)
 
     # ------------------------------------------------------------------ sensors
@@ -309,7 +312,31 @@ class MujocoPlant:
             out[i] = np.where(dist < 0.0, max_range, np.minimum(dist, max_range))
         return out
 
+    def metrics(self) -> dict[str, Array]:
+        """Per-member (N,) metrics the run reports: the fraction of steps whose torque the
+        motor could not give (its envelope or tau_max), and the run's slip as the largest
+        |v_wheels − v_ground| seen."""
+        steps = max(self._k, 1)
+        return {"motor_saturated_fraction": self.saturated / steps,
+                "max_slip_speed": self.max_slip.copy()}
+
     @property
     def pose(self) -> Array:
         """(N, 3) the current true poses."""
         return self._read()[0]
+
+
+def from_context(ctx: Any) -> MujocoPlant:
+    """The plant of ``robot.plant = "mujoco"``, built from the scenario (a components.Context):
+    the robot preset with its overrides, the preset's MuJoCo form with ``[robot.mujoco]``, the
+    arena's walls and the model plant's τ_d and motor-noise σ."""
+    from diffdrive.plants.mjcf import options_from
+    from diffdrive.sim.build import build_arena, robot_params  # at call time: sim calls us
+
+    s = ctx.scenario
+    opts = options_from(s.robot.preset, s.robot.mujoco)
+    return MujocoPlant(robot_params(s), opts, ctx.dt, ctx.n,
+                       kinematic=s.robot.mode == "kinematic", walls=build_arena(s),
+                       torque_std=s.robot.torque_noise_std,
+                       motor_std=s.robot.wheel_rate_noise_std,
+                       threads=s.robot.mujoco.threads)

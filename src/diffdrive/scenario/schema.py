@@ -129,8 +129,7 @@ class MujocoConfig(Strict):
 
 class RobotConfig(Strict):
     preset: Literal["xu2020", "ucla-pset", "turtlebot3-burger"] = "xu2020"
-    # The plant: diffdrive's own equations, or MuJoCo's physics under the same loop.
-    plant: Literal["model", "mujoco"] = "model"
+    # MuJoCo's settings when plant = "mujoco"
     mujoco: MujocoConfig = MujocoConfig()
     # Overrides of the preset's parameters; None keeps the preset's value.
     m: Physical | None = None
@@ -153,14 +152,15 @@ class RobotConfig(Strict):
     # at (u + w_m)(1 + w_s) for a command u (the problem set's process noise).
     wheel_rate_noise_std: BoundedNonNegative = 0.0
     faults: PlantFaults = PlantFaults()
-    # "model": the project's own plant; or a user's plant component (diffdrive.components)
+    # "model": the project's own plant; "mujoco": MuJoCo's physics under the same loop
+    # ([robot.mujoco]); or a user's plant component (diffdrive.components)
     plant: str = "model"
     plant_params: ComponentParams = {}
 
     @field_validator("plant")
     @classmethod
     def _plant(cls, v: str) -> str:
-        return component_name(v, ("model",), "plant")
+        return component_name(v, ("model", "mujoco"), "plant")
 
     @model_validator(mode="after")
     def _physics(self) -> RobotConfig:

@@ -481,6 +481,8 @@ class Batch:
         reasons = [f"{loop.REASONS[st.reason[m]]} at step {st.end[m]}" if st.status[m] else ""
                    for m in range(N)]
         metrics = _metrics(self.ac, st, s, self.est)
+        if hasattr(self.plug.plant, "metrics"):  # a plant's own per-member metrics, (N,) each
+            metrics.update(self.plug.plant.metrics())
         extras: dict[str, Any] = {}
         if self.est:
             dof = lp.sensors[lp.est.primary].dim if lp.est.primary >= 0 else 0

@@ -129,6 +129,10 @@ def build_plug(s: Scenario, p: RobotParams, seeds: list[int],
     if e.enabled:
         out.pose_est = obj("pose_estimator", e.pose_filter, ("ukf", "ekf"), dict(e.params))
         out.vel_est = obj("velocity_estimator", e.velocity_filter, ("kf",), dict(e.params))
+    if s.robot.plant == "mujoco" and "plant" not in given:
+        from diffdrive.plants.mujoco import from_context
+
+        given["plant"] = Component("plant", from_context, name="mujoco")
     out.plant = obj("plant", s.robot.plant, ("model",), dict(s.robot.plant_params))
     if given:
         raise ValueError(f"unknown component slot(s) {sorted(given)}")
