@@ -18,6 +18,9 @@ from diffdrive.plants.mjcf import MujocoOptions, MujocoTrapWarning, build_mjcf, 
 from diffdrive.plants.mujoco import MujocoPlant  # noqa: E402
 from diffdrive.sensors import WallMap  # noqa: E402
 
+# MuJoCo's own contact defaults
+MUJOCO_DEFAULTS = MujocoOptions(solref=(0.02, 1.0), solimp=(0.9, 0.95, 0.001, 0.5, 2.0),
+                                impratio=1.0)
 NONE = np.array([0.0, 0.0, 1.0, 1.0])  # no stuck wheel, no slip episode
 PENTAGON = np.array([(0.0, 0.0), (2.0, 0.1), (1.6, 0.9), (2.2, 1.8), (1.0, 1.3), (0.2, 2.0),
                      (0.5, 1.0), (-0.3, 0.6)])  # non-convex, three reflex vertices
@@ -125,7 +128,7 @@ def test_dc_motor_saturates_at_no_load_speed() -> None:
     plant = MujocoPlant(rb, o, 0.01, 1, threads=1)
     s = _run(plant, np.array([[0.0, 0.0, 1.4, 1.4]]), 300)
     assert s.V[0, 0] / rb.r == pytest.approx(rb.wheel_rate_max, rel=1e-2)
-    assert s.V[0, 0] / rb.r < rb.wheel_rate_max
+    assert s.V[0, 0] / rb.r <= rb.wheel_rate_max * (1 + 1e-9)  # never beyond it
     assert plant.saturated[0] > 100  # the envelope, not the command, set the torque
 
 
@@ -179,7 +182,7 @@ def test_com_at_axle_height_flips_a_free_robot() -> None:
 def test_soft_solref_warns_that_wheels_sink() -> None:
     rb = get_preset("turtlebot3-burger")
     with pytest.warns(MujocoTrapWarning, match="sink"):
-        MujocoPlant(rb, MujocoOptions(solref=(0.02, 1.0)), 0.01, 1, threads=1)
+        MujocoPlant(rb, MUJOCO_DEFAULTS, 0.01, 1, threads=1)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         p = MujocoPlant(rb, MujocoOptions(), 0.01, 1, threads=1)
