@@ -85,7 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="base seed (default the scenario's)")
     _budget_arg(p)
 
-    p = sub.add_parser("study", help="the papers' studies: speed-jump, paper, pset-trials")
+    p = sub.add_parser("study", help="the papers' studies: speed-jump, paper, pset-trials; "
+                       "plant-gap (the model plant against MuJoCo)")
     p.add_argument("name", choices=sorted(STUDIES), help="which study")
     _common(p)
     p.add_argument("--runs", type=int, default=None, help="Monte Carlo runs where it applies")
@@ -301,6 +302,10 @@ def _study_work(name: str, args: argparse.Namespace, prepared: Any) -> list[Work
 
         runs = args.runs or PSET_RUNS
         return [work_for(trial_scenario(t), runs, keep=runs) for t in TRIALS] * len(FILTERS)
+    if name == "plant-gap":
+        runs = args.runs or 5
+        return [work_for(scn, runs, keep=runs) for scns in prepared.values()
+                for scn in scns.values()]
     return []
 
 

@@ -181,5 +181,35 @@ class PaperStudy:
         return text([header[i] for i in keep], [[r[i] for i in keep] for r in rows])
 
 
+class PlantGapStudy:
+    """The same scenarios on the model plant and on MuJoCo, on common random numbers."""
+
+    def prepare(self, args: argparse.Namespace) -> Any:
+        from diffdrive.studies.plant_gap import case_scenarios
+
+        return case_scenarios(args.overrides)
+
+    def run(self, prepared: Any, args: argparse.Namespace) -> Any:
+        from diffdrive.studies.plant_gap import run_plant_gap
+
+        return run_plant_gap(args.runs or 5, prepared=prepared)
+
+    def write(self, folder: Path, result: Any) -> dict[str, Any]:
+        from diffdrive.report import write_report
+        from diffdrive.studies.plant_gap import summary, table, write_figures
+
+        write_table(folder, "table", *table(result))
+        doc = summary(result)
+        write_json(folder / "summary.json", doc)
+        write_figures(folder, result)
+        write_report(folder, title="Plant gap: the model plant against MuJoCo")
+        return {"summary": doc}
+
+    def text(self, result: Any) -> str:
+        from diffdrive.studies.plant_gap import table
+
+        return text(*table(result))
+
+
 STUDIES: dict[str, Study] = {"speed-jump": SpeedJumpStudy(), "pset-trials": PsetStudy(),
-                             "paper": PaperStudy()}
+                             "paper": PaperStudy(), "plant-gap": PlantGapStudy()}
