@@ -209,3 +209,16 @@ def test_cylinder_wheels_warn_and_scrub() -> None:
     for steps in (20, 60):
         gaps.append(abs(_run(sph, cmd, steps).V[0, 1] - _run(cyl, cmd, steps).V[0, 1]))
     assert gaps[1] > gaps[0] > 0.0
+
+
+def test_missing_mujoco_is_one_line(monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    from diffdrive.plants.mujoco import import_mujoco
+    from diffdrive.scenario.loader import ScenarioError, load_scenario
+
+    monkeypatch.setitem(sys.modules, "mujoco", None)  # import mujoco now raises ImportError
+    with pytest.raises(ImportError, match=r"pip install 'diffdrive\[mujoco\]'"):
+        import_mujoco()
+    with pytest.raises(ScenarioError, match=r"needs the mujoco package: pip install"):
+        load_scenario("paper-straight", ["robot.plant=mujoco"])

@@ -32,6 +32,7 @@ from numpy.typing import NDArray
 
 from diffdrive.components import PlantStep
 from diffdrive.models.params import RobotParams
+from diffdrive.plants import MISSING
 from diffdrive.plants.mjcf import WALL_GROUP, MujocoOptions, MujocoTrapWarning, build_mjcf, check
 
 if TYPE_CHECKING:
@@ -48,10 +49,14 @@ def import_mujoco() -> Any:
     try:
         import mujoco
         import mujoco.rollout  # noqa: F401
-    except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError("robot.plant = \"mujoco\" needs the mujoco package: "
-                          "pip install 'diffdrive[mujoco]'") from exc
+    except ImportError as exc:
+        raise ImportError(MISSING) from exc
     return mujoco
+
+
+def mujoco_ctrl(mj: Any) -> int:
+    """The rollout's control specification: the actuators' controls."""
+    return int(mj.mjtState.mjSTATE_CTRL.value)
 
 
 def _yaw(q: Array) -> Array:
@@ -140,8 +145,12 @@ class MujocoPlant:
                           f"weight at rest, so the wheels' traction is that much less; expected "
                           f"a stiffer solref or com_offset toward the axle",
                           MujocoTrapWarning, stacklevel=2)
+        # the rollout's arrays, allocated once: it then runs without its Python-side checks
         self._warm = np.zeros((self.n, m.nv))
-        self._ctrl = np.zeros((self.n, 1, m.nu))
+        self._ctrl = np.zeros((self.n, self.nsub, m.nu))
+        self._out = np.zeros((self.n, self.nsub, self.nstate))
+        self._sens = np.zeros((self.n, self.nsub, m.nsensordata))
+        self._models = [m] * self.n
         self.state = np.zeros((self.n, self.nstate))
         self.saturated = np.zeros(self.n, dtype=np.int64)  # steps at the motor's envelope
         self.max_slip = np.zeros(self.n)
@@ -279,9 +288,12 @@ class MujocoPlant:
                 self.saturated += np.any(np.abs(tau) > tm, axis=1)
                 self._ctrl[:, 0, :] = np.clip(tau, -tm, tm)
         self._faults(np.asarray(faults, dtype=np.float64))
-        out, _ = self._pool.rollout(self.model, self._datas, self.state, self._ctrl,
-                                    nstep=self.nsub, initial_warmstart=self._warm)
-        self.state = np.ascontiguousarray(out[:, -1, :])
+        self._ctrl[:, 1:, :] = self._ctrl[:, :1, :]  # the command held over the substeps
+        self._pool.rollout(self._models, self._datas, self.state, self._ctrl,
+                           control_spec=mujoco_ctrl(self._mj), skip_checks=True, nstep=self.nsub,
+                           initial_warmstart=self._warm, state=self._out,
+                           sensordata=self._sens)
+        self.state = np.ascontiguousarray(self._out[:, -1, :])
         self._k = k + 1
         pose, V, Vg = self._read()
         np.maximum(self.max_slip, np.abs(V[:, 0] - Vg[:, 0]), out=self.max_slip)

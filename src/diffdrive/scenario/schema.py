@@ -164,6 +164,12 @@ class RobotConfig(Strict):
 
     @model_validator(mode="after")
     def _physics(self) -> RobotConfig:
+        if self.plant == "mujoco":
+            from diffdrive.plants import mujoco_missing
+
+            missing = mujoco_missing()
+            if missing:
+                raise ValueError(missing.removeprefix("robot."))
         if self.plant == "mujoco" and self.slip_std > 0.0:
             raise ValueError(f"slip_std = {self.slip_std} has no meaning on plant = \"mujoco\": "
                              "the slip comes from friction; expected 0 (set mujoco.friction or "
