@@ -222,3 +222,17 @@ def test_missing_mujoco_is_one_line(monkeypatch: pytest.MonkeyPatch) -> None:
         import_mujoco()
     with pytest.raises(ScenarioError, match=r"needs the mujoco package: pip install"):
         load_scenario("paper-straight", ["robot.plant=mujoco"])
+
+
+def test_a_users_mjcf_file_runs_like_the_generated_one(tmp_path) -> None:
+    """A user's model is found by its joint, actuator and body names; the generated model
+    written to a file and loaded back steps to the same bits."""
+    rb = get_preset("turtlebot3-burger")
+    path = tmp_path / "robot.xml"
+    path.write_text(build_mjcf(rb, MujocoOptions()))
+    cmd = np.array([[0.0, 0.0, 0.02, 0.01]])
+    a = _run(MujocoPlant(rb, MujocoOptions(), 0.01, 1, threads=1), cmd, 20)
+    b = _run(MujocoPlant(rb, MujocoOptions(mjcf=str(path)), 0.01, 1, threads=1), cmd, 20)
+    assert np.array_equal(a.pose, b.pose) and np.array_equal(a.V, b.V)
+    with pytest.raises(ValueError, match="needs joints"):
+        MujocoPlant(rb, MujocoOptions(mjcf=str(path), joints=("a", "b")), 0.01, 1, threads=1)
