@@ -66,3 +66,12 @@ def test_slip_episode_shows_on_encoders_and_the_gate_responds() -> None:
 def test_slip_std_on_mujoco_is_one_line() -> None:
     with pytest.raises(ScenarioError, match="slip_std = 0.01 has no meaning"):
         load_scenario("paper-straight-ukf", ["robot.plant=mujoco"])
+
+
+def test_a_member_on_mujoco_is_the_same_alone_and_in_a_batch() -> None:
+    s = load_scenario("paper-straight-ukf", ["robot.plant=mujoco", "robot.slip_std=0",
+                                             "duration=0.5"])
+    batch = simulate(s, seeds=[3, 4, 5], keep=3)
+    alone = simulate(s, seeds=[4], keep=1)
+    for ch in ("x", "y", "theta", "v", "omega"):
+        assert np.array_equal(batch.trajectories[ch][:, 1], alone.trajectories[ch][:, 0]), ch
