@@ -14,13 +14,20 @@ import mujoco  # noqa: E402
 
 from diffdrive.models import kernels as mk  # noqa: E402
 from diffdrive.models.params import get_preset  # noqa: E402
-from diffdrive.plants.mjcf import MujocoOptions, MujocoTrapWarning, build_mjcf, check  # noqa: E402
+from diffdrive.plants.mjcf import (  # noqa: E402
+    PRESETS,
+    MujocoOptions,
+    MujocoTrapWarning,
+    build_mjcf,
+    check,
+)
 from diffdrive.plants.mujoco import MujocoPlant  # noqa: E402
 from diffdrive.sensors import WallMap  # noqa: E402
 
+TB = PRESETS["turtlebot3-burger"]  # its dc motor enforces its wheel-rate limit
 # MuJoCo's own contact defaults
-MUJOCO_DEFAULTS = MujocoOptions(solref=(0.02, 1.0), solimp=(0.9, 0.95, 0.001, 0.5, 2.0),
-                                impratio=1.0)
+MUJOCO_DEFAULTS = TB.with_(solref=(0.02, 1.0), solimp=(0.9, 0.95, 0.001, 0.5, 2.0),
+                           impratio=1.0)
 NONE = np.array([0.0, 0.0, 1.0, 1.0])  # no stuck wheel, no slip episode
 PENTAGON = np.array([(0.0, 0.0), (2.0, 0.1), (1.6, 0.9), (2.2, 1.8), (1.0, 1.3), (0.2, 2.0),
                      (0.5, 1.0), (-0.3, 0.6)])  # non-convex, three reflex vertices
@@ -63,7 +70,7 @@ def test_ranges_match_wallmap_over_1000_poses() -> None:
             pts.append(p)
     pose = np.column_stack([np.array(pts), rng.uniform(-math.pi, math.pi, 1000)])
     plant = MujocoPlant(get_preset("ucla-pset"), MujocoOptions(), 0.01, 1000, walls=walls,
-                        threads=1)
+                        threads=1, kinematic=True)
     plant.reset(pose, np.zeros((1000, 2)))
     beams = np.array([0.0, 0.5 * math.pi, -2.0, 3.0])
     got = plant.ranges(beams, math.inf)
@@ -101,9 +108,9 @@ def test_results_do_not_depend_on_n_or_threads() -> None:
     cmd = np.column_stack([np.zeros((7, 2)), rng.uniform(-0.05, 0.05, (7, 2))])
     runs = []
     for n, th in ((7, 1), (7, 2)):
-        plant = MujocoPlant(rb, MujocoOptions(), 0.01, n, threads=th)
+        plant = MujocoPlant(rb, TB, 0.01, n, threads=th)
         runs.append(_run(plant, cmd[:n], 30).pose)
-    alone = MujocoPlant(rb, MujocoOptions(), 0.01, 1, threads=1)
+    alone = MujocoPlant(rb, TB, 0.01, 1, threads=1)
     runs.append(_run(alone, cmd[3:4], 30).pose)
     assert np.array_equal(runs[0], runs[1])
     assert np.array_equal(runs[0][3], runs[2][0])
@@ -185,7 +192,7 @@ def test_soft_solref_warns_that_wheels_sink() -> None:
         MujocoPlant(rb, MUJOCO_DEFAULTS, 0.01, 1, threads=1)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        p = MujocoPlant(rb, MujocoOptions(), 0.01, 1, threads=1)
+        p = MujocoPlant(rb, TB, 0.01, 1, threads=1)
     assert p.sink < 1e-3 * rb.r
 
 
@@ -203,8 +210,8 @@ def test_cylinder_wheels_warn_and_scrub() -> None:
     rb = get_preset("turtlebot3-burger")
     cmd = np.array([[0.0, 0.0, 0.02, -0.02]])
     with pytest.warns(MujocoTrapWarning, match="cylinder"):
-        cyl = MujocoPlant(rb, MujocoOptions(wheel="cylinder"), 0.01, 1, threads=1)
-    sph = MujocoPlant(rb, MujocoOptions(), 0.01, 1, threads=1)
+        cyl = MujocoPlant(rb, TB.with_(wheel="cylinder"), 0.01, 1, threads=1)
+    sph = MujocoPlant(rb, TB, 0.01, 1, threads=1)
     gaps = []
     for steps in (20, 60):
         gaps.append(abs(_run(sph, cmd, steps).V[0, 1] - _run(cyl, cmd, steps).V[0, 1]))
@@ -229,10 +236,20 @@ def test_a_users_mjcf_file_runs_like_the_generated_one(tmp_path) -> None:
     written to a file and loaded back steps to the same bits."""
     rb = get_preset("turtlebot3-burger")
     path = tmp_path / "robot.xml"
-    path.write_text(build_mjcf(rb, MujocoOptions()))
+    path.write_text(build_mjcf(rb, TB))
     cmd = np.array([[0.0, 0.0, 0.02, 0.01]])
-    a = _run(MujocoPlant(rb, MujocoOptions(), 0.01, 1, threads=1), cmd, 20)
-    b = _run(MujocoPlant(rb, MujocoOptions(mjcf=str(path)), 0.01, 1, threads=1), cmd, 20)
+    a = _run(MujocoPlant(rb, TB, 0.01, 1, threads=1), cmd, 20)
+    b = _run(MujocoPlant(rb, TB.with_(mjcf=str(path)), 0.01, 1, threads=1), cmd, 20)
     assert np.array_equal(a.pose, b.pose) and np.array_equal(a.V, b.V)
     with pytest.raises(ValueError, match="needs joints"):
-        MujocoPlant(rb, MujocoOptions(mjcf=str(path), joints=("a", "b")), 0.01, 1, threads=1)
+        MujocoPlant(rb, TB.with_(mjcf=str(path), joints=("a", "b")), 0.01, 1, threads=1)
+
+
+def test_an_ideal_motor_does_not_enforce_the_wheel_rate_limit() -> None:
+    rb = get_preset("turtlebot3-burger")
+    with pytest.warns(MujocoTrapWarning, match="not enforced"):
+        check(rb, MujocoOptions(motor="ideal"), 0.01)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check(rb, MujocoOptions(motor="dc", stall_torque=1.4, no_load_speed=6.0), 0.01)
+        check(rb, MujocoOptions(motor="ideal"), 0.01, kinematic=True)  # servos: limited command

@@ -125,7 +125,7 @@ def wheel_masses(robot: RobotParams, opts: MujocoOptions) -> tuple[float, float,
 
 
 def check(robot: RobotParams, opts: MujocoOptions, dt: float | None = None,
-          slip_std: float = 0.0, where: str = "robot.mujoco") -> None:
+          slip_std: float = 0.0, where: str = "robot.mujoco", kinematic: bool = False) -> None:
     """Refuse the settings that cannot mean what they say; warn about those that silently
     change the physics. Each message is one line naming the key, the value and what is
     expected."""
@@ -148,6 +148,11 @@ def check(robot: RobotParams, opts: MujocoOptions, dt: float | None = None,
             raise ValueError(f"{where}.com_height = {h:g} m is at or above the axle (r = "
                              f"{robot.r:g} m) with no casters: the chassis flips under the "
                              f"motors' reaction; expected < {robot.r:g} or casters = true")
+    if not kinematic and opts.motor == "ideal" and math.isfinite(robot.wheel_rate_max):
+        warnings.warn(f"robot.wheel_rate_max = {robot.wheel_rate_max:g} rad/s is not enforced "
+                      f"by {where}.motor = \"ideal\" (the model plant clips the wheel rates); "
+                      f"expected motor = \"dc\" with no_load_speed", MujocoTrapWarning,
+                      stacklevel=2)
     if opts.wheel == "cylinder":
         warnings.warn(f"{where}.wheel = \"cylinder\": a cylinder's rim touches the plane at "
                       f"two points whose friction resists turning (scrub), so the yaw tracks "

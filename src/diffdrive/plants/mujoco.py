@@ -85,7 +85,7 @@ class MujocoPlant:
                  torque_std: float = 0.0, motor_std: float = 0.0,
                  threads: int | None = None) -> None:
         mj = import_mujoco()
-        check(robot, opts, dt)
+        check(robot, opts, dt, kinematic=kinematic)
         self._mj = mj
         self.robot, self.opts, self.dt, self.n = robot, opts, float(dt), int(n)
         self.kinematic = kinematic
