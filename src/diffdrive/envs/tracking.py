@@ -206,6 +206,8 @@ class DiffDriveTrackingEnv(gym.Env[Array, Array]):
         action_high: bounds of the action Box (default the scenario's limits, else
             DEFAULT_*_BOUND); actions outside it are saturated by the loop only.
         components: users' components, as for ``simulate``.
+        record: keep the episode's trajectory for :meth:`result` (its metrics are always
+            there); False saves the (34, T + 1) rows per episode.
 
     ``reset(seed=s)`` runs the episode of ``simulate(scenario, seeds=[s])``; ``reset()``
     without a seed runs the next episode of the same chain (:func:`episode_seed`).
@@ -217,9 +219,12 @@ class DiffDriveTrackingEnv(gym.Env[Array, Array]):
     def __init__(self, scenario: str | Path | Scenario = "paper-straight",
                  overrides: Sequence[str] = (), action: str = "velocity",
                  reward: RewardFn | None = None, action_high: Sequence[float] | None = None,
-                 components: dict[str, Any] | None = None) -> None:
+                 components: dict[str, Any] | None = None, record: bool = True) -> None:
         self.scenario = _scenario(scenario, overrides)
-        self.action_space = _action_space(self.scenario, action, action_high)
+        self._keep = 1 if record else 0
+        # Box is Space[NDArray[Any]] to the type checker; its samples are float64 here
+        self.action_space = _action_space(self.scenario, action,  # type: ignore[assignment]
+                                          action_high)
         self.observation_space = spaces.Box(-np.inf, np.inf, (OBS_DIM,), dtype=np.float64)
         self.reward_fn: RewardFn = reward if reward is not None else TrackingReward()
         self._cmd = _Commands(action)
@@ -239,7 +244,7 @@ class DiffDriveTrackingEnv(gym.Env[Array, Array]):
         else:
             self._episode += 1
         s = episode_seed(self._base, self._episode)
-        self._ep = _Episode(self.scenario, [s], 1, self._components)
+        self._ep = _Episode(self.scenario, [s], self._keep, self._components)
         self._result = None
         return self._ep.obs[0].copy(), {"seed": s}
 
@@ -365,7 +370,8 @@ class DiffDriveVectorEnv(VectorEnv[Array, Array, Array]):
             if len(seed) != N:
                 raise ValueError(f"seed: a list of {len(seed)}; expected {N} seeds (or one int)")
             given = np.array([x is not None for x in seed]) & mask
-            self._base[given] = [int(x) for x, g in zip(seed, given, strict=True) if g]
+            self._base[given] = [int(x) for x, g in zip(seed, given, strict=True)
+                                 if g and x is not None]
             self._episode[given] = 0
             self._episode[mask & ~given] += 1
         elif not self._seeded:  # never seeded: a random S (gymnasium's convention)
@@ -381,8 +387,9 @@ class DiffDriveVectorEnv(VectorEnv[Array, Array, Array]):
 
     # -- steps -----------------------------------------------------------------------------
 
-    def step(self, actions: Array) -> tuple[Array, Array, NDArray[np.bool_], NDArray[np.bool_],
-                                            dict[str, Any]]:
+    # gymnasium types the flags with the observations' array type; they are bool arrays
+    def step(self, actions: Array) -> tuple[  # type: ignore[override]
+            Array, Array, NDArray[np.bool_], NDArray[np.bool_], dict[str, Any]]:
         N = self.num_envs
         if not self._cohorts:
             raise RuntimeError("step() before reset(); expected reset() first")
