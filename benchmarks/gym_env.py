@@ -1,19 +1,21 @@
 """The vector env against a Python loop over single envs, env-steps per second.
 
-``python -m benchmarks.gym_env [--envs 10000] [--steps 100] [--single-steps 3]
+``python -m benchmarks.gym_env [--envs 10000] [--steps 100] [--repeats 3] [--single-steps 3]
 [--scenario paper-straight] [--json PATH] [--profile]``
 
 Both sides run the same scenario (default ``paper-straight``: no estimation), the same
 velocity actions (a fixed (N, 2) array: no policy cost on either side) and the same seeds
 (env i has ``derive_seeds(0, N)[i]``), in this one process, one thread:
 
-1. **vector**: ``DiffDriveVectorEnv(N)``, ``steps`` env-steps after 3 untimed ones;
+1. **vector**: ``DiffDriveVectorEnv(N)``, the median of ``repeats`` blocks of ``steps``
+   env-steps after 3 untimed ones, alternating with the blocks of item 4;
 2. **single loop**: N ``DiffDriveTrackingEnv(record=False)``, a Python ``for`` over them per
    env-step, ``single-steps`` env-steps after one untimed one;
 3. the check that both computed the same thing: the vector env's observations after the
    single loop's number of steps equal the single envs' (1e-12), printed;
-4. for scale, the compiled loop (``simulate``, ``keep=0``) on the same N and steps: the time
-   of the same stages without a Python call per step.
+4. the floor: ``Batch.python_step`` alone with the same commands (what the env adds on top);
+5. for scale, the compiled loop (``simulate``, ``keep=0``, the whole scenario, setup
+   included) on the same N: the same stages without a Python call per step.
 
 ``--profile`` adds a cProfile of the vector env's steps (where the time of one env-step goes).
 """
@@ -26,6 +28,7 @@ import io
 import json
 import platform
 import pstats
+import statistics
 import time
 from pathlib import Path
 from typing import Any
@@ -45,31 +48,66 @@ def _actions(n: int) -> np.ndarray:
     return np.tile(np.asarray(ACTION, dtype=np.float64), (n, 1))
 
 
-def vector_rate(n: int, steps: int, scenario: str, profile: bool) -> dict[str, Any]:
+class _Floor:
+    """``Batch.python_step`` alone with the same commands: the floor under the vector env."""
+
+    def __init__(self, n: int, scenario: str) -> None:
+        from diffdrive.scenario import load_scenario
+        from diffdrive.sim.engine import Batch
+
+        self.b = Batch(load_scenario(scenario, []), derive_seeds(0, n), keep=0)
+        self.a = _actions(n)
+        self.size, self.k0, self.kk = self.b.load_chunk(0), 0, 0
+
+    def step(self) -> None:
+        self.b.python_step(self.kk, self.a)
+        self.kk += 1
+        if self.kk == self.size:  # the next chunk's noise and reference, as the env does
+            self.b.close_chunk()
+            self.k0 += self.size
+            self.size, self.kk = self.b.load_chunk(self.k0), 0
+
+
+def _block(fn: Any, steps: int) -> float:
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        fn()
+    return time.perf_counter() - t0
+
+
+def vector_rate(n: int, steps: int, repeats: int, scenario: str,
+                profile: bool) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The vector env and the python_step floor, in alternating blocks of ``steps`` (the
+    machine is shared: alternation keeps both under the same load); medians."""
     env = DiffDriveVectorEnv(n, scenario)
     t0 = time.perf_counter()
     env.reset(seed=0)
     reset_s = time.perf_counter() - t0
+    floor = _Floor(n, scenario)
     a = _actions(n)
     for _ in range(3):
         env.step(a)
-    prof = cProfile.Profile() if profile else None
-    t0 = time.perf_counter()
-    if prof is not None:
+        floor.step()
+    tv, tf = [], []
+    for _ in range(repeats):
+        tv.append(_block(lambda: env.step(a), steps))
+        tf.append(_block(floor.step, steps))
+    wv, wf = statistics.median(tv), statistics.median(tf)
+    vec: dict[str, Any] = {"envs": n, "steps": steps, "repeats": repeats, "seconds": tv,
+                           "env_steps_per_s": n * steps / wv,
+                           "us_per_env_step_call": 1e6 * wv / steps, "reset_s": reset_s}
+    flo = {"envs": n, "steps": steps, "seconds": tf, "env_steps_per_s": n * steps / wf,
+           "us_per_python_step": 1e6 * wf / steps}
+    if profile:  # separate steps: the profiler's own cost stays out of the timing
+        prof = cProfile.Profile()
         prof.enable()
-    for _ in range(steps):
-        env.step(a)
-    if prof is not None:
+        for _ in range(steps):
+            env.step(a)
         prof.disable()
-    wall = time.perf_counter() - t0
-    out: dict[str, Any] = {"envs": n, "steps": steps, "seconds": wall,
-                           "env_steps_per_s": n * steps / wall,
-                           "us_per_env_step_call": 1e6 * wall / steps, "reset_s": reset_s}
-    if prof is not None:
         buf = io.StringIO()
         pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(14)
-        out["profile"] = buf.getvalue()
-    return out
+        vec["profile"] = buf.getvalue()
+    return vec, flo
 
 
 def single_rate(n: int, steps: int, scenario: str) -> tuple[dict[str, Any], np.ndarray]:
@@ -103,10 +141,10 @@ def check_same(n: int, steps: int, scenario: str, single_obs: np.ndarray) -> flo
     return float(np.max(np.abs(obs - single_obs)))
 
 
-def compiled_rate(n: int, steps: int, scenario: str) -> dict[str, Any]:
+def compiled_rate(n: int, scenario: str) -> dict[str, Any]:
     from diffdrive.scenario import load_scenario
 
-    scn = load_scenario(scenario, [f"duration={steps * 0.01}"])
+    scn = load_scenario(scenario, [])
     seeds = derive_seeds(0, n)
     simulate(scn, seeds=seeds[:64], keep=0)  # warm
     t0 = time.perf_counter()
@@ -120,6 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.gym_env", description=__doc__)
     ap.add_argument("--envs", type=int, default=10000)
     ap.add_argument("--steps", type=int, default=100, help="timed env-steps, vector env")
+    ap.add_argument("--repeats", type=int, default=3, help="timed blocks, median")
     ap.add_argument("--single-steps", type=int, default=3, help="timed env-steps, single loop")
     ap.add_argument("--scenario", default="paper-straight")
     ap.add_argument("--json", type=Path, default=None)
@@ -127,10 +166,10 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     numba.set_num_threads(1)  # python_step runs its stages on one thread; so does the rest
     n = a.envs
-    vec = vector_rate(n, a.steps, a.scenario, a.profile)
+    vec, floor = vector_rate(n, a.steps, a.repeats, a.scenario, a.profile)
     single, obs = single_rate(n, a.single_steps, a.scenario)
     diff = check_same(n, a.single_steps, a.scenario, obs)
-    comp = compiled_rate(n, a.steps, a.scenario)
+    comp = compiled_rate(n, a.scenario)
     ratio = vec["env_steps_per_s"] / single["env_steps_per_s"]
     print(f"machine: {platform.processor() or platform.machine()}, numba threads 1, "
           f"scenario {a.scenario}, velocity actions {ACTION}")
@@ -141,6 +180,9 @@ def main(argv: list[str] | None = None) -> int:
           f"({single['us_per_single_step']:.1f} µs per env.step; {n} resets "
           f"{single['reset_s']:.1f} s)")
     print(f"vector / single: {ratio:.0f}x; same observations: max |diff| = {diff:.1e}")
+    print(f"Batch.python_step alone N = {n}: {floor['env_steps_per_s']:.3g} env-steps/s "
+          f"({floor['us_per_python_step']:.0f} µs per call): the env adds "
+          f"{vec['us_per_env_step_call'] - floor['us_per_python_step']:.0f} µs per step()")
     print(f"compiled loop (simulate, keep=0) N = {n}: {comp['robot_steps_per_s']:.3g} "
           f"robot-steps/s")
     ok = vec["env_steps_per_s"] >= TARGET
@@ -149,7 +191,8 @@ def main(argv: list[str] | None = None) -> int:
         print(vec["profile"])
     if a.json is not None:
         a.json.write_text(json.dumps({"vector": vec, "single": single, "max_abs_diff": diff,
-                                      "compiled": comp, "ratio": ratio, "target_met": ok},
+                                      "compiled": comp, "python_step": floor, "ratio": ratio,
+                                      "target_met": ok},
                                      indent=1))
     return 0
 

@@ -280,11 +280,7 @@ class _Cohort:
 
     ep: _Episode
     envs: NDArray[np.int64]
-
-    @property
-    def identity(self) -> bool:
-        return bool(self.envs.size and self.envs[0] == 0
-                    and np.array_equal(self.envs, np.arange(self.envs.size)))
+    identity: bool = False  # rows are envs 0 … N − 1 in order: no gather or scatter
 
 
 class DiffDriveVectorEnv(VectorEnv[Array, Array, Array]):
@@ -343,10 +339,11 @@ class DiffDriveVectorEnv(VectorEnv[Array, Array, Array]):
         """A new cohort for ``envs``, at t = 0; their rows in older cohorts are let go."""
         for c in self._cohorts:
             c.envs[np.isin(c.envs, envs)] = -1
+            c.identity = False
         self._cohorts = [c for c in self._cohorts if (c.envs >= 0).any()]
         seeds = [episode_seed(int(self._base[i]), int(self._episode[i])) for i in envs]
         ep = _Episode(self.scenario, seeds, 0, self._components)
-        cohort = _Cohort(ep, envs.copy())
+        cohort = _Cohort(ep, envs.copy(), envs.size == self.num_envs)
         self._cohorts.append(cohort)
         self._obs[envs] = ep.obs
         self._ended[envs] = False
@@ -409,13 +406,16 @@ class DiffDriveVectorEnv(VectorEnv[Array, Array, Array]):
             idx = np.flatnonzero(self._ended)
             self._episode[idx] += 1
             fresh = self._start(idx)
-        status = np.full(N, "", dtype=object)
+        stops: dict[int, str] = {}  # env → how its episode ended
         for c in list(self._cohorts):
             if c is not fresh:  # a cohort started now shows its first observation
-                self._step_cohort(c, a, rew, term, trunc, status)
+                self._step_cohort(c, a, rew, term, trunc, stops)
         ended = term | trunc
         self._ended = ended
-        if ended.any():
+        if stops:
+            status = np.full(N, "", dtype=object)
+            for env, why in stops.items():
+                status[env] = why
             info["status"], info["_status"] = status, ended.copy()
             if mode == AutoresetMode.SAME_STEP:
                 final = np.full(N, None, dtype=object)
@@ -431,7 +431,7 @@ class DiffDriveVectorEnv(VectorEnv[Array, Array, Array]):
         return self._obs.copy(), rew, term, trunc, info
 
     def _step_cohort(self, c: _Cohort, a: Array, rew: Array, term: NDArray[np.bool_],
-                     trunc: NDArray[np.bool_], status: NDArray[np.object_]) -> None:
+                     trunc: NDArray[np.bool_], stops: dict[int, str]) -> None:
         ep = c.ep
         if c.identity:  # the common case: all N envs, in order
             acts, obs_in = a, self._obs
@@ -445,12 +445,12 @@ class DiffDriveVectorEnv(VectorEnv[Array, Array, Array]):
         r = self.reward_fn(ep.true_errors(), ep.obs, acts)
         alive = ep.batch.st.alive
         t = alive0 & ~alive
-        u = np.full(ep.n, ep.at_end) & alive
+        u = alive if ep.at_end else np.zeros(ep.n, dtype=np.bool_)
         codes = ep.batch.st.status
         if c.identity:
             self._obs[:] = ep.obs
             rew[:], term[:], trunc[:] = r, t, u
-            rows, envs = np.flatnonzero(t | u), np.flatnonzero(t | u)
+            rows = envs = np.flatnonzero(t | u) if ep.at_end or t.any() else np.zeros(0, int)
         else:
             live = c.envs >= 0
             envs = c.envs[live]
@@ -459,4 +459,4 @@ class DiffDriveVectorEnv(VectorEnv[Array, Array, Array]):
             rows = np.flatnonzero(live & (t | u))
             envs = c.envs[rows]
         for row, env in zip(rows.tolist(), envs.tolist(), strict=True):
-            status[env] = loop.STATUSES[codes[row]]
+            stops[env] = loop.STATUSES[codes[row]]
