@@ -249,3 +249,13 @@ def test_missing_gymnasium_message() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout.strip()
     assert out == "diffdrive.envs needs gymnasium: pip install 'diffdrive[gym]'"
+
+
+def test_api_example_runs() -> None:
+    """The worked example of docs/api.md, as written."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[2] / "docs" / "api.md").read_text()
+    section = text.split("## Gymnasium environments", 1)[1]
+    code = section.split("```python\n", 1)[1].split("```", 1)[0]
+    exec(compile(code, "docs/api.md", "exec"), {})

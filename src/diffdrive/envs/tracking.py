@@ -74,9 +74,10 @@ class TrackingReward:
     effort_weight: float = 1e-3
 
     def __call__(self, errors: Array, obs: Array, action: Array) -> Array:
+        effort = sum(action[:, j] ** 2 for j in range(action.shape[1]))  # per column: fast
         return (-(errors[:, 0] ** 2 + errors[:, 1] ** 2)
                 - self.heading_weight * (1.0 - np.cos(errors[:, 2]))
-                - self.effort_weight * np.einsum("ij,ij->i", action, action))
+                - self.effort_weight * effort)
 
 
 def episode_seed(base: int, episode: int) -> int:
@@ -126,7 +127,8 @@ class _Episode:
         self.k = 0
         self.kk = 0
         b.load_chunk(0)
-        self.obs = np.zeros((self.n, OBS_DIM))
+        # column-major: the observation is written (and policies read it) field by field
+        self.obs = np.zeros((self.n, OBS_DIM), order="F")
         self._observe()
 
     @property
@@ -327,7 +329,7 @@ class DiffDriveVectorEnv(VectorEnv[Array, Array, Array]):
         self._components = components
         N = self.num_envs
         self._cohorts: list[_Cohort] = []
-        self._obs = np.zeros((N, OBS_DIM))
+        self._obs = np.zeros((N, OBS_DIM), order="F")
         self._base = np.zeros(N, dtype=np.int64)
         self._episode = np.zeros(N, dtype=np.int64)
         self._seeded = False
@@ -380,7 +382,7 @@ class DiffDriveVectorEnv(VectorEnv[Array, Array, Array]):
         if mask.all():
             self._cohorts = []
         self._start(np.flatnonzero(mask))
-        return self._obs.copy(), {}
+        return self._obs.copy(order="K"), {}
 
     # -- steps -----------------------------------------------------------------------------
 
@@ -428,7 +430,7 @@ class DiffDriveVectorEnv(VectorEnv[Array, Array, Array]):
                 self._episode[idx] += 1
                 self._start(idx)
         self._cohorts = [c for c in self._cohorts if (c.envs >= 0).any()]
-        return self._obs.copy(), rew, term, trunc, info
+        return self._obs.copy(order="K"), rew, term, trunc, info
 
     def _step_cohort(self, c: _Cohort, a: Array, rew: Array, term: NDArray[np.bool_],
                      trunc: NDArray[np.bool_], stops: dict[int, str]) -> None:
