@@ -7,8 +7,8 @@ Both sides run the same scenario (default ``paper-straight``: no estimation), th
 velocity actions (a fixed (N, 2) array: no policy cost on either side) and the same seeds
 (env i has ``derive_seeds(0, N)[i]``), in this one process, one thread:
 
-1. **vector**: ``DiffDriveVectorEnv(N)``, the median of ``repeats`` blocks of ``steps``
-   env-steps after 3 untimed ones, alternating with the blocks of item 4;
+1. **vector**: ``DiffDriveVectorEnv(N)``, ``repeats`` × ``steps`` env-steps after 3 untimed
+   ones, each timed, interleaved call by call with those of item 4; the median per call;
 2. **single loop**: N ``DiffDriveTrackingEnv(record=False)``, a Python ``for`` over them per
    env-step, ``single-steps`` env-steps after one untimed one;
 3. the check that both computed the same thing: the vector env's observations after the
@@ -68,17 +68,17 @@ class _Floor:
             self.size, self.kk = self.b.load_chunk(self.k0), 0
 
 
-def _block(fn: Any, steps: int) -> float:
+def _timed(fn: Any) -> float:
     t0 = time.perf_counter()
-    for _ in range(steps):
-        fn()
+    fn()
     return time.perf_counter() - t0
 
 
 def vector_rate(n: int, steps: int, repeats: int, scenario: str,
                 profile: bool) -> tuple[dict[str, Any], dict[str, Any]]:
-    """The vector env and the python_step floor, in alternating blocks of ``steps`` (the
-    machine is shared: alternation keeps both under the same load); medians."""
+    """The vector env and the python_step floor, one call of each in turn (the machine is
+    shared: interleaving keeps both under the same load); the median time per call over
+    ``repeats`` × ``steps`` calls (robust to another process's bursts), and the mean."""
     env = DiffDriveVectorEnv(n, scenario)
     t0 = time.perf_counter()
     env.reset(seed=0)
@@ -89,15 +89,15 @@ def vector_rate(n: int, steps: int, repeats: int, scenario: str,
         env.step(a)
         floor.step()
     tv, tf = [], []
-    for _ in range(repeats):
-        tv.append(_block(lambda: env.step(a), steps))
-        tf.append(_block(floor.step, steps))
+    for _ in range(repeats * steps):
+        tv.append(_timed(lambda: env.step(a)))
+        tf.append(_timed(floor.step))
     wv, wf = statistics.median(tv), statistics.median(tf)
-    vec: dict[str, Any] = {"envs": n, "steps": steps, "repeats": repeats, "seconds": tv,
-                           "env_steps_per_s": n * steps / wv,
-                           "us_per_env_step_call": 1e6 * wv / steps, "reset_s": reset_s}
-    flo = {"envs": n, "steps": steps, "seconds": tf, "env_steps_per_s": n * steps / wf,
-           "us_per_python_step": 1e6 * wf / steps}
+    vec: dict[str, Any] = {"envs": n, "calls": len(tv), "median_s": wv,
+                           "mean_s": statistics.fmean(tv), "env_steps_per_s": n / wv,
+                           "us_per_env_step_call": 1e6 * wv, "reset_s": reset_s}
+    flo = {"envs": n, "calls": len(tf), "median_s": wf, "mean_s": statistics.fmean(tf),
+           "env_steps_per_s": n / wf, "us_per_python_step": 1e6 * wf}
     if profile:  # separate steps: the profiler's own cost stays out of the timing
         prof = cProfile.Profile()
         prof.enable()
@@ -158,12 +158,18 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.gym_env", description=__doc__)
     ap.add_argument("--envs", type=int, default=10000)
     ap.add_argument("--steps", type=int, default=100, help="timed env-steps, vector env")
-    ap.add_argument("--repeats", type=int, default=3, help="timed blocks, median")
+    ap.add_argument("--repeats", type=int, default=3, help="calls = repeats × steps")
     ap.add_argument("--single-steps", type=int, default=3, help="timed env-steps, single loop")
     ap.add_argument("--scenario", default="paper-straight")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--profile", action="store_true")
     a = ap.parse_args(argv)
+    from diffdrive.scenario import load_scenario
+
+    T = load_scenario(a.scenario, []).steps
+    if a.repeats * a.steps + 3 > T:  # the floor's Batch runs one episode, without resets
+        raise SystemExit(f"--repeats × --steps: {a.repeats * a.steps} + 3 warm-up steps; "
+                         f"expected at most the scenario's {T} steps")
     numba.set_num_threads(1)  # python_step runs its stages on one thread; so does the rest
     n = a.envs
     vec, floor = vector_rate(n, a.steps, a.repeats, a.scenario, a.profile)
