@@ -259,3 +259,22 @@ def test_api_example_runs() -> None:
     section = text.split("## Gymnasium environments", 1)[1]
     code = section.split("```python\n", 1)[1].split("```", 1)[0]
     exec(compile(code, "docs/api.md", "exec"), {})
+
+
+def test_gymnasium_episode_statistics() -> None:
+    """gymnasium's own RecordEpisodeStatistics (written for NEXT_STEP autoreset) sees
+    episodes of the scenario's length whose return is the sum of the step rewards."""
+    from gymnasium.wrappers.vector import RecordEpisodeStatistics
+
+    env = RecordEpisodeStatistics(DiffDriveVectorEnv(3, "paper-straight", ["duration=0.05"]))
+    env.reset(seed=0)
+    total, ends = np.zeros(3), 0
+    for _ in range(12):
+        _, rew, _, _, info = env.step(np.tile([1.0, 0.3], (3, 1)))
+        total += rew
+        if "episode" in info:
+            ends += 1
+            np.testing.assert_allclose(info["episode"]["r"], total, rtol=1e-12)
+            assert (info["episode"]["l"] == 5).all()
+            total[:] = 0.0
+    assert ends == 2  # steps 1–5 and, after the reset step, 7–11
