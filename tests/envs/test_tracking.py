@@ -278,3 +278,15 @@ def test_gymnasium_episode_statistics() -> None:
             assert (info["episode"]["l"] == 5).all()
             total[:] = 0.0
     assert ends == 2  # steps 1–5 and, after the reset step, 7–11
+
+
+def test_divergence_terminates() -> None:
+    """Torques that spin the robot past the loop's 1e6 rad/s bound stop it as "diverged"."""
+    env = DiffDriveTrackingEnv("paper-straight", ["duration=0.1"], action="torque")
+    assert env.scenario.robot.tau_max is None  # nothing clips the torques
+    env.reset(seed=0)
+    _, _, term, trunc, info = env.step(np.array([1e9, -1e9]))
+    assert term and not trunc and info["status"] == "diverged"
+    assert env.result().status[0] == "diverged"
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros(2))
