@@ -116,6 +116,7 @@ def test_vector_bioinspired_matches_simulate(name: str, overrides: list[str], ac
     # the next step is the autoreset (NEXT_STEP): the first observation, reward 0
     obs, rew, term, trunc, _ = env.step(pol(obs))
     assert (obs[:, _col("t")] == 0).all() and (rew == 0).all() and not (term | trunc).any()
+    assert len(env._cohorts) == 1  # all N envs again in one batch: one python_step per step
 
 
 def test_random_policy_and_autoreset_per_member() -> None:
