@@ -45,13 +45,16 @@ def robot_params(s: Scenario) -> RobotParams:
     return p.with_(**changes)
 
 
+def robot_vector(p: RobotParams) -> np.ndarray:
+    """(m, I, l, r, τ_max), what a user's torque law and components are given."""
+    return np.array([p.m, p.I, p.l, p.r, p.tau_max], dtype=np.float64)
+
+
 def build_reference(s: Scenario, seeds: list[int] | None = None) -> Any:
     """The reference trajectory the scenario names: t (T,) → the seven (T,) signals."""
     r = s.reference
     if r.kind == "custom":
         from diffdrive.components import Component, Context, resolve
-        from diffdrive.sim.plug import robot_vector
-
         comp: Component = resolve(r.function, "reference")
         seeds = [s.seed] if seeds is None else seeds
         return comp.target(Context(s, len(seeds), dict(r.params),

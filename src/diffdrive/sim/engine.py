@@ -30,9 +30,10 @@ from diffdrive.sim.build import (
     noise_dim,
     plant_faults,
     robot_params,
+    robot_vector,
 )
 from diffdrive.sim.noise import NoiseStream, fault_seeds
-from diffdrive.sim.plug import build_plug, measurement_models, robot_vector
+from diffdrive.sim.plug import build_plug, measurement_models
 from diffdrive.sim.recorder import BASE_CHANNELS, ESTIMATION_CHANNELS, CsvSink
 
 if TYPE_CHECKING:

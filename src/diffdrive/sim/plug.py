@@ -25,6 +25,7 @@ from diffdrive.control.kernels import NO_KINEMATIC_LAW, NO_TORQUE_LAW
 from diffdrive.models import RobotParams
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sensors.kernels import SENSOR_KINDS, RangeParams, SensorParams
+from diffdrive.sim.build import MIN_STD, build_arena, robot_vector
 
 Array = NDArray[np.float64]
 
@@ -75,11 +76,6 @@ class Plug:
             else NO_KINEMATIC_LAW
         tq = self.tq.pointer() if self.tq is not None and self.tq.compiled else NO_TORQUE_LAW
         return kin, tq
-
-
-def robot_vector(p: RobotParams) -> Array:
-    """(m, I, l, r, τ_max), what a torque law is given."""
-    return np.array([p.m, p.I, p.l, p.r, p.tau_max], dtype=np.float64)
 
 
 def build_plug(s: Scenario, p: RobotParams, seeds: list[int],
@@ -150,7 +146,6 @@ def measurement_models(s: Scenario, sensors: tuple[SensorParams, ...], rng: Rang
     """What a user's estimator is told of each sensor (SENSOR_KINDS order)."""
     from diffdrive.models.kinematics import body_to_wheels
     from diffdrive.sensors.range_finder import RangeFinders
-    from diffdrive.sim.build import MIN_STD, build_arena
 
     out = []
     arena = build_arena(s)
