@@ -184,8 +184,10 @@ class Plant(Protocol):
     step's standard normals (docs/step.md, random-row layout), so that a plant can reuse the
     model plant's disturbance columns on common random numbers.
 
-    The sensors read the state the plant returns; the range finders are cast on the
-    scenario's arena from the plant's true pose (a plant's own walls must be that arena).
+    The sensors read the state the plant returns. A plant may also define
+    ``ranges(beams (B,), max_range) -> (N, B)``, the true distances along the beams (mount
+    angles from the heading) from its current poses: the range finders then take them (noise
+    and faults added as always) instead of casting on the scenario's arena.
     """
 
     kinematic: bool

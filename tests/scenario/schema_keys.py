@@ -44,9 +44,10 @@ def range_text(node: dict[str, Any], defs: dict[str, Any]) -> str:
         return f"table of {range_text(node['additionalProperties'], defs)}"
     if t == "array":
         if "prefixItems" in node:
-            items = {range_text(p, defs) for p in node["prefixItems"]}
-            assert len(items) == 1, node
-            return f"{len(node['prefixItems'])} × {items.pop()}"
+            each = [range_text(p, defs) for p in node["prefixItems"]]
+            if len(set(each)) > 1:  # a tuple of differing ranges: each in turn
+                return "(" + "; ".join(each) + ")"
+            return f"{len(each)} × {each[0]}"
         lo, hi = node.get("minItems"), node.get("maxItems")
         count = (f"{lo}–{hi}" if hi is not None else f"≥ {lo}") if lo is not None else "any"
         return f"{count} × {range_text(node['items'], defs)}"

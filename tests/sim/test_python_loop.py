@@ -249,3 +249,39 @@ def test_python_estimators_equal_the_built_in_kf_and_ekf() -> None:
                                    err_msg=key)
     np.testing.assert_allclose(b.metrics["nees_mean"], a.metrics["nees_mean"], rtol=1e-8)
     assert np.all(b.metrics["filter_updates"] == a.metrics["filter_updates"])
+
+
+class LidarArcPlant(ArcPlant):
+    """ArcPlant with its own range finders: the closed-form distance to the walls of an
+    axis-aligned rectangle, plus a bias."""
+
+    def __init__(self, ctx: Context, bias: float = 0.0) -> None:
+        super().__init__(ctx)
+        a = ctx.scenario.arena
+        cx, cy = a.center
+        self.box = (cx - a.width / 2, cx + a.width / 2, cy - a.height / 2, cy + a.height / 2)
+        self.bias = bias
+
+    def ranges(self, beams: Any, max_range: float) -> Any:
+        x0, x1, y0, y1 = self.box
+        x, y, th = (self.pose[:, j:j + 1] for j in range(3))
+        c, s = np.cos(th + beams), np.sin(th + beams)
+        with np.errstate(divide="ignore"):
+            tx = np.where(c > 0, (x1 - x) / c, np.where(c < 0, (x0 - x) / c, np.inf))
+            ty = np.where(s > 0, (y1 - y) / s, np.where(s < 0, (y0 - y) / s, np.inf))
+        return np.minimum(np.minimum(tx, ty) + self.bias, max_range)
+
+
+@pytest.mark.parametrize("bias", [0.0, 0.03])
+def test_a_plant_s_own_range_finders_feed_the_filter(bias: float) -> None:
+    sets = ["robot.wheel_rate_noise_std=0", "robot.slip_std=0", "robot.integrator=exact",
+            "duration=4"]
+    s = load_scenario("pset-trial-5", sets)
+    a = simulate(s, seeds=[2])
+    b = simulate(s, seeds=[2], components={"plant": lambda ctx: LidarArcPlant(ctx, bias)})
+    np.testing.assert_allclose(b.trajectories["x"], a.trajectories["x"], atol=1e-9)
+    gap = np.abs(b.trajectories["x_hat"] - a.trajectories["x_hat"]).max()
+    if bias == 0.0:  # the same ranges as the map's ray cast: the same estimates
+        assert gap < 1e-9
+    else:  # a biased lidar moves the estimate: the filter read the plant's ranges
+        assert gap > 1e-3

@@ -296,13 +296,14 @@ def range_reading(rho: float, eps: float, sigma_abs: float, sigma_rel: float,
 @kernel
 def measure(kind: int, sp: SensorParams, rp: RangeParams, l: float, r: float, pose: Array,
             V: Array, Vg: Array, eps: Array, beams: Array, starts: Array, ends: Array,
-            lengths: Array, z: Array, Y: Array) -> int:
+            lengths: Array, z: Array, Y: Array, cast: bool) -> int:
     """The measurement of sensor ``kind`` of the true state, noise included, into z (angles
     not yet wrapped): encoders (v, ω) of V, wheel rates (φ̇_L, φ̇_R) of V, the gyro on the
     ground yaw rate Vg[1] plus its bias, the pose, the heading, the ranges of the beams.
 
     eps: the step's random row, the sensor's normals from ``sp.noise_col``. Y: (≥ 1, B)
-    scratch. Returns the measurement's dimension.
+    scratch; with ``cast`` false, Y[0, :B] already holds the true ranges (a plant's own ray
+    cast) instead of this map's. Returns the measurement's dimension.
     """
     col = sp.noise_col
     if kind == ENCODERS:
@@ -325,7 +326,8 @@ def measure(kind: int, sp: SensorParams, rp: RangeParams, l: float, r: float, po
     if kind == HEADING:
         z[0] = reading(pose[2], sp.sigma0, eps[col])
         return 1
-    ranges(pose[0], pose[1], pose[2], beams, starts, ends, lengths, rp, Y, 0)
+    if cast:
+        ranges(pose[0], pose[1], pose[2], beams, starts, ends, lengths, rp, Y, 0)
     nb = beams.shape[0]
     for b in range(nb):
         z[b] = range_reading(Y[0, b], eps[col + b], rp.sigma_abs, rp.sigma_rel, rp.max_range)

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from diffdrive.control.kernels import USER
 from diffdrive.scenario.schema import Scenario
-from diffdrive.sensors.kernels import SENSOR_KINDS
+from diffdrive.sensors.kernels import RANGES, SENSOR_KINDS
 from diffdrive.sim import loop
 from diffdrive.sim.build import (
     any_faults,
@@ -365,6 +365,7 @@ class Batch:
         self.VO = np.zeros((N, 3))
         self.PO = np.zeros((N, 2))
         self.U = np.zeros((N, 2))
+        self.rho = np.zeros((N, max(cs.beams.size, 1)))
         self.k0 = 0
         self.size = 0
 
@@ -444,8 +445,15 @@ class Batch:
         loop.stage_accept(0, N, step, lp, self.cs, st, E, self.PS)
         if not self.est:
             return
+        sr = lp.sensors[RANGES]
+        rho, given = self.rho, False
+        if pl.plant is not None and hasattr(pl.plant, "ranges") and sr.enabled \
+                and step % sr.period == 0:  # the plant's own ray cast (MuJoCo's mj_multiRay)
+            rho = np.ascontiguousarray(pl.plant.ranges(self.cs.beams, lp.rng.max_range),
+                                       dtype=np.float64)
+            given = True
         loop.stage_measure(0, N, step, kk, lp, self.cs, st, ac, self.eps, self.feps, self.Zm,
-                           self.code)
+                           self.code, rho, given)
         if pl.vel_est is not None and not lp.plant.kinematic:
             self._user_filter(pl.vel_est, step, range(0, 3), CMD[:, 4:6].copy(), None,
                               st.Vh, st.PV, self.VO)

@@ -625,9 +625,10 @@ NOT_DUE, READING, LOST = 0, 1, 2
 @stage_kernel
 def _measure_all(i: int, step: int, kk: int, lp: LoopParams, cs: Constants, st: LoopState,
                  ac: Accumulators, eps: Array, feps: Array, Zm: Array,
-                 code: NDArray[np.int64], ws: Scratch) -> None:
+                 code: NDArray[np.int64], ws: Scratch, rho: Array, rho_given: bool) -> None:
     """Step 10's readings at step + 1 of every sensor due, faults applied, angles wrapped:
-    Zm (6, ≥ 8) rows per sensor kind, code (6,) NOT_DUE | READING | LOST."""
+    Zm (6, ≥ 8) rows per sensor kind, code (6,) NOT_DUE | READING | LOST. With
+    ``rho_given``, rho[i] (B,) are the true ranges (a user plant's own ray cast)."""
     pl = lp.plant
     fk = feps[i, kk] if lp.faults else feps[0, 0]
     z = ws.z
@@ -636,8 +637,13 @@ def _measure_all(i: int, step: int, kk: int, lp: LoopParams, cs: Constants, st: 
         sp = lp.sensors[kind]
         if not sp.enabled or step % sp.period != 0 or (kind <= GYRO and pl.kinematic):
             continue
+        cast = True
+        if kind == RANGES and rho_given:
+            for b in range(cs.beams.size):
+                ws.Y[0, b] = rho[i, b]
+            cast = False
         m = measure(kind, sp, lp.rng, pl.l, pl.r, st.pose[i], st.V[i], st.Vg[i], eps[i, kk],
-                    cs.beams, cs.starts, cs.ends, cs.lengths, z, ws.Y)
+                    cs.beams, cs.starts, cs.ends, cs.lengths, z, ws.Y, cast)
         if sp.faults_on:
             lost, out, b = apply_faults(z, m, fk, sp.fault_col, sp, st.burst[i, kind])
             st.burst[i, kind] = b
@@ -799,7 +805,7 @@ def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: Loo
             continue
         if not lp.est.on:
             continue
-        _measure_all(i, step, kk, lp, cs, st, ac, eps, feps, Zm, code, ws)
+        _measure_all(i, step, kk, lp, cs, st, ac, eps, feps, Zm, code, ws, Zm, False)
         rc, v0, w0 = _velocity_filter(i, lp, st, ac, Zm, code, uL, uR, tau_R, tau_L, ws)
         nis = math.nan
         if rc >= 0:
@@ -921,12 +927,14 @@ def stage_accept(i0: int, i1: int, step: int, lp: LoopParams, cs: Constants, st:
 @kernel_nogil
 def stage_measure(i0: int, i1: int, step: int, kk: int, lp: LoopParams, cs: Constants,
                   st: LoopState, ac: Accumulators, eps: Array, feps: Array, Zm: Array,
-                  code: NDArray[np.int64]) -> None:
-    """Zm (N, 6, 16), code (N, 6): every sensor's reading at ``step`` (see _measure_all)."""
+                  code: NDArray[np.int64], rho: Array, rho_given: bool) -> None:
+    """Zm (N, 6, 16), code (N, 6): every sensor's reading at ``step`` (see _measure_all);
+    rho (N, B): a user plant's true ranges when ``rho_given``."""
     ws = _scratch()
     for i in range(i0, i1):
         if st.alive[i]:
-            _measure_all(i, step, kk, lp, cs, st, ac, eps, feps, Zm[i], code[i], ws)
+            _measure_all(i, step, kk, lp, cs, st, ac, eps, feps, Zm[i], code[i], ws, rho,
+                         rho_given)
         else:
             code[i, :] = NOT_DUE
 
