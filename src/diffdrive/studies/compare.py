@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 from diffdrive.scenario import ScenarioError, load_scenario
 from diffdrive.scenario.schema import Scenario
+from diffdrive.studies.distributed import Executor
 from diffdrive.studies.montecarlo import MonteCarlo, run_montecarlo
 
 # The metrics shown side by side (every metric is in each variant's summary.json).
@@ -51,13 +52,15 @@ def build_variants(spec: str, vary: Sequence[str], overrides: Sequence[str]) -> 
 
 
 def run_compare(variants: Sequence[Variant], runs: int, seed: int,
-                progress: Callable[[str], Callable[[int], None] | None] | None = None
+                progress: Callable[[str], Callable[[int, int], None] | None] | None = None,
+                executor: Executor | None = None, chunk: int | None = None
                 ) -> list[tuple[Variant, MonteCarlo]]:
-    """Run every variant on the same derived seeds."""
+    """Run every variant on the same derived seeds (through the chunked runner)."""
     out = []
     for v in variants:
         cb = progress(v.label) if progress is not None else None
-        out.append((v, run_montecarlo(v.scenario, runs, seed, keep=min(runs, 20), progress=cb)))
+        out.append((v, run_montecarlo(v.scenario, runs, seed, keep=min(runs, 20), progress=cb,
+                                      executor=executor, chunk=chunk)))
     return out
 
 

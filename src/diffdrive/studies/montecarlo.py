@@ -2,21 +2,25 @@
 
 Run i uses seed ``derive_seeds(S, N)[i]``, so ``diffdrive run SCENARIO --set seed=<that>``
 reproduces it alone. Metrics are accumulated online for every run. Full trajectories are kept
-for a sample only, so memory stays bounded whatever N is.
+for a sample only, so memory stays bounded whatever N is. The runs go through the chunked
+runner (:mod:`diffdrive.studies.distributed`), in this process or on a Dask cluster, with the
+same per-run results either way; the envelope and NEES/NIS averages are over the head chunk
+(the first ``HEAD_RUNS`` runs).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from diffdrive.analysis.stats import consistency_summary, summarize
 from diffdrive.scenario.schema import Scenario
-from diffdrive.sim.engine import Result, simulate
+from diffdrive.sim.engine import Result
 from diffdrive.sim.noise import derive_seeds
+from diffdrive.studies.distributed import ChunkFailure, Executor, run_members
 
 
 @dataclass
@@ -26,6 +30,7 @@ class MonteCarlo:
     result: Result
     seed: int
     summary: dict[str, Any]
+    failures: list[ChunkFailure] = field(default_factory=list)
 
     def runs_table(self) -> dict[str, Any]:
         """Columns of ``runs.csv``: one row a run."""
@@ -37,15 +42,20 @@ class MonteCarlo:
 
 
 def run_montecarlo(scenario: Scenario, runs: int, seed: int | None = None, keep: int = 50,
-                   progress: Callable[[int], None] | None = None) -> MonteCarlo:
-    """Run ``runs`` members with seeds derived from ``seed`` (default the scenario's)."""
+                   progress: Callable[[int, int], None] | None = None,
+                   executor: Executor | None = None, chunk: int | None = None) -> MonteCarlo:
+    """Run ``runs`` members with seeds derived from ``seed`` (default the scenario's).
+
+    ``progress(done, total)`` counts chunks of ``chunk`` members run on ``executor``.
+    """
     base = scenario.seed if seed is None else seed
     seeds = derive_seeds(base, runs)
-    res = simulate(scenario, seeds=seeds, keep=min(keep, runs), progress=progress,
-                   envelope=True)
+    members = run_members(scenario, seeds, chunk, executor, keep=min(keep, runs), envelope=True,
+                          progress=progress)
+    res = members.as_result()
     summary = summarize(res.metrics, res.status)
     summary["seed"] = base
     summary["scenario"] = scenario.name
     if "consistency" in res.extras:
         summary["consistency"] = consistency_summary(res.extras["consistency"])
-    return MonteCarlo(res, base, summary)
+    return MonteCarlo(res, base, summary, members.failures)

@@ -46,8 +46,9 @@ def write_montecarlo(folder: Path, mc: MonteCarlo, report: bool = True) -> None:
     figs.mkdir()
     plot_spaghetti(r.trajectories, figs / "spaghetti.png",
                    f"{r.scenario.name}: {len(r.kept)} of {r.n} runs", walls=r.extras.get("walls"))
-    plot_envelopes({r.scenario.name: (r.extras["t"], r.extras["envelope"])},
-                   figs / "error_envelope.png")
+    if "envelope" in r.extras:  # absent only when the head chunk failed
+        plot_envelopes({r.scenario.name: (r.extras["t"], r.extras["envelope"])},
+                       figs / "error_envelope.png")
     if "consistency" in r.extras:
         write_consistency_figure(figs / "consistency.png", r.extras["t"], mc.summary,
                                  r.extras["consistency"])

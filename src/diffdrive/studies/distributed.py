@@ -1,0 +1,359 @@
+"""The one chunked batch runner: every study's members go through :func:`run_batches`.
+
+A study is a list of :class:`Batch` es (one scenario, its members' seeds). Each batch is cut
+into chunks of members; a chunk carries its own seeds, so a member's numbers do not depend on
+which chunk, worker or process ran it (docs/architecture.md, "Randomness"), and the gathered
+per-run metrics are bit-identical to a single ``simulate`` call whatever the chunking.
+
+Statistics over steps (the error envelope, the run-averaged NEES/NIS) and the kept
+trajectories cannot be merged across chunks without depending on the chunking, so they come
+from a *head* chunk: runs 0 … H−1 of a batch (H = max(keep, min(runs, HEAD_RUNS))) always run
+as one chunk when a batch asks for them.
+
+Executors run chunks: :class:`InProcess` (this process, the default) or :class:`DaskExecutor`
+(a ``distributed.Client``: ``--workers N`` or ``--cluster tcp://…``). Both retry a failing
+chunk once; a chunk that fails twice is reported by its run indices and its runs are marked
+``"error"``, the rest completes.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from diffdrive.scenario.schema import Scenario
+from diffdrive.sim.engine import Result, simulate
+
+# Runs of a batch's head chunk (envelope, consistency, kept trajectories) when it has that many.
+HEAD_RUNS = 1000
+# Members per chunk when none is given: large enough that the Dask overhead per chunk
+# (a few ms) is small against the chunk's work, small enough to spread and retry.
+DEFAULT_CHUNK = 2000
+# Chunks in flight per worker thread: bounds the client's and the workers' memory.
+INFLIGHT_PER_THREAD = 2
+ERROR = "error"  # status of the runs of a chunk that failed twice
+
+__all__ = ["Batch", "ChunkFailure", "DaskExecutor", "InProcess", "Members", "distributed_executor",
+           "run_batches", "run_members", "MissingExtra"]
+
+
+class MissingExtra(RuntimeError):
+    """An optional dependency is not installed; the message says which extra to install."""
+
+
+def require(module: str, extra: str) -> Any:
+    """Import ``module`` or raise :class:`MissingExtra` with the one-line install hint."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise MissingExtra(f"{module} is not installed: pip install 'diffdrive[{extra}]'"
+                           ) from None
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Members of one scenario: their seeds, and what the head chunk records."""
+
+    scenario: Scenario
+    seeds: Sequence[int]
+    keep: int = 0
+    envelope: bool = False
+
+    @property
+    def head(self) -> int:
+        """Runs of the head chunk (0: no head, every chunk is alike)."""
+        n = len(self.seeds)
+        wants = self.envelope or self.keep > 0 or self.scenario.estimation.enabled
+        return min(n, max(self.keep, HEAD_RUNS)) if wants else 0
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """What a worker needs: the scenario, the chunk's first run index and its seeds."""
+
+    batch: int
+    index: int
+    start: int
+    seeds: tuple[int, ...]
+    keep: int
+    envelope: bool
+    head: bool  # runs 0 … H−1 of a batch that records per-step statistics
+
+    @property
+    def label(self) -> str:
+        return f"chunk {self.index} (runs {self.start}–{self.start + len(self.seeds) - 1})"
+
+
+@dataclass
+class ChunkOut:
+    """A chunk's per-run results, small: metrics, statuses, reasons, stop steps (and the head's
+    whole :class:`Result`)."""
+
+    metrics: dict[str, NDArray[Any]]
+    status: NDArray[np.object_]
+    reasons: list[str]
+    end_step: NDArray[np.int64]
+    head: Result | None = None
+
+
+@dataclass(frozen=True)
+class ChunkFailure:
+    batch: int
+    label: str
+    error: str
+
+    def line(self, names: Sequence[str] | None = None) -> str:
+        where = f"{names[self.batch]}: " if names else ""
+        return f"{where}{self.label} failed twice: {self.error}"
+
+
+def run_chunk(scenario: Scenario, chunk: Chunk, threads: int | None = None) -> ChunkOut:
+    """Simulate one chunk (on a worker or here). ``threads`` caps numba's threads for it."""
+    if threads is not None:
+        import numba
+
+        numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+    res = simulate(scenario, seeds=list(chunk.seeds), keep=chunk.keep, envelope=chunk.envelope)
+    return ChunkOut(res.metrics, res.status, res.reasons, res.end_step,
+                    res if chunk.head else None)
+
+
+@dataclass
+class Members:
+    """A batch's gathered results: per-run metrics of every run, the head's extras."""
+
+    scenario: Scenario
+    seeds: list[int]
+    metrics: dict[str, NDArray[Any]]
+    status: NDArray[np.object_]
+    reasons: list[str]
+    end_step: NDArray[np.int64]
+    head: Result | None
+    failures: list[ChunkFailure] = field(default_factory=list)
+
+    @property
+    def n(self) -> int:
+        return len(self.seeds)
+
+    def as_result(self) -> Result:
+        """A :class:`Result` over every run; trajectories and extras are the head chunk's."""
+        h = self.head
+        return Result(self.scenario, self.seeds, self.metrics, self.status, self.reasons,
+                      h.trajectories if h is not None else {},
+                      h.kept if h is not None else np.zeros(0, np.int64),
+                      extras=dict(h.extras) if h is not None else {}, end_step=self.end_step)
+
+
+# ----------------------------------------------------------------------------------- executors
+
+Task = tuple[Scenario, Chunk]
+Outcome = tuple[int, "ChunkOut | BaseException"]
+
+
+class Executor(Protocol):
+    """Runs chunks and yields (task index, output or the exception of its second failure)."""
+
+    threads: int
+
+    def imap(self, tasks: Sequence[Task]) -> Iterator[Outcome]: ...
+
+
+class InProcess:
+    """Chunks one after the other in this process (numba spreads each over its threads)."""
+
+    threads = 1
+
+    def imap(self, tasks: Sequence[Task]) -> Iterator[Outcome]:
+        for i, (scn, chunk) in enumerate(tasks):
+            try:
+                yield i, run_chunk(scn, chunk)
+            except Exception:  # retried once, as a Dask worker's chunk is
+                try:
+                    yield i, run_chunk(scn, chunk)
+                except Exception as exc:
+                    yield i, exc
+
+
+class DaskExecutor:
+    """Chunks as futures on a ``distributed.Client``, a bounded number in flight.
+
+    A chunk is retried once (``retries=1``); a worker lost mid-chunk has its chunk rescheduled
+    by the scheduler. Leaving the iterator early (Ctrl-C included) cancels every pending future.
+    """
+
+    def __init__(self, client: Any) -> None:
+        self.client = client
+        info = client.scheduler_info()
+        self.threads = max(1, sum(w.get("nthreads", 1) for w in info["workers"].values()))
+
+    def imap(self, tasks: Sequence[Task]) -> Iterator[Outcome]:
+        from distributed import as_completed
+
+        scenarios: dict[int, Any] = {}
+        pending = list(range(len(tasks)))[::-1]
+        index: dict[Any, int] = {}
+        window = INFLIGHT_PER_THREAD * self.threads
+
+        def submit(ac: Any) -> None:
+            i = pending.pop()
+            scn, chunk = tasks[i]
+            key = id(scn)
+            if key not in scenarios:  # one copy of each scenario on the cluster
+                scenarios[key] = self.client.scatter(scn, broadcast=False, hash=False)
+            fut = self.client.submit(run_chunk, scenarios[key], chunk, 1, retries=1,
+                                     pure=False, key=f"diffdrive-{chunk.batch}-{chunk.index}-"
+                                                     f"{os.getpid()}-{id(tasks)}")
+            index[fut.key] = i
+            ac.add(fut)
+
+        ac = as_completed()
+        live: list[Any] = []
+        try:
+            while pending and len(ac.futures) < window:
+                submit(ac)
+            for fut in ac:
+                i = index.pop(fut.key)
+                if fut.status == "finished":
+                    out: ChunkOut | BaseException = fut.result()
+                else:
+                    exc = fut.exception()
+                    out = exc if isinstance(exc, BaseException) else RuntimeError(str(exc))
+                fut.release()
+                if pending:
+                    submit(ac)
+                yield i, out
+        finally:
+            live = list(ac.futures)
+            if live:
+                self.client.cancel(live)
+
+
+@contextmanager
+def distributed_executor(workers: int | None = None, cluster: str | None = None
+                         ) -> Iterator[InProcess | DaskExecutor]:
+    """The executor of ``--workers N`` (a LocalCluster) / ``--cluster ADDRESS``, or in-process.
+
+    A LocalCluster's workers are processes with one thread each (numba then runs one thread
+    per chunk), started here and shut down on the way out.
+    """
+    if workers is None and cluster is None:
+        yield InProcess()
+        return
+    distributed = require("distributed", "dask")
+    if cluster is not None:
+        with distributed.Client(cluster, timeout="20s") as client:
+            yield DaskExecutor(client)
+        return
+    with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                  dashboard_address=":0") as lc, \
+            distributed.Client(lc) as client:
+        yield DaskExecutor(client)
+
+
+# -------------------------------------------------------------------------------------- runner
+
+def _chunks(b: int, batch: Batch, size: int) -> list[Chunk]:
+    seeds = [int(s) for s in batch.seeds]
+    head = batch.head
+    bounds = ([0, head] if head else [0]) + list(range(head + size if head else size,
+                                                       len(seeds), size)) + [len(seeds)]
+    bounds = sorted(set(bounds))
+    out = []
+    for j, (a, z) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
+        is_head = head > 0 and a == 0
+        out.append(Chunk(b, j, a, tuple(seeds[a:z]), batch.keep if is_head else 0,
+                         batch.envelope and is_head, is_head))
+    return out
+
+
+def run_batches(batches: Sequence[Batch], executor: Executor | None = None,
+                chunk: int | None = None, progress: Callable[[int, int], None] | None = None,
+                on_batch: Callable[[int, Members], None] | None = None) -> list[Members]:
+    """Run every batch's members in chunks of ``chunk`` on ``executor``.
+
+    ``progress(done, total)`` counts chunks. ``on_batch(b, members)`` is called as soon as
+    batch b is complete (in completion order), so a caller can reduce and drop it: the returned
+    list then holds only what the caller did not drop (pass ``on_batch`` to keep memory to the
+    batches in flight).
+    """
+    ex = executor if executor is not None else InProcess()
+    size = max(1, int(chunk) if chunk else DEFAULT_CHUNK)
+    tasks: list[Task] = []
+    left: list[int] = []
+    for b, batch in enumerate(batches):
+        cs = _chunks(b, batch, size) if len(batch.seeds) else []
+        tasks += [(batch.scenario, c) for c in cs]
+        left.append(len(cs))
+    gathered: list[dict[int, ChunkOut | BaseException]] = [{} for _ in batches]
+    out: list[Members | None] = [None] * len(batches)
+    for b, batch in enumerate(batches):
+        if not left[b]:
+            out[b] = _assemble(batch, tasks, b, {})
+    done = 0
+    if progress is not None:
+        progress(0, len(tasks))
+    for i, res in ex.imap(tasks):
+        b = tasks[i][1].batch
+        gathered[b][i] = res
+        done += 1
+        if progress is not None:
+            progress(done, len(tasks))
+        if len(gathered[b]) == left[b]:
+            members = _assemble(batches[b], tasks, b, gathered[b])
+            gathered[b] = {}
+            if on_batch is not None:
+                on_batch(b, members)
+            else:
+                out[b] = members
+    return [m for m in out if m is not None] if on_batch is not None else out  # type: ignore[return-value]
+
+
+def run_members(scenario: Scenario, seeds: Sequence[int], chunk: int | None = None,
+                executor: Executor | None = None, keep: int = 0, envelope: bool = False,
+                progress: Callable[[int, int], None] | None = None) -> Members:
+    """One batch through :func:`run_batches`."""
+    return run_batches([Batch(scenario, seeds, keep, envelope)], executor, chunk,
+                       progress)[0]
+
+
+def _assemble(batch: Batch, tasks: Sequence[Task], b: int,
+              parts: dict[int, ChunkOut | BaseException]) -> Members:
+    """Per-run arrays in run order from the chunks' outputs; a failed chunk's runs are NaN
+    with status ``"error"``."""
+    n = len(batch.seeds)
+    good = [(tasks[i][1], p) for i, p in parts.items() if isinstance(p, ChunkOut)]
+    failures = [ChunkFailure(b, tasks[i][1].label, f"{type(p).__name__}: {p}".splitlines()[0])
+                for i, p in sorted(parts.items()) if not isinstance(p, ChunkOut)]
+    metrics: dict[str, NDArray[Any]] = {}
+    if good:
+        for k, v in good[0][1].metrics.items():
+            dt = v.dtype if not failures else np.result_type(v.dtype, np.float64)
+            metrics[k] = np.full(n, np.nan, dt) if dt.kind == "f" else np.zeros(n, dt)
+    status = np.full(n, ERROR, dtype=object)
+    reasons = [""] * n
+    end = np.full(n, -1, np.int64)
+    head = None
+    for c, p in good:
+        sl = slice(c.start, c.start + len(c.seeds))
+        for k, v in p.metrics.items():
+            metrics[k][sl] = v
+        status[sl] = p.status
+        reasons[sl] = p.reasons
+        end[sl] = p.end_step
+        if p.head is not None:
+            head = p.head
+    for i, p in parts.items():
+        if not isinstance(p, ChunkOut):
+            c = tasks[i][1]
+            for j in range(c.start, c.start + len(c.seeds)):
+                reasons[j] = f"{c.label} failed twice"
+    return Members(batch.scenario, [int(s) for s in batch.seeds], metrics, status, reasons, end,
+                   head, failures)
