@@ -9,17 +9,20 @@ from __future__ import annotations
 import argparse
 import inspect
 import json
+import re
 import sys
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, NoReturn
 
+from diffdrive._extras import MissingExtra
 from diffdrive.scenario import ScenarioError, load_scenario, preset_names, theory_warnings
 from diffdrive.sim.budget import BudgetError, Work, work_for
 from diffdrive.sim.budget import check as check_budget
-from diffdrive.sim.output import OutputExistsError
+from diffdrive.sim.output import OutputExistsError, release_claim
 from diffdrive.studies.registry import STUDIES
 
 
@@ -51,6 +54,16 @@ def _budget_arg(p: argparse.ArgumentParser) -> None:
                         "(available memory, one day)")
 
 
+def _dask_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("distributed (Dask; pip install 'diffdrive[dask]')")
+    g.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="run chunks on a local Dask cluster of N worker processes")
+    g.add_argument("--cluster", default=None, metavar="tcp://HOST:PORT",
+                   help="run chunks on an existing Dask scheduler")
+    g.add_argument("--chunk", type=int, default=None, metavar="M",
+                   help="runs per chunk (default 2000); results do not depend on it")
+
+
 def _scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="a preset name (see `diffdrive presets`) or a TOML file")
     p.add_argument("--set", dest="overrides", action="append", default=[],
@@ -75,6 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="base seed (default the scenario's)")
     p.add_argument("--keep", type=int, default=50, help="runs whose trajectories are kept")
     _budget_arg(p)
+    _dask_args(p)
 
     p = sub.add_parser("compare", help="run variants of a scenario on the same seeds")
     _scenario_args(p)
@@ -84,6 +98,44 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=20, help="runs per variant (default 20)")
     p.add_argument("--seed", type=int, default=None, help="base seed (default the scenario's)")
     _budget_arg(p)
+    _dask_args(p)
+
+    p = sub.add_parser("sweep", help="a grid of settings, R runs per point on the same seeds")
+    _scenario_args(p)
+    _common(p)
+    p.add_argument("--grid", action="append", required=True, metavar="KEY=SPEC",
+                   help="a swept key: key=a:b:n (linear), key=a..b:n:log, key=v1,v2,...; "
+                        "an element of a list as key[i], e.g. robot.initial_pose[1]=3:0:7")
+    p.add_argument("--runs", type=int, default=20, help="runs per point (default 20)")
+    p.add_argument("--seed", type=int, default=None, help="base seed (default the scenario's)")
+    p.add_argument("--metric", default="final_position_error_m",
+                   help="the metric summarised per point (default final_position_error_m)")
+    p.add_argument("--stat", default="p95", help="its statistic: mean, std, p5, p50, p95, max")
+    p.add_argument("--format", choices=("csv", "parquet"), default="csv",
+                   help="runs.csv (default) or runs.parquet: a row per run")
+    _budget_arg(p)
+    _dask_args(p)
+
+    p = sub.add_parser("tune", help="tune gains with Optuna against an objective")
+    _scenario_args(p)
+    _common(p)
+    p.add_argument("--param", action="append", required=True, metavar="KEY=LO..HI[:log]",
+                   help="a tuned key and its range, e.g. controller.C2=0.5..20:log")
+    p.add_argument("--objective", default="p95:final_position_error_m",
+                   help="STAT:METRIC terms with numbers and + - * /, e.g. "
+                        "'p95:final_position_error_m + 0.01*max:max_abs_torque'")
+    p.add_argument("--trials", type=int, default=60, help="trials in all (default 60); "
+                   "those already in --storage count")
+    p.add_argument("--runs", type=int, default=20, help="runs per trial (default 20)")
+    p.add_argument("--holdout", type=int, default=None,
+                   help="held-out runs for the final check (default --runs)")
+    p.add_argument("--seed", type=int, default=None, help="base seed (default the scenario's)")
+    p.add_argument("--sampler", default="tpe", help="tpe (default) or cmaes")
+    p.add_argument("--storage", type=Path, default=None,
+                   help="the study's SQLite file (default results/<scenario>-tune.db); "
+                        "run again with the same file to resume")
+    _budget_arg(p)
+    _dask_args(p)
 
     p = sub.add_parser("study", help="the papers' studies: speed-jump, paper, pset-trials")
     p.add_argument("name", choices=sorted(STUDIES), help="which study")
@@ -94,6 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--animate", action="store_true",
                    help="pset-trials: animation.gif of trial 5 with walls and beams")
     _budget_arg(p)
+    _dask_args(p)
 
     p = sub.add_parser("demo", help="the paper, speed-jump and pset-trials studies, one report")
     _common(p)
@@ -139,9 +192,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     rows = scn.steps + 1
     check_budget([work_for(scn, 1, decimate=_run_decimation(rows))], not args.no_budget)
     _warn_theory(scn)
-    out = args.out or default_out(scn.name)
-    if out.exists() and not args.overwrite:
-        raise OutputExistsError(str(out))
+    out = _prepare_out(args, scn.name)
     with atomic_output(out, overwrite=args.overwrite) as tmp:
         stream = tmp / "trajectory.csv" if rows > STREAM_ROWS else None
         decimate = _run_decimation(rows)
@@ -210,10 +261,56 @@ def _non_negative(name: str, value: int | None) -> None:
 
 
 def _prepare_out(args: argparse.Namespace, name: str) -> Path:
-    out: Path = args.out or default_out(name)
-    if out.exists() and not args.overwrite:
-        raise OutputExistsError(str(out))
-    return out
+    """Claim the results folder before any work: a default name gets a free suffix, an --out
+    that exists or another run is writing is refused (unless --overwrite)."""
+    from diffdrive.sim.output import claim_output
+
+    if args.out is None:
+        return claim_output(default_out(name), unique=True)
+    return claim_output(args.out, overwrite=args.overwrite)
+
+
+_CLUSTER = re.compile(r"^(tcp|tls|ucx|inproc)://\S+$")
+
+
+def _check_dask(args: argparse.Namespace) -> None:
+    if args.workers is not None:
+        _positive("workers", args.workers)
+    if args.chunk is not None:
+        _positive("chunk", args.chunk)
+    if args.cluster is not None and not _CLUSTER.match(args.cluster):
+        raise UsageError(f"--cluster {args.cluster!r}: expected a scheduler address such as "
+                         "tcp://HOST:8786")
+    if args.cluster is not None and args.workers is not None:
+        raise UsageError("--workers and --cluster: expected one of them, not both")
+
+
+@contextmanager
+def _executor(args: argparse.Namespace) -> Iterator[Any]:
+    """The chunks' executor for --workers / --cluster (in-process without either)."""
+    from diffdrive.studies.distributed import distributed_executor
+
+    try:
+        ctx = distributed_executor(args.workers, args.cluster)
+        ex = ctx.__enter__()
+    except OSError as exc:  # includes the scheduler's connection timeout
+        raise UsageError(f"--cluster {args.cluster}: cannot reach the scheduler ({exc})"
+                         ) from None
+    try:
+        yield ex
+    except BaseException:
+        if not ctx.__exit__(*sys.exc_info()):
+            raise
+    else:
+        ctx.__exit__(None, None, None)
+
+
+def _report_failures(failures: Sequence[Any], names: Sequence[str] | None = None) -> int:
+    """One line per chunk that failed twice; exit code 1 if any (the results are written)."""
+    for f in failures:
+        print(f"diffdrive: error: {f.line(names)}; its runs have status 'error'",
+              file=sys.stderr)
+    return 1 if failures else 0
 
 
 def _finish(args: argparse.Namespace, out: Path, doc: dict[str, Any], text: str) -> None:
@@ -226,24 +323,26 @@ def _finish(args: argparse.Namespace, out: Path, doc: dict[str, Any], text: str)
 
 def cmd_montecarlo(args: argparse.Namespace) -> int:
     from diffdrive.sim.output import atomic_output
-    from diffdrive.sim.progress import progress_bar
+    from diffdrive.sim.progress import chunk_bar
     from diffdrive.studies.montecarlo import run_montecarlo
     from diffdrive.studies.outputs import montecarlo_text, write_montecarlo
 
     _positive("runs", args.runs)
     _non_negative("keep", args.keep)
     _non_negative("seed", args.seed)
+    _check_dask(args)
     scn = load_scenario(args.scenario, args.overrides)
     check_budget([work_for(scn, args.runs, keep=min(args.keep, args.runs))], not args.no_budget)
     _warn_theory(scn)
     out = _prepare_out(args, f"{scn.name}-mc")
-    with progress_bar(scn.steps + 1, f"montecarlo {scn.name} x{args.runs}",
-                      disable=args.quiet) as bar:
-        mc = run_montecarlo(scn, args.runs, args.seed, keep=args.keep, progress=bar)
+    with _executor(args) as ex, chunk_bar(f"montecarlo {scn.name} x{args.runs}",
+                                          disable=args.quiet) as bar:
+        mc = run_montecarlo(scn, args.runs, args.seed, keep=args.keep, progress=bar,
+                            executor=ex, chunk=args.chunk)
     with atomic_output(out, overwrite=args.overwrite) as tmp:
         write_montecarlo(tmp, mc)
     _finish(args, out, {"summary": mc.summary}, montecarlo_text(mc))
-    return 0
+    return _report_failures(mc.failures)
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
@@ -254,6 +353,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
     _positive("runs", args.runs)
     _non_negative("seed", args.seed)
+    _check_dask(args)
     variants = build_variants(args.scenario, args.vary, args.overrides)
     check_budget([work_for(v.scenario, args.runs, keep=min(args.runs, 20)) for v in variants],
                  not args.no_budget)
@@ -262,19 +362,107 @@ def cmd_compare(args: argparse.Namespace) -> int:
     base = variants[0].scenario
     seed = base.seed if args.seed is None else args.seed
     out = _prepare_out(args, f"{base.name}-compare")
-    total = (base.steps + 1) * len(variants)
-    with progress_bar(total, f"compare {base.name}", disable=args.quiet) as bar:
+    with progress_bar(len(variants), f"compare {base.name}", disable=args.quiet,
+                      unit="variant") as bar, _executor(args) as ex:
         done = [0]
 
         def per_variant(label: str) -> Any:
-            offset = done[0]
-            done[0] += base.steps + 1
-            return lambda k: bar(offset + k)
+            done[0] += 1
+            n = done[0]
 
-        results = run_compare(variants, args.runs, seed, progress=per_variant)
+            def chunks(k: int, total: int) -> None:
+                if k == total:
+                    bar(n)
+            return chunks
+
+        results = run_compare(variants, args.runs, seed, progress=per_variant, executor=ex,
+                              chunk=args.chunk)
     with atomic_output(out, overwrite=args.overwrite) as tmp:
         doc = write_compare(tmp, results, args.scenario)
     _finish(args, out, doc, compare_text(results))
+    return _report_failures([f for _, mc in results for f in mc.failures],
+                            [v.label for v, _ in results])
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from diffdrive.sim.output import atomic_output
+    from diffdrive.sim.progress import chunk_bar
+    from diffdrive.studies.objective import STATS, metric_names
+    from diffdrive.studies.sweep import build_points, parse_grid, run_sweep
+    from diffdrive.studies.sweep_outputs import sweep_text, write_sweep
+
+    _positive("runs", args.runs)
+    _non_negative("seed", args.seed)
+    _check_dask(args)
+    if args.stat not in STATS:
+        raise UsageError(f"--stat {args.stat!r}: expected one of {', '.join(STATS)}")
+    if args.format == "parquet":
+        from diffdrive._extras import require
+
+        require("pyarrow", "parquet")
+    axes = [parse_grid(g) for g in args.grid]
+    points = build_points(args.scenario, axes, args.overrides)
+    scn = points[0].scenario
+    names = metric_names(scn)
+    if args.metric not in names:
+        raise UsageError(f"--metric {args.metric!r}: expected one of {', '.join(names)}")
+    check_budget([work_for(scn, args.runs * len(points), keep=0)], not args.no_budget)
+    out = _prepare_out(args, f"{scn.name}-sweep")
+    with atomic_output(out, overwrite=args.overwrite) as tmp:
+        with _executor(args) as ex, chunk_bar(f"sweep {scn.name}: {len(points)} points",
+                                              disable=args.quiet) as bar:
+            sw = run_sweep(args.scenario, axes, args.overrides, args.runs, args.seed,
+                           args.metric, args.stat, tmp / f"runs.{args.format}", ex, args.chunk,
+                           bar, points)
+        doc = write_sweep(tmp, sw)
+    _finish(args, out, doc, sweep_text(sw))
+    return _report_failures(sw.failures, [", ".join(f"{a.key}={v}" for a, v in
+                                                    zip(axes, p.values, strict=True))
+                                          for p in points])
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    from diffdrive.sim.output import atomic_output
+    from diffdrive.sim.progress import chunk_bar
+    from diffdrive.studies.objective import Objective, metric_names
+    from diffdrive.studies.tune import SAMPLERS, parse_param, run_tune
+    from diffdrive.studies.tune_outputs import tune_text, write_tune
+
+    _positive("runs", args.runs)
+    _positive("trials", args.trials)
+    _non_negative("holdout", args.holdout)
+    _non_negative("seed", args.seed)
+    _check_dask(args)
+    if args.sampler not in SAMPLERS:
+        raise UsageError(f"--sampler {args.sampler!r}: expected one of {', '.join(SAMPLERS)}")
+    from diffdrive._extras import require
+
+    require("optuna", "tune")
+    params = [parse_param(p) for p in args.param]
+    if len({p.key for p in params}) != len(params):
+        raise UsageError("--param: a key is given twice")
+    scn = load_scenario(args.scenario, args.overrides)
+    for p in params:  # every key must exist: a trial at the range's middle validates
+        load_scenario(args.scenario, [*args.overrides, f"{p.key}={(p.lo + p.hi) / 2!r}"])
+    names = metric_names(scn)
+    try:
+        Objective.parse(args.objective, dict.fromkeys(names))
+    except ValueError as exc:
+        raise UsageError(f"--objective {exc}") from None
+    holdout = args.runs if args.holdout is None else args.holdout
+    check_budget([work_for(scn, args.runs * args.trials + 2 * holdout + args.runs, keep=0)],
+                 not args.no_budget)
+    storage = args.storage or Path("results") / f"{scn.name}-tune.db"
+    storage.parent.mkdir(parents=True, exist_ok=True)
+    out = _prepare_out(args, f"{scn.name}-tune")
+    with _executor(args) as ex, chunk_bar(f"tune {scn.name}", disable=args.quiet) as bar:
+        tn = run_tune(args.scenario, params, args.objective, args.trials, args.runs, storage,
+                      args.overrides, args.seed, args.sampler, holdout, ex, args.chunk, bar,
+                      names)
+    with atomic_output(out, overwrite=args.overwrite) as tmp:
+        doc = write_tune(tmp, tn)
+    _finish(args, out, {**doc, "storage": str(storage)},
+            tune_text(tn) + f"study: {storage.resolve()} (run again to resume or extend)")
     return 0
 
 
@@ -310,12 +498,15 @@ def cmd_study(args: argparse.Namespace) -> int:
 
     if args.runs is not None:
         _positive("runs", args.runs)
+    _check_dask(args)
     study = STUDIES[args.name]
     out = _prepare_out(args, args.name)
     prepared = study.prepare(args)
     check_budget(_study_work(args.name, args, prepared), not args.no_budget)
     with progress_bar(2, f"study {args.name}", disable=args.quiet, unit="stage") as bar:
-        result = study.run(prepared, args)
+        with _executor(args) as ex:
+            args.executor = ex  # the paper study's Monte Carlo batches run on it
+            result = study.run(prepared, args)
         bar(1)
         with atomic_output(out, overwrite=args.overwrite) as tmp:
             doc = study.write(tmp, result)
@@ -385,6 +576,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 COMMANDS = {"run": cmd_run, "demo": cmd_demo, "report": cmd_report,
             "montecarlo": cmd_montecarlo, "compare": cmd_compare, "study": cmd_study,
+            "sweep": cmd_sweep, "tune": cmd_tune,
             "presets": cmd_presets, "show": cmd_show}
 
 
@@ -402,12 +594,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"diffdrive: refused: {exc}", file=sys.stderr)
         return 2
     except OutputExistsError as exc:
-        print(f"diffdrive: error: {exc}: the output folder exists; pass --overwrite to replace "
-              "it", file=sys.stderr)
+        what = "is in use by another run" if "in use" in str(exc) else "exists"
+        where = str(exc).split(": in use")[0]
+        print(f"diffdrive: error: {where}: the output folder {what}; pass --overwrite to "
+              "replace it", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("diffdrive: interrupted; no results were written", file=sys.stderr)
         return 130
+    except MissingExtra as exc:
+        print(f"diffdrive: error: {exc}", file=sys.stderr)
+        return 2
     except MemoryError:  # past the budget with --no-budget, or a machine busy elsewhere
         print("diffdrive: error: out of memory; no results were written", file=sys.stderr)
         return 1
@@ -415,6 +612,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"diffdrive: error: {exc.strerror or exc}: {exc.filename or ''}".rstrip(": "),
               file=sys.stderr)
         return 1
+    finally:
+        release_claim()  # a run that stopped before writing gives its folder's name back
 
 
 if __name__ == "__main__":

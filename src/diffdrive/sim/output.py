@@ -11,7 +11,9 @@ import json
 import math
 import os
 import shutil
+import socket
 import tempfile
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -44,13 +46,18 @@ def write_json(path: Path, data: Any) -> None:
 
 def write_csv(path: Path, columns: dict[str, NDArray[Any]]) -> None:
     """One column per key; floats written with repr precision so they round-trip exactly."""
-    names = list(columns)
-    cols = [np.asarray(columns[n]) for n in names]
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(names)
-        for row in zip(*cols, strict=True):
-            w.writerow([_cell(v) for v in row])
+        w.writerow(list(columns))
+        write_csv_rows(w, columns)
+
+
+def write_csv_rows(writer: Any, columns: dict[str, NDArray[Any]]) -> None:
+    """The rows of ``columns`` (no header) to a ``csv.writer``, as :func:`write_csv` writes them;
+    for files written a block of rows at a time."""
+    cols = [np.asarray(c) for c in columns.values()]
+    for row in zip(*cols, strict=True):
+        writer.writerow([_cell(v) for v in row])
 
 
 def _cell(v: Any) -> Any:
@@ -60,6 +67,88 @@ def _cell(v: Any) -> Any:
     return v
 
 
+# Folders this process has claimed (see claim_output), released when their results are in place.
+_CLAIMS: dict[Path, Path] = {}
+
+
+def _lock_path(out: Path) -> Path:
+    return out.parent / f".{out.name}.claim"
+
+
+def _stale(lock: Path) -> bool:
+    """A claim left by a process of this host that no longer runs (killed, not cleaned up)."""
+    try:
+        host, pid = lock.read_text().split()
+        if host != socket.gethostname():
+            return False
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except (OSError, ValueError):
+        return False
+    return False
+
+
+def claim_output(out: Path, overwrite: bool = False, unique: bool = False,
+                 wait: bool = False) -> Path:
+    """Reserve the results folder ``out`` for this process, atomically, before any work.
+
+    The claim is a lock file ``.<name>.claim`` beside ``out``, created with O_EXCL, so of two
+    runs started at once exactly one gets a name. ``unique`` (default folder names) tries
+    ``out``, ``out-2``, ``out-3``, … and returns the first free one; otherwise a folder that
+    exists (unless ``overwrite``) or is claimed by a live run raises :class:`OutputExistsError`.
+    With ``overwrite``, a folder another run holds is not an error: this run goes ahead
+    unclaimed, and :func:`atomic_output` waits for the claim (``wait``) only to rename its
+    complete results into place, after the other run's.
+    """
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for i in range(1, 10_000):
+        cand = out if i == 1 else out.with_name(f"{out.name}-{i}")
+        if cand.exists() and not overwrite:
+            if unique:
+                continue
+            raise OutputExistsError(str(cand))
+        lock = _lock_path(cand)
+        while True:
+            try:
+                fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                if _stale(lock):
+                    lock.unlink(missing_ok=True)
+                    continue
+                if wait:
+                    time.sleep(0.1)
+                    continue
+                fd = -1
+            break
+        if fd < 0:
+            if unique:
+                continue
+            if overwrite:
+                return cand
+            raise OutputExistsError(f"{cand}: in use by another run")
+        with os.fdopen(fd, "w") as fh:
+            fh.write(f"{socket.gethostname()} {os.getpid()}\n")
+        if cand.exists() and not overwrite:  # finished by another run since the first check
+            lock.unlink(missing_ok=True)
+            if unique:
+                continue
+            raise OutputExistsError(str(cand))
+        _CLAIMS[cand.resolve()] = lock
+        return cand
+    raise OutputExistsError(f"{out}: no free name")
+
+
+def release_claim(out: Path | None = None) -> None:
+    """Drop this process's claim on ``out`` (every claim when None)."""
+    keys = list(_CLAIMS) if out is None else [Path(out).resolve()]
+    for k in keys:
+        lock = _CLAIMS.pop(k, None)
+        if lock is not None:
+            lock.unlink(missing_ok=True)
+
+
 @contextmanager
 def atomic_output(out: Path, overwrite: bool = False) -> Iterator[Path]:
     """Yield a temporary folder beside ``out``; on success it replaces ``out`` in one rename.
@@ -67,15 +156,16 @@ def atomic_output(out: Path, overwrite: bool = False) -> Iterator[Path]:
     On any exception (Ctrl-C included) the temporary folder is removed and ``out`` is untouched.
     """
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise OutputExistsError(str(out))
-    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.resolve() not in _CLAIMS:
+        claim_output(out, overwrite)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     umask = os.umask(0)
     os.umask(umask)
     os.chmod(tmp, 0o777 & ~umask)  # mkdtemp's 0700 would outlive the rename
     try:
         yield tmp
+        if out.resolve() not in _CLAIMS:  # --overwrite of a folder another run held
+            claim_output(out, overwrite=True, wait=True)
         if out.exists():
             old = out.with_name(f".{out.name}.old-{os.getpid()}")
             os.replace(out, old)
@@ -86,6 +176,8 @@ def atomic_output(out: Path, overwrite: bool = False) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    finally:
+        release_claim(out)
 
 
 def write_run(folder: Path, metrics: dict[str, Any],

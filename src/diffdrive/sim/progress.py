@@ -25,3 +25,22 @@ def progress_bar(total: int, desc: str, disable: bool = False,
         yield update
     finally:
         bar.close()
+
+
+@contextmanager
+def chunk_bar(desc: str, disable: bool = False) -> Iterator[Callable[[int, int], None]]:
+    """Yield ``update(done, total)`` for a job counted in chunks (total known once it starts)."""
+    bar: tqdm | None = None
+
+    def update(done: int, total: int) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = tqdm(total=total, desc=desc, disable=disable, mininterval=0.5, delay=1.0,
+                       leave=False, unit="chunk")
+        bar.update(done - bar.n)
+
+    try:
+        yield update
+    finally:
+        if bar is not None:
+            bar.close()

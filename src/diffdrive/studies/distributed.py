@@ -27,6 +27,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from diffdrive._extras import MissingExtra, require
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sim.engine import Result, simulate
 
@@ -43,21 +44,6 @@ __all__ = ["Batch", "ChunkFailure", "DaskExecutor", "InProcess", "Members", "dis
            "run_batches", "run_members", "MissingExtra"]
 
 
-class MissingExtra(RuntimeError):
-    """An optional dependency is not installed; the message says which extra to install."""
-
-
-def require(module: str, extra: str) -> Any:
-    """Import ``module`` or raise :class:`MissingExtra` with the one-line install hint."""
-    import importlib
-
-    try:
-        return importlib.import_module(module)
-    except ImportError:
-        raise MissingExtra(f"{module} is not installed: pip install 'diffdrive[{extra}]'"
-                           ) from None
-
-
 @dataclass(frozen=True)
 class Batch:
     """Members of one scenario: their seeds, and what the head chunk records."""
@@ -71,7 +57,7 @@ class Batch:
     def head(self) -> int:
         """Runs of the head chunk (0: no head, every chunk is alike)."""
         n = len(self.seeds)
-        wants = self.envelope or self.keep > 0 or self.scenario.estimation.enabled
+        wants = self.envelope or self.keep > 0
         return min(n, max(self.keep, HEAD_RUNS)) if wants else 0
 
 
@@ -120,7 +106,7 @@ def run_chunk(scenario: Scenario, chunk: Chunk, threads: int | None = None) -> C
     if threads is not None:
         import numba
 
-        numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+        numba.set_num_threads(max(1, min(threads, numba.get_num_threads())))
     res = simulate(scenario, seeds=list(chunk.seeds), keep=chunk.keep, envelope=chunk.envelope)
     return ChunkOut(res.metrics, res.status, res.reasons, res.end_step,
                     res if chunk.head else None)
@@ -350,8 +336,8 @@ def _assemble(batch: Batch, tasks: Sequence[Task], b: int,
         end[sl] = p.end_step
         if p.head is not None:
             head = p.head
-    for i, p in parts.items():
-        if not isinstance(p, ChunkOut):
+    for i, q in parts.items():
+        if not isinstance(q, ChunkOut):
             c = tasks[i][1]
             for j in range(c.start, c.start + len(c.seeds)):
                 reasons[j] = f"{c.label} failed twice"

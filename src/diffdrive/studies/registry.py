@@ -140,7 +140,9 @@ class PaperStudy:
         from diffdrive.studies.compare import run_compare
 
         runs = args.runs or 20
-        return {spec: run_compare(variants, runs, variants[0].scenario.seed)
+        return {spec: run_compare(variants, runs, variants[0].scenario.seed,
+                                  executor=getattr(args, "executor", None),
+                                  chunk=getattr(args, "chunk", None))
                 for spec, variants in prepared.items()}
 
     def rows(self, result: Any) -> tuple[list[str], list[list[object]]]:

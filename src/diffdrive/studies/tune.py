@@ -1,0 +1,251 @@
+"""Gain tuning with Optuna: TPE or CMA-ES, the study in SQLite, so it resumes and can be shared.
+
+A trial sets the tuned keys, runs R members on the tuning seeds (``derive_seeds(seed, R)``,
+the same for every trial: common random numbers) through the chunked runner, and scores them
+with an :class:`~diffdrive.studies.objective.Objective`. A trial in which any run fails
+(diverges, leaves the arena) is pruned unless the objective prices failures itself with
+``failed``. The best gains are then checked on held-out seeds (runs R … R + H − 1 of the same
+derived stream, never seen while tuning) against the scenario's own gains.
+
+The study lives in one SQLite file. Started again with the same file and setup, ``tune`` counts
+the trials already finished there and runs only the rest (a trial killed mid-way is left
+``RUNNING``, then failed by Optuna's heartbeat, and does not count). Several processes given the
+same file share the study.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from diffdrive._extras import require
+from diffdrive.scenario import ScenarioError, load_scenario
+from diffdrive.scenario.schema import Scenario
+from diffdrive.sim.noise import derive_seeds
+from diffdrive.studies.distributed import Executor, run_members
+from diffdrive.studies.objective import Objective, failed_share
+
+STUDY_NAME = "diffdrive-tune"
+SAMPLERS = ("tpe", "cmaes")
+HEARTBEAT_S = 30  # a trial whose process stopped beating this long ago twice is failed
+_NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+_PARAM = re.compile(rf"^([A-Za-z_][\w.]*)=({_NUM})\.\.({_NUM})(:log)?$")
+
+ObjectiveFn = Callable[[Mapping[str, NDArray[Any]], NDArray[Any]], float]
+
+
+@dataclass(frozen=True)
+class Param:
+    key: str
+    lo: float
+    hi: float
+    log: bool = False
+
+
+def parse_param(item: str) -> Param:
+    """``controller.C2=0.5..20:log`` → Param("controller.C2", 0.5, 20.0, log=True)."""
+    m = _PARAM.match(item.strip())
+    if not m:
+        raise ScenarioError(f"--param {item!r}: expected key=lo..hi or key=lo..hi:log")
+    p = Param(m.group(1), float(m.group(2)), float(m.group(3)), bool(m.group(4)))
+    if not p.lo < p.hi or (p.log and p.lo <= 0):
+        raise ScenarioError(f"--param {item!r}: expected lo < hi" + (" and lo > 0 for :log"
+                                                                     if p.log else ""))
+    return p
+
+
+@dataclass
+class Tune:
+    """A finished tuning: the study's trials, the best gains, the held-out check."""
+
+    spec: str
+    params: list[Param]
+    objective: str
+    trials: list[dict[str, Any]]
+    best: dict[str, float]
+    best_value: float
+    baseline: dict[str, float]           # the scenario's own gains: tuning and held-out value
+    held_out: dict[str, float]           # the best gains on the held-out seeds (and tuning)
+    importances: dict[str, float]
+    best_scenario: Scenario
+    ran: int                             # trials run by this call (the rest were resumed)
+    terms: list[str] = field(default_factory=list)
+    runs: int = 0
+    holdout_runs: int = 0
+    seed: int = 0
+    sampler: str = "tpe"
+
+
+def _setup(spec: str, overrides: Sequence[str], params: Sequence[Param], objective: str,
+           runs: int, seed: int, sampler: str) -> dict[str, Any]:
+    return {"scenario": spec, "overrides": list(overrides),
+            "params": [[p.key, p.lo, p.hi, p.log] for p in params], "objective": objective,
+            "runs": runs, "seed": seed, "sampler": sampler}
+
+
+def open_study(storage: Path, setup: dict[str, Any], seed: int, sampler: str) -> Any:
+    """Create or load the study in ``storage``; refuse one set up differently."""
+    optuna = require("optuna", "tune")
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    url = f"sqlite:///{Path(storage).resolve()}"
+    rdb = optuna.storages.RDBStorage(url, heartbeat_interval=HEARTBEAT_S,
+                                     grace_period=2 * HEARTBEAT_S)
+    smp = (optuna.samplers.CmaEsSampler(seed=seed, warn_independent_sampling=False)
+           if sampler == "cmaes" else optuna.samplers.TPESampler(seed=seed))
+    study = optuna.create_study(storage=rdb, study_name=STUDY_NAME, direction="minimize",
+                                sampler=smp, load_if_exists=True)
+    old = study.user_attrs.get("setup")
+    if old is None:
+        study.set_user_attr("setup", setup)
+    elif old != setup:
+        diff = [k for k in setup if old.get(k) != setup[k]]
+        raise ScenarioError(f"--storage {storage}: holds a study set up differently "
+                            f"({', '.join(diff)} differ); give another file to start afresh")
+    optuna.storages.fail_stale_trials(study)
+    return study
+
+
+def _finished(study: Any) -> int:
+    from optuna.trial import TrialState
+
+    return len(study.get_trials(deepcopy=False,
+                                states=(TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)))
+
+
+def _sets(params: Sequence[Param], values: Mapping[str, float]) -> list[str]:
+    return [f"{p.key}={values[p.key]!r}" for p in params]
+
+
+def evaluate(scn: Scenario, seeds: Sequence[int], objective: ObjectiveFn,
+             executor: Executor | None, chunk: int | None) -> tuple[float, float, Any]:
+    """(objective, failed share, members) of ``scn`` on ``seeds``."""
+    m = run_members(scn, seeds, chunk, executor)
+    if not m.metrics:  # every chunk failed
+        return math.nan, 1.0, m
+    return float(objective(m.metrics, m.status)), failed_share(m.status), m
+
+
+def run_tune(spec: str, params: Sequence[Param], objective: str | ObjectiveFn,
+             trials: int, runs: int, storage: Path, overrides: Sequence[str] = (),
+             seed: int | None = None, sampler: str = "tpe", holdout_runs: int | None = None,
+             executor: Executor | None = None, chunk: int | None = None,
+             progress: Callable[[int, int], None] | None = None,
+             metric_names: Sequence[str] | None = None) -> Tune:
+    """Tune ``params`` for ``trials`` trials in all (those already in ``storage`` count)."""
+    optuna = require("optuna", "tune")
+    from optuna.trial import TrialState
+
+    if sampler not in SAMPLERS:
+        raise ScenarioError(f"--sampler {sampler!r}: expected one of {', '.join(SAMPLERS)}")
+    base = load_scenario(spec, list(overrides))
+    s0 = base.seed if seed is None else seed
+    hold = runs if holdout_runs is None else holdout_runs
+    all_seeds = derive_seeds(s0, runs + hold)
+    tune_seeds, held_seeds = all_seeds[:runs], all_seeds[runs:]
+    if isinstance(objective, str):
+        parsed = Objective.parse(objective,
+                                 None if metric_names is None else dict.fromkeys(metric_names))
+        obj: Objective | None = parsed
+        fn: ObjectiveFn = parsed
+        text = objective
+        prices_failures = "failed" in objective
+    else:
+        obj, fn = None, objective
+        text = getattr(objective, "__name__", "callable")
+        prices_failures = True
+    setup = _setup(spec, overrides, params, text, runs, s0, sampler)
+    study = open_study(storage, setup, s0, sampler)
+    before = _finished(study)
+
+    def trial_fn(trial: Any) -> float:
+        vals = {p.key: trial.suggest_float(p.key, p.lo, p.hi, log=p.log) for p in params}
+        try:
+            scn = load_scenario(spec, [*overrides, *_sets(params, vals)])
+        except ScenarioError as exc:
+            trial.set_user_attr("reason", str(exc))
+            raise optuna.TrialPruned(str(exc)) from None
+        value, failed, m = evaluate(scn, tune_seeds, fn, executor, chunk)
+        trial.set_user_attr("failed_share", failed)
+        if obj is not None and m.metrics:
+            for k, v in obj.term_values(m.metrics).items():
+                trial.set_user_attr(f"term {k}", v)
+        if (failed > 0 and not prices_failures) or not math.isfinite(value):
+            reason = f"{failed * 100:.0f} % of runs failed" if failed else "no finite value"
+            trial.set_user_attr("reason", reason)
+            raise optuna.TrialPruned(reason)
+        return value
+
+    def report(study: Any, trial: Any) -> None:
+        if progress is not None:
+            progress(min(_finished(study), trials), trials)
+
+    ran = max(0, trials - before)
+    if ran:
+        if progress is not None:
+            progress(before, trials)
+        study.optimize(trial_fn, n_trials=ran, callbacks=[
+            report, optuna.study.MaxTrialsCallback(
+                trials, states=(TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL))])
+    done = [t for t in study.get_trials(deepcopy=False) if t.state == TrialState.COMPLETE]
+    if not done:
+        raise ScenarioError(f"tune {spec}: no trial completed (every trial's runs failed or "
+                            "its settings were invalid); widen or move the --param ranges")
+    best_t = min(done, key=lambda t: t.value)
+    best = {p.key: float(best_t.params[p.key]) for p in params}
+    best_scn = load_scenario(spec, [*overrides, *_sets(params, best)])
+    b_tune, b_fail, _ = evaluate(base, tune_seeds, fn, executor, chunk)
+    b_held, bh_fail, _ = evaluate(base, held_seeds, fn, executor, chunk) if hold else (
+        math.nan, math.nan, None)
+    t_held, th_fail, _ = evaluate(best_scn, held_seeds, fn, executor, chunk) if hold else (
+        math.nan, math.nan, None)
+    try:
+        imp = {k: float(v) for k, v in optuna.importance.get_param_importances(
+            study, evaluator=optuna.importance.FanovaImportanceEvaluator(seed=0)).items()} \
+            if len(done) >= 2 else {}
+    except (RuntimeError, ValueError):
+        imp = {}
+    rows = []
+    for t in study.get_trials(deepcopy=False):
+        row: dict[str, Any] = {"trial": t.number, "state": t.state.name.lower(),
+                               "value": t.value if t.value is not None else math.nan}
+        row.update({p.key: t.params.get(p.key, math.nan) for p in params})
+        row.update({k.removeprefix("term "): v for k, v in t.user_attrs.items()
+                    if k.startswith("term ")})
+        row["failed_share"] = t.user_attrs.get("failed_share", math.nan)
+        row["reason"] = t.user_attrs.get("reason", "")
+        rows.append(row)
+    terms = [f"{s}:{m}" for s, m in obj.terms] if obj is not None else []
+    return Tune(spec, list(params), text, rows, best, float(best_t.value),
+                {"tuning": b_tune, "tuning_failed": b_fail, "held_out": b_held,
+                 "held_out_failed": bh_fail},
+                {"tuning": float(best_t.value), "held_out": t_held, "held_out_failed": th_fail},
+                imp, best_scn, ran, terms, runs, hold, s0, sampler)
+
+
+def pareto_mask(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Trials no other trial beats on both (lower is better on each)."""
+    ok = np.isfinite(a) & np.isfinite(b)
+    mask = np.zeros(len(a), bool)
+    for i in np.flatnonzero(ok):
+        dominated = ok & (a <= a[i]) & (b <= b[i]) & ((a < a[i]) | (b < b[i]))
+        mask[i] = not dominated.any()
+    return mask
+
+
+def scenario_toml(scn: Scenario) -> str:
+    """The scenario as TOML that ``load_scenario`` reads back to the same scenario."""
+    from diffdrive.report.fmt import toml_like
+
+    def strip(d: Any) -> Any:
+        if isinstance(d, dict):
+            return {k: strip(v) for k, v in d.items() if v is not None}
+        return d
+
+    return toml_like(strip(scn.model_dump(mode="json"))) + "\n"
