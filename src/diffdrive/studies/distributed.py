@@ -183,7 +183,6 @@ class DaskExecutor:
     def imap(self, tasks: Sequence[Task]) -> Iterator[Outcome]:
         from distributed import as_completed
 
-        scenarios: dict[int, Any] = {}
         pending = list(range(len(tasks)))[::-1]
         index: dict[Any, int] = {}
         window = INFLIGHT_PER_THREAD * self.threads
@@ -191,17 +190,15 @@ class DaskExecutor:
         def submit(ac: Any) -> None:
             i = pending.pop()
             scn, chunk = tasks[i]
-            key = id(scn)
-            if key not in scenarios:  # one copy of each scenario on the cluster
-                scenarios[key] = self.client.scatter(scn, broadcast=False, hash=False)
-            fut = self.client.submit(run_chunk, scenarios[key], chunk, 1, retries=1,
+            # the scenario (a few kB) travels with each chunk: data scattered to one worker
+            # would be lost with it, and its chunks with it
+            fut = self.client.submit(run_chunk, scn, chunk, 1, retries=1,
                                      pure=False, key=f"diffdrive-{chunk.batch}-{chunk.index}-"
                                                      f"{os.getpid()}-{id(tasks)}")
             index[fut.key] = i
             ac.add(fut)
 
         ac = as_completed()
-        live: list[Any] = []
         try:
             while pending and len(ac.futures) < window:
                 submit(ac)
@@ -209,6 +206,8 @@ class DaskExecutor:
                 i = index.pop(fut.key)
                 if fut.status == "finished":
                     out: ChunkOut | BaseException = fut.result()
+                elif fut.status == "cancelled":
+                    out = RuntimeError("cancelled by the scheduler")
                 else:
                     exc = fut.exception()
                     out = exc if isinstance(exc, BaseException) else RuntimeError(str(exc))
@@ -220,6 +219,8 @@ class DaskExecutor:
             live = list(ac.futures)
             if live:
                 self.client.cancel(live)
+            ac.clear()
+            index.clear()
 
 
 @contextmanager

@@ -44,8 +44,10 @@ def write_montecarlo(folder: Path, mc: MonteCarlo, report: bool = True) -> None:
     write_json(folder / "scenario.json", r.scenario.model_dump(mode="json"))
     figs = folder / "figures"
     figs.mkdir()
-    plot_spaghetti(r.trajectories, figs / "spaghetti.png",
-                   f"{r.scenario.name}: {len(r.kept)} of {r.n} runs", walls=r.extras.get("walls"))
+    if len(r.kept):  # none with --keep 0, or when the head chunk failed
+        plot_spaghetti(r.trajectories, figs / "spaghetti.png",
+                       f"{r.scenario.name}: {len(r.kept)} of {r.n} runs",
+                       walls=r.extras.get("walls"))
     if "envelope" in r.extras:  # absent only when the head chunk failed
         plot_envelopes({r.scenario.name: (r.extras["t"], r.extras["envelope"])},
                        figs / "error_envelope.png")
