@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import re
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,7 +76,9 @@ class Tune:
     held_out: dict[str, float]           # the best gains on the held-out seeds (and tuning)
     importances: dict[str, float]
     best_scenario: Scenario
-    ran: int                             # trials run by this call (the rest were resumed)
+    best_toml: str
+    ran: int                             # trials run by this call
+    resumed: int = 0                     # trials finished in the storage before it
     terms: list[str] = field(default_factory=list)
     runs: int = 0
     holdout_runs: int = 0
@@ -94,6 +97,8 @@ def open_study(storage: Path, setup: dict[str, Any], seed: int, sampler: str) ->
     """Create or load the study in ``storage``; refuse one set up differently."""
     optuna = require("optuna", "tune")
     optuna.logging.set_verbosity(optuna.logging.WARNING)
+    # the heartbeat that fails a killed process's trial is marked experimental; it is the point
+    warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
     url = f"sqlite:///{Path(storage).resolve()}"
     rdb = optuna.storages.RDBStorage(url, heartbeat_interval=HEARTBEAT_S,
                                      grace_period=2 * HEARTBEAT_S)
@@ -205,11 +210,11 @@ def run_tune(spec: str, params: Sequence[Param], objective: str | ObjectiveFn,
         math.nan, math.nan, None)
     t_held, th_fail, _ = evaluate(best_scn, held_seeds, fn, executor, chunk) if hold else (
         math.nan, math.nan, None)
-    try:
+    try:  # PED-ANOVA: Optuna's own, no scikit-learn (fANOVA would need it)
         imp = {k: float(v) for k, v in optuna.importance.get_param_importances(
-            study, evaluator=optuna.importance.FanovaImportanceEvaluator(seed=0)).items()} \
+            study, evaluator=optuna.importance.PedAnovaImportanceEvaluator()).items()} \
             if len(done) >= 2 else {}
-    except (RuntimeError, ValueError):
+    except (RuntimeError, ValueError, ImportError):
         imp = {}
     rows = []
     for t in study.get_trials(deepcopy=False):
@@ -226,7 +231,7 @@ def run_tune(spec: str, params: Sequence[Param], objective: str | ObjectiveFn,
                 {"tuning": b_tune, "tuning_failed": b_fail, "held_out": b_held,
                  "held_out_failed": bh_fail},
                 {"tuning": float(best_t.value), "held_out": t_held, "held_out_failed": th_fail},
-                imp, best_scn, ran, terms, runs, hold, s0, sampler)
+                imp, best_scn, scenario_toml(spec, overrides, best), ran, before, terms, runs, hold, s0, sampler)
 
 
 def pareto_mask(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.bool_]:
@@ -239,13 +244,16 @@ def pareto_mask(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.bo
     return mask
 
 
-def scenario_toml(scn: Scenario) -> str:
-    """The scenario as TOML that ``load_scenario`` reads back to the same scenario."""
+def scenario_toml(spec: str, overrides: Sequence[str], best: Mapping[str, float]) -> str:
+    """The scenario file ``spec`` with the ``--set`` overrides and the best gains written in:
+    TOML that ``load_scenario`` reads back to the tuned scenario."""
     from diffdrive.report.fmt import toml_like
+    from diffdrive.scenario.loader import _parse_value, read_scenario_data, set_key
 
-    def strip(d: Any) -> Any:
-        if isinstance(d, dict):
-            return {k: strip(v) for k, v in d.items() if v is not None}
-        return d
-
-    return toml_like(strip(scn.model_dump(mode="json"))) + "\n"
+    data, _ = read_scenario_data(spec)
+    for item in overrides:
+        key, raw = item.split("=", 1)
+        set_key(data, key.strip(), _parse_value(raw.strip()))
+    for key, v in best.items():
+        set_key(data, key, float(v))
+    return toml_like(data) + "\n"

@@ -9,7 +9,7 @@ import numpy as np
 
 from diffdrive.report import write_report
 from diffdrive.sim.output import write_csv, write_json
-from diffdrive.studies.tune import Tune, pareto_mask, scenario_toml
+from diffdrive.studies.tune import Tune, pareto_mask
 
 
 def tune_summary(tn: Tune) -> dict[str, Any]:
@@ -18,6 +18,7 @@ def tune_summary(tn: Tune) -> dict[str, Any]:
         states[r["state"]] = states.get(r["state"], 0) + 1
     return {"scenario": tn.spec, "objective": tn.objective, "sampler": tn.sampler,
             "trials": len(tn.trials), "trial_states": states, "ran_now": tn.ran,
+            "resumed": tn.resumed,
             "runs_per_trial": tn.runs, "seed": tn.seed, "held_out_runs": tn.holdout_runs,
             "params": {p.key: {"lo": p.lo, "hi": p.hi, "log": p.log} for p in tn.params},
             "best": tn.best, "best_value": tn.best_value,
@@ -27,8 +28,8 @@ def tune_summary(tn: Tune) -> dict[str, Any]:
 
 def tune_text(tn: Tune) -> str:
     b, h = tn.baseline, tn.held_out
-    lines = [f"{tn.spec}: {len(tn.trials)} trials ({tn.ran} run now, "
-             f"{len(tn.trials) - tn.ran} resumed), {tn.sampler}, objective {tn.objective}",
+    lines = [f"{tn.spec}: {tn.ran + tn.resumed} trials ({tn.ran} run now, "
+             f"{tn.resumed} resumed), {tn.sampler}, objective {tn.objective}",
              "best gains: " + ", ".join(f"{k}={v:.6g}" for k, v in tn.best.items()),
              f"tuning seeds ({tn.runs} runs):    best {h['tuning']:.6g}, "
              f"scenario's gains {b['tuning']:.6g}"]
@@ -49,7 +50,7 @@ def write_tune(folder: Path, tn: Tune, report: bool = True) -> dict[str, Any]:
     cols = {k: np.asarray([r.get(k, np.nan) for r in tn.trials], dtype=object)
             for k in dict.fromkeys(k for r in tn.trials for k in r)}
     write_csv(folder / "trials.csv", cols)
-    (folder / "best.toml").write_text(scenario_toml(tn.best_scenario))
+    (folder / "best.toml").write_text(tn.best_toml)
     summary = tune_summary(tn)
     write_json(folder / "summary.json", summary)
     figs = folder / "figures"

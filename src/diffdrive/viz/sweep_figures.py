@@ -104,7 +104,7 @@ def plot_importances(imp: Mapping[str, float], path: Path, title: str) -> Path:
     fig, ax = plt.subplots(figsize=(6.5, 0.6 * len(imp) + 1.5))
     names = list(imp)[::-1]
     ax.barh(names, [imp[k] for k in names])
-    ax.set_xlabel("importance (fANOVA, share of the objective's variance)")
+    ax.set_xlabel("importance (PED-ANOVA, Optuna)")
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3, axis="x")
     return _save(fig, path)
@@ -116,6 +116,10 @@ def plot_pareto(a: Array, b: Array, front: NDArray[np.bool_], path: Path, xlabel
     ax.plot(a, b, ".", alpha=0.4, label="trials")
     order = np.argsort(a[front])
     ax.plot(a[front][order], b[front][order], "o-", color="C3", label="Pareto front")
+    for axis, v in (("x", a), ("y", b)):  # outlying trials would squash the front
+        f = v[np.isfinite(v)]
+        if f.size and f.min() > 0 and f.max() / f.min() > 20:
+            getattr(ax, f"set_{axis}scale")("log")
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
