@@ -231,7 +231,8 @@ def run_tune(spec: str, params: Sequence[Param], objective: str | ObjectiveFn,
                 {"tuning": b_tune, "tuning_failed": b_fail, "held_out": b_held,
                  "held_out_failed": bh_fail},
                 {"tuning": float(best_t.value), "held_out": t_held, "held_out_failed": th_fail},
-                imp, best_scn, scenario_toml(spec, overrides, best), ran, before, terms, runs, hold, s0, sampler)
+                imp, best_scn, scenario_toml(spec, overrides, best), ran, before, terms, runs,
+                hold, s0, sampler)
 
 
 def pareto_mask(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.bool_]:
