@@ -101,7 +101,9 @@ def open_study(storage: Path, setup: dict[str, Any], seed: int, sampler: str) ->
     warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
     url = f"sqlite:///{Path(storage).resolve()}"
     rdb = optuna.storages.RDBStorage(url, heartbeat_interval=HEARTBEAT_S,
-                                     grace_period=2 * HEARTBEAT_S)
+                                     grace_period=2 * HEARTBEAT_S,
+                                     engine_kwargs={"connect_args": {"timeout": 60}})
+    _wal(rdb.engine)
     smp = (optuna.samplers.CmaEsSampler(seed=seed, warn_independent_sampling=False)
            if sampler == "cmaes" else optuna.samplers.TPESampler(seed=seed))
     study = optuna.create_study(storage=rdb, study_name=STUDY_NAME, direction="minimize",
@@ -115,6 +117,22 @@ def open_study(storage: Path, setup: dict[str, Any], seed: int, sampler: str) ->
                             f"({', '.join(diff)} differ); give another file to start afresh")
     optuna.storages.fail_stale_trials(study)
     return study
+
+
+def _wal(engine: Any) -> None:
+    """WAL journal, synced at checkpoints: a trial's dozen small commits cost no fsync each,
+    and a crashed or killed process still leaves the file consistent (only a power cut can
+    lose the last trials). Readers (other workers) do not block the writer."""
+    from sqlalchemy import event
+
+    def pragmas(conn: Any, _: Any) -> None:
+        cur = conn.cursor()
+        cur.execute("PRAGMA journal_mode=WAL")
+        cur.execute("PRAGMA synchronous=NORMAL")
+        cur.close()
+
+    event.listen(engine, "connect", pragmas)
+    engine.dispose()  # connections opened while creating the schema get the pragmas too
 
 
 def _finished(study: Any) -> int:
