@@ -49,7 +49,7 @@ def test_runs_started_at_once_on_one_out_exactly_one_wins(tmp_path):
     done = {c: (p.communicate(timeout=180), p.returncode) for c, p in procs.items()}
     winners = [c for c, (_, rc) in done.items() if rc == 0]
     assert len(winners) == 1, done
-    for c, ((_, err), rc) in done.items():
+    for (_, err), rc in done.values():
         if rc != 0:
             assert rc == 2 and len(err.strip().splitlines()) == 1, err
             assert str(out) in err and "--overwrite" in err

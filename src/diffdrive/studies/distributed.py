@@ -279,28 +279,29 @@ def run_batches(batches: Sequence[Batch], executor: Executor | None = None,
         cs = _chunks(b, batch, size) if len(batch.seeds) else []
         tasks += [(batch.scenario, c) for c in cs]
         left.append(len(cs))
-    gathered: list[dict[int, ChunkOut | BaseException]] = [{} for _ in batches]
+    gathers = [_Gather(batch, b) for b, batch in enumerate(batches)]
     out: list[Members | None] = [None] * len(batches)
-    for b, batch in enumerate(batches):
+    for b, g in enumerate(gathers):
         if not left[b]:
-            out[b] = _assemble(batch, tasks, b, {})
+            out[b] = g.members()
     done = 0
     if progress is not None:
         progress(0, len(tasks))
     for i, res in ex.imap(tasks):
         b = tasks[i][1].batch
-        gathered[b][i] = res
+        gathers[b].add(tasks[i][1], res)
         done += 1
         if progress is not None:
             progress(done, len(tasks))
-        if len(gathered[b]) == left[b]:
-            members = _assemble(batches[b], tasks, b, gathered[b])
-            gathered[b] = {}
+        left[b] -= 1
+        if not left[b]:
+            members = gathers[b].members()
+            gathers[b] = _Gather(batches[b], b)  # drop the filled arrays here
             if on_batch is not None:
                 on_batch(b, members)
             else:
                 out[b] = members
-    return [m for m in out if m is not None] if on_batch is not None else out  # type: ignore[return-value]
+    return [m for m in out if m is not None]
 
 
 def run_members(scenario: Scenario, seeds: Sequence[int], chunk: int | None = None,
@@ -311,36 +312,47 @@ def run_members(scenario: Scenario, seeds: Sequence[int], chunk: int | None = No
                        progress)[0]
 
 
-def _assemble(batch: Batch, tasks: Sequence[Task], b: int,
-              parts: dict[int, ChunkOut | BaseException]) -> Members:
-    """Per-run arrays in run order from the chunks' outputs; a failed chunk's runs are NaN
-    with status ``"error"``."""
-    n = len(batch.seeds)
-    good = [(tasks[i][1], p) for i, p in parts.items() if isinstance(p, ChunkOut)]
-    failures = [ChunkFailure(b, tasks[i][1].label, f"{type(p).__name__}: {p}".splitlines()[0])
-                for i, p in sorted(parts.items()) if not isinstance(p, ChunkOut)]
-    metrics: dict[str, NDArray[Any]] = {}
-    if good:
-        for k, v in good[0][1].metrics.items():
-            dt = v.dtype if not failures else np.result_type(v.dtype, np.float64)
-            metrics[k] = np.full(n, np.nan, dt) if dt.kind == "f" else np.zeros(n, dt)
-    status = np.full(n, ERROR, dtype=object)
-    reasons = [""] * n
-    end = np.full(n, -1, np.int64)
-    head = None
-    for c, p in good:
+class _Gather:
+    """A batch's per-run arrays, filled in run order as its chunks arrive (any order); the
+    runs of a chunk that failed twice keep NaN metrics and status ``"error"``."""
+
+    def __init__(self, batch: Batch, b: int) -> None:
+        n = len(batch.seeds)
+        self.batch, self.b = batch, b
+        self.metrics: dict[str, NDArray[Any]] = {}
+        self.status = np.full(n, ERROR, dtype=object)
+        self.reasons = [""] * n
+        self.end = np.full(n, -1, np.int64)
+        self.head: Result | None = None
+        self.failures: list[tuple[int, ChunkFailure]] = []
+        self.dtypes: dict[str, np.dtype[Any]] = {}
+
+    def _column(self, k: str, v: NDArray[Any]) -> NDArray[Any]:
+        if k not in self.metrics:  # NaN-able from the start: a later chunk may fail
+            self.dtypes[k] = v.dtype
+            dt = np.result_type(v.dtype, np.float64) if v.dtype.kind in "iub" else v.dtype
+            self.metrics[k] = np.full(len(self.status), np.nan, dt)
+        return self.metrics[k]
+
+    def add(self, c: Chunk, p: ChunkOut | BaseException) -> None:
         sl = slice(c.start, c.start + len(c.seeds))
+        if not isinstance(p, ChunkOut):
+            self.failures.append((c.start, ChunkFailure(
+                self.b, c.label, f"{type(p).__name__}: {p}".splitlines()[0])))
+            self.reasons[sl] = [f"{c.label} failed twice"] * len(c.seeds)
+            return
         for k, v in p.metrics.items():
-            metrics[k][sl] = v
-        status[sl] = p.status
-        reasons[sl] = p.reasons
-        end[sl] = p.end_step
+            self._column(k, v)[sl] = v
+        self.status[sl] = p.status
+        self.reasons[sl] = p.reasons
+        self.end[sl] = p.end_step
         if p.head is not None:
-            head = p.head
-    for i, q in parts.items():
-        if not isinstance(q, ChunkOut):
-            c = tasks[i][1]
-            for j in range(c.start, c.start + len(c.seeds)):
-                reasons[j] = f"{c.label} failed twice"
-    return Members(batch.scenario, [int(s) for s in batch.seeds], metrics, status, reasons, end,
-                   head, failures)
+            self.head = p.head
+
+    def members(self) -> Members:
+        metrics = self.metrics
+        if not self.failures:  # integer metrics back to integers when every run is there
+            metrics = {k: v.astype(self.dtypes[k], copy=False) for k, v in metrics.items()}
+        return Members(self.batch.scenario, [int(s) for s in self.batch.seeds], metrics,
+                       self.status, self.reasons, self.end, self.head,
+                       [f for _, f in sorted(self.failures, key=lambda x: x[0])])
