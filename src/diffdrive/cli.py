@@ -455,7 +455,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
     storage = args.storage or Path("results") / f"{scn.name}-tune.db"
     storage.parent.mkdir(parents=True, exist_ok=True)
     out = _prepare_out(args, f"{scn.name}-tune")
-    with _executor(args) as ex, chunk_bar(f"tune {scn.name}", disable=args.quiet) as bar:
+    with _executor(args) as ex, chunk_bar(f"tune {scn.name}", disable=args.quiet,
+                                                   unit="trial") as bar:
         tn = run_tune(args.scenario, params, args.objective, args.trials, args.runs, storage,
                       args.overrides, args.seed, args.sampler, holdout, ex, args.chunk, bar,
                       names)

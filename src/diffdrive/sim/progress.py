@@ -28,7 +28,8 @@ def progress_bar(total: int, desc: str, disable: bool = False,
 
 
 @contextmanager
-def chunk_bar(desc: str, disable: bool = False) -> Iterator[Callable[[int, int], None]]:
+def chunk_bar(desc: str, disable: bool = False,
+              unit: str = "chunk") -> Iterator[Callable[[int, int], None]]:
     """Yield ``update(done, total)`` for a job counted in chunks (total known once it starts)."""
     bar: tqdm | None = None
 
@@ -36,7 +37,7 @@ def chunk_bar(desc: str, disable: bool = False) -> Iterator[Callable[[int, int],
         nonlocal bar
         if bar is None:
             bar = tqdm(total=total, desc=desc, disable=disable, mininterval=0.5, delay=1.0,
-                       leave=False, unit="chunk")
+                       leave=False, unit=unit)
         bar.update(done - bar.n)
 
     try:

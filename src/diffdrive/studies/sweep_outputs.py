@@ -31,9 +31,11 @@ def sweep_summary(sw: Sweep) -> dict[str, Any]:
             "convergence": {"definition": "status ok and settled (settling_time_s finite); "
                                           "boundary where at least 50 % of a point's runs do",
                             "by": keys[0], "range_of": keys[-1],
-                            "boundary": [[v, b[0] if b else None, b[1] if b else None]
-                                         for v, b in zip(sw.axes[0].values if len(keys) > 1
-                                                         else ["all"], bnd, strict=True)]},
+                            "boundary": {
+                                str(v): {"lowest": b[0] if b else None,
+                                         "highest": b[1] if b else None}
+                                for v, b in zip(sw.axes[0].values if len(keys) > 1
+                                                else ["all"], bnd, strict=True)}},
             "failed_chunks": [f.line() for f in sw.failures]}
 
 
@@ -98,14 +100,20 @@ def write_sweep(folder: Path, sw: Sweep, report: bool = True) -> dict[str, Any]:
              f"{len(sw.rows)} points, {sw.runs} runs each on the same seeds (common random "
              f"numbers, seed {sw.seed}); the value of a point is {col}.", ""]
     if best is not None:
-        lines.append("**Best point:** " + ", ".join(f"{a.key} = {best[a.key]}" for a in sw.axes)
+        lines.append("Best point: " + ", ".join(f"{a.key} = {best[a.key]}" for a in sw.axes)
                      + f", {col} = {best['value']:.6g}, {best['converged'] * 100:.0f} % of "
                      "runs converged.")
         lines.append("")
-    lines += [f"- {ln}" for ln in _boundary_lines(sw)]
+    if len(sw.axes) <= 2:
+        lines += ["Where at least half of a point's runs converge (end ok and settle):", "",
+                  f"| {sw.axes[0].key if len(sw.axes) == 2 else ''} | lowest "
+                  f"{sw.axes[-1].key} | highest {sw.axes[-1].key} |", "| --- | --- | --- |"]
+        for v, b in zip(sw.axes[0].values if len(sw.axes) == 2 else ["all"], boundary(sw),
+                        strict=True):
+            lines.append(f"| {v} | {b[0] if b else 'none'} | {b[1] if b else 'none'} |")
     if sw.failures:
-        lines += ["", "**Failed chunks** (their runs have status `error` in the runs file):"]
-        lines += [f"- {f.line()}" for f in sw.failures]
+        lines += ["", "Failed chunks (their runs have status 'error' in the runs file):", ""]
+        lines += ["| failed chunk |", "| --- |"] + [f"| {f.line()} |" for f in sw.failures]
     (folder / "findings.md").write_text("\n".join(lines) + "\n")
     if report:
         write_report(folder, title=f"Sweep: {sw.spec}")

@@ -75,11 +75,13 @@ def write_tune(folder: Path, tn: Tune, report: bool = True) -> dict[str, Any]:
     h, b0 = tn.held_out, tn.baseline
     lines = [f"# Tuning {tn.spec}", "", f"Objective `{tn.objective}`, {len(tn.trials)} trials "
              f"({tn.sampler}), {tn.runs} runs per trial on the same seeds.", "",
-             "**Best gains:** " + ", ".join(f"{k} = {v:.6g}" for k, v in tn.best.items())
-             + " (written as `best.toml`).", ""]
+             "Best gains: " + ", ".join(f"{k} = {v:.6g}" for k, v in tn.best.items())
+             + " (written as best.toml).", "",
+             "| objective | best gains | scenario's gains |", "| --- | --- | --- |",
+             f"| tuning seeds ({tn.runs} runs) | {h['tuning']:.6g} | {b0['tuning']:.6g} |"]
     if tn.holdout_runs:
-        lines.append(f"**On {tn.holdout_runs} held-out seeds:** best gains {h['held_out']:.6g}, "
-                     f"the scenario's gains {b0['held_out']:.6g}.")
+        lines.append(f"| held-out seeds ({tn.holdout_runs} runs) | {h['held_out']:.6g} | "
+                     f"{b0['held_out']:.6g} |")
     (folder / "findings.md").write_text("\n".join(lines) + "\n")
     if report:
         write_report(folder, title=f"Tuning: {tn.spec}")
