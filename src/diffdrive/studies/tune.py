@@ -213,7 +213,9 @@ def run_tune(spec: str, params: Sequence[Param], objective: str | ObjectiveFn,
     if ran:
         if progress is not None:
             progress(before, trials)
-        study.optimize(trial_fn, n_trials=ran, callbacks=[
+        # on a cluster, as many trials at once as it has threads (each trial's chunks on it)
+        jobs = executor.threads if executor is not None else 1
+        study.optimize(trial_fn, n_trials=ran, n_jobs=jobs, callbacks=[
             report, optuna.study.MaxTrialsCallback(
                 trials, states=(TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL))])
     done = [t for t in study.get_trials(deepcopy=False) if t.state == TrialState.COMPLETE]

@@ -75,7 +75,7 @@ def plot_band(x: Sequence[Any], stats: Mapping[str, Array], conv: Array, path: P
     ax2.set_ylabel("converged share")
     h1, l1 = ax.get_legend_handles_labels()
     h2, l2 = ax2.get_legend_handles_labels()
-    ax.legend(h1 + h2, l1 + l2, fontsize=8)
+    ax.legend(h1 + h2, l1 + l2, fontsize=8, loc="center left", framealpha=0.9)
     ax.set_title(title, fontsize=10)
     return _save(fig, path)
 
