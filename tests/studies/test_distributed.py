@@ -216,3 +216,21 @@ def test_ctrl_c_on_the_client_cancels_the_futures(cluster):
                 break
             time.sleep(0.1)
         assert client.run_on_scheduler(ours) == []
+
+
+def test_compare_variants_go_through_the_runner_unchanged(tmp_path, monkeypatch):
+    monkeypatch.setattr(dist, "HEAD_RUNS", 5)  # the head is the 20 kept runs, 10 more in chunks
+    seen: list[int] = []
+    real = dist.run_chunk
+
+    def counted(scn, chunk, threads=None):
+        seen.append(len(chunk.seeds))
+        return real(scn, chunk, threads)
+
+    monkeypatch.setattr(dist, "run_chunk", counted)
+    cmd = ["compare", "paper-straight-ukf", "--vary", "estimation.pose_filter=ukf,ekf",
+           "--runs", "30", "--set", "duration=0.5", "--quiet"]
+    assert main([*cmd, "--out", str(tmp_path / "a")]) == 0
+    assert main([*cmd, "--out", str(tmp_path / "b"), "--chunk", "3"]) == 0
+    assert _files(tmp_path / "a", "table.csv") == _files(tmp_path / "b", "table.csv")
+    assert seen == [20, 10] * 2 + [20, 3, 3, 3, 1] * 2
