@@ -94,6 +94,8 @@ def test_sweep_cli_one_key_outputs(tmp_path, capsys):
 
     t = pq.read_table(out / "runs.parquet")
     assert t.num_rows == 24 and t.column("point").to_pylist() == [i // 6 for i in range(24)]
+    assert t.column("seed").to_pylist()[:6] == derive_seeds(0, 6)
+    assert set(t.column("status").to_pylist()) == {"ok"}
 
 
 @pytest.mark.parametrize("extra, key", [

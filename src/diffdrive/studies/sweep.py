@@ -188,7 +188,8 @@ class RunsWriter:
 
             pa = require("pyarrow", "parquet")
             pq = require("pyarrow.parquet", "parquet")
-            table = pa.table({k: (v.astype(str) if v.dtype == object else v)
+            # object columns (seeds, statuses, listed values): let Arrow infer int64 / string
+            table = pa.table({k: (pa.array(v.tolist()) if v.dtype == object else v)
                               for k, v in cols.items()})
             if self._pq is None:
                 self._pq = pq.ParquetWriter(self.path, table.schema)

@@ -108,9 +108,10 @@ def write_sweep(folder: Path, sw: Sweep, report: bool = True) -> dict[str, Any]:
         lines += ["Where at least half of a point's runs converge (end ok and settle):", "",
                   f"| {sw.axes[0].key if len(sw.axes) == 2 else ''} | lowest "
                   f"{sw.axes[-1].key} | highest {sw.axes[-1].key} |", "| --- | --- | --- |"]
-        for v, b in zip(sw.axes[0].values if len(sw.axes) == 2 else ["all"], boundary(sw),
-                        strict=True):
-            lines.append(f"| {v} | {b[0] if b else 'none'} | {b[1] if b else 'none'} |")
+        for v, rng in zip(sw.axes[0].values if len(sw.axes) == 2 else ["all"], boundary(sw),
+                          strict=True):
+            lo, hi = rng if rng else ("none", "none")
+            lines.append(f"| {v} | {lo} | {hi} |")
     if sw.failures:
         lines += ["", "Failed chunks (their runs have status 'error' in the runs file):", ""]
         lines += ["| failed chunk |", "| --- |"] + [f"| {f.line()} |" for f in sw.failures]
