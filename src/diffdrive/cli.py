@@ -10,6 +10,7 @@ import argparse
 import inspect
 import json
 import re
+import shutil
 import sys
 import time
 import warnings
@@ -408,13 +409,18 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         raise UsageError(f"--metric {args.metric!r}: expected one of {', '.join(names)}")
     check_budget([work_for(scn, args.runs * len(points), keep=0)], not args.no_budget)
     out = _prepare_out(args, f"{scn.name}-sweep")
+    # with --out, completed points are kept beside the results folder until it is written:
+    # the same command run again after a crash or Ctrl-C resumes from them
+    partial = out.with_name(f".{out.name}.sweep-partial") if args.out is not None else None
     with atomic_output(out, overwrite=args.overwrite) as tmp:
         with _executor(args) as ex, chunk_bar(f"sweep {scn.name}: {len(points)} points",
                                               disable=args.quiet) as bar:
             sw = run_sweep(args.scenario, axes, args.overrides, args.runs, args.seed,
                            args.metric, args.stat, tmp / f"runs.{args.format}", ex, args.chunk,
-                           bar, points)
+                           bar, points, checkpoint=partial)
         doc = write_sweep(tmp, sw)
+    if partial is not None:
+        shutil.rmtree(partial, ignore_errors=True)
     _finish(args, out, doc, sweep_text(sw))
     return _report_failures(sw.failures, [", ".join(f"{a.key}={v}" for a, v in
                                                     zip(axes, p.values, strict=True))

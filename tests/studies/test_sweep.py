@@ -121,3 +121,40 @@ def test_objective_expressions():
     for bad in ("p99:a", "__import__('os')", "mean:a +", "abs(mean:a)", "mean:zz"):
         with pytest.raises(ObjectiveError):
             Objective.parse(bad, m)
+
+
+def test_an_interrupted_sweep_resumes_from_its_completed_points(tmp_path, monkeypatch, capsys):
+    from diffdrive.studies import distributed as dist
+
+    cmd = ["sweep", "paper-straight", "--grid", "controller.C2=0.5,1,2,4", "--runs", "5",
+           "--set", "duration=1", "--quiet"]
+    assert main([*cmd, "--out", str(tmp_path / "whole")]) == 0
+    real = dist.run_chunk
+    ran: list[float] = []
+
+    def stop_at_third(scn, chunk, threads=None):
+        if scn.controller.C2 == 2 and not ran:
+            raise KeyboardInterrupt
+        return real(scn, chunk, threads)
+
+    out = tmp_path / "resumed"
+    monkeypatch.setattr(dist, "run_chunk", stop_at_third)
+    assert main([*cmd, "--out", str(out)]) == 130
+    assert not out.exists() and (tmp_path / ".resumed.sweep-partial").is_dir()
+
+    def counted(scn, chunk, threads=None):
+        ran.append(scn.controller.C2)
+        return real(scn, chunk, threads)
+
+    monkeypatch.setattr(dist, "run_chunk", counted)
+    assert main([*cmd, "--out", str(out)]) == 0
+    assert ran == [2.0, 4.0]  # the two completed points were not run again
+    for f in ("runs.csv", "sweep.csv"):
+        assert (out / f).read_bytes() == (tmp_path / "whole" / f).read_bytes()
+    assert not (tmp_path / ".resumed.sweep-partial").exists()
+    # a checkpoint of another sweep is refused, not mixed in
+    (tmp_path / ".other.sweep-partial").mkdir()
+    (tmp_path / ".other.sweep-partial" / "setup.sha256").write_text("x")
+    capsys.readouterr()
+    assert main([*cmd, "--out", str(tmp_path / "other")]) == 2
+    assert "checkpoint of a different sweep" in capsys.readouterr().err

@@ -213,8 +213,15 @@ def run_sweep(spec: str, axes: Sequence[Axis], overrides: Sequence[str], runs: i
               stat: str = "p95", runs_path: Path | None = None,
               executor: Executor | None = None, chunk: int | None = None,
               progress: Callable[[int, int], None] | None = None,
-              points: Sequence[Point] | None = None) -> Sweep:
-    """Run every grid point on the same R seeds; write the runs' rows to ``runs_path``."""
+              points: Sequence[Point] | None = None,
+              checkpoint: Path | None = None) -> Sweep:
+    """Run every grid point on the same R seeds; write the runs' rows to ``runs_path``.
+
+    With ``checkpoint`` (a folder), each point that completes without a failed chunk is saved
+    there as it completes, and a later call with the same folder and setup loads those points
+    instead of running them again: an interrupted sweep resumes. The caller removes the folder
+    once the results are written.
+    """
     if stat not in STATS:
         raise ScenarioError(f"--stat {stat!r}: expected one of {', '.join(STATS)}")
     pts = list(points) if points is not None else build_points(spec, axes, overrides)
@@ -257,13 +264,68 @@ def run_sweep(spec: str, axes: Sequence[Axis], overrides: Sequence[str], runs: i
             writer.write(ready.pop(nxt))
             nxt += 1
 
+    store = _Checkpoint(checkpoint, pts, seeds) if checkpoint is not None else None
+    todo = list(range(len(pts)))
     try:
-        run_batches([Batch(p.scenario, seeds) for p in pts], executor, chunk, progress,
-                    on_batch=on_point)
+        if store is not None:
+            for b, m in store.load():
+                on_point(b, m)
+            todo = [b for b in todo if rows[b] is None]
+
+        def on_todo(j: int, m: Members) -> None:
+            on_point(todo[j], m)
+            if store is not None and not m.failures:
+                store.save(todo[j], m)
+
+        run_batches([Batch(pts[b].scenario, seeds) for b in todo], executor, chunk, progress,
+                    on_batch=on_todo)
     finally:
         writer.close()
     return Sweep(spec, list(axes), metric, stat, runs, base_seed,
                  [r for r in rows if r is not None], failures)
+
+
+class _Checkpoint:
+    """Completed points of a sweep, one ``point-<i>.npz`` each, under a setup fingerprint."""
+
+    def __init__(self, folder: Path, pts: Sequence[Point], seeds: Sequence[int]) -> None:
+        import hashlib
+
+        self.folder = folder
+        self.pts = pts
+        setup = json.dumps([[p.scenario.model_dump(mode="json") for p in pts], list(seeds)],
+                           sort_keys=True, default=str)
+        self.key = hashlib.sha256(setup.encode()).hexdigest()
+        stamp = folder / "setup.sha256"
+        if folder.exists() and (not stamp.exists() or stamp.read_text() != self.key):
+            raise ScenarioError(f"{folder}: a checkpoint of a different sweep; remove it or "
+                                "choose another --out")
+        folder.mkdir(parents=True, exist_ok=True)
+        stamp.write_text(self.key)
+
+    def save(self, b: int, m: Members) -> None:
+        tmp = self.folder / f".point-{b}.npz"
+        with tmp.open("wb") as fh:  # then renamed: a point file is whole or absent
+            arrays: dict[str, Any] = {"seeds": np.asarray(m.seeds, np.int64),
+                                      "status": np.asarray(m.status, dtype=str),
+                                      "end_step": m.end_step}
+            arrays.update({f"m_{k}": v for k, v in m.metrics.items()})
+            np.savez(fh, **arrays)
+        tmp.replace(self.folder / f"point-{b}.npz")
+
+    def load(self) -> list[tuple[int, Members]]:
+        out = []
+        for b, pt in enumerate(self.pts):
+            f = self.folder / f"point-{b}.npz"
+            if not f.exists():
+                continue
+            with np.load(f) as z:
+                metrics = {k[2:]: z[k] for k in z.files if k.startswith("m_")}
+                n = len(z["seeds"])
+                out.append((b, Members(pt.scenario, [int(x) for x in z["seeds"]], metrics,
+                                       z["status"].astype(object), [""] * n, z["end_step"],
+                                       None)))
+        return out
 
 
 def boundary(sw: Sweep, level: float = 0.5) -> list[tuple[Any, Any] | None]:

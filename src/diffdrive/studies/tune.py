@@ -250,7 +250,9 @@ def run_tune(spec: str, params: Sequence[Param], objective: str | ObjectiveFn,
     return Tune(spec, list(params), text, rows, best, float(best_t.value),
                 {"tuning": b_tune, "tuning_failed": b_fail, "held_out": b_held,
                  "held_out_failed": bh_fail},
-                {"tuning": float(best_t.value), "held_out": t_held, "held_out_failed": th_fail},
+                {"tuning": float(best_t.value),
+                 "tuning_failed": float(best_t.user_attrs.get("failed_share", math.nan)),
+                 "held_out": t_held, "held_out_failed": th_fail},
                 imp, best_scn, scenario_toml(spec, overrides, best), ran, before, terms, runs,
                 hold, s0, sampler)
 
