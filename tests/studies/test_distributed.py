@@ -25,6 +25,9 @@ distributed = pytest.importorskip("distributed")
 
 MC = ["montecarlo", "paper-straight-ukf", "--runs", "30", "--set", "duration=1", "--quiet",
       "--keep", "3"]
+COMPARE = ["compare", "paper-straight-ukf", "--vary",
+           "controller.kinematic=backstepping,bioinspired", "--runs", "4", "--set", "duration=1",
+           "--quiet"]
 SWEEP = ["sweep", "paper-straight", "--grid", "controller.C2=0.5,2", "--grid",
          "robot.initial_pose[1]=3:1:3", "--runs", "9", "--set", "duration=1", "--quiet"]
 
@@ -67,17 +70,20 @@ def test_montecarlo_and_sweep_runs_csv_identical_on_two_workers_and_one_with_chu
         tmp_path, cluster, monkeypatch):
     monkeypatch.setattr(dist, "HEAD_RUNS", 8)  # a head chunk and chunks after it, at 30 runs
     addr = cluster.scheduler_address
-    for cmd, files in ((MC, ("runs.csv", "summary.json")), (SWEEP, ("runs.csv", "sweep.csv"))):
+    for cmd, files in ((MC, ("runs.csv", "summary.json")), (SWEEP, ("runs.csv", "sweep.csv")),
+                       (COMPARE, ("table.csv",))):
         name = cmd[0]
         assert main([*cmd, "--out", str(tmp_path / f"{name}-1")]) == 0
         assert main([*cmd, "--out", str(tmp_path / f"{name}-2"), "--cluster", addr,
                      "--chunk", "4"]) == 0
-        assert main([*cmd, "--out", str(tmp_path / f"{name}-3"), "--workers", "1",
-                     "--chunk", "7"]) == 0
+        if name != "compare":  # compare: variants one after another on the same cluster
+            assert main([*cmd, "--out", str(tmp_path / f"{name}-3"), "--workers", "1",
+                         "--chunk", "7"]) == 0
         for f in files:
             one = _files(tmp_path / f"{name}-1", f)
             assert one == _files(tmp_path / f"{name}-2", f), (name, f)
-            assert one == _files(tmp_path / f"{name}-3", f), (name, f)
+            if name != "compare":
+                assert one == _files(tmp_path / f"{name}-3", f), (name, f)
     rows = (tmp_path / "sweep-1" / "runs.csv").read_text().splitlines()
     assert len(rows) == 1 + 2 * 3 * 9  # points × runs, in point order
     assert rows[1].startswith("0,0,") and rows[-1].startswith("5,8,")
@@ -170,7 +176,8 @@ def test_interrupt_cancels_and_writes_nothing(tmp_path, monkeypatch, capsys):
     out = tmp_path / "sw"
     rc = main([*SWEEP, "--chunk", "5", "--out", str(out)])
     assert rc == 130 and "interrupted" in capsys.readouterr().err
-    assert not out.exists() and list(tmp_path.iterdir()) == []
+    # no results folder and no temporary one; only the checkpoint a rerun resumes from
+    assert not out.exists() and [p.name for p in tmp_path.iterdir()] == [".sw.sweep-partial"]
 
 
 @pytest.mark.parametrize("extra, key", [

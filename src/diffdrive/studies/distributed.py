@@ -18,7 +18,7 @@ chunk once; a chunk that fails twice is reported by its run indices and its runs
 
 from __future__ import annotations
 
-import os
+import uuid
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -184,6 +184,9 @@ class DaskExecutor:
         from distributed import as_completed
 
         pending = list(range(len(tasks)))[::-1]
+        # keys unique to this call: a key seen before would be answered from the scheduler's
+        # memory of it, i.e. with another batch's results
+        token = uuid.uuid4().hex
         index: dict[Any, int] = {}
         window = INFLIGHT_PER_THREAD * self.threads
 
@@ -192,9 +195,8 @@ class DaskExecutor:
             scn, chunk = tasks[i]
             # the scenario (a few kB) travels with each chunk: data scattered to one worker
             # would be lost with it, and its chunks with it
-            fut = self.client.submit(run_chunk, scn, chunk, 1, retries=1,
-                                     pure=False, key=f"diffdrive-{chunk.batch}-{chunk.index}-"
-                                                     f"{os.getpid()}-{id(tasks)}")
+            fut = self.client.submit(run_chunk, scn, chunk, 1, retries=1, pure=False,
+                                     key=f"diffdrive-{chunk.batch}-{chunk.index}-{token}")
             index[fut.key] = i
             ac.add(fut)
 
