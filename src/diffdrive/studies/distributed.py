@@ -18,6 +18,7 @@ chunk once; a chunk that fails twice is reported by its run indices and its runs
 
 from __future__ import annotations
 
+import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -38,6 +39,7 @@ HEAD_RUNS = 1000
 DEFAULT_CHUNK = 2000
 # Chunks in flight per worker thread: bounds the client's and the workers' memory.
 INFLIGHT_PER_THREAD = 2
+WINDOW_REFRESH_S = 2.0  # how often the window follows the cluster's size
 ERROR = "error"  # status of the runs of a chunk that failed twice
 
 __all__ = ["Batch", "ChunkFailure", "DaskExecutor", "InProcess", "Members", "distributed_executor",
@@ -177,8 +179,12 @@ class DaskExecutor:
 
     def __init__(self, client: Any) -> None:
         self.client = client
-        info = client.scheduler_info()
-        self.threads = max(1, sum(w.get("nthreads", 1) for w in info["workers"].values()))
+        self.threads = self._threads()
+
+    def _threads(self) -> int:
+        """Worker threads on the cluster now (at least 1, so that work starts)."""
+        self.threads = max(1, sum(self.client.nthreads().values()))
+        return self.threads
 
     def imap(self, tasks: Sequence[Task]) -> Iterator[Outcome]:
         from distributed import as_completed
@@ -188,7 +194,7 @@ class DaskExecutor:
         # memory of it, i.e. with another batch's results
         token = uuid.uuid4().hex
         index: dict[Any, int] = {}
-        window = INFLIGHT_PER_THREAD * self.threads
+        window, seen = INFLIGHT_PER_THREAD * self.threads, time.monotonic()
 
         def submit(ac: Any) -> None:
             i = pending.pop()
@@ -214,7 +220,9 @@ class DaskExecutor:
                     exc = fut.exception()
                     out = exc if isinstance(exc, BaseException) else RuntimeError(str(exc))
                 fut.release()
-                if pending:
+                if time.monotonic() - seen > WINDOW_REFRESH_S:  # a cluster that scaled up
+                    window, seen = INFLIGHT_PER_THREAD * self._threads(), time.monotonic()
+                while pending and len(ac.futures) < window:
                     submit(ac)
                 yield i, out
         finally:
