@@ -46,7 +46,7 @@ def load(spec: str | Path, set: Sequence[str] | str | None = None) -> Scenario: 
 
 def compare(spec: str | Path, vary: Sequence[str] | str, runs: int = 20, seed: int | None = None,
             set: Sequence[str] | str | None = None,  # noqa: A002
-            progress: Callable[[str], Callable[[int], None] | None] | None = None
+            progress: Callable[[str], Callable[[int, int], None] | None] | None = None
             ) -> list[tuple[Variant, MonteCarlo]]:
     """Every combination of the varied values, run on the same seeds (``diffdrive compare``).
 
@@ -56,7 +56,8 @@ def compare(spec: str | Path, vary: Sequence[str] | str, runs: int = 20, seed: i
         runs: runs per variant.
         seed: the base seed of the derived per-run seeds; default the scenario's.
         set: overrides applied to every variant.
-        progress: called with a variant's label, returns that variant's progress callback.
+        progress: called with a variant's label, returns that variant's progress callback,
+            ``(done, total)`` over its chunks.
     Returns:
         one (variant, Monte Carlo batch) pair per combination, in order.
     """
