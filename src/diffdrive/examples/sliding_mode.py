@@ -55,6 +55,8 @@ def law(e_D: Any, e_L: Any, e_th: Any, v_d: Any, w_d: Any, v_d_dot: Any, Q1: Any
     return v_r, w_r
 
 
+# numba's compile of the formula, for scalars (the compiled form) and arrays (the Python form):
+# one libm for both, so the two forms agree to the last bit whatever numpy's own ufuncs do
 _law = numba.njit(cache=True)(law)
 
 
@@ -67,7 +69,7 @@ def _compiled(t: float, e_D: float, e_L: float, e_th: float, v_d: float, w_d: fl
 
 def _python(t: float, e: Array, ref: Array, V: Array, state: Array, p: Array,
             dt: float) -> Array:
-    v_r, w_r = law(e[:, 0], e[:, 1], e[:, 2], ref[:, 0], ref[:, 1], ref[:, 2], *p)
+    v_r, w_r = _law(e[:, 0], e[:, 1], e[:, 2], ref[:, 0], ref[:, 1], ref[:, 2], *p)
     return np.stack([v_r, w_r, ref[:, 2], ref[:, 3]], axis=1)
 
 
