@@ -38,7 +38,7 @@ from diffdrive.plants.mjcf import WALL_GROUP, MujocoOptions, MujocoTrapWarning, 
 if TYPE_CHECKING:
     from diffdrive.sensors.walls import WallMap
 
-__all__ = ["MujocoPlant", "from_context", "import_mujoco"]
+__all__ = ["MujocoPlant", "from_context", "from_scenario", "import_mujoco"]
 
 Array = NDArray[np.float64]
 _LOCK = 1e9  # damping [N m s/rad] of a locked wheel joint (integrated implicitly)
@@ -339,16 +339,21 @@ class MujocoPlant:
 
 
 def from_context(ctx: Any) -> MujocoPlant:
-    """The plant of ``robot.plant = "mujoco"``, built from the scenario (a components.Context):
-    the robot preset with its overrides, the preset's MuJoCo form with ``[robot.mujoco]``, the
-    arena's walls and the model plant's τ_d and motor-noise σ."""
+    """The plant of ``robot.plant = "mujoco"``, built from the scenario (a components.Context)
+    by :func:`from_scenario`."""
+    return from_scenario(ctx.scenario, ctx.dt, ctx.n)
+
+
+def from_scenario(s: Any, dt: float, n: int, threads: int | None = None) -> MujocoPlant:
+    """The plant of scenario ``s``: the robot preset with its overrides, the preset's MuJoCo
+    form with ``[robot.mujoco]``, the arena's walls and the model plant's τ_d and motor-noise
+    σ; threads: None takes ``robot.mujoco.threads``."""
     from diffdrive.plants.mjcf import options_from
     from diffdrive.sim.build import build_arena, robot_params  # at call time: sim calls us
 
-    s = ctx.scenario
     opts = options_from(s.robot.preset, s.robot.mujoco)
-    return MujocoPlant(robot_params(s), opts, ctx.dt, ctx.n,
+    return MujocoPlant(robot_params(s), opts, dt, n,
                        kinematic=s.robot.mode == "kinematic", walls=build_arena(s),
                        torque_std=s.robot.torque_noise_std,
                        motor_std=s.robot.wheel_rate_noise_std,
-                       threads=s.robot.mujoco.threads)
+                       threads=s.robot.mujoco.threads if threads is None else threads)
