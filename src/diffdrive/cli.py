@@ -167,7 +167,13 @@ def cmd_run(args: argparse.Namespace) -> int:
 
         write_run(tmp, metrics, None if stream is not None else traj,
                   scn.model_dump(mode="json"), fig_fn)
-        if args.animate:
+        if args.animate and scn.robot.plant == "mujoco":
+            from diffdrive.viz.mujoco_render import animate_mujoco
+
+            note = animate_mujoco(scn, traj, tmp / "animation.gif", title=scn.name)
+            if note:
+                print(f"note: {note}", file=sys.stderr)
+        elif args.animate:
             from diffdrive.sim.engine import robot_params
             from diffdrive.viz.animation import animate
 

@@ -53,6 +53,7 @@ REF_MARK_RGBA = (0.17, 0.63, 0.17, 1.0)
 WALL_RGBA = (0.45, 0.4, 0.35, 1.0)
 GRID_RGBA = (0.7, 0.7, 0.7, 1.0)
 MAX_PATH_SEGMENTS = 300  # the reference path's segments drawn
+REPLAYED = ("t", "x", "y", "theta", "v", "omega", "x_ref", "y_ref")  # the channels it reads
 
 
 class RenderUnavailable(RuntimeError):
@@ -180,6 +181,9 @@ def animate_mujoco(scn: Any, traj: Mapping[str, Any], path: Path | str, *, fps: 
     from diffdrive.sim.build import build_arena, robot_params
     from diffdrive.viz.animation import animate
 
+    missing = [k for k in REPLAYED if k not in traj]
+    if missing:
+        raise ValueError(f"the MuJoCo animation needs trajectory channels {', '.join(missing)}")
     walls = build_arena(scn)
     with warnings.catch_warnings():  # the run has already said what the plant warns about
         warnings.simplefilter("ignore")
@@ -231,10 +235,20 @@ def _geom(mj: Any, scene: Any, kind: Any, size: Sequence[float], pos: Array, mat
     scene.ngeom += 1
 
 
-def _line(mj: Any, scene: Any, pts: Array, z: float, width: float,
-          rgba: Sequence[float]) -> None:
-    for a, b in zip(pts[:-1], pts[1:], strict=True):
-        if np.all(np.isfinite(a)) and np.all(np.isfinite(b)) and np.any(a != b):
+def _line(mj: Any, scene: Any, pts: Array, z: float, width: float, rgba: Sequence[float],
+          spacing: float) -> None:
+    """The polyline pts (P, 2) at height z, through points at least ``spacing`` apart (GL drops
+    much of a line made of sub-pixel segments, which then looks dashed)."""
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) < 2:
+        return
+    keep = [pts[0]]
+    for p in pts[1:-1]:
+        if np.hypot(*(p - keep[-1])) >= spacing:
+            keep.append(p)
+    keep.append(pts[-1])
+    for a, b in zip(keep[:-1], keep[1:], strict=True):
+        if np.any(a != b):
             _segment(mj, scene, np.array([*a, z]), np.array([*b, z]), width, rgba)
 
 
@@ -290,8 +304,8 @@ def _child(mjb: str, job_path: str, out: str) -> int:
         scene.flags[mj.mjtRndFlag.mjRND_REFLECTION] = 0
         for a, b in grid:
             _segment(mj, scene, a, b, 1.0, GRID_RGBA)
-        _line(mj, scene, ref_path, 2 * z, 2.0, REF_RGBA)
-        _line(mj, scene, trail[: j + 1], 3 * z, 3.0, TRAIL_RGBA)
+        _line(mj, scene, ref_path, 2 * z, 2.0, REF_RGBA, 2 * z)
+        _line(mj, scene, trail[: j + 1], 3 * z, 3.0, TRAIL_RGBA, 2 * z)
         _geom(mj, scene, mj.mjtGeom.mjGEOM_SPHERE, [0.012 * dist, 0, 0],
               np.array([*ref_now[j], 0.0]), np.eye(3), REF_MARK_RGBA)
         if size.size and body >= 0:
