@@ -333,6 +333,16 @@ class MujocoPlant:
                 "max_slip_speed": self.max_slip.copy()}
 
     @property
+    def qpos(self) -> Array:
+        """(N, nq) the members' joint positions (a view of the state)."""
+        return self.state[:, self._qpos0:self._qpos0 + self.model.nq]
+
+    @property
+    def wheel_qpos(self) -> NDArray[np.int64]:
+        """(2,) the (right, left) wheel joints' places in qpos."""
+        return np.asarray(self._wq, dtype=np.int64)
+
+    @property
     def pose(self) -> Array:
         """(N, 3) the current true poses."""
         return self._read()[0]

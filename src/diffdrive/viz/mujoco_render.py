@@ -35,6 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 from PIL import Image, ImageDraw
 
+from diffdrive.plants.mjcf import WALL_GROUP
 from diffdrive.viz.animation import frame_indices
 
 __all__ = ["BACKENDS", "RenderUnavailable", "animate_mujoco", "backends", "render_gif",
@@ -93,9 +94,17 @@ def replay(plant: Any, traj: Mapping[str, Any], fps: int, max_frames: int
         k = chunk.shape[0]
         padded = np.vstack([chunk, np.repeat(chunk[-1:], members - k, axis=0)])
         plant.reset(padded, np.zeros((members, 2)))
-        qpos[a:a + k] = plant.state[:k, plant._qpos0:plant._qpos0 + plant.model.nq]
-    qpos[:, plant._wq] = phi[idx]
+        qpos[a:a + k] = plant.qpos[:k]
+    qpos[:, plant.wheel_qpos] = phi[idx]
     return idx, qpos
+
+
+def _rotation(q: Array) -> Array:
+    """The rotation matrix (3, 3) of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def _camera(xy: Array, reach: float) -> tuple[Array, float, float, Array]:
@@ -139,9 +148,9 @@ def render_gif(model: Any, qpos: Array, path: Path | str, *, t: Array, ref_path:
         mujoco.mj_saveModel(model, str(mjb), None)
         job = Path(tmp) / "job.npz"
         xy = np.vstack([trail, ref_path, ref_now])
-        walls = [g for g in range(model.ngeom) if model.geom_group[g] == 3]
-        for g in walls:
-            xy = np.vstack([xy, model.geom_pos[g][None, :2]])
+        for g in np.flatnonzero(model.geom_group == WALL_GROUP):  # both ends of each wall
+            axis = model.geom_size[g, 0] * _rotation(model.geom_quat[g])[:2, 0]
+            xy = np.vstack([xy, model.geom_pos[g, :2] + axis, model.geom_pos[g, :2] - axis])
         # the robot's reach from its centre: the wheels stand 2 r high, nearer the camera
         reach = 1.3 * max(float(np.max(np.abs(chassis_size))) if len(chassis_size) else 0.0,
                           2.0 * wheel_r)
@@ -262,8 +271,8 @@ def _child(mjb: str, job_path: str, out: str) -> int:
         model.vis.global_.offheight = max(model.vis.global_.offheight, HEIGHT)
         renderer = mj.Renderer(model, HEIGHT, WIDTH)
     except Exception as exc:  # noqa: BLE001 - any failure to make a context means "not here"
-        msg = " ".join(str(exc).split())
-        print(f"{backend}: {type(exc).__name__}: {msg[:160]}", file=sys.stderr)
+        msg = " ".join(str(exc).split()).split(". ")[0]  # its first sentence, on one line
+        print(f"{backend}: {type(exc).__name__}: {msg[:200]}", file=sys.stderr)
         return NO_CONTEXT
     job = np.load(job_path)
     qpos, t, fps = job["qpos"], job["t"], int(job["fps"])
@@ -271,7 +280,7 @@ def _child(mjb: str, job_path: str, out: str) -> int:
     lookat, dist, azim = job["camera"][:3], float(job["camera"][3]), float(job["camera"][4])
     size, wheel_r = job["chassis_size"], float(job["wheel_r"])
     body = mj.mj_name2id(model, mj.mjtObj.mjOBJ_BODY, str(job["chassis_body"]))
-    walls = model.geom_group == 3
+    walls = model.geom_group == WALL_GROUP
     model.geom_rgba[walls] = WALL_RGBA  # the rays' walls are faint in the model
     if size.size:  # the generated model has no colours: a light floor, dark wheels
         robot = model.geom_bodyid > 0
@@ -288,7 +297,7 @@ def _child(mjb: str, job_path: str, out: str) -> int:
     grid += [(np.array([x0, y, z]), np.array([x1, y, z]))
              for y in np.arange(y0, y1 + 0.5 * step, step)]
     option = mj.MjvOption()
-    option.geomgroup[3] = 1  # the walls' group, hidden by default
+    option.geomgroup[WALL_GROUP] = 1  # the walls' group, hidden by default
     cam = mj.MjvCamera()
     cam.type = mj.mjtCamera.mjCAMERA_FREE
     cam.lookat[:], cam.distance, cam.azimuth, cam.elevation = lookat, dist, azim, ELEVATION
