@@ -71,20 +71,42 @@ def test_the_replay_is_rendered_at_the_frame_rate_and_follows_the_trajectory(tmp
     assert _robot_x(back[-1]) - _robot_x(back[0]) < -60
 
 
+# A backend that no machine has: the child cannot import mujoco with it, whatever the machine
+# (on this one, MUJOCO_GL=osmesa fails the same way, its library missing). This process's
+# mujoco is imported already, so the variable reaches only the child.
+NO_BACKEND = "no-such-gl"
+
+
 def test_no_usable_backend_falls_back_to_the_2d_animation_with_a_note(tmp_path, monkeypatch):
-    monkeypatch.setenv("MUJOCO_GL", "osmesa")  # the child's only backend: not on this machine
-    assert backends() == ["osmesa"]
+    monkeypatch.setenv("MUJOCO_GL", NO_BACKEND)
+    assert backends() == [NO_BACKEND]  # the user's choice, alone
     scn = load_scenario("pset-trial-5", PSET)
     path = tmp_path / "animation.gif"
     note = animate_mujoco(scn, _line(1.0), path, fps=10)
     assert note is not None and "offscreen renderer is not available" in note
-    assert "osmesa" in note and "2-D" in note
+    assert NO_BACKEND in note and "2-D" in note
     assert Image.open(path).n_frames == 150  # the 2-D animation's frames, not 31 at 10 fps
 
 
 def test_backends_respect_the_users_choice():
     assert backends({}) == ["egl", "osmesa"]
     assert backends({"MUJOCO_GL": "glfw"}) == ["glfw"]
+
+
+def test_a_diverged_run_replays_its_last_finite_pose():
+    from diffdrive.plants.mujoco import from_scenario
+    from diffdrive.viz.mujoco_render import replay
+
+    traj = _line(1.0)
+    traj["x"][200:] = np.nan
+    plant = from_scenario(load_scenario("pset-trial-5", PSET), 0.1, 8, threads=1)
+    try:
+        idx, qpos = replay(plant, traj, 10, 150)
+    finally:
+        plant.close()
+    assert np.all(np.isfinite(qpos))
+    x = qpos[:, plant._px]
+    assert x[-1] == x[idx < 200][-1]
 
 
 def test_a_trajectory_without_the_velocities_is_refused_in_one_line(tmp_path):
@@ -94,7 +116,7 @@ def test_a_trajectory_without_the_velocities_is_refused_in_one_line(tmp_path):
 
 
 def test_cli_animate_on_mujoco_prints_the_note_when_it_falls_back(tmp_path, monkeypatch, capsys):
-    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    monkeypatch.setenv("MUJOCO_GL", NO_BACKEND)
     out = tmp_path / "run"
     rc = main(["run", "pset-trial-5", *[a for k in PSET for a in ("--set", k)], "--set",
                "duration=1", "--animate", "--no-figures", "--quiet", "--out", str(out)])

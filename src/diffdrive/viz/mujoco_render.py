@@ -82,8 +82,12 @@ def replay(plant: Any, traj: Mapping[str, Any], fps: int, max_frames: int
     idx = frame_indices(n, min(max_frames, int(math.floor(duration * fps + 1e-9)) + 1))
     pose = np.column_stack([np.asarray(traj[k], dtype=np.float64)[idx]
                             for k in ("x", "y", "theta")])
+    # a diverged run's rows are not finite: the robot stays where it was last seen (at the
+    # origin before any finite row)
+    ok = np.all(np.isfinite(pose), axis=1)
+    pose = np.nan_to_num(pose[np.maximum.accumulate(np.where(ok, np.arange(idx.size), 0))])
     r, l = plant.robot.r, plant.robot.l
-    v, w = (np.asarray(traj[k], dtype=np.float64) for k in ("v", "omega"))
+    v, w = (np.nan_to_num(np.asarray(traj[k], dtype=np.float64)) for k in ("v", "omega"))
     phi = np.zeros((n, 2))
     for c, rate in enumerate(((v + l * w) / r, (v - l * w) / r)):  # (right, left)
         phi[1:, c] = np.cumsum(0.5 * (rate[1:] + rate[:-1]) * np.diff(t))
