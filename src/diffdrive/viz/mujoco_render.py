@@ -169,6 +169,10 @@ def render_gif(model: Any, qpos: Array, path: Path | str, *, t: Array, ref_path:
         try:
             for backend in backends(env):
                 child_env = {**(os.environ if env is None else env), "MUJOCO_GL": backend}
+                # the child imports this diffdrive, installed or not
+                child_env["PYTHONPATH"] = os.pathsep.join(
+                    p for p in (str(Path(__file__).resolve().parents[2]),
+                                child_env.get("PYTHONPATH", "")) if p)
                 proc = subprocess.run(
                     [sys.executable, "-m", "diffdrive.viz.mujoco_render", str(mjb), str(job),
                      tmp_name], env=child_env, capture_output=True, text=True, check=False)
@@ -194,6 +198,8 @@ def animate_mujoco(scn: Any, traj: Mapping[str, Any], path: Path | str, *, fps: 
     from diffdrive.sim.build import build_arena, robot_params
     from diffdrive.viz.animation import animate
 
+    if fps <= 0 or max_frames < 1:
+        raise ValueError(f"fps must be > 0 and max_frames ≥ 1, got {fps} and {max_frames}")
     missing = [k for k in REPLAYED if k not in traj]
     if missing:
         raise ValueError(f"the MuJoCo animation needs trajectory channels {', '.join(missing)}")
