@@ -1,0 +1,473 @@
+"""A batched particle filter: N independent filters × M particles in one array.
+
+Sequential importance resampling (Gordon, Salmond & Smith 1993), the bootstrap proposal:
+particles move through the process model with their own noise draws, and are weighted by the
+measurement likelihood. Weights are kept as logarithms and normalised with logsumexp, so a
+likelihood that underflows in linear scale still ranks particles. Resampling (systematic,
+stratified or residual; Douc, Cappé & Moulines 2005) runs when the effective sample size
+ESS = 1/Σ w² falls below ``ess_threshold · M``. The regularised option (Musso, Oudjane & Le
+Gland 2001) adds, after each resampling, a Gaussian kernel jitter of bandwidth
+h = (4/(M(n + 2)))^{1/(n+4)} scaled by the Cholesky factor of the weighted covariance.
+
+Degeneracy is counted, never hidden: an update whose every likelihood is zero (or non-finite)
+leaves the weights as they were (code 3) and counts in ``zero_weights``; an update after which
+ESS < ``collapse_ess`` (the weight sits on about one particle) counts in ``collapses``. The
+estimates stay finite in both cases.
+
+Two classes share the kernels below:
+
+* :class:`ParticleFilter`: any state, a user's numpy process model ``fx`` and likelihoods
+  (through :class:`~diffdrive.components.MeasurementModel` or a log-likelihood array);
+* :class:`PoseParticleFilter`: the loop's pose filter (the
+  :class:`~diffdrive.components.PoseEstimator` protocol): its motion is the loop's own kernel
+  :func:`diffdrive.estimation.loop.motion` (Euler on (v, ω), or the exact arc of the wheel rates
+  (u + w_m)(1 + w_s)), compiled per particle.
+
+Random numbers: filter i owns ``numpy.random.default_rng(SeedSequence([seed_i, 0x9F]))``, so
+its particles do not depend on N, on the other filters, or on the loop's own noise stream.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from diffdrive._jit import entry, kernel
+from diffdrive.angles import wrap, wrap_angle
+from diffdrive.components import MeasurementModel
+from diffdrive.estimation.loop import ARC_WHEEL_RATES, EULER_VELOCITY, cholesky, motion
+
+Array = NDArray[np.float64]
+Resampling = Literal["systematic", "stratified", "residual"]
+SCHEMES: dict[str, int] = {"systematic": 0, "stratified": 1, "residual": 2}
+# the particle filter's random stream of a member (docs/step.md has the loop's own)
+PF_STREAM = 0x9F
+_LOG_2PI = math.log(2.0 * math.pi)
+# update codes, as PoseEstimator.update returns them
+USED, NOTHING, ALL_ZERO = 0, 2, 3
+
+
+# ---------------------------------------------------------------- per-filter kernels
+
+
+@kernel
+def _reweight(logw: Array, ll: Array, out: Array) -> int:
+    """logw ← normalised(logw + ll) by logsumexp, in place (M,). NaN likelihoods count as 0.
+
+    out[0] ← log Σ_j w_j p(z | x_j), the log of the likelihood's increment (Gordon et al.'s
+    estimate of p(z_k | z_{1:k−1}) with normalised prior weights); out[1] ← ESS.
+    Returns USED, or ALL_ZERO (weights left unchanged) when no particle has a finite, non-zero
+    likelihood.
+    """
+    M = logw.shape[0]
+    m = -math.inf
+    for j in range(M):
+        a = logw[j] + ll[j]
+        if a == a and a > m:  # a == a: not NaN
+            m = a
+    if not (m > -math.inf and m < math.inf):
+        out[0] = -math.inf
+        out[1] = _ess(logw)
+        return ALL_ZERO
+    s = 0.0
+    for j in range(M):
+        a = logw[j] + ll[j]
+        if a == a:
+            s += math.exp(a - m)
+    lse = m + math.log(s)
+    for j in range(M):
+        a = logw[j] + ll[j]
+        logw[j] = a - lse if a == a else -math.inf
+    out[0] = lse
+    out[1] = _ess(logw)
+    return USED
+
+
+@kernel
+def _ess(logw: Array) -> float:
+    """1 / Σ w² of normalised log-weights."""
+    s = 0.0
+    for j in range(logw.shape[0]):
+        w = math.exp(logw[j])
+        s += w * w
+    return 1.0 / s if s > 0.0 else 0.0
+
+
+@kernel
+def _moments(X: Array, logw: Array, angular: NDArray[np.bool_], x: Array, P: Array) -> None:
+    """Weighted mean x (n,) and covariance P (n, n) of particles X (M, n): angles by their
+    circular mean atan2(Σ w sin, Σ w cos), residuals wrapped."""
+    M, n = X.shape
+    for a in range(n):
+        if angular[a]:
+            s = 0.0
+            c = 0.0
+            for j in range(M):
+                w = math.exp(logw[j])
+                s += w * math.sin(X[j, a])
+                c += w * math.cos(X[j, a])
+            x[a] = math.atan2(s, c)
+        else:
+            acc = 0.0
+            for j in range(M):
+                acc += math.exp(logw[j]) * X[j, a]
+            x[a] = acc
+    for a in range(n):
+        for b in range(n):
+            P[a, b] = 0.0
+    for j in range(M):
+        w = math.exp(logw[j])
+        for a in range(n):
+            da = wrap(X[j, a] - x[a]) if angular[a] else X[j, a] - x[a]
+            for b in range(a + 1):
+                db = wrap(X[j, b] - x[b]) if angular[b] else X[j, b] - x[b]
+                P[a, b] += w * da * db
+    for a in range(n):
+        for b in range(a):
+            P[b, a] = P[a, b]
+
+
+@kernel
+def _indices(logw: Array, u: Array, scheme: int, idx: NDArray[np.int64], cum: Array) -> None:
+    """Ancestor indices idx (M,) of a resampling of weights exp(logw), from uniforms u (M,):
+    systematic (one uniform u[0]), stratified (one per stratum), residual (⌊M w⌋ copies,
+    the rest multinomial on the residual weights by inverse CDF; Liu & Chen 1998)."""
+    M = logw.shape[0]
+    if scheme == 2:
+        n = 0
+        tot = 0.0
+        for j in range(M):
+            mw = M * math.exp(logw[j])
+            c = int(math.floor(mw))
+            for _ in range(c):
+                if n < M:
+                    idx[n] = j
+                    n += 1
+            tot += mw - c
+            cum[j] = tot
+        R = M - n
+        for q in range(R):
+            t = u[q] * tot
+            lo, hi = 0, M - 1
+            while lo < hi:  # first j with cum[j] > t
+                mid = (lo + hi) // 2
+                if cum[mid] > t:
+                    hi = mid
+                else:
+                    lo = mid + 1
+            idx[n + q] = lo
+        return
+    acc = 0.0
+    for j in range(M):
+        acc += math.exp(logw[j])
+        cum[j] = acc
+    cum[M - 1] = max(cum[M - 1], 1.0)  # rounding: the last bin closes at 1
+    j = 0
+    for q in range(M):
+        t = (q + (u[0] if scheme == 0 else u[q])) / M
+        while j < M - 1 and cum[j] <= t:
+            j += 1
+        idx[q] = j
+
+
+@kernel
+def _resample_one(X: Array, logw: Array, u: Array, scheme: int, reg_h: float,
+                  eps: Array, angular: NDArray[np.bool_], tmp: Array, idx: NDArray[np.int64],
+                  cum: Array, x: Array, P: Array, L: Array) -> None:
+    """Resample X (M, n) in place (equal weights after), then, if reg_h > 0, jitter every
+    particle by reg_h · L eps_j with L the Cholesky factor of the weighted covariance before
+    the resampling (x, P, L (n, n) scratch; a covariance that does not factorise gets no
+    jitter)."""
+    M, n = X.shape
+    jitter = False
+    if reg_h > 0.0:
+        _moments(X, logw, angular, x, P)
+        jitter = cholesky(P, n, L)
+    _indices(logw, u, scheme, idx, cum)
+    for q in range(M):
+        for a in range(n):
+            tmp[q, a] = X[idx[q], a]
+    lw = -math.log(M)
+    for q in range(M):
+        logw[q] = lw
+        for a in range(n):
+            v = tmp[q, a]
+            if jitter:
+                for b in range(a + 1):
+                    v += reg_h * L[a, b] * eps[q, b]
+            X[q, a] = wrap(v) if angular[a] else v
+
+
+# ---------------------------------------------------------------- batched entries
+
+
+@entry
+def pf_reweight(logw: Array, ll: Array, ok: NDArray[np.bool_], codes: NDArray[np.int64],
+                log_inc: Array, ess: Array, out: Array) -> None:
+    """:func:`_reweight` of every filter with a reading: logw, ll (N, M); codes, log_inc, ess
+    (N,) out; out (2,) scratch. Filters without one get code NOTHING and keep their weights."""
+    for i in range(logw.shape[0]):
+        if not ok[i]:
+            codes[i] = NOTHING
+            log_inc[i] = 0.0
+            ess[i] = _ess(logw[i])
+            continue
+        codes[i] = _reweight(logw[i], ll[i], out)
+        log_inc[i] = out[0] if codes[i] == USED else -math.inf
+        ess[i] = out[1]
+
+
+@entry
+def pf_resample(X: Array, logw: Array, which: NDArray[np.bool_], u: Array, scheme: int,
+                reg_h: float, eps: Array, angular: NDArray[np.bool_], tmp: Array,
+                idx: NDArray[np.int64], cum: Array, x: Array, P: Array, L: Array) -> None:
+    """:func:`_resample_one` of the filters ``which`` (N,): X (N, M, n), logw (N, M), u (N, M)
+    uniforms, eps (N, M, n) normals; tmp (M, n), idx (M,), cum (M,), x (n,), P, L (n, n)
+    scratch."""
+    for i in range(X.shape[0]):
+        if which[i]:
+            _resample_one(X[i], logw[i], u[i], scheme, reg_h, eps[i], angular, tmp, idx, cum,
+                          x, P, L)
+
+
+@entry
+def pf_moments(X: Array, logw: Array, angular: NDArray[np.bool_], x: Array, P: Array) -> None:
+    """:func:`_moments` of every filter: X (N, M, n), logw (N, M) → x (N, n), P (N, n, n)."""
+    for i in range(X.shape[0]):
+        _moments(X[i], logw[i], angular, x[i], P[i])
+
+
+@entry
+def pf_pose_motion(X: Array, w: Array, u: Array, model: int, l: float, r: float, dt: float,
+                   qp: Array, e3: Array, S: Array, out: Array) -> None:
+    """Particles X (N, M, 3) moved in place by the loop's process model
+    :func:`~diffdrive.estimation.loop.motion` with their own noise w (N, M, nw) (motor noise
+    and slip (m_L, m_R, s_L, s_R) of the wheel rates, or δ(v, ω)), plus an additive pose noise
+    qp (3,) std · e3 (N, M, 3); u (N, 2). S (1, 3 + nw) and out (1, 3) scratch. θ wrapped."""
+    N, M, _ = X.shape
+    nw = w.shape[2]
+    for i in range(N):
+        for j in range(M):
+            S[0, 0] = X[i, j, 0]
+            S[0, 1] = X[i, j, 1]
+            S[0, 2] = X[i, j, 2]
+            for a in range(nw):
+                S[0, 3 + a] = w[i, j, a]
+            motion(model, S, 0, nw, u[i, 0], u[i, 1], l, r, dt, out, 0)
+            X[i, j, 0] = out[0, 0] + qp[0] * e3[i, j, 0]
+            X[i, j, 1] = out[0, 1] + qp[1] * e3[i, j, 1]
+            X[i, j, 2] = wrap(out[0, 2] + qp[2] * e3[i, j, 2])
+
+
+def regularisation_bandwidth(M: int, n: int) -> float:
+    """The Gaussian kernel's optimal bandwidth (Musso, Oudjane & Le Gland 2001, eq. 2.8):
+    h = A M^{−1/(n+4)}, A = (4/(n + 2))^{1/(n+4)}."""
+    return float((4.0 / (n + 2)) ** (1.0 / (n + 4)) * M ** (-1.0 / (n + 4)))
+
+
+# ---------------------------------------------------------------- the classes
+
+
+class ParticleFilter:
+    """N filters × M particles of a state of dimension n, numpy-facing.
+
+    Args:
+        dim_x: n.
+        particles: M per filter.
+        seeds: N member seeds; filter i draws from ``SeedSequence([seeds[i], 0x9F])``.
+        angular: (n,) which state components are angles (circular mean, wrapped residuals).
+        resampling: "systematic", "stratified" or "residual".
+        ess_threshold: resample when ESS < ess_threshold · M (1 resamples at every update,
+            0 never).
+        regularise: jitter after resampling (regularised PF); ``bandwidth`` overrides h.
+        collapse_ess: an update leaving ESS below this counts as a collapse.
+
+    Attributes:
+        particles: (N, M, n); logw: (N, M) normalised log-weights.
+        x: (N, n), P: (N, n, n): the weighted mean and covariance after the last operation.
+        log_likelihood: (N,) Σ_k log p̂(z_k | z_{1:k−1}) over the updates.
+        ess: (N,) after the last update; resamples, collapses, zero_weights: (N,) counts.
+    """
+
+    def __init__(self, dim_x: int, particles: int, seeds: Sequence[int],
+                 angular: ArrayLike | None = None, resampling: Resampling = "systematic",
+                 ess_threshold: float = 0.5, regularise: bool = False,
+                 bandwidth: float | None = None, collapse_ess: float = 1.5) -> None:
+        if resampling not in SCHEMES:
+            raise ValueError(f"resampling must be one of {sorted(SCHEMES)}, got {resampling!r}")
+        if particles < 1 or dim_x < 1:
+            raise ValueError("need at least one particle and one state component")
+        self.n, self.M, self.N = int(dim_x), int(particles), len(seeds)
+        self.angular = np.zeros(self.n, bool) if angular is None else np.asarray(angular, bool)
+        self.scheme = SCHEMES[resampling]
+        self.ess_threshold = float(ess_threshold)
+        self.reg_h = 0.0
+        if regularise:
+            self.reg_h = (regularisation_bandwidth(self.M, self.n) if bandwidth is None
+                          else float(bandwidth))
+        self.collapse_ess = float(collapse_ess)
+        self.rngs = [np.random.default_rng(np.random.SeedSequence([int(s), PF_STREAM]))
+                     for s in seeds]
+        N, M, n = self.N, self.M, self.n
+        self.particles = np.zeros((N, M, n))
+        self.logw = np.full((N, M), -math.log(M))
+        self.x = np.zeros((N, n))
+        self.P = np.zeros((N, n, n))
+        self.log_likelihood = np.zeros(N)
+        self.ess = np.full(N, float(M))
+        self.resamples = np.zeros(N, np.int64)
+        self.collapses = np.zeros(N, np.int64)
+        self.zero_weights = np.zeros(N, np.int64)
+        # scratch of the kernels
+        self._tmp = np.zeros((M, n))
+        self._idx = np.zeros(M, np.int64)
+        self._cum = np.zeros(M)
+        self._sx = np.zeros(n)
+        self._sP = np.zeros((n, n))
+        self._sL = np.zeros((n, n))
+        self._out = np.zeros(2)
+
+    # -- drawing
+
+    def normals(self, d: int) -> Array:
+        """(N, M, d) standard normals, each filter from its own stream."""
+        return np.stack([g.standard_normal((self.M, d)) for g in self.rngs])
+
+    def reset(self, x0: ArrayLike, P0: ArrayLike) -> None:
+        """Particles drawn from N(x0, P0): x0 (N, n), P0 (N, n, n); counters cleared."""
+        x0a = np.broadcast_to(np.asarray(x0, float), (self.N, self.n))
+        L = np.linalg.cholesky(np.broadcast_to(np.asarray(P0, float), (self.N, self.n, self.n)))
+        X = x0a[:, None, :] + np.einsum("nab,nmb->nma", L, self.normals(self.n))
+        X[..., self.angular] = _wrap_all(X[..., self.angular])
+        self.particles = np.ascontiguousarray(X)
+        self.logw[:] = -math.log(self.M)
+        for a in (self.log_likelihood, self.resamples, self.collapses, self.zero_weights):
+            a[:] = 0
+        self.ess[:] = self.M
+        self._moments()
+
+    # -- the filter
+
+    def predict_with(self, fx: Callable[[Array, Array], Array], Q: ArrayLike) -> None:
+        """Bootstrap proposal with a user's model: particles ← fx(particles (N, M, n),
+        w (N, M, q)), w ~ N(0, Q), Q (q, q) or (N, q, q)."""
+        Qa = np.asarray(Q, float)
+        q = Qa.shape[-1]
+        L = np.linalg.cholesky(np.broadcast_to(Qa, (self.N, q, q)))
+        w = np.einsum("nab,nmb->nma", L, self.normals(q))
+        X = np.asarray(fx(self.particles, w), float)
+        X[..., self.angular] = _wrap_all(X[..., self.angular])
+        self.particles = np.ascontiguousarray(X)
+        self._moments()
+
+    def update_loglik(self, ll: ArrayLike, ok: ArrayLike | None = None) -> NDArray[np.int64]:
+        """Reweight by log-likelihoods ll (N, M) where ok (N,), then resample where the ESS is
+        below the threshold. Returns (N,) codes: 0 used, 2 no reading, 3 every likelihood zero
+        (weights kept)."""
+        lla = np.ascontiguousarray(np.broadcast_to(np.asarray(ll, float), (self.N, self.M)))
+        oka = np.ones(self.N, bool) if ok is None else np.asarray(ok, bool).reshape(self.N)
+        codes = np.zeros(self.N, np.int64)
+        inc = np.zeros(self.N)
+        pf_reweight(self.logw, lla, np.ascontiguousarray(oka), codes, inc, self.ess, self._out)
+        used = codes == USED
+        self.log_likelihood[used] += inc[used]
+        self.zero_weights += codes == ALL_ZERO
+        self.collapses += used & (self.ess < self.collapse_ess)
+        self._maybe_resample(used)
+        self._moments()
+        return codes
+
+    def update(self, k: int, z: ArrayLike, ok: ArrayLike, model: MeasurementModel
+               ) -> NDArray[np.int64]:
+        """Reweight by the sensor ``model``'s Gaussian likelihood of readings z (N, m), with
+        the σ it gives at each particle's predicted reading (so a range-dependent σ carries
+        its normalisation), angular residuals wrapped, and saturated ranges (≥ max_range)
+        left out, as in the other filters. See :meth:`update_loglik` for the codes."""
+        return self.update_loglik(gaussian_loglik(self.particles, z, model), ok)
+
+    def _maybe_resample(self, used: NDArray[np.bool_]) -> None:
+        which = used & (self.ess < self.ess_threshold * self.M)
+        if not which.any():
+            return
+        u = np.zeros((self.N, self.M))
+        eps = np.zeros((self.N, self.M, self.n)) if self.reg_h > 0 else np.zeros((self.N, 1, 1))
+        for i in np.flatnonzero(which):
+            u[i] = self.rngs[i].random(self.M)
+            if self.reg_h > 0:
+                eps[i] = self.rngs[i].standard_normal((self.M, self.n))
+        pf_resample(self.particles, self.logw, which, u, self.scheme, self.reg_h, eps,
+                    self.angular, self._tmp, self._idx, self._cum, self._sx, self._sP, self._sL)
+        self.resamples += which
+        self.ess[which] = self.M
+
+    def _moments(self) -> None:
+        pf_moments(self.particles, self.logw, self.angular, self.x, self.P)
+
+
+class PoseParticleFilter(ParticleFilter):
+    """The pose (x, y, θ) particle filter of the loop (:class:`~diffdrive.components.
+    PoseEstimator`).
+
+    Args:
+        particles, seeds, resampling, ess_threshold, regularise, bandwidth, collapse_ess: as
+            :class:`ParticleFilter`.
+        kinematic: the input is the commanded wheel rates (φ̇_L, φ̇_R) with noise
+            (m_L, m_R, s_L, s_R), Q_u (N, 4, 4), rates (u + m)(1 + s) on the exact arc;
+            otherwise the input is (v, ω) with Q_u (N, 2, 2), on the Euler step.
+        l, r: the robot's half track and wheel radius.
+        process_pose_std: (3,) an additive pose noise per step (``estimation.process_pose_std``).
+    """
+
+    def __init__(self, particles: int, seeds: Sequence[int], kinematic: bool, l: float,
+                 r: float, process_pose_std: ArrayLike = (0.0, 0.0, 0.0),
+                 resampling: Resampling = "systematic", ess_threshold: float = 0.5,
+                 regularise: bool = False, bandwidth: float | None = None,
+                 collapse_ess: float = 1.5) -> None:
+        super().__init__(3, particles, seeds, (False, False, True), resampling, ess_threshold,
+                         regularise, bandwidth, collapse_ess)
+        self.kinematic = bool(kinematic)
+        self.model = ARC_WHEEL_RATES if kinematic else EULER_VELOCITY
+        self.l, self.r = float(l), float(r)
+        self.qp = np.ascontiguousarray(np.asarray(process_pose_std, float).reshape(3))
+        nw = 4 if kinematic else 2
+        self._S = np.zeros((1, 3 + nw))
+        self._o = np.zeros((1, 3))
+
+    def predict(self, k: int, u: ArrayLike, Q_u: ArrayLike, dt: float) -> None:
+        """Every particle through the loop's motion with its own draw of the input noise
+        w ~ N(0, Q_u): u (N, 2), Q_u (N, nw, nw) (nw = 4 kinematic, 2 dynamic)."""
+        nw = self._S.shape[1] - 3
+        Qa = np.broadcast_to(np.asarray(Q_u, float), (self.N, nw, nw))
+        L = np.linalg.cholesky(Qa + 1e-300 * np.eye(nw))
+        w = np.ascontiguousarray(np.einsum("nab,nmb->nma", L, self.normals(nw)))
+        e3 = self.normals(3) if np.any(self.qp > 0) else np.zeros((self.N, self.M, 3))
+        ua = np.ascontiguousarray(np.broadcast_to(np.asarray(u, float), (self.N, 2)))
+        pf_pose_motion(self.particles, w, ua, self.model, self.l, self.r, float(dt), self.qp,
+                       e3, self._S, self._o)
+        self._moments()
+
+
+def gaussian_loglik(X: Array, z: ArrayLike, model: MeasurementModel) -> Array:
+    """Σ_b log N(z_b; h_b(x), σ_b(h(x))²) of particles X (N, M, n) for readings z (N, m)
+    → (N, M). Angular residuals wrapped; components with z ≥ max_range (saturated beams,
+    and NaN readings) left out."""
+    N, M, n = X.shape
+    za = np.asarray(z, float).reshape(N, 1, model.dim)
+    Z = np.asarray(model.h(X.reshape(N * M, n)), float).reshape(N, M, model.dim)
+    sig = np.asarray(model.sigma(Z), float)
+    y = za - Z
+    ang = np.asarray(model.angular, bool)
+    if ang.any():
+        y[..., ang] = _wrap_all(y[..., ang])
+    use = np.broadcast_to(za < model.max_range, y.shape)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        terms = -0.5 * (y / sig) ** 2 - np.log(sig) - 0.5 * _LOG_2PI
+    return np.where(use, terms, 0.0).sum(axis=-1)
+
+
+def _wrap_all(a: Array) -> Array:
+    return wrap_angle(a)
