@@ -263,6 +263,31 @@ def pf_pose_motion(X: Array, w: Array, u: Array, model: int, l: float, r: float,
             X[i, j, 2] = wrap(out[0, 2] + qp[2] * e3[i, j, 2])
 
 
+def _tempering_step(logw: Array, ll: Array, target: float, below: float,
+                    iters: int = 12) -> Array:
+    """Per filter (rows): λ = 1 when the whole likelihood keeps the ESS at ``below`` or
+    more, else about the largest λ ∈ [1e-8, 1] with ESS(logw + λ ll) ≥ target, by bisection
+    on log λ."""
+
+    def ess(lam: Array) -> Array:
+        a = logw + lam[:, None] * np.where(lam[:, None] > 0, ll, 0.0)
+        a = a - a.max(axis=1, keepdims=True)
+        w = np.exp(a)
+        w /= w.sum(axis=1, keepdims=True)
+        return 1.0 / np.sum(w * w, axis=1)
+
+    n = logw.shape[0]
+    lo, hi = np.full(n, math.log(1e-8)), np.zeros(n)  # log λ: the steps span decades
+    with np.errstate(invalid="ignore"):
+        good = ess(np.ones(n)) >= below
+        for _ in range(iters):
+            mid = 0.5 * (lo + hi)
+            ok = ess(np.exp(mid)) >= target
+            lo = np.where(ok, mid, lo)
+            hi = np.where(ok, hi, mid)
+    return np.where(good, 1.0, np.exp(lo))
+
+
 def regularisation_bandwidth(M: int, n: int) -> float:
     """The Gaussian kernel's optimal bandwidth (Musso, Oudjane & Le Gland 2001, eq. 2.8):
     h = A M^{−1/(n+4)}, A = (4/(n + 2))^{1/(n+4)}."""
@@ -285,6 +310,12 @@ class ParticleFilter:
             0 never).
         regularise: jitter after resampling (regularised PF); ``bandwidth`` overrides h.
         collapse_ess: an update leaving ESS below this counts as a collapse.
+        tempering: progressive correction (Oudjane & Musso 2000; Musso, Oudjane & Le Gland
+            2001, §3): a reading that would leave ESS < temper_below · M (its likelihood much
+            narrower than the particles' spread) is applied as p(z | x)^λ₁ … p(z | x)^λ_s,
+            Σ λ = 1, each λ the largest that keeps the ESS at the resampling threshold
+            (bisection), with a resampling and a kernel jitter between stages; at most
+            ``max_stages``, the last taking what remains.
 
     Attributes:
         particles: (N, M, n); logw: (N, M) normalised log-weights.
@@ -296,7 +327,9 @@ class ParticleFilter:
     def __init__(self, dim_x: int, particles: int, seeds: Sequence[int],
                  angular: ArrayLike | None = None, resampling: Resampling = "systematic",
                  ess_threshold: float = 0.5, regularise: bool = False,
-                 bandwidth: float | None = None, collapse_ess: float = 1.5) -> None:
+                 bandwidth: float | None = None, collapse_ess: float = 1.5,
+                 tempering: bool = False, max_stages: int = 16,
+                 temper_below: float = 0.05) -> None:
         if resampling not in SCHEMES:
             raise ValueError(f"resampling must be one of {sorted(SCHEMES)}, got {resampling!r}")
         if particles < 1 or dim_x < 1:
@@ -305,11 +338,14 @@ class ParticleFilter:
         self.angular = np.zeros(self.n, bool) if angular is None else np.asarray(angular, bool)
         self.scheme = SCHEMES[resampling]
         self.ess_threshold = float(ess_threshold)
-        self.reg_h = 0.0
-        if regularise:
-            self.reg_h = (regularisation_bandwidth(self.M, self.n) if bandwidth is None
-                          else float(bandwidth))
+        h = regularisation_bandwidth(self.M, self.n) if bandwidth is None else float(bandwidth)
+        # the jitter after an ordinary resampling (regularised PF), and after a tempering
+        # stage's, which always moves: without a move the stages would only duplicate
+        self.reg_h = h if regularise else 0.0
+        self.stage_h = h
         self.collapse_ess = float(collapse_ess)
+        self.tempering, self.max_stages = bool(tempering), int(max_stages)
+        self.temper_below = float(temper_below)
         self.rngs = [np.random.default_rng(np.random.SeedSequence([int(s), PF_STREAM]))
                      for s in seeds]
         N, M, n = self.N, self.M, self.n
@@ -365,21 +401,58 @@ class ParticleFilter:
         self._moments()
 
     def update_loglik(self, ll: ArrayLike, ok: ArrayLike | None = None) -> NDArray[np.int64]:
-        """Reweight by log-likelihoods ll (N, M) where ok (N,), then resample where the ESS is
-        below the threshold. Returns (N,) codes: 0 used, 2 no reading, 3 every likelihood zero
-        (weights kept)."""
-        lla = np.ascontiguousarray(np.broadcast_to(np.asarray(ll, float), (self.N, self.M)))
+        """Reweight by log-likelihoods ll (N, M) of the current particles where ok (N,), then
+        resample where the ESS is below the threshold (one stage: tempering needs the
+        likelihood as a function, see :meth:`update_with`). Returns (N,) codes: 0 used,
+        2 no reading, 3 every likelihood zero (weights kept)."""
+        lla = np.asarray(ll, float)
+        return self.update_with(lambda: lla, ok, stages=1)
+
+    def update_with(self, loglik: Callable[[], ArrayLike], ok: ArrayLike | None = None,
+                    stages: int | None = None) -> NDArray[np.int64]:
+        """:meth:`update_loglik` with ``loglik()`` → (N, M) evaluated on the current
+        particles, once per stage of the tempering (``stages`` defaults to ``max_stages`` with
+        tempering on, else 1)."""
         oka = np.ones(self.N, bool) if ok is None else np.asarray(ok, bool).reshape(self.N)
-        codes = np.zeros(self.N, np.int64)
-        inc = np.zeros(self.N)
-        pf_reweight(self.logw, lla, np.ascontiguousarray(oka), codes, inc, self.ess, self._out)
-        used = codes == USED
-        self.log_likelihood[used] += inc[used]
-        self.zero_weights += codes == ALL_ZERO
-        self.collapses += used & (self.ess < self.collapse_ess)
-        self._maybe_resample(used)
+        left = np.where(oka, 1.0, 0.0)  # the likelihood's exponent still to apply
+        codes = np.where(oka, USED, NOTHING).astype(np.int64)
+        if stages is None:
+            stages = self.max_stages if self.tempering else 1
+        for stage in range(stages):
+            act = left > 0.0
+            if not act.any():
+                break
+            lla = np.array(np.broadcast_to(np.asarray(loglik(), float), (self.N, self.M)))
+            lla[np.isnan(lla)] = -np.inf
+            lam = left.copy()
+            if stage < stages - 1:  # the last stage takes what remains
+                lam[act] = np.minimum(left[act], _tempering_step(
+                    self.logw[act], lla[act], self.ess_threshold * self.M,
+                    self.temper_below * self.M))
+            scaled = np.where(act[:, None] & (lam[:, None] > 0), lla, 0.0) * lam[:, None]
+            # between stages every filter resamples (and moves, when regularised): the next
+            # stage starts from equal weights on particles that have spread again
+            zero = self._stage(np.ascontiguousarray(scaled), act, codes, act & (lam < left))
+            left = np.where(act & ~zero, left - lam, 0.0)
+            left[left < 1e-12] = 0.0
         self._moments()
         return codes
+
+    def _stage(self, ll: Array, act: NDArray[np.bool_], codes: NDArray[np.int64],
+               force: NDArray[np.bool_]) -> NDArray[np.bool_]:
+        """One reweighting by ll (N, M) of the filters ``act``, then their resampling where
+        the ESS is low. Returns (N,) the filters whose weights were all zero."""
+        c = np.zeros(self.N, np.int64)
+        inc = np.zeros(self.N)
+        pf_reweight(self.logw, ll, np.ascontiguousarray(act), c, inc, self.ess, self._out)
+        used = c == USED
+        zero = act & (c == ALL_ZERO)
+        self.log_likelihood[used] += inc[used]
+        self.zero_weights += zero
+        codes[zero] = ALL_ZERO
+        self.collapses += used & (self.ess < self.collapse_ess)
+        self._maybe_resample(used, force)
+        return zero
 
     def update(self, k: int, z: ArrayLike, ok: ArrayLike, model: MeasurementModel
                ) -> NDArray[np.int64]:
@@ -387,22 +460,26 @@ class ParticleFilter:
         the σ it gives at each particle's predicted reading (so a range-dependent σ carries
         its normalisation), angular residuals wrapped, and saturated ranges (≥ max_range)
         left out, as in the other filters. See :meth:`update_loglik` for the codes."""
-        return self.update_loglik(gaussian_loglik(self.particles, z, model), ok)
+        return self.update_with(lambda: gaussian_loglik(self.particles, z, model), ok)
 
-    def _maybe_resample(self, used: NDArray[np.bool_]) -> None:
-        which = used & (self.ess < self.ess_threshold * self.M)
-        if not which.any():
-            return
-        u = np.zeros((self.N, self.M))
-        eps = np.zeros((self.N, self.M, self.n)) if self.reg_h > 0 else np.zeros((self.N, 1, 1))
-        for i in np.flatnonzero(which):
-            u[i] = self.rngs[i].random(self.M)
-            if self.reg_h > 0:
-                eps[i] = self.rngs[i].standard_normal((self.M, self.n))
-        pf_resample(self.particles, self.logw, which, u, self.scheme, self.reg_h, eps,
-                    self.angular, self._tmp, self._idx, self._cum, self._sx, self._sP, self._sL)
-        self.resamples += which
-        self.ess[which] = self.M
+    def _maybe_resample(self, used: NDArray[np.bool_], force: NDArray[np.bool_]) -> None:
+        """Resample the filters used whose ESS is low (jitter reg_h), and the filters
+        ``force``d between tempering stages (jitter stage_h)."""
+        low = used & (self.ess < self.ess_threshold * self.M) & ~force
+        for which, h in ((low, self.reg_h), (used & force, self.stage_h)):
+            if not which.any():
+                continue
+            u = np.zeros((self.N, self.M))
+            eps = np.zeros((self.N, self.M, self.n)) if h > 0 else np.zeros((self.N, 1, 1))
+            for i in np.flatnonzero(which):
+                u[i] = self.rngs[i].random(self.M)
+                if h > 0:
+                    eps[i] = self.rngs[i].standard_normal((self.M, self.n))
+            pf_resample(self.particles, self.logw, which, u, self.scheme, h, eps,
+                        self.angular, self._tmp, self._idx, self._cum, self._sx, self._sP,
+                        self._sL)
+            self.resamples += which
+            self.ess[which] = self.M
 
     def _moments(self) -> None:
         pf_moments(self.particles, self.logw, self.angular, self.x, self.P)
@@ -413,8 +490,8 @@ class PoseParticleFilter(ParticleFilter):
     PoseEstimator`).
 
     Args:
-        particles, seeds, resampling, ess_threshold, regularise, bandwidth, collapse_ess: as
-            :class:`ParticleFilter`.
+        particles, seeds, resampling, ess_threshold, regularise, bandwidth, collapse_ess,
+            tempering, max_stages: as :class:`ParticleFilter`.
         kinematic: the input is the commanded wheel rates (φ̇_L, φ̇_R) with noise
             (m_L, m_R, s_L, s_R), Q_u (N, 4, 4), rates (u + m)(1 + s) on the exact arc;
             otherwise the input is (v, ω) with Q_u (N, 2, 2), on the Euler step.
@@ -426,9 +503,10 @@ class PoseParticleFilter(ParticleFilter):
                  r: float, process_pose_std: ArrayLike = (0.0, 0.0, 0.0),
                  resampling: Resampling = "systematic", ess_threshold: float = 0.5,
                  regularise: bool = False, bandwidth: float | None = None,
-                 collapse_ess: float = 1.5) -> None:
+                 collapse_ess: float = 1.5, tempering: bool = False,
+                 max_stages: int = 16) -> None:
         super().__init__(3, particles, seeds, (False, False, True), resampling, ess_threshold,
-                         regularise, bandwidth, collapse_ess)
+                         regularise, bandwidth, collapse_ess, tempering, max_stages)
         self.kinematic = bool(kinematic)
         self.model = ARC_WHEEL_RATES if kinematic else EULER_VELOCITY
         self.l, self.r = float(l), float(r)

@@ -373,3 +373,23 @@ def contains_all(px: Array, py: Array, starts: Array, ends: Array, lengths: Arra
     """:func:`contains` over M points."""
     for i in range(px.shape[0]):
         out[i] = contains(px[i], py[i], starts, ends, lengths, include_boundary, atol)
+
+
+@entry
+def ranges_all(poses: Array, beams: Array, starts: Array, ends: Array, lengths: Array,
+               rp: RangeParams, out: Array) -> None:
+    """:func:`ranges` of every pose (K, 3) into out (K, B): the loop's range model (a point
+    outside the walls ranged from just inside), for particles and bounds."""
+    for i in range(poses.shape[0]):
+        ranges(poses[i, 0], poses[i, 1], poses[i, 2], beams, starts, ends, lengths, rp, out, i)
+
+
+@entry
+def ranges_jacobian_all(poses: Array, beams: Array, starts: Array, ends: Array,
+                        lengths: Array, normals: Array, rp: RangeParams, out: Array,
+                        H: Array, J: Array) -> None:
+    """:func:`ranges_jacobian` of every pose (K, 3): ranges into out (K, B), Jacobian rows
+    into H (K, B, 3); J (3,) scratch."""
+    for i in range(poses.shape[0]):
+        ranges_jacobian(poses[i, 0], poses[i, 1], poses[i, 2], beams, starts, ends, lengths,
+                        normals, rp, out, i, H[i], J)
