@@ -288,6 +288,18 @@ def _tempering_step(logw: Array, ll: Array, target: float, below: float,
     return np.where(good, 1.0, np.exp(lo))
 
 
+def resample_indices(weights: ArrayLike, u: ArrayLike, scheme: Resampling = "systematic"
+                     ) -> NDArray[np.int64]:
+    """The ancestors (M,) that a resampling of one filter's weights (M,) draws from the
+    uniforms u (M,) (systematic reads u[0] only)."""
+    w = np.asarray(weights, float)
+    with np.errstate(divide="ignore"):
+        lw = np.ascontiguousarray(np.log(w / w.sum()))
+    idx = np.zeros(w.size, np.int64)
+    _indices(lw, np.ascontiguousarray(u, dtype=float), SCHEMES[scheme], idx, np.zeros(w.size))
+    return idx
+
+
 def regularisation_bandwidth(M: int, n: int) -> float:
     """The Gaussian kernel's optimal bandwidth (Musso, Oudjane & Le Gland 2001, eq. 2.8):
     h = A M^{−1/(n+4)}, A = (4/(n + 2))^{1/(n+4)}."""
