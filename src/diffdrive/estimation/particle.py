@@ -98,34 +98,37 @@ def _ess(logw: Array) -> float:
 
 
 @kernel
-def _moments(X: Array, logw: Array, angular: NDArray[np.bool_], x: Array, P: Array) -> None:
+def _moments(X: Array, logw: Array, angular: NDArray[np.bool_], x: Array, P: Array,
+             S: Array) -> None:
     """Weighted mean x (n,) and covariance P (n, n) of particles X (M, n): angles by their
-    circular mean atan2(Σ w sin, Σ w cos), residuals wrapped."""
+    circular mean atan2(Σ w sin, Σ w cos), residuals wrapped. S (3, n) scratch. One pass for
+    the mean and one for the covariance, each weight exponentiated once per pass."""
     M, n = X.shape
     for a in range(n):
-        if angular[a]:
-            s = 0.0
-            c = 0.0
-            for j in range(M):
-                w = math.exp(logw[j])
-                s += w * math.sin(X[j, a])
-                c += w * math.cos(X[j, a])
-            x[a] = math.atan2(s, c)
-        else:
-            acc = 0.0
-            for j in range(M):
-                acc += math.exp(logw[j]) * X[j, a]
-            x[a] = acc
-    for a in range(n):
+        S[0, a] = 0.0
+        S[1, a] = 0.0
         for b in range(n):
             P[a, b] = 0.0
     for j in range(M):
         w = math.exp(logw[j])
         for a in range(n):
-            da = wrap(X[j, a] - x[a]) if angular[a] else X[j, a] - x[a]
+            if angular[a]:
+                S[0, a] += w * math.sin(X[j, a])
+                S[1, a] += w * math.cos(X[j, a])
+            else:
+                S[0, a] += w * X[j, a]
+    for a in range(n):
+        x[a] = math.atan2(S[0, a], S[1, a]) if angular[a] else S[0, a]
+    for j in range(M):
+        w = math.exp(logw[j])
+        if w == 0.0:
+            continue
+        for a in range(n):
+            S[2, a] = wrap(X[j, a] - x[a]) if angular[a] else X[j, a] - x[a]
+        for a in range(n):
+            wa = w * S[2, a]
             for b in range(a + 1):
-                db = wrap(X[j, b] - x[b]) if angular[b] else X[j, b] - x[b]
-                P[a, b] += w * da * db
+                P[a, b] += wa * S[2, b]
     for a in range(n):
         for b in range(a):
             P[b, a] = P[a, b]
@@ -180,12 +183,12 @@ def _resample_one(X: Array, logw: Array, u: Array, scheme: int, reg_h: float,
                   cum: Array, x: Array, P: Array, L: Array) -> None:
     """Resample X (M, n) in place (equal weights after), then, if reg_h > 0, jitter every
     particle by reg_h · L eps_j with L the Cholesky factor of the weighted covariance before
-    the resampling (x, P, L (n, n) scratch; a covariance that does not factorise gets no
+    the resampling (x (n,), P (n, n), L (n + 3, n) scratch; a covariance that does not factorise gets no
     jitter)."""
     M, n = X.shape
     jitter = False
     if reg_h > 0.0:
-        _moments(X, logw, angular, x, P)
+        _moments(X, logw, angular, x, P, L[n:n + 3])
         jitter = cholesky(P, n, L)
     _indices(logw, u, scheme, idx, cum)
     for q in range(M):
@@ -226,8 +229,8 @@ def pf_resample(X: Array, logw: Array, which: NDArray[np.bool_], u: Array, schem
                 reg_h: float, eps: Array, angular: NDArray[np.bool_], tmp: Array,
                 idx: NDArray[np.int64], cum: Array, x: Array, P: Array, L: Array) -> None:
     """:func:`_resample_one` of the filters ``which`` (N,): X (N, M, n), logw (N, M), u (N, M)
-    uniforms, eps (N, M, n) normals; tmp (M, n), idx (M,), cum (M,), x (n,), P, L (n, n)
-    scratch."""
+    uniforms, eps (N, M, n) normals; tmp (M, n), idx (M,), cum (M,), x (n,), P (n, n),
+    L (n + 3, n) scratch."""
     for i in range(X.shape[0]):
         if which[i]:
             _resample_one(X[i], logw[i], u[i], scheme, reg_h, eps[i], angular, tmp, idx, cum,
@@ -235,57 +238,87 @@ def pf_resample(X: Array, logw: Array, which: NDArray[np.bool_], u: Array, schem
 
 
 @entry
-def pf_moments(X: Array, logw: Array, angular: NDArray[np.bool_], x: Array, P: Array) -> None:
-    """:func:`_moments` of every filter: X (N, M, n), logw (N, M) → x (N, n), P (N, n, n)."""
+def pf_moments(X: Array, logw: Array, angular: NDArray[np.bool_], x: Array, P: Array,
+               S: Array) -> None:
+    """:func:`_moments` of every filter: X (N, M, n), logw (N, M) → x (N, n), P (N, n, n);
+    S (3, n) scratch."""
     for i in range(X.shape[0]):
-        _moments(X[i], logw[i], angular, x[i], P[i])
+        _moments(X[i], logw[i], angular, x[i], P[i], S)
 
 
 @entry
-def pf_pose_motion(X: Array, w: Array, u: Array, model: int, l: float, r: float, dt: float,
-                   qp: Array, e3: Array, S: Array, out: Array) -> None:
+def pf_pose_motion(X: Array, eps: Array, Lq: Array, u: Array, model: int, l: float, r: float,
+                   dt: float, qp: Array, e3: Array, S: Array, out: Array) -> None:
     """Particles X (N, M, 3) moved in place by the loop's process model
-    :func:`~diffdrive.estimation.loop.motion` with their own noise w (N, M, nw) (motor noise
+    :func:`~diffdrive.estimation.loop.motion` with their own noise w = Lq eps (eps (N, M, nw)
+    standard normals, Lq (N, nw, nw) the lower Cholesky factor of the input noise: motor noise
     and slip (m_L, m_R, s_L, s_R) of the wheel rates, or δ(v, ω)), plus an additive pose noise
     qp (3,) std · e3 (N, M, 3); u (N, 2). S (1, 3 + nw) and out (1, 3) scratch. θ wrapped."""
     N, M, _ = X.shape
-    nw = w.shape[2]
+    nw = eps.shape[2]
+    additive = e3.shape[1] == M  # else no pose noise (e3 a placeholder)
     for i in range(N):
         for j in range(M):
             S[0, 0] = X[i, j, 0]
             S[0, 1] = X[i, j, 1]
             S[0, 2] = X[i, j, 2]
             for a in range(nw):
-                S[0, 3 + a] = w[i, j, a]
+                acc = 0.0
+                for b in range(a + 1):
+                    acc += Lq[i, a, b] * eps[i, j, b]
+                S[0, 3 + a] = acc
             motion(model, S, 0, nw, u[i, 0], u[i, 1], l, r, dt, out, 0)
-            X[i, j, 0] = out[0, 0] + qp[0] * e3[i, j, 0]
-            X[i, j, 1] = out[0, 1] + qp[1] * e3[i, j, 1]
-            X[i, j, 2] = wrap(out[0, 2] + qp[2] * e3[i, j, 2])
+            if additive:
+                X[i, j, 0] = out[0, 0] + qp[0] * e3[i, j, 0]
+                X[i, j, 1] = out[0, 1] + qp[1] * e3[i, j, 1]
+                X[i, j, 2] = wrap(out[0, 2] + qp[2] * e3[i, j, 2])
+            else:
+                X[i, j, 0] = out[0, 0]
+                X[i, j, 1] = out[0, 1]
+                X[i, j, 2] = wrap(out[0, 2])
 
 
-def _tempering_step(logw: Array, ll: Array, target: float, below: float,
-                    iters: int = 12) -> Array:
-    """Per filter (rows): λ = 1 when the whole likelihood keeps the ESS at ``below`` or
-    more, else about the largest λ ∈ [1e-8, 1] with ESS(logw + λ ll) ≥ target, by bisection
-    on log λ."""
+@kernel
+def _tempered_ess(logw: Array, ll: Array, lam: float) -> float:
+    """ESS of the weights ∝ exp(logw + λ ll) (M,), without forming them."""
+    m = -math.inf
+    for j in range(logw.shape[0]):
+        a = logw[j] + lam * ll[j] if lam > 0.0 else logw[j]
+        if a > m:
+            m = a
+    if not m > -math.inf:
+        return 0.0
+    s1 = 0.0
+    s2 = 0.0
+    for j in range(logw.shape[0]):
+        a = logw[j] + lam * ll[j] if lam > 0.0 else logw[j]
+        e = math.exp(a - m)
+        s1 += e
+        s2 += e * e
+    return s1 * s1 / s2
 
-    def ess(lam: Array) -> Array:
-        a = logw + lam[:, None] * np.where(lam[:, None] > 0, ll, 0.0)
-        a = a - a.max(axis=1, keepdims=True)
-        w = np.exp(a)
-        w /= w.sum(axis=1, keepdims=True)
-        return 1.0 / np.sum(w * w, axis=1)
 
-    n = logw.shape[0]
-    lo, hi = np.full(n, math.log(1e-8)), np.zeros(n)  # log λ: the steps span decades
-    with np.errstate(invalid="ignore"):
-        good = ess(np.ones(n)) >= below
+@entry
+def pf_tempering_step(logw: Array, ll: Array, act: NDArray[np.bool_], target: float,
+                      below: float, iters: int, lam: Array) -> None:
+    """Per filter i with act[i]: λ_i = 1 when the whole likelihood keeps ESS ≥ below, else
+    about the largest λ ∈ [1e-8, 1] with ESS(logw + λ ll) ≥ target, by bisection on log λ
+    (the stages' λ span decades). logw, ll (N, M); lam (N,) out."""
+    for i in range(logw.shape[0]):
+        if not act[i]:
+            continue
+        if _tempered_ess(logw[i], ll[i], 1.0) >= below:
+            lam[i] = 1.0
+            continue
+        lo = math.log(1e-8)
+        hi = 0.0
         for _ in range(iters):
             mid = 0.5 * (lo + hi)
-            ok = ess(np.exp(mid)) >= target
-            lo = np.where(ok, mid, lo)
-            hi = np.where(ok, hi, mid)
-    return np.where(good, 1.0, np.exp(lo))
+            if _tempered_ess(logw[i], ll[i], math.exp(mid)) >= target:
+                lo = mid
+            else:
+                hi = mid
+        lam[i] = math.exp(lo)
 
 
 def resample_indices(weights: ArrayLike, u: ArrayLike, scheme: Resampling = "systematic"
@@ -363,8 +396,9 @@ class ParticleFilter:
         N, M, n = self.N, self.M, self.n
         self.particles = np.zeros((N, M, n))
         self.logw = np.full((N, M), -math.log(M))
-        self.x = np.zeros((N, n))
-        self.P = np.zeros((N, n, n))
+        self._x = np.zeros((N, n))
+        self._P = np.zeros((N, n, n))
+        self._stale = True
         self.log_likelihood = np.zeros(N)
         self.ess = np.full(N, float(M))
         self.resamples = np.zeros(N, np.int64)
@@ -376,7 +410,8 @@ class ParticleFilter:
         self._cum = np.zeros(M)
         self._sx = np.zeros(n)
         self._sP = np.zeros((n, n))
-        self._sL = np.zeros((n, n))
+        self._sL = np.zeros((n + 3, n))
+        self._sS = np.zeros((3, n))
         self._out = np.zeros(2)
 
     # -- drawing
@@ -438,9 +473,11 @@ class ParticleFilter:
             lla[np.isnan(lla)] = -np.inf
             lam = left.copy()
             if stage < stages - 1:  # the last stage takes what remains
-                lam[act] = np.minimum(left[act], _tempering_step(
-                    self.logw[act], lla[act], self.ess_threshold * self.M,
-                    self.temper_below * self.M))
+                step = np.ones(self.N)
+                pf_tempering_step(self.logw, np.where(np.isfinite(lla), lla, -1e300), act,
+                                  self.ess_threshold * self.M, self.temper_below * self.M,
+                                  14, step)
+                lam = np.where(act, np.minimum(left, step), lam)
             scaled = np.where(act[:, None] & (lam[:, None] > 0), lla, 0.0) * lam[:, None]
             # between stages every filter resamples (and moves, when regularised): the next
             # stage starts from equal weights on particles that have spread again
@@ -494,7 +531,24 @@ class ParticleFilter:
             self.ess[which] = self.M
 
     def _moments(self) -> None:
-        pf_moments(self.particles, self.logw, self.angular, self.x, self.P)
+        self._stale = True
+
+    def _refresh(self) -> None:
+        if self._stale:
+            pf_moments(self.particles, self.logw, self.angular, self._x, self._P, self._sS)
+            self._stale = False
+
+    @property
+    def x(self) -> Array:
+        """(N, n) the weighted mean (circular for angles), computed when read."""
+        self._refresh()
+        return self._x
+
+    @property
+    def P(self) -> Array:
+        """(N, n, n) the weighted covariance (wrapped residuals), computed when read."""
+        self._refresh()
+        return self._P
 
 
 class PoseParticleFilter(ParticleFilter):
@@ -532,12 +586,11 @@ class PoseParticleFilter(ParticleFilter):
         w ~ N(0, Q_u): u (N, 2), Q_u (N, nw, nw) (nw = 4 kinematic, 2 dynamic)."""
         nw = self._S.shape[1] - 3
         Qa = np.broadcast_to(np.asarray(Q_u, float), (self.N, nw, nw))
-        L = np.linalg.cholesky(Qa + 1e-300 * np.eye(nw))
-        w = np.ascontiguousarray(np.einsum("nab,nmb->nma", L, self.normals(nw)))
-        e3 = self.normals(3) if np.any(self.qp > 0) else np.zeros((self.N, self.M, 3))
+        L = np.ascontiguousarray(np.linalg.cholesky(Qa + 1e-300 * np.eye(nw)))
+        e3 = self.normals(3) if np.any(self.qp > 0) else np.zeros((self.N, 1, 3))
         ua = np.ascontiguousarray(np.broadcast_to(np.asarray(u, float), (self.N, 2)))
-        pf_pose_motion(self.particles, w, ua, self.model, self.l, self.r, float(dt), self.qp,
-                       e3, self._S, self._o)
+        pf_pose_motion(self.particles, self.normals(nw), L, ua, self.model, self.l, self.r,
+                       float(dt), self.qp, e3, self._S, self._o)
         self._moments()
 
 
@@ -546,17 +599,35 @@ def gaussian_loglik(X: Array, z: ArrayLike, model: MeasurementModel) -> Array:
     → (N, M). Angular residuals wrapped; components with z ≥ max_range (saturated beams,
     and NaN readings) left out."""
     N, M, n = X.shape
-    za = np.asarray(z, float).reshape(N, 1, model.dim)
-    Z = np.asarray(model.h(X.reshape(N * M, n)), float).reshape(N, M, model.dim)
-    sig = np.asarray(model.sigma(Z), float)
-    y = za - Z
-    ang = np.asarray(model.angular, bool)
-    if ang.any():
-        y[..., ang] = _wrap_all(y[..., ang])
-    use = np.broadcast_to(za < model.max_range, y.shape)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        terms = -0.5 * (y / sig) ** 2 - np.log(sig) - 0.5 * _LOG_2PI
-    return np.where(use, terms, 0.0).sum(axis=-1)
+    za = np.ascontiguousarray(np.asarray(z, float).reshape(N, model.dim))
+    Z = np.ascontiguousarray(np.asarray(model.h(X.reshape(N * M, n)), float)
+                             .reshape(N, M, model.dim))
+    sig = np.ascontiguousarray(np.broadcast_to(np.asarray(model.sigma(Z), float), Z.shape))
+    out = np.zeros((N, M))
+    pf_gaussian_loglik(Z, sig, za, np.ascontiguousarray(model.angular, dtype=bool),
+                       float(model.max_range), out)
+    return out
+
+
+@entry
+def pf_gaussian_loglik(Z: Array, sig: Array, z: Array, angular: NDArray[np.bool_],
+                       max_range: float, out: Array) -> None:
+    """out[i, j] = Σ_b log N(z[i, b]; Z[i, j, b], sig[i, j, b]²) over the components b with
+    z[i, b] < max_range; angular residuals wrapped."""
+    N, M, m = Z.shape
+    for i in range(N):
+        for j in range(M):
+            acc = 0.0
+            for b in range(m):
+                zb = z[i, b]
+                if not zb < max_range:
+                    continue
+                y = zb - Z[i, j, b]
+                if angular[b]:
+                    y = wrap(y)
+                sg = sig[i, j, b]
+                acc += -0.5 * (y / sg) ** 2 - math.log(sg) - 0.5 * _LOG_2PI
+            out[i, j] = acc
 
 
 def _wrap_all(a: Array) -> Array:
