@@ -557,7 +557,7 @@ class PoseParticleFilter(ParticleFilter):
 
     Args:
         particles, seeds, resampling, ess_threshold, regularise, bandwidth, collapse_ess,
-            tempering, max_stages: as :class:`ParticleFilter`.
+            tempering, max_stages, temper_below: as :class:`ParticleFilter`.
         kinematic: the input is the commanded wheel rates (φ̇_L, φ̇_R) with noise
             (m_L, m_R, s_L, s_R), Q_u (N, 4, 4), rates (u + m)(1 + s) on the exact arc;
             otherwise the input is (v, ω) with Q_u (N, 2, 2), on the Euler step.
@@ -570,9 +570,10 @@ class PoseParticleFilter(ParticleFilter):
                  resampling: Resampling = "systematic", ess_threshold: float = 0.5,
                  regularise: bool = False, bandwidth: float | None = None,
                  collapse_ess: float = 1.5, tempering: bool = False,
-                 max_stages: int = 16) -> None:
+                 max_stages: int = 16, temper_below: float = 0.05) -> None:
         super().__init__(3, particles, seeds, (False, False, True), resampling, ess_threshold,
-                         regularise, bandwidth, collapse_ess, tempering, max_stages)
+                         regularise, bandwidth, collapse_ess, tempering, max_stages,
+                         temper_below)
         self.kinematic = bool(kinematic)
         self.model = ARC_WHEEL_RATES if kinematic else EULER_VELOCITY
         self.l, self.r = float(l), float(r)

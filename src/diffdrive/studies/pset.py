@@ -37,6 +37,13 @@ from diffdrive.scenario.schema import Scenario
 from diffdrive.sim.build import build_arena
 from diffdrive.sim.engine import Result, simulate
 from diffdrive.sim.noise import derive_seeds
+from diffdrive.studies.pset_bound import (
+    PF_OPTIONS,
+    PF_PARTICLES,
+    reference_summary,
+    run_pf,
+    trial_bound,
+)
 
 Array = NDArray[np.float64]
 
@@ -94,8 +101,11 @@ def _trace(res: Result) -> FilterTrace:
 
 
 def run_trial(trial: int, runs: int, seed: int | None = None,
-              overrides: Sequence[str] = ()) -> TrialResult:
-    """One trial: N Monte Carlo runs of the preset, once per filter, on the same seeds."""
+              overrides: Sequence[str] = (), particles: int = PF_PARTICLES) -> TrialResult:
+    """One trial: N Monte Carlo runs of the preset, once per filter, on the same seeds; then
+    the references on the same truths and readings (studies.pset_bound): the particle filter
+    with ``particles`` per run (0: none) as ``filters["pf"]``, and the PCRLB as
+    ``extras["bound"]`` (None where the trial's true system leaves nothing to estimate)."""
     s = trial_scenario(trial, overrides)
     seeds = derive_seeds(s.seed if seed is None else seed, runs)
     results = {f: simulate(s.model_copy(update={"estimation": s.estimation.model_copy(
@@ -110,8 +120,16 @@ def run_trial(trial: int, runs: int, seed: int | None = None,
     left = first.status == "left_arena"
     arena = build_arena(s)
     assert arena is not None
-    return TrialResult(trial, s, truth, tr["t"][:, 0], {f: _trace(r) for f, r in results.items()},
-                       left.astype(bool), alive, results, {"walls": arena.vertices})
+    traces = {f: _trace(r) for f, r in results.items()}
+    extras: dict[str, Any] = {"walls": arena.vertices, "bound": trial_bound(s, truth)}
+    if particles > 0:
+        pf = run_pf(s, seeds, truth, particles, **PF_OPTIONS)
+        traces["pf"] = FilterTrace(pf["x"], pf["P"], np.zeros(runs, np.int64), pf["nees"])
+        extras["pf"] = {"particles": particles, "seconds": pf["seconds"], **PF_OPTIONS,
+                        **{c: int(pf[c].sum()) for c in ("resamples", "collapses",
+                                                          "zero_weights")}}
+    return TrialResult(trial, s, truth, tr["t"][:, 0], traces, left.astype(bool), alive,
+                       results, extras)
 
 
 def nees_bounds(dof: int, runs: int, p: float = 0.95) -> tuple[float, float]:
@@ -160,16 +178,20 @@ def _verdict(mean: float, lo: float, hi: float) -> str:
 
 
 def run_study(runs: int = 50, seed: int | None = None, trials: Sequence[int] = (1, 2, 3, 4, 5),
-              overrides: Sequence[str] = ()) -> tuple[dict[str, Any], dict[int, TrialResult]]:
+              overrides: Sequence[str] = (), particles: int = PF_PARTICLES
+              ) -> tuple[dict[str, Any], dict[int, TrialResult]]:
     """All trials; returns (summary keyed by trial, raw results)."""
-    results = {t: run_trial(t, runs, seed, overrides) for t in trials}
+    results = {t: run_trial(t, runs, seed, overrides, particles) for t in trials}
     summary: dict[str, Any] = {"runs": runs, "seed": seed, "scenarios": {
         str(t): f"pset-trial-{t}" for t in trials}, "trials": {}}
     for t, tr in results.items():
         summary["trials"][str(t)] = {
             "description": TRIALS[t],
             "left_arena": int(tr.left_arena.sum()),
-            **{f: filter_summary(tr, f) for f in FILTERS},
+            **{f: filter_summary(tr, f) for f in tr.filters},
+            "reference": {**reference_summary(
+                tr.scenario, tr.truth, tr.alive, {f: v.x for f, v in tr.filters.items()},
+                tr.extras["bound"]), "pf": tr.extras.get("pf")},
         }
     ukf_max = max(v["ukf"]["max_position_error_after_1s_m"] for v in summary["trials"].values())
     summary["headline"] = {

@@ -37,6 +37,9 @@ from diffdrive.sim.noise import INITIAL_DIM, NoiseStream
 
 Array = NDArray[np.float64]
 PF_PARTICLES = 2000
+# the study's particle filter: bootstrap SIR, systematic resampling at ESS < M/2, and
+# progressive correction for the first readings, much narrower than the prior
+PF_OPTIONS: dict[str, Any] = {"tempering": True}
 
 
 def commanded_rates(s: Scenario) -> Array:
@@ -221,9 +224,10 @@ def reference_summary(s: Scenario, truth: Array, alive: NDArray[np.bool_],
     ue = paired_rmse(err["ukf"], err["ekf"], alive)
     holds = ue["difference"] < -2 * ue["mc_error"]
     findings = [
-        f"UKF beats EKF: {'holds' if holds else 'does not hold'} (position RMSE "
-        f"{ue['rmse_a'] * 1e3:.2f} vs {ue['rmse_b'] * 1e3:.2f} mm, difference "
-        f"{ue['difference'] * 1e3:+.3f} ± {2 * ue['mc_error'] * 1e3:.3f} mm at 2 MC errors)"]
+        f"UKF beats EKF: {'holds' if holds else 'does not hold'} at 2 MC errors (position RMSE "
+        f"{ue['rmse_a'] * 1e3:.3f} vs {ue['rmse_b'] * 1e3:.3f} mm, UKF − EKF "
+        f"{100 * ue['difference'] / ue['rmse_b']:+.3f} % ± "
+        f"{200 * ue['mc_error'] / ue['rmse_b']:.3f} %)"]
     out["ukf_vs_ekf"] = {**ue, "ukf_better": bool(holds)}
     if "pf" in err:
         out["pf_vs"] = {}
@@ -232,9 +236,10 @@ def reference_summary(s: Scenario, truth: Array, alive: NDArray[np.bool_],
             c["pf_not_worse"] = bool(c["difference"] <= 2 * c["mc_error"])
             out["pf_vs"][f] = c
             findings.append(
-                f"PF vs {f.upper()}: {c['rmse_a'] * 1e3:.2f} vs {c['rmse_b'] * 1e3:.2f} mm "
-                f"({c['difference'] * 1e3:+.3f} ± {2 * c['mc_error'] * 1e3:.3f} mm): "
-                f"{'not worse' if c['pf_not_worse'] else 'worse'} within MC error")
+                f"PF vs {f.upper()}: {c['rmse_a'] * 1e3:.3f} vs {c['rmse_b'] * 1e3:.3f} mm "
+                f"({100 * c['difference'] / c['rmse_b']:+.1f} % ± "
+                f"{200 * c['mc_error'] / c['rmse_b']:.1f} %): "
+                f"{'not worse' if c['pf_not_worse'] else 'worse'} at 2 MC errors")
     if bound is None:
         findings.append(f"PCRLB 0 ({why}): efficiency not defined; every filter here assumes "
                         "noise the trial does not have")

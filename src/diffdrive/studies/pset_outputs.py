@@ -23,9 +23,12 @@ def table(summary: dict[str, Any]) -> tuple[list[str], list[list[object]]]:
     for c in ("x", "y", "theta"):
         header += [f"{c} RMSE", f"{c} max|e|", f"{c} NEES"]
     header += ["pose NEES", "95 % band", "max pos err t>=1s [mm]", "repairs", "left arena"]
+    header += ["position efficiency"]
     rows: list[list[object]] = []
     for t, v in summary["trials"].items():
-        for f in ("ukf", "ekf"):
+        for f in ("ukf", "ekf", "pf"):
+            if f not in v:
+                continue
             d = v[f]
             row: list[object] = [t, f.upper()]
             for c in ("x", "y", "theta"):
@@ -33,9 +36,14 @@ def table(summary: dict[str, Any]) -> tuple[list[str], list[list[object]]]:
             lo, hi = d["pose"]["nees_bounds_95"]
             row += [d["pose"]["nees_mean"], f"[{lo:.2f}, {hi:.2f}]",
                     d["max_position_error_after_1s_m"] * 1e3, d["covariance_repairs"],
-                    v["left_arena"]]
+                    v["left_arena"], _efficiency(v, f)]
             rows.append(row)
     return header, rows
+
+
+def _efficiency(v: dict[str, Any], f: str) -> object:
+    e = v.get("reference", {}).get("efficiency", {}).get(f)
+    return "n/a (PCRLB 0)" if e is None else e["position"]
 
 
 def summary_text(summary: dict[str, Any]) -> str:
@@ -44,6 +52,8 @@ def summary_text(summary: dict[str, Any]) -> str:
     lines = [f"problem-set trials: {summary['runs']} runs each, seed {summary['seed']}"]
     for t, v in summary["trials"].items():
         lines.append(f"  trial {t}: {v['description']}; UKF {v['ukf']['pose']['verdict']}")
+        for finding in v.get("reference", {}).get("findings", []):
+            lines.append(f"    {finding}")
     lines.append(f"UKF max position error from t = 1 s on: "
                  f"{h['ukf_max_position_error_after_1s_m'] * 1e3:.1f} mm "
                  f"({'under' if h['below_20mm_in_every_run'] else 'NOT under'} 20 mm in every run)")
@@ -113,6 +123,32 @@ def plot_nees(results: dict[int, TrialResult], path: Path) -> Path:
     return _save(fig, path)
 
 
+def plot_rmse_bound(results: dict[int, TrialResult], path: Path) -> Path:
+    """Position RMSE over the runs against t of the UKF, EKF and PF, with the PCRLB's √bound,
+    one panel per trial (log scale)."""
+    from diffdrive.analysis.pcrlb import rmse_per_step
+
+    n = len(results)
+    fig, axes = plt.subplots(n, 1, figsize=(7, 1.9 * n + 0.8), sharex=True, squeeze=False)
+    for ax, (trial, tr) in zip(axes[:, 0], results.items(), strict=True):
+        for j, (name, f) in enumerate(tr.filters.items()):
+            r = rmse_per_step(f.x, tr.truth, tr.alive)[:, 0]
+            ax.semilogy(tr.t[1:], r[1:] * 1e3, color=f"C{j}", lw=1.0, label=name.upper())
+        b = tr.extras.get("bound")
+        if b is not None:
+            ax.semilogy(tr.t[1:], b.position[1:] * 1e3, color="k", ls="--", lw=1.2,
+                        label="PCRLB √bound")
+        else:
+            ax.text(0.99, 0.92, "PCRLB 0 (nothing to estimate)", transform=ax.transAxes,
+                    ha="right", va="top", fontsize=7)
+        ax.set_ylabel(f"trial {trial}\n[mm]")
+        ax.grid(alpha=0.3, which="both")
+    axes[-1, 0].legend(fontsize=7, ncol=4, loc="upper right")
+    axes[-1, 0].set_xlabel("t [s]")
+    axes[0, 0].set_title("position RMSE over the runs, and the lowest possible (PCRLB)")
+    return _save(fig, path)
+
+
 def write_animation(tr: TrialResult, path: Path, run: int = 0) -> Path:
     """Run ``run`` of a trial: the robot, the walls, both beams and the UKF's 2σ ellipse."""
     from diffdrive.sensors import RangeFinders, WallMap
@@ -145,5 +181,6 @@ def write(folder: Path, summary: dict[str, Any], results: dict[int, TrialResult]
     plot_paths(last, figs / "paths_trial5.png")
     plot_errors(last, figs / "errors_trial5.png")
     plot_nees(results, figs / "nees.png")
+    plot_rmse_bound(results, figs / "rmse_bound.png")
     if animation:
         write_animation(last, folder / "animation.gif")
