@@ -290,10 +290,12 @@ def measure_pset(runs: int, repeats: int, warm: bool) -> dict[str, Any]:
     """Whole-process wall time of ``diffdrive study pset-trials --runs N`` (median)."""
     samples = []
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [*diffdrive_cli(), "study", "pset-trials", "--runs", str(runs), "--out",
-               str(Path(tmp) / "out"), "--quiet", "--overwrite"]
-        shown = (f"diffdrive study pset-trials --runs {runs} --out /tmp/pset --quiet "
-                 "--overwrite")
+        # the loop's study, as first measured: the reference particle filter has its own
+        # benchmark (benchmarks/particle_filter.py)
+        cmd = [*diffdrive_cli(), "study", "pset-trials", "--runs", str(runs), "--particles",
+               "0", "--out", str(Path(tmp) / "out"), "--quiet", "--overwrite"]
+        shown = (f"diffdrive study pset-trials --runs {runs} --particles 0 --out /tmp/pset "
+                 "--quiet --overwrite")
         for i in range(repeats + (1 if warm else 0)):
             t0 = time.perf_counter()
             proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1800,

@@ -93,6 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="KEY=VALUE", help="override a scenario key of the study's scenarios")
     p.add_argument("--animate", action="store_true",
                    help="pset-trials: animation.gif of trial 5 with walls and beams")
+    p.add_argument("--particles", type=int, default=None,
+                   help="pset-trials: particles per run of the reference particle filter "
+                        "(default 2000; 0: no particle filter)")
     _budget_arg(p)
 
     p = sub.add_parser("demo", help="the paper, speed-jump and pset-trials studies, one report")
@@ -282,6 +285,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 PAPER_RUNS, PAPER_KEEP = 20, 20
 SPEED_JUMP_POINTS = 12  # run_speed_jump's default sweep of initial errors
 PSET_RUNS = 50
+DEMO_PARTICLES = 500
 
 
 def _study_work(name: str, args: argparse.Namespace, prepared: Any) -> list[Work]:
@@ -334,7 +338,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from diffdrive.viz.figures import run_figures
 
     out = _prepare_out(args, "demo")
-    plain = argparse.Namespace(runs=None, overrides=[], quiet=args.quiet, animate=True)
+    # the demo's reference particle filter is smaller than the study's (docs/api.md)
+    plain = argparse.Namespace(runs=None, overrides=[], quiet=args.quiet, animate=True,
+                               particles=DEMO_PARTICLES)
     parts = [("paper", "paper"), ("speed-jump", "speed-jump"), ("pset-trials", "pset-trials")]
     prepared = {name: STUDIES[name].prepare(plain) for name, _ in parts}
     scn = load_scenario("paper-straight-ukf")

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from diffdrive.analysis.pcrlb import PoseBound, efficiency, pose_pcrlb, rmse_per_step
+from diffdrive.analysis.pcrlb import PoseBound, efficiency, pose_pcrlb
 from diffdrive.angles import wrap_angle
 from diffdrive.components import MeasurementModel
 from diffdrive.estimation.loop import nees as loop_nees
@@ -248,7 +248,4 @@ def reference_summary(s: Scenario, truth: Array, alive: NDArray[np.bool_],
                         if v is not None)
         findings.append(f"position efficiency RMSE/√PCRLB (1 = best possible): {eff}")
     out["findings"] = findings
-    out["rmse_per_step"] = {f: rmse_per_step(x, truth, alive)[:, 0].tolist()
-                            for f, x in estimates.items()}
-    out["bound_position_per_step"] = None if bound is None else bound.position.tolist()
     return out

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 from pathlib import Path
 from typing import Any
 
@@ -123,6 +124,24 @@ def plot_nees(results: dict[int, TrialResult], path: Path) -> Path:
     return _save(fig, path)
 
 
+def rmse_table(results: dict[int, TrialResult]) -> tuple[list[str], list[list[object]]]:
+    """Per trial and step: each filter's position RMSE over the runs and the PCRLB's
+    √bound (empty where the bound is 0), in mm."""
+    from diffdrive.analysis.pcrlb import rmse_per_step
+
+    names = sorted({f for tr in results.values() for f in tr.filters},
+                   key=("ukf", "ekf", "pf").index)
+    header = ["trial", "t [s]", *(f"{f.upper()} RMSE [mm]" for f in names), "PCRLB [mm]"]
+    rows: list[list[object]] = []
+    for trial, tr in results.items():
+        r = {f: rmse_per_step(v.x, tr.truth, tr.alive)[:, 0] * 1e3 for f, v in tr.filters.items()}
+        b = tr.extras.get("bound")
+        for k in range(1, tr.t.size):
+            rows.append([trial, float(tr.t[k]), *(float(r[f][k]) if f in r else "" for f in names),
+                         "" if b is None else float(b.position[k] * 1e3)])
+    return header, rows
+
+
 def plot_rmse_bound(results: dict[int, TrialResult], path: Path) -> Path:
     """Position RMSE over the runs against t of the UKF, EKF and PF, with the PCRLB's √bound,
     one panel per trial (log scale)."""
@@ -182,5 +201,10 @@ def write(folder: Path, summary: dict[str, Any], results: dict[int, TrialResult]
     plot_errors(last, figs / "errors_trial5.png")
     plot_nees(results, figs / "nees.png")
     plot_rmse_bound(results, figs / "rmse_bound.png")
+    header, rows = rmse_table(results)  # a CSV only: 100 rows a trial are data, not a table
+    with (folder / "rmse_per_step.csv").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(header)
+        w.writerows(rows)
     if animation:
         write_animation(last, folder / "animation.gif")

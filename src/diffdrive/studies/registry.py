@@ -101,8 +101,16 @@ class PsetStudy:
     def run(self, prepared: Any, args: argparse.Namespace) -> Any:
         from diffdrive.studies.pset import run_study
 
+        from diffdrive.studies.pset_bound import PF_PARTICLES
+
         self.animate = bool(getattr(args, "animate", False))
-        return run_study(runs=args.runs or 50)
+        particles = getattr(args, "particles", None)
+        if particles is not None and particles < 0:
+            from diffdrive.scenario import ScenarioError
+
+            raise ScenarioError(f"--particles must be 0 or more, got {particles}")
+        return run_study(runs=args.runs or 50,
+                         particles=PF_PARTICLES if particles is None else particles)
 
     def write(self, folder: Path, result: Any) -> dict[str, Any]:
         from diffdrive.report import write_report
@@ -111,7 +119,7 @@ class PsetStudy:
         summary, results = result
         write_json(folder / "summary.json", summary)
         pset_outputs.write(folder, summary, results, animation=self.animate)
-        write_report(folder, title="Problem-set trials: range-finder UKF")
+        write_report(folder, title="Problem-set trials: range-finder UKF, EKF, PF and the PCRLB")
         return {"summary": summary}
 
     def text(self, result: Any) -> str:
