@@ -50,7 +50,7 @@ def test_linear_gaussian_bound_is_the_kf_covariance(form, singular):
     assert rel.max() < 1e-10
 
 
-def test_tichavsky_refuses_nothing_but_an_unknown_form():
+def test_an_unknown_form_is_refused():
     with pytest.raises(ValueError, match="form"):
         information_recursion(np.eye(1), np.ones((1, 1, 1, 1)), np.ones((1, 1, 1, 1)),
                               np.zeros((1, 1, 1, 1)), "other")  # type: ignore[arg-type]

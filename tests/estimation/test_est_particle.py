@@ -59,11 +59,12 @@ def test_growth_model_matches_the_particles_library():
     _, z = gss_data(11)
     runs, M = 16, 1000
     pf, means = run_gss_pf(z, runs, M)
-    np.random.seed(5)  # particles draws from numpy's global generator
+    np.random.seed(5)  # noqa: NPY002  (particles draws from numpy's global generator)
     ll_ref, m_ref = [], []
     for _ in range(runs):
         alg = particles.SMC(fk=ssm.Bootstrap(ssm=ssm.Gordon_etal(), data=z), N=M,
-                            resampling="systematic", ESSrmin=0.5, collect=[particles.collectors.Moments()])
+                            resampling="systematic", ESSrmin=0.5,
+                            collect=[particles.collectors.Moments()])
         alg.run()
         ll_ref.append(alg.logLt)
         m_ref.append([d["mean"] for d in alg.summaries.moments])
@@ -130,7 +131,7 @@ def test_linear_gaussian_posterior_matches_the_kf(opts):
     pf.reset(np.zeros((N, 2)), np.broadcast_to(P0, (N, 2, 2)))
     xk, Pk = np.zeros((N, 2)), np.broadcast_to(P0, (N, 2, 2))
     ll_kf = np.zeros(N)
-    for k in range(6):
+    for _k in range(6):
         x = x + rng.multivariate_normal([0, 0], Q, N)
         z = x + rng.multivariate_normal([0, 0], R, N)
         pf.predict_with(lambda X, w: X + w, Q)
@@ -173,7 +174,7 @@ def test_degeneracy_is_counted_and_never_nan():
     pf = ParticleFilter(2, M, [1, 2, 3, 4])
     pf.reset(np.zeros((N, 2)), np.broadcast_to(np.eye(2), (N, 2, 2)))
     # a near-singular measurement model: z = x₀ + x₁ with σ = 1e-12
-    model = MeasurementModel("custom", 1, lambda X: X[..., :1] + X[..., 1:], 
+    model = MeasurementModel("custom", 1, lambda X: X[..., :1] + X[..., 1:],
                              lambda Z: np.full(np.shape(Z), 1e-12), np.zeros(1, bool), math.inf)
     codes = pf.update(1, np.full((N, 1), 0.3), np.ones(N, bool), model)
     assert np.all(codes == 0) and np.all(pf.collapses == 1)

@@ -183,8 +183,8 @@ def _resample_one(X: Array, logw: Array, u: Array, scheme: int, reg_h: float,
                   cum: Array, x: Array, P: Array, L: Array) -> None:
     """Resample X (M, n) in place (equal weights after), then, if reg_h > 0, jitter every
     particle by reg_h · L eps_j with L the Cholesky factor of the weighted covariance before
-    the resampling (x (n,), P (n, n), L (n + 3, n) scratch; a covariance that does not factorise gets no
-    jitter)."""
+    the resampling (x (n,), P (n, n), L (n + 3, n) scratch; a covariance that does not
+    factorise gets no jitter)."""
     M, n = X.shape
     jitter = False
     if reg_h > 0.0:

@@ -100,7 +100,6 @@ class PsetStudy:
 
     def run(self, prepared: Any, args: argparse.Namespace) -> Any:
         from diffdrive.studies.pset import run_study
-
         from diffdrive.studies.pset_bound import PF_PARTICLES
 
         self.animate = bool(getattr(args, "animate", False))
