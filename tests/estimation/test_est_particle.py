@@ -218,3 +218,20 @@ def test_pose_prediction_moves_particles_through_the_loop_motion():
     V = wheels_to_body(np.array([1.0, 5.0]), p)
     assert np.allclose(pf.x[0], arc_step(x0[0], V[0], V[1], 0.1), atol=1e-5)
     assert regularisation_bandwidth(2000, 3) == pytest.approx((4 / 5) ** (1 / 7) * 2000 ** (-1 / 7))
+
+
+def test_pose_filter_pf_runs_in_the_loop():
+    from diffdrive.scenario import ScenarioError, load_scenario
+    from diffdrive.sim.engine import simulate
+    from diffdrive.sim.noise import derive_seeds
+
+    seeds = derive_seeds(5, 4)
+    pf = simulate(load_scenario("pset-trial-5", ["estimation.pose_filter=pf",
+                                                 "estimation.particles=500"]), seeds=seeds)
+    ukf = simulate(load_scenario("pset-trial-5"), seeds=seeds)
+    assert pf.engine == "python" and "particle" in pf.engine_reason
+    assert np.array_equal(pf.status, ukf.status)  # open loop: the same truths
+    e_pf, e_ukf = (r.metrics["rmse_estimation_position_m"] for r in (pf, ukf))
+    assert np.all(np.isfinite(e_pf)) and e_pf.mean() < 2.0 * e_ukf.mean()
+    with pytest.raises(ScenarioError, match="particles"):
+        load_scenario("pset-trial-5", ["estimation.pose_filter=pf", "estimation.particles=0"])

@@ -367,8 +367,11 @@ class EstimationConfig(Strict):
     """Seed 1's scheme: a KF on V from τ and the encoders, a UKF (or EKF) on P from V̂."""
 
     enabled: bool = False
-    # or a user's pose estimator ("module:attribute", diffdrive.components)
+    # or "pf", the particle filter (diffdrive.estimation.particle, on the Python loop), or a
+    # user's pose estimator ("module:attribute", diffdrive.components)
     pose_filter: str = "ukf"
+    # particles per member of pose_filter = "pf"
+    particles: Annotated[int, Field(ge=1, le=1_000_000)] = 2000
     # the KF on V, or a user's velocity estimator
     velocity_filter: str = "kf"
     # the user estimators' parameters
@@ -402,7 +405,7 @@ class EstimationConfig(Strict):
     @field_validator("pose_filter")
     @classmethod
     def _pose_filter(cls, v: str) -> str:
-        return component_name(v, ("ukf", "ekf"), "pose_estimator")
+        return component_name(v, ("ukf", "ekf", "pf"), "pose_estimator")
 
     @field_validator("velocity_filter")
     @classmethod

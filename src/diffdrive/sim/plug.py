@@ -27,6 +27,8 @@ from diffdrive.scenario.schema import Scenario
 from diffdrive.sensors.kernels import SENSOR_KINDS, RangeParams, SensorParams
 
 Array = NDArray[np.float64]
+# estimation.pose_filter = "pf"
+PF_COMPONENT = "diffdrive.estimation.particle:loop_particle_filter"
 
 
 @dataclass
@@ -128,7 +130,9 @@ def build_plug(s: Scenario, p: RobotParams, seeds: list[int],
 
     e = s.estimation
     if e.enabled:
-        out.pose_est = obj("pose_estimator", e.pose_filter, ("ukf", "ekf"), dict(e.params))
+        # "pf" is the package's own particle filter, a Python component like a user's
+        pose = PF_COMPONENT if e.pose_filter == "pf" else e.pose_filter
+        out.pose_est = obj("pose_estimator", pose, ("ukf", "ekf"), dict(e.params))
         out.vel_est = obj("velocity_estimator", e.velocity_filter, ("kf",), dict(e.params))
     out.plant = obj("plant", s.robot.plant, ("model",), dict(s.robot.plant_params))
     if "reference" in given:  # sampled ahead of the steps: the compiled loop keeps it
