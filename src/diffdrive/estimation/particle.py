@@ -364,8 +364,10 @@ class ParticleFilter:
 
     Attributes:
         particles: (N, M, n); logw: (N, M) normalised log-weights.
-        x: (N, n), P: (N, n, n): the weighted mean and covariance after the last operation.
-        log_likelihood: (N,) Σ_k log p̂(z_k | z_{1:k−1}) over the updates.
+        x: (N, n), P: (N, n, n): the weighted mean and covariance, computed when read.
+        log_likelihood: (N,) Σ_k log p̂(z_k | z_{1:k−1}) over the updates (the bootstrap
+            filter's estimate; with tempering, whose jitter moves do not leave the tempered
+            posterior exactly invariant, an approximation of it).
         ess: (N,) after the last update; resamples, collapses, zero_weights: (N,) counts.
     """
 
