@@ -235,3 +235,32 @@ def test_pose_filter_pf_runs_in_the_loop():
     assert np.all(np.isfinite(e_pf)) and e_pf.mean() < 2.0 * e_ukf.mean()
     with pytest.raises(ScenarioError, match="particles"):
         load_scenario("pset-trial-5", ["estimation.pose_filter=pf", "estimation.particles=0"])
+
+
+def test_heading_proposal_is_the_same_posterior_as_the_bootstrap():
+    """The locally optimal proposal for the heading and the bootstrap proposal weigh their
+    particles to the same posterior and the same evidence p(z) (importance sampling is
+    exact whatever the proposal), with far fewer particles lost."""
+    N, M = 3, 40000
+    Q = np.diag([0.68**2, 0.68**2, 0.05**2, 0.05**2])
+    u = np.tile([4.0, 5.0], (N, 1))
+    z = np.array([[0.012], [0.02], [-0.005]])
+    heading = MeasurementModel("heading", 1, lambda X: X[..., 2:3],
+                               lambda Z: np.full(np.shape(Z), 0.0017), np.ones(1, bool),
+                               math.inf)
+    out = []
+    for proposal in ("bootstrap", "heading"):
+        pf = PoseParticleFilter(M, [1, 2, 3], True, 0.0425, 0.02, ess_threshold=0.0)
+        pf.reset(np.zeros((N, 3)), np.broadcast_to(np.diag([1e-6, 1e-6, 1e-5]), (N, 3, 3)))
+        if proposal == "heading":
+            pf.predict_with_heading(0, u, Q, 0.1, z, 0.0017)
+        else:
+            pf.predict(0, u, Q, 0.1)
+            pf.update(1, z, np.ones(N, bool), heading)
+        out.append((pf.x.copy(), np.sqrt(np.diagonal(pf.P, axis1=1, axis2=2)), pf.ess.copy(),
+                    pf.log_likelihood.copy()))
+    (xb, sb, eb, lb), (xh, sh, eh, lh) = out
+    assert np.all(np.abs(xb - xh) < 0.1 * sb)  # ~4 MC errors of the bootstrap (ESS ~ M/20)
+    assert np.all(np.abs(sb / sh - 1) < 0.05)
+    assert np.all(np.abs(lb - lh) < 0.05)
+    assert np.all(eh > 5 * eb)

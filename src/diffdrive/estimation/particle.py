@@ -40,6 +40,7 @@ from diffdrive._jit import entry, kernel
 from diffdrive.angles import wrap, wrap_angle
 from diffdrive.components import Context, MeasurementModel, pose_estimator
 from diffdrive.estimation.loop import ARC_WHEEL_RATES, EULER_VELOCITY, cholesky, motion
+from diffdrive.models.kernels import wheels_to_body
 
 Array = NDArray[np.float64]
 Resampling = Literal["systematic", "stratified", "residual"]
@@ -333,6 +334,79 @@ def resample_indices(weights: ArrayLike, u: ArrayLike, scheme: Resampling = "sys
     return idx
 
 
+@entry
+def pf_heading_proposal(X: Array, eps: Array, Lq: Array, u: Array, l: float, r: float,
+                        dt: float, z: Array, sig: float, S: Array, out: Array, ll: Array,
+                        A: Array, L: Array, v: Array) -> None:
+    """The kinematic pose particles X (N, M, 3) moved through the loop's wheel-rate motion
+    with the noise w drawn from the heading reading's locally optimal proposal (Doucet,
+    Godsill & Andrieu 2000, §II.D), and their incremental log-weights into ll (N, M).
+
+    θ' = θ + dt ω(w) is linear in w to first order with a gradient g the same for every
+    particle, g = dt r/(2l) (−1, 1, −u_L, u_R) over (m_L, m_R, s_L, s_R). With Q = Lq Lqᵀ,
+    s² = gᵀQg + σ², the proposal is w ~ N(Qg (z − θ'₀)/s², Q − Qg gᵀQ/s²) (θ'₀ the particle's
+    heading at w = 0, residual wrapped), and the weight is the exact importance ratio
+    p(z | θ'(w)) N(w; 0, Q) / q(w) (the ms terms of (u + m)(1 + s) make θ' not quite linear).
+    eps (N, M, 4) standard normals; z (N,) readings; S (1, 7), out (1, 3), A, L (4, 4),
+    v (3, 4) scratch."""
+    N, M, _ = X.shape
+    c = dt * r / (2.0 * l)
+    for i in range(N):
+        v[0, 0], v[0, 1], v[0, 2], v[0, 3] = -c, c, -c * u[i, 0], c * u[i, 1]
+        for a in range(4):  # Qg
+            acc = 0.0
+            for b in range(4):
+                q = 0.0
+                for k in range(4):
+                    q += Lq[i, a, k] * Lq[i, b, k]
+                A[a, b] = q
+                acc += q * v[0, b]
+            v[1, a] = acc
+        s2 = sig * sig
+        for a in range(4):
+            s2 += v[0, a] * v[1, a]
+        for a in range(4):
+            for b in range(4):
+                A[a, b] -= v[1, a] * v[1, b] / s2
+        if not cholesky(A, 4, L):
+            for a in range(4):
+                for b in range(4):
+                    L[a, b] = Lq[i, a, b]
+        logdet = 0.0  # log |L_Σ| − log |L_Q|
+        for a in range(4):
+            logdet += math.log(L[a, a]) - math.log(Lq[i, a, a])
+        _, w0 = wheels_to_body(u[i, 0], u[i, 1], l, r)
+        for j in range(M):
+            gain = wrap(z[i] - (X[i, j, 2] + dt * w0)) / s2
+            q2 = 0.0  # |eps|²
+            for a in range(4):
+                acc = v[1, a] * gain
+                for b in range(a + 1):
+                    acc += L[a, b] * eps[i, j, b]
+                v[2, a] = acc
+                q2 += eps[i, j, a] * eps[i, j, a]
+            p2 = 0.0  # |Lq⁻¹ w|², forward substitution
+            for a in range(4):
+                t = v[2, a]
+                for b in range(a):
+                    t -= Lq[i, a, b] * S[0, 3 + b]
+                t /= Lq[i, a, a]
+                S[0, 3 + a] = t  # temporarily Lq⁻¹ w
+                p2 += t * t
+            S[0, 0] = X[i, j, 0]
+            S[0, 1] = X[i, j, 1]
+            S[0, 2] = X[i, j, 2]
+            for a in range(4):
+                S[0, 3 + a] = v[2, a]
+            motion(ARC_WHEEL_RATES, S, 0, 4, u[i, 0], u[i, 1], l, r, dt, out, 0)
+            X[i, j, 0] = out[0, 0]
+            X[i, j, 1] = out[0, 1]
+            X[i, j, 2] = wrap(out[0, 2])
+            y = wrap(z[i] - out[0, 2]) / sig
+            ll[i, j] = (-0.5 * y * y - math.log(sig) - 0.5 * _LOG_2PI
+                        - 0.5 * p2 + 0.5 * q2 + logdet)
+
+
 def regularisation_bandwidth(M: int, n: int) -> float:
     """The Gaussian kernel's optimal bandwidth (Musso, Oudjane & Le Gland 2001, eq. 2.8):
     h = A M^{−1/(n+4)}, A = (4/(n + 2))^{1/(n+4)}."""
@@ -583,6 +657,35 @@ class PoseParticleFilter(ParticleFilter):
         nw = 4 if kinematic else 2
         self._S = np.zeros((1, 3 + nw))
         self._o = np.zeros((1, 3))
+
+    def predict_with_heading(self, k: int, u: ArrayLike, Q_u: ArrayLike, dt: float,
+                             z: ArrayLike, sigma: float, ok: ArrayLike | None = None
+                             ) -> NDArray[np.int64]:
+        """:meth:`predict` and the heading reading z (N, 1) of the step's end in one: the
+        noise drawn from the reading's locally optimal proposal (:func:`pf_heading_proposal`,
+        kinematic mode), then the weights by the exact importance ratio. Filters without a
+        reading (ok False) take the plain prediction. Returns the update's codes."""
+        if not self.kinematic:
+            raise ValueError("the heading proposal is for the kinematic (wheel-rate) model")
+        oka = np.ones(self.N, bool) if ok is None else np.asarray(ok, bool).reshape(self.N)
+        Qa = np.broadcast_to(np.asarray(Q_u, float), (self.N, 4, 4))
+        L = np.ascontiguousarray(np.linalg.cholesky(Qa + 1e-300 * np.eye(4)))
+        ua = np.ascontiguousarray(np.broadcast_to(np.asarray(u, float), (self.N, 2)))
+        za = np.ascontiguousarray(np.asarray(z, float).reshape(self.N))
+        eps = self.normals(4)
+        ll = np.zeros((self.N, self.M))
+        X0 = self.particles.copy() if not oka.all() else None
+        pf_heading_proposal(self.particles, eps, L, ua, self.l, self.r, float(dt), za,
+                            float(sigma), self._S, self._o, ll, np.zeros((4, 4)),
+                            np.zeros((4, 4)), np.zeros((3, 4)))
+        if X0 is not None:  # no reading: the bootstrap move with the same normals
+            Xn = X0[~oka]
+            pf_pose_motion(Xn, np.ascontiguousarray(eps[~oka]), L[~oka], ua[~oka], self.model,
+                           self.l, self.r, float(dt), self.qp, np.zeros((Xn.shape[0], 1, 3)),
+                           self._S, self._o)
+            self.particles[~oka] = Xn
+        self._moments()
+        return self.update_loglik(ll, oka)
 
     def predict(self, k: int, u: ArrayLike, Q_u: ArrayLike, dt: float) -> None:
         """Every particle through the loop's motion with its own draw of the input noise

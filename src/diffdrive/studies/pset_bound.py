@@ -37,9 +37,11 @@ from diffdrive.sim.noise import INITIAL_DIM, NoiseStream
 
 Array = NDArray[np.float64]
 PF_PARTICLES = 2000
-# the study's particle filter: bootstrap SIR, systematic resampling at ESS < M/2, and
-# progressive correction for the first readings, much narrower than the prior
-PF_OPTIONS: dict[str, Any] = {"tempering": True}
+# the study's particle filter: SIR with systematic resampling at ESS < M/2, the heading
+# reading's locally optimal proposal (the 0.1° heading is 10–20 times narrower than a step's
+# heading noise), and progressive correction for the range readings much narrower than the
+# prior (the first ones)
+PF_OPTIONS: dict[str, Any] = {"tempering": True, "proposal": "heading"}
 
 
 def commanded_rates(s: Scenario) -> Array:
@@ -130,18 +132,28 @@ def run_pf(s: Scenario, seeds: list[int], truth: Array, particles: int = PF_PART
     T, N = s.steps, len(seeds)
     hs, rs = lp.sensors[HEADING], lp.sensors[RANGES]
     t0 = time.perf_counter()
+    opts = dict(options)
+    proposal = opts.pop("proposal", "bootstrap")
     pf = PoseParticleFilter(particles, seeds, True, p.l, p.r,
-                            np.asarray(s.estimation.process_pose_std, float), **options)
+                            np.asarray(s.estimation.process_pose_std, float), **opts)
     pf.reset(x0, np.broadcast_to(P0, (N, 3, 3)))
     X = np.zeros((T + 1, N, 3))
     P = np.zeros((T + 1, N, 3, 3))
     X[0], P[0] = pf.x, pf.P
     ok = np.ones(N, bool)
+    heading_proposal = proposal == "heading" and hs.enabled and not np.any(
+        np.asarray(s.estimation.process_pose_std) > 0)
     for k in range(T):
-        pf.predict(k, np.broadcast_to(u[k], (N, 2)), Qu, s.dt)
-        for name, sp in (("heading", hs), ("ranges", rs)):  # the loop's order
-            if sp.enabled and (k + 1) % sp.period == 0:
-                pf.update(k + 1, z[name][k + 1], ok, models[name])
+        uk = np.broadcast_to(u[k], (N, 2))
+        due = [sp.enabled and (k + 1) % sp.period == 0 for sp in (hs, rs)]
+        if heading_proposal and due[0]:  # predict and heading in one
+            pf.predict_with_heading(k, uk, Qu, s.dt, z["heading"][k + 1], hs.R0, ok)
+        else:
+            pf.predict(k, uk, Qu, s.dt)
+            if due[0]:
+                pf.update(k + 1, z["heading"][k + 1], ok, models["heading"])
+        if due[1]:  # the loop's order: heading, then ranges
+            pf.update(k + 1, z["ranges"][k + 1], ok, models["ranges"])
         X[k + 1], P[k + 1] = pf.x, pf.P
     seconds = time.perf_counter() - t0
     e = X - truth
