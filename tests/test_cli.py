@@ -192,3 +192,48 @@ def test_the_cli_warns_of_an_inconsistent_estimator(tmp_path, capsys):
     assert "warning: estimator inconsistent" in printed
     metrics = json.loads((tmp_path / "r" / "metrics.json").read_text())
     assert metrics["estimator_inconsistent"] == 1 and metrics["warnings"]
+
+
+def _actions(parser):
+    """Every (command path, argparse action) of the parser and its subcommands."""
+    import argparse
+
+    out = []
+    stack = [((), parser)]
+    while stack:
+        path, p = stack.pop()
+        for a in p._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                helps = {c.dest: c.help for c in a._choices_actions}
+                for name, sub in a.choices.items():
+                    out.append(((*path, name), helps.get(name)))
+                    stack.append(((*path, name), sub))
+            elif not isinstance(a, argparse._HelpAction):
+                out.append(((*path, a.dest), a.help))
+    return out
+
+
+def test_help_covers_every_argument_and_command():
+    """Each command and each argument of every command, including ones added later, has a
+    help text that `--help` prints."""
+    import argparse
+
+    from diffdrive.cli import build_parser
+
+    parser = build_parser()
+    actions = _actions(parser)
+    assert len(actions) > 30
+    missing = [" ".join(path) for path, h in actions if not h or h == argparse.SUPPRESS]
+    assert not missing, f"no help text: {missing}"
+
+
+def test_version(capsys):
+    from diffdrive import __version__
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"diffdrive {__version__}"
+    import importlib.metadata
+
+    assert __version__ == importlib.metadata.version("diffdrive")  # one source: pyproject reads it

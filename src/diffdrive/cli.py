@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
+from diffdrive import __version__
 from diffdrive.scenario import ScenarioError, load_scenario, preset_names, theory_warnings
 from diffdrive.sim.budget import BudgetError, Work, work_for
 from diffdrive.sim.budget import check as check_budget
@@ -59,6 +60,8 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="diffdrive", description=__doc__.splitlines()[0] if __doc__ else "")
+    parser.add_argument("--version", action="version", version=f"diffdrive {__version__}",
+                        help="print the version and exit")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("run", help="run one scenario and write metrics, trajectory, figures")
@@ -83,9 +86,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a key and its values, e.g. controller.kinematic=backstepping,bioinspired")
     p.add_argument("--runs", type=int, default=20, help="runs per variant (default 20)")
     p.add_argument("--seed", type=int, default=None, help="base seed (default the scenario's)")
+    p.add_argument("--baseline", default=None, metavar="NAME",
+                   help="the variant the others are paired against, by its value (e.g. "
+                        "backstepping) or KEY=VALUE (default the first)")
     _budget_arg(p)
 
-    p = sub.add_parser("study", help="the papers' studies: speed-jump, paper, pset-trials")
+    p = sub.add_parser("study", help="the papers' studies: speed-jump, paper, pset-trials; "
+                       "plant-gap (the model plant against MuJoCo)")
     p.add_argument("name", choices=sorted(STUDIES), help="which study")
     _common(p)
     p.add_argument("--runs", type=int, default=None, help="Monte Carlo runs where it applies")
@@ -103,13 +110,13 @@ def build_parser() -> argparse.ArgumentParser:
     _budget_arg(p)
 
     p = sub.add_parser("report", help="write DIR/report.html for a results folder")
-    p.add_argument("folder", type=Path)
-    p.add_argument("--title", default=None)
+    p.add_argument("folder", type=Path, help="a results folder written by diffdrive")
+    p.add_argument("--title", default=None, help="the page title (default from the folder)")
 
     sub.add_parser("presets", help="list the shipped presets")
 
     p = sub.add_parser("show", help="print a preset's TOML")
-    p.add_argument("name")
+    p.add_argument("name", help="a preset name (see `diffdrive presets`)")
     return parser
 
 
@@ -256,12 +263,13 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
 def cmd_compare(args: argparse.Namespace) -> int:
     from diffdrive.sim.output import atomic_output
     from diffdrive.sim.progress import progress_bar
-    from diffdrive.studies.compare import build_variants, run_compare
+    from diffdrive.studies.compare import build_variants, pick_baseline, run_compare
     from diffdrive.studies.outputs import compare_text, write_compare
 
     _positive("runs", args.runs)
     _non_negative("seed", args.seed)
     variants = build_variants(args.scenario, args.vary, args.overrides)
+    baseline = pick_baseline(variants, args.baseline)
     check_budget([work_for(v.scenario, args.runs, keep=min(args.runs, 20)) for v in variants],
                  not args.no_budget)
     for v in variants:
@@ -280,8 +288,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
         results = run_compare(variants, args.runs, seed, progress=per_variant)
     with atomic_output(out, overwrite=args.overwrite) as tmp:
-        doc = write_compare(tmp, results, args.scenario)
-    _finish(args, out, doc, compare_text(results))
+        doc = write_compare(tmp, results, args.scenario, baseline=baseline)
+    _finish(args, out, doc, compare_text(results, baseline))
     return 0
 
 
@@ -309,6 +317,10 @@ def _study_work(name: str, args: argparse.Namespace, prepared: Any) -> list[Work
 
         runs = args.runs or PSET_RUNS
         return [work_for(trial_scenario(t), runs, keep=runs) for t in TRIALS] * len(FILTERS)
+    if name == "plant-gap":
+        runs = args.runs or 5
+        return [work_for(scn, runs, keep=runs) for scns in prepared.values()
+                for scn in scns.values()]
     return []
 
 

@@ -25,6 +25,7 @@ from diffdrive.control.kernels import NO_KINEMATIC_LAW, NO_TORQUE_LAW
 from diffdrive.models import RobotParams
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sensors.kernels import SENSOR_KINDS, RangeParams, SensorParams
+from diffdrive.sim.build import MIN_STD, build_arena, robot_vector
 
 Array = NDArray[np.float64]
 # estimation.pose_filter = "pf"
@@ -79,11 +80,6 @@ class Plug:
         return kin, tq
 
 
-def robot_vector(p: RobotParams) -> Array:
-    """(m, I, l, r, τ_max), what a torque law is given."""
-    return np.array([p.m, p.I, p.l, p.r, p.tau_max], dtype=np.float64)
-
-
 def build_plug(s: Scenario, p: RobotParams, seeds: list[int],
                given: dict[str, Any] | None = None) -> Plug:
     """Resolve the scenario's component references (and ``given`` objects, slot → object,
@@ -134,6 +130,10 @@ def build_plug(s: Scenario, p: RobotParams, seeds: list[int],
         pose = PF_COMPONENT if e.pose_filter == "pf" else e.pose_filter
         out.pose_est = obj("pose_estimator", pose, ("ukf", "ekf"), dict(e.params))
         out.vel_est = obj("velocity_estimator", e.velocity_filter, ("kf",), dict(e.params))
+    if s.robot.plant == "mujoco" and "plant" not in given:
+        from diffdrive.plants.mujoco import from_context
+
+        given["plant"] = Component("plant", from_context, name="mujoco")
     out.plant = obj("plant", s.robot.plant, ("model",), dict(s.robot.plant_params))
     if "reference" in given:  # sampled ahead of the steps: the compiled loop keeps it
         thing = given.pop("reference")
@@ -150,7 +150,6 @@ def measurement_models(s: Scenario, sensors: tuple[SensorParams, ...], rng: Rang
     """What a user's estimator is told of each sensor (SENSOR_KINDS order)."""
     from diffdrive.models.kinematics import body_to_wheels
     from diffdrive.sensors.range_finder import RangeFinders
-    from diffdrive.sim.build import MIN_STD, build_arena
 
     out = []
     arena = build_arena(s)
