@@ -28,6 +28,8 @@ from diffdrive.sensors.kernels import SENSOR_KINDS, RangeParams, SensorParams
 from diffdrive.sim.build import MIN_STD, build_arena, robot_vector
 
 Array = NDArray[np.float64]
+# estimation.pose_filter = "pf"
+PF_COMPONENT = "diffdrive.estimation.particle:loop_particle_filter"
 
 
 @dataclass
@@ -124,7 +126,9 @@ def build_plug(s: Scenario, p: RobotParams, seeds: list[int],
 
     e = s.estimation
     if e.enabled:
-        out.pose_est = obj("pose_estimator", e.pose_filter, ("ukf", "ekf"), dict(e.params))
+        # "pf" is the package's own particle filter, a Python component like a user's
+        pose = PF_COMPONENT if e.pose_filter == "pf" else e.pose_filter
+        out.pose_est = obj("pose_estimator", pose, ("ukf", "ekf"), dict(e.params))
         out.vel_est = obj("velocity_estimator", e.velocity_filter, ("kf",), dict(e.params))
     if s.robot.plant == "mujoco" and "plant" not in given:
         from diffdrive.plants.mujoco import from_context
