@@ -1,10 +1,12 @@
-"""The batched particle filter: against Chopin's ``particles`` (an independent SMC library) on
-the growth model of Gordon, Salmond & Smith (1993), against the Kalman filter on a linear
-model, its resampling schemes' invariants, its degeneracy counts, and its reproducibility."""
+"""The batched particle filter: against Stone Soup's particle filter (an independent SMC
+implementation) on the growth model of Gordon, Salmond & Smith (1993), against the Kalman
+filter on a linear model, its resampling schemes' invariants, its degeneracy counts, and its
+reproducibility."""
 
 from __future__ import annotations
 
 import math
+from datetime import datetime, timedelta
 
 import numpy as np
 import pytest
@@ -19,9 +21,6 @@ from diffdrive.estimation.particle import (
     resample_indices,
 )
 
-particles = pytest.importorskip("particles")
-ssm = pytest.importorskip("particles.state_space_models")
-
 T_GSS, Q_GSS, R_GSS = 50, 10.0, 1.0
 
 
@@ -34,7 +33,7 @@ def gss_data(seed, T=T_GSS):
     rng = np.random.default_rng(seed)
     x = np.zeros(T)
     x[0] = 2.0 * rng.standard_normal()
-    for k in range(1, T):  # particles' convention: X_t = f(X_{t−1}, t − 1) + w
+    for k in range(1, T):  # X_k = f(X_{k−1}, k − 1) + w, the first reading at k = 0
         x[k] = gss_f(x[k - 1], k - 1) + math.sqrt(Q_GSS) * rng.standard_normal()
     return x, x**2 / 20.0 + math.sqrt(R_GSS) * rng.standard_normal(T)
 
@@ -55,19 +54,98 @@ def run_gss_pf(z, runs, M, **kw):
     return pf, means
 
 
-def test_growth_model_matches_the_particles_library():
+T0 = datetime(2000, 1, 1)  # Stone Soup's states carry a timestamp: step k is T0 + k s
+
+
+def _stonesoup_gss():
+    """The growth model as Stone Soup models: the transition reads the step k − 1 of its
+    cos(1.2 (k − 1)) term from the prior's timestamp; both are additive-Gaussian, so
+    Stone Soup's GaussianModel supplies their noise draws (rvs) and log-densities (logpdf)."""
+    from stonesoup.base import Property
+    from stonesoup.models.base import GaussianModel, TimeVariantModel
+    from stonesoup.models.measurement.base import MeasurementModel as SSMeasurementModel
+    from stonesoup.models.transition.nonlinear import GaussianTransitionModel
+    from stonesoup.types.array import CovarianceMatrix, StateVectors
+
+    def with_noise(model, value, state, noise, **kw):
+        if isinstance(noise, bool) or noise is None:
+            noise = model.rvs(num_samples=state.state_vector.shape[1], **kw) if noise else 0
+        return StateVectors(value) + noise
+
+    class GrowthTransition(GaussianTransitionModel, TimeVariantModel):
+        q: float = Property(doc="process noise variance")
+
+        @property
+        def ndim_state(self):
+            return 1
+
+        def function(self, state, noise=False, **kw):
+            k = (state.timestamp - T0).total_seconds()
+            return with_noise(self, gss_f(np.asarray(state.state_vector, float), k), state,
+                              noise, **kw)
+
+        def covar(self, **kw):
+            return CovarianceMatrix([[self.q]])
+
+    class SquareMeasurement(SSMeasurementModel, GaussianModel):
+        r: float = Property(doc="measurement noise variance")
+
+        @property
+        def ndim_meas(self):
+            return 1
+
+        def function(self, state, noise=False, **kw):
+            return with_noise(self, np.asarray(state.state_vector, float) ** 2 / 20.0, state,
+                              noise, **kw)
+
+        def covar(self, **kw):
+            return CovarianceMatrix([[self.r]])
+
+    return GrowthTransition(q=Q_GSS), SquareMeasurement(ndim_state=1, mapping=(0,), r=R_GSS)
+
+
+def run_stonesoup_pf(z, M):
+    """One run of Stone Soup's bootstrap filter (ParticlePredictor, ParticleUpdater with a
+    SystematicResampler behind an ESSResampler at ESS < M/2, as the batched PF resamples).
+    Stone Soup's updater normalises the weights and keeps no evidence, so it is computed
+    here from the unnormalised weights of each step: with the predicted particles x_k^i and
+    their normalised log-weights log w_{k|k−1}^i (uniform after a resampling),
+    log p̂(z_k | z_{1:k−1}) = logsumexp_i(log w_{k|k−1}^i + log p(z_k | x_k^i)), with
+    log p(z_k | x) the measurement model's own logpdf (what the updater multiplies in),
+    and log p̂(z_{1:T}) is their sum. Returns it and the filtering means (T,)."""
+    from scipy.special import logsumexp
+    from stonesoup.predictor.particle import ParticlePredictor
+    from stonesoup.resampler.particle import ESSResampler, SystematicResampler
+    from stonesoup.types.array import StateVectors
+    from stonesoup.types.detection import Detection
+    from stonesoup.types.hypothesis import SingleHypothesis
+    from stonesoup.types.prediction import ParticleStatePrediction
+    from stonesoup.updater.particle import ParticleUpdater
+
+    transition, measurement = _stonesoup_gss()
+    predictor = ParticlePredictor(transition)
+    updater = ParticleUpdater(measurement, resampler=ESSResampler(
+        threshold=M / 2, resampler=SystematicResampler()))
+    x0 = StateVectors(2.0 * np.random.standard_normal((1, M)))  # noqa: NPY002
+    state = ParticleStatePrediction(x0, log_weight=np.full(M, -math.log(M)), timestamp=T0)
+    ll, means = 0.0, np.zeros(len(z))
+    for k in range(len(z)):
+        if k:
+            state = predictor.predict(state, timestamp=T0 + timedelta(seconds=k))
+        det = Detection([[z[k]]], timestamp=state.timestamp, measurement_model=measurement)
+        ll += logsumexp(state.log_weight + measurement.logpdf(det, state))
+        state = updater.update(SingleHypothesis(state, det))
+        means[k] = float(state.mean[0, 0])
+    return ll, means
+
+
+def test_growth_model_matches_stone_soup():
+    pytest.importorskip("stonesoup")
     _, z = gss_data(11)
     runs, M = 16, 1000
     pf, means = run_gss_pf(z, runs, M)
-    np.random.seed(5)  # noqa: NPY002  (particles draws from numpy's global generator)
-    ll_ref, m_ref = [], []
-    for _ in range(runs):
-        alg = particles.SMC(fk=ssm.Bootstrap(ssm=ssm.Gordon_etal(), data=z), N=M,
-                            resampling="systematic", ESSrmin=0.5,
-                            collect=[particles.collectors.Moments()])
-        alg.run()
-        ll_ref.append(alg.logLt)
-        m_ref.append([d["mean"] for d in alg.summaries.moments])
+    np.random.seed(5)  # noqa: NPY002  (Stone Soup draws from numpy's global generator)
+    ll_ref, m_ref = zip(*(run_stonesoup_pf(z, M) for _ in range(runs)), strict=True)
     ll_ref, m_ref = np.array(ll_ref), np.array(m_ref).T
     se = math.sqrt(pf.log_likelihood.var(ddof=1) / runs + ll_ref.var(ddof=1) / runs)
     assert abs(pf.log_likelihood.mean() - ll_ref.mean()) < 4 * se + 0.05

@@ -160,7 +160,7 @@ def pose_pcrlb(truth: ArrayLike, u: ArrayLike, dt: float, robot: RobotParams, P0
     J0 = np.linalg.inv(np.asarray(P0, float))
     J, used = information_recursion(J0, F.reshape(T, R, 3, 3), Q.reshape(T, R, 3, 3),
                                     Jz.reshape(T, R, 3, 3), form)
-    bound = np.linalg.inv(J)
+    bound = np.asarray(np.linalg.inv(J), np.float64)  # numpy 2's stubs: floating[Any]
     std = np.sqrt(np.maximum(np.diagonal(bound, axis1=1, axis2=2), 0.0))
     return PoseBound(J, bound, std, np.sqrt(np.maximum(bound[:, 0, 0] + bound[:, 1, 1], 0.0)),
                      used)
