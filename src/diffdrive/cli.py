@@ -212,10 +212,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         metrics = res.member_metrics(0)
         traj = res.member_trajectory(0)
         fig_fn = None
+        from diffdrive.sim.build import build_arena
+
+        arena = build_arena(scn)
+        walls = None if arena is None else arena.vertices  # drawn on the path and animation
         if not args.no_figures:
             from diffdrive.viz.figures import run_figures
-
-            walls = res.extras.get("walls")
 
             def fig_fn(folder: Path) -> Any:
                 return run_figures(traj, folder, scn.name, walls)
@@ -234,7 +236,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
             p = robot_params(scn)
             animate(traj, tmp / "animation.gif", half_track=p.l, wheel_radius=p.r,
-                    walls=res.extras.get("walls"), title=scn.name)
+                    walls=walls, title=scn.name)
         if not args.no_figures:
             from diffdrive.report import write_report
 
