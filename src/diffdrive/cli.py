@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from diffdrive import __version__
+from diffdrive.logs.format import LogError
 from diffdrive.scenario import ScenarioError, load_scenario, preset_names, theory_warnings
 from diffdrive.sim.budget import BudgetError, Work, work_for
 from diffdrive.sim.budget import check as check_budget
@@ -109,6 +110,39 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="write DIR/report.html for a results folder")
     p.add_argument("folder", type=Path, help="a results folder written by diffdrive")
     p.add_argument("--title", default=None, help="the page title (default from the folder)")
+
+    p = sub.add_parser("record", help="run a scenario (one member) and write its log "
+                       "(inputs, every sensor's readings, truth; docs/logs.md)")
+    _scenario_args(p)
+    p.add_argument("--out", type=Path, required=True, help="the log file (.csv)")
+    p.add_argument("--seed", type=int, default=None, help="the member's seed (default the "
+                   "scenario's)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing log")
+
+    p = sub.add_parser("estimate", help="filter and smooth a log offline with a scenario's "
+                       "model: estimates, NIS, NEES, figures, report")
+    p.add_argument("log", type=Path, help="a log (.csv, docs/logs.md)")
+    p.add_argument("--model", required=True, help="the scenario whose model and noise to use")
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="KEY=VALUE", help="override a key of the model's scenario")
+    _common(p)
+    p.add_argument("--no-figures", action="store_true", help="skip the figures and the report")
+
+    p = sub.add_parser("fit", help="fit noise σ's to logs by maximum innovation likelihood")
+    p.add_argument("logs", type=Path, nargs="+", help="one or more logs, fitted jointly")
+    p.add_argument("--model", required=True, help="the scenario whose model to fit")
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="KEY=VALUE", help="override a key of the model's scenario")
+    p.add_argument("--params", required=True,
+                   help="comma-separated noise parameters, e.g. "
+                        "robot.slip_std,sensors.heading.sigma")
+    p.add_argument("--start-scale", type=float, default=1.0,
+                   help="start from the model's σ's times this factor")
+    p.add_argument("--surface", default=None, metavar="A,B",
+                   help="two fitted parameters whose likelihood surface to draw (default the "
+                        "first two)")
+    p.add_argument("--grid", type=int, default=15, help="surface grid size per axis")
+    _common(p)
 
     sub.add_parser("presets", help="list the shipped presets")
 
@@ -399,7 +433,125 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "demo": cmd_demo, "report": cmd_report,
+def _read_log(path: Path) -> Any:
+    from diffdrive.logs import read
+
+    return read(str(path))
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from diffdrive.logs import write_csv
+    from diffdrive.logs.record import record_log
+
+    scn = load_scenario(args.scenario, args.overrides)
+    if not scn.estimation.enabled:
+        raise UsageError(f"record: {args.scenario}: key 'estimation.enabled' = false: the loop "
+                         "reads no sensors; expected true")
+    if args.out.exists() and not args.overwrite:
+        raise OutputExistsError(str(args.out))
+    log = record_log(scn, args.seed)
+    tmp = args.out.with_name(f".{args.out.name}.tmp")
+    try:  # never a half-written log: write beside it, then rename
+        write_csv(log, tmp)
+        tmp.replace(args.out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    print(f"record: {log.steps} steps of {scn.name}, sensors "
+          f"{', '.join(log.readings) or 'none'}: {args.out.resolve()}")
+    return 0
+
+
+def cmd_estimate(args: argparse.Namespace) -> int:
+    from diffdrive.logs.estimate import estimate_log, write_estimate
+    from diffdrive.sim.output import atomic_output
+
+    log = _read_log(args.log)
+    scn = load_scenario(args.model, args.overrides)
+    out = args.out or default_out(f"estimate-{args.log.stem}")
+    if out.exists() and not args.overwrite:
+        raise OutputExistsError(str(out))
+    est = estimate_log(log, scn)
+    with atomic_output(out, overwrite=args.overwrite) as tmp:
+        write_estimate(est, log, tmp, figures=not args.no_figures)
+    s = est.summary
+    if args.json:
+        print(json.dumps({"out": str(out), "summary": s}, indent=2, default=str))
+        return 0
+    print(f"estimate: {log.steps} steps, log-likelihood {s['log_likelihood']:.2f}")
+    if s["rmse_position_filter_m"] is not None:
+        print(f"position RMSE: filter {s['rmse_position_filter_m']:.4f} m, smoother "
+              f"{s['rmse_position_smoother_m']:.4f} m; NEES filter {s['nees_mean_filter']:.2f}"
+              f", smoother {s['nees_mean_smoother']:.2f} (95 % band of a consistent filter "
+              f"{s['nees_band_95'][0]:.2f} … {s['nees_band_95'][1]:.2f})")
+    for kind, v in s["nis"].items():
+        if v["mean"] is not None:
+            print(f"NIS {kind}: {v['mean']:.2f} over {v['updates']} updates "
+                  f"(band {v['band_95'][0]:.2f} … {v['band_95'][1]:.2f})")
+    print(f"results: {out.resolve()}")
+    return 0
+
+
+def cmd_fit(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from diffdrive.logs.estimate import estimate_log, write_estimate
+    from diffdrive.logs.fit import fit_noise, fitted_overrides, log_likelihood
+    from diffdrive.logs.offline import NOISE_PARAMS, scenario_noise
+    from diffdrive.logs.toml_out import to_toml
+    from diffdrive.sim.output import atomic_output, write_json
+
+    logs = [_read_log(p) for p in args.logs]
+    scn = load_scenario(args.model, args.overrides)
+    names = [n.strip() for n in args.params.split(",") if n.strip()]
+    for n in names:
+        if n not in NOISE_PARAMS:
+            raise UsageError(f"fit: --params {n!r}: expected one of {', '.join(NOISE_PARAMS)}")
+    out = args.out or default_out(f"fit-{scn.name}")
+    if out.exists() and not args.overwrite:
+        raise OutputExistsError(str(out))
+    base = scenario_noise(scn)
+    start = {n: base[n] * args.start_scale for n in names}
+    before = [estimate_log(lg, scn, start).summary for lg in logs]
+    fit = fit_noise(logs, scn, names, start)
+    over = fitted_overrides(fit)
+    fitted = load_scenario(args.model, args.overrides + [
+        f"{k}={json.dumps(v)}" for k, v in over.items()])
+    after_est = [estimate_log(lg, fitted) for lg in logs]
+    doc = {"params": fit.table(), "log_likelihood": fit.loglik, "evaluations":
+           fit.evaluations, "optimizer": fit.message, "logs": [str(p) for p in args.logs],
+           "before": before, "after": [e.summary for e in after_est]}
+    with atomic_output(out, overwrite=args.overwrite) as tmp:
+        write_json(tmp / "summary.json", doc)
+        (tmp / "fitted.toml").write_text(to_toml(fitted.model_dump(mode="json")))
+        surf = args.surface.split(",") if args.surface else names[:2]
+        if len(names) >= 2 and len(surf) == 2 and set(surf) <= set(names):
+            from diffdrive.viz.logs import surface_figure
+
+            i, j = names.index(surf[0]), names.index(surf[1])
+            g = args.grid
+            a = fit.value[i] * np.exp(np.linspace(-1.5, 1.5, g))
+            b = fit.value[j] * np.exp(np.linspace(-1.5, 1.5, g))
+            A, B = np.meshgrid(a, b)
+            sig = np.tile(fit.value, (A.size, 1))
+            sig[:, i], sig[:, j] = A.ravel(), B.ravel()
+            L = log_likelihood(logs, scn, names, sig).reshape(A.shape)  # one batch
+            surface_figure(a, b, L, (surf[0], surf[1]), (fit.value[i], fit.value[j]), None,
+                           tmp / "likelihood_surface.png")
+        write_estimate(after_est[0], logs[0], tmp, figures=True)
+        write_json(tmp / "summary.json", doc)
+    if args.json:
+        print(json.dumps({"out": str(out), **doc}, indent=2, default=str))
+        return 0
+    for n, v in fit.table().items():
+        print(f"{n}: {v['value']:.6g} (95 % CI {v['ci95_low']:.6g} … {v['ci95_high']:.6g}; "
+              f"start {v['start']:.6g})")
+    print(f"log-likelihood {fit.loglik:.2f} after {fit.evaluations} filter evaluations")
+    print(f"fitted scenario: {(out / 'fitted.toml').resolve()}")
+    return 0
+
+
+COMMANDS = {"run": cmd_run, "record": cmd_record, "estimate": cmd_estimate, "fit": cmd_fit,
+            "demo": cmd_demo, "report": cmd_report,
             "montecarlo": cmd_montecarlo, "compare": cmd_compare, "study": cmd_study,
             "presets": cmd_presets, "show": cmd_show}
 
@@ -411,7 +563,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", category=RuntimeWarning)
             return COMMANDS[args.command](args)
-    except (ScenarioError, UsageError) as exc:
+    except (ScenarioError, UsageError, LogError) as exc:
         print(f"diffdrive: error: {exc}", file=sys.stderr)
         return 2
     except BudgetError as exc:

@@ -1,0 +1,230 @@
+"""The log format (version 1): a CSV file a robot's recorder, `diffdrive record`, or a ROS 2
+bag's conversion writes, and `diffdrive estimate` / `fit` read. Layout (docs/logs.md):
+
+    # diffdrive-log 1 mode=kinematic dt=0.1
+    t,u_left,u_right,heading.theta,ranges.0,ranges.1,truth.x,truth.y,truth.theta
+    s,rad/s,rad/s,rad,m,m,m,m,rad
+    0.0,0.0,5.0,,,,0.01,-0.02,0.003
+    ...
+
+Row k is time t_k. The inputs of row k are held over [t_k, t_k+1) (the last row's may be
+blank); a sensor's columns hold its reading at t_k, blank where it was not sampled (or was
+lost); the truth columns, when present, the true state at t_k.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from diffdrive.sensors.kernels import SENSOR_KINDS
+
+Array = NDArray[np.float64]
+VERSION = 1
+MAGIC = "# diffdrive-log"
+
+#: input columns and units per mode (kinematic: the commanded wheel rates after the limit;
+#: dynamic: the commanded torques)
+INPUTS: dict[str, tuple[tuple[str, str], ...]] = {
+    "kinematic": (("u_left", "rad/s"), ("u_right", "rad/s")),
+    "dynamic": (("tau_right", "N m"), ("tau_left", "N m")),
+}
+#: each sensor's columns and units, in SENSOR_KINDS order (ranges: one column per beam)
+SENSOR_COLUMNS: dict[str, tuple[tuple[str, str], ...]] = {
+    "encoders": (("v", "m/s"), ("omega", "rad/s")),
+    "wheel_rates": (("left", "rad/s"), ("right", "rad/s")),
+    "gyro": (("omega", "rad/s"),),
+    "pose": (("x", "m"), ("y", "m"), ("theta", "rad")),
+    "heading": (("theta", "rad"),),
+}
+TRUTH_COLUMNS = (("x", "m"), ("y", "m"), ("theta", "rad"), ("v", "m/s"), ("omega", "rad/s"))
+
+
+class LogError(ValueError):
+    """A log that cannot be read: one line naming the file, the column and what was
+    expected (exit 2 from the CLI)."""
+
+
+@dataclass
+class Log:
+    """One recorded run.
+
+    t (T+1,) [s]; inputs (T+1, 2) in the mode's units (NaN where blank); readings: sensor
+    kind → (T+1, m) with NaN where not sampled; truth (T+1, 5) (x, y, θ, v, ω) or None.
+    """
+
+    mode: Literal["kinematic", "dynamic"]
+    dt: float
+    t: Array
+    inputs: Array
+    readings: dict[str, Array] = field(default_factory=dict)
+    truth: Array | None = None
+    source: str = "<memory>"
+
+    @property
+    def steps(self) -> int:
+        return int(self.t.size - 1)
+
+    def columns(self) -> list[tuple[str, str, Array]]:
+        """(name, unit, values) of every column, in file order."""
+        cols: list[tuple[str, str, Array]] = [("t", "s", self.t)]
+        for j, (n, u) in enumerate(INPUTS[self.mode]):
+            cols.append((n, u, self.inputs[:, j]))
+        for kind in SENSOR_KINDS:
+            if kind not in self.readings:
+                continue
+            z = self.readings[kind]
+            names = SENSOR_COLUMNS.get(kind) or tuple((str(b), "m") for b in range(z.shape[1]))
+            for j, (n, u) in enumerate(names):
+                cols.append((f"{kind}.{n}", u, z[:, j]))
+        if self.truth is not None:
+            for j, (n, u) in enumerate(TRUTH_COLUMNS):
+                cols.append((f"truth.{n}", u, self.truth[:, j]))
+        return cols
+
+
+def _cell(v: float) -> str:
+    return repr(float(v)) if math.isfinite(v) else ""
+
+
+def write_csv(log: Log, path: str | Path) -> Path:
+    """Write ``log`` to ``path`` (version-1 CSV, floats at full precision so they round-trip
+    exactly)."""
+    validate(log)
+    path = Path(path)
+    cols = log.columns()
+    with path.open("w", newline="") as fh:
+        fh.write(f"{MAGIC} {VERSION} mode={log.mode} dt={log.dt!r}\n")
+        w = csv.writer(fh)
+        w.writerow([c[0] for c in cols])
+        w.writerow([c[1] for c in cols])
+        data = np.column_stack([c[2] for c in cols])
+        for row in data:
+            w.writerow([_cell(v) for v in row])
+    return path
+
+
+def _expected_unit(name: str) -> str | None:
+    """The unit a column must carry; None for an unknown column."""
+    if name == "t":
+        return "s"
+    for mode in INPUTS.values():
+        for n, u in mode:
+            if n == name:
+                return u
+    kind, _, comp = name.partition(".")
+    if kind == "truth":
+        return dict(TRUTH_COLUMNS).get(comp)
+    if kind == "ranges":
+        return "m" if comp.isdigit() else None
+    return dict(SENSOR_COLUMNS.get(kind, ())).get(comp)
+
+
+def read_csv(path: str | Path) -> Log:
+    """Read and validate a version-1 CSV log; :class:`LogError` names what is wrong."""
+    path = Path(path)
+    src = str(path)
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as exc:
+        raise LogError(f"{src}: cannot read the log ({exc.strerror})") from None
+    if not lines or not lines[0].startswith(MAGIC):
+        raise LogError(f"{src}: line 1: expected the header '{MAGIC} {VERSION} mode=… dt=…'")
+    head = lines[0][len(MAGIC):].split()
+    if not head or head[0] != str(VERSION):
+        raise LogError(f"{src}: line 1: log version {head[0] if head else '(none)'!r}, "
+                       f"expected {VERSION}")
+    meta = dict(kv.split("=", 1) for kv in head[1:] if "=" in kv)
+    mode = meta.get("mode", "")
+    if mode not in INPUTS:
+        raise LogError(f"{src}: line 1: mode={mode!r}, expected kinematic or dynamic")
+    try:
+        dt = float(meta.get("dt", ""))
+    except ValueError:
+        raise LogError(f"{src}: line 1: dt={meta.get('dt')!r}, expected a number of "
+                       "seconds") from None
+    if len(lines) < 4:
+        raise LogError(f"{src}: expected a column line, a unit line and at least one row")
+    names = next(csv.reader([lines[1]]))
+    units = next(csv.reader([lines[2]]))
+    if len(units) != len(names):
+        raise LogError(f"{src}: line 3: {len(units)} units for {len(names)} columns")
+    for n, u in zip(names, units, strict=True):
+        exp = _expected_unit(n)
+        if exp is None:
+            raise LogError(f"{src}: column {n!r}: unknown column (docs/logs.md lists them)")
+        if u.strip() != exp:
+            raise LogError(f"{src}: column {n!r}: unit {u!r}, expected {exp!r}")
+    data = np.full((len(lines) - 3, len(names)), np.nan)
+    for r, row in enumerate(csv.reader(lines[3:])):
+        if len(row) != len(names):
+            raise LogError(f"{src}: line {r + 4}: {len(row)} cells, expected {len(names)}")
+        for c, cell in enumerate(row):
+            if cell.strip():
+                try:
+                    data[r, c] = float(cell)
+                except ValueError:
+                    raise LogError(f"{src}: line {r + 4}, column {names[c]!r}: {cell!r} is "
+                                   "not a number") from None
+    col = {n: data[:, j] for j, n in enumerate(names)}
+
+    def need(n: str) -> Array:
+        if n not in col:
+            raise LogError(f"{src}: column {n!r}: missing (expected for mode={mode})")
+        return col[n]
+
+    t = need("t")
+    inputs = np.column_stack([need(n) for n, _ in INPUTS[mode]])
+    readings: dict[str, Array] = {}
+    for kind in SENSOR_KINDS:
+        if kind == "ranges":
+            beams = sorted(int(n.split(".")[1]) for n in col if n.startswith("ranges."))
+            if beams:
+                if beams != list(range(len(beams))):
+                    raise LogError(f"{src}: column 'ranges.*': beams {beams}, expected "
+                                   f"0 … {len(beams) - 1}")
+                readings[kind] = np.column_stack([col[f"ranges.{b}"] for b in beams])
+            continue
+        comps = [f"{kind}.{n}" for n, _ in SENSOR_COLUMNS[kind]]
+        if any(c in col for c in comps):
+            readings[kind] = np.column_stack([need(c) for c in comps])
+    truth = None
+    if any(n.startswith("truth.") for n in col):
+        truth = np.column_stack([need(f"truth.{n}") for n, _ in TRUTH_COLUMNS])
+    log = Log(mode, dt, t, inputs, readings, truth, src)  # type: ignore[arg-type]
+    validate(log)
+    return log
+
+
+def validate(log: Log) -> None:
+    """Check a log's shapes and time column; :class:`LogError` with one line otherwise."""
+    src, T1 = log.source, log.t.size
+    if T1 < 2:
+        raise LogError(f"{src}: column 't': {T1} rows, expected at least 2")
+    if not np.isfinite(log.t).all():
+        k = int(np.flatnonzero(~np.isfinite(log.t))[0])
+        raise LogError(f"{src}: column 't', row {k}: blank or non-finite time")
+    d = np.diff(log.t)
+    if (d <= 0).any():
+        k = int(np.flatnonzero(d <= 0)[0]) + 1
+        raise LogError(f"{src}: column 't', row {k}: {log.t[k]!r} after {log.t[k - 1]!r}, "
+                       "expected increasing time")
+    if not (log.dt > 0 and np.allclose(d, log.dt, rtol=1e-6, atol=1e-9)):
+        k = int(np.flatnonzero(~np.isclose(d, log.dt, rtol=1e-6, atol=1e-9))[0]) + 1
+        raise LogError(f"{src}: column 't', row {k}: step {d[k - 1]!r} s, expected the "
+                       f"header's dt={log.dt!r} (a log has one step)")
+    if log.inputs.shape != (T1, 2) or not np.isfinite(log.inputs[:-1]).all():
+        raise LogError(f"{src}: columns {[n for n, _ in INPUTS[log.mode]]}: expected a "
+                       "value on every row but the last")
+    for kind, z in log.readings.items():
+        if kind not in SENSOR_KINDS or z.ndim != 2 or z.shape[0] != T1:
+            raise LogError(f"{src}: sensor {kind!r}: expected (rows, components) readings")
+    if log.truth is not None and (log.truth.shape != (T1, 5) or
+                                  not np.isfinite(log.truth[:, :3]).all()):
+        raise LogError(f"{src}: columns 'truth.*': expected a pose on every row")

@@ -1,0 +1,284 @@
+"""The offline filter over a log, batched over N candidate noise settings.
+
+Implementation choice (docs/logs.md): the general batched filters of
+:mod:`diffdrive.estimation` (``ukf_predict`` / ``ukf_update``, ``kf_predict`` / ``kf_update``)
+with the project's model functions (``models.arc_step``, ``models.arc_jacobians``,
+``estimation.unicycle_step``) and the sensors' measurement models the loop hands a user's
+estimator (``sim.plug.measurement_models``). These accept per-member (N, …) Q and R, so N
+candidate noise settings of ``fit`` run as the members of one batch, and they expose each
+update's innovation and S, so the log-likelihood and the NIS per sensor come from them.
+
+The pose filter is the additive UKF of docs/step.md (kinematic: Q = G_w Q_w G_wᵀ + Q_p, G_w the
+arc Jacobian times ∂(v, ω)/∂φ̇ times [I, diag(u)]; dynamic: a KF on V from the torques and the
+wheel sensors, u the midpoint V̂, Q = G P_V Gᵀ + Q_p): the URTS smoother then runs on exactly
+the filter's model (its per-step fx, u and Q).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from diffdrive.angles import wrap_angle
+from diffdrive.estimation import (
+    MerweScaledSigmaPoints,
+    angle_residual,
+    circular_mean,
+    kf_update,
+    ukf_predict,
+    ukf_update,
+    unicycle_step,
+)
+from diffdrive.logs.format import Log, LogError
+from diffdrive.models.dynamics import input_matrix
+from diffdrive.models.kinematics import arc_jacobians, arc_step
+from diffdrive.scenario.schema import Scenario
+from diffdrive.sim.build import MIN_STD, robot_params
+from diffdrive.sim.engine import Batch
+from diffdrive.sim.plug import measurement_models
+
+Array = NDArray[np.float64]
+POSE_KINDS = ("pose", "heading", "ranges")
+VEL_KINDS = ("encoders", "wheel_rates", "gyro")
+LOG_2PI = math.log(2.0 * math.pi)
+
+#: the noise parameters `fit` can estimate, and how each is read from a scenario
+NOISE_PARAMS = (
+    "robot.wheel_rate_noise_std",   # motor noise σ_m [rad/s] (kinematic)
+    "robot.slip_std",               # slip σ_s (kinematic)
+    "robot.torque_noise_std",       # torque disturbance σ_τ [N m] (dynamic)
+    "estimation.process_pose_std",  # one σ for the three pose components
+    "sensors.encoders.sigma_v", "sensors.encoders.sigma_omega", "sensors.wheel_rates.sigma",
+    "sensors.gyro.sigma", "sensors.pose.sigma_xy", "sensors.pose.sigma_theta",
+    "sensors.heading.sigma", "sensors.ranges.sigma_abs", "sensors.ranges.sigma_rel",
+)
+
+
+def scenario_noise(s: Scenario) -> dict[str, float]:
+    """The filter's assumed noise of ``s`` (the estimation's σ where it overrides the robot's)."""
+    e, rb, sn = s.estimation, s.robot, s.sensors
+    pick = lambda a, b: float(b if a is None else a)  # noqa: E731
+    return {
+        "robot.wheel_rate_noise_std": pick(e.wheel_rate_noise_std, rb.wheel_rate_noise_std),
+        "robot.slip_std": pick(e.slip_std, rb.slip_std),
+        "robot.torque_noise_std": pick(e.torque_noise_std, rb.torque_noise_std),
+        "estimation.process_pose_std": float(np.max(e.process_pose_std)),
+        "sensors.encoders.sigma_v": float(sn.encoders.sigma_v),
+        "sensors.encoders.sigma_omega": float(sn.encoders.sigma_omega),
+        "sensors.wheel_rates.sigma": float(sn.wheel_rates.sigma),
+        "sensors.gyro.sigma": float(sn.gyro.sigma),
+        "sensors.pose.sigma_xy": float(sn.pose.sigma_xy),
+        "sensors.pose.sigma_theta": float(sn.pose.sigma_theta),
+        "sensors.heading.sigma": float(sn.heading.sigma),
+        "sensors.ranges.sigma_abs": float(sn.ranges.sigma_abs),
+        "sensors.ranges.sigma_rel": float(sn.ranges.sigma_rel),
+    }
+
+
+@dataclass
+class FilterRun:
+    """The offline filter's output over a log of T+1 rows, for N members.
+
+    x (N, T+1, 3), P (N, T+1, 3, 3): filtered pose; us (N, T+1, 2) the body velocity and
+    Qs (N, T+1, 3, 3) the Q of the predict that led to row k (row 0 unused); loglik (N,) the
+    innovation log-likelihood Σ −½(yᵀS⁻¹y + log det S + m log 2π) (Harvey 1989, eq. 3.4.7);
+    nis[kind] (N, T+1) (NaN where not updated), dof[kind] (N, T+1) its degrees of freedom;
+    y[kind] (N, T+1, m) innovations and sd[kind] (N, T+1, m) √diag S (NaN where not updated).
+    """
+
+    x: Array
+    P: Array
+    us: Array
+    Qs: Array
+    loglik: Array
+    nis: dict[str, Array] = field(default_factory=dict)
+    dof: dict[str, Array] = field(default_factory=dict)
+    y: dict[str, Array] = field(default_factory=dict)
+    sd: dict[str, Array] = field(default_factory=dict)
+    points: Any = None
+    dt: float = 0.0
+    kinematic: bool = True
+
+
+def _noise(s: Scenario, noise: dict[str, Any] | None, N: int) -> dict[str, Array]:
+    base = scenario_noise(s)
+    out = {k: np.full(N, v) for k, v in base.items()}
+    for k, v in (noise or {}).items():
+        if k not in out:
+            raise KeyError(f"noise parameter {k!r}: expected one of {', '.join(NOISE_PARAMS)}")
+        out[k] = np.broadcast_to(np.asarray(v, dtype=np.float64), (N,)).copy()
+    return {k: np.maximum(v, MIN_STD) for k, v in out.items()}
+
+
+def fx_arc(sig: Array, dt: float, u: Array) -> Array:
+    """The kinematic predict: the exact arc of body velocity u (N, 2) from points (N, S, 3)."""
+    N, S, _ = sig.shape
+    uu = np.repeat(u, S, axis=0)
+    return arc_step(sig.reshape(N * S, 3), uu[:, 0], uu[:, 1], dt).reshape(N, S, 3)
+
+
+def fx_euler(sig: Array, dt: float, u: Array) -> Array:
+    """The dynamic predict: Euler unicycle step of u (N, 2) from points (N, S, 3)."""
+    N, S, _ = sig.shape
+    return unicycle_step(sig.reshape(N * S, 3), np.repeat(u, S, axis=0), dt).reshape(N, S, 3)
+
+
+def check_compatible(log: Log, s: Scenario) -> None:
+    """The log and the model agree on mode, dt and the range finder's beams."""
+    mode = s.robot.mode
+    if log.mode != mode:
+        raise LogError(f"{log.source}: header mode={log.mode}, expected the model "
+                       f"{s.name}'s mode={mode}")
+    if not math.isclose(log.dt, s.dt, rel_tol=1e-9):
+        raise LogError(f"{log.source}: header dt={log.dt!r}, expected the model {s.name}'s "
+                       f"dt={s.dt!r}")
+    if "ranges" in log.readings:
+        B = len(s.sensors.ranges.mount_angles)
+        if log.readings["ranges"].shape[1] != B:
+            raise LogError(f"{log.source}: columns 'ranges.*': "
+                           f"{log.readings['ranges'].shape[1]} beams, expected {B} "
+                           f"(sensors.ranges.mount_angles of {s.name})")
+
+
+def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: int = 1,
+               *, keep: bool = True) -> FilterRun:
+    """The offline filter over ``log`` with the model ``s``, for N members whose noise
+    parameters ``noise`` (name → scalar or (N,)) override the scenario's. ``keep=False``
+    stores nothing per step (the log-likelihood only, for ``fit``)."""
+    check_compatible(log, s)
+    p = robot_params(s)
+    b = Batch(s, [s.seed])  # the loop's sensor parameters and measurement models
+    models = {m.kind: m for m in measurement_models(s, b.lp.sensors, b.lp.rng, p)}
+    kin = s.robot.mode == "kinematic"
+    e, dt, T1 = s.estimation, float(s.dt), log.t.size
+    nz = _noise(s, noise, N)
+    pts = MerweScaledSigmaPoints(3, e.alpha, e.beta, e.kappa)
+    xmean, xres = circular_mean(2), angle_residual(2)
+    x = np.tile(np.asarray(s.robot.initial_pose, float), (N, 1))
+    var0 = np.asarray(s.robot.initial_pose_std) ** 2 + np.asarray(e.initial_error_std) ** 2
+    P = np.tile(np.diag(np.maximum(var0, e.initial_variance_floor)), (N, 1, 1))
+    Vh = np.tile(np.asarray(s.robot.initial_velocity, float), (N, 1))
+    PV = np.tile(np.eye(2) * e.initial_variance_floor, (N, 1, 1))
+    MB = input_matrix(p)
+    kinds = [k for k in (VEL_KINDS if not kin else ()) + POSE_KINDS if k in log.readings]
+    run = FilterRun(
+        x=np.full((N, T1, 3) if keep else (N, 1, 3), np.nan),
+        P=np.full((N, T1, 3, 3) if keep else (N, 1, 3, 3), np.nan),
+        us=np.zeros((N, T1, 2) if keep else (N, 1, 2)),
+        Qs=np.zeros((N, T1, 3, 3) if keep else (N, 1, 3, 3)), loglik=np.zeros(N),
+        points=pts, dt=dt, kinematic=kin)
+    if keep:
+        run.x[:, 0], run.P[:, 0] = x, P
+        for k in kinds:
+            m = log.readings[k].shape[1]
+            run.nis[k] = np.full((N, T1), np.nan)
+            run.dof[k] = np.zeros((N, T1))
+            run.y[k] = np.full((N, T1, m), np.nan)
+            run.sd[k] = np.full((N, T1, m), np.nan)
+    qp = nz["estimation.process_pose_std"] ** 2
+    Qp = qp[:, None, None] * np.eye(3)
+    # ∂(v, ω)/∂(φ̇_L, φ̇_R) (docs/model.md §1)
+    Jw = np.array([[p.r / 2, p.r / 2], [-p.r / (2 * p.l), p.r / (2 * p.l)]])
+    sm2, ss2 = nz["robot.wheel_rate_noise_std"] ** 2, nz["robot.slip_std"] ** 2
+    tq2 = nz["robot.torque_noise_std"] ** 2
+    Q_V = (dt ** 2) * np.einsum("ij,njk,lk->nil", MB, tq2[:, None, None] * np.eye(2), MB) \
+        + 1e-9 * np.eye(2)
+    R_of = {
+        "encoders": np.stack([nz["sensors.encoders.sigma_v"],
+                              nz["sensors.encoders.sigma_omega"]], -1) ** 2,
+        "wheel_rates": np.stack([nz["sensors.wheel_rates.sigma"]] * 2, -1) ** 2,
+        "gyro": nz["sensors.gyro.sigma"][:, None] ** 2,
+        "pose": np.stack([nz["sensors.pose.sigma_xy"], nz["sensors.pose.sigma_xy"],
+                          nz["sensors.pose.sigma_theta"]], -1) ** 2,
+        "heading": nz["sensors.heading.sigma"][:, None] ** 2,
+    }
+    H_of = {"encoders": np.eye(2), "gyro": np.array([[0.0, 1.0]]),
+            "wheel_rates": np.array([[1 / p.r, -p.l / p.r], [1 / p.r, p.l / p.r]])}
+    sa, sr = nz["sensors.ranges.sigma_abs"], nz["sensors.ranges.sigma_rel"]
+    max_range = float(s.sensors.ranges.max_range)
+
+    def book(kind: str, k: int, mask: NDArray[np.bool_], y: Array, S: Array, nis: Array,
+             cols: NDArray[np.int64]) -> None:
+        m = cols.size
+        sign, logdet = np.linalg.slogdet(S)
+        ll = -0.5 * (nis + logdet + m * LOG_2PI)
+        run.loglik += np.where(mask, ll, 0.0)
+        if keep:
+            run.nis[kind][mask, k] = nis[mask]
+            run.dof[kind][mask, k] = m
+            sel = np.ix_(np.flatnonzero(mask), cols)
+            run.y[kind][sel] = y[mask]
+            run.sd[kind][sel] = np.sqrt(np.diagonal(S, axis1=1, axis2=2))[mask]
+
+    for step in range(T1 - 1):
+        a = log.inputs[step]
+        k1 = step + 1
+        if kin:
+            u = np.tile(Jw @ a, (N, 1))  # body velocity of the commanded wheel rates
+            _, G = arc_jacobians(x, u[:, 0], u[:, 1], dt)
+            Gw = G @ Jw  # ∂pose/∂φ̇; the slip s enters as u ⊙ s (docs/step.md, predict)
+            Q = (np.einsum("nij,nkj->nik", Gw, Gw) * sm2[:, None, None]
+                 + np.einsum("nij,nkj->nik", Gw * a, Gw * a) * ss2[:, None, None] + Qp)
+            fx: Any = fx_arc
+        else:
+            V0 = Vh.copy()
+            Vh = Vh + (MB @ a) * dt
+            PV = PV + Q_V
+            for kind in VEL_KINDS:
+                z = log.readings.get(kind)
+                if z is None or not np.isfinite(z[k1]).all():
+                    continue
+                mask = np.ones(N, dtype=bool)
+                r = kf_update(Vh, PV, np.tile(z[k1], (N, 1)), R_of[kind][..., None] *
+                              np.eye(R_of[kind].shape[1]), H_of[kind])
+                Vh, PV = r.x, r.P
+                book(kind, k1, mask, r.y, r.S, r.nis, np.arange(z.shape[1]))
+            u = 0.5 * (V0 + Vh)  # velocity_input = "midpoint"
+            c, sn = np.cos(x[:, 2]), np.sin(x[:, 2])
+            G = np.zeros((N, 3, 2))
+            G[:, 0, 0], G[:, 1, 0], G[:, 2, 1] = dt * c, dt * sn, dt
+            Q = np.einsum("nij,njk,nlk->nil", G, PV, G) + Qp
+            fx = fx_euler
+        pr = ukf_predict(x, P, fx, pts, dt, Q, fx_args={"u": u}, x_mean_fn=xmean,
+                         residual_x=xres)
+        x, P = pr.x, pr.P
+        if keep:
+            run.us[:, k1], run.Qs[:, k1] = u, Q
+        for kind in POSE_KINDS:
+            z = log.readings.get(kind)
+            if z is None:
+                continue
+            zk = z[k1]
+            mm = models[kind]
+            if kind == "ranges":
+                cols = np.flatnonzero(np.isfinite(zk) & (zk < max_range))
+                if cols.size == 0:
+                    continue
+                zhat = mm.h(x)[:, cols]
+                sig = np.maximum(np.hypot(sa[:, None], sr[:, None] * zhat), MIN_STD)
+                R = sig[..., None] ** 2 * np.eye(cols.size)
+
+                def hx(sg: Array, cols: NDArray[np.int64] = cols, h: Any = mm.h) -> Array:
+                    return np.asarray(h(sg)[..., cols])
+
+                hooks_z: dict[str, Any] = {}
+            else:
+                if not np.isfinite(zk).all():
+                    continue
+                cols = np.arange(zk.size)
+                R = R_of[kind][..., None] * np.eye(zk.size)
+                hx = mm.h  # type: ignore[assignment]
+                ai = [int(j) for j in np.flatnonzero(mm.angular)]
+                hooks_z = {"z_mean_fn": circular_mean(ai), "residual_z": angle_residual(ai)}
+            ru = ukf_update(x, P, np.tile(zk[cols], (N, 1)), hx, pts, R, residual_x=xres,
+                            **hooks_z)
+            x, P = ru.x, ru.P
+            x[:, 2] = wrap_angle(x[:, 2])
+            book(kind, k1, np.ones(N, dtype=bool), ru.y, ru.S, ru.nis, cols)
+        if keep:
+            run.x[:, k1], run.P[:, k1] = x, P
+    return run

@@ -1,0 +1,58 @@
+"""`diffdrive record`: one member of a scenario, step by step through
+:meth:`Batch.python_step`, logged. The readings are the loop's own (``Batch.Zm`` where
+``Batch.code`` is READING): no second sensor model."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from diffdrive.logs.format import SENSOR_COLUMNS, Log
+from diffdrive.scenario.schema import Scenario
+from diffdrive.sensors.kernels import SENSOR_KINDS
+from diffdrive.sim import loop
+from diffdrive.sim.engine import Batch
+
+
+def record_log(scenario: Scenario, seed: int | None = None) -> Log:
+    """Run ``scenario`` (one member, its seed or ``seed``) and log its inputs, every sensor's
+    readings and the truth. Estimation must be enabled (the sensors are only read then)."""
+    s = scenario
+    if not s.estimation.enabled:
+        raise ValueError(f"{s.name}: estimation.enabled = false: the loop reads no sensors; "
+                         "expected a scenario with estimation on")
+    b = Batch(s, [s.seed if seed is None else int(seed)])
+    T, kin = b.T, b.lp.plant.kinematic
+    t = np.arange(T + 1, dtype=np.float64) * float(s.dt)
+    inputs = np.full((T + 1, 2), np.nan)
+    dims = {kind: b.lp.sensors[j].dim for j, kind in enumerate(SENSOR_KINDS)}
+    on = {kind: b.lp.sensors[j].enabled and dims[kind] > 0 and not (kin and j <= 2)
+          for j, kind in enumerate(SENSOR_KINDS)}
+    readings = {kind: np.full((T + 1, dims[kind]), np.nan) for kind in SENSOR_KINDS if on[kind]}
+    truth = np.full((T + 1, 5), np.nan)
+    truth[0, :3], truth[0, 3:] = b.st.pose[0], b.st.V[0]
+    last = T
+    k0 = 0
+    while k0 <= T:
+        size = b.load_chunk(k0)
+        for kk in range(size):
+            k = k0 + kk
+            b.python_step(kk)
+            if k == T:
+                break
+            # PS[:, 7:9] the limited command wheel rates (u_L, u_R); CMD[:, 4:6] (τ_R, τ_L)
+            inputs[k] = b.PS[0, 7:9] if kin else b.CMD[0, 4:6]
+            if not b.st.alive[0]:
+                last = k
+                break
+            truth[k + 1, :3], truth[k + 1, 3:] = b.st.pose[0], b.st.V[0]
+            for j, kind in enumerate(SENSOR_KINDS):
+                if on[kind] and b.code[0, j] == loop.READING:
+                    readings[kind][k + 1] = b.Zm[0, j, :dims[kind]]
+        b.close_chunk()
+        if last < T:
+            break
+        k0 += size
+    n = last + 1
+    assert set(SENSOR_COLUMNS) | {"ranges"} >= set(readings)
+    return Log("kinematic" if kin else "dynamic", float(s.dt), t[:n], inputs[:n],
+               {k: z[:n] for k, z in readings.items()}, truth[:n], f"record:{s.name}")

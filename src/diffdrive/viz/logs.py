@@ -1,0 +1,90 @@
+"""Figures of `diffdrive estimate` and `fit`: the path with 2σ ellipses, the innovations with
+their ±2σ bands, the likelihood surface of two parameters."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Ellipse  # noqa: E402
+
+
+def _ellipse(mean: Any, P: Any, **kw: Any) -> Ellipse:
+    """The 2σ ellipse of a 2-D Gaussian (axes 2√λ of the eigenvalues λ of P)."""
+    w, V = np.linalg.eigh(P)
+    ang = np.degrees(np.arctan2(V[1, 1], V[0, 1]))
+    return Ellipse(mean, 4 * np.sqrt(max(w[1], 0)), 4 * np.sqrt(max(w[0], 0)), angle=ang, **kw)
+
+
+def path_figure(log: Any, est: Any, path: Path, ellipses: int = 20) -> Path:
+    fig, ax = plt.subplots(figsize=(7, 6))
+    if log.truth is not None:
+        ax.plot(log.truth[:, 0], log.truth[:, 1], "k-", lw=1.5, label="truth")
+    ax.plot(est.x[:, 0], est.x[:, 1], "C0-", lw=1, label="filter")
+    ax.plot(est.xs[:, 0], est.xs[:, 1], "C3--", lw=1, label="smoother")
+    if "pose" in log.readings:
+        z = log.readings["pose"]
+        ax.plot(z[:, 0], z[:, 1], ".", color="0.6", ms=2, label="pose readings")
+    for k in np.linspace(1, est.x.shape[0] - 1, ellipses).astype(int):
+        ax.add_patch(_ellipse(est.x[k, :2], est.P[k, :2, :2], fill=False, color="C0", lw=0.8))
+        ax.add_patch(_ellipse(est.xs[k, :2], est.Ps[k, :2, :2], fill=False, color="C3",
+                              lw=0.8))
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title("path: filter and smoother, 2σ position ellipses")
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def innovation_figure(log: Any, run: Any, path: Path) -> Path:
+    rows = [(k, j) for k in run.y for j in range(run.y[k].shape[2])]
+    fig, axes = plt.subplots(len(rows), 1, figsize=(9, 1.9 * len(rows) + 0.6), sharex=True,
+                             squeeze=False)
+    for ax, (kind, j) in zip(axes[:, 0], rows, strict=True):
+        y, sd = run.y[kind][0, :, j], run.sd[kind][0, :, j]
+        ok = np.isfinite(y)
+        t = log.t[ok]
+        ax.fill_between(t, -2 * sd[ok], 2 * sd[ok], color="C1", alpha=0.25, lw=0,
+                        label="±2√S")
+        ax.plot(t, y[ok], "C0.", ms=2, label="innovation")
+        inside = float(np.mean(np.abs(y[ok]) <= 2 * sd[ok])) if ok.any() else float("nan")
+        ax.set_ylabel(f"{kind}[{j}]", fontsize=8)
+        ax.set_title(f"{kind} component {j}: {100 * inside:.0f} % inside ±2σ", fontsize=8)
+    axes[0, 0].legend(loc="upper right", fontsize=7)
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def surface_figure(a: Any, b: Any, L: Any, names: tuple[str, str], best: Any,
+                   truth: Any, path: Path) -> Path:
+    """Log-likelihood over a grid a × b (L (len(b), len(a))), log axes."""
+    fig, ax = plt.subplots(figsize=(6.5, 5))
+    lv = L - np.nanmax(L)
+    cs = ax.contourf(a, b, np.maximum(lv, -50), levels=25, cmap="viridis")
+    ax.contour(a, b, lv, levels=[-3.0], colors="w", linewidths=1)  # ≈ 95 % (χ²₂/2 = 3.0)
+    fig.colorbar(cs, ax=ax, label="log-likelihood − max")
+    ax.plot(*best, "r*", ms=12, label="fit")
+    if truth is not None:
+        ax.plot(*truth, "wx", ms=10, mew=2, label="truth")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel(names[0])
+    ax.set_ylabel(names[1])
+    ax.set_title("innovation log-likelihood (white: 95 % region)")
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,50 @@
+"""estimate: the smoother helps, CSV → estimate equals the in-memory log's, outputs."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from diffdrive.cli import main
+from diffdrive.logs import read_csv, write_csv
+from diffdrive.logs.estimate import estimate_log
+from diffdrive.logs.record import record_log
+from diffdrive.scenario import load_scenario
+
+
+@pytest.mark.parametrize("name,seeds", [("pset-trial-5", (5, 6, 7, 8, 9)),
+                                        ("paper-straight-ukf", (0,))])
+def test_smoother_rmse_at_most_0_7_of_the_filter(name: str, seeds: tuple[int, ...]) -> None:
+    """Position RMSE pooled over the logs (per log the pset's ratio ranges 0.36 … 0.77)."""
+    s = load_scenario(name)
+    sq_f, sq_s = [], []
+    for seed in seeds:
+        e = estimate_log(record_log(s, seed), s).summary
+        sq_f.append(e["rmse_position_filter_m"] ** 2)
+        sq_s.append(e["rmse_position_smoother_m"] ** 2)
+    assert np.sqrt(np.mean(sq_s)) <= 0.7 * np.sqrt(np.mean(sq_f)), (sq_s, sq_f)
+
+
+def test_filter_is_consistent_on_pset_logs() -> None:
+    """Over 5 logs the filter's NEES lies in its 95 % band (the known truth of the logs)."""
+    s = load_scenario("pset-trial-5")
+    nees = [estimate_log(record_log(s, 10 + i), s).nees[1:] for i in range(5)]
+    m = float(np.mean(nees))
+    assert 2.4 < m < 3.8, m
+
+
+def test_csv_estimate_identical_and_outputs(tmp_path: Path) -> None:
+    s = load_scenario("pset-trial-5", ["duration=3.0"])
+    log = record_log(s)
+    path = write_csv(log, tmp_path / "l.csv")
+    a, b = estimate_log(log, s), estimate_log(read_csv(path), s)
+    np.testing.assert_array_equal(a.xs, b.xs)
+    np.testing.assert_array_equal(a.P, b.P)
+    assert main(["estimate", str(path), "--model", "pset-trial-5", "--set", "duration=3.0",
+                 "--out", str(tmp_path / "e"), "--quiet"]) == 0
+    out = tmp_path / "e"
+    for f in ("estimates.csv", "summary.json", "path.png", "innovations.png", "report.html"):
+        assert (out / f).is_file(), f
+    summ = json.loads((out / "summary.json").read_text())
+    assert set(summ["nis"]) == {"heading", "ranges"}

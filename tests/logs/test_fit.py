@@ -1,0 +1,87 @@
+"""fit's maximum likelihood against an independent one: statsmodels' state-space MLE on a
+linear-Gaussian constant-velocity model with the position measured."""
+
+import numpy as np
+import pytest
+
+from diffdrive.estimation import KalmanFilter
+from diffdrive.logs.fit import fit_core, hessian_from, hessian_stencil
+
+sm = pytest.importorskip("statsmodels.tsa.statespace.mlemodel")
+
+DT = 1.0
+F = np.array([[1.0, DT], [0.0, 1.0]])
+QC = np.array([[DT ** 3 / 3, DT ** 2 / 2], [DT ** 2 / 2, DT]])  # white-acceleration CV
+H = np.array([[1.0, 0.0]])
+P0 = np.diag([4.0, 1.0])
+
+
+def _data(T: int = 400, q: float = 0.05, r: float = 0.8) -> np.ndarray:
+    g = np.random.default_rng(3)
+    x, z = np.zeros(2), np.empty(T)
+    for k in range(T):
+        z[k] = x[0] + np.sqrt(r) * g.standard_normal()
+        x = F @ x + np.linalg.cholesky(q * QC) @ g.standard_normal(2)
+    return z
+
+
+def _loglik(z: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """The batched KF's innovation log-likelihood for M candidates θ = log(q, r)."""
+    M = theta.shape[0]
+    q, r = np.exp(theta[:, 0]), np.exp(theta[:, 1])
+    kf = KalmanFilter(2, 1, batch=M)
+    kf.F, kf.H, kf.P = F, H, P0
+    kf.Q = q[:, None, None] * QC
+    kf.R = r[:, None, None] * np.ones((1, 1))
+    total = np.zeros(M)
+    for k in range(z.size):
+        if k:
+            kf.predict()
+        kf.update(np.full((M, 1), z[k]))
+        total += kf.log_likelihood
+    return total
+
+
+class _CV(sm.MLEModel):
+    def __init__(self, endog: np.ndarray) -> None:
+        super().__init__(endog, k_states=2, k_posdef=2)
+        self.initialize_known(np.zeros(2), P0)
+        self["design"] = H
+        self["transition"] = F
+        self["selection"] = np.eye(2)
+
+    @property
+    def start_params(self) -> np.ndarray:
+        return np.array([1.0, 1.0])
+
+    def transform_params(self, unconstrained: np.ndarray) -> np.ndarray:
+        return np.exp(unconstrained)
+
+    def untransform_params(self, constrained: np.ndarray) -> np.ndarray:
+        return np.log(constrained)
+
+    def update(self, params: np.ndarray, **kwargs: object) -> None:
+        params = super().update(params, **kwargs)
+        self["state_cov"] = params[0] * QC
+        self["obs_cov", 0, 0] = params[1]
+
+
+def test_fit_matches_statsmodels_mle() -> None:
+    z = _data()
+    ours = fit_core(lambda th: _loglik(z, th), ["q", "r"], np.array([0.5, 8.0]))
+    res = _CV(z).fit(method="nm", maxiter=20000, disp=False,
+                     xtol=1e-10, ftol=1e-12)
+    res = _CV(z).fit(start_params=res.params, method="bfgs", maxiter=1000, disp=False,
+                     gtol=1e-9)
+    np.testing.assert_allclose(ours.value, res.params, rtol=1e-3)
+    # the same likelihood at the same point: the filters agree, not only the optimisers
+    np.testing.assert_allclose(ours.loglik, res.llf, rtol=1e-9)
+    assert np.all(ours.lower < ours.value) and np.all(ours.value < ours.upper)
+
+
+def test_hessian_stencil_is_exact_on_a_quadratic() -> None:
+    A = np.array([[2.0, 0.3, -0.1], [0.3, 1.0, 0.2], [-0.1, 0.2, 3.0]])
+    th = np.array([0.1, -0.2, 0.3])
+    pts = hessian_stencil(th, 1e-2)
+    f = 0.5 * np.einsum("mi,ij,mj->m", pts, A, pts) + pts @ np.array([1.0, 2.0, 3.0])
+    np.testing.assert_allclose(hessian_from(f, 3, 1e-2), A, rtol=1e-6)

@@ -1,0 +1,91 @@
+"""The CSV log: round trip, the recorder's readings are the loop's, bad logs get one line and
+exit 2."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from diffdrive.cli import main
+from diffdrive.logs import LogError, read_csv, write_csv
+from diffdrive.logs.record import record_log
+from diffdrive.scenario import load_scenario
+from diffdrive.sim.engine import simulate
+
+
+@pytest.fixture(scope="module")
+def pset_log():  # type: ignore[no-untyped-def]
+    return record_log(load_scenario("pset-trial-5", ["duration=3.0"]))
+
+
+def test_round_trip_is_exact(pset_log, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    back = read_csv(write_csv(pset_log, tmp_path / "a.csv"))
+    np.testing.assert_array_equal(back.t, pset_log.t)
+    np.testing.assert_array_equal(back.inputs, pset_log.inputs)
+    np.testing.assert_array_equal(back.truth, pset_log.truth)
+    assert back.readings.keys() == pset_log.readings.keys()
+    for k, z in pset_log.readings.items():
+        np.testing.assert_array_equal(back.readings[k], z)
+
+
+def test_recorded_truth_is_the_compiled_loops_run(pset_log) -> None:  # type: ignore[no-untyped-def]
+    """record steps through Batch.python_step; simulate runs the compiled loop."""
+    res = simulate(load_scenario("pset-trial-5", ["duration=3.0"]))
+    tr = res.member_trajectory(0)
+    np.testing.assert_array_equal(pset_log.truth[:, 0], tr["x"])
+    np.testing.assert_array_equal(pset_log.truth[:, 2], tr["theta"])
+    # heading at every step after 0; ranges where not saturated
+    assert np.isfinite(pset_log.readings["heading"][1:]).all()
+    assert np.isnan(pset_log.readings["heading"][0]).all()
+
+
+def test_sensor_at_its_own_rate(tmp_path: Path) -> None:
+    log = record_log(load_scenario("paper-straight-ukf", ["duration=0.5"]))
+    pose, enc = log.readings["pose"][:, 0], log.readings["encoders"][:, 0]
+    assert np.flatnonzero(np.isfinite(pose)).tolist() == list(range(10, 51, 10))
+    assert np.isfinite(enc[1:]).all()
+    text = write_csv(log, tmp_path / "p.csv").read_text().splitlines()
+    assert text[0].startswith("# diffdrive-log 1 mode=dynamic")
+    assert text[1].split(",")[1:3] == ["tau_right", "tau_left"]
+    assert ",," in text[5]  # blank where the pose sensor was not sampled
+
+
+def _corrupt(src: Path, dst: Path, line: int, old: str, new: str) -> Path:
+    lines = src.read_text().splitlines()
+    assert old in lines[line]
+    lines[line] = lines[line].replace(old, new, 1)
+    dst.write_text("\n".join(lines) + "\n")
+    return dst
+
+
+def test_bad_logs_one_line_exit_2(pset_log, tmp_path: Path,  # type: ignore[no-untyped-def]
+                                  capsys: pytest.CaptureFixture[str]) -> None:
+    good = write_csv(pset_log, tmp_path / "good.csv")
+    t5 = good.read_text().splitlines()[8].split(",")[0]
+    t4 = good.read_text().splitlines()[7].split(",")[0]
+    cases = {
+        "time": (_corrupt(good, tmp_path / "t.csv", 8, t5 + ",", t4 + ","),
+                 "column 't', row 5", "expected increasing time"),
+        "unit": (_corrupt(good, tmp_path / "u.csv", 2, "rad/s", "rpm"),
+                 "column 'u_left': unit 'rpm'", "expected 'rad/s'"),
+        "version": (_corrupt(good, tmp_path / "v.csv", 0, "log 1", "log 7"),
+                    "log version '7'", "expected 1"),
+    }
+    for path, where, what in cases.values():
+        with pytest.raises(LogError):
+            read_csv(path)
+        assert main(["estimate", str(path), "--model", "pset-trial-5",
+                     "--out", str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and str(path) in err
+        assert where in err and what in err, err
+        assert not (tmp_path / "o").exists()
+
+
+def test_log_model_mismatch(pset_log, tmp_path: Path,  # type: ignore[no-untyped-def]
+                            capsys: pytest.CaptureFixture[str]) -> None:
+    good = write_csv(pset_log, tmp_path / "good.csv")
+    assert main(["estimate", str(good), "--model", "paper-straight-ukf",
+                 "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "mode=kinematic, expected the model paper-straight-ukf's mode=dynamic" in err
