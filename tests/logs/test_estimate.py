@@ -48,3 +48,30 @@ def test_csv_estimate_identical_and_outputs(tmp_path: Path) -> None:
         assert (out / f).is_file(), f
     summ = json.loads((out / "summary.json").read_text())
     assert set(summ["nis"]) == {"heading", "ranges"}
+
+
+def test_innovations_are_stored_per_step() -> None:
+    """The innovation of row k is the reading minus the prediction at row k."""
+    s = load_scenario("paper-straight-ukf", ["duration=1.0"])
+    log = record_log(s)
+    run = estimate_log(log, s).run
+    pose_rows = np.flatnonzero(np.isfinite(log.readings["pose"][:, 0]))
+    np.testing.assert_array_equal(np.flatnonzero(np.isfinite(run.y["pose"][0, :, 0])),
+                                  pose_rows)
+    assert np.all(np.isfinite(run.sd["pose"][0, pose_rows]))
+    # a consistent filter's innovations: most within ±2√S
+    enc = run.y["encoders"][0, 1:]
+    assert np.mean(np.abs(enc) <= 2 * run.sd["encoders"][0, 1:]) > 0.85
+
+
+def test_offline_filter_agrees_with_the_loops_filter_on_pset() -> None:
+    """The loop's augmented UKF (simulate's metric) and the offline additive UKF over the
+    recorded log of the same run: the position RMSE within 0.5 % (measured 2e-4)."""
+    from diffdrive.sim.engine import simulate
+
+    s = load_scenario("pset-trial-5")
+    for seed in (5, 6):
+        m = simulate(s, [seed]).member_metrics(0)
+        e = estimate_log(record_log(s, seed), s).summary
+        assert abs(e["rmse_position_filter_m"] / m["rmse_estimation_position_m"] - 1) < 5e-3
+        assert abs(e["nees_mean_filter"] / m["nees_mean"] - 1) < 1e-2

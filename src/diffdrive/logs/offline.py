@@ -210,9 +210,9 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
         if keep:
             run.nis[kind][mask, k] = nis[mask]
             run.dof[kind][mask, k] = m
-            sel = np.ix_(np.flatnonzero(mask), cols)
-            run.y[kind][sel] = y[mask]
-            run.sd[kind][sel] = np.sqrt(np.diagonal(S, axis1=1, axis2=2))[mask]
+            sel = np.ix_(np.flatnonzero(mask), [k], cols)  # (members, row k, components)
+            run.y[kind][sel] = y[mask][:, None, :]
+            run.sd[kind][sel] = np.sqrt(np.diagonal(S, axis1=1, axis2=2))[mask][:, None, :]
 
     for step in range(T1 - 1):
         a = log.inputs[step]
@@ -233,8 +233,8 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
                 if z is None or not np.isfinite(z[k1]).all():
                     continue
                 mask = np.ones(N, dtype=bool)
-                r = kf_update(Vh, PV, np.tile(z[k1], (N, 1)), R_of[kind][..., None] *
-                              np.eye(R_of[kind].shape[1]), H_of[kind])
+                r = kf_update(Vh, PV, np.tile(z[k1], (N, 1)), H_of[kind],
+                              R_of[kind][..., None] * np.eye(R_of[kind].shape[1]))
                 Vh, PV = r.x, r.P
                 book(kind, k1, mask, r.y, r.S, r.nis, np.arange(z.shape[1]))
             u = 0.5 * (V0 + Vh)  # velocity_input = "midpoint"
