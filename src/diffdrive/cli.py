@@ -114,14 +114,19 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("record", help="run a scenario (one member) and write its log "
                        "(inputs, every sensor's readings, truth; docs/logs.md)")
     _scenario_args(p)
-    p.add_argument("--out", type=Path, required=True, help="the log file (.csv)")
+    p.add_argument("--out", type=Path, required=True,
+                   help="the log: a .csv file, or a ROS 2 bag folder with --format bag")
+    p.add_argument("--format", choices=("csv", "bag"), default="csv",
+                   help="csv (docs/logs.md) or a ROS 2 bag (needs diffdrive[ros])")
     p.add_argument("--seed", type=int, default=None, help="the member's seed (default the "
                    "scenario's)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing log")
 
     p = sub.add_parser("estimate", help="filter and smooth a log offline with a scenario's "
                        "model: estimates, NIS, NEES, figures, report")
-    p.add_argument("log", type=Path, help="a log (.csv, docs/logs.md)")
+    p.add_argument("log", type=Path, help="a log: .csv (docs/logs.md) or a ROS 2 bag folder")
+    p.add_argument("--mapping", default=None,
+                   help="a bag's topic mapping (TOML; default the bag's diffdrive.toml)")
     p.add_argument("--model", required=True, help="the scenario whose model and noise to use")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE", help="override a key of the model's scenario")
@@ -130,6 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("fit", help="fit noise σ's to logs by maximum innovation likelihood")
     p.add_argument("logs", type=Path, nargs="+", help="one or more logs, fitted jointly")
+    p.add_argument("--mapping", default=None, help="the bags' topic mapping (TOML)")
     p.add_argument("--model", required=True, help="the scenario whose model to fit")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE", help="override a key of the model's scenario")
@@ -433,10 +439,10 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
-def _read_log(path: Path) -> Any:
+def _read_log(path: Path, mapping: str | None = None) -> Any:
     from diffdrive.logs import read
 
-    return read(str(path))
+    return read(str(path), mapping)
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -450,12 +456,20 @@ def cmd_record(args: argparse.Namespace) -> int:
     if args.out.exists() and not args.overwrite:
         raise OutputExistsError(str(args.out))
     log = record_log(scn, args.seed)
-    tmp = args.out.with_name(f".{args.out.name}.tmp")
-    try:  # never a half-written log: write beside it, then rename
-        write_csv(log, tmp)
-        tmp.replace(args.out)
-    finally:
-        tmp.unlink(missing_ok=True)
+    if args.format == "bag":
+        from diffdrive.logs.bag import write_bag
+        from diffdrive.sim.output import atomic_output
+
+        with atomic_output(args.out, overwrite=args.overwrite) as tmp_dir:
+            tmp_dir.rmdir()  # rosbags creates the bag folder itself
+            write_bag(log, tmp_dir)
+    else:
+        tmp = args.out.with_name(f".{args.out.name}.tmp")
+        try:  # never a half-written log: write beside it, then rename
+            write_csv(log, tmp)
+            tmp.replace(args.out)
+        finally:
+            tmp.unlink(missing_ok=True)
     print(f"record: {log.steps} steps of {scn.name}, sensors "
           f"{', '.join(log.readings) or 'none'}: {args.out.resolve()}")
     return 0
@@ -465,7 +479,7 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     from diffdrive.logs.estimate import estimate_log, write_estimate
     from diffdrive.sim.output import atomic_output
 
-    log = _read_log(args.log)
+    log = _read_log(args.log, args.mapping)
     scn = load_scenario(args.model, args.overrides)
     out = args.out or default_out(f"estimate-{args.log.stem}")
     if out.exists() and not args.overwrite:
@@ -500,7 +514,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from diffdrive.logs.toml_out import to_toml
     from diffdrive.sim.output import atomic_output, write_json
 
-    logs = [_read_log(p) for p in args.logs]
+    logs = [_read_log(p, args.mapping) for p in args.logs]
     scn = load_scenario(args.model, args.overrides)
     names = [n.strip() for n in args.params.split(",") if n.strip()]
     for n in names:

@@ -210,7 +210,7 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
         if keep:
             run.nis[kind][mask, k] = nis[mask]
             run.dof[kind][mask, k] = m
-            sel = np.ix_(np.flatnonzero(mask), [k], cols)  # (members, row k, components)
+            sel = np.ix_(np.flatnonzero(mask), np.array([k]), cols)  # members, row k, comps
             run.y[kind][sel] = y[mask][:, None, :]
             run.sd[kind][sel] = np.sqrt(np.diagonal(S, axis1=1, axis2=2))[mask][:, None, :]
 

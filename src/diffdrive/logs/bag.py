@@ -1,0 +1,275 @@
+"""ROS 2 bags through the ``rosbags`` package (the ``ros`` extra): a bag → :class:`Log` by a
+small topic mapping, and a :class:`Log` → bag (``diffdrive record --format bag``).
+
+The mapping (a TOML file, or the ``diffdrive.toml`` that ``record`` puts in the bag folder)::
+
+    [bag]
+    mode = "kinematic"      # or "dynamic"
+    dt = 0.1                # the log's step [s]; a message goes to row round(t / dt)
+    [bag.topics]            # a sensor kind (or inputs / truth) → its topic
+    inputs = "/wheel_command"   # sensor_msgs/JointState [left, right]: velocity or effort
+    encoders = "/odom"          # nav_msgs/Odometry: twist.linear.x, twist.angular.z
+    wheel_rates = "/joint_states"  # sensor_msgs/JointState velocity [left, right]
+    gyro = "/imu"               # sensor_msgs/Imu angular_velocity.z
+    heading = "/imu/heading"    # sensor_msgs/Imu orientation (yaw)
+    pose = "/pose_fix"          # geometry_msgs/PoseStamped (x, y, yaw)
+    ranges = "/scan"            # sensor_msgs/LaserScan, or a list of sensor_msgs/Range topics
+    truth = "/ground_truth"     # geometry_msgs/PoseStamped
+    [bag.beams]
+    ranges = [0, 1]             # the LaserScan indices of the model's beams, in order
+
+Times are the messages' header stamps relative to the first input's. Floats of
+sensor_msgs/LaserScan and Range are float32 in ROS, and angles travel as quaternions, so a
+bag round trip is exact for positions, velocities and torques and to float32 / 1 ulp for
+ranges and angles.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from diffdrive.logs.format import INPUTS, SENSOR_COLUMNS, Log, LogError, validate
+
+MAPPING_NAME = "diffdrive.toml"
+DEFAULT_TOPICS = {"inputs": "/wheel_command", "encoders": "/odom",
+                  "wheel_rates": "/joint_states", "gyro": "/imu", "heading": "/imu/heading",
+                  "pose": "/pose_fix", "ranges": "/scan", "truth": "/ground_truth"}
+MSGTYPE = {"inputs": "sensor_msgs/msg/JointState", "encoders": "nav_msgs/msg/Odometry",
+           "wheel_rates": "sensor_msgs/msg/JointState", "gyro": "sensor_msgs/msg/Imu",
+           "heading": "sensor_msgs/msg/Imu", "pose": "geometry_msgs/msg/PoseStamped",
+           "ranges": "sensor_msgs/msg/LaserScan", "truth": "geometry_msgs/msg/PoseStamped"}
+RANGE_MSG = "sensor_msgs/msg/Range"
+
+
+def _typestore() -> Any:
+    try:
+        from rosbags.typesys import Stores, get_typestore
+    except ImportError:  # pragma: no cover - the ros extra
+        raise LogError("ROS 2 bags need the rosbags package: pip install 'diffdrive[ros]'") \
+            from None
+    return get_typestore(Stores.ROS2_HUMBLE)
+
+
+def yaw(q: Any) -> float:
+    """Yaw of a quaternion (x, y, z, w) (ZYX Euler angles)."""
+    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+
+
+def read_mapping(path: str | Path, source: str) -> dict[str, Any]:
+    p = Path(path)
+    try:
+        doc = tomllib.loads(p.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise LogError(f"{p}: cannot read the bag mapping ({exc})") from None
+    bag = doc.get("bag")
+    if not isinstance(bag, dict):
+        raise LogError(f"{p}: key 'bag': missing, expected a [bag] table")
+    if bag.get("mode") not in INPUTS:
+        raise LogError(f"{p}: key 'bag.mode' = {bag.get('mode')!r}: expected kinematic or "
+                       "dynamic")
+    if not isinstance(bag.get("dt"), int | float) or not bag["dt"] > 0:
+        raise LogError(f"{p}: key 'bag.dt' = {bag.get('dt')!r}: expected a positive number")
+    topics = bag.get("topics", {})
+    for k in topics:
+        if k not in DEFAULT_TOPICS:
+            raise LogError(f"{p}: key 'bag.topics.{k}': unknown, expected one of "
+                           f"{', '.join(DEFAULT_TOPICS)}")
+    if "inputs" not in topics:
+        raise LogError(f"{p}: key 'bag.topics.inputs': missing, expected the inputs' topic")
+    return bag
+
+
+def read_bag(path: str | Path, mapping: str | Path | None = None) -> Log:
+    """A ROS 2 bag folder → :class:`Log` (the mapping defaults to the bag's diffdrive.toml)."""
+    from rosbags.rosbag2 import Reader
+
+    ts = _typestore()
+    path = Path(path)
+    src = str(path)
+    bag = read_mapping(mapping or path / MAPPING_NAME, src)
+    mode, dt, topics = bag["mode"], float(bag["dt"]), dict(bag["topics"])
+    beams = list(bag.get("beams", {}).get("ranges", []))
+    try:
+        reader = Reader(path)
+        reader.open()
+    except Exception as exc:  # rosbags raises its own errors for a missing/bad bag
+        raise LogError(f"{src}: not a readable ROS 2 bag ({exc})") from None
+    try:
+        by_topic = {c.topic: c for c in reader.connections}
+        wanted: dict[str, list[str]] = {}
+        for kind, t in topics.items():
+            names = list(t) if isinstance(t, list) else [t]
+            for n in names:
+                if n not in by_topic:
+                    raise LogError(f"{src}: topic {n!r} (bag.topics.{kind}): not in the bag; "
+                                   f"it has {', '.join(sorted(by_topic)) or 'no topics'}")
+                exp = RANGE_MSG if isinstance(t, list) else MSGTYPE[kind]
+                if by_topic[n].msgtype != exp:
+                    raise LogError(f"{src}: topic {n!r}: type {by_topic[n].msgtype}, expected "
+                                   f"{exp}")
+            wanted[kind] = names
+        rows: dict[str, dict[int, list[float]]] = {k: {} for k in topics}
+        stamps: list[tuple[str, float, list[float], int]] = []
+        for conn, _, raw in reader.messages([by_topic[n] for ns in wanted.values() for n in ns]):
+            msg = ts.deserialize_cdr(raw, conn.msgtype)
+            t = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+            for kind, names in wanted.items():
+                if conn.topic in names:
+                    stamps.append((kind, t, _values(kind, msg, mode, beams, src),
+                                   names.index(conn.topic)))
+    finally:
+        reader.close()
+    t_in = [t for k, t, _, _ in stamps if k == "inputs"]
+    if not t_in:
+        raise LogError(f"{src}: topic {topics['inputs']!r}: no messages, expected the inputs")
+    t0 = min(t_in)
+    T1 = int(round((max(t for _, t, _, _ in stamps) - t0) / dt)) + 1
+    for kind, t, vals, j in stamps:
+        k = int(round((t - t0) / dt))
+        if k >= 0:
+            rows[kind].setdefault(k, [math.nan] * len(wanted[kind]) if len(wanted[kind]) > 1
+                                  else [])
+            if len(wanted[kind]) > 1:
+                rows[kind][k][j] = vals[0]
+            else:
+                rows[kind][k] = vals
+
+    def table(kind: str, m: int) -> np.ndarray:
+        a = np.full((T1, m), np.nan)
+        for k, v in rows[kind].items():
+            if k < T1:
+                a[k, :len(v)] = v
+        return a
+
+    inputs = table("inputs", 2)
+    readings = {}
+    for kind in ("encoders", "wheel_rates", "gyro", "pose", "heading", "ranges"):
+        if kind in topics:
+            m = len(SENSOR_COLUMNS[kind]) if kind != "ranges" else (
+                len(wanted[kind]) if len(wanted[kind]) > 1 else len(beams))
+            readings[kind] = table(kind, m)
+    truth = None
+    if "truth" in topics:
+        truth = np.full((T1, 5), np.nan)
+        truth[:, :3] = table("truth", 3)
+    log = Log(mode, dt, np.arange(T1, dtype=np.float64) * dt, inputs, readings, truth, src)
+    validate(log)
+    return log
+
+
+def _values(kind: str, msg: Any, mode: str, beams: list[int], src: str) -> list[float]:
+    if kind == "inputs":
+        a = msg.velocity if mode == "kinematic" else msg.effort
+        if len(a) != 2:
+            raise LogError(f"{src}: inputs JointState: {len(a)} values, expected 2 "
+                           "(left, right wheel)")
+        return [float(a[0]), float(a[1])] if mode == "kinematic" else [float(a[1]),
+                                                                       float(a[0])]
+    if kind == "encoders":
+        tw = msg.twist.twist
+        return [float(tw.linear.x), float(tw.angular.z)]
+    if kind == "wheel_rates":
+        return [float(msg.velocity[0]), float(msg.velocity[1])]
+    if kind == "gyro":
+        return [float(msg.angular_velocity.z)]
+    if kind == "heading":
+        return [yaw(msg.orientation)]
+    if kind in ("pose", "truth"):
+        p = msg.pose
+        return [float(p.position.x), float(p.position.y), yaw(p.orientation)]
+    if hasattr(msg, "ranges"):  # LaserScan: the chosen beams
+        r = np.asarray(msg.ranges, dtype=np.float64)
+        if any(b >= r.size for b in beams):
+            raise LogError(f"{src}: LaserScan with {r.size} ranges, expected the indices "
+                           f"bag.beams.ranges = {beams}")
+        return [float(r[b]) for b in beams]
+    return [float(msg.range)]
+
+
+def write_bag(log: Log, path: str | Path) -> Path:
+    """``log`` as a ROS 2 bag folder (sqlite3) with its diffdrive.toml mapping."""
+    from rosbags.rosbag2 import Writer
+
+    ts = _typestore()
+    T = ts.types
+    path = Path(path)
+    Header, Time = T["std_msgs/msg/Header"], T["builtin_interfaces/msg/Time"]
+    Q, V3, Pt = T["geometry_msgs/msg/Quaternion"], T["geometry_msgs/msg/Vector3"], \
+        T["geometry_msgs/msg/Point"]
+    Pose = T["geometry_msgs/msg/Pose"]
+    z9, z36 = np.zeros(9), np.zeros(36)
+
+    def hdr(t: float) -> Any:
+        ns = int(round(t * 1e9))
+        return Header(stamp=Time(sec=ns // 10**9, nanosec=ns % 10**9), frame_id="odom")
+
+    def quat(th: float) -> Any:
+        return Q(x=0.0, y=0.0, z=math.sin(th / 2), w=math.cos(th / 2))
+
+    def pose(v: Any) -> Any:
+        return Pose(position=Pt(x=float(v[0]), y=float(v[1]), z=0.0), orientation=quat(v[2]))
+
+    def joint(t: float, a: Any, field: str) -> Any:
+        vals = {"position": np.zeros(0), "velocity": np.zeros(0), "effort": np.zeros(0)}
+        vals[field] = np.asarray(a, dtype=np.float64)
+        return T["sensor_msgs/msg/JointState"](header=hdr(t), name=["left_wheel",
+                                                                     "right_wheel"], **vals)
+
+    def imu(t: float, th: float = 0.0, w: float = 0.0) -> Any:
+        return T["sensor_msgs/msg/Imu"](header=hdr(t), orientation=quat(th),
+                                         orientation_covariance=z9,
+                                         angular_velocity=V3(x=0.0, y=0.0, z=float(w)),
+                                         angular_velocity_covariance=z9,
+                                         linear_acceleration=V3(x=0.0, y=0.0, z=0.0),
+                                         linear_acceleration_covariance=z9)
+
+    def make(kind: str, t: float, v: Any) -> Any:
+        if kind == "inputs":
+            if log.mode == "kinematic":
+                return joint(t, v, "velocity")
+            return joint(t, [v[1], v[0]], "effort")  # (τ_R, τ_L) → [left, right]
+        if kind == "encoders":
+            tw = T["geometry_msgs/msg/Twist"](linear=V3(x=float(v[0]), y=0.0, z=0.0),
+                                              angular=V3(x=0.0, y=0.0, z=float(v[1])))
+            return T["nav_msgs/msg/Odometry"](
+                header=hdr(t), child_frame_id="base_link",
+                pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose([0, 0, 0]),
+                                                                covariance=z36),
+                twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=tw, covariance=z36))
+        if kind == "wheel_rates":
+            return joint(t, v, "velocity")
+        if kind == "gyro":
+            return imu(t, w=v[0])
+        if kind == "heading":
+            return imu(t, th=v[0])
+        if kind in ("pose", "truth"):
+            return T["geometry_msgs/msg/PoseStamped"](header=hdr(t), pose=pose(v))
+        return T["sensor_msgs/msg/LaserScan"](
+            header=hdr(t), angle_min=0.0, angle_max=0.0, angle_increment=0.0,
+            time_increment=0.0, scan_time=0.0, range_min=0.0, range_max=float("inf"),
+            ranges=np.asarray(v, dtype=np.float32), intensities=np.zeros(0, np.float32))
+
+    series: dict[str, np.ndarray] = {"inputs": log.inputs, **log.readings}
+    if log.truth is not None:
+        series["truth"] = log.truth[:, :3]
+    with Writer(path, version=9) as w:
+        conns = {k: w.add_connection(DEFAULT_TOPICS[k], MSGTYPE[k], typestore=ts)
+                 for k in series}
+        for k in range(log.t.size):
+            t = float(log.t[k] - log.t[0])
+            for kind, a in series.items():
+                if np.isfinite(a[k]).all():
+                    msg = make(kind, t, a[k])
+                    w.write(conns[kind], int(round(t * 1e9)),
+                            ts.serialize_cdr(msg, MSGTYPE[kind]))
+    lines = ["[bag]", f'mode = "{log.mode}"', f"dt = {log.dt!r}", "", "[bag.topics]"]
+    lines += [f'{k} = "{DEFAULT_TOPICS[k]}"' for k in series]
+    if "ranges" in series:
+        lines += ["", "[bag.beams]", f"ranges = {list(range(series['ranges'].shape[1]))}"]
+    (path / MAPPING_NAME).write_text("\n".join(lines) + "\n")
+    return path
