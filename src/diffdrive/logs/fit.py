@@ -93,8 +93,9 @@ def fit_core(loglik: LogLik, names: Sequence[str], start: Array, *, h: float = 1
         L = loglik(pts)
         count[0] += len(pts)
         g = (L[1:1 + p] - L[1 + p:]) / (2 * h)
-        if not np.isfinite(L[0]):
+        if not np.isfinite(L[0]):  # a broken-down filter: far worse than any finite point
             return 1e300, np.zeros(p)
+        g = np.where(np.isfinite(g), g, 0.0)
         return -float(L[0]), -g
 
     res = minimize(fg, th0, jac=True, method="L-BFGS-B", bounds=[bounds] * p,

@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 
 from diffdrive.angles import wrap_angle
 from diffdrive.estimation import (
+    CovarianceError,
     MerweScaledSigmaPoints,
     angle_residual,
     circular_mean,
@@ -206,7 +207,7 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
         m = cols.size
         sign, logdet = np.linalg.slogdet(S)
         ll = -0.5 * (nis + logdet + m * LOG_2PI)
-        run.loglik += np.where(mask, ll, 0.0)
+        run.loglik += np.where(mask & ~dead, ll, 0.0)
         if keep:
             run.nis[kind][mask, k] = nis[mask]
             run.dof[kind][mask, k] = m
@@ -214,9 +215,34 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
             run.y[kind][sel] = y[mask][:, None, :]
             run.sd[kind][sel] = np.sqrt(np.diagonal(S, axis1=1, axis2=2))[mask][:, None, :]
 
+    dead = np.zeros(N, dtype=bool)
+    x0, P0 = x[0].copy(), P[0].copy()
+
+    def kill(bad: NDArray[np.bool_]) -> None:
+        """A candidate whose filter broke down (non-finite, not positive definite) scores
+        −inf and carries a harmless state on, so the batch's other members go on."""
+        dead[bad] = True
+        run.loglik[bad] = -np.inf
+        x[bad], P[bad] = x0, P0
+
+    def guarded(f: Any) -> Any:
+        if N == 1:
+            return f()
+        for _ in range(N):
+            try:
+                return f()
+            except CovarianceError as exc:
+                if exc.member is None:
+                    raise
+                kill(np.arange(N) == exc.member)
+        return f()
+
     for step in range(T1 - 1):
         a = log.inputs[step]
         k1 = step + 1
+        bad = ~(np.isfinite(x).all(axis=1) & np.isfinite(P).all(axis=(1, 2)))
+        if bad.any() and N > 1:
+            kill(bad)
         if kin:
             u = np.tile(Jw @ a, (N, 1))  # body velocity of the commanded wheel rates
             _, G = arc_jacobians(x, u[:, 0], u[:, 1], dt)
@@ -243,8 +269,9 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
             G[:, 0, 0], G[:, 1, 0], G[:, 2, 1] = dt * c, dt * sn, dt
             Q = np.einsum("nij,njk,nlk->nil", G, PV, G) + Qp
             fx = fx_euler
-        pr = ukf_predict(x, P, fx, pts, dt, Q, fx_args={"u": u}, x_mean_fn=xmean,
-                         residual_x=xres)
+        Q = np.where(np.isfinite(Q), Q, 0.0)
+        pr = guarded(lambda: ukf_predict(x, P, fx, pts, dt, Q, fx_args={"u": u},
+                                         x_mean_fn=xmean, residual_x=xres))
         x, P = pr.x, pr.P
         if keep:
             run.us[:, k1], run.Qs[:, k1] = u, Q
@@ -274,8 +301,9 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
                 hx = mm.h  # type: ignore[assignment]
                 ai = [int(j) for j in np.flatnonzero(mm.angular)]
                 hooks_z = {"z_mean_fn": circular_mean(ai), "residual_z": angle_residual(ai)}
-            ru = ukf_update(x, P, np.tile(zk[cols], (N, 1)), hx, pts, R, residual_x=xres,
-                            **hooks_z)
+            R = np.where(np.isfinite(R), R, 1.0)
+            ru = guarded(lambda: ukf_update(x, P, np.tile(zk[cols], (N, 1)), hx, pts, R,
+                                            residual_x=xres, **hooks_z))
             x, P = ru.x, ru.P
             x[:, 2] = wrap_angle(x[:, 2])
             book(kind, k1, np.ones(N, dtype=bool), ru.y, ru.S, ru.nis, cols)
