@@ -270,8 +270,8 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
             Q = np.einsum("nij,njk,nlk->nil", G, PV, G) + Qp
             fx = fx_euler
         Q = np.where(np.isfinite(Q), Q, 0.0)
-        pr = guarded(lambda: ukf_predict(x, P, fx, pts, dt, Q, fx_args={"u": u},
-                                         x_mean_fn=xmean, residual_x=xres))
+        pr = guarded(lambda x=x, P=P, Q=Q, u=u, fx=fx: ukf_predict(
+            x, P, fx, pts, dt, Q, fx_args={"u": u}, x_mean_fn=xmean, residual_x=xres))
         x, P = pr.x, pr.P
         if keep:
             run.us[:, k1], run.Qs[:, k1] = u, Q
@@ -302,8 +302,8 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
                 ai = [int(j) for j in np.flatnonzero(mm.angular)]
                 hooks_z = {"z_mean_fn": circular_mean(ai), "residual_z": angle_residual(ai)}
             R = np.where(np.isfinite(R), R, 1.0)
-            ru = guarded(lambda: ukf_update(x, P, np.tile(zk[cols], (N, 1)), hx, pts, R,
-                                            residual_x=xres, **hooks_z))
+            ru = guarded(lambda x=x, P=P, R=R, hx=hx, cols=cols, zk=zk, hz=hooks_z: ukf_update(
+                x, P, np.tile(zk[cols], (N, 1)), hx, pts, R, residual_x=xres, **hz))
             x, P = ru.x, ru.P
             x[:, 2] = wrap_angle(x[:, 2])
             book(kind, k1, np.ones(N, dtype=bool), ru.y, ru.S, ru.nis, cols)
