@@ -551,8 +551,10 @@ def cmd_fit(args: argparse.Namespace) -> int:
             L = log_likelihood(logs, scn, names, sig).reshape(A.shape)  # one batch
             surface_figure(a, b, L, (surf[0], surf[1]), (fit.value[i], fit.value[j]), None,
                            tmp / "likelihood_surface.png")
-        write_estimate(after_est[0], logs[0], tmp, figures=True)
         write_json(tmp / "summary.json", doc)
+        write_estimate(after_est[0], logs[0], tmp, figures=True,
+                       title=f"diffdrive fit: {scn.name} on {len(logs)} log(s)",
+                       summary="fitted_estimate.json")  # the first log, fitted noise
     if args.json:
         print(json.dumps({"out": str(out), **doc}, indent=2, default=str))
         return 0

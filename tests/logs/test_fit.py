@@ -85,3 +85,42 @@ def test_hessian_stencil_is_exact_on_a_quadratic() -> None:
     pts = hessian_stencil(th, 1e-2)
     f = 0.5 * np.einsum("mi,ij,mj->m", pts, A, pts) + pts @ np.array([1.0, 2.0, 3.0])
     np.testing.assert_allclose(hessian_from(f, 3, 1e-2), A, rtol=1e-6)
+
+
+def test_fit_recovers_the_range_finders_sigma_on_pset_logs(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Simulated pset-trial-5 logs with known σ_rel = 0.03: from 10× off, the fit of two logs
+    jointly lands within 20 % and its interval covers the truth; the CLI writes a fitted
+    scenario that loads."""
+    from diffdrive.cli import main
+    from diffdrive.logs import write_csv
+    from diffdrive.logs.fit import fit_noise
+    from diffdrive.logs.record import record_log
+    from diffdrive.scenario import load_scenario
+
+    s = load_scenario("pset-trial-5", ["duration=5.0"])
+    logs = [record_log(s, seed) for seed in (21, 22)]
+    f = fit_noise(logs, s, ["sensors.ranges.sigma_rel"], {"sensors.ranges.sigma_rel": 0.3})
+    assert abs(f.value[0] / 0.03 - 1) < 0.2, f.table()
+    assert f.lower[0] <= 0.03 <= f.upper[0], f.table()
+    paths = [str(write_csv(lg, tmp_path / f"l{i}.csv")) for i, lg in enumerate(logs)]
+    assert main(["fit", *paths, "--model", "pset-trial-5", "--set", "duration=5.0",
+                 "--params", "sensors.ranges.sigma_rel,sensors.ranges.sigma_abs",
+                 "--start-scale", "3", "--grid", "4", "--out", str(tmp_path / "fit")]) == 0
+    fitted = load_scenario(str(tmp_path / "fit" / "fitted.toml"))
+    assert abs(fitted.sensors.ranges.sigma_rel / 0.03 - 1) < 0.2
+    assert fitted.robot.slip_std == s.robot.slip_std  # the rest of the model unchanged
+    for name in ("summary.json", "likelihood_surface.png", "report.html", "path.png"):
+        assert (tmp_path / "fit" / name).is_file(), name
+
+
+def test_fit_rejects_an_unknown_parameter(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    from diffdrive.cli import main
+    from diffdrive.logs import write_csv
+    from diffdrive.logs.record import record_log
+    from diffdrive.scenario import load_scenario
+
+    log = record_log(load_scenario("pset-trial-5", ["duration=1.0"]))
+    path = write_csv(log, tmp_path / "l.csv")
+    assert main(["fit", str(path), "--model", "pset-trial-5", "--params", "robot.mass",
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "--params 'robot.mass': expected one of" in capsys.readouterr().err

@@ -92,7 +92,8 @@ def estimate_log(log: Log, model: Scenario, noise: dict[str, Any] | None = None)
     return Estimate(x, P, xs[0], Ps[0], nees, nees_s, run, summary)
 
 
-def write_estimate(est: Estimate, log: Log, folder: Path, figures: bool = True) -> None:
+def write_estimate(est: Estimate, log: Log, folder: Path, figures: bool = True,
+                   title: str | None = None, summary: str = "summary.json") -> None:
     """estimates.csv (filtered and smoothed means and covariances, NIS, NEES), summary.json,
     the figures and the report into ``folder``."""
     from diffdrive.sim.output import write_csv, write_json
@@ -108,7 +109,7 @@ def write_estimate(est: Estimate, log: Log, folder: Path, figures: bool = True) 
     if log.truth is not None:
         cols["nees.filter"], cols["nees.smoother"] = est.nees, est.nees_s
     write_csv(folder / "estimates.csv", cols)
-    write_json(folder / "summary.json", est.summary)
+    write_json(folder / summary, est.summary)
     if figures:
         from diffdrive.viz.logs import innovation_figure, path_figure
 
@@ -116,4 +117,4 @@ def write_estimate(est: Estimate, log: Log, folder: Path, figures: bool = True) 
         innovation_figure(log, est.run, folder / "innovations.png")
         from diffdrive.report import write_report
 
-        write_report(folder, title=f"diffdrive estimate: {Path(log.source).name}")
+        write_report(folder, title=title or f"diffdrive estimate: {Path(log.source).name}")

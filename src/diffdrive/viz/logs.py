@@ -12,6 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Ellipse  # noqa: E402
+from matplotlib.ticker import NullFormatter  # noqa: E402
 
 
 def _ellipse(mean: Any, P: Any, **kw: Any) -> Ellipse:
@@ -80,6 +81,8 @@ def surface_figure(a: Any, b: Any, L: Any, names: tuple[str, str], best: Any,
         ax.plot(*truth, "wx", ms=10, mew=2, label="truth")
     ax.set_xscale("log")
     ax.set_yscale("log")
+    for axis in (ax.xaxis, ax.yaxis):  # minor labels of a short log axis overlap
+        axis.set_minor_formatter(NullFormatter())
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1])
     ax.set_title("innovation log-likelihood (white: 95 % region)")
