@@ -46,15 +46,16 @@ def main() -> None:
         out["params"][n] = {"truth": truth[n], "median": float(np.median(v)),  # type: ignore[index]
                             "median_rel_error": float(np.median(v) / truth[n] - 1),
                             "intervals_covering": int(cover)}
+    print(json.dumps(out, indent=2), flush=True)
     # the fitted filter (the median fit) on fresh logs: NEES against its band
     med = fits[0]
     med.value = np.array([np.median([f.value[j] for f in fits]) for j in range(len(names))])
     fitted = load_scenario("pset-trial-5", [f"{k}={json.dumps(v)}"
                                             for k, v in fitted_overrides(med).items()])
     nees = [estimate_log(record_log(s, 5000 + i), fitted).nees[1:] for i in range(10)]
-    T = nees[0].size
-    out["fresh_nees_mean"] = float(np.mean(nees))
-    out["fresh_nees_band_95"] = chi2_band(3, 10 * T)
+    allv = np.concatenate(nees)  # a log whose robot left the arena is shorter
+    out["fresh_nees_mean"] = float(np.mean(allv))
+    out["fresh_nees_band_95"] = chi2_band(3, allv.size)
     print(json.dumps(out, indent=2))
 
 

@@ -121,6 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="the member's seed (default the "
                    "scenario's)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing log")
+    _budget_arg(p)
 
     p = sub.add_parser("estimate", help="filter and smooth a log offline with a scenario's "
                        "model: estimates, NIS, NEES, figures, report")
@@ -455,6 +456,7 @@ def cmd_record(args: argparse.Namespace) -> int:
                          "reads no sensors; expected true")
     if args.out.exists() and not args.overwrite:
         raise OutputExistsError(str(args.out))
+    check_budget([work_for(scn, 1)], not args.no_budget)
     log = record_log(scn, args.seed)
     if args.format == "bag":
         from diffdrive.logs.bag import write_bag

@@ -89,3 +89,13 @@ def test_log_model_mismatch(pset_log, tmp_path: Path,  # type: ignore[no-untyped
                  "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "mode=kinematic, expected the model paper-straight-ukf's mode=dynamic" in err
+
+
+def test_record_is_budgeted_and_needs_estimation(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "l.csv"
+    assert main(["record", "pset-trial-5", "--set", "duration=1e9", "--out", str(out)]) == 2
+    assert "--no-budget" in capsys.readouterr().err
+    assert main(["record", "paper-straight", "--out", str(out)]) == 2
+    assert "'estimation.enabled' = false" in capsys.readouterr().err
+    assert not out.exists()
