@@ -75,3 +75,17 @@ def test_offline_filter_agrees_with_the_loops_filter_on_pset() -> None:
         e = estimate_log(record_log(s, seed), s).summary
         assert abs(e["rmse_position_filter_m"] / m["rmse_estimation_position_m"] - 1) < 5e-3
         assert abs(e["nees_mean_filter"] / m["nees_mean"] - 1) < 1e-2
+
+
+def test_velocity_kf_is_rts_smoothed_in_dynamic_mode(tmp_path: Path) -> None:
+    from diffdrive.logs.estimate import write_estimate
+
+    s = load_scenario("paper-straight-ukf", ["duration=4.0"])
+    log = record_log(s, 3)
+    e = estimate_log(log, s)
+    assert e.Vs is not None and e.V is not None
+    assert e.summary["rmse_v_smoother_mps"] < 0.9 * e.summary["rmse_v_filter_mps"]
+    np.testing.assert_array_equal(e.Vs[-1], e.V[-1])  # the last step is the filter's
+    write_estimate(e, log, tmp_path, figures=False)
+    head = (tmp_path / "estimates.csv").read_text().splitlines()[0].split(",")
+    assert {"filter.v", "smoother.v", "smoother.omega", "nees.smoother"} <= set(head)

@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 
 from diffdrive.analysis.stats import chi2_band
 from diffdrive.angles import wrap_angle
-from diffdrive.estimation import angle_residual, circular_mean, urts_smoother
+from diffdrive.estimation import angle_residual, circular_mean, rts_smoother, urts_smoother
 from diffdrive.estimation.loop import nees as nees_kernel
 from diffdrive.logs.format import Log
 from diffdrive.logs.offline import FilterRun, fx_arc, fx_euler, run_filter
@@ -34,6 +34,9 @@ class Estimate:
     nees_s: Array
     run: FilterRun
     summary: dict[str, Any]
+    V: Array | None = None  #: (T+1, 2) the velocity KF's estimate (dynamic mode)
+    Vs: Array | None = None  #: (T+1, 2) its RTS smoothing
+    PVs: Array | None = None  #: (T+1, 2, 2)
 
 
 def nees_series(x: Array, P: Array, truth: Array) -> Array:
@@ -71,6 +74,13 @@ def estimate_log(log: Log, model: Scenario, noise: dict[str, Any] | None = None)
     nan = np.full(T1, np.nan)
     nees = nees_series(x, P, log.truth) if log.truth is not None else nan
     nees_s = nees_series(xs[0], Ps[0], log.truth) if log.truth is not None else nan
+    V = Vs = PVs = None
+    if run.V is not None and run.PV is not None:
+        # RTS (1965) on the velocity KF: V' = V + BV τ_k, so Fs = I, Bs = BV, us[k] = τ_{k−1}
+        us = np.vstack([np.zeros((1, 2)), np.nan_to_num(log.inputs[:-1])])
+        rv = rts_smoother(run.V[0], run.PV[0], np.eye(2), run.QV[0] if run.QV is not None
+                          else 0.0, run.BV, us)
+        V, Vs, PVs = run.V[0], rv.x, rv.P
     summary: dict[str, Any] = {
         "log": log.source, "model": model.name, "steps": log.steps,
         "log_likelihood": float(run.loglik[0]),
@@ -81,6 +91,10 @@ def estimate_log(log: Log, model: Scenario, noise: dict[str, Any] | None = None)
         "nees_band_95": chi2_band(3, T1) if log.truth is not None else None,
         "nis": {},
     }
+    if V is not None and Vs is not None and log.truth is not None:
+        for tag, a in (("filter", V), ("smoother", Vs)):
+            summary[f"rmse_v_{tag}_mps"] = float(np.sqrt(np.mean((a[:, 0] - log.truth[:, 3])
+                                                                  ** 2)))
     for kind, v in run.nis.items():
         ok = np.isfinite(v[0])
         dof = int(run.dof[kind][0][ok].mean()) if ok.any() else 0
@@ -89,7 +103,7 @@ def estimate_log(log: Log, model: Scenario, noise: dict[str, Any] | None = None)
                                 "mean_dof": float(run.dof[kind][0][ok].mean()) if ok.any()
                                 else None,
                                 "band_95": chi2_band(max(dof, 1), max(int(ok.sum()), 1))}
-    return Estimate(x, P, xs[0], Ps[0], nees, nees_s, run, summary)
+    return Estimate(x, P, xs[0], Ps[0], nees, nees_s, run, summary, V, Vs, PVs)
 
 
 def write_estimate(est: Estimate, log: Log, folder: Path, figures: bool = True,
@@ -104,6 +118,9 @@ def write_estimate(est: Estimate, log: Log, folder: Path, figures: bool = True,
             cols[f"{tag}.{n}"] = x[:, j]
         for a, b in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)):
             cols[f"{tag}.P{a}{b}"] = P[:, a, b]
+    if est.V is not None and est.Vs is not None:
+        for tag, vel in (("filter", est.V), ("smoother", est.Vs)):
+            cols[f"{tag}.v"], cols[f"{tag}.omega"] = vel[:, 0], vel[:, 1]
     for kind, v in est.run.nis.items():
         cols[f"nis.{kind}"] = v[0]
     if log.truth is not None:

@@ -103,6 +103,10 @@ class FilterRun:
     points: Any = None
     dt: float = 0.0
     kinematic: bool = True
+    V: Array | None = None  #: (N, T+1, 2) the velocity KF's posteriors (dynamic mode)
+    PV: Array | None = None  #: (N, T+1, 2, 2)
+    QV: Array | None = None  #: (N, 2, 2) its process noise
+    BV: Array | None = None  #: (2, 2) its input matrix dt M⁻¹B̄ (V' = V + BV τ)
 
 
 def _noise(s: Scenario, noise: dict[str, Any] | None, N: int) -> dict[str, Array]:
@@ -174,6 +178,9 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
         points=pts, dt=dt, kinematic=kin)
     if keep:
         run.x[:, 0], run.P[:, 0] = x, P
+        if not kin:
+            run.V, run.PV = np.full((N, T1, 2), np.nan), np.full((N, T1, 2, 2), np.nan)
+            run.V[:, 0], run.PV[:, 0] = Vh, PV
         for k in kinds:
             m = log.readings[k].shape[1]
             run.nis[k] = np.full((N, T1), np.nan)
@@ -188,6 +195,7 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
     tq2 = nz["robot.torque_noise_std"] ** 2
     Q_V = (dt ** 2) * np.einsum("ij,njk,lk->nil", MB, tq2[:, None, None] * np.eye(2), MB) \
         + 1e-9 * np.eye(2)
+    run.QV, run.BV = Q_V, MB * dt
     R_of = {
         "encoders": np.stack([nz["sensors.encoders.sigma_v"],
                               nz["sensors.encoders.sigma_omega"]], -1) ** 2,
@@ -263,6 +271,8 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
                               R_of[kind][..., None] * np.eye(R_of[kind].shape[1]))
                 Vh, PV = r.x, r.P
                 book(kind, k1, mask, r.y, r.S, r.nis, np.arange(z.shape[1]))
+            if keep and run.V is not None and run.PV is not None:
+                run.V[:, k1], run.PV[:, k1] = Vh, PV
             u = 0.5 * (V0 + Vh)  # velocity_input = "midpoint"
             c, sn = np.cos(x[:, 2]), np.sin(x[:, 2])
             G = np.zeros((N, 3, 2))
