@@ -533,7 +533,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     fitted = load_scenario(args.model, args.overrides + [
         f"{k}={json.dumps(v)}" for k, v in over.items()])
     after_est = [estimate_log(lg, fitted) for lg in logs]
-    doc = {"params": fit.table(), "log_likelihood": fit.loglik, "evaluations":
+    doc: dict[str, Any] = {"params": fit.table(), "log_likelihood": fit.loglik, "evaluations":
            fit.evaluations, "optimizer": fit.message, "logs": [str(p) for p in args.logs],
            "before": before, "after": [e.summary for e in after_est]}
     with atomic_output(out, overwrite=args.overwrite) as tmp:
@@ -564,6 +564,12 @@ def cmd_fit(args: argparse.Namespace) -> int:
         print(f"{n}: {v['value']:.6g} (95 % CI {v['ci95_low']:.6g} … {v['ci95_high']:.6g}; "
               f"start {v['start']:.6g})")
     print(f"log-likelihood {fit.loglik:.2f} after {fit.evaluations} filter evaluations")
+    for i, (b, a) in enumerate(zip(before, doc["after"], strict=True)):
+        nis = ", ".join(f"{k} {b['nis'][k]['mean']:.2f} → {a['nis'][k]['mean']:.2f}"
+                        for k in a["nis"] if a["nis"][k]["mean"] is not None)
+        nees = (f"NEES {b['nees_mean_filter']:.2f} → {a['nees_mean_filter']:.2f}; "
+                if a["nees_mean_filter"] is not None else "")
+        print(f"log {i}: {nees}NIS {nis}")
     print(f"fitted scenario: {(out / 'fitted.toml').resolve()}")
     return 0
 

@@ -89,3 +89,16 @@ def test_velocity_kf_is_rts_smoothed_in_dynamic_mode(tmp_path: Path) -> None:
     write_estimate(e, log, tmp_path, figures=False)
     head = (tmp_path / "estimates.csv").read_text().splitlines()[0].split(",")
     assert {"filter.v", "smoother.v", "smoother.omega", "nees.smoother"} <= set(head)
+
+
+def test_offline_ekf_is_the_loops_ekf_on_pset() -> None:
+    """pose_filter = "ekf": the offline EKF (estimation.ekf_* with models.arc_jacobians and
+    WallMap's ray-cast Jacobian) against the loop's compiled EKF on the same run: position
+    RMSE and NEES to 1e-5 relative (measured 6e-8, 2e-6)."""
+    from diffdrive.sim.engine import simulate
+
+    s = load_scenario("pset-trial-5", ['estimation.pose_filter="ekf"'])
+    m = simulate(s, [6]).member_metrics(0)
+    e = estimate_log(record_log(s, 6), s).summary
+    assert abs(e["rmse_position_filter_m"] / m["rmse_estimation_position_m"] - 1) < 1e-5
+    assert abs(e["nees_mean_filter"] / m["nees_mean"] - 1) < 1e-5

@@ -29,16 +29,19 @@ from diffdrive.estimation import (
     MerweScaledSigmaPoints,
     angle_residual,
     circular_mean,
+    ekf_predict,
+    ekf_update,
     kf_update,
     ukf_predict,
     ukf_update,
+    unicycle_jacobian_state,
     unicycle_step,
 )
 from diffdrive.logs.format import Log, LogError
 from diffdrive.models.dynamics import input_matrix
 from diffdrive.models.kinematics import arc_jacobians, arc_step
 from diffdrive.scenario.schema import Scenario
-from diffdrive.sim.build import MIN_STD, robot_params
+from diffdrive.sim.build import MIN_STD, build_arena, robot_params
 from diffdrive.sim.engine import Batch
 from diffdrive.sim.plug import measurement_models
 
@@ -132,6 +135,40 @@ def fx_euler(sig: Array, dt: float, u: Array) -> Array:
     return unicycle_step(sig.reshape(N * S, 3), np.repeat(u, S, axis=0), dt).reshape(N, S, 3)
 
 
+def _ekf_f(kin: bool, dt: float) -> tuple[Any, Any]:
+    """The EKF's f(x, u) and ∂f/∂x on (N, 3) states: the arc (kinematic) or the Euler
+    unicycle (dynamic), the same models as the UKF's."""
+    if kin:
+        def f(x: Array, u: Array) -> Array:
+            return np.asarray(arc_step(x, u[:, 0], u[:, 1], dt))
+
+        def F(x: Array, u: Array) -> Array:
+            return np.asarray(arc_jacobians(x, u[:, 0], u[:, 1], dt)[0])
+    else:
+        def f(x: Array, u: Array) -> Array:
+            return np.asarray(unicycle_step(x, u, dt))
+
+        def F(x: Array, u: Array) -> Array:
+            return np.asarray(unicycle_jacobian_state(x, u, dt))
+    return f, F
+
+
+def _ekf_h(kind: str, cols: NDArray[np.int64], arena: Any, mounts: Array) -> Any:
+    """∂h/∂x of a pose-level sensor: identity rows (pose, heading), or the ray cast's
+    Jacobian (``WallMap.ray_distance_jacobian``) of the beams ``cols``."""
+    if kind in ("pose", "heading"):
+        rows = np.eye(3) if kind == "pose" else np.array([[0.0, 0.0, 1.0]])
+        return lambda x: np.broadcast_to(rows, (x.shape[0], *rows.shape))
+
+    def H(x: Array) -> Array:
+        m = mounts[cols]
+        org = np.repeat(x[:, None, :2], m.size, axis=1)
+        J = arena.ray_distance_jacobian(org, x[:, None, 2] + m[None, :])[1]  # (N, B, 3)
+        return np.asarray(J)
+
+    return H
+
+
 def check_compatible(log: Log, s: Scenario) -> None:
     """The log and the model agree on mode, dt and the range finder's beams."""
     mode = s.robot.mode
@@ -160,6 +197,10 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
     models = {m.kind: m for m in measurement_models(s, b.lp.sensors, b.lp.rng, p)}
     kin = s.robot.mode == "kinematic"
     e, dt, T1 = s.estimation, float(s.dt), log.t.size
+    ekf = e.pose_filter == "ekf"
+    f_ekf, F_ekf = _ekf_f(kin, dt)
+    arena = build_arena(s)
+    mounts = np.asarray(s.sensors.ranges.mount_angles, dtype=np.float64)
     nz = _noise(s, noise, N)
     pts = MerweScaledSigmaPoints(3, e.alpha, e.beta, e.kappa)
     xmean, xres = circular_mean(2), angle_residual(2)
@@ -280,8 +321,13 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
             Q = np.einsum("nij,njk,nlk->nil", G, PV, G) + Qp
             fx = fx_euler
         Q = np.where(np.isfinite(Q), Q, 0.0)
-        pr = guarded(lambda x=x, P=P, Q=Q, u=u, fx=fx: ukf_predict(
-            x, P, fx, pts, dt, Q, fx_args={"u": u}, x_mean_fn=xmean, residual_x=xres))
+        if ekf:
+            pr = guarded(lambda x=x, P=P, Q=Q, u=u: ekf_predict(x, P, f_ekf, F_ekf, Q,
+                                                               fx_args={"u": u}))
+        else:
+            pr = guarded(lambda x=x, P=P, Q=Q, u=u, fx=fx: ukf_predict(
+                x, P, fx, pts, dt, Q, fx_args={"u": u}, x_mean_fn=xmean, residual_x=xres))
+        pr.x[:, 2] = wrap_angle(pr.x[:, 2])
         x, P = pr.x, pr.P
         if keep:
             run.us[:, k1], run.Qs[:, k1] = u, Q
@@ -312,8 +358,15 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
                 ai = [int(j) for j in np.flatnonzero(mm.angular)]
                 hooks_z = {"z_mean_fn": circular_mean(ai), "residual_z": angle_residual(ai)}
             R = np.where(np.isfinite(R), R, 1.0)
-            ru = guarded(lambda x=x, P=P, R=R, hx=hx, cols=cols, zk=zk, hz=hooks_z: ukf_update(
-                x, P, np.tile(zk[cols], (N, 1)), hx, pts, R, residual_x=xres, **hz))
+            if ekf:
+                Hj = _ekf_h(kind, cols, arena, mounts)
+                ru = guarded(lambda x=x, P=P, R=R, hx=hx, zk=zk, Hj=Hj, cols=cols,
+                             hz=hooks_z: ekf_update(x, P, np.tile(zk[cols], (N, 1)), hx, Hj, R,
+                                                    residual_z=hz.get("residual_z")))
+            else:
+                ru = guarded(lambda x=x, P=P, R=R, hx=hx, cols=cols, zk=zk, hz=hooks_z:
+                             ukf_update(x, P, np.tile(zk[cols], (N, 1)), hx, pts, R,
+                                        residual_x=xres, **hz))
             x, P = ru.x, ru.P
             x[:, 2] = wrap_angle(x[:, 2])
             book(kind, k1, np.ones(N, dtype=bool), ru.y, ru.S, ru.nis, cols)
