@@ -102,3 +102,21 @@ def test_offline_ekf_is_the_loops_ekf_on_pset() -> None:
     e = estimate_log(record_log(s, 6), s).summary
     assert abs(e["rmse_position_filter_m"] / m["rmse_estimation_position_m"] - 1) < 1e-5
     assert abs(e["nees_mean_filter"] / m["nees_mean"] - 1) < 1e-5
+
+
+def test_a_log_without_truth_and_the_json_output(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """A real robot's log has no truth: estimates, NIS and figures still, NEES absent."""
+    s = load_scenario("pset-trial-5", ["duration=2.0"])
+    log = record_log(s)
+    log.truth = None
+    path = write_csv(log, tmp_path / "real.csv")
+    assert "truth" not in path.read_text().splitlines()[1]
+    assert main(["estimate", str(path), "--model", "pset-trial-5", "--set", "duration=2.0",
+                 "--out", str(tmp_path / "e"), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["summary"]["nees_mean_filter"] is None
+    assert doc["summary"]["nis"]["ranges"]["updates"] > 0
+    head = (tmp_path / "e" / "estimates.csv").read_text().splitlines()[0]
+    assert "nees" not in head and "smoother.P22" in head
+    assert (tmp_path / "e" / "path.png").is_file()

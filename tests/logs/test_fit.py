@@ -69,10 +69,8 @@ class _CV(sm.MLEModel):
 def test_fit_matches_statsmodels_mle() -> None:
     z = _data()
     ours = fit_core(lambda th: _loglik(z, th), ["q", "r"], np.array([0.5, 8.0]))
-    res = _CV(z).fit(method="nm", maxiter=20000, disp=False,
-                     xtol=1e-10, ftol=1e-12)
-    res = _CV(z).fit(start_params=res.params, method="bfgs", maxiter=1000, disp=False,
-                     gtol=1e-9)
+    res = _CV(z).fit(method="lbfgs", maxiter=1000, disp=False, pgtol=1e-10, factr=10.0)
+    assert res.mle_retvals["converged"]
     np.testing.assert_allclose(ours.value, res.params, rtol=1e-3)
     # the same likelihood at the same point: the filters agree, not only the optimisers
     np.testing.assert_allclose(ours.loglik, res.llf, rtol=1e-9)
