@@ -85,6 +85,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=10_000)
     ap.add_argument("--fit", action="store_true", help="also time the 4-parameter fit")
     ap.add_argument("--filterpy", type=int, default=2, help="FilterPy candidates to time")
+    ap.add_argument("--method", default="lbfgs", choices=("lbfgs", "newton"))
     a = ap.parse_args()
     s = load_scenario("paper-straight-ukf", [f"duration={a.steps * 0.01}"])
     log = record_log(s)
@@ -103,9 +104,10 @@ def main() -> None:
     out["filterpy_loop_evals_per_s"] = round(a.filterpy / (time.perf_counter() - t0), 3)
     if a.fit:
         t0 = time.perf_counter()
-        f = fit_noise(log, s, PARAMS, {n: base[n] * 3 for n in PARAMS})
+        f = fit_noise(log, s, PARAMS, {n: base[n] * 3 for n in PARAMS}, method=a.method)
         out["fit_4_params_s"] = round(time.perf_counter() - t0, 1)
         out["fit_evaluations"] = f.evaluations
+        out["fit_method"], out["fit_message"] = a.method, f.message
         out["fit"] = f.table()
     print(json.dumps(out, indent=2))
 

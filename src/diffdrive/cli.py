@@ -149,6 +149,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="two fitted parameters whose likelihood surface to draw (default the "
                         "first two)")
     p.add_argument("--grid", type=int, default=15, help="surface grid size per axis")
+    p.add_argument("--method", choices=("lbfgs", "newton"), default="lbfgs",
+                   help="lbfgs (scipy's L-BFGS-B, default) or newton (one Hessian batch per "
+                        "iteration: fewer passes over long logs)")
     _common(p)
 
     sub.add_parser("presets", help="list the shipped presets")
@@ -528,7 +531,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     base = scenario_noise(scn)
     start = {n: base[n] * args.start_scale for n in names}
     before = [estimate_log(lg, scn, start).summary for lg in logs]
-    fit = fit_noise(logs, scn, names, start)
+    fit = fit_noise(logs, scn, names, start, method=args.method)
     over = fitted_overrides(fit)
     fitted = load_scenario(args.model, args.overrides + [
         f"{k}={json.dumps(v)}" for k, v in over.items()])

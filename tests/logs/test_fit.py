@@ -122,3 +122,12 @@ def test_fit_rejects_an_unknown_parameter(tmp_path, capsys) -> None:  # type: ig
     assert main(["fit", str(path), "--model", "pset-trial-5", "--params", "robot.mass",
                  "--out", str(tmp_path / "o")]) == 2
     assert "--params 'robot.mass': expected one of" in capsys.readouterr().err
+
+
+def test_newton_agrees_with_lbfgs_on_the_oracle() -> None:
+    z = _data(T=200)
+    a = fit_core(lambda th: _loglik(z, th), ["q", "r"], np.array([0.5, 8.0]))
+    b = fit_core(lambda th: _loglik(z, th), ["q", "r"], np.array([0.5, 8.0]), method="newton")
+    np.testing.assert_allclose(b.value, a.value, rtol=1e-4)
+    np.testing.assert_allclose(b.upper, a.upper, rtol=1e-3)
+    assert b.extra["hessian_negative_definite"] and b.evaluations < a.evaluations * 2

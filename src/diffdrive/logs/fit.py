@@ -1,11 +1,13 @@
 """`diffdrive fit`: noise parameters by maximum likelihood of the filter's innovations.
 
 The parameters are fitted in log space (θ = log σ, so they stay positive and a 10× error is a
-step of 2.3). Every evaluation of the objective is one batch: the candidate θ and its 2p
-central-difference neighbours (step h) run as the members of one offline filter, which gives
-the log-likelihood and its gradient together for scipy's L-BFGS-B. At the optimum the
-Hessian's stencil (1 + 2p + 2p(p−1) members) is one more batch; the approximate covariance of
-θ̂ is (−∇²ℓ)⁻¹ (the observed information, Pawitan 2001 §9.3), and the 95 % interval
+step of 2.3). Each iteration is one batch: the current θ and its central-difference stencil
+(step h; 1 + 2p + 2p(p−1) members) run as the members of one offline filter, which gives the
+log-likelihood, its gradient and its Hessian together for a Newton step (``method="newton"``:
+the pass over the log costs little more for 33 members than for 9, so its few iterations beat
+L-BFGS-B's many gradient batches on long logs). The default is scipy's L-BFGS-B with one batch
+of θ and its 2p central-difference neighbours per gradient. The approximate covariance of θ̂ is (−∇²ℓ)⁻¹
+at the optimum (the observed information, Pawitan 2001 §9.3), and the 95 % interval
 exp(θ̂ ± 1.96 sd) is reported on σ.
 """
 
@@ -79,42 +81,87 @@ def hessian_from(f: Array, p: int, h: float) -> Array:
     return H
 
 
+def _newton(loglik: LogLik, th0: Array, h: float, bounds: tuple[float, float], tol: float,
+            maxiter: int, count: list[int]) -> tuple[Array, Array, Array, bool, str]:
+    """Saddle-free Newton ascent (Dauphin et al. 2014: |eigenvalues| of the Hessian) with
+    step halving; every iteration is ONE batch, the Hessian's stencil, which also gives the
+    gradient. Returns θ, the stencil's values at θ, the Hessian there, success, message."""
+    p = th0.size
+    th = th0.copy()
+    best_th, best_L, best_H, g = th0.copy(), np.zeros(0), np.zeros((p, p)), np.zeros(p)
+    step, halvings = np.zeros(p), 0
+    for it in range(maxiter):
+        Lt = loglik(hessian_stencil(th, h))
+        count[0] += len(Lt)
+        if best_L.size and not (np.isfinite(Lt[0]) and Lt[0] >= best_L[0]):
+            # worse than the best point: halve the step from there (at most 8 times)
+            halvings += 1
+            step /= 2
+            if halvings > 8 or 0.5 * float(g @ step) < 1e-5:
+                return best_th, best_L, best_H, True, f"converged in {it + 1} iterations"
+            th = best_th + step
+            continue
+        if not np.isfinite(Lt[0]):
+            return th, Lt, hessian_from(Lt, p, h), False, "non-finite at the start"
+        best_th, best_L, best_H, halvings = th.copy(), Lt, hessian_from(Lt, p, h), 0
+        g = np.array([(Lt[1 + 2 * i] - Lt[2 + 2 * i]) / (2 * h) for i in range(p)])
+        w, V = np.linalg.eigh(-best_H)
+        w = np.maximum(np.abs(w), 1e-8 * max(float(np.max(np.abs(w))), 1e-300))
+        step = V @ ((V.T @ g) / w)
+        n = float(np.max(np.abs(step)))
+        if n > 1.0:  # at most e× per parameter per iteration, far from the optimum
+            step *= 1.0 / n
+        step = np.clip(th + step, *bounds) - th
+        # converged: a tiny step, or a tiny predicted gain (a flat, unidentified direction)
+        if np.max(np.abs(step)) < tol or 0.5 * float(g @ step) < 1e-5:
+            return best_th, best_L, best_H, True, f"converged in {it + 1} iterations"
+        th = th + step
+    return best_th, best_L, best_H, False, f"stopped after {maxiter} iterations"
+
+
 def fit_core(loglik: LogLik, names: Sequence[str], start: Array, *, h: float = 1e-3,
-             tol: float = 1e-10, maxiter: int = 200,
+             tol: float = 1e-7, maxiter: int = 60, method: str = "lbfgs",
              bounds: tuple[float, float] = (-25.0, 5.0)) -> FitResult:
-    """Maximise ``loglik`` over θ = log σ from ``start`` (σ values, (p,))."""
+    """Maximise ``loglik`` over θ = log σ from ``start`` (σ values, (p,)).
+
+    ``method="lbfgs"`` (default): scipy's L-BFGS-B with a 2p + 1 batch per gradient, then one
+    Hessian batch; ``"newton"``: one batch of 1 + 2p + 2p(p−1) candidates per iteration
+    (:func:`_newton`), fewer passes over the log (faster on long logs), but where a direction
+    is not identified it stops earlier, at a flatter point, and its intervals are wider."""
     th0 = np.log(np.asarray(start, dtype=np.float64))
     p = th0.size
     E = np.eye(p) * h
     count = [0]
+    if method == "newton":
+        th, L, H, ok, msg = _newton(loglik, th0, h, bounds, tol, maxiter, count)
+    else:
+        def fg(th: Array) -> tuple[float, Array]:
+            pts = np.vstack([th[None], th + E, th - E])
+            L = loglik(pts)
+            count[0] += len(pts)
+            g = (L[1:1 + p] - L[1 + p:]) / (2 * h)
+            if not np.isfinite(L[0]):  # a broken-down filter: far worse than any finite point
+                return 1e300, np.zeros(p)
+            g = np.where(np.isfinite(g), g, 0.0)
+            return -float(L[0]), -g
 
-    def fg(th: Array) -> tuple[float, Array]:
-        pts = np.vstack([th[None], th + E, th - E])
-        L = loglik(pts)
-        count[0] += len(pts)
-        g = (L[1:1 + p] - L[1 + p:]) / (2 * h)
-        if not np.isfinite(L[0]):  # a broken-down filter: far worse than any finite point
-            return 1e300, np.zeros(p)
-        g = np.where(np.isfinite(g), g, 0.0)
-        return -float(L[0]), -g
-
-    res = minimize(fg, th0, jac=True, method="L-BFGS-B", bounds=[bounds] * p,
-                   options={"ftol": tol, "gtol": 1e-8, "maxiter": maxiter})
-    th = np.asarray(res.x)
-    pts = hessian_stencil(th, h)
-    L = loglik(pts)
-    count[0] += len(pts)
-    H = hessian_from(L, p, h)
-    try:
-        cov = np.linalg.inv(-H)
-        sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-        if not np.all(np.linalg.eigvalsh(-H) > 0):
-            sd = np.full(p, np.inf)
-    except np.linalg.LinAlgError:
-        cov, sd = np.full((p, p), np.inf), np.full(p, np.inf)
+        res = minimize(fg, th0, jac=True, method="L-BFGS-B", bounds=[bounds] * p,
+                       options={"ftol": 1e-13, "gtol": 1e-8, "maxiter": maxiter * 4})
+        th = np.asarray(res.x)
+        L = loglik(hessian_stencil(th, h))
+        count[0] += len(L)
+        H, ok, msg = hessian_from(L, p, h), bool(res.success), str(res.message)
+    # (−H)⁻¹ with its eigenvalues floored: a direction the logs do not determine (a flat or
+    # numerically convex one) gets a huge variance instead of making every interval infinite
+    w, V = np.linalg.eigh(-0.5 * (H + H.T))
+    definite = bool(np.all(w > 0))
+    wf = np.maximum(w, 1e-10 * max(float(np.max(np.abs(w))), 1e-300))
+    cov = (V / wf) @ V.T
+    sd = np.minimum(np.sqrt(np.clip(np.diag(cov), 0.0, None)), 50.0)
     return FitResult(list(names), np.exp(th), np.exp(th - 1.96 * sd), np.exp(th + 1.96 * sd),
                      th, np.asarray(cov, dtype=np.float64), float(L[0]),
-                     np.asarray(start, float), count[0], bool(res.success), str(res.message))
+                     np.asarray(start, float), count[0], ok, msg,
+                     {"hessian_negative_definite": definite})
 
 
 def log_likelihood(logs: Sequence[Log], model: Scenario, names: Sequence[str],
