@@ -1,14 +1,14 @@
 """`diffdrive fit`: noise parameters by maximum likelihood of the filter's innovations.
 
 The parameters are fitted in log space (θ = log σ, so they stay positive and a 10× error is a
-step of 2.3). Each iteration is one batch: the current θ and its central-difference stencil
-(step h; 1 + 2p + 2p(p−1) members) run as the members of one offline filter, which gives the
-log-likelihood, its gradient and its Hessian together for a Newton step (``method="newton"``:
-the pass over the log costs little more for 33 members than for 9, so its few iterations beat
-L-BFGS-B's many gradient batches on long logs). The default is scipy's L-BFGS-B with one batch
-of θ and its 2p central-difference neighbours per gradient. The approximate covariance of θ̂ is (−∇²ℓ)⁻¹
-at the optimum (the observed information, Pawitan 2001 §9.3), and the 95 % interval
-exp(θ̂ ± 1.96 sd) is reported on σ.
+step of 2.3). Candidates run as the members of one offline filter. The default optimiser is
+scipy's L-BFGS-B, each gradient one batch of θ and its 2p central-difference neighbours (step
+h). ``method="newton"``: each iteration is one batch of θ's Hessian stencil (1 + 2p + 2p(p−1)
+members), which gives the log-likelihood, its gradient and its Hessian together; a pass over
+the log costs little more for 33 members than for 9, so its few iterations beat L-BFGS-B's many
+gradient batches on long logs. The approximate covariance of θ̂ is (−∇²ℓ)⁻¹ at the optimum (the
+observed information, Pawitan 2001 §9.3), and the 95 % interval exp(θ̂ ± 1.96 sd) is reported
+on σ.
 """
 
 from __future__ import annotations
