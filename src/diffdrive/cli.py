@@ -537,7 +537,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
         f"{k}={json.dumps(v)}" for k, v in over.items()])
     after_est = [estimate_log(lg, fitted) for lg in logs]
     doc: dict[str, Any] = {"params": fit.table(), "log_likelihood": fit.loglik, "evaluations":
-           fit.evaluations, "optimizer": fit.message, **fit.extra, "logs": [str(p) for p in args.logs],
+           fit.evaluations, "optimizer": fit.message, **fit.extra,
+           "logs": [str(p) for p in args.logs],
            "before": before, "after": [e.summary for e in after_est]}
     with atomic_output(out, overwrite=args.overwrite) as tmp:
         write_json(tmp / "summary.json", doc)

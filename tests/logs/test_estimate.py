@@ -120,3 +120,16 @@ def test_a_log_without_truth_and_the_json_output(tmp_path: Path,
     head = (tmp_path / "e" / "estimates.csv").read_text().splitlines()[0]
     assert "nees" not in head and "smoother.P22" in head
     assert (tmp_path / "e" / "path.png").is_file()
+
+
+def test_ranges_of_sigma_points_outside_the_arena_are_the_loops() -> None:
+    """A pose outside the walls is ranged as the loop ranges it (from the nearest wall point
+    moved inward), not inf: a wide prior's sigma points must not make the filter NaN."""
+    from diffdrive.logs.offline import loop_ranges
+    from diffdrive.sim.engine import Batch
+
+    s = load_scenario("pset-trial-5")
+    h = loop_ranges(Batch(s, [1]))
+    r = h(np.array([[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]]))
+    np.testing.assert_allclose(r[0, 0], [0.25, 0.375])  # the 0.5 × 0.75 arena's centre
+    assert np.isfinite(r).all() and r[0, 1, 0] < 1e-6  # outside, facing the wall: ≈ 0

@@ -41,6 +41,7 @@ from diffdrive.logs.format import Log, LogError
 from diffdrive.models.dynamics import input_matrix
 from diffdrive.models.kinematics import arc_jacobians, arc_step
 from diffdrive.scenario.schema import Scenario
+from diffdrive.sensors.kernels import ranges as range_kernel
 from diffdrive.sim.build import MIN_STD, build_arena, robot_params
 from diffdrive.sim.engine import Batch
 from diffdrive.sim.plug import measurement_models
@@ -153,6 +154,24 @@ def _ekf_f(kin: bool, dt: float) -> tuple[Any, Any]:
     return f, F
 
 
+def loop_ranges(b: Batch) -> Any:
+    """The loop's range model on (..., 3) poses → (..., B): ``sensors.kernels.ranges`` point by
+    point, which ranges a point outside the arena from the nearest wall point moved 1e-9 m
+    inward (docs/step.md; ``RangeFinders.h`` returns inf there, which a sigma point far out in
+    a wide prior would turn into a NaN mean), clipped to max_range like ``RangeFinders.h``."""
+    cs, rp = b.cs, b.lp.rng
+
+    def h(x: Array) -> Array:
+        flat = np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(-1, 3))
+        out = np.empty((flat.shape[0], cs.beams.size))
+        for i in range(flat.shape[0]):
+            range_kernel(flat[i, 0], flat[i, 1], flat[i, 2], cs.beams, cs.starts, cs.ends,
+                         cs.lengths, rp, out, i)
+        return np.minimum(out, rp.max_range).reshape(*np.shape(x)[:-1], cs.beams.size)
+
+    return h
+
+
 def _ekf_h(kind: str, cols: NDArray[np.int64], arena: Any, mounts: Array) -> Any:
     """∂h/∂x of a pose-level sensor: identity rows (pose, heading), or the ray cast's
     Jacobian (``WallMap.ray_distance_jacobian``) of the beams ``cols``."""
@@ -195,6 +214,7 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
     p = robot_params(s)
     b = Batch(s, [s.seed])  # the loop's sensor parameters and measurement models
     models = {m.kind: m for m in measurement_models(s, b.lp.sensors, b.lp.rng, p)}
+    h_ranges = loop_ranges(b)
     kin = s.robot.mode == "kinematic"
     e, dt, T1 = s.estimation, float(s.dt), log.t.size
     ekf = e.pose_filter == "ekf"
@@ -341,11 +361,11 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
                 cols = np.flatnonzero(np.isfinite(zk) & (zk < max_range))
                 if cols.size == 0:
                     continue
-                zhat = mm.h(x)[:, cols]
+                zhat = h_ranges(x)[:, cols]
                 sig = np.maximum(np.hypot(sa[:, None], sr[:, None] * zhat), MIN_STD)
                 R = sig[..., None] ** 2 * np.eye(cols.size)
 
-                def hx(sg: Array, cols: NDArray[np.int64] = cols, h: Any = mm.h) -> Array:
+                def hx(sg: Array, cols: NDArray[np.int64] = cols, h: Any = h_ranges) -> Array:
                     return np.asarray(h(sg)[..., cols])
 
                 hooks_z: dict[str, Any] = {}
