@@ -315,11 +315,6 @@ def _pointer(f: Any, slot: str) -> Any:
     return _POINTERS[key][1]
 
 
-def is_reference(name: str) -> bool:
-    """A scenario value that names a component rather than a built-in."""
-    return ":" in name
-
-
 def resolve(name: str, slot: str) -> Component:
     """The component a scenario names: ``"package.module:attribute"`` or an entry point of
     :data:`ENTRY_POINT_GROUP`. Raises :class:`ComponentError` (one line)."""

@@ -366,6 +366,7 @@ class Batch:
         self.PO = np.zeros((N, 2))
         self.U = np.zeros((N, 2))
         self.rho = np.zeros((N, max(cs.beams.size, 1)))
+        self.ws = loop.new_scratch()  # one member's scratch, reused by every stage call
         self.k0 = 0
         self.size = 0
 
@@ -432,7 +433,7 @@ class Batch:
                                            pl.tp, self.robot, lp.dt)
             loop.stage_torque_limits(0, N, self.robot, CMD)
         loop.stage_record(0, N, k, kk, lp, st, ac, self.ref, CMD, self.traj, self.slot,
-                          self.stepf, self.stepok, self.sbuf)
+                          self.stepf, self.stepok, self.sbuf, self.ws)
         if k == self.T:
             return
         step = k + 1
@@ -453,12 +454,13 @@ class Batch:
                                        dtype=np.float64)
             given = True
         loop.stage_measure(0, N, step, kk, lp, self.cs, st, ac, self.eps, self.feps, self.Zm,
-                           self.code, rho, given)
+                           self.code, rho, given, self.ws)
         if pl.vel_est is not None and not lp.plant.kinematic:
             self._user_filter(pl.vel_est, step, range(0, 3), CMD[:, 4:6].copy(), None,
                               st.Vh, st.PV, self.VO)
         else:
-            loop.stage_velocity(0, N, lp, st, ac, self.Zm, self.code, CMD, self.PS, self.VO)
+            loop.stage_velocity(0, N, lp, st, ac, self.Zm, self.code, CMD, self.PS, self.VO,
+                                self.ws)
         if pl.pose_est is not None:
             loop.stage_pose_input(0, N, lp, st, self.PS, self.VO, self.U)
             if lp.plant.kinematic:
@@ -471,7 +473,7 @@ class Batch:
             self.PO[:, 1] = np.nan
         else:
             loop.stage_pose(0, N, lp, self.cs, st, ac, self.Zm, self.code, self.PS, self.VO,
-                            self.PO)
+                            self.PO, self.ws)
         loop.stage_end(0, N, step, kk, st, ac, self.VO, self.PO, self.stepf, self.stepok)
 
     def _user_filter(self, f: Any, step: int, kinds: range, u: Array, Qu: Array | None,

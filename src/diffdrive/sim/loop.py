@@ -248,6 +248,11 @@ def _scratch() -> Scratch:
                    np.array([False, False, True]), np.zeros(n, dtype=np.bool_))
 
 
+def new_scratch() -> Scratch:
+    """A member's scratch for the step-by-step stages, made once per batch."""
+    return _scratch()
+
+
 @kernel
 def _sigma_of(sp: SensorParams, a: int) -> float:
     """The filter's assumed σ of component a."""
@@ -848,6 +853,9 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, cs: Constants,
 # The stages over a batch, for the step-by-step loop that runs users' Python components
 # (sim/engine.py). Each calls, per member, the same stage kernel as run_chunk.
 
+# The stages below take the batch's one Scratch (``new_scratch()``, kept by the engine's Batch),
+# which run_chunk allocates per chunk instead.
+
 # columns of the command rows CMD (N, 6) and of the plant rows PS (N, 9)
 CMD_COLUMNS = ("v_r", "omega_r", "v_r_dot", "omega_r_dot", "tau_R", "tau_L")
 PS_COLUMNS = ("x", "y", "theta", "v", "omega", "v_ground", "omega_ground", "u_L", "u_R")
@@ -896,8 +904,7 @@ def stage_torque_limits(i0: int, i1: int, robot: Array, CMD: Array) -> None:
 def stage_record(i0: int, i1: int, k: int, kk: int, lp: LoopParams, st: LoopState,
                  ac: Accumulators, ref: Array, CMD: Array, traj: Array,
                  slot: NDArray[np.int64], stepf: Array, stepok: NDArray[np.uint8],
-                 sbuf: Array) -> None:
-    ws = _scratch()
+                 sbuf: Array, ws: Scratch) -> None:
     for i in range(i0, i1):
         if st.alive[i] or slot[i] >= 0:
             _record(i, k, kk, lp, st, ac, ref, CMD[i, 0], CMD[i, 1], CMD[i, 4], CMD[i, 5],
@@ -927,10 +934,10 @@ def stage_accept(i0: int, i1: int, step: int, lp: LoopParams, cs: Constants, st:
 @kernel_nogil
 def stage_measure(i0: int, i1: int, step: int, kk: int, lp: LoopParams, cs: Constants,
                   st: LoopState, ac: Accumulators, eps: Array, feps: Array, Zm: Array,
-                  code: NDArray[np.int64], rho: Array, rho_given: bool) -> None:
+                  code: NDArray[np.int64], rho: Array, rho_given: bool,
+                  ws: Scratch) -> None:
     """Zm (N, 6, 16), code (N, 6): every sensor's reading at ``step`` (see _measure_all);
     rho (N, B): a user plant's true ranges when ``rho_given``."""
-    ws = _scratch()
     for i in range(i0, i1):
         if st.alive[i]:
             _measure_all(i, step, kk, lp, cs, st, ac, eps, feps, Zm[i], code[i], ws, rho,
@@ -942,9 +949,8 @@ def stage_measure(i0: int, i1: int, step: int, kk: int, lp: LoopParams, cs: Cons
 @kernel_nogil
 def stage_velocity(i0: int, i1: int, lp: LoopParams, st: LoopState, ac: Accumulators,
                    Zm: Array, code: NDArray[np.int64], CMD: Array, PS: Array,
-                   VO: Array) -> None:
+                   VO: Array, ws: Scratch) -> None:
     """VO (N, 3): the velocity level's code and V̂ before the step (see _velocity_filter)."""
-    ws = _scratch()
     for i in range(i0, i1):
         if st.alive[i]:
             rc, VO[i, 1], VO[i, 2] = _velocity_filter(i, lp, st, ac, Zm[i], code[i], PS[i, 7],
@@ -955,9 +961,8 @@ def stage_velocity(i0: int, i1: int, lp: LoopParams, st: LoopState, ac: Accumula
 @kernel_nogil
 def stage_pose(i0: int, i1: int, lp: LoopParams, cs: Constants, st: LoopState,
                ac: Accumulators, Zm: Array, code: NDArray[np.int64], PS: Array, VO: Array,
-               PO: Array) -> None:
+               PO: Array, ws: Scratch) -> None:
     """PO (N, 2): the pose level's code and NIS (see _pose_filter)."""
-    ws = _scratch()
     for i in range(i0, i1):
         if st.alive[i] and VO[i, 0] >= 0:
             rc, PO[i, 1] = _pose_filter(i, lp, cs, st, ac, Zm[i], code[i], PS[i, 7], PS[i, 8],

@@ -18,12 +18,11 @@ from diffdrive.components import (
     Component,
     Context,
     MeasurementModel,
-    is_reference,
     resolve,
 )
 from diffdrive.control.kernels import NO_KINEMATIC_LAW, NO_TORQUE_LAW
 from diffdrive.models import RobotParams
-from diffdrive.scenario.schema import Scenario
+from diffdrive.scenario.schema import DYNAMIC_LAWS, KINEMATIC_LAWS, Scenario
 from diffdrive.sensors.kernels import SENSOR_KINDS, RangeParams, SensorParams
 from diffdrive.sim.build import MIN_STD, build_arena, robot_vector
 
@@ -93,9 +92,7 @@ def build_plug(s: Scenario, p: RobotParams, seeds: list[int],
     def law(slot: str, name: str, params: dict[str, float]) -> tuple[Component | None, Array,
                                                                      Array]:
         obj = given.pop(slot, None)
-        if obj is None and not is_reference(name) and name in ("bioinspired", "backstepping",
-                                                                 "feedforward", "torque",
-                                                                 "none"):
+        if obj is None and name in KINEMATIC_LAWS + DYNAMIC_LAWS:
             return None, np.zeros(1), np.zeros((n, 1))
         comp = obj if isinstance(obj, Component) else (
             Component(slot, obj, name=getattr(obj, "__name__", slot)) if obj is not None
