@@ -209,6 +209,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=("lbfgs", "newton"), default="lbfgs",
                    help="lbfgs (scipy's L-BFGS-B, default) or newton (one Hessian batch per "
                         "iteration: fewer passes over long logs)")
+    p.add_argument("--intervals", choices=("profile", "curvature"), default="profile",
+                   help="95 %% intervals from the likelihood ratio (profile, default; a side "
+                        "the logs do not bound stays open) or from the curvature at the optimum")
     _common(p)
 
     sub.add_parser("presets", help="list the shipped presets")
@@ -743,8 +746,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     base = scenario_noise(scn)
     start = {n: base[n] * args.start_scale for n in names}
     before = [estimate_log(lg, scn, start).summary for lg in logs]
-    fit = fit_noise(logs, scn, names, start, method=args.method)
-    over = fitted_overrides(fit)
+    fit = fit_noise(logs, scn, names, start, method=args.method, intervals=args.intervals)
+    over = fitted_overrides(fit, scn)
     fitted = load_scenario(args.model, args.overrides + [
         f"{k}={json.dumps(v)}" for k, v in over.items()])
     after_est = [estimate_log(lg, fitted) for lg in logs]
@@ -776,9 +779,12 @@ def cmd_fit(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"out": str(out), **doc}, indent=2, default=str))
         return 0
-    for n, v in fit.table().items():
+    opened = fit.extra.get("interval_open", [""] * len(names))
+    for (n, v), o in zip(fit.table().items(), opened, strict=True):
+        side = {"low": "below", "high": "above", "both": "on either side"}.get(o, "")
+        note = f"; not bounded {side} by these logs" if o else ""
         print(f"{n}: {v['value']:.6g} (95 % CI {v['ci95_low']:.6g} … {v['ci95_high']:.6g}; "
-              f"start {v['start']:.6g})")
+              f"start {v['start']:.6g}{note})")
     print(f"log-likelihood {fit.loglik:.2f} after {fit.evaluations} filter evaluations")
     for i, (b, a) in enumerate(zip(before, doc["after"], strict=True)):
         nis = ", ".join(f"{k} {b['nis'][k]['mean']:.2f} → {a['nis'][k]['mean']:.2f}"

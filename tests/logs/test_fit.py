@@ -131,3 +131,54 @@ def test_newton_agrees_with_lbfgs_on_the_oracle() -> None:
     np.testing.assert_allclose(b.value, a.value, rtol=1e-4)
     np.testing.assert_allclose(b.upper, a.upper, rtol=1e-3)
     assert b.extra["hessian_negative_definite"] and b.evaluations < a.evaluations * 2
+
+
+def _iid_loglik(n: int, S: float, a: float = 0.0):  # type: ignore[no-untyped-def]
+    """ℓ of n iid N(0, a + σ²) samples with Σz² = S, over θ = log σ: (M, 1) → (M,)."""
+    def f(th: np.ndarray) -> np.ndarray:
+        v = a + np.exp(2 * th[:, 0])
+        return -0.5 * n * np.log(v) - 0.5 * S / v
+    return f
+
+
+def test_profile_interval_is_the_likelihood_ratio_one_in_closed_form() -> None:
+    """One variance, n iid samples: the 95 % LR interval solves
+    (n/2)(log r + 1/r − 1) = χ²₁(0.95)/2 for r = σ²/σ̂² (a root of a closed form, by brentq),
+    and is asymmetric about σ̂, which the curvature's interval is not."""
+    from scipy.optimize import brentq
+    from scipy.stats import chi2
+
+    n, S = 25, 25 * 0.3 ** 2
+    f = fit_core(_iid_loglik(n, S), ["s"], np.array([3.0]))
+    s2 = S / n
+    c = chi2.ppf(0.95, 1) / 2
+    drop = lambda r: 0.5 * n * (np.log(r) + 1 / r - 1) - c  # noqa: E731
+    lo, hi = np.sqrt(s2 * brentq(drop, 1e-3, 1.0)), np.sqrt(s2 * brentq(drop, 1.0, 1e3))
+    np.testing.assert_allclose(f.value, [0.3], rtol=1e-5)
+    np.testing.assert_allclose([f.lower[0], f.upper[0]], [lo, hi], rtol=5e-4)
+    g = fit_core(_iid_loglik(n, S), ["s"], np.array([3.0]), intervals="curvature")
+    # the LR interval is longer on the high side, in log σ; the curvature's is symmetric
+    assert np.log(hi / 0.3) - np.log(0.3 / lo) > 0.05
+    np.testing.assert_allclose(np.log(g.upper / g.value), np.log(g.value / g.lower), rtol=1e-9)
+
+
+def test_profile_interval_of_a_quadratic_is_the_curvature_one() -> None:
+    """ℓ = −½ ΔᵀAΔ with correlated parameters: the profile interval of each is θ̂ ± 1.96 √(A⁻¹)_jj
+    (the others following their conditional optimum)."""
+    A = np.array([[4.0, 1.5], [1.5, 1.0]])
+    c = np.array([0.2, -0.4])
+    f = fit_core(lambda th: -0.5 * np.einsum("mi,ij,mj->m", th - c, A, th - c), ["a", "b"],
+                 np.exp(c + 1.0))
+    sd = np.sqrt(np.diag(np.linalg.inv(A)))
+    np.testing.assert_allclose(np.log(f.lower), c - 1.959964 * sd, atol=1e-5)
+    np.testing.assert_allclose(np.log(f.upper), c + 1.959964 * sd, atol=1e-5)
+    assert f.extra["interval_open"] == ["", ""]
+
+
+def test_a_side_the_data_do_not_bound_stays_open() -> None:
+    """Samples of variance a + σ² with a known a ≫ σ̂²: nothing bounds σ from below, so the
+    interval's low end is open (reaching far below), while the curvature's is not flagged."""
+    n, a = 50, 1.0
+    f = fit_core(_iid_loglik(n, n * 1.05, a), ["s"], np.array([0.5]))
+    assert f.extra["interval_open"] == ["low"]
+    assert f.lower[0] < 1e-3 * f.value[0] and f.upper[0] > f.value[0]

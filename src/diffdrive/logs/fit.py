@@ -7,12 +7,14 @@ h). ``method="newton"``: each iteration is one batch of θ's Hessian stencil (1 
 members), which gives the log-likelihood, its gradient and its Hessian together; a pass over
 the log costs little more for 33 members than for 9, so its few iterations beat L-BFGS-B's many
 gradient batches on long logs. The approximate covariance of θ̂ is (−∇²ℓ)⁻¹ at the optimum (the
-observed information, Pawitan 2001 §9.3), and the 95 % interval exp(θ̂ ± 1.96 sd) is reported
-on σ.
+observed information, Pawitan 2001 §9.3). The 95 % intervals are likelihood-ratio ones by
+default (:func:`profile_intervals`: the likelihood itself along each parameter, so a side the
+logs do not bound stays open), or exp(θ̂ ± 1.96 sd) from the curvature; both are reported on σ.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -26,6 +28,8 @@ from diffdrive.logs.offline import NOISE_PARAMS, run_filter, scenario_noise
 from diffdrive.scenario.schema import Scenario
 
 Array = NDArray[np.float64]
+Z95 = 1.959963984540054  # the standard normal's 97.5 % point
+CHI2_1_95 = Z95 ** 2  # χ²₁'s 95 % point
 LogLik = Callable[[Array], Array]  # Θ (M, p) log-parameters → (M,) log-likelihood
 
 
@@ -119,38 +123,63 @@ def _newton(loglik: LogLik, th0: Array, h: float, bounds: tuple[float, float], t
     return best_th, best_L, best_H, False, f"stopped after {maxiter} iterations"
 
 
+def _lbfgs(loglik: LogLik, th0: Array, h: float, bounds: tuple[float, float], maxiter: int,
+           count: list[int]) -> tuple[Array, Array, Array, bool, str]:
+    """scipy's L-BFGS-B, each gradient one batch of θ and its 2p central-difference
+    neighbours, then one batch of the Hessian's stencil at the optimum. Returns as
+    :func:`_newton`."""
+    p = th0.size
+    E = np.eye(p) * h
+
+    def fg(th: Array) -> tuple[float, Array]:
+        pts = np.vstack([th[None], th + E, th - E])
+        L = loglik(pts)
+        count[0] += len(pts)
+        g = (L[1:1 + p] - L[1 + p:]) / (2 * h)
+        if not np.isfinite(L[0]):  # a broken-down filter: far worse than any finite point
+            return 1e300, np.zeros(p)
+        g = np.where(np.isfinite(g), g, 0.0)
+        return -float(L[0]), -g
+
+    res = minimize(fg, th0, jac=True, method="L-BFGS-B", bounds=[bounds] * p,
+                   options={"ftol": 1e-13, "gtol": 1e-8, "maxiter": maxiter * 4})
+    th = np.asarray(res.x)
+    L = loglik(hessian_stencil(th, h))
+    count[0] += len(L)
+    return th, L, hessian_from(L, p, h), bool(res.success), str(res.message)
+
+
 def fit_core(loglik: LogLik, names: Sequence[str], start: Array, *, h: float = 1e-3,
              tol: float = 1e-7, maxiter: int = 60, method: str = "lbfgs",
-             bounds: tuple[float, float] = (-25.0, 5.0)) -> FitResult:
+             bounds: tuple[float, float] = (-25.0, 5.0),
+             intervals: str = "profile") -> FitResult:
     """Maximise ``loglik`` over θ = log σ from ``start`` (σ values, (p,)).
 
     ``method="lbfgs"`` (default): scipy's L-BFGS-B with a 2p + 1 batch per gradient, then one
     Hessian batch; ``"newton"``: one batch of 1 + 2p + 2p(p−1) candidates per iteration
     (:func:`_newton`), fewer passes over the log (faster on long logs), but where a direction
-    is not identified it stops earlier, at a flatter point, and its intervals are wider."""
+    is not identified it stops earlier, at a flatter point, and its intervals are wider.
+    ``intervals``: "profile" (default: :func:`profile_intervals`, one more batch, its hull
+    with the curvature's) or "curvature" (θ̂ ± 1.96 sd from the observed information)."""
     th0 = np.log(np.asarray(start, dtype=np.float64))
     p = th0.size
-    E = np.eye(p) * h
     count = [0]
     if method == "newton":
         th, L, H, ok, msg = _newton(loglik, th0, h, bounds, tol, maxiter, count)
+        g = np.array([(L[1 + 2 * i] - L[2 + 2 * i]) / (2 * h) for i in range(p)])
+        w, V = np.linalg.eigh(-0.5 * (H + H.T))
+        inside = (th > bounds[0] + 1e-6) & (th < bounds[1] - 1e-6)  # not pinned at a bound
+        decrement = float(np.sum((V.T @ np.where(inside, g, 0.0)) ** 2
+                                 / np.maximum(np.abs(w), 1e-12)))
+        if not (ok and np.all(w > 0) and decrement < 1e-3):
+            # Newton stopped away from a maximum (a non-concave region where its step
+            # halving found no gain): L-BFGS-B goes on from its best point
+            th, L, H, ok, msg2 = _lbfgs(loglik, th, h, bounds, maxiter, count)
+            msg = f"{msg}; then L-BFGS-B: {msg2}"
+    elif method == "lbfgs":
+        th, L, H, ok, msg = _lbfgs(loglik, th0, h, bounds, maxiter, count)
     else:
-        def fg(th: Array) -> tuple[float, Array]:
-            pts = np.vstack([th[None], th + E, th - E])
-            L = loglik(pts)
-            count[0] += len(pts)
-            g = (L[1:1 + p] - L[1 + p:]) / (2 * h)
-            if not np.isfinite(L[0]):  # a broken-down filter: far worse than any finite point
-                return 1e300, np.zeros(p)
-            g = np.where(np.isfinite(g), g, 0.0)
-            return -float(L[0]), -g
-
-        res = minimize(fg, th0, jac=True, method="L-BFGS-B", bounds=[bounds] * p,
-                       options={"ftol": 1e-13, "gtol": 1e-8, "maxiter": maxiter * 4})
-        th = np.asarray(res.x)
-        L = loglik(hessian_stencil(th, h))
-        count[0] += len(L)
-        H, ok, msg = hessian_from(L, p, h), bool(res.success), str(res.message)
+        raise ValueError(f"method={method!r}: expected 'lbfgs' or 'newton'")
     # (−H)⁻¹ with its eigenvalues floored: a direction the logs do not determine (a flat or
     # numerically convex one) gets a huge variance instead of making every interval infinite
     w, V = np.linalg.eigh(-0.5 * (H + H.T))
@@ -158,10 +187,90 @@ def fit_core(loglik: LogLik, names: Sequence[str], start: Array, *, h: float = 1
     wf = np.maximum(w, 1e-10 * max(float(np.max(np.abs(w))), 1e-300))
     cov = (V / wf) @ V.T
     sd = np.minimum(np.sqrt(np.clip(np.diag(cov), 0.0, None)), 50.0)
-    return FitResult(list(names), np.exp(th), np.exp(th - 1.96 * sd), np.exp(th + 1.96 * sd),
+    extra: dict[str, Any] = {"hessian_negative_definite": definite, "intervals": intervals}
+    if intervals == "profile":
+        lo, hi, open_ends, n = profile_intervals(loglik, th, float(L[0]), cov, bounds)
+        count[0] += n
+        extra["interval_open"] = open_ends
+        if p > 1:
+            # the ridge's ends are inside the LR interval (a lower bound on the profile above
+            # the cut is a profile above it); where the ridge falls faster than the
+            # quadratic, which the profile itself need not, the curvature's end is kept
+            lo, hi = np.minimum(lo, th - Z95 * sd), np.maximum(hi, th + Z95 * sd)
+    elif intervals == "curvature":
+        lo, hi = th - Z95 * sd, th + Z95 * sd
+    else:
+        raise ValueError(f"intervals={intervals!r}: expected 'profile' or 'curvature'")
+    return FitResult(list(names), np.exp(th), np.exp(lo), np.exp(hi),
                      th, np.asarray(cov, dtype=np.float64), float(L[0]),
-                     np.asarray(start, float), count[0], ok, msg,
-                     {"hessian_negative_definite": definite})
+                     np.asarray(start, float), count[0], ok, msg, extra)
+
+
+#: the profile grid along each half-ray, in units of the curvature's sd (denser near the
+#: optimum, where a quadratic likelihood crosses at 1.96), capped at MAX_LOG_STEP
+PROFILE_GRID = np.array([0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.25, 2.5, 3.0, 3.5, 4.0,
+                         5.0, 7.0, 10.0, 15.0, 25.0])
+MAX_LOG_STEP = 9.0  # a factor e⁹ ≈ 8100 from the estimate: "not determined" beyond it
+
+
+def profile_intervals(loglik: LogLik, th: Array, L0: float, cov: Array,
+                      bounds: tuple[float, float]) -> tuple[Array, Array, list[str], int]:
+    """95 % likelihood-ratio intervals, {θ_j : ℓ_p(θ_j) ≥ ℓ̂ − χ²₁(0.95)/2} (Pawitan 2001
+    §3.4, §9.6), the profile ℓ_p taken along the path on which the other parameters follow
+    their conditional optimum under the quadratic approximation at θ̂: θ̂ + t Σ_{·j}/Σ_jj. On a
+    quadratic likelihood this is the exact profile and gives θ̂_j ± 1.96 sd; elsewhere it
+    is a lower bound on the profile, so every point of its interval is inside the LR one. It
+    follows the likelihood's own shape along θ_j: a side on which the logs do not bound the
+    parameter stays open, where the curvature would give a symmetric, too narrow interval.
+    (With p > 1, :func:`fit_core` reports the hull of this interval and the curvature's:
+    where the ridge falls faster than the quadratic, the true profile need not.)
+    All 2p half-rays are one batch. Returns the lower and upper ends (log space), for each
+    parameter "" / "low" / "high" / "both" (the ends where ℓ did not fall far enough before
+    the bounds or MAX_LOG_STEP), and the candidates evaluated.
+
+    th (p,), cov (p, p)."""
+    p = th.size
+    drop = 0.5 * CHI2_1_95  # ℓ̂ − ℓ at the ends: √(2 drop) = 1.96
+    lo, hi = th.copy(), th.copy()
+    rays, ts = [], []
+    for j in range(p):
+        d = cov[:, j] / cov[j, j]
+        sd = math.sqrt(cov[j, j])
+        for s in (-1.0, 1.0):
+            # the largest t keeping every coordinate inside the bounds
+            with np.errstate(divide="ignore"):
+                room = np.where(s * d > 0, (bounds[1] - th) / (s * d),
+                                np.where(s * d < 0, (bounds[0] - th) / (s * d), np.inf))
+            tmax = min(float(np.min(room)), MAX_LOG_STEP)
+            t = np.unique(np.minimum(PROFILE_GRID * sd, tmax))
+            t = t[t > 0]
+            rays.append((j, s, d, t))
+            ts.append(th[None] + s * t[:, None] * d[None])
+    Lr = loglik(np.vstack(ts)) if ts else np.zeros(0)
+    at = 0
+    open_ends: list[str] = [""] * p
+    for j, s, _d, t in rays:
+        f = np.where(np.isfinite(Lr[at:at + t.size]), Lr[at:at + t.size], -np.inf)
+        at += t.size
+        below = np.flatnonzero(f < L0 - drop)
+        if below.size:
+            # the first grid point below the cut: interpolate the signed root of the
+            # deviance, √(2(ℓ̂ − ℓ)), linearly from the point before (exact on a quadratic)
+            g = int(below[0])
+            t0, f0 = (0.0, L0) if g == 0 else (float(t[g - 1]), float(f[g - 1]))
+            t1, f1 = float(t[g]), float(f[g])
+            r0, r1 = math.sqrt(2 * max(L0 - f0, 0.0)), math.sqrt(2 * (L0 - f1))
+            frac = 1.0 if not np.isfinite(f1) else (Z95 - r0) / (r1 - r0)
+            end = t0 + frac * (t1 - t0)
+        else:
+            end = float(t[-1]) if t.size else 0.0
+            side = "low" if s < 0 else "high"
+            open_ends[j] = side if open_ends[j] in ("", side) else "both"
+        if s < 0:
+            lo[j] = th[j] - end
+        else:
+            hi[j] = th[j] + end
+    return lo, hi, open_ends, int(Lr.size)
 
 
 def log_likelihood(logs: Sequence[Log], model: Scenario, names: Sequence[str],
@@ -189,17 +298,28 @@ def fit_noise(logs: Log | Sequence[Log], model: Scenario, params: Sequence[str],
                     **options)
 
 
-#: how a fitted parameter is written back into a scenario (TOML keys)
-def fitted_overrides(fit: FitResult) -> dict[str, Any]:
+def fitted_overrides(fit: FitResult, model: Scenario | None = None) -> dict[str, Any]:
     """The scenario keys of a fit: robot noise and the estimation's assumed copy of it, the
-    sensors' σ's; process_pose_std as three equal values."""
+    sensors' σ's; process_pose_std as three equal values; the initial σ's into
+    robot.initial_pose_std (the components not fitted from ``model``, else 0)."""
     out: dict[str, Any] = {}
+    init = list(model.robot.initial_pose_std) if model is not None else [0.0, 0.0, 0.0]
     for n, v in zip(fit.names, fit.value.tolist(), strict=True):
-        if n.startswith("robot."):
+        if n == "robot.initial_pose_std.xy":
+            init[0] = init[1] = v
+            out["robot.initial_pose_std"] = init
+        elif n == "robot.initial_pose_std.theta":
+            init[2] = v
+            out["robot.initial_pose_std"] = init
+        elif n.startswith("robot."):
             out[n] = v
             out["estimation." + n.split(".", 1)[1]] = v
         elif n == "estimation.process_pose_std":
             out[n] = [v, v, v]
         else:
             out[n] = v
+    if "robot.initial_pose_std" in out and model is not None:  # P0 as fitted, not floored
+        low = min(float(np.min(np.square(out["robot.initial_pose_std"]))),
+                  float(model.estimation.initial_variance_floor))
+        out["estimation.initial_variance_floor"] = max(low, 1e-12)
     return out

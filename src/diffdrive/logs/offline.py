@@ -60,6 +60,8 @@ NOISE_PARAMS = (
     "sensors.encoders.sigma_v", "sensors.encoders.sigma_omega", "sensors.wheel_rates.sigma",
     "sensors.gyro.sigma", "sensors.pose.sigma_xy", "sensors.pose.sigma_theta",
     "sensors.heading.sigma", "sensors.ranges.sigma_abs", "sensors.ranges.sigma_rel",
+    # the initial covariance: the σ of the initial pose's x and y [m], and of its θ [rad]
+    "robot.initial_pose_std.xy", "robot.initial_pose_std.theta",
 )
 
 
@@ -81,6 +83,8 @@ def scenario_noise(s: Scenario) -> dict[str, float]:
         "sensors.heading.sigma": float(sn.heading.sigma),
         "sensors.ranges.sigma_abs": float(sn.ranges.sigma_abs),
         "sensors.ranges.sigma_rel": float(sn.ranges.sigma_rel),
+        "robot.initial_pose_std.xy": float(max(rb.initial_pose_std[0], rb.initial_pose_std[1])),
+        "robot.initial_pose_std.theta": float(rb.initial_pose_std[2]),
     }
 
 
@@ -225,8 +229,17 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
     pts = MerweScaledSigmaPoints(3, e.alpha, e.beta, e.kappa)
     xmean, xres = circular_mean(2), angle_residual(2)
     x = np.tile(np.asarray(s.robot.initial_pose, float), (N, 1))
-    var0 = np.asarray(s.robot.initial_pose_std) ** 2 + np.asarray(e.initial_error_std) ** 2
-    P = np.tile(np.diag(np.maximum(var0, e.initial_variance_floor)), (N, 1, 1))
+    # P0 = diag(robot.initial_pose_std² + initial_error_std²), floored (docs/step.md), with
+    # each member's fitted initial σ's
+    std0 = np.stack([nz["robot.initial_pose_std.xy"], nz["robot.initial_pose_std.xy"],
+                     nz["robot.initial_pose_std.theta"]], axis=-1)
+    if "robot.initial_pose_std.xy" not in (noise or {}):  # x and y keep their own σ's
+        std0[:, :2] = np.asarray(s.robot.initial_pose_std[:2])
+    var0 = std0 ** 2 + np.asarray(e.initial_error_std) ** 2
+    # a fitted initial σ is not floored (a floor would make the likelihood flat below it)
+    fitted0 = any(k.startswith("robot.initial_pose_std") for k in (noise or {}))
+    P = np.maximum(var0, MIN_STD ** 2 if fitted0 else e.initial_variance_floor)[:, :, None] \
+        * np.eye(3)
     Vh = np.tile(np.asarray(s.robot.initial_velocity, float), (N, 1))
     PV = np.tile(np.eye(2) * e.initial_variance_floor, (N, 1, 1))
     MB = input_matrix(p)
@@ -269,7 +282,9 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
     H_of = {"encoders": np.eye(2), "gyro": np.array([[0.0, 1.0]]),
             "wheel_rates": np.array([[1 / p.r, -p.l / p.r], [1 / p.r, p.l / p.r]])}
     sa, sr = nz["sensors.ranges.sigma_abs"], nz["sensors.ranges.sigma_rel"]
-    max_range = float(s.sensors.ranges.max_range)
+    # a saturated reading sits at max_range, or just below it after a bag's float32
+    max_range = min(float(s.sensors.ranges.max_range),
+                    float(np.float32(s.sensors.ranges.max_range)))
 
     def book(kind: str, k: int, mask: NDArray[np.bool_], y: Array, S: Array, nis: Array,
              cols: NDArray[np.int64]) -> None:
