@@ -172,9 +172,12 @@ def build_parser() -> argparse.ArgumentParser:
                        "(inputs, every sensor's readings, truth; docs/logs.md)")
     _scenario_args(p)
     p.add_argument("--out", type=Path, required=True,
-                   help="the log: a .csv file, or a ROS 2 bag folder with --format bag")
-    p.add_argument("--format", choices=("csv", "bag"), default="csv",
-                   help="csv (docs/logs.md) or a ROS 2 bag (needs diffdrive[ros])")
+                   help="the log: a .csv or .parquet file, or a ROS 2 bag folder with "
+                        "--format bag")
+    p.add_argument("--format", choices=("csv", "parquet", "bag"), default=None,
+                   help="csv (docs/logs.md), parquet (the same layout; needs "
+                        "diffdrive[parquet]) or a ROS 2 bag (needs diffdrive[ros]); default "
+                        "parquet for an --out ending in .parquet, else csv")
     p.add_argument("--seed", type=int, default=None, help="the member's seed (default the "
                    "scenario's)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing log")
@@ -182,7 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("estimate", help="filter and smooth a log offline with a scenario's "
                        "model: estimates, NIS, NEES, figures, report")
-    p.add_argument("log", type=Path, help="a log: .csv (docs/logs.md) or a ROS 2 bag folder")
+    p.add_argument("log", type=Path, help="a log: .csv or .parquet (docs/logs.md) or a ROS 2 "
+                   "bag folder")
     p.add_argument("--mapping", default=None,
                    help="a bag's topic mapping (TOML; default the bag's diffdrive.toml)")
     p.add_argument("--model", required=True, help="the scenario whose model and noise to use")
@@ -192,7 +196,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-figures", action="store_true", help="skip the figures and the report")
 
     p = sub.add_parser("fit", help="fit noise σ's to logs by maximum innovation likelihood")
-    p.add_argument("logs", type=Path, nargs="+", help="one or more logs, fitted jointly")
+    p.add_argument("logs", type=Path, nargs="+", help="one or more logs (.csv, .parquet or "
+                   "ROS 2 bag folders), fitted jointly")
     p.add_argument("--mapping", default=None, help="the bags' topic mapping (TOML)")
     p.add_argument("--model", required=True, help="the scenario whose model to fit")
     p.add_argument("--set", dest="overrides", action="append", default=[],
@@ -662,9 +667,19 @@ def _read_log(path: Path, mapping: str | None = None) -> Any:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from diffdrive.logs import write_csv
+    from diffdrive.logs import PARQUET_SUFFIX, write_csv
     from diffdrive.logs.record import record_log
 
+    parquet_out = args.out.suffix.lower() == PARQUET_SUFFIX
+    fmt = args.format or ("parquet" if parquet_out else "csv")
+    if (fmt == "parquet") != parquet_out and fmt != "bag":
+        # logs are read by their suffix: a .parquet name must hold Parquet, and only it
+        raise UsageError(f"record: --out {args.out}: expected a name ending in "
+                         f"{PARQUET_SUFFIX} for --format parquet, and only then")
+    if fmt == "parquet":
+        from diffdrive._extras import require
+
+        require("pyarrow", "parquet")  # before the run, not after it
     scn = load_scenario(args.scenario, args.overrides)
     if not scn.estimation.enabled:
         raise UsageError(f"record: {args.scenario}: key 'estimation.enabled' = false: the loop "
@@ -673,7 +688,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         raise OutputExistsError(str(args.out))
     check_budget([work_for(scn, 1)], not args.no_budget)
     log = record_log(scn, args.seed)
-    if args.format == "bag":
+    if fmt == "bag":
         from diffdrive.logs.bag import write_bag
         from diffdrive.sim.output import atomic_output
 
@@ -681,9 +696,11 @@ def cmd_record(args: argparse.Namespace) -> int:
             tmp_dir.rmdir()  # rosbags creates the bag folder itself
             write_bag(log, tmp_dir)
     else:
+        from diffdrive.logs.parquet import write_parquet
+
         tmp = args.out.with_name(f".{args.out.name}.tmp")
         try:  # never a half-written log: write beside it, then rename
-            write_csv(log, tmp)
+            (write_parquet if fmt == "parquet" else write_csv)(log, tmp)
             tmp.replace(args.out)
         finally:
             tmp.unlink(missing_ok=True)

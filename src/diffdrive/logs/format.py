@@ -126,53 +126,55 @@ def _expected_unit(name: str) -> str | None:
     return dict(SENSOR_COLUMNS.get(kind, ())).get(comp)
 
 
-def read_csv(path: str | Path) -> Log:
-    """Read and validate a version-1 CSV log; :class:`LogError` names what is wrong."""
-    path = Path(path)
-    src = str(path)
-    try:
-        lines = path.read_text().splitlines()
-    except OSError as exc:
-        raise LogError(f"{src}: cannot read the log ({exc.strerror})") from None
-    if not lines or not lines[0].startswith(MAGIC):
-        raise LogError(f"{src}: line 1: expected the header '{MAGIC} {VERSION} mode=… dt=…'")
-    head = lines[0][len(MAGIC):].split()
-    if not head or head[0] != str(VERSION):
-        raise LogError(f"{src}: line 1: log version {head[0] if head else '(none)'!r}, "
+@dataclass(frozen=True)
+class Header:
+    """A log's header as a file states it (text, unchecked), and where each item is, for the
+    error messages: ``at`` maps version / mode / dt / units → e.g. "line 1" or "key 'x'"."""
+
+    version: str | None
+    mode: str | None
+    dt: str | None
+    at: dict[str, str]
+
+
+def check_header(src: str, head: Header) -> tuple[str, float]:
+    """The header's version, mode and dt checked (every format): (mode, dt)."""
+    if head.version != str(VERSION):
+        raise LogError(f"{src}: {head.at['version']}: log version "
+                       f"{head.version if head.version is not None else '(none)'!r}, "
                        f"expected {VERSION}")
-    meta = dict(kv.split("=", 1) for kv in head[1:] if "=" in kv)
-    mode = meta.get("mode", "")
+    mode = head.mode or ""
     if mode not in INPUTS:
-        raise LogError(f"{src}: line 1: mode={mode!r}, expected kinematic or dynamic")
+        raise LogError(f"{src}: {head.at['mode']}: mode={mode!r}, expected kinematic or dynamic")
     try:
-        dt = float(meta.get("dt", ""))
+        dt = float(head.dt or "")
     except ValueError:
-        raise LogError(f"{src}: line 1: dt={meta.get('dt')!r}, expected a number of "
+        raise LogError(f"{src}: {head.at['dt']}: dt={head.dt!r}, expected a number of "
                        "seconds") from None
-    if len(lines) < 4:
-        raise LogError(f"{src}: expected a column line, a unit line and at least one row")
-    names = next(csv.reader([lines[1]]))
-    units = next(csv.reader([lines[2]]))
+    return mode, dt
+
+
+def build_log(src: str, head: Header, names: list[str], units: list[str],
+              data: list[Array]) -> Log:
+    """The checks every log format shares (the header, each column's name and unit, the
+    columns a mode needs, the beams, then :func:`validate`), and the :class:`Log`.
+
+    names, units: one per column; data: one (T+1,) float64 array per column, NaN where blank.
+    """
+    mode, dt = check_header(src, head)
     if len(units) != len(names):
-        raise LogError(f"{src}: line 3: {len(units)} units for {len(names)} columns")
+        raise LogError(f"{src}: {head.at['units']}: {len(units)} units for {len(names)} "
+                       "columns")
     for n, u in zip(names, units, strict=True):
         exp = _expected_unit(n)
         if exp is None:
             raise LogError(f"{src}: column {n!r}: unknown column (docs/logs.md lists them)")
         if u.strip() != exp:
             raise LogError(f"{src}: column {n!r}: unit {u!r}, expected {exp!r}")
-    data = np.full((len(lines) - 3, len(names)), np.nan)
-    for r, row in enumerate(csv.reader(lines[3:])):
-        if len(row) != len(names):
-            raise LogError(f"{src}: line {r + 4}: {len(row)} cells, expected {len(names)}")
-        for c, cell in enumerate(row):
-            if cell.strip():
-                try:
-                    data[r, c] = float(cell)
-                except ValueError:
-                    raise LogError(f"{src}: line {r + 4}, column {names[c]!r}: {cell!r} is "
-                                   "not a number") from None
-    col = {n: data[:, j] for j, n in enumerate(names)}
+    col = dict(zip(names, data, strict=True))
+    if len(col) < len(names):
+        n = next(n for i, n in enumerate(names) if n in names[:i])
+        raise LogError(f"{src}: column {n!r}: repeated, expected each column once")
 
     def need(n: str) -> Array:
         if n not in col:
@@ -202,6 +204,40 @@ def read_csv(path: str | Path) -> Log:
     return log
 
 
+def read_csv(path: str | Path) -> Log:
+    """Read and validate a version-1 CSV log; :class:`LogError` names what is wrong."""
+    path = Path(path)
+    src = str(path)
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        why = exc.strerror if isinstance(exc, OSError) else "not a text file"
+        raise LogError(f"{src}: cannot read the log ({why})") from None
+    if not lines or not lines[0].startswith(MAGIC):
+        raise LogError(f"{src}: line 1: expected the header '{MAGIC} {VERSION} mode=… dt=…'")
+    head = lines[0][len(MAGIC):].split()
+    meta = dict(kv.split("=", 1) for kv in head[1:] if "=" in kv)
+    at = {"version": "line 1", "mode": "line 1", "dt": "line 1", "units": "line 3"}
+    header = Header(head[0] if head else None, meta.get("mode"), meta.get("dt"), at)
+    check_header(src, header)  # a bad header before anything else in the file
+    if len(lines) < 4:
+        raise LogError(f"{src}: expected a column line, a unit line and at least one row")
+    names = next(csv.reader([lines[1]]))
+    units = next(csv.reader([lines[2]]))
+    data = np.full((len(lines) - 3, len(names)), np.nan)
+    for r, row in enumerate(csv.reader(lines[3:])):
+        if len(row) != len(names):
+            raise LogError(f"{src}: line {r + 4}: {len(row)} cells, expected {len(names)}")
+        for c, cell in enumerate(row):
+            if cell.strip():
+                try:
+                    data[r, c] = float(cell)
+                except ValueError:
+                    raise LogError(f"{src}: line {r + 4}, column {names[c]!r}: {cell!r} is "
+                                   "not a number") from None
+    return build_log(src, header, names, units, [data[:, j] for j in range(len(names))])
+
+
 def validate(log: Log) -> None:
     """Check a log's shapes and time column; :class:`LogError` with one line otherwise."""
     src, T1 = log.source, log.t.size
@@ -213,11 +249,11 @@ def validate(log: Log) -> None:
     d = np.diff(log.t)
     if (d <= 0).any():
         k = int(np.flatnonzero(d <= 0)[0]) + 1
-        raise LogError(f"{src}: column 't', row {k}: {log.t[k]!r} after {log.t[k - 1]!r}, "
-                       "expected increasing time")
+        raise LogError(f"{src}: column 't', row {k}: {float(log.t[k])!r} after "
+                       f"{float(log.t[k - 1])!r}, expected increasing time")
     if not (log.dt > 0 and np.allclose(d, log.dt, rtol=1e-6, atol=1e-9)):
         k = int(np.flatnonzero(~np.isclose(d, log.dt, rtol=1e-6, atol=1e-9))[0]) + 1
-        raise LogError(f"{src}: column 't', row {k}: step {d[k - 1]!r} s, expected the "
+        raise LogError(f"{src}: column 't', row {k}: step {float(d[k - 1])!r} s, expected the "
                        f"header's dt={log.dt!r} (a log has one step)")
     if log.inputs.shape != (T1, 2) or not np.isfinite(log.inputs[:-1]).all():
         raise LogError(f"{src}: columns {[n for n, _ in INPUTS[log.mode]]}: expected a "
