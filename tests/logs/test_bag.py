@@ -1,15 +1,61 @@
-"""ROS 2 bags: record --format bag → read → estimate equals the CSV's; a missing topic gets
-one line and exit 2."""
+"""ROS 2 bags: record --format bag → read → estimate is the CSV's, bit for bit; the bag's
+rounding (ranges float32, angles via quaternions) is in the recorded log and idempotent; a
+missing topic gets one line and exit 2."""
 
+import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from diffdrive.cli import main
-from diffdrive.logs import read
+from diffdrive.logs import Log, read
+from diffdrive.logs.bag import _yaw, angle_quat, read_bag, ros_angle, ros_representable, write_bag
 from diffdrive.logs.estimate import estimate_log
+from diffdrive.logs.record import record_log
 from diffdrive.scenario import load_scenario
+
+
+def assert_same_log(a: Log, b: Log) -> None:
+    assert (a.mode, a.dt) == (b.mode, b.dt)
+    ca, cb = a.columns(), b.columns()
+    assert [n for n, _, _ in ca] == [n for n, _, _ in cb]
+    for (n, _, x), (_, _, y) in zip(ca, cb, strict=True):
+        assert np.array_equal(x, y, equal_nan=True), (n, np.nanmax(np.abs(x - y)))
+
+
+def test_ros_angle_is_exact_through_the_quaternion_and_idempotent() -> None:
+    rng = np.random.default_rng(7)
+    angles = np.concatenate([rng.uniform(-np.pi, np.pi, 20000), rng.uniform(-30, 30, 2000),
+                             rng.uniform(-1e-6, 1e-6, 1000), [0.0, np.pi, -np.pi, 5e-324,
+                                                              math.nextafter(np.pi, 0)]])
+    moved = 0
+    for a in map(float, angles):
+        r = ros_angle(a)
+        assert _yaw(0.0, 0.0, *angle_quat(r)) == r  # the bag gives it back exactly
+        assert ros_angle(r) == r  # rounding twice is rounding once
+        assert -np.pi <= r <= np.pi  # atan2: −π for a −π (or −0.0 sine)
+        d = abs(math.remainder(r - a, 2 * np.pi))
+        assert d <= 2 * math.ulp(max(abs(a), np.pi)) if abs(a) > np.pi else d <= math.ulp(a)
+        moved += -np.pi < a <= np.pi and r != a
+    assert moved < 0.05 * 20000  # most in-range angles are carried as they are
+    assert math.isnan(ros_angle(math.nan))
+
+
+@pytest.mark.parametrize("name", ["paper-straight-ukf", "pset-trial-5"])
+def test_recorded_log_is_ros_representable(name: str) -> None:
+    """record's log is unchanged by the rounding; the raw log rounds to it; ranges float32."""
+    s = load_scenario(name, ["duration=2.0"])
+    log, raw = record_log(s), record_log(s, ros=False)
+    assert_same_log(ros_representable(log), log)
+    assert_same_log(ros_representable(raw), log)
+    for k, z in log.readings.items():
+        rel = np.nanmax(np.abs(z - raw.readings[k]) / np.maximum(np.abs(raw.readings[k]), 1))
+        assert rel <= (6e-8 if k == "ranges" else 4.5e-16), (k, rel)
+    if "ranges" in log.readings:
+        r = log.readings["ranges"]
+        np.testing.assert_array_equal(r, r.astype(np.float32).astype(np.float64))
+
 
 pytest.importorskip("rosbags")
 
@@ -21,21 +67,21 @@ def test_bag_and_csv_give_the_same_estimates(name: str, tmp_path: Path) -> None:
     assert main(["record", *args, "--out", str(tmp_path / "bag"), "--format", "bag"]) == 0
     assert (tmp_path / "bag" / "diffdrive.toml").is_file()
     a, b = read(str(tmp_path / "l.csv")), read(str(tmp_path / "bag"))
-    np.testing.assert_array_equal(a.t, b.t)
-    np.testing.assert_array_equal(a.inputs, b.inputs)  # float64 in JointState: exact
-    assert a.readings.keys() == b.readings.keys()
-    for k, z in a.readings.items():
-        # positions and velocities exact; angles via quaternions 1 ulp; LaserScan float32
-        tol = 1e-7 * np.nanmax(np.abs(z)) if k == "ranges" else 4e-16
-        np.testing.assert_allclose(b.readings[k], z, rtol=0, atol=tol, err_msg=k)
-        assert np.array_equal(np.isnan(b.readings[k]), np.isnan(z))
+    assert_same_log(a, b)  # every column, the truth's v, ω too (nav_msgs/Odometry)
     s = load_scenario(name, ["duration=2.0"])
     ea, eb = estimate_log(a, s), estimate_log(b, s)
-    # measured: 2e-9 / 4e-9 m; the UKF's α = 1e-3 centre weight magnifies the last bits
-    np.testing.assert_allclose(eb.xs, ea.xs, rtol=0, atol=1e-7)
-    np.testing.assert_allclose(eb.x, ea.x, rtol=0, atol=1e-7)
-    if name == "paper-straight-ukf":  # no angle or range in the pose filter's input path
-        np.testing.assert_array_equal(eb.run.nis["encoders"], ea.run.nis["encoders"])
+    for f in ("x", "P", "xs", "Ps", "nees", "nees_s"):
+        assert np.array_equal(getattr(ea, f), getattr(eb, f), equal_nan=True), f
+    assert ea.summary == {**eb.summary, "log": ea.summary["log"]}
+
+
+def test_bag_round_trip_is_the_rounding(tmp_path: Path) -> None:
+    """write_bag → read_bag of a log not yet rounded gives ros_representable of it: the
+    rounding and the bag are one thing, and a second trip changes nothing."""
+    raw = record_log(load_scenario("pset-trial-5", ["duration=1.0"]), ros=False)
+    once = read_bag(write_bag(raw, tmp_path / "a"))
+    assert_same_log(once, ros_representable(raw))
+    assert_same_log(read_bag(write_bag(once, tmp_path / "b")), once)
 
 
 def test_missing_topic_one_line_exit_2(tmp_path: Path,

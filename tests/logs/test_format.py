@@ -29,11 +29,17 @@ def test_round_trip_is_exact(pset_log, tmp_path: Path) -> None:  # type: ignore[
 
 
 def test_recorded_truth_is_the_compiled_loops_run(pset_log) -> None:  # type: ignore[no-untyped-def]
-    """record steps through Batch.python_step; simulate runs the compiled loop."""
+    """record steps through Batch.python_step; simulate runs the compiled loop. The recorded
+    angles are the ones a bag carries (wrapped, ≤ 1 ulp); ros=False keeps the loop's."""
+    from diffdrive.logs.bag import ros_angle
+
     res = simulate(load_scenario("pset-trial-5", ["duration=3.0"]))
     tr = res.member_trajectory(0)
     np.testing.assert_array_equal(pset_log.truth[:, 0], tr["x"])
-    np.testing.assert_array_equal(pset_log.truth[:, 2], tr["theta"])
+    np.testing.assert_array_equal(pset_log.truth[:, 3], tr["v"])
+    np.testing.assert_array_equal(pset_log.truth[:, 2], [ros_angle(a) for a in tr["theta"]])
+    raw = record_log(load_scenario("pset-trial-5", ["duration=3.0"]), ros=False)
+    np.testing.assert_array_equal(raw.truth[:, 2], tr["theta"])
     # heading at every step after 0; ranges where not saturated
     assert np.isfinite(pset_log.readings["heading"][1:]).all()
     assert np.isnan(pset_log.readings["heading"][0]).all()

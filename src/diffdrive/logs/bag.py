@@ -14,7 +14,7 @@ The mapping (a TOML file, or the ``diffdrive.toml`` that ``record`` puts in the 
     heading = "/imu/heading"    # sensor_msgs/Imu orientation (yaw)
     pose = "/pose_fix"          # geometry_msgs/PoseStamped (x, y, yaw)
     ranges = "/scan"            # sensor_msgs/LaserScan, or a list of sensor_msgs/Range topics
-    truth = "/ground_truth"     # geometry_msgs/PoseStamped
+    truth = "/ground_truth"     # nav_msgs/Odometry (pose, twist), or geometry_msgs/PoseStamped
     [bag.beams]
     ranges = [0, 1]             # the LaserScan indices of the model's beams, in order
 
@@ -42,7 +42,9 @@ DEFAULT_TOPICS = {"inputs": "/wheel_command", "encoders": "/odom",
 MSGTYPE = {"inputs": "sensor_msgs/msg/JointState", "encoders": "nav_msgs/msg/Odometry",
            "wheel_rates": "sensor_msgs/msg/JointState", "gyro": "sensor_msgs/msg/Imu",
            "heading": "sensor_msgs/msg/Imu", "pose": "geometry_msgs/msg/PoseStamped",
-           "ranges": "sensor_msgs/msg/LaserScan", "truth": "geometry_msgs/msg/PoseStamped"}
+           "ranges": "sensor_msgs/msg/LaserScan", "truth": "nav_msgs/msg/Odometry"}
+#: other message types a kind may come in (a truth of the pose only: v, ω blank)
+ALSO_READ = {"truth": ("geometry_msgs/msg/PoseStamped",)}
 RANGE_MSG = "sensor_msgs/msg/Range"
 
 
@@ -55,9 +57,52 @@ def _typestore() -> Any:
     return get_typestore(Stores.ROS2_HUMBLE)
 
 
+def _yaw(x: float, y: float, z: float, w: float) -> float:
+    """Yaw of a quaternion (x, y, z, w) (ZYX Euler angles), in [−π, π]."""
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
 def yaw(q: Any) -> float:
-    """Yaw of a quaternion (x, y, z, w) (ZYX Euler angles)."""
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+    """Yaw of a quaternion message (its x, y, z, w)."""
+    return _yaw(q.x, q.y, q.z, q.w)
+
+
+#: the (z, w) ulp steps angle_quat tries, nearest first (found within them: 99 % of angles)
+_NUDGES = sorted(((i, j) for i in range(-3, 4) for j in range(-3, 4)),
+                 key=lambda p: (abs(p[0]) + abs(p[1]), p))
+
+
+def _step(v: float, n: int) -> float:
+    for _ in range(abs(n)):
+        v = math.nextafter(v, math.copysign(math.inf, n))
+    return v
+
+
+def angle_quat(a: float) -> tuple[float, float]:
+    """(z, w) of the yaw-only quaternion the bag writer sends for the angle ``a`` [rad]:
+    (sin a/2, cos a/2) moved by a few ulps so that :func:`yaw` gives back exactly ``a`` where
+    such a neighbour exists (yaw ∘ the plain (sin, cos) is off by an ulp for a third of the
+    angles, and does not settle when repeated); else the plain (sin a/2, cos a/2)."""
+    z0, w0 = math.sin(a / 2), math.cos(a / 2)
+    for i, j in _NUDGES:
+        z, w = _step(z0, i), _step(w0, j)
+        if _yaw(0.0, 0.0, z, w) == a:
+            return z, w
+    return z0, w0
+
+
+def ros_angle(a: float) -> float:
+    """The angle a bag carries for ``a``: ``yaw(angle_quat(·))`` repeated to its fixed point,
+    so a second rounding and every later bag round trip leave it unchanged. ``a`` wrapped to
+    [−π, π], moved by at most a few ulps (in practice at most 1); a blank (NaN) stays blank."""
+    if not math.isfinite(a):
+        return math.nan
+    for _ in range(16):
+        b = _yaw(0.0, 0.0, *angle_quat(a))
+        if b == a:
+            return a
+        a = b
+    raise AssertionError(f"angle {a!r}: no bag-exact neighbour found")  # pragma: no cover
 
 
 def read_mapping(path: str | Path, source: str) -> dict[str, Any]:
@@ -108,10 +153,11 @@ def read_bag(path: str | Path, mapping: str | Path | None = None) -> Log:
                 if n not in by_topic:
                     raise LogError(f"{src}: topic {n!r} (bag.topics.{kind}): not in the bag; "
                                    f"it has {', '.join(sorted(by_topic)) or 'no topics'}")
-                exp = RANGE_MSG if isinstance(t, list) else MSGTYPE[kind]
-                if by_topic[n].msgtype != exp:
+                exp = (RANGE_MSG,) if isinstance(t, list) else (MSGTYPE[kind],
+                                                                 *ALSO_READ.get(kind, ()))
+                if by_topic[n].msgtype not in exp:
                     raise LogError(f"{src}: topic {n!r}: type {by_topic[n].msgtype}, expected "
-                                   f"{exp}")
+                                   f"{' or '.join(exp)}")
             wanted[kind] = names
         rows: dict[str, dict[int, list[float]]] = {k: {} for k in topics}
         stamps: list[tuple[str, float, list[float], int]] = []
@@ -155,8 +201,7 @@ def read_bag(path: str | Path, mapping: str | Path | None = None) -> Log:
             readings[kind] = table(kind, m)
     truth = None
     if "truth" in topics:
-        truth = np.full((T1, 5), np.nan)
-        truth[:, :3] = table("truth", 3)
+        truth = table("truth", 5)
     log = Log(mode, dt, np.arange(T1, dtype=np.float64) * dt, inputs, readings, truth, src)
     validate(log)
     return log
@@ -180,8 +225,11 @@ def _values(kind: str, msg: Any, mode: str, beams: list[int], src: str) -> list[
     if kind == "heading":
         return [yaw(msg.orientation)]
     if kind in ("pose", "truth"):
-        p = msg.pose
-        return [float(p.position.x), float(p.position.y), yaw(p.orientation)]
+        p = msg.pose.pose if hasattr(msg, "twist") else msg.pose  # Odometry or PoseStamped
+        xyt = [float(p.position.x), float(p.position.y), yaw(p.orientation)]
+        if hasattr(msg, "twist"):  # a truth's v, ω
+            xyt += [float(msg.twist.twist.linear.x), float(msg.twist.twist.angular.z)]
+        return xyt
     if hasattr(msg, "ranges"):  # LaserScan: the chosen beams
         r = np.asarray(msg.ranges, dtype=np.float64)
         if any(b >= r.size for b in beams):
@@ -189,6 +237,48 @@ def _values(kind: str, msg: Any, mode: str, beams: list[int], src: str) -> list[
                            f"bag.beams.ranges = {beams}")
         return [float(r[b]) for b in beams]
     return [float(msg.range)]
+
+
+def _series(log: Log) -> dict[str, np.ndarray]:
+    """Each topic's values, (T+1, m): the inputs, every sensor, the truth."""
+    series: dict[str, np.ndarray] = {"inputs": log.inputs, **log.readings}
+    if log.truth is not None:
+        series["truth"] = log.truth
+    return series
+
+
+def _sent(kind: str, a: np.ndarray) -> np.ndarray:
+    """(T+1,) bool: the rows of ``kind`` that go into the bag as a message: every value
+    finite (a truth: the pose; its v, ω may be blank)."""
+    return np.isfinite(a[:, :3] if kind == "truth" else a).all(axis=1)
+
+
+def ros_representable(log: Log) -> Log:
+    """``log`` as a ROS 2 bag carries it, so that ``read_bag(write_bag(·))`` gives it back bit
+    for bit, and the CSV, Parquet and bag of one recorded run are the same log.
+
+    The ranges as float32 (sensor_msgs/LaserScan, Range: a relative change ≤ 6e-8); every
+    angle (heading, pose θ, truth θ) by :func:`ros_angle` (the quaternion's yaw: wrapped to
+    [−π, π], at most a few ulps, in practice ≤ 1); t = k·dt (the bag's rows are its stamps
+    over dt); a row the writer does not send (a value blank) blank. All far below any
+    sensor's σ. Idempotent: rounding twice is rounding once.
+    """
+    angles = np.vectorize(ros_angle, otypes=[np.float64])
+    s = {}
+    for kind, a in _series(log).items():
+        a = np.array(a, dtype=np.float64)
+        a[~_sent(kind, a)] = np.nan
+        if kind == "ranges":
+            a = a.astype(np.float32).astype(np.float64)
+        j = {"heading": 0, "pose": 2, "truth": 2}.get(kind)
+        if j is not None and a.shape[0]:
+            a[:, j] = angles(a[:, j])
+        s[kind] = a
+    T1 = log.t.size
+    truth = s.pop("truth", None)
+    inputs = s.pop("inputs")
+    return Log(log.mode, log.dt, np.arange(T1, dtype=np.float64) * log.dt, inputs, s, truth,
+               log.source)
 
 
 def write_bag(log: Log, path: str | Path) -> Path:
@@ -209,7 +299,8 @@ def write_bag(log: Log, path: str | Path) -> Path:
         return Header(stamp=Time(sec=ns // 10**9, nanosec=ns % 10**9), frame_id="odom")
 
     def quat(th: float) -> Any:
-        return Q(x=0.0, y=0.0, z=math.sin(th / 2), w=math.cos(th / 2))
+        z, w = angle_quat(float(th))
+        return Q(x=0.0, y=0.0, z=z, w=w)
 
     def pose(v: Any) -> Any:
         return Pose(position=Pt(x=float(v[0]), y=float(v[1]), z=0.0), orientation=quat(v[2]))
@@ -233,12 +324,13 @@ def write_bag(log: Log, path: str | Path) -> Path:
             if log.mode == "kinematic":
                 return joint(t, v, "velocity")
             return joint(t, [v[1], v[0]], "effort")  # (τ_R, τ_L) → [left, right]
-        if kind == "encoders":
-            tw = T["geometry_msgs/msg/Twist"](linear=V3(x=float(v[0]), y=0.0, z=0.0),
-                                              angular=V3(x=0.0, y=0.0, z=float(v[1])))
+        if kind in ("encoders", "truth"):  # encoders: the twist; truth: pose and twist
+            pv = (v[:3], v[3:]) if kind == "truth" else ([0, 0, 0], v)
+            tw = T["geometry_msgs/msg/Twist"](linear=V3(x=float(pv[1][0]), y=0.0, z=0.0),
+                                              angular=V3(x=0.0, y=0.0, z=float(pv[1][1])))
             return T["nav_msgs/msg/Odometry"](
                 header=hdr(t), child_frame_id="base_link",
-                pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose([0, 0, 0]),
+                pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose(pv[0]),
                                                                 covariance=z36),
                 twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=tw, covariance=z36))
         if kind == "wheel_rates":
@@ -247,23 +339,22 @@ def write_bag(log: Log, path: str | Path) -> Path:
             return imu(t, w=v[0])
         if kind == "heading":
             return imu(t, th=v[0])
-        if kind in ("pose", "truth"):
+        if kind == "pose":
             return T["geometry_msgs/msg/PoseStamped"](header=hdr(t), pose=pose(v))
         return T["sensor_msgs/msg/LaserScan"](
             header=hdr(t), angle_min=0.0, angle_max=0.0, angle_increment=0.0,
             time_increment=0.0, scan_time=0.0, range_min=0.0, range_max=float("inf"),
             ranges=np.asarray(v, dtype=np.float32), intensities=np.zeros(0, np.float32))
 
-    series: dict[str, np.ndarray] = {"inputs": log.inputs, **log.readings}
-    if log.truth is not None:
-        series["truth"] = log.truth[:, :3]
+    series = _series(log)
     with Writer(path, version=9) as w:
         conns = {k: w.add_connection(DEFAULT_TOPICS[k], MSGTYPE[k], typestore=ts)
                  for k in series}
+        sent = {k: _sent(k, a) for k, a in series.items()}
         for k in range(log.t.size):
             t = float(log.t[k] - log.t[0])
             for kind, a in series.items():
-                if np.isfinite(a[k]).all():
+                if sent[kind][k]:
                     msg = make(kind, t, a[k])
                     w.write(conns[kind], int(round(t * 1e9)),
                             ts.serialize_cdr(msg, MSGTYPE[kind]))

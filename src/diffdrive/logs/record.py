@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from diffdrive.logs.bag import ros_representable
 from diffdrive.logs.format import SENSOR_COLUMNS, Log
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sensors.kernels import SENSOR_KINDS
@@ -13,9 +14,17 @@ from diffdrive.sim import loop
 from diffdrive.sim.engine import Batch
 
 
-def record_log(scenario: Scenario, seed: int | None = None) -> Log:
+def record_log(scenario: Scenario, seed: int | None = None, ros: bool = True) -> Log:
     """Run ``scenario`` (one member, its seed or ``seed``) and log its inputs, every sensor's
-    readings and the truth. Estimation must be enabled (the sensors are only read then)."""
+    readings and the truth. Estimation must be enabled (the sensors are only read then).
+
+    With ``ros`` (the default, and what ``diffdrive record`` writes in every format) the
+    values are those a ROS 2 bag carries (:func:`~diffdrive.logs.bag.ros_representable`):
+    ranges through float32 (≤ 6e-8 relative), angles through the bag's quaternion (wrapped
+    to [−π, π], ≤ 1 ulp), far below any sensor's σ, so the CSV, Parquet and bag of one run
+    are the same log and give identical estimates. ``ros=False``: the loop's float64 values
+    as they are (truth θ unwrapped).
+    """
     s = scenario
     if not s.estimation.enabled:
         raise ValueError(f"{s.name}: estimation.enabled = false: the loop reads no sensors; "
@@ -54,5 +63,6 @@ def record_log(scenario: Scenario, seed: int | None = None) -> Log:
         k0 += size
     n = last + 1
     assert set(SENSOR_COLUMNS) | {"ranges"} >= set(readings)
-    return Log("kinematic" if kin else "dynamic", float(s.dt), t[:n], inputs[:n],
-               {k: z[:n] for k, z in readings.items()}, truth[:n], f"record:{s.name}")
+    log = Log("kinematic" if kin else "dynamic", float(s.dt), t[:n], inputs[:n],
+              {k: z[:n] for k, z in readings.items()}, truth[:n], f"record:{s.name}")
+    return ros_representable(log) if ros else log
