@@ -19,9 +19,10 @@ The mapping (a TOML file, or the ``diffdrive.toml`` that ``record`` puts in the 
     ranges = [0, 1]             # the LaserScan indices of the model's beams, in order
 
 Times are the messages' header stamps relative to the first input's. Floats of
-sensor_msgs/LaserScan and Range are float32 in ROS, and angles travel as quaternions, so a
-bag round trip is exact for positions, velocities and torques and to float32 / 1 ulp for
-ranges and angles.
+sensor_msgs/LaserScan and Range are float32 in ROS, and angles travel as quaternions: a bag
+round trip is exact for positions, velocities and torques, and for ranges and angles it is
+:func:`ros_representable`, which ``record`` applies already, so that a recorded log's bag
+round trip is exact (docs/logs.md).
 """
 
 from __future__ import annotations
@@ -67,7 +68,7 @@ def yaw(q: Any) -> float:
     return _yaw(q.x, q.y, q.z, q.w)
 
 
-#: the (z, w) ulp steps angle_quat tries, nearest first (found within them: 99 % of angles)
+#: the (z, w) ulp steps angle_quat tries, nearest first (found within them: 98 % of angles)
 _NUDGES = sorted(((i, j) for i in range(-3, 4) for j in range(-3, 4)),
                  key=lambda p: (abs(p[0]) + abs(p[1]), p))
 
@@ -81,7 +82,7 @@ def _step(v: float, n: int) -> float:
 def angle_quat(a: float) -> tuple[float, float]:
     """(z, w) of the yaw-only quaternion the bag writer sends for the angle ``a`` [rad]:
     (sin a/2, cos a/2) moved by a few ulps so that :func:`yaw` gives back exactly ``a`` where
-    such a neighbour exists (yaw ∘ the plain (sin, cos) is off by an ulp for a third of the
+    such a neighbour exists (yaw ∘ the plain (sin, cos) is off by an ulp for a fifth of the
     angles, and does not settle when repeated); else the plain (sin a/2, cos a/2)."""
     z0, w0 = math.sin(a / 2), math.cos(a / 2)
     for i, j in _NUDGES:
