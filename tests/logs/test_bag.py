@@ -84,6 +84,42 @@ def test_bag_round_trip_is_the_rounding(tmp_path: Path) -> None:
     assert_same_log(read_bag(write_bag(once, tmp_path / "b")), once)
 
 
+def test_a_pose_only_truth_is_read(tmp_path: Path) -> None:
+    """A bag whose truth is geometry_msgs/PoseStamped (an earlier record's, or a robot's):
+    the pose, with truth.v and truth.omega blank."""
+    from rosbags.rosbag2 import Writer
+
+    from diffdrive.logs.bag import _typestore
+
+    ts = _typestore()
+    T = ts.types
+    z, w = angle_quat(0.5)
+    with Writer(tmp_path / "b", version=9) as wr:
+        ci = wr.add_connection("/cmd", "sensor_msgs/msg/JointState", typestore=ts)
+        ct = wr.add_connection("/gt", "geometry_msgs/msg/PoseStamped", typestore=ts)
+        for k in range(3):
+            ns = k * 100_000_000
+            hdr = T["std_msgs/msg/Header"](
+                stamp=T["builtin_interfaces/msg/Time"](sec=0, nanosec=ns), frame_id="odom")
+            js = T["sensor_msgs/msg/JointState"](
+                header=hdr, name=["l", "r"], position=np.zeros(0),
+                velocity=np.array([1.0, 2.0 + k]), effort=np.zeros(0))
+            wr.write(ci, ns, ts.serialize_cdr(js, "sensor_msgs/msg/JointState"))
+            pose = T["geometry_msgs/msg/Pose"](
+                position=T["geometry_msgs/msg/Point"](x=0.25 * k, y=-1.0, z=0.0),
+                orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=z, w=w))
+            ps = T["geometry_msgs/msg/PoseStamped"](header=hdr, pose=pose)
+            wr.write(ct, ns, ts.serialize_cdr(ps, "geometry_msgs/msg/PoseStamped"))
+    mapping = tmp_path / "m.toml"
+    mapping.write_text('[bag]\nmode = "kinematic"\ndt = 0.1\n[bag.topics]\ninputs = "/cmd"\n'
+                       'truth = "/gt"\n')
+    log = read_bag(tmp_path / "b", mapping)
+    np.testing.assert_array_equal(log.inputs, [[1.0, 2.0], [1.0, 3.0], [1.0, 4.0]])
+    np.testing.assert_array_equal(log.truth[:, :3], [[0.0, -1.0, 0.5], [0.25, -1.0, 0.5],
+                                                     [0.5, -1.0, 0.5]])
+    assert np.isnan(log.truth[:, 3:]).all()
+
+
 def test_missing_topic_one_line_exit_2(tmp_path: Path,
                                        capsys: pytest.CaptureFixture[str]) -> None:
     bag = tmp_path / "bag"

@@ -81,6 +81,15 @@ def _rewrite(good: Path, dst: Path, meta: dict[bytes, bytes | None] | None = Non
     return dst
 
 
+def _retype(good: Path, dst: Path, name: str) -> Path:
+    """A copy of ``good`` with column ``name`` as strings."""
+    t = pq.read_table(good)
+    i = t.column_names.index(name)
+    t = t.set_column(i, name, t.column(name).cast(pa.string()))
+    pq.write_table(t, dst)
+    return dst
+
+
 def test_bad_parquet_logs_one_line_exit_2(csv_log: Path, tmp_path: Path,
                                           capsys: pytest.CaptureFixture[str]) -> None:
     good = write(read_csv(csv_log), tmp_path / "good.parquet")
@@ -105,6 +114,8 @@ def test_bad_parquet_logs_one_line_exit_2(csv_log: Path, tmp_path: Path,
          "column 'compass.theta': unknown column", "docs/logs.md"),
         (_rewrite(good, tmp_path / "mode.parquet", {b"diffdrive.mode": b"hover"}),
          "key 'diffdrive.mode': mode='hover'", "expected kinematic or dynamic"),
+        (_retype(good, tmp_path / "str.parquet", "ranges.0"),
+         "column 'ranges.0': type string", "expected float64"),
         (not_parquet, "not a Parquet file", "expected a version-1 Parquet log"),
         (tmp_path / "absent.parquet", "cannot read the log", "No such file"),
     ]

@@ -74,6 +74,7 @@ _NUDGES = sorted(((i, j) for i in range(-3, 4) for j in range(-3, 4)),
 
 
 def _step(v: float, n: int) -> float:
+    """``v`` moved by n ulps (up for n > 0)."""
     for _ in range(abs(n)):
         v = math.nextafter(v, math.copysign(math.inf, n))
     return v
