@@ -6,7 +6,7 @@ how many 95 % intervals cover the truth, and the fitted filter's ensemble-averag
 step on ten fresh logs against its 95 % band.
 
     python benchmarks/fit_recovery.py [--logs 10] [--params a,b,...] [--set key=value ...]
-        [--intervals profile|curvature] [--method lbfgs|newton]
+        [--intervals profile|curvature] [--method newton|lbfgs]
 
 With no --set, the preset's own noise (motor 5 % of 130 rpm, slip 5 %, heading 0.1°, ranges
 3 %); ``--identifiable`` records with the noise of tests/logs/test_recovery.py instead.
@@ -32,7 +32,7 @@ def main() -> None:
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--identifiable", action="store_true")
     ap.add_argument("--intervals", default="profile")
-    ap.add_argument("--method", default="lbfgs")
+    ap.add_argument("--method", default="newton")
     a = ap.parse_args()
     over = (list(IDENTIFIABLE_PSET) if a.identifiable else []) + a.overrides
     s = load_scenario("pset-trial-5", over)

@@ -85,7 +85,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=10_000)
     ap.add_argument("--fit", action="store_true", help="also time the 4-parameter fit")
     ap.add_argument("--filterpy", type=int, default=2, help="FilterPy candidates to time")
-    ap.add_argument("--method", default="lbfgs", choices=("lbfgs", "newton"))
+    ap.add_argument("--method", default="newton", choices=("newton", "lbfgs"))
     a = ap.parse_args()
     s = load_scenario("paper-straight-ukf", [f"duration={a.steps * 0.01}"])
     log = record_log(s)

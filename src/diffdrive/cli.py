@@ -211,9 +211,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="two fitted parameters whose likelihood surface to draw (default the "
                         "first two)")
     p.add_argument("--grid", type=int, default=15, help="surface grid size per axis")
-    p.add_argument("--method", choices=("lbfgs", "newton"), default="lbfgs",
-                   help="lbfgs (scipy's L-BFGS-B, default) or newton (one Hessian batch per "
-                        "iteration: fewer passes over long logs)")
+    p.add_argument("--method", choices=("newton", "lbfgs"), default="newton",
+                   help="newton (default: one Hessian batch per iteration, few passes over "
+                        "the log; L-BFGS-B takes over where it stalls) or lbfgs (scipy's "
+                        "L-BFGS-B alone)")
     p.add_argument("--intervals", choices=("profile", "curvature"), default="profile",
                    help="95 %% intervals from the likelihood ratio (profile, default; a side "
                         "the logs do not bound stays open) or from the curvature at the optimum")

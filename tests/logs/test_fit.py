@@ -154,7 +154,7 @@ def test_profile_interval_is_the_likelihood_ratio_one_in_closed_form() -> None:
     c = chi2.ppf(0.95, 1) / 2
     drop = lambda r: 0.5 * n * (np.log(r) + 1 / r - 1) - c  # noqa: E731
     lo, hi = np.sqrt(s2 * brentq(drop, 1e-3, 1.0)), np.sqrt(s2 * brentq(drop, 1.0, 1e3))
-    np.testing.assert_allclose(f.value, [0.3], rtol=1e-5)
+    np.testing.assert_allclose(f.value, [0.3], rtol=1e-3)  # Newton stops within 0.005 sd
     np.testing.assert_allclose([f.lower[0], f.upper[0]], [lo, hi], rtol=5e-4)
     g = fit_core(_iid_loglik(n, S), ["s"], np.array([3.0]), intervals="curvature")
     # the LR interval is longer on the high side, in log σ; the curvature's is symmetric
@@ -182,3 +182,23 @@ def test_a_side_the_data_do_not_bound_stays_open() -> None:
     f = fit_core(_iid_loglik(n, n * 1.05, a), ["s"], np.array([0.5]))
     assert f.extra["interval_open"] == ["low"]
     assert f.lower[0] < 1e-3 * f.value[0] and f.upper[0] > f.value[0]
+
+
+def test_fit_recovers_the_initial_covariance_from_logs_jointly(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Twelve short logs, each starting from its own draw of the initial pose (σ 0.05 m and
+    0.05 rad about the nominal one): the initial σ's fitted jointly from 3× off land within
+    30 % with intervals covering; the fitted scenario's P0 is the fitted one (not floored)."""
+    from diffdrive.logs.fit import fit_noise, fitted_overrides
+    from diffdrive.logs.record import record_log
+    from diffdrive.scenario import load_scenario
+
+    s = load_scenario("pset-trial-5", ["robot.initial_pose_std=[0.05, 0.05, 0.05]",
+                                       "duration=3.0"])
+    logs = [record_log(s, 300 + i) for i in range(12)]
+    names = ["robot.initial_pose_std.xy", "robot.initial_pose_std.theta"]
+    f = fit_noise(logs, s, names, dict.fromkeys(names, 0.15))
+    assert np.all(np.abs(f.value / 0.05 - 1) < 0.3), f.table()
+    assert np.all((f.lower <= 0.05) & (0.05 <= f.upper)), f.table()
+    over = fitted_overrides(f, s)
+    assert over["robot.initial_pose_std"] == [f.value[0], f.value[0], f.value[1]]
+    assert over["estimation.initial_variance_floor"] <= min(f.value) ** 2

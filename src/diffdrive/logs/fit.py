@@ -1,12 +1,13 @@
 """`diffdrive fit`: noise parameters by maximum likelihood of the filter's innovations.
 
 The parameters are fitted in log space (θ = log σ, so they stay positive and a 10× error is a
-step of 2.3). Candidates run as the members of one offline filter. The default optimiser is
-scipy's L-BFGS-B, each gradient one batch of θ and its 2p central-difference neighbours (step
-h). ``method="newton"``: each iteration is one batch of θ's Hessian stencil (1 + 2p + 2p(p−1)
-members), which gives the log-likelihood, its gradient and its Hessian together; a pass over
-the log costs little more for 33 members than for 9, so its few iterations beat L-BFGS-B's many
-gradient batches on long logs. The approximate covariance of θ̂ is (−∇²ℓ)⁻¹ at the optimum (the
+step of 2.3). Candidates run as the members of one offline filter. The default optimiser is a
+saddle-free Newton ascent: each iteration is one batch of θ's Hessian stencil (1 + 2p +
+2p(p−1) members), which gives the log-likelihood, its gradient and its Hessian together; a
+pass over the log costs little more for 33 members than for 9, so its few iterations beat
+L-BFGS-B's many gradient batches (θ and its 2p central-difference neighbours, step h) on long
+logs. Where Newton stops away from a maximum, scipy's L-BFGS-B goes on from there
+(``method="lbfgs"`` runs it alone). The approximate covariance of θ̂ is (−∇²ℓ)⁻¹ at the optimum (the
 observed information, Pawitan 2001 §9.3). The 95 % intervals are likelihood-ratio ones by
 default (:func:`profile_intervals`: the likelihood itself along each parameter, so a side the
 logs do not bound stays open), or exp(θ̂ ± 1.96 sd) from the curvature; both are reported on σ.
@@ -150,15 +151,16 @@ def _lbfgs(loglik: LogLik, th0: Array, h: float, bounds: tuple[float, float], ma
 
 
 def fit_core(loglik: LogLik, names: Sequence[str], start: Array, *, h: float = 1e-3,
-             tol: float = 1e-7, maxiter: int = 60, method: str = "lbfgs",
+             tol: float = 1e-7, maxiter: int = 60, method: str = "newton",
              bounds: tuple[float, float] = (-25.0, 5.0),
              intervals: str = "profile") -> FitResult:
     """Maximise ``loglik`` over θ = log σ from ``start`` (σ values, (p,)).
 
-    ``method="lbfgs"`` (default): scipy's L-BFGS-B with a 2p + 1 batch per gradient, then one
-    Hessian batch; ``"newton"``: one batch of 1 + 2p + 2p(p−1) candidates per iteration
-    (:func:`_newton`), fewer passes over the log (faster on long logs), but where a direction
-    is not identified it stops earlier, at a flatter point, and its intervals are wider.
+    ``method="newton"`` (default): one batch of 1 + 2p + 2p(p−1) candidates per iteration
+    (:func:`_newton`), few passes over the log; where it stops away from a maximum (not
+    negative definite there, or a Newton decrement above 1e-3), L-BFGS-B goes on from its
+    best point. ``"lbfgs"``: scipy's L-BFGS-B alone, a 2p + 1 batch per gradient (many more
+    passes), then one Hessian batch.
     ``intervals``: "profile" (default: :func:`profile_intervals`, one more batch, its hull
     with the curvature's) or "curvature" (θ̂ ± 1.96 sd from the observed information)."""
     th0 = np.log(np.asarray(start, dtype=np.float64))
@@ -206,10 +208,10 @@ def fit_core(loglik: LogLik, names: Sequence[str], start: Array, *, h: float = 1
                      np.asarray(start, float), count[0], ok, msg, extra)
 
 
-#: the profile grid along each half-ray, in units of the curvature's sd (denser near the
-#: optimum, where a quadratic likelihood crosses at 1.96), capped at MAX_LOG_STEP
-PROFILE_GRID = np.array([0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.25, 2.5, 3.0, 3.5, 4.0,
-                         5.0, 7.0, 10.0, 15.0, 25.0])
+#: the profile grid along each half-ray, in units of the curvature's sd (denser near 1.96,
+#: where a quadratic likelihood crosses; the signed root interpolates between), capped at
+#: MAX_LOG_STEP
+PROFILE_GRID = np.array([0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 6.0, 10.0, 25.0])
 MAX_LOG_STEP = 9.0  # a factor e⁹ ≈ 8100 from the estimate: "not determined" beyond it
 
 
