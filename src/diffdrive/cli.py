@@ -747,7 +747,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     import numpy as np
 
     from diffdrive.logs.estimate import estimate_log, write_estimate
-    from diffdrive.logs.fit import fit_noise, fitted_overrides, log_likelihood
+    from diffdrive.logs.fit import fit_noise, fitted_overrides, log_likelihood, written_values
     from diffdrive.logs.offline import NOISE_PARAMS, scenario_noise
     from diffdrive.logs.toml_out import to_toml
     from diffdrive.sim.output import atomic_output, write_json
@@ -769,8 +769,17 @@ def cmd_fit(args: argparse.Namespace) -> int:
     fitted = load_scenario(args.model, args.overrides + [
         f"{k}={json.dumps(v)}" for k, v in over.items()])
     after_est = [estimate_log(lg, fitted) for lg in logs]
+    sides = {"low": "below", "high": "above", "both": "on either side"}
+    warnings = [f"{n} is not bounded {sides[o]} by these logs (95 % CI {lo:.3g} … {hi:.3g}): "
+                "its value is where the optimiser stopped, not a measurement"
+                + (f"; fitted.toml takes the interval's upper end, {hi:.3g}"
+                   if o in ("low", "both") else "")
+                + "; leave it out of --params, or fit more logs that excite it"
+                for n, o, lo, hi in zip(names, fit.extra.get("interval_open", [""] * len(names)),
+                                        fit.lower, fit.upper, strict=True) if o]
     doc: dict[str, Any] = {"params": fit.table(), "log_likelihood": fit.loglik, "evaluations":
-           fit.evaluations, "optimizer": fit.message, **fit.extra,
+           fit.evaluations, "optimizer": fit.message, **fit.extra, "warnings": warnings,
+           "fitted_toml_values": dict(zip(names, written_values(fit).tolist(), strict=True)),
            "logs": [str(p) for p in args.logs],
            "before": before, "after": [e.summary for e in after_est]}
     with atomic_output(out, overwrite=args.overwrite) as tmp:
@@ -797,12 +806,11 @@ def cmd_fit(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"out": str(out), **doc}, indent=2, default=str))
         return 0
-    opened = fit.extra.get("interval_open", [""] * len(names))
-    for (n, v), o in zip(fit.table().items(), opened, strict=True):
-        side = {"low": "below", "high": "above", "both": "on either side"}.get(o, "")
-        note = f"; not bounded {side} by these logs" if o else ""
+    for n, v in fit.table().items():
         print(f"{n}: {v['value']:.6g} (95 % CI {v['ci95_low']:.6g} … {v['ci95_high']:.6g}; "
-              f"start {v['start']:.6g}{note})")
+              f"start {v['start']:.6g})")
+    for w in warnings:
+        print(f"warning: {w}")
     print(f"log-likelihood {fit.loglik:.2f} after {fit.evaluations} filter evaluations")
     for i, (b, a) in enumerate(zip(before, doc["after"], strict=True)):
         nis = ", ".join(f"{k} {b['nis'][k]['mean']:.2f} → {a['nis'][k]['mean']:.2f}"

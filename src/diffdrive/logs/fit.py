@@ -191,14 +191,21 @@ def fit_core(loglik: LogLik, names: Sequence[str], start: Array, *, h: float = 1
     sd = np.minimum(np.sqrt(np.clip(np.diag(cov), 0.0, None)), 50.0)
     extra: dict[str, Any] = {"hessian_negative_definite": definite, "intervals": intervals}
     if intervals == "profile":
-        lo, hi, open_ends, n = profile_intervals(loglik, th, float(L[0]), cov, bounds)
+        # where −H is not positive definite its quadratic guides the ridge poorly: add the
+        # slices, and keep no curvature interval
+        lo, hi, open_ends, n = profile_intervals(loglik, th, float(L[0]), cov, bounds,
+                                                 slices=not definite)
         count[0] += n
         extra["interval_open"] = open_ends
-        if p > 1:
+        if p > 1 and definite:
             # the ridge's ends are inside the LR interval (a lower bound on the profile above
             # the cut is a profile above it); where the ridge falls faster than the
-            # quadratic, which the profile itself need not, the curvature's end is kept
-            lo, hi = np.minimum(lo, th - Z95 * sd), np.maximum(hi, th + Z95 * sd)
+            # quadratic, which the profile itself need not, the curvature's end is kept (not
+            # on an open side, where the ridge already reached the bound)
+            low_open = np.array([o in ("low", "both") for o in open_ends])
+            high_open = np.array([o in ("high", "both") for o in open_ends])
+            lo = np.where(low_open, lo, np.minimum(lo, th - Z95 * sd))
+            hi = np.where(high_open, hi, np.maximum(hi, th + Z95 * sd))
     elif intervals == "curvature":
         lo, hi = th - Z95 * sd, th + Z95 * sd
     else:
@@ -210,13 +217,15 @@ def fit_core(loglik: LogLik, names: Sequence[str], start: Array, *, h: float = 1
 
 #: the profile grid along each half-ray, in units of the curvature's sd (denser near 1.96,
 #: where a quadratic likelihood crosses; the signed root interpolates between), capped at
-#: MAX_LOG_STEP
+#: the parameter's bound
 PROFILE_GRID = np.array([0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 6.0, 10.0, 25.0])
-MAX_LOG_STEP = 9.0  # a factor e⁹ ≈ 8100 from the estimate: "not determined" beyond it
+#: and steps in log σ whatever the curvature says (a floored, huge sd, or a tiny one)
+PROFILE_STEPS = np.array([1.0, 3.0, 9.0, 27.0])
 
 
 def profile_intervals(loglik: LogLik, th: Array, L0: float, cov: Array,
-                      bounds: tuple[float, float]) -> tuple[Array, Array, list[str], int]:
+                      bounds: tuple[float, float], slices: bool = False,
+                      ) -> tuple[Array, Array, list[str], int]:
     """95 % likelihood-ratio intervals, {θ_j : ℓ_p(θ_j) ≥ ℓ̂ − χ²₁(0.95)/2} (Pawitan 2001
     §3.4, §9.6), the profile ℓ_p taken along the path on which the other parameters follow
     their conditional optimum under the quadratic approximation at θ̂: θ̂ + t Σ_{·j}/Σ_jj. On a
@@ -226,9 +235,11 @@ def profile_intervals(loglik: LogLik, th: Array, L0: float, cov: Array,
     parameter stays open, where the curvature would give a symmetric, too narrow interval.
     (With p > 1, :func:`fit_core` reports the hull of this interval and the curvature's:
     where the ridge falls faster than the quadratic, the true profile need not.)
-    All 2p half-rays are one batch. Returns the lower and upper ends (log space), for each
-    parameter "" / "low" / "high" / "both" (the ends where ℓ did not fall far enough before
-    the bounds or MAX_LOG_STEP), and the candidates evaluated.
+    ``slices``: also the slice through θ̂ with the others held (another lower bound on the
+    profile, better where the quadratic approximation is poor), taking the larger of the two
+    at each point. All 2p half-rays are one batch. Returns the lower and upper ends (log
+    space), for each parameter "" / "low" / "high" / "both" (the ends where ℓ did not fall
+    far enough before the bounds), and the candidates evaluated.
 
     th (p,), cov (p, p)."""
     p = th.size
@@ -239,21 +250,23 @@ def profile_intervals(loglik: LogLik, th: Array, L0: float, cov: Array,
         d = cov[:, j] / cov[j, j]
         sd = math.sqrt(cov[j, j])
         for s in (-1.0, 1.0):
-            # the largest t keeping every coordinate inside the bounds
-            with np.errstate(divide="ignore"):
-                room = np.where(s * d > 0, (bounds[1] - th) / (s * d),
-                                np.where(s * d < 0, (bounds[0] - th) / (s * d), np.inf))
-            tmax = min(float(np.min(room)), MAX_LOG_STEP)
-            t = np.unique(np.minimum(PROFILE_GRID * sd, tmax))
+            # out to θ_j's own bound; another parameter reaching its bound stays there
+            room = bounds[1] - th[j] if s > 0 else th[j] - bounds[0]
+            t = np.unique(np.minimum(np.r_[PROFILE_GRID * sd, PROFILE_STEPS], room))
             t = t[t > 0]
             rays.append((j, s, d, t))
-            ts.append(th[None] + s * t[:, None] * d[None])
+            for path in (d, np.eye(p)[j])[:1 + slices]:
+                ts.append(np.clip(th[None] + s * t[:, None] * path[None], *bounds))
     Lr = loglik(np.vstack(ts)) if ts else np.zeros(0)
+    Lr = np.where(np.isfinite(Lr), Lr, -np.inf)
     at = 0
     open_ends: list[str] = [""] * p
     for j, s, _d, t in rays:
-        f = np.where(np.isfinite(Lr[at:at + t.size]), Lr[at:at + t.size], -np.inf)
+        f = Lr[at:at + t.size]
         at += t.size
+        if slices:  # both are lower bounds on the profile: the larger is the tighter
+            f = np.maximum(f, Lr[at:at + t.size])
+            at += t.size
         below = np.flatnonzero(f < L0 - drop)
         if below.size:
             # the first grid point below the cut: interpolate the signed root of the
@@ -300,13 +313,23 @@ def fit_noise(logs: Log | Sequence[Log], model: Scenario, params: Sequence[str],
                     **options)
 
 
+def written_values(fit: FitResult) -> Array:
+    """The σ's a fitted scenario takes: the estimates, except where the logs do not bound a
+    parameter from below (its ML value is where the optimiser stopped, often near 0, and a
+    filter assuming it would be overconfident): there the upper end of its 95 % interval,
+    the largest σ the logs allow, so that the fitted filter errs on the cautious side."""
+    opened = fit.extra.get("interval_open", [""] * len(fit.names))
+    return np.array([hi if o in ("low", "both") else v
+                     for v, hi, o in zip(fit.value, fit.upper, opened, strict=True)])
+
+
 def fitted_overrides(fit: FitResult, model: Scenario | None = None) -> dict[str, Any]:
-    """The scenario keys of a fit: robot noise and the estimation's assumed copy of it, the
-    sensors' σ's; process_pose_std as three equal values; the initial σ's into
-    robot.initial_pose_std (the components not fitted from ``model``, else 0)."""
+    """The scenario keys of a fit (:func:`written_values`): robot noise and the estimation's
+    assumed copy of it, the sensors' σ's; process_pose_std as three equal values; the initial
+    σ's into robot.initial_pose_std (the components not fitted from ``model``, else 0)."""
     out: dict[str, Any] = {}
     init = list(model.robot.initial_pose_std) if model is not None else [0.0, 0.0, 0.0]
-    for n, v in zip(fit.names, fit.value.tolist(), strict=True):
+    for n, v in zip(fit.names, written_values(fit).tolist(), strict=True):
         if n == "robot.initial_pose_std.xy":
             init[0] = init[1] = v
             out["robot.initial_pose_std"] = init
