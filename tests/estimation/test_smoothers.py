@@ -228,3 +228,50 @@ def test_unbatched_and_repairs():
     bad[3, 0, 0] = np.nan
     with pytest.raises(CovarianceError):
         rts_smoother(xs[0], bad, F, Q)
+
+
+def test_erts_on_a_linear_model_is_filterpys_rts():
+    """The extended RTS with f(x) = F x and ∂f/∂x = F is FilterPy's rts_smoother."""
+    from diffdrive.estimation import erts_smoother
+
+    xs, Ps = filtered(data(2))
+    r = erts_smoother(xs, Ps, lambda x, u: x @ F.T,
+                      lambda x, u: np.broadcast_to(F, (x.shape[0], 2, 2)), Q)
+    fp = FPKalmanFilter(2, 1)
+    fp.F, fp.Q = F, Q
+    for i in range(N):
+        x, P, K, Pp = fp.rts_smoother(xs[i].copy(), Ps[i].copy())
+        np.testing.assert_allclose(r.x[i], x, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(r.P[i], P, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(r.K[i], K, rtol=1e-10, atol=1e-10)
+
+
+def test_erts_linearises_at_the_filtered_mean():
+    """A nonlinear f: one backward step by hand (Särkkä 2013, Alg. 9.1) equals the smoother's
+    step T−2, with the control passed as u."""
+    from diffdrive.estimation import erts_smoother
+
+    rng = np.random.default_rng(7)
+    n, T2 = 2, 3
+    xs = rng.normal(size=(T2, n))
+    A = rng.normal(size=(T2, n, n))
+    Ps = A @ A.transpose(0, 2, 1) + np.eye(n)
+    us = rng.normal(size=(T2, 1))
+    Qn = np.diag([0.3, 0.2])
+
+    def f(x, u):
+        return np.stack([x[:, 0] + 0.1 * np.sin(x[:, 1]) + u[:, 0], 0.9 * x[:, 1]], -1)
+
+    def J(x, u):
+        out = np.zeros((x.shape[0], 2, 2))
+        out[:, 0, 0], out[:, 0, 1], out[:, 1, 1] = 1.0, 0.1 * np.cos(x[:, 1]), 0.9
+        return out
+
+    r = erts_smoother(xs, Ps, f, J, Qn, us)
+    k = T2 - 2
+    Fk = J(xs[k][None], us[k + 1][None])[0]
+    xp = f(xs[k][None], us[k + 1][None])[0]
+    Pp = Fk @ Ps[k] @ Fk.T + Qn
+    G = Ps[k] @ Fk.T @ np.linalg.inv(Pp)
+    np.testing.assert_allclose(r.x[k], xs[k] + G @ (xs[k + 1] - xp), rtol=1e-12)
+    np.testing.assert_allclose(r.P[k], Ps[k] + G @ (Ps[k + 1] - Pp) @ G.T, rtol=1e-10)

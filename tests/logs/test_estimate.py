@@ -26,6 +26,18 @@ def test_smoother_rmse_at_most_0_7_of_the_filter(name: str, seeds: tuple[int, ..
     assert np.sqrt(np.mean(sq_s)) <= 0.7 * np.sqrt(np.mean(sq_f)), (sq_s, sq_f)
 
 
+def test_extended_rts_after_the_ekf_helps_on_pset_logs() -> None:
+    """pose_filter = "ekf": the extended RTS smoother's pooled position RMSE ≤ 0.7 × the EKF's,
+    and consistent: the smoothed NEES averages near its 3 dof (2.65 measured)."""
+    s = load_scenario("pset-trial-5", ['estimation.pose_filter="ekf"'])
+    ests = [estimate_log(record_log(s, seed), s) for seed in (5, 6, 7, 8, 9)]
+    f = np.sqrt(np.mean([e.summary["rmse_position_filter_m"] ** 2 for e in ests]))
+    sm = np.sqrt(np.mean([e.summary["rmse_position_smoother_m"] ** 2 for e in ests]))
+    assert sm <= 0.7 * f, (sm, f)
+    nees_s = float(np.mean([np.nanmean(e.nees_s) for e in ests]))
+    assert 1.5 < nees_s < 4.5, nees_s
+
+
 def test_filter_is_consistent_on_pset_logs() -> None:
     """Over 5 logs the filter's NEES lies in its 95 % band (the known truth of the logs)."""
     s = load_scenario("pset-trial-5")

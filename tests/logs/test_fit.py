@@ -202,3 +202,42 @@ def test_fit_recovers_the_initial_covariance_from_logs_jointly(tmp_path) -> None
     over = fitted_overrides(f, s)
     assert over["robot.initial_pose_std"] == [f.value[0], f.value[0], f.value[1]]
     assert over["estimation.initial_variance_floor"] <= min(f.value) ** 2
+
+
+def test_written_values_take_the_upper_end_of_an_open_interval() -> None:
+    from diffdrive.logs.fit import written_values
+
+    n, a = 50, 1.0
+    f = fit_core(_iid_loglik(n, n * 1.05, a), ["s"], np.array([0.5]))
+    np.testing.assert_array_equal(written_values(f), f.upper)
+    g = fit_core(_iid_loglik(25, 25 * 0.09), ["s"], np.array([3.0]))
+    np.testing.assert_array_equal(written_values(g), g.value)  # bounded: the estimate
+
+
+def test_fit_warns_of_a_parameter_the_logs_do_not_bound(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    """pset-trial-5's 0.1° heading sensor is far below the 1.3° of heading noise its motors
+    add per step: one log cannot bound its σ from below. The CLI says so, and fitted.toml
+    takes the interval's upper end, so the fitted filter stays consistent (NEES < 3 × 3)."""
+    import json
+
+    from diffdrive.cli import main
+    from diffdrive.logs import write_csv
+    from diffdrive.logs.estimate import estimate_log
+    from diffdrive.logs.record import record_log
+    from diffdrive.scenario import load_scenario
+
+    s = load_scenario("pset-trial-5", ["duration=5.0"])
+    log = record_log(s, 3)
+    path = write_csv(log, tmp_path / "l.csv")
+    assert main(["fit", str(path), "--model", "pset-trial-5", "--set", "duration=5.0",
+                 "--params", "sensors.heading.sigma,sensors.ranges.sigma_rel",
+                 "--start-scale", "10", "--out", str(tmp_path / "fit")]) == 0
+    out = capsys.readouterr().out
+    assert "warning: sensors.heading.sigma is not bounded below by these logs" in out
+    doc = json.loads((tmp_path / "fit" / "summary.json").read_text())
+    hi = doc["params"]["sensors.heading.sigma"]["ci95_high"]
+    assert doc["fitted_toml_values"]["sensors.heading.sigma"] == hi
+    fitted = load_scenario(str(tmp_path / "fit" / "fitted.toml"))
+    assert fitted.sensors.heading.sigma == hi
+    assert doc["params"]["sensors.heading.sigma"]["ci95_low"] < 0.0017453 < hi
+    assert estimate_log(log, fitted).summary["nees_mean_filter"] < 9.0

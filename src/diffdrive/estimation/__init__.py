@@ -46,6 +46,7 @@ from diffdrive.estimation.sigma_points import (
 from diffdrive.estimation.smoothers import (
     FixedLagSmoother,
     SmootherResult,
+    erts_smoother,
     rts_smoother,
     urts_smoother,
 )
@@ -105,6 +106,7 @@ __all__ = [
     "unicycle_step",
     "unscented_transform",
     "urts_smoother",
+    "erts_smoother",
     "wheel_jacobian_input",
     "wheel_jacobian_state",
     "wheel_rate_jacobian",

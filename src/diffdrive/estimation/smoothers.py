@@ -23,6 +23,9 @@ the prediction by the UKF's unscented prediction
 (:func:`~diffdrive.estimation.ukf.ukf_predict`'s core) and Pₖ Fᵀ by the cross covariance
 Cₖ₊₁ = Σ Wcᵢ (χᵢ − xₖ)(fᵢ − x⁻ₖ₊₁)ᵀ of the same sigma points.
 
+The extended RTS smoother (Särkkä 2013, §9.1) keeps the RTS recursion with the EKF's
+prediction: x⁻ₖ₊₁ = f(xₖ, u) and Fₖ = ∂f/∂x at xₖ.
+
 The fixed-lag smoother runs a KF and, after each step k, the RTS recursion over its last
 ``lag + 1`` steps: the RTS estimate of step j from data up to k uses only the filtered
 estimates of steps j … k, so this is the exact fixed-lag estimate E[xₖ₋ₗ | z₀…zₖ].
@@ -45,7 +48,8 @@ from diffdrive.estimation.kf import KalmanFilter, predict_core
 from diffdrive.estimation.sigma_points import BinaryFn, SigmaPoints, SqrtFn
 from diffdrive.estimation.ukf import MeanFn, _predict_core, _resid_T
 
-__all__ = ["FixedLagSmoother", "SmootherResult", "rts_smoother", "urts_smoother"]
+__all__ = ["FixedLagSmoother", "SmootherResult", "erts_smoother", "rts_smoother",
+           "urts_smoother"]
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -323,6 +327,60 @@ def urts_smoother(
         )
         C = tc.wouter(_resid_T(sT, x, residual_x), points.Wc, _resid_T(fT, xp, residual_x))
         return xp, Pp, C, rep
+
+    return _result(*_backward(xT, PT, predict, residual_x), batched)
+
+
+def erts_smoother(
+    xs: ArrayLike,
+    Ps: ArrayLike,
+    fx: Model,
+    F_jac: Model,
+    Qs: ArrayLike,
+    us: ArrayLike | None = None,
+    *,
+    residual_x: BinaryFn | None = None,
+) -> SmootherResult:
+    """Extended RTS smoother of an EKF's output, batched over N runs (Särkkä 2013, Alg. 9.1):
+    the RTS recursion with the EKF's own prediction, x⁻ₖ₊₁ = f(xₖ, uₖ₊₁) and
+    P⁻ₖ₊₁ = Fₖ Pₖ Fₖᵀ + Qₖ₊₁, Fₖ = ∂f/∂x at the filtered mean xₖ, and the gain
+    Gₖ = Pₖ Fₖᵀ (P⁻ₖ₊₁)⁻¹.
+
+    Parameters
+    ----------
+    xs, Ps : (N, T, n), (N, T, n, n) or (T, n), (T, n, n)
+        Filtered means and covariances.
+    fx : callable
+        ``fx(x: (N, n), u: (N, k)) -> (N, n)``, the EKF's process model (the
+        :func:`~diffdrive.estimation.ekf.ekf_predict` form, with the control as keyword ``u``).
+    F_jac : callable
+        ``F_jac(x: (N, n), u: (N, k)) -> (N, n, n)``, its Jacobian in x.
+    Qs : scalar, (n, n), (T, n, n) or (N, T, n, n)
+        Process noise of the predicts (``Qs[k]`` led to step k).
+    us : (T, k) or (N, T, k), optional
+        Controls (``us[k]`` led to step k); without them fx and F_jac get ``u=None``.
+    residual_x : callable, optional
+        The filter's state residual (e.g. :func:`~diffdrive.estimation.angles.angle_residual`).
+
+    Returns
+    -------
+    SmootherResult
+        As :func:`rts_smoother`.
+    """
+    xT, PT, batched = _runs(xs, Ps)
+    T, n, N = xT.shape
+    Q_at = _per_step_cov(Qs, N, T, n, "Qs")
+    u_at = _per_step_vec(us, N, T)
+
+    def predict(k: int, x: Array, P: Array) -> tuple[Array, Array, Array, BoolArray]:
+        u = u_at(k + 1)
+        rows = np.ascontiguousarray(x.T)  # (N, n)
+        F = np.ascontiguousarray(np.asarray(F_jac(rows, u=u), dtype=np.float64)
+                                 .reshape(N, n, n).transpose(1, 2, 0))
+        xp = tc.vec_T(np.asarray(fx(rows, u=u), dtype=np.float64).reshape(N, n))
+        tc.check_finite(xp, "predicted state", k + 1)
+        _, Pp, rep = predict_core(x, P, F, Q_at(k + 1), None, k + 1)
+        return xp, Pp, tc.mm_t(P, F), rep
 
     return _result(*_backward(xT, PT, predict, residual_x), batched)
 

@@ -1,5 +1,6 @@
-"""`diffdrive estimate`: the offline filter over a log, then the smoother (URTS on the pose
-UKF's own model), with NIS per sensor, NEES where the log has truth, figures and a report."""
+"""`diffdrive estimate`: the offline filter over a log, then the smoother (URTS after the pose
+UKF, extended RTS after the EKF, each on the filter's own model), with NIS per sensor, NEES
+where the log has truth, figures and a report."""
 
 from __future__ import annotations
 
@@ -12,10 +13,16 @@ from numpy.typing import NDArray
 
 from diffdrive.analysis.stats import chi2_band
 from diffdrive.angles import wrap_angle
-from diffdrive.estimation import angle_residual, circular_mean, rts_smoother, urts_smoother
+from diffdrive.estimation import (
+    angle_residual,
+    circular_mean,
+    erts_smoother,
+    rts_smoother,
+    urts_smoother,
+)
 from diffdrive.estimation.loop import nees as nees_kernel
 from diffdrive.logs.format import Log
-from diffdrive.logs.offline import FilterRun, fx_arc, fx_euler, run_filter
+from diffdrive.logs.offline import FilterRun, ekf_model, fx_arc, fx_euler, run_filter
 from diffdrive.scenario.schema import Scenario
 
 Array = NDArray[np.float64]
@@ -51,10 +58,16 @@ def nees_series(x: Array, P: Array, truth: Array) -> Array:
 
 
 def smooth(run: FilterRun) -> tuple[Array, Array]:
-    """The URTS smoother (Särkkä 2008) on the filter's per-step model: (N, T+1, 3[, 3])."""
-    r = urts_smoother(run.x, run.P, fx_arc if run.kinematic else fx_euler, run.points,
-                      run.dt, run.Qs, run.us, x_mean_fn=circular_mean(2),
-                      residual_x=angle_residual(2))
+    """The pose smoother on the filter's own per-step model: the URTS smoother (Särkkä 2008)
+    after the UKF, the extended RTS (Särkkä 2013, Alg. 9.1) after the EKF.
+    Returns (N, T+1, 3), (N, T+1, 3, 3)."""
+    if run.ekf:
+        f, F = ekf_model(run.kinematic, run.dt)
+        r = erts_smoother(run.x, run.P, f, F, run.Qs, run.us, residual_x=angle_residual(2))
+    else:
+        r = urts_smoother(run.x, run.P, fx_arc if run.kinematic else fx_euler, run.points,
+                          run.dt, run.Qs, run.us, x_mean_fn=circular_mean(2),
+                          residual_x=angle_residual(2))
     return r.x, r.P
 
 

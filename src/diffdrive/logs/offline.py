@@ -111,6 +111,7 @@ class FilterRun:
     points: Any = None
     dt: float = 0.0
     kinematic: bool = True
+    ekf: bool = False  #: the pose filter was the EKF (smoothed by the extended RTS)
     V: Array | None = None  #: (N, T+1, 2) the velocity KF's posteriors (dynamic mode)
     PV: Array | None = None  #: (N, T+1, 2, 2)
     QV: Array | None = None  #: (N, 2, 2) its process noise
@@ -140,7 +141,7 @@ def fx_euler(sig: Array, dt: float, u: Array) -> Array:
     return unicycle_step(sig.reshape(N * S, 3), np.repeat(u, S, axis=0), dt).reshape(N, S, 3)
 
 
-def _ekf_f(kin: bool, dt: float) -> tuple[Any, Any]:
+def ekf_model(kin: bool, dt: float) -> tuple[Any, Any]:
     """The EKF's f(x, u) and ∂f/∂x on (N, 3) states: the arc (kinematic) or the Euler
     unicycle (dynamic), the same models as the UKF's."""
     if kin:
@@ -222,7 +223,7 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
     kin = s.robot.mode == "kinematic"
     e, dt, T1 = s.estimation, float(s.dt), log.t.size
     ekf = e.pose_filter == "ekf"
-    f_ekf, F_ekf = _ekf_f(kin, dt)
+    f_ekf, F_ekf = ekf_model(kin, dt)
     arena = build_arena(s)
     mounts = np.asarray(s.sensors.ranges.mount_angles, dtype=np.float64)
     nz = _noise(s, noise, N)
@@ -249,7 +250,7 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
         P=np.full((N, T1, 3, 3) if keep else (N, 1, 3, 3), np.nan),
         us=np.zeros((N, T1, 2) if keep else (N, 1, 2)),
         Qs=np.zeros((N, T1, 3, 3) if keep else (N, 1, 3, 3)), loglik=np.zeros(N),
-        points=pts, dt=dt, kinematic=kin)
+        points=pts, dt=dt, kinematic=kin, ekf=ekf)
     if keep:
         run.x[:, 0], run.P[:, 0] = x, P
         if not kin:
