@@ -698,7 +698,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 
         with atomic_output(args.out, overwrite=args.overwrite) as tmp_dir:
             tmp_dir.rmdir()  # rosbags creates the bag folder itself
-            write_bag(log, tmp_dir)
+            write_bag(log, tmp_dir, name=args.out.name)
     else:
         from diffdrive.logs.parquet import write_parquet
 
@@ -777,7 +777,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
                 + "; leave it out of --params, or fit more logs that excite it"
                 for n, o, lo, hi in zip(names, fit.extra.get("interval_open", [""] * len(names)),
                                         fit.lower, fit.upper, strict=True) if o]
-    doc: dict[str, Any] = {"params": fit.table(), "log_likelihood": fit.loglik, "evaluations":
+    doc: dict[str, Any] = {"study": "fit", "params": fit.table(), "log_likelihood": fit.loglik,
+           "evaluations":
            fit.evaluations, "optimizer": fit.message, **fit.extra, "warnings": warnings,
            "fitted_toml_values": dict(zip(names, written_values(fit).tolist(), strict=True)),
            "logs": [str(p) for p in args.logs],

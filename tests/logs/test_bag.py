@@ -66,6 +66,10 @@ def test_bag_and_csv_give_the_same_estimates(name: str, tmp_path: Path) -> None:
     assert main(["record", *args, "--out", str(tmp_path / "l.csv")]) == 0
     assert main(["record", *args, "--out", str(tmp_path / "bag"), "--format", "bag"]) == 0
     assert (tmp_path / "bag" / "diffdrive.toml").is_file()
+    # the storage file is named for the bag, not for the temporary folder it was written in
+    assert sorted(p.name for p in (tmp_path / "bag").iterdir()) == [
+        "bag.db3", "diffdrive.toml", "metadata.yaml"]
+    assert "tmp" not in (tmp_path / "bag" / "metadata.yaml").read_text()
     a, b = read(str(tmp_path / "l.csv")), read(str(tmp_path / "bag"))
     assert_same_log(a, b)  # every column, the truth's v, ω too (nav_msgs/Odometry)
     s = load_scenario(name, ["duration=2.0"])

@@ -44,8 +44,8 @@ def test_run_report_renders(chromium: str, tmp_path: Path) -> None:
              "x_ref": np.cos(t), "y_ref": np.sin(t)}, run / "animation.gif", half_track=0.1,
             max_frames=10)
     result = check_report_in_browser(write_report(run), workdir=tmp_path / "browser")
-    # the figures, the animation, and the key figure at the top (path.png again)
-    _assert_renders(result, count_figures(run) + 2)
+    # the figures and the animation; the key figure (path.png) moves to the top, not repeated
+    _assert_renders(result, count_figures(run) + 1)
     assert result["title"] == "run / circle-demo"
 
 
@@ -53,7 +53,7 @@ def test_study_report_renders(chromium: str, tmp_path: Path) -> None:
     study = make_study(tmp_path / "study")
     (study / "paper" / "metrics.json").write_text("{broken")  # a note, still a clean page
     result = check_report_in_browser(write_report(study), workdir=tmp_path / "browser")
-    _assert_renders(result, count_figures(study) + 1)  # and the key figure
+    _assert_renders(result, count_figures(study))  # the key figure moves up, not repeated
     assert int(str(result["body_text_length"])) > 500
 
 
@@ -68,7 +68,7 @@ def test_the_check_sees_a_broken_page(chromium: str, tmp_path: Path) -> None:
                    "<script>undefinedFunction();</script></main>"))
     result = check_report_in_browser(bad, workdir=tmp_path / "browser")
     errors = "\n".join(map(str, result["console_errors"]))
-    assert result["images_total"] == 5 and result["images_loaded"] == 3
+    assert result["images_total"] == 4 and result["images_loaded"] == 2
     assert "figures/path.png" in errors          # a relative file does not travel
     assert "example.invalid" in errors           # an external fetch is refused
     assert "undefinedFunction" in errors         # an uncaught exception

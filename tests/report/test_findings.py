@@ -39,3 +39,33 @@ def test_a_summary_missing_a_number_is_a_note(tmp_path: Path) -> None:
     found, problems = collect(tmp_path)
     assert found == [] and len(problems) == 1 and "could not be read" in problems[0]
     assert "a finding could not be read" in render_page(tmp_path)
+
+
+def _estimate_summary(nees: float, nis: float) -> dict:
+    return {"log": "run.csv", "steps": 100, "rmse_position_filter_m": 0.005,
+            "rmse_position_smoother_m": 0.0026, "nees_mean_filter": nees,
+            "nees_band_95": [2.54, 3.50],
+            "nis": {"heading": {"updates": 100, "mean": nis, "band_95": [0.74, 1.30]}}}
+
+
+def test_estimate_findings_hold_nees_and_nis_against_their_bands(tmp_path: Path) -> None:
+    (tmp_path / "summary.json").write_text(json.dumps(
+        {"study": "estimate", **_estimate_summary(3.0, 2.0)}))
+    found, problems = collect(tmp_path)
+    assert not problems
+    assert [f.passed for f in found] == [True, False]
+    assert "mean NEES 3" in found[0].text and "heading NIS 2" in found[1].text
+
+
+def test_fit_findings_flag_a_parameter_the_logs_do_not_bound(tmp_path: Path) -> None:
+    params = {"a": {"start": 1.0, "value": 0.5, "ci95_low": 0.4, "ci95_high": 0.6},
+              "b": {"start": 1.0, "value": 1e-7, "ci95_low": 1e-11, "ci95_high": 0.002}}
+    (tmp_path / "summary.json").write_text(json.dumps({
+        "study": "fit", "params": params, "interval_open": ["", "low"],
+        "fitted_toml_values": {"a": 0.5, "b": 0.002},
+        "after": [_estimate_summary(2.9, 1.0)]}))
+    found, problems = collect(tmp_path)
+    assert not problems
+    assert [f.passed for f in found] == [None, False, True, True]
+    assert "Not bounded below by these logs: fitted.toml takes 0.002" in found[1].text
+    assert found[2].source == "fitted_estimate.json"

@@ -283,8 +283,9 @@ def ros_representable(log: Log) -> Log:
                log.source)
 
 
-def write_bag(log: Log, path: str | Path) -> Path:
-    """``log`` as a ROS 2 bag folder (sqlite3) with its diffdrive.toml mapping."""
+def write_bag(log: Log, path: str | Path, name: str | None = None) -> Path:
+    """``log`` as a ROS 2 bag folder (sqlite3) with its diffdrive.toml mapping. ``name``: the
+    storage file's stem when ``path`` is a temporary folder that will be renamed to it."""
     from rosbags.rosbag2 import Writer
 
     ts = _typestore()
@@ -365,4 +366,18 @@ def write_bag(log: Log, path: str | Path) -> Path:
     if "ranges" in series:
         lines += ["", "[bag.beams]", f"ranges = {list(range(series['ranges'].shape[1]))}"]
     (path / MAPPING_NAME).write_text("\n".join(lines) + "\n")
+    if name is not None and name != path.name:
+        _rename_storage(path, name)
     return path
+
+
+def _rename_storage(path: Path, name: str) -> None:
+    """rosbags names the storage file after the folder it writes; a bag written in a
+    temporary folder (to be renamed into place) gets its storage file named for the final
+    one, ``name``.db3, and metadata.yaml's references with it."""
+    old = path / f"{path.name}.db3"
+    if not old.is_file():
+        return
+    old.rename(path / f"{name}.db3")
+    meta = path / "metadata.yaml"
+    meta.write_text(meta.read_text().replace(old.name, f"{name}.db3"))

@@ -139,7 +139,9 @@ def write_estimate(est: Estimate, log: Log, folder: Path, figures: bool = True,
     if log.truth is not None:
         cols["nees.filter"], cols["nees.smoother"] = est.nees, est.nees_s
     write_csv(folder / "estimates.csv", cols)
-    write_json(folder / summary, est.summary)
+    # the report's findings read an estimate's summary.json by its "study" mark
+    write_json(folder / summary, {"study": "estimate", **est.summary}
+               if summary == "summary.json" else est.summary)
     if figures:
         from diffdrive.viz.logs import innovation_figure, path_figure
 

@@ -191,10 +191,7 @@ def fit_core(loglik: LogLik, names: Sequence[str], start: Array, *, h: float = 1
     sd = np.minimum(np.sqrt(np.clip(np.diag(cov), 0.0, None)), 50.0)
     extra: dict[str, Any] = {"hessian_negative_definite": definite, "intervals": intervals}
     if intervals == "profile":
-        # where −H is not positive definite its quadratic guides the ridge poorly: add the
-        # slices, and keep no curvature interval
-        lo, hi, open_ends, n = profile_intervals(loglik, th, float(L[0]), cov, bounds,
-                                                 slices=not definite)
+        lo, hi, open_ends, n = profile_intervals(loglik, th, float(L[0]), cov, bounds)
         count[0] += n
         extra["interval_open"] = open_ends
         if p > 1 and definite:
@@ -224,7 +221,7 @@ PROFILE_STEPS = np.array([1.0, 3.0, 9.0, 27.0])
 
 
 def profile_intervals(loglik: LogLik, th: Array, L0: float, cov: Array,
-                      bounds: tuple[float, float], slices: bool = False,
+                      bounds: tuple[float, float], slices: bool = True,
                       ) -> tuple[Array, Array, list[str], int]:
     """95 % likelihood-ratio intervals, {θ_j : ℓ_p(θ_j) ≥ ℓ̂ − χ²₁(0.95)/2} (Pawitan 2001
     §3.4, §9.6), the profile ℓ_p taken along the path on which the other parameters follow
@@ -235,11 +232,12 @@ def profile_intervals(loglik: LogLik, th: Array, L0: float, cov: Array,
     parameter stays open, where the curvature would give a symmetric, too narrow interval.
     (With p > 1, :func:`fit_core` reports the hull of this interval and the curvature's:
     where the ridge falls faster than the quadratic, the true profile need not.)
-    ``slices``: also the slice through θ̂ with the others held (another lower bound on the
-    profile, better where the quadratic approximation is poor), taking the larger of the two
-    at each point. All 2p half-rays are one batch. Returns the lower and upper ends (log
-    space), for each parameter "" / "low" / "high" / "both" (the ends where ℓ did not fall
-    far enough before the bounds), and the candidates evaluated.
+    ``slices`` (default): also the slice through θ̂ with the others held, another lower bound
+    on the profile, better where the quadratic approximation is poor (the ridge can then
+    move the others where the likelihood falls although the profile stays flat), taking the
+    larger of the two at each point. All 2p half-rays are one batch. Returns the lower and
+    upper ends (log space), for each parameter "" / "low" / "high" / "both" (the ends where
+    ℓ did not fall far enough before the bounds), and the candidates evaluated.
 
     th (p,), cov (p, p)."""
     p = th.size

@@ -205,8 +205,64 @@ def _run(rel: Path, m: Mapping[str, Any]) -> Iterator[Finding]:
                   figure=str(rel / "figures" / "path.png"))
 
 
+def _consistency(rel: Path, e: Mapping[str, Any], name: str, what: str) -> Iterator[Finding]:
+    """A log's filter: its mean NEES (with truth) and each sensor's mean NIS against their
+    95 % bands."""
+    src = str(rel / name)
+    if e.get("nees_mean_filter") is not None:
+        lo, hi = e["nees_band_95"]
+        m = _num(e["nees_mean_filter"])
+        yield Finding(
+            text=(f"{what}: mean NEES {fmt_number(m)} over {int(_num(e['steps']))} steps against "
+                  f"its 95 % band [{fmt_number(lo)}, {fmt_number(hi)}]; position RMSE "
+                  f"{fmt_quantity(e['rmse_position_filter_m'], 'm')} filtered, "
+                  f"{fmt_quantity(e['rmse_position_smoother_m'], 'm')} smoothed."),
+            value=f"NEES {fmt_number(m)}",
+            claim=f"a consistent filter: NEES inside [{fmt_number(lo)}, {fmt_number(hi)}]",
+            passed=lo <= m <= hi, source=src, figure=str(rel / "path.png"),
+            figure_caption="the path, filtered and smoothed, with 2σ ellipses")
+    for kind, n in (e.get("nis") or {}).items():
+        if n.get("mean") is None:
+            continue
+        lo, hi = n["band_95"]
+        m = _num(n["mean"])
+        yield Finding(
+            text=(f"{what}: {kind} NIS {fmt_number(m)} over {int(_num(n['updates']))} updates "
+                  f"against its 95 % band [{fmt_number(lo)}, {fmt_number(hi)}]."),
+            value=f"NIS {fmt_number(m)}",
+            claim=f"innovations as the model expects: inside [{fmt_number(lo)}, {fmt_number(hi)}]",
+            passed=lo <= m <= hi, source=src, figure=str(rel / "innovations.png"),
+            figure_caption="the innovations with their ±2σ bands")
+
+
+def _estimate(rel: Path, s: Mapping[str, Any]) -> Iterator[Finding]:
+    yield from _consistency(rel, s, "summary.json", f"The filter on {s.get('log', 'the log')}")
+
+
+def _fit(rel: Path, s: Mapping[str, Any]) -> Iterator[Finding]:
+    opened = dict(zip(s["params"], s.get("interval_open") or [""] * len(s["params"]),
+                      strict=True))
+    written = s.get("fitted_toml_values", {})
+    for name, v in s["params"].items():
+        o = opened.get(name, "")
+        side = {"low": "below", "high": "above", "both": "on either side"}.get(o, "")
+        tail = (f" Not bounded {side} by these logs: fitted.toml takes "
+                f"{fmt_number(written.get(name, v['ci95_high']))}.") if o else ""
+        yield Finding(
+            text=(f"{name} = {fmt_number(v['value'])} (95 % CI {fmt_number(v['ci95_low'])} … "
+                  f"{fmt_number(v['ci95_high'])}), from {fmt_number(v['start'])}.{tail}"),
+            value=fmt_number(v["value"]), claim=None, passed=False if o else None,
+            source=str(rel / "summary.json"),
+            figure=str(rel / "likelihood_surface.png"),
+            figure_caption="the innovation log-likelihood over two fitted parameters")
+    if s.get("after"):
+        yield from _consistency(rel, s["after"][0], "fitted_estimate.json",
+                                "The fitted filter on the first log")
+
+
 STUDY_RULES: dict[str, Callable[[Path, Mapping[str, Any]], Iterator[Finding]]] = {
-    "speed-jump": _speed_jump, "paper": _paper, "pset-trials": _pset}
+    "speed-jump": _speed_jump, "paper": _paper, "pset-trials": _pset, "estimate": _estimate,
+    "fit": _fit}
 
 
 def _kind(folder: Path) -> tuple[str, Any] | None:

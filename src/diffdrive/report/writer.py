@@ -96,6 +96,7 @@ class _Context:
     root: Path
     image_budget: int = MAX_TOTAL_IMAGE_BYTES
     ids: set[str] = field(default_factory=set)
+    key_figures: set[Path] = field(default_factory=set)  # shown under the findings already
 
     def new_id(self, base: str) -> str:
         slug = re.sub(r"[^A-Za-z0-9_-]+", "-", base).strip("-").lower() or "x"
@@ -425,7 +426,7 @@ def _build(ctx: _Context, folder: Path, depth: int) -> Section:
         if p.name == ANIMATION:
             if sec.animation is None:
                 sec.animation = ctx.figure(p)
-        else:
+        elif p.resolve() not in ctx.key_figures:
             sec.figures.append(ctx.figure(p))
 
     shown = {p.name for p in images} | KNOWN | {p.name for p in files.values() if p.name not in
@@ -484,6 +485,7 @@ def render_page(folder: Path, title: str | None = None) -> str:
             fig.caption = f.figure_caption or fig.caption
             fig.file = f.figure
             key_figures.append(fig)
+            ctx.key_figures.add((folder / f.figure).resolve())
     top = _build(ctx, folder, 0)
     if title is None:
         name = top.scenario_name
