@@ -734,7 +734,8 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         print(f"position RMSE: filter {s['rmse_position_filter_m']:.4f} m, smoother "
               f"{s['rmse_position_smoother_m']:.4f} m; NEES filter {s['nees_mean_filter']:.2f}"
               f", smoother {s['nees_mean_smoother']:.2f} (95 % band of a consistent filter "
-              f"{s['nees_band_95'][0]:.2f} … {s['nees_band_95'][1]:.2f})")
+              f"{s['nees_band_95'][0]:.2f} … {s['nees_band_95'][1]:.2f}, for "
+              f"{s['nees_effective_steps']:.0f} effective steps)")
     for kind, v in s["nis"].items():
         if v["mean"] is not None:
             print(f"NIS {kind}: {v['mean']:.2f} over {v['updates']} updates "

@@ -33,9 +33,10 @@ def summarize(metrics: dict[str, NDArray[Any]], status: NDArray[Any]) -> dict[st
     return out
 
 
-def chi2_band(dof: int, runs: int, p: float = 0.95) -> tuple[float, float]:
+def chi2_band(dof: int, runs: float, p: float = 0.95) -> tuple[float, float]:
     """Two-sided band of a run-averaged χ²(dof) statistic over ``runs`` runs:
-    χ²(runs·dof) quantiles divided by runs (Bar-Shalom, Li, Kirubarajan 2001, §5.4)."""
+    χ²(runs·dof) quantiles divided by runs (Bar-Shalom, Li, Kirubarajan 2001, §5.4).
+    ``runs`` may be an effective count (:func:`effective_samples`) for a time average."""
     from scipy.stats import chi2
 
     a = (1.0 - p) / 2.0
@@ -109,3 +110,30 @@ def paired_difference(variant: NDArray[Any], baseline: NDArray[Any]) -> dict[str
     else:
         out["p_value"] = 1.0  # identical in every run: no evidence of a difference
     return out
+
+
+def effective_samples(x: NDArray[Any]) -> float:
+    """The effective number of independent samples in a series' mean, n / τ with τ the
+    integrated autocorrelation time by Geyer's initial positive sequence (Geyer 1992, §3.3):
+    τ = −1 + 2 Σ_m (ρ_2m + ρ_2m+1), summed while the pairs stay positive. A filter's NEES over
+    the steps of one run is autocorrelated (errors persist), so its time average has a wider
+    spread than that of n independent χ² values. x (n,); the finite values are used."""
+    v = np.asarray(x, dtype=float)
+    v = v[np.isfinite(v)]
+    n = v.size
+    if n < 4:
+        return float(max(n, 1))
+    d = v - v.mean()
+    var = float(d @ d) / n
+    if var <= 0.0:
+        return float(n)
+    f = np.fft.rfft(d, 2 * n)  # autocovariances by FFT, zero-padded: no wrap-around
+    acov = np.fft.irfft(f * np.conj(f))[:n] / n
+    rho = acov / var
+    tau = -1.0
+    for m in range(n // 2):
+        pair = rho[2 * m] + rho[2 * m + 1]
+        if pair <= 0.0:
+            break
+        tau += 2.0 * pair
+    return float(min(max(n / max(tau, 1e-12), 1.0), n))

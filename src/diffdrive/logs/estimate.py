@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from diffdrive.analysis.stats import chi2_band
+from diffdrive.analysis.stats import chi2_band, effective_samples
 from diffdrive.angles import wrap_angle
 from diffdrive.estimation import (
     angle_residual,
@@ -101,7 +101,11 @@ def estimate_log(log: Log, model: Scenario, noise: dict[str, Any] | None = None)
         "rmse_position_smoother_m": _rmse(xs[0], log.truth),
         "nees_mean_filter": float(np.nanmean(nees)) if log.truth is not None else None,
         "nees_mean_smoother": float(np.nanmean(nees_s)) if log.truth is not None else None,
-        "nees_band_95": chi2_band(3, T1) if log.truth is not None else None,
+        # the band of the time average with the series' effective sample count: one run's
+        # NEES is autocorrelated, and n independent χ²₃ values would give too narrow a band
+        "nees_band_95": chi2_band(3, effective_samples(nees)) if log.truth is not None
+        else None,
+        "nees_effective_steps": effective_samples(nees) if log.truth is not None else None,
         "nis": {},
     }
     if V is not None and Vs is not None and log.truth is not None:
@@ -115,7 +119,8 @@ def estimate_log(log: Log, model: Scenario, noise: dict[str, Any] | None = None)
                                 "mean": float(v[0][ok].mean()) if ok.any() else None,
                                 "mean_dof": float(run.dof[kind][0][ok].mean()) if ok.any()
                                 else None,
-                                "band_95": chi2_band(max(dof, 1), max(int(ok.sum()), 1))}
+                                "band_95": chi2_band(max(dof, 1),
+                                                     effective_samples(v[0][ok]))}
     return Estimate(x, P, xs[0], Ps[0], nees, nees_s, run, summary, V, Vs, PVs)
 
 
