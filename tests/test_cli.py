@@ -237,3 +237,22 @@ def test_version(capsys):
     import importlib.metadata
 
     assert __version__ == importlib.metadata.version("diffdrive")  # one source: pyproject reads it
+
+
+def test_json_output_is_strict_json(capsys) -> None:  # type: ignore[no-untyped-def]
+    """--json never prints NaN or Infinity (not JSON): they are null, as in the files."""
+    import json
+    import math
+
+    import numpy as np
+
+    from diffdrive.cli import _print_json
+
+    _print_json({"a": float("nan"), "b": [np.float64(np.inf), 1.5], "c": {"d": -math.inf}})
+    out = capsys.readouterr().out
+
+    def refuse(name: str) -> None:
+        raise ValueError(name)
+
+    assert json.loads(out, parse_constant=refuse) == {"a": None, "b": [None, 1.5],
+                                                      "c": {"d": None}}

@@ -295,7 +295,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
             write_report(tmp, title=f"diffdrive run: {scn.name}")
     if args.json:
-        print(json.dumps({"out": str(out), "metrics": metrics}, indent=2, default=str))
+        _print_json({"out": str(out), "metrics": metrics})
     else:
         print(f"{scn.name}: status {metrics['status']}, "
               f"final position error {_num(metrics['final_position_error_m'], '.3f', 1000)} mm, "
@@ -389,9 +389,16 @@ def _report_failures(failures: Sequence[Any], names: Sequence[str] | None = None
     return 1 if failures else 0
 
 
+def _print_json(doc: dict[str, Any]) -> None:
+    """``--json``: strict JSON on stdout (a NaN or inf is null, as in the files)."""
+    from diffdrive.sim.output import json_ready
+
+    print(json.dumps(json_ready(doc), indent=2, default=str, allow_nan=False))
+
+
 def _finish(args: argparse.Namespace, out: Path, doc: dict[str, Any], text: str) -> None:
     if args.json:
-        print(json.dumps({"out": str(out), **doc}, indent=2, default=str))
+        _print_json({"out": str(out), **doc})
     else:
         print(text, end="" if text.endswith("\n") else "\n")
         print(f"results: {out.resolve()}")
@@ -727,7 +734,7 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         write_estimate(est, log, tmp, figures=not args.no_figures)
     s = est.summary
     if args.json:
-        print(json.dumps({"out": str(out), "summary": s}, indent=2, default=str))
+        _print_json({"out": str(out), "summary": s})
         return 0
     print(f"estimate: {log.steps} steps, log-likelihood {s['log_likelihood']:.2f}")
     if s["rmse_position_filter_m"] is not None:
@@ -806,7 +813,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
                        title=f"diffdrive fit: {scn.name} on {len(logs)} log(s)",
                        summary="fitted_estimate.json")  # the first log, fitted noise
     if args.json:
-        print(json.dumps({"out": str(out), **doc}, indent=2, default=str))
+        _print_json({"out": str(out), **doc})
         return 0
     for n, v in fit.table().items():
         print(f"{n}: {v['value']:.6g} (95 % CI {v['ci95_low']:.6g} … {v['ci95_high']:.6g}; "
