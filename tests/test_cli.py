@@ -256,3 +256,13 @@ def test_json_output_is_strict_json(capsys) -> None:  # type: ignore[no-untyped-
 
     assert json.loads(out, parse_constant=refuse) == {"a": None, "b": [None, 1.5],
                                                       "c": {"d": None}}
+
+
+@pytest.mark.parametrize("name", ["speed-jump", "pset-trials", "plant-gap"])
+def test_a_study_in_one_process_refuses_workers(name, capsys) -> None:  # type: ignore[no-untyped-def]
+    """--workers would be ignored by these studies: refused with one line and exit 2."""
+    from diffdrive.cli import main
+
+    assert main(["study", name, "--workers", "2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"study {name}: --workers: this study runs in one process" in err[0]

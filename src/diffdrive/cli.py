@@ -595,6 +595,11 @@ def cmd_study(args: argparse.Namespace) -> int:
         _positive("runs", args.runs)
     _check_dask(args)
     study = STUDIES[args.name]
+    if not study.distributed and (args.workers is not None or args.cluster is not None):
+        flag = "--workers" if args.workers is not None else "--cluster"
+        names = ", ".join(n for n, st in STUDIES.items() if st.distributed)
+        raise UsageError(f"study {args.name}: {flag}: this study runs in one process; expected "
+                         f"no {flag} (studies that distribute their runs: {names})")
     out = _prepare_out(args, args.name)
     prepared = study.prepare(args)
     check_budget(_study_work(args.name, args, prepared), not args.no_budget)

@@ -19,6 +19,9 @@ from diffdrive.studies.tables import text, write_table
 
 
 class Study(Protocol):
+    #: its runs go to --workers / --cluster (the others run in one process)
+    distributed: bool
+
     def prepare(self, args: argparse.Namespace) -> Any: ...
     def run(self, prepared: Any, args: argparse.Namespace) -> Any: ...
     def write(self, folder: Path, result: Any) -> dict[str, Any]: ...
@@ -27,6 +30,8 @@ class Study(Protocol):
 
 class SpeedJumpStudy:
     """Peak |v_cmd|, peak torque and settling time against the initial error, both laws."""
+
+    distributed = False
 
     def prepare(self, args: argparse.Namespace) -> Any:
         load_scenario("speed-jump", args.overrides)  # validates the overrides
@@ -89,6 +94,8 @@ class SpeedJumpStudy:
 class PsetStudy:
     """Seed 2: the range-finder UKF (and EKF) in five noise trials."""
 
+    distributed = False
+
     def prepare(self, args: argparse.Namespace) -> Any:
         if args.overrides:
             from diffdrive.scenario import ScenarioError
@@ -138,6 +145,8 @@ PAPER_METRICS = ("final_position_error_m", "rmse_position_error_m", "max_abs_v_c
 class PaperStudy:
     """Seed 1's experiment: {backstepping, bioinspired} × {true state, KF+UKF}, on the
     straight line and the circle, every variant on the same seeds and the same noise."""
+
+    distributed = True
 
     def prepare(self, args: argparse.Namespace) -> Any:
         from diffdrive.studies.compare import build_variants
@@ -207,6 +216,8 @@ class PaperStudy:
 
 class PlantGapStudy:
     """The same scenarios on the model plant and on MuJoCo, on common random numbers."""
+
+    distributed = False
 
     def prepare(self, args: argparse.Namespace) -> Any:
         from diffdrive.studies.plant_gap import case_scenarios
