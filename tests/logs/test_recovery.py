@@ -7,12 +7,13 @@ expected).
 Motor noise and slip both add wheel-rate variance (σ_m² + u²σ_s²), and the spiral's wheel
 rates vary too little to split the sum from one 10 s log (docs/logs.md, "What a log cannot
 tell"), so each is fitted with the other known; the last test shows the confounding when both
-are fitted together (benchmarks/fit_recovery.py reports their correlation)."""
+are fitted together (benchmarks/fit_recovery.py reports their correlation). Where a log does
+separate them, they are recovered together (the last test)."""
 
 import numpy as np
 import pytest
 
-from diffdrive.logs.fit import log_likelihood
+from diffdrive.logs.fit import fit_noise, log_likelihood
 from diffdrive.logs.record import record_log
 from diffdrive.logs.recovery import IDENTIFIABLE_PSET, recovery_study
 from diffdrive.scenario import load_scenario
@@ -38,3 +39,22 @@ def test_fit_recovers_known_noise_from_ten_logs(scenario, process) -> None:  # t
                                r.truth[None])[0] for i in range(10)]
     assert all(f.loglik >= lt - 1e-6 for f, lt in zip(r.fits, at_truth, strict=True))
 
+
+
+def test_motor_noise_and_slip_are_recovered_together_where_the_log_separates_them() -> None:
+    """The filter's process noise has the plant's structure (σ_m² + u²σ_s² per wheel): with
+    a precise pose sensor and wheel rates that swing between 0 and 5 rad/s in antiphase,
+    both are fitted together, jointly on ten logs from 10×/10× off, within 10 % and with
+    intervals covering."""
+    s = load_scenario("pset-trial-5", [
+        *IDENTIFIABLE_PSET, "reference.times=[0.0, 2.5, 5.0, 7.5, 10.0]",
+        "reference.left=[0.0, 5.0, 0.0, 5.0, 0.0]", "reference.right=[5.0, 0.0, 5.0, 0.0, 5.0]",
+        "sensors.pose.enabled=true", "sensors.pose.simulate_noise=true",
+        "sensors.pose.sigma_xy=1e-5", "sensors.pose.sigma_theta=1e-5",
+        "sensors.ranges.enabled=false", "sensors.heading.enabled=false"])
+    names = ["robot.wheel_rate_noise_std", "robot.slip_std"]
+    truth = np.array([0.2, 0.1])
+    f = fit_noise([record_log(s, 1000 + i) for i in range(10)], s, names,
+                  dict(zip(names, truth * 10, strict=True)))
+    assert np.all(np.abs(f.value / truth - 1) < 0.1), f.table()
+    assert np.all((f.lower <= truth) & (truth <= f.upper)), f.table()
