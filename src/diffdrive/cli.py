@@ -211,10 +211,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="two fitted parameters whose likelihood surface to draw (default the "
                         "first two)")
     p.add_argument("--grid", type=int, default=15, help="surface grid size per axis")
-    p.add_argument("--method", choices=("newton", "lbfgs"), default="newton",
+    p.add_argument("--method", choices=("newton", "lbfgs", "cmaes"), default="newton",
                    help="newton (default: one Hessian batch per iteration, few passes over "
-                        "the log; L-BFGS-B takes over where it stalls) or lbfgs (scipy's "
-                        "L-BFGS-B alone)")
+                        "the log; L-BFGS-B takes over where it stalls), lbfgs (scipy's "
+                        "L-BFGS-B alone) or cmaes (CMA-ES, a population per pass, then "
+                        "Newton; the fit extra)")
     p.add_argument("--intervals", choices=("profile", "curvature"), default="profile",
                    help="95 %% intervals from the likelihood ratio (profile, default; a side "
                         "the logs do not bound stays open) or from the curvature at the optimum")
@@ -783,17 +784,23 @@ def cmd_fit(args: argparse.Namespace) -> int:
         f"{k}={json.dumps(v)}" for k, v in over.items()])
     after_est = [estimate_log(lg, fitted) for lg in logs]
     sides = {"low": "below", "high": "above", "both": "on either side"}
+    written = written_values(fit, base)
+
+    def kept(n: str, w: float) -> str:
+        return (f"fitted.toml keeps the model's {w:.3g}" if w == base[n] else
+                f"fitted.toml takes {w:.3g}, the end of the interval nearest the model's "
+                f"{base[n]:.3g}")
+
     warnings = [f"{n} is not bounded {sides[o]} by these logs (95 % CI {lo:.3g} … {hi:.3g}): "
-                "its value is where the optimiser stopped, not a measurement"
-                + (f"; fitted.toml takes the interval's upper end, {hi:.3g}"
-                   if o in ("low", "both") else "")
-                + "; leave it out of --params, or fit more logs that excite it"
-                for n, o, lo, hi in zip(names, fit.extra.get("interval_open", [""] * len(names)),
-                                        fit.lower, fit.upper, strict=True) if o]
+                f"its estimate is where the optimiser stopped, not a measurement; {kept(n, w)}; "
+                "leave it out of --params, or fit more logs that excite it"
+                for n, o, lo, hi, w in zip(names,
+                                           fit.extra.get("interval_open", [""] * len(names)),
+                                           fit.lower, fit.upper, written, strict=True) if o]
     doc: dict[str, Any] = {"study": "fit", "params": fit.table(), "log_likelihood": fit.loglik,
            "evaluations":
            fit.evaluations, "optimizer": fit.message, **fit.extra, "warnings": warnings,
-           "fitted_toml_values": dict(zip(names, written_values(fit).tolist(), strict=True)),
+           "fitted_toml_values": dict(zip(names, written.tolist(), strict=True)),
            "logs": [str(p) for p in args.logs],
            "before": before, "after": [e.summary for e in after_est]}
     with atomic_output(out, overwrite=args.overwrite) as tmp:

@@ -210,6 +210,9 @@ def test_written_values_take_the_upper_end_of_an_open_interval() -> None:
     n, a = 50, 1.0
     f = fit_core(_iid_loglik(n, n * 1.05, a), ["s"], np.array([0.5]))
     np.testing.assert_array_equal(written_values(f), f.upper)
+    # with the model's own value: kept where the interval holds it, else clipped to it
+    np.testing.assert_array_equal(written_values(f, {"s": 0.01}), [0.01])
+    np.testing.assert_array_equal(written_values(f, {"s": 1e6}), f.upper)
     g = fit_core(_iid_loglik(25, 25 * 0.09), ["s"], np.array([3.0]))
     np.testing.assert_array_equal(written_values(g), g.value)  # bounded: the estimate
 
@@ -217,7 +220,7 @@ def test_written_values_take_the_upper_end_of_an_open_interval() -> None:
 def test_fit_warns_of_a_parameter_the_logs_do_not_bound(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
     """pset-trial-5's 0.1° heading sensor is far below the 1.3° of heading noise its motors
     add per step: one log cannot bound its σ from below. The CLI says so, and fitted.toml
-    takes the interval's upper end, so the fitted filter stays consistent (NEES < 3 × 3)."""
+    keeps the model's value (inside the interval), so the fitted filter stays consistent."""
     import json
 
     from diffdrive.cli import main
@@ -236,8 +239,22 @@ def test_fit_warns_of_a_parameter_the_logs_do_not_bound(tmp_path, capsys) -> Non
     assert "warning: sensors.heading.sigma is not bounded below by these logs" in out
     doc = json.loads((tmp_path / "fit" / "summary.json").read_text())
     hi = doc["params"]["sensors.heading.sigma"]["ci95_high"]
-    assert doc["fitted_toml_values"]["sensors.heading.sigma"] == hi
+    model = s.sensors.heading.sigma
+    assert doc["params"]["sensors.heading.sigma"]["ci95_low"] < model < hi
+    assert "fitted.toml keeps the model's 0.00175" in out
+    assert doc["fitted_toml_values"]["sensors.heading.sigma"] == model
+    assert doc["fitted_toml_values"]["sensors.heading.sigma"] != \
+        doc["params"]["sensors.heading.sigma"]["value"]
     fitted = load_scenario(str(tmp_path / "fit" / "fitted.toml"))
-    assert fitted.sensors.heading.sigma == hi
-    assert doc["params"]["sensors.heading.sigma"]["ci95_low"] < 0.0017453 < hi
+    assert fitted.sensors.heading.sigma == model
     assert estimate_log(log, fitted).summary["nees_mean_filter"] < 9.0
+
+
+def test_cmaes_reaches_the_statsmodels_optimum() -> None:
+    """--method cmaes (a population per batch, then Newton) lands on statsmodels' MLE too."""
+    pytest.importorskip("cmaes")
+    z = _data()
+    ours = fit_core(lambda th: _loglik(z, th), ["q", "r"], np.array([0.5, 8.0]), method="cmaes")
+    res = _CV(z).fit(method="lbfgs", maxiter=1000, disp=False, pgtol=1e-10, factr=10.0)
+    np.testing.assert_allclose(ours.value, res.params, rtol=1e-3)
+    assert ours.message.startswith("CMA-ES: ")

@@ -67,5 +67,6 @@ def test_fit_findings_flag_a_parameter_the_logs_do_not_bound(tmp_path: Path) -> 
     found, problems = collect(tmp_path)
     assert not problems
     assert [f.passed for f in found] == [None, False, True, True]
-    assert "Not bounded below by these logs: fitted.toml takes 0.002" in found[1].text
+    assert "Not bounded below by these logs: fitted.toml takes 0.002, not the estimate" \
+        in found[1].text
     assert found[2].source == "fitted_estimate.json"

@@ -150,6 +150,35 @@ def _lbfgs(loglik: LogLik, th0: Array, h: float, bounds: tuple[float, float], ma
     return th, L, hessian_from(L, p, h), bool(res.success), str(res.message)
 
 
+def _cmaes(loglik: LogLik, th0: Array, h: float, bounds: tuple[float, float], tol: float,
+           maxiter: int, count: list[int]) -> tuple[Array, Array, Array, bool, str]:
+    """CMA-ES (Hansen 2016, the ``cmaes`` package) over θ, each generation's population one
+    batch, from θ0 with a step of 1 in log σ (a factor e); then Newton from its best point
+    for the optimum's precision and Hessian. Returns as :func:`_newton`."""
+    from diffdrive._extras import require
+
+    CMA = require("cmaes", "fit").CMA
+    p = th0.size
+    opt = CMA(mean=np.clip(th0, bounds[0] + 1e-9, bounds[1] - 1e-9), sigma=1.0,
+              bounds=np.array([bounds] * p, dtype=np.float64), seed=0)
+    best_th, best_L, stall, gens = th0.copy(), -np.inf, 0, 0
+    for gens in range(1, 20 * maxiter + 1):  # noqa: B007 (gens is reported)
+        X = np.array([opt.ask() for _ in range(opt.population_size)])
+        L = loglik(X)
+        count[0] += len(X)
+        j = int(np.argmax(np.where(np.isfinite(L), L, -np.inf)))
+        if np.isfinite(L[j]) and L[j] > best_L + 1e-6:
+            best_th, best_L, stall = X[j].copy(), float(L[j]), 0
+        else:
+            stall += 1
+        opt.tell([(x, -float(v) if np.isfinite(v) else 1e300)
+                  for x, v in zip(X, L, strict=True)])
+        if opt.should_stop() or stall >= 15:
+            break
+    th, Lt, H, ok, msg = _newton(loglik, best_th, h, bounds, tol, maxiter, count)
+    return th, Lt, H, ok, f"CMA-ES: {gens} generations of {opt.population_size}; then {msg}"
+
+
 def fit_core(loglik: LogLik, names: Sequence[str], start: Array, *, h: float = 1e-3,
              tol: float = 1e-7, maxiter: int = 60, method: str = "newton",
              bounds: tuple[float, float] = (-25.0, 5.0),
@@ -160,7 +189,8 @@ def fit_core(loglik: LogLik, names: Sequence[str], start: Array, *, h: float = 1
     (:func:`_newton`), few passes over the log; where it stops away from a maximum (not
     negative definite there, or a Newton decrement above 1e-3), L-BFGS-B goes on from its
     best point. ``"lbfgs"``: scipy's L-BFGS-B alone, a 2p + 1 batch per gradient (many more
-    passes), then one Hessian batch.
+    passes), then one Hessian batch. ``"cmaes"``: CMA-ES (:func:`_cmaes`, the ``fit`` extra), a
+    population per batch, global over a rugged or multimodal likelihood, then Newton.
     ``intervals``: "profile" (default: :func:`profile_intervals`, one more batch, its hull
     with the curvature's) or "curvature" (θ̂ ± 1.96 sd from the observed information)."""
     th0 = np.log(np.asarray(start, dtype=np.float64))
@@ -180,8 +210,10 @@ def fit_core(loglik: LogLik, names: Sequence[str], start: Array, *, h: float = 1
             msg = f"{msg}; then L-BFGS-B: {msg2}"
     elif method == "lbfgs":
         th, L, H, ok, msg = _lbfgs(loglik, th0, h, bounds, maxiter, count)
+    elif method == "cmaes":
+        th, L, H, ok, msg = _cmaes(loglik, th0, h, bounds, tol, maxiter, count)
     else:
-        raise ValueError(f"method={method!r}: expected 'lbfgs' or 'newton'")
+        raise ValueError(f"method={method!r}: expected 'newton', 'lbfgs' or 'cmaes'")
     # (−H)⁻¹ with its eigenvalues floored: a direction the logs do not determine (a flat or
     # numerically convex one) gets a huge variance instead of making every interval infinite
     w, V = np.linalg.eigh(-0.5 * (H + H.T))
@@ -311,23 +343,35 @@ def fit_noise(logs: Log | Sequence[Log], model: Scenario, params: Sequence[str],
                     **options)
 
 
-def written_values(fit: FitResult) -> Array:
+def written_values(fit: FitResult, prior: dict[str, float] | None = None) -> Array:
     """The σ's a fitted scenario takes: the estimates, except where the logs do not bound a
-    parameter from below (its ML value is where the optimiser stopped, often near 0, and a
-    filter assuming it would be overconfident): there the upper end of its 95 % interval,
-    the largest σ the logs allow, so that the fitted filter errs on the cautious side."""
+    parameter on a side (its ML value is then wherever the optimiser stopped, often near 0,
+    and a filter assuming it would be overconfident). There the logs leave the model's own
+    value standing (``prior``: name → σ, the model's), clipped to the 95 % interval, the
+    values the logs allow; without a prior, the interval's upper end, the largest σ they
+    allow (a filter that errs on the cautious side)."""
     opened = fit.extra.get("interval_open", [""] * len(fit.names))
-    return np.array([hi if o in ("low", "both") else v
-                     for v, hi, o in zip(fit.value, fit.upper, opened, strict=True)])
+    out = []
+    for n, v, lo, hi, o in zip(fit.names, fit.value, fit.lower, fit.upper, opened,
+                               strict=True):
+        if not o:
+            out.append(float(v))
+        elif prior is not None and n in prior:
+            out.append(float(min(max(prior[n], lo), hi)))
+        else:
+            out.append(float(hi))
+    return np.array(out)
 
 
 def fitted_overrides(fit: FitResult, model: Scenario | None = None) -> dict[str, Any]:
-    """The scenario keys of a fit (:func:`written_values`): robot noise and the estimation's
+    """The scenario keys of a fit (:func:`written_values`, with ``model``'s values as the
+    prior): robot noise and the estimation's
     assumed copy of it, the sensors' σ's; process_pose_std as three equal values; the initial
     σ's into robot.initial_pose_std (the components not fitted from ``model``, else 0)."""
     out: dict[str, Any] = {}
     init = list(model.robot.initial_pose_std) if model is not None else [0.0, 0.0, 0.0]
-    for n, v in zip(fit.names, written_values(fit).tolist(), strict=True):
+    prior = scenario_noise(model) if model is not None else None
+    for n, v in zip(fit.names, written_values(fit, prior).tolist(), strict=True):
         if n == "robot.initial_pose_std.xy":
             init[0] = init[1] = v
             out["robot.initial_pose_std"] = init

@@ -1,5 +1,6 @@
 """Can `fit` learn this setup's noise? Logs recorded with known noise, each fitted alone from
-guesses off by a factor, then the fitted filter's consistency on fresh logs.
+guesses off by a factor, then the fitted filter's consistency on fresh logs (the filter
+fitted.toml would give: the median of :func:`~diffdrive.logs.fit.written_values`).
 
 The study behind issue 14's "done when" (``benchmarks/fit_recovery.py`` runs it on
 pset-trial-5; ``tests/logs/test_recovery.py`` checks it): for each parameter, the median of
@@ -18,7 +19,7 @@ from numpy.typing import NDArray
 
 from diffdrive.analysis.stats import chi2_band
 from diffdrive.logs.estimate import estimate_log
-from diffdrive.logs.fit import FitResult, fit_noise, fitted_overrides
+from diffdrive.logs.fit import FitResult, fit_noise, fitted_overrides, written_values
 from diffdrive.logs.offline import scenario_noise
 from diffdrive.logs.record import record_log
 from diffdrive.scenario.loader import set_key
@@ -90,7 +91,9 @@ def recovery_study(scenario: Scenario, params: list[str], *, logs: int = 10,
     opened = np.array([sum(bool(f.extra.get("interval_open", [""] * len(params))[j])
                            for f in fits) for j in range(len(params))])
     median = np.median(vals, axis=0)
-    med = FitResult(list(params), median, median, median, np.log(median),
+    # the fresh logs' filter is the one fitted.toml would give: the written values' median
+    written = np.median([written_values(f, truth_d) for f in fits], axis=0)
+    med = FitResult(list(params), written, written, written, np.log(written),
                     np.zeros((len(params),) * 2), 0.0, truth)
     data = scenario.model_dump()
     for k, v in fitted_overrides(med, scenario).items():

@@ -247,7 +247,7 @@ def _fit(rel: Path, s: Mapping[str, Any]) -> Iterator[Finding]:
         o = opened.get(name, "")
         side = {"low": "below", "high": "above", "both": "on either side"}.get(o, "")
         tail = (f" Not bounded {side} by these logs: fitted.toml takes "
-                f"{fmt_number(written.get(name, v['ci95_high']))}.") if o else ""
+                f"{fmt_number(written.get(name, v['ci95_high']))}, not the estimate.") if o else ""
         yield Finding(
             text=(f"{name} = {fmt_number(v['value'])} (95 % CI {fmt_number(v['ci95_low'])} … "
                   f"{fmt_number(v['ci95_high'])}), from {fmt_number(v['start'])}.{tail}"),
