@@ -761,7 +761,13 @@ def cmd_fit(args: argparse.Namespace) -> int:
     import numpy as np
 
     from diffdrive.logs.estimate import estimate_log, write_estimate
-    from diffdrive.logs.fit import fit_noise, fitted_overrides, log_likelihood, written_values
+    from diffdrive.logs.fit import (
+        OPEN_SIDES,
+        fit_noise,
+        fitted_overrides,
+        log_likelihood,
+        written_values,
+    )
     from diffdrive.logs.offline import NOISE_PARAMS, scenario_noise
     from diffdrive.logs.toml_out import to_toml
     from diffdrive.sim.output import atomic_output, write_json
@@ -783,7 +789,6 @@ def cmd_fit(args: argparse.Namespace) -> int:
     fitted = load_scenario(args.model, args.overrides + [
         f"{k}={json.dumps(v)}" for k, v in over.items()])
     after_est = [estimate_log(lg, fitted) for lg in logs]
-    sides = {"low": "below", "high": "above", "both": "on either side"}
     written = written_values(fit, base)
 
     def kept(n: str, w: float) -> str:
@@ -791,7 +796,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
                 f"fitted.toml takes {w:.3g}, the end of the interval nearest the model's "
                 f"{base[n]:.3g}")
 
-    warnings = [f"{n} is not bounded {sides[o]} by these logs (95 % CI {lo:.3g} … {hi:.3g}): "
+    warnings = [f"{n} is not bounded {OPEN_SIDES[o]} by these logs (95 % CI {lo:.3g} … {hi:.3g}): "
                 f"its estimate is where the optimiser stopped, not a measurement; {kept(n, w)}; "
                 "leave it out of --params, or fit more logs that excite it"
                 for n, o, lo, hi, w in zip(names,

@@ -53,6 +53,13 @@ def test_rts_matches_filterpy_per_member():
     xs, Ps = filtered(zs)
     r = rts_smoother(xs, Ps, F, Q)
     assert r.x.shape == (N, T, 2) and r.P.shape == (N, T, 2, 2) and r.repairs.shape == (N,)
+    assert_is_filterpys_rts(r, xs, Ps)
+    assert not r.repairs.any()
+
+
+def assert_is_filterpys_rts(r, xs, Ps):
+    """Member by member, FilterPy's rts_smoother (F, Q) on the same posteriors: means,
+    covariances, gains and predicted covariances to 1e-10."""
     fp = FPKalmanFilter(2, 1)
     fp.F, fp.Q = F, Q
     for i in range(N):
@@ -61,7 +68,6 @@ def test_rts_matches_filterpy_per_member():
         np.testing.assert_allclose(r.P[i], P, rtol=1e-10, atol=1e-10)
         np.testing.assert_allclose(r.K[i], K, rtol=1e-10, atol=1e-10)
         np.testing.assert_allclose(r.P_pred[i], Pp, rtol=1e-10, atol=1e-10)
-    assert not r.repairs.any()
 
 
 def test_rts_equals_the_joint_gaussian_posterior():
@@ -237,13 +243,7 @@ def test_erts_on_a_linear_model_is_filterpys_rts():
     xs, Ps = filtered(data(2))
     r = erts_smoother(xs, Ps, lambda x, u: x @ F.T,
                       lambda x, u: np.broadcast_to(F, (x.shape[0], 2, 2)), Q)
-    fp = FPKalmanFilter(2, 1)
-    fp.F, fp.Q = F, Q
-    for i in range(N):
-        x, P, K, Pp = fp.rts_smoother(xs[i].copy(), Ps[i].copy())
-        np.testing.assert_allclose(r.x[i], x, rtol=1e-10, atol=1e-10)
-        np.testing.assert_allclose(r.P[i], P, rtol=1e-10, atol=1e-10)
-        np.testing.assert_allclose(r.K[i], K, rtol=1e-10, atol=1e-10)
+    assert_is_filterpys_rts(r, xs, Ps)
 
 
 def test_erts_linearises_at_the_filtered_mean():

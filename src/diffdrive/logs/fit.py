@@ -343,6 +343,10 @@ def fit_noise(logs: Log | Sequence[Log], model: Scenario, params: Sequence[str],
                     **options)
 
 
+#: an open side of an interval, as the CLI and the report say it
+OPEN_SIDES = {"low": "below", "high": "above", "both": "on either side"}
+
+
 def written_values(fit: FitResult, prior: dict[str, float] | None = None) -> Array:
     """The σ's a fitted scenario takes: the estimates, except where the logs do not bound a
     parameter on a side (its ML value is then wherever the optimiser stopped, often near 0,

@@ -240,12 +240,14 @@ def _estimate(rel: Path, s: Mapping[str, Any]) -> Iterator[Finding]:
 
 
 def _fit(rel: Path, s: Mapping[str, Any]) -> Iterator[Finding]:
+    from diffdrive.logs.fit import OPEN_SIDES
+
     opened = dict(zip(s["params"], s.get("interval_open") or [""] * len(s["params"]),
                       strict=True))
     written = s.get("fitted_toml_values", {})
     for name, v in s["params"].items():
         o = opened.get(name, "")
-        side = {"low": "below", "high": "above", "both": "on either side"}.get(o, "")
+        side = OPEN_SIDES.get(o, "")
         tail = (f" Not bounded {side} by these logs: fitted.toml takes "
                 f"{fmt_number(written.get(name, v['ci95_high']))}, not the estimate.") if o else ""
         yield Finding(
