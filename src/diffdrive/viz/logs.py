@@ -12,7 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Ellipse  # noqa: E402
-from matplotlib.ticker import NullFormatter  # noqa: E402
+from matplotlib.ticker import NullLocator  # noqa: E402
 
 
 def _ellipse(mean: Any, P: Any, **kw: Any) -> Ellipse:
@@ -81,8 +81,12 @@ def surface_figure(a: Any, b: Any, L: Any, names: tuple[str, str], best: Any,
         ax.plot(*truth, "wx", ms=10, mew=2, label="truth")
     ax.set_xscale("log")
     ax.set_yscale("log")
-    for axis in (ax.xaxis, ax.yaxis):  # minor labels of a short log axis overlap
-        axis.set_minor_formatter(NullFormatter())
+    # the grid spans a factor of about 20: five labelled ticks across it, not the one decade
+    # tick (or overlapping minor labels) a log axis would show
+    for axis, v in ((ax.xaxis, a), (ax.yaxis, b)):
+        ticks = np.geomspace(float(np.min(v)), float(np.max(v)), 5)
+        axis.set_ticks(ticks, labels=[f"{x:.3g}" for x in ticks])
+        axis.set_minor_locator(NullLocator())
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1])
     ax.set_title("innovation log-likelihood (white: 95 % region)")
