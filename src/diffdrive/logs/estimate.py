@@ -94,6 +94,7 @@ def estimate_log(log: Log, model: Scenario, noise: dict[str, Any] | None = None)
         rv = rts_smoother(run.V[0], run.PV[0], np.eye(2), run.QV[0] if run.QV is not None
                           else 0.0, run.BV, us)
         V, Vs, PVs = run.V[0], rv.x, rv.P
+    n_eff = effective_samples(nees) if log.truth is not None else None
     summary: dict[str, Any] = {
         "log": log.source, "model": model.name, "steps": log.steps,
         "log_likelihood": float(run.loglik[0]),
@@ -103,9 +104,8 @@ def estimate_log(log: Log, model: Scenario, noise: dict[str, Any] | None = None)
         "nees_mean_smoother": float(np.nanmean(nees_s)) if log.truth is not None else None,
         # the band of the time average with the series' effective sample count: one run's
         # NEES is autocorrelated, and n independent χ²₃ values would give too narrow a band
-        "nees_band_95": chi2_band(3, effective_samples(nees)) if log.truth is not None
-        else None,
-        "nees_effective_steps": effective_samples(nees) if log.truth is not None else None,
+        "nees_band_95": chi2_band(3, n_eff) if n_eff is not None else None,
+        "nees_effective_steps": n_eff,
         "nis": {},
     }
     if V is not None and Vs is not None and log.truth is not None:

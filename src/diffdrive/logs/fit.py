@@ -161,8 +161,8 @@ def _cmaes(loglik: LogLik, th0: Array, h: float, bounds: tuple[float, float], to
     p = th0.size
     opt = CMA(mean=np.clip(th0, bounds[0] + 1e-9, bounds[1] - 1e-9), sigma=1.0,
               bounds=np.array([bounds] * p, dtype=np.float64), seed=0)
-    best_th, best_L, stall, gens = th0.copy(), -np.inf, 0, 0
-    for gens in range(1, 20 * maxiter + 1):  # noqa: B007 (gens is reported)
+    best_th, best_L, stall = th0.copy(), -np.inf, 0
+    for _ in range(20 * maxiter):
         X = np.array([opt.ask() for _ in range(opt.population_size)])
         L = loglik(X)
         count[0] += len(X)
@@ -176,7 +176,8 @@ def _cmaes(loglik: LogLik, th0: Array, h: float, bounds: tuple[float, float], to
         if opt.should_stop() or stall >= 15:
             break
     th, Lt, H, ok, msg = _newton(loglik, best_th, h, bounds, tol, maxiter, count)
-    return th, Lt, H, ok, f"CMA-ES: {gens} generations of {opt.population_size}; then {msg}"
+    return th, Lt, H, ok, (f"CMA-ES: {opt.generation} generations of {opt.population_size}; "
+                           f"then {msg}")
 
 
 def fit_core(loglik: LogLik, names: Sequence[str], start: Array, *, h: float = 1e-3,
@@ -284,14 +285,14 @@ def profile_intervals(loglik: LogLik, th: Array, L0: float, cov: Array,
             room = bounds[1] - th[j] if s > 0 else th[j] - bounds[0]
             t = np.unique(np.minimum(np.r_[PROFILE_GRID * sd, PROFILE_STEPS], room))
             t = t[t > 0]
-            rays.append((j, s, d, t))
+            rays.append((j, s, t))
             for path in (d, np.eye(p)[j])[:1 + slices]:
                 ts.append(np.clip(th[None] + s * t[:, None] * path[None], *bounds))
     Lr = loglik(np.vstack(ts)) if ts else np.zeros(0)
     Lr = np.where(np.isfinite(Lr), Lr, -np.inf)
     at = 0
     open_ends: list[str] = [""] * p
-    for j, s, _d, t in rays:
+    for j, s, t in rays:
         f = Lr[at:at + t.size]
         at += t.size
         if slices:  # both are lower bounds on the profile: the larger is the tighter

@@ -232,13 +232,15 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
     x = np.tile(np.asarray(s.robot.initial_pose, float), (N, 1))
     # P0 = diag(robot.initial_pose_std² + initial_error_std²), floored (docs/step.md), with
     # each member's fitted initial σ's
-    std0 = np.stack([nz["robot.initial_pose_std.xy"], nz["robot.initial_pose_std.xy"],
-                     nz["robot.initial_pose_std.theta"]], axis=-1)
-    if "robot.initial_pose_std.xy" not in (noise or {}):  # x and y keep their own σ's
-        std0[:, :2] = np.asarray(s.robot.initial_pose_std[:2])
+    std0 = np.tile(np.asarray(s.robot.initial_pose_std, dtype=np.float64), (N, 1))
+    given = noise or {}
+    if "robot.initial_pose_std.xy" in given:
+        std0[:, :2] = nz["robot.initial_pose_std.xy"][:, None]
+    if "robot.initial_pose_std.theta" in given:
+        std0[:, 2] = nz["robot.initial_pose_std.theta"]
     var0 = std0 ** 2 + np.asarray(e.initial_error_std) ** 2
     # a fitted initial σ is not floored (a floor would make the likelihood flat below it)
-    fitted0 = any(k.startswith("robot.initial_pose_std") for k in (noise or {}))
+    fitted0 = any(k.startswith("robot.initial_pose_std") for k in given)
     P = np.maximum(var0, MIN_STD ** 2 if fitted0 else e.initial_variance_floor)[:, :, None] \
         * np.eye(3)
     Vh = np.tile(np.asarray(s.robot.initial_velocity, float), (N, 1))

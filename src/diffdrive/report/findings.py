@@ -46,6 +46,10 @@ def _get(d: Any, *keys: str) -> Any:
     return d
 
 
+def _nees_claim(lo: float, hi: float) -> str:
+    return f"a consistent filter: NEES inside [{fmt_number(lo)}, {fmt_number(hi)}]"
+
+
 def _speed_jump(rel: Path, s: Mapping[str, Any]) -> Iterator[Finding]:
     bio = [_num(x) for x in _get(s, "laws", "bioinspired", "max_abs_v_cmd")]
     conv = [_num(x) for x in _get(s, "laws", "backstepping", "max_abs_v_cmd")]
@@ -131,7 +135,7 @@ def _pset(rel: Path, s: Mapping[str, Any]) -> Iterator[Finding]:
               f"{fmt_number(nees)}, outside its 95 % χ² band [{fmt_number(lo)}, "
               f"{fmt_number(hi)}] (3 dof, {runs} runs)."),
         value=f"NEES {fmt_number(nees)}",
-        claim=f"a consistent filter: NEES inside [{fmt_number(lo)}, {fmt_number(hi)}]",
+        claim=_nees_claim(lo, hi),
         passed=lo <= nees <= hi, source=str(rel / "summary.json"),
         figure=str(rel / "figures" / "nees.png"))
 
@@ -187,7 +191,7 @@ def _montecarlo(rel: Path, s: Mapping[str, Any]) -> Iterator[Finding]:
                   f"{fmt_number(hi)}] ({n['dof']} dof, {runs} runs); "
                   f"{fmt_number(100 * _num(n['steps_inside']))} % of steps inside."),
             value=f"NEES {fmt_number(mean)}",
-            claim=f"a consistent filter: NEES inside [{fmt_number(lo)}, {fmt_number(hi)}]",
+            claim=_nees_claim(lo, hi),
             passed=lo <= mean <= hi, source=str(rel / "summary.json"),
             figure=str(rel / "figures" / "consistency.png"))
 
@@ -218,7 +222,7 @@ def _consistency(rel: Path, e: Mapping[str, Any], name: str, what: str) -> Itera
                   f"{fmt_quantity(e['rmse_position_filter_m'], 'm')} filtered, "
                   f"{fmt_quantity(e['rmse_position_smoother_m'], 'm')} smoothed."),
             value=f"NEES {fmt_number(m)}",
-            claim=f"a consistent filter: NEES inside [{fmt_number(lo)}, {fmt_number(hi)}]",
+            claim=_nees_claim(lo, hi),
             passed=lo <= m <= hi, source=src, figure=str(rel / "path.png"),
             figure_caption="the path, filtered and smoothed, with 2σ ellipses")
     for kind, n in (e.get("nis") or {}).items():
