@@ -8,7 +8,7 @@ into a :class:`Result`. A single run is N = 1; Monte Carlo and comparisons use t
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,21 +18,17 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from diffdrive.control.kernels import USER
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sensors.kernels import RANGES, SENSOR_KINDS
 from diffdrive.sim import loop
 from diffdrive.sim.build import (
-    any_faults,
     build_reference,
-    fault_row_dim,
-    loop_params,
-    noise_dim,
     plant_faults,
     robot_params,
     robot_vector,
 )
 from diffdrive.sim.noise import NoiseStream, fault_seeds
+from diffdrive.sim.plan import Plan, make_plan
 from diffdrive.sim.plug import build_plug, measurement_models
 from diffdrive.sim.recorder import BASE_CHANNELS, ESTIMATION_CHANNELS, CsvSink
 
@@ -146,20 +142,19 @@ class Result:
         return metrics_frame(self)
 
 
-def initial_conditions(s: Scenario, n: int, initial_poses: Array | None,
+def initial_conditions(plan: Plan, initial_poses: Array | None,
                        initial: Array) -> tuple[Array, Array, Array]:
     """True initial poses (N, 3), their nominal values (N, 3) and velocities (N, 2).
 
     The true pose is the nominal one plus ``robot.initial_pose_std`` times the member's first
     three initial normals (``initial``: (N, 8)).
     """
-    pose0 = np.tile(np.asarray(s.robot.initial_pose, float), (n, 1))
+    n = plan.n
+    nominal = plan.pose.copy()
     if initial_poses is not None:
-        pose0 = np.asarray(initial_poses, float).reshape(n, 3).copy()
-    nominal = pose0.copy()
-    pose0 = pose0 + initial[:, :3] * np.asarray(s.robot.initial_pose_std)
-    V0 = np.tile(np.asarray(s.robot.initial_velocity, float), (n, 1))
-    return pose0, nominal, V0
+        nominal = np.asarray(initial_poses, float).reshape(n, 3).copy()
+    pose0 = nominal + initial[:, :3] * plan.pose_std
+    return pose0, nominal, plan.V0.copy()
 
 
 def kept_members(n: int, keep: Sequence[int] | int | None) -> NDArray[np.int64]:
@@ -171,16 +166,13 @@ def kept_members(n: int, keep: Sequence[int] | int | None) -> NDArray[np.int64]:
     return np.asarray(keep, dtype=np.int64)
 
 
-def _state(s: Scenario, n: int, pose0: Array, nominal: Array, V0: Array,
+def _state(plan: Plan, pose0: Array, nominal: Array, V0: Array,
            initial: Array) -> loop.LoopState:
-    e = s.estimation
-    xh = nominal + initial[:, 3:6] * np.asarray(e.initial_error_std)
-    var0 = np.asarray(s.robot.initial_pose_std) ** 2 + np.asarray(e.initial_error_std) ** 2
-    P = np.tile(np.diag(np.maximum(var0, e.initial_variance_floor)), (n, 1, 1))
-    PV = np.tile(np.diag([e.initial_variance_floor] * 2), (n, 1, 1))
+    n = plan.n
+    xh = nominal + initial[:, 3:6] * plan.error_std
     return loop.LoopState(
         pose=np.ascontiguousarray(pose0), V=V0.copy(), Vg=V0.copy(), v_s=np.zeros(n),
-        xh=np.ascontiguousarray(xh), P=P, Vh=V0.copy(), PV=PV,
+        xh=np.ascontiguousarray(xh), P=plan.P0.copy(), Vh=V0.copy(), PV=plan.PV0.copy(),
         burst=np.zeros((n, 6), dtype=np.bool_), alive=np.ones(n, dtype=np.bool_),
         status=np.zeros(n, dtype=np.int64), reason=np.zeros(n, dtype=np.int64),
         end=np.full(n, -1, dtype=np.int64))
@@ -195,7 +187,7 @@ def _accumulators(n: int) -> loop.Accumulators:
         V1_inc=np.full(n, -np.inf), last_unsettled=np.full(n, -1, i), e_count=f(n, i),
         e_sum_sq=f(n), e_max=f(n), e_sum_th=f(n), e_sum_nees=f(n), nees_last=f(n),
         nis_sum=f(n), nis_count=f(n, i), repairs=f(n, i), dropouts=f(n, i), outliers=f(n, i),
-        rejected=f(n, i), updates=f(n, i))
+        rejected=f(n, i), updates=f(n, i), loglik=f(n))
 
 
 class _ReferenceBlocks:
@@ -244,7 +236,8 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
              initial_poses: Array | None = None, keep: Sequence[int] | int | None = None,
              progress: Callable[[int], None] | None = None, envelope: bool = False,
              stream_to: Path | None = None, decimate: int = 1,
-             components: dict[str, Any] | None = None) -> Result:
+             components: dict[str, Any] | None = None,
+             values: Mapping[str, Sequence[Any]] | None = None) -> Result:
     """Run the closed loop for a batch of members (docs/step.md).
 
     Args:
@@ -261,11 +254,15 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
         decimate: keep every ``decimate``-th row in memory (the last row always).
         components: users' components given as objects, slot → object (see
             :mod:`diffdrive.components`), beside those the scenario names.
+        values: parameters per member: scenario key → one value per seed. Member i runs the
+            scenario with ``values[key][i]`` and gives the same bits as a run of that
+            scenario alone (:mod:`diffdrive.sim.plan`).
     Returns:
         a :class:`Result`; ``Result.engine`` names the loop that ran and
         ``Result.engine_reason`` why it was not the compiled one.
     """
-    b = Batch(scenario, seeds, initial_poses, keep, envelope, stream_to, decimate, components)
+    b = Batch(scenario, seeds, initial_poses, keep, envelope, stream_to, decimate, components,
+              values)
     for k0 in range(0, b.T + 1, b.chunk):
         size = b.load_chunk(k0)
         if b.plug.engine == "compiled":
@@ -286,15 +283,13 @@ class Batch:
                  initial_poses: Array | None = None,
                  keep: Sequence[int] | int | None = None, envelope: bool = False,
                  stream_to: Path | None = None, decimate: int = 1,
-                 components: dict[str, Any] | None = None) -> None:
+                 components: dict[str, Any] | None = None,
+                 values: Mapping[str, Sequence[Any]] | None = None) -> None:
         s = self.s = scenario
         self.seeds = seeds = [s.seed] if seeds is None else [int(x) for x in seeds]
         N = self.N = len(seeds)
         T = self.T = s.steps
         est = self.est = bool(s.estimation.enabled)
-        D = self.D = noise_dim(s)
-        noise = self.noise = NoiseStream(seeds, D, T + 1)
-        pose0, nominal, V0 = initial_conditions(s, N, initial_poses, noise.initial)
 
         kept = self.kept = kept_members(N, keep)
         slot = self.slot = np.full(N, -1, dtype=np.int64)
@@ -316,14 +311,17 @@ class Batch:
 
         p = self.p = robot_params(s)
         self.plug = build_plug(s, p, seeds, components)
-        lp, cs = loop_params(s, p, envelope, dec, int(kept[0]) % N if self.sink is not None
-                             else -1)
-        if self.plug.kin is not None:
-            lp = lp._replace(control=lp.control._replace(law=USER))
-        if self.plug.tq is not None and self.plug.tq.compiled:
-            lp = lp._replace(control=lp.control._replace(user_torque=True))
-        self.lp, self.cs = lp, cs
-        self.st = _state(s, N, pose0, nominal, V0, noise.initial)
+        plan = self.plan = make_plan(
+            s, seeds, values, envelope=envelope, decimate=dec,
+            stream=int(kept[0]) % N if self.sink is not None else -1,
+            user_law=self.plug.kin is not None,
+            user_torque=self.plug.tq is not None and self.plug.tq.compiled)
+        lp, cs = self.lp, self.cs = plan.lp, plan.cs
+        self.MP = plan.MP
+        D = self.D = plan.noise_dim
+        noise = self.noise = NoiseStream(seeds, D, T + 1)
+        pose0, nominal, V0 = initial_conditions(plan, initial_poses, noise.initial)
+        self.st = _state(plan, pose0, nominal, V0, noise.initial)
         self.ac = _accumulators(N)
         self.robot = robot_vector(p)
         pl = self.plug
@@ -342,9 +340,9 @@ class Batch:
         self.refs = _ReferenceBlocks(ref, T, s.dt)
         chunk = self.chunk = noise.chunk
         self.eps = np.empty((N, chunk, D))
-        faulty = any_faults(s)
+        faulty = plan.fault_dim > 0
         self.fgens = [np.random.default_rng(f) for f in fault_seeds(seeds)] if faulty else []
-        self.feps = np.empty((N, chunk, fault_row_dim(s))) if faulty else np.zeros((1, 1, 1))
+        self.feps = np.empty((N, chunk, plan.fault_dim)) if faulty else np.zeros((1, 1, 1))
         self.per_step = envelope or est
         self.stepf = np.zeros((3, chunk + 1, N) if self.per_step else (3, 1, 1))
         self.stepok = np.zeros(self.stepf.shape, dtype=np.uint8)
@@ -367,6 +365,7 @@ class Batch:
         self.U = np.zeros((N, 2))
         self.rho = np.zeros((N, max(cs.beams.size, 1)))
         self.ws = loop.new_scratch()  # one member's scratch, reused by every stage call
+        self.nobook = loop.new_book(0, 0, 0)
         self.k0 = 0
         self.size = 0
 
@@ -386,7 +385,8 @@ class Batch:
 
     def compiled_chunk(self) -> None:
         """The loaded chunk on the compiled loop, member ranges on threads."""
-        args = (self.k0, self.k0 + self.size, self.lp, self.cs, self.st, self.ac, self.ref,
+        args = (self.k0, self.k0 + self.size, self.lp, self.MP, self.cs, self.st, self.ac,
+                self.ref,
                 self.eps, self.feps, self.pf, self.traj, self.slot, self.stepf, self.stepok,
                 self.sbuf, *self.laws)
         if self.pool is None:
@@ -399,14 +399,14 @@ class Batch:
 
     def errors(self, kk: int) -> Array:
         """(N, 5) (e_D, e_L, e_θ, v, ω) of row kk of the loaded chunk, from the feedback state."""
-        loop.stage_errors(0, self.N, kk, self.lp, self.st, self.ref, self.E)
+        loop.stage_errors(0, self.N, kk, self.lp, self.MP, self.st, self.ref, self.E)
         return self.E
 
     def python_step(self, kk: int, command: Array | None = None) -> None:
         """Step k0 + kk from Python: the stages of run_chunk, with the user's Python
         components in their slots. ``command`` (N, 2): (v_r, ω_r) set by the caller (an
         environment's policy) instead of the kinematic law, or (N, 4) with the torques."""
-        lp, st, ac, pl, N = self.lp, self.st, self.ac, self.plug, self.N
+        lp, MP, st, ac, pl, N = self.lp, self.MP, self.st, self.ac, self.plug, self.N
         k = self.k0 + kk
         t = k * lp.dt
         E, CMD = self.errors(kk), self.CMD
@@ -422,7 +422,7 @@ class Batch:
                                        pl.kp, lp.dt)
         torques_given = command is not None and np.shape(command)[1] == 4
         torque_here = lp.control.torque and not pl.tq_python and not torques_given
-        loop.stage_command(0, N, k, kk, lp, st, self.ref, *self.laws[:6], self.robot, E, CMD,
+        loop.stage_command(0, N, k, kk, lp, MP, st, self.ref, *self.laws[:6], self.robot, E, CMD,
                            given, torque_here)
         if lp.control.torque and not torque_here:
             if torques_given:
@@ -432,7 +432,7 @@ class Batch:
                 CMD[:, 4:6] = pl.tq.target(t, CMD[:, :4].copy(), E[:, 3:5].copy(), pl.ts,
                                            pl.tp, self.robot, lp.dt)
             loop.stage_torque_limits(0, N, self.robot, CMD)
-        loop.stage_record(0, N, k, kk, lp, st, ac, self.ref, CMD, self.traj, self.slot,
+        loop.stage_record(0, N, k, kk, lp, MP, st, ac, self.ref, CMD, self.traj, self.slot,
                           self.stepf, self.stepok, self.sbuf, self.ws)
         if k == self.T:
             return
@@ -442,8 +442,8 @@ class Batch:
             self.PS[:, 0:3], self.PS[:, 3:5], self.PS[:, 5:7] = out.pose, out.V, out.Vg
             self.PS[:, 7:9] = out.u
         else:
-            loop.stage_model_plant(0, N, kk, lp, st, self.eps, self.pf, CMD, self.PS)
-        loop.stage_accept(0, N, step, lp, self.cs, st, E, self.PS)
+            loop.stage_model_plant(0, N, kk, lp, MP, st, self.eps, self.pf, CMD, self.PS)
+        loop.stage_accept(0, N, step, lp, MP, self.cs, st, E, self.PS)
         if not self.est:
             return
         sr = lp.sensors[RANGES]
@@ -453,16 +453,16 @@ class Batch:
             rho = np.ascontiguousarray(pl.plant.ranges(self.cs.beams, lp.rng.max_range),
                                        dtype=np.float64)
             given = True
-        loop.stage_measure(0, N, step, kk, lp, self.cs, st, ac, self.eps, self.feps, self.Zm,
+        loop.stage_measure(0, N, step, kk, lp, MP, self.cs, st, ac, self.eps, self.feps, self.Zm,
                            self.code, rho, given, self.ws)
         if pl.vel_est is not None and not lp.plant.kinematic:
             self._user_filter(pl.vel_est, step, range(0, 3), CMD[:, 4:6].copy(), None,
                               st.Vh, st.PV, self.VO)
         else:
-            loop.stage_velocity(0, N, lp, st, ac, self.Zm, self.code, CMD, self.PS, self.VO,
-                                self.ws)
+            loop.stage_velocity(0, N, lp, MP, st, ac, self.Zm, self.code, CMD, self.PS,
+                                self.VO, self.ws, self.nobook)
         if pl.pose_est is not None:
-            loop.stage_pose_input(0, N, lp, st, self.PS, self.VO, self.U)
+            loop.stage_pose_input(0, N, lp, MP, st, self.PS, self.VO, self.U)
             if lp.plant.kinematic:
                 e = lp.est
                 Qu = np.tile(np.diag([e.qw0, e.qw1, e.qw2, e.qw3]), (N, 1, 1))
@@ -472,8 +472,8 @@ class Batch:
                               self.PO)
             self.PO[:, 1] = np.nan
         else:
-            loop.stage_pose(0, N, lp, self.cs, st, ac, self.Zm, self.code, self.PS, self.VO,
-                            self.PO, self.ws)
+            loop.stage_pose(0, N, lp, MP, self.cs, st, ac, self.Zm, self.code, self.PS,
+                            self.VO, self.PO, self.ws, self.nobook)
         loop.stage_end(0, N, step, kk, st, ac, self.VO, self.PO, self.stepf, self.stepok)
 
     def _user_filter(self, f: Any, step: int, kinds: range, u: Array, Qu: Array | None,

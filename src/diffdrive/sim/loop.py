@@ -15,6 +15,7 @@ side :mod:`diffdrive.sim.engine`.
 from __future__ import annotations
 
 import math
+import typing
 from typing import NamedTuple
 
 import numpy as np
@@ -34,6 +35,7 @@ from diffdrive.control.kernels import (
     tracking_error,
 )
 from diffdrive.estimation.loop import (
+    cholesky,
     correct_joseph,
     correct_unscented,
     ekf_predict,
@@ -131,6 +133,7 @@ class LoopParams(NamedTuple):
     faults: bool  # some sensor has faults: the fault rows are real
     decimate: int
     stream: int  # the member streamed to CSV, −1 for none
+    replay: bool  # the estimation stages on a log's readings: the log-likelihood is summed
 
 
 class Constants(NamedTuple):
@@ -142,6 +145,98 @@ class Constants(NamedTuple):
     ends: Array  # (K, 2)
     lengths: Array  # (K,)
     normals: Array  # (K, 2) outward unit normals
+
+
+# ---------------------------------------------------------------------------------------------
+# Parameters per member. The loop's parameters are numbers (copied for free); what may differ
+# between the members of one batch is every float of LoopParams but dt, in field order: the
+# plant's, the laws', the filters', each sensor's, the range finders'. A batch carries them as
+# rows MP (N, MEMBER_WIDTH), or one row for all; each member's LoopParams is rebuilt from its
+# row once per chunk, so a member runs the same arithmetic as a batch of its own values alone.
+# The integers and booleans (which stage runs, rates, dimensions) are the batch's own.
+
+_MEMBER_PARTS = (PlantParams, ControlParams, EstimationParams, SensorParams, SensorParams,
+                 SensorParams, SensorParams, SensorParams, SensorParams, RangeParams)
+
+
+def _float_fields(cls: type) -> list[str]:
+    return [k for k, v in typing.get_type_hints(cls).items() if v is float]
+
+
+MEMBER_WIDTH = sum(len(_float_fields(c)) for c in _MEMBER_PARTS)
+
+
+def _parts(lp: LoopParams) -> list[tuple]:
+    return [lp.plant, lp.control, lp.est, *lp.sensors, lp.rng]
+
+
+def member_row(lp: LoopParams) -> Array:
+    """The (MEMBER_WIDTH,) numbers of ``lp`` that may differ per member, in the loop's order."""
+    out = [float(getattr(part, k)) for part in _parts(lp) for k in _float_fields(type(part))]
+    return np.array(out, dtype=np.float64)
+
+
+def member_names() -> list[str]:
+    """Names of the row's columns, ``plant.m`` … ``sensors[5].gate`` … ``rng.cy``."""
+    heads = ["plant", "control", "est"] + [f"sensors[{j}]" for j in range(6)] + ["rng"]
+    return [f"{h}.{k}" for h, c in zip(heads, _MEMBER_PARTS, strict=True)
+            for k in _float_fields(c)]
+
+
+def member_structure(lp: LoopParams) -> tuple:
+    """``lp`` without the per-member numbers: what every member of a batch shares."""
+    def blank(part: tuple) -> tuple:
+        fl = set(_float_fields(type(part)))
+        return tuple(None if k in fl else v for k, v in zip(part._fields, part, strict=True))
+    return (lp.dt, lp.steps, *(blank(p) for p in _parts(lp)), lp.walls, lp.envelope,
+            lp.faults, lp.decimate, lp.stream, lp.replay)
+
+
+@kernel
+def _plant_of(pl: PlantParams, row: Array, o: int) -> PlantParams:
+    return PlantParams(row[o + 0], row[o + 1], row[o + 2], row[o + 3], row[o + 4],
+                       row[o + 5], pl.kinematic, pl.exact, row[o + 6], row[o + 7], row[o + 8],
+                       pl.slip_on)
+
+
+@kernel
+def _control_of(c: ControlParams, row: Array, o: int) -> ControlParams:
+    return ControlParams(c.law, row[o + 0], row[o + 1], row[o + 2], row[o + 3], row[o + 4],
+                         row[o + 5], row[o + 6], row[o + 7], row[o + 8], row[o + 9], c.torque,
+                         c.user_torque)
+
+
+@kernel
+def _est_of(e: EstimationParams, row: Array, o: int) -> EstimationParams:
+    return EstimationParams(e.on, e.ekf, e.nw, e.model, e.midpoint, row[o + 0], row[o + 1],
+                            row[o + 2], row[o + 3], row[o + 4], row[o + 5], row[o + 6],
+                            row[o + 7], row[o + 8], row[o + 9], row[o + 10], row[o + 11],
+                            row[o + 12], row[o + 13], row[o + 14], row[o + 15], e.primary)
+
+
+@kernel
+def _sensor_of(sp: SensorParams, row: Array, o: int) -> SensorParams:
+    return SensorParams(sp.enabled, sp.period, sp.dim, row[o + 0], row[o + 1], row[o + 2],
+                        row[o + 3], row[o + 4], row[o + 5], row[o + 6], sp.noise_col,
+                        sp.fault_col, sp.faults_on, row[o + 7], row[o + 8], row[o + 9],
+                        row[o + 10], row[o + 11], sp.student_t, sp.position_only, row[o + 12])
+
+
+@kernel
+def member_params(lp: LoopParams, MP: Array, i: int) -> LoopParams:
+    """Member i's parameters: ``lp`` with the numbers of row i of MP (N, MEMBER_WIDTH), or of
+    its only row when MP has one."""
+    row = MP[i if MP.shape[0] > 1 else 0]
+    ss = lp.sensors
+    o = 35
+    sensors = (_sensor_of(ss[0], row, o), _sensor_of(ss[1], row, o + 13),
+               _sensor_of(ss[2], row, o + 26), _sensor_of(ss[3], row, o + 39),
+               _sensor_of(ss[4], row, o + 52), _sensor_of(ss[5], row, o + 65))
+    rng = RangeParams(row[113], row[114], row[115], row[116], row[117], row[118], row[119],
+                      row[120])
+    return LoopParams(lp.dt, lp.steps, _plant_of(lp.plant, row, 0),
+                      _control_of(lp.control, row, 9), _est_of(lp.est, row, 19), sensors, rng,
+                      lp.walls, lp.envelope, lp.faults, lp.decimate, lp.stream, lp.replay)
 
 
 class LoopState(NamedTuple):
@@ -190,6 +285,7 @@ class Accumulators(NamedTuple):
     outliers: NDArray[np.int64]
     rejected: NDArray[np.int64]
     updates: NDArray[np.int64]  # readings offered to a filter (used or rejected)
+    loglik: Array  # Σ −½(yᵀS⁻¹y + log det S + m log 2π) of the used readings (replay only)
 
 
 class Scratch(NamedTuple):
@@ -262,9 +358,9 @@ def _sigma_of(sp: SensorParams, a: int) -> float:
 @kernel
 def _velocity_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Array, P: Array,
                      z: Array, y: Array, H: Array, R: Array, S: Array, SI: Array, C: Array,
-                     K: Array, L: Array, T: Array, A: Array, B: Array) -> int:
+                     K: Array, L: Array, T: Array, A: Array, B: Array) -> tuple[int, float]:
     """A KF update of V̂ from a wheel sensor's z: encoders H = I, wheel rates
-    H = [[1/r, −l/r], [1/r, l/r]], gyro H = [0, 1]. Returns the repair code, or GATED."""
+    H = [[1/r, −l/r], [1/r, l/r]], gyro H = [0, 1]. Returns (the repair code, or GATED; NIS)."""
     pl = lp.plant
     if kind == ENCODERS:
         H[0, 0], H[0, 1], H[1, 0], H[1, 1] = 1.0, 0.0, 0.0, 1.0
@@ -279,23 +375,24 @@ def _velocity_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Arr
             R[a, b] = _sigma_of(sp, a) ** 2 if a == b else 0.0
     rc, nis = linear_innovation(P, 2, H, m, R, y, S, SI, C, L, T)
     if rc < 0:
-        return -1
+        return -1, nis
     if nis > sp.gate:
-        return GATED
+        return GATED, nis
     gain(C, 2, SI, m, K)
     rc2 = correct_joseph(x, P, 2, K, H, R, m, y, -1, A, B, L)
     if rc2 < 0:
-        return -1
-    return 1 if (rc > 0 or rc2 > 0) else 0
+        return -1, nis
+    return (1 if (rc > 0 or rc2 > 0) else 0), nis
 
 
 @kernel
 def _pose_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Array, P: Array,
                  Wm: Array, Wc: Array, beams: Array, starts: Array, ends: Array,
-                 lengths: Array, normals: Array, w: Scratch) -> tuple[int, float]:
+                 lengths: Array, normals: Array, w: Scratch) -> tuple[int, float, int]:
     """An update of (x̂, P) from the pose, heading or range sensor's z (w.z, m values).
 
-    Saturated beams are dropped. Returns (repair code, SKIPPED or GATED; NIS).
+    Saturated beams are dropped: the mu used components are w.idx[:mu]. Returns (repair code,
+    SKIPPED or GATED; NIS; mu), with the innovation and S left in w.y, w.S.
     """
     est = lp.est
     rp = lp.rng
@@ -309,7 +406,7 @@ def _pose_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Array, 
         z[mu] = z[a]
         mu += 1
     if mu == 0:
-        return SKIPPED, math.nan
+        return SKIPPED, math.nan, 0
     for a in range(mu):
         angm[a] = (kind == POSE and a == 2) or kind == HEADING
     if est.ekf:
@@ -337,16 +434,16 @@ def _pose_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Array, 
         _noise(kind, rp, sp, mu, zhat, idx, R)
         rc, nis = linear_innovation(P, 3, H, mu, R, y, w.S, w.SI, w.C, w.L, w.T)
         if rc < 0:
-            return -1, math.nan
+            return -1, math.nan, mu
         if nis > sp.gate:
-            return GATED, math.nan
+            return GATED, math.nan, mu
         gain(w.C, 3, w.SI, mu, w.K)
         rc2 = correct_joseph(x, P, 3, w.K, H, R, mu, y, 2, w.A, w.B, w.L)
     else:
         X, Y, Z = w.X, w.Y, w.Z
         rc0 = merwe_points(x, P, 3, est.c3, w.L, w.A, X)
         if rc0 < 0:
-            return -1, math.nan
+            return -1, math.nan, mu
         for s in range(7):
             if kind == POSE:
                 Y[s, 0], Y[s, 1], Y[s, 2] = X[s, 0], X[s, 1], X[s, 2]
@@ -362,15 +459,15 @@ def _pose_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Array, 
         rc, nis = ukf_innovation(x, X, 7, 3, Z, mu, z, R, Wm, Wc, w.ang3, angm, zhat, w.DX,
                                  w.DZ, y, w.S, w.SI, w.C, w.L, w.T, kind != RANGES)
         if rc < 0:
-            return -1, math.nan
+            return -1, math.nan, mu
         if nis > sp.gate:
-            return GATED, math.nan
+            return GATED, math.nan, mu
         gain(w.C, 3, w.SI, mu, w.K)
         rc2 = correct_unscented(x, P, 3, w.K, w.C, mu, y, 2, w.A, w.L)
         rc = max(rc, rc0)
     if rc2 < 0:
-        return -1, math.nan
-    return (1 if (rc > 0 or rc2 > 0) else 0), nis
+        return -1, math.nan, mu
+    return (1 if (rc > 0 or rc2 > 0) else 0), nis, mu
 
 
 @kernel
@@ -411,17 +508,18 @@ def _diag_q(q0: float, q1: float, q2: float, out: Array) -> None:
     out[0, 0], out[1, 1], out[2, 2] = q0, q1, q2
 
 
-@kernel
-def _pose_predict(lp: LoopParams, x: Array, P: Array, PV: Array, th_post: float, u0: float,
-                  u1: float, Wm3: Array, Wc3: Array, WmA: Array, WcA: Array,
-                  w: Scratch) -> int:
-    """The pose filter's time update (docs/step.md step 10): Q, then UKF or EKF."""
+@stage_kernel
+def _process_noise(lp: LoopParams, additive: bool, th_post: float, u0: float, u1: float,
+                   PV: Array, w: Scratch) -> None:
+    """The pose filter's process noise at the posterior heading θ̂ (docs/step.md step 10):
+    additive, w.Q the whole of it; augmented, w.Q = Q_p and w.QW the noise the points carry
+    (P_V, or the wheel-rate noise diag(q_w))."""
     est = lp.est
     pl = lp.plant
     dt = lp.dt
     Q, F, G, Qw = w.Q, w.F, w.G, w.QW
     if not pl.kinematic:
-        if est.nw == 0:  # Q = G P_V Gᵀ + Q_p, G = dt [[cos θ̂, 0], [sin θ̂, 0], [0, 1]]
+        if additive:  # Q = G P_V Gᵀ + Q_p, G = dt [[cos θ̂, 0], [sin θ̂, 0], [0, 1]]
             c = math.cos(th_post)
             s = math.sin(th_post)
             G[0, 0], G[0, 1], G[1, 0], G[1, 1], G[2, 0], G[2, 1] = dt * c, 0.0, dt * s, 0.0, \
@@ -437,7 +535,7 @@ def _pose_predict(lp: LoopParams, x: Array, P: Array, PV: Array, th_post: float,
             for b in range(4):
                 Qw[a, b] = 0.0
         Qw[0, 0], Qw[1, 1], Qw[2, 2], Qw[3, 3] = est.qw0, est.qw1, est.qw2, est.qw3
-        if est.nw == 0:  # Q = G_w Q_w G_wᵀ + Q_p, G_w = G_arc J_body [I, diag(u)]
+        if additive:  # Q = G_w Q_w G_wᵀ + Q_p, G_w = G_arc J_body [I, diag(u)]
             v, om = wheels_to_body(u0, u1, pl.l, pl.r)
             arc_jacobians(th_post, v, om, dt, F, G)
             Gw = w.B
@@ -450,6 +548,18 @@ def _pose_predict(lp: LoopParams, x: Array, P: Array, PV: Array, th_post: float,
             _gqg(Gw, Qw, 4, est.qp0, est.qp1, est.qp2, Q)
         else:
             _diag_q(est.qp0, est.qp1, est.qp2, Q)
+
+
+@kernel
+def _pose_predict(lp: LoopParams, x: Array, P: Array, PV: Array, th_post: float, u0: float,
+                  u1: float, Wm3: Array, Wc3: Array, WmA: Array, WcA: Array,
+                  w: Scratch) -> int:
+    """The pose filter's time update (docs/step.md step 10): Q, then UKF or EKF."""
+    est = lp.est
+    pl = lp.plant
+    dt = lp.dt
+    Q, F, G, Qw = w.Q, w.F, w.G, w.QW
+    _process_noise(lp, est.nw == 0, th_post, u0, u1, PV, w)
     if est.ekf:
         if pl.kinematic:
             v, om = wheels_to_body(u0, u1, pl.l, pl.r)
@@ -667,10 +777,46 @@ def _measure_all(i: int, step: int, kk: int, lp: LoopParams, cs: Constants, st: 
         code[kind] = READING
 
 
+class Book(NamedTuple):
+    """What the replay keeps of each used reading, for members 0 … R − 1 (R = 1 and nothing
+    kept when ``kb`` < 0): nis (R, T+1, 6) NaN where not updated; y, sd (R, T+1, 6, 16) the
+    innovation and √diag S by component."""
+
+    nis: Array
+    y: Array
+    sd: Array
+
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+@kernel
+def _book(i: int, kb: int, kind: int, m: int, nis: float, idx: Array, compact: bool,
+          ws: Scratch, ac: Accumulators, bk: Book) -> None:
+    """A used reading's share of the innovation log-likelihood,
+    −½(yᵀS⁻¹y + log det S + m log 2π) (Harvey 1989, eq. 3.4.7), from ws.y and ws.S; with
+    kb ≥ 0 its NIS, innovation and √diag S into row kb of the book."""
+    L = ws.L
+    logdet = 0.0
+    if cholesky(ws.S, m, L):
+        for a in range(m):
+            logdet += 2.0 * math.log(L[a, a])
+    else:
+        logdet = math.nan
+    ac.loglik[i] += -0.5 * (nis + logdet + m * LOG_2PI)
+    if kb < 0:
+        return
+    bk.nis[i, kb, kind] = nis
+    for a in range(m):
+        b = int(idx[a]) if compact else a
+        bk.y[i, kb, kind, b] = ws.y[a]
+        bk.sd[i, kb, kind, b] = math.sqrt(ws.S[a, a])
+
+
 @stage_kernel
 def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm: Array,
                      code: NDArray[np.int64], uL: float, uR: float, tau_R: float,
-                     tau_L: float, ws: Scratch) -> tuple[int, float, float]:
+                     tau_L: float, ws: Scratch, bk: Book, kb: int) -> tuple[int, float, float]:
     """Step 10, the velocity level: the KF on V̂ (predict from τ, update from the wheel
     sensors), or in kinematic mode V̂ from the commanded wheel rates. Returns (−1 failed, 0, or
     1 repaired; V̂ before the step)."""
@@ -700,14 +846,16 @@ def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm
         ac.updates[i] += 1
         for a in range(sp.dim):
             z[a] = Zm[kind, a]
-        rc = _velocity_update(kind, lp, sp, sp.dim, Vh, PV, z, ws.y, ws.H, ws.R, ws.S, ws.SI,
-                              ws.C, ws.K, ws.L, ws.T, ws.A, ws.B)
+        rc, nis = _velocity_update(kind, lp, sp, sp.dim, Vh, PV, z, ws.y, ws.H, ws.R, ws.S,
+                                   ws.SI, ws.C, ws.K, ws.L, ws.T, ws.A, ws.B)
         if rc < 0:
             return -1, v0, w0
         if rc == GATED:
             ac.rejected[i] += 1
         else:
             repaired = repaired or rc == 1
+            if lp.replay:
+                _book(i, kb, kind, sp.dim, nis, ws.idx, False, ws, ac, bk)
     return (1 if repaired else 0), v0, w0
 
 
@@ -726,7 +874,7 @@ def pose_input(lp: LoopParams, st: LoopState, i: int, uL: float, uR: float, v0: 
 @stage_kernel
 def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accumulators,
                  Zm: Array, code: NDArray[np.int64], uL: float, uR: float, v0: float,
-                 w0: float, ws: Scratch) -> tuple[int, float]:
+                 w0: float, ws: Scratch, bk: Book, kb: int) -> tuple[int, float]:
     """Step 10, the pose level: the UKF or EKF's time update, then its updates from the pose,
     heading and range sensors. Returns (−1 failed, 0, or 1 repaired; the NIS of the primary
     sensor, NaN if none)."""
@@ -747,14 +895,16 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
         ac.updates[i] += 1
         for a in range(sp.dim):
             z[a] = Zm[kind, a]
-        rc, nis = _pose_update(kind, lp, sp, sp.dim, xh, P, W[0], W[1], cs.beams, cs.starts,
-                               cs.ends, cs.lengths, cs.normals, ws)
+        rc, nis, mu = _pose_update(kind, lp, sp, sp.dim, xh, P, W[0], W[1], cs.beams,
+                                   cs.starts, cs.ends, cs.lengths, cs.normals, ws)
         if rc < 0:
             return -1, math.nan
         if rc == GATED:
             ac.rejected[i] += 1
         elif rc < SKIPPED:
             repaired = repaired or rc == 1
+            if lp.replay:
+                _book(i, kb, kind, mu, nis, ws.idx, True, ws, ac, bk)
             if kind == est.primary:
                 nis_out = nis
                 ac.nis_sum[i] += nis
@@ -763,10 +913,9 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
 
 
 @stage_kernel
-def _estimate_end(i: int, step: int, kk: int, st: LoopState, ac: Accumulators, rc: int,
-                  nis_out: float, stepf: Array, stepok: NDArray[np.uint8]) -> None:
-    """Step 10's end: a failed or unbounded estimate stops the member; repairs and the NIS
-    are counted."""
+def _estimate_ok(i: int, step: int, st: LoopState, ac: Accumulators, rc: int) -> bool:
+    """Step 10's end: a failed or unbounded estimate stops the member; repairs are counted.
+    Returns whether the member lives on."""
     xh = st.xh[i]
     if rc >= 0 and (not (math.isfinite(xh[0]) and math.isfinite(xh[1])
                          and math.isfinite(xh[2]))
@@ -774,10 +923,17 @@ def _estimate_end(i: int, step: int, kk: int, st: LoopState, ac: Accumulators, r
         rc = -1
     if rc < 0:
         _stop(st.status, st.reason, st.end, st.alive, i, DIVERGED, 3, step)
-        return
+        return False
     if rc > 0:
         ac.repairs[i] += 1
-    if nis_out == nis_out:
+    return True
+
+
+@stage_kernel
+def _estimate_end(i: int, step: int, kk: int, st: LoopState, ac: Accumulators, rc: int,
+                  nis_out: float, stepf: Array, stepok: NDArray[np.uint8]) -> None:
+    """:func:`_estimate_ok`, then the primary sensor's NIS into the step's buffer."""
+    if _estimate_ok(i, step, st, ac, rc) and nis_out == nis_out:
         stepf[2, kk + 1, i] = nis_out
         stepok[2, kk + 1, i] = 1
 
@@ -788,9 +944,9 @@ def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: Loo
                 traj: Array, slot: NDArray[np.int64], stepf: Array,
                 stepok: NDArray[np.uint8], sbuf: Array, ws: Scratch, kin: object, tq: object,
                 ks: Array, kp: Array, ts: Array, tp: Array, robot: Array, Zm: Array,
-                code: NDArray[np.int64]) -> None:
+                code: NDArray[np.int64], bk: Book) -> None:
     """Steps k0 … k1 − 1 of member i (docs/step.md): the command, record step k, then plant,
-    neuron, checks and filters to k + 1."""
+    neuron, checks and filters to k + 1. ``lp`` is member i's own (:func:`member_params`)."""
     j = slot[i]
     T = lp.steps
     for k in range(k0, k1):
@@ -811,10 +967,11 @@ def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: Loo
         if not lp.est.on:
             continue
         _measure_all(i, step, kk, lp, cs, st, ac, eps, feps, Zm, code, ws, Zm, False)
-        rc, v0, w0 = _velocity_filter(i, lp, st, ac, Zm, code, uL, uR, tau_R, tau_L, ws)
+        rc, v0, w0 = _velocity_filter(i, lp, st, ac, Zm, code, uL, uR, tau_R, tau_L, ws, bk,
+                                      -1)
         nis = math.nan
         if rc >= 0:
-            rc2, nis = _pose_filter(i, lp, cs, st, ac, Zm, code, uL, uR, v0, w0, ws)
+            rc2, nis = _pose_filter(i, lp, cs, st, ac, Zm, code, uL, uR, v0, w0, ws, bk, -1)
             rc = rc2 if rc2 < 0 else max(rc, rc2)
         _estimate_end(i, step, kk, st, ac, rc, nis, stepf, stepok)
 
@@ -827,14 +984,29 @@ def _nmax(a: float, b: float) -> float:
     return a if a >= b else b
 
 
+@allocating_kernel
+def _no_book() -> Book:
+    return Book(np.zeros((1, 1, 6)), np.zeros((1, 1, 6, 1)), np.zeros((1, 1, 6, 1)))
+
+
+def new_book(members: int, rows: int, width: int) -> Book:
+    """A replay's book of ``rows`` rows for ``members`` members (members = 0: none kept)."""
+    if members == 0:
+        return _no_book()
+    return Book(np.full((members, rows, 6), np.nan),
+                np.full((members, rows, 6, width), np.nan),
+                np.full((members, rows, 6, width), np.nan))
+
+
 @kernel_nogil
-def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, cs: Constants,
+def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array, cs: Constants,
               st: LoopState, ac: Accumulators, ref: Array, eps: Array, feps: Array, pf: Array,
               traj: Array, slot: NDArray[np.int64], stepf: Array, stepok: NDArray[np.uint8],
               sbuf: Array, kin: object, tq: object, ks: Array, kp: Array, ts: Array,
               tp: Array, robot: Array) -> None:
     """Steps k0 … k1 − 1 for members i0 … i1 − 1, one after the other. It releases the GIL,
-    so the engine runs disjoint ranges of members on threads.
+    so the engine runs disjoint ranges of members on threads. MP (N or 1, MEMBER_WIDTH): the
+    members' own numbers (:func:`member_params`).
 
     kin, tq: the user's compiled kinematic and torque laws (function pointers of
     :data:`diffdrive.components.KINEMATIC_SIGNATURE` / ``TORQUE_SIGNATURE``; placeholders
@@ -844,9 +1016,85 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, cs: Constants,
     ws = _scratch()
     Zm = np.zeros((6, SCRATCH_DIM))
     code = np.zeros(6, dtype=np.int64)
+    bk = _no_book()
     for i in range(i0, i1):
-        _run_member(i, k0, k1, lp, cs, st, ac, ref, eps, feps, pf, traj, slot, stepf, stepok,
-                    sbuf, ws, kin, tq, ks, kp, ts, tp, robot, Zm, code)
+        _run_member(i, k0, k1, member_params(lp, MP, i), cs, st, ac, ref, eps, feps, pf, traj,
+                    slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot, Zm, code, bk)
+
+
+class Replay(NamedTuple):
+    """What the replay keeps per row of a chunk for members 0 … R − 1 (R = 1 when nothing is
+    kept): x (R, C+1, 3), P (R, C+1, 3, 3) the pose posterior; V (R, C+1, 2), PV (R, C+1, 2, 2)
+    the velocity KF's; u (R, C+1, 2) the body velocity and Q (R, C+1, 3, 3) the additive
+    process noise of the predict that led to the row (what the smoothers need)."""
+
+    x: Array
+    P: Array
+    V: Array
+    PV: Array
+    u: Array
+    Q: Array
+
+
+def new_replay(members: int, rows: int) -> Replay:
+    R = max(members, 1)
+    rows = rows if members else 1
+    return Replay(np.full((R, rows, 3), np.nan), np.full((R, rows, 3, 3), np.nan),
+                  np.full((R, rows, 2), np.nan), np.full((R, rows, 2, 2), np.nan),
+                  np.zeros((R, rows, 2)), np.zeros((R, rows, 3, 3)))
+
+
+@kernel
+def _replay_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: LoopState,
+                   ac: Accumulators, U: Array, Zr: Array, Cr: NDArray[np.int64], keep: bool,
+                   out: Replay, bk: Book, ws: Scratch) -> None:
+    """Rows k0 … k1 − 1 of a log for member i: from row k to k + 1, the input U[k − k0] held
+    (wheel rates, or torques), then the readings Zr[k + 1 − k0] (6, 16) whose codes
+    Cr[k + 1 − k0] (6,) are READING, through the loop's own filter stages."""
+    pl = lp.plant
+    for k in range(k0, k1):
+        if not st.alive[i]:
+            return
+        kk = k - k0
+        kb = kk + 1 if keep else -1
+        a0, a1 = U[kk, 0], U[kk, 1]
+        th = st.xh[i, 2]
+        rc, v0, w0 = _velocity_filter(i, lp, st, ac, Zr[kk + 1], Cr[kk + 1], a0, a1, a0, a1,
+                                      ws, bk, kb)
+        if rc >= 0:
+            rc2, _ = _pose_filter(i, lp, cs, st, ac, Zr[kk + 1], Cr[kk + 1], a0, a1, v0, w0,
+                                  ws, bk, kb)
+            rc = rc2 if rc2 < 0 else max(rc, rc2)
+        if keep:
+            u0, u1 = pose_input(lp, st, i, a0, a1, v0, w0)
+            _process_noise(lp, True, th, u0, u1, st.PV[i], ws)
+            if pl.kinematic:
+                u0, u1 = wheels_to_body(u0, u1, pl.l, pl.r)
+            out.u[i, kb, 0], out.u[i, kb, 1] = u0, u1
+            for a in range(3):
+                out.x[i, kb, a] = st.xh[i, a]
+                for b in range(3):
+                    out.P[i, kb, a, b] = st.P[i, a, b]
+                    out.Q[i, kb, a, b] = ws.Q[a, b]
+            for a in range(2):
+                out.V[i, kb, a] = st.Vh[i, a]
+                for b in range(2):
+                    out.PV[i, kb, a, b] = st.PV[i, a, b]
+        _estimate_ok(i, k + 1, st, ac, rc)
+
+
+@kernel_nogil
+def replay_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array,
+                 cs: Constants, st: LoopState, ac: Accumulators, U: Array, Zr: Array,
+                 Cr: NDArray[np.int64], keep: bool, out: Replay, bk: Book) -> None:
+    """The estimation stages of run_chunk over rows k0 … k1 of a log, for members i0 … i1 − 1
+    with their own numbers MP (candidate noise settings of a fit, or one member). ``lp`` has
+    ``replay`` set, so every used reading adds to ``ac.loglik``. With ``keep``, row r of the
+    chunk goes to row r of ``out`` and ``bk`` (members below their first axis)."""
+    ws = _scratch()
+    for i in range(i0, i1):
+        _replay_member(i, k0, k1, member_params(lp, MP, i), cs, st, ac, U, Zr, Cr,
+                       keep and i < out.x.shape[0], out, bk, ws)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -862,24 +1110,26 @@ PS_COLUMNS = ("x", "y", "theta", "v", "omega", "v_ground", "omega_ground", "u_L"
 
 
 @kernel_nogil
-def stage_errors(i0: int, i1: int, kk: int, lp: LoopParams, st: LoopState, ref: Array,
+def stage_errors(i0: int, i1: int, kk: int, lp0: LoopParams, MP: Array, st: LoopState, ref: Array,
                  E: Array) -> None:
     """E (N, 5): (e_D, e_L, e_θ) and the feedback (v, ω) of members i0 … i1 − 1."""
     for i in range(i0, i1):
+        lp = member_params(lp0, MP, i)
         E[i, 0], E[i, 1], E[i, 2], E[i, 3], E[i, 4] = _errors(i, kk, lp, st, ref)
 
 
 @kernel_nogil
-def stage_command(i0: int, i1: int, k: int, kk: int, lp: LoopParams, st: LoopState,
+def stage_command(i0: int, i1: int, k: int, kk: int, lp0: LoopParams, MP: Array, st: LoopState,
                   ref: Array, kin: object, tq: object, ks: Array, kp: Array, ts: Array,
                   tp: Array, robot: Array, E: Array, CMD: Array, given: bool,
                   torque_here: bool) -> None:
     """CMD (N, 6) = (v_r, ω_r, v̇_r, ω̇_r, τ_R, τ_L). With ``given``, CMD[:, :4] holds a
     Python law's command: it is saturated here; else the kinematic level runs here. With
     ``torque_here`` the torque level runs here (else a Python torque law follows)."""
-    c = lp.control
-    t = k * lp.dt
     for i in range(i0, i1):
+        lp = member_params(lp0, MP, i)
+        c = lp.control
+        t = k * lp.dt
         if given:
             CMD[i, 0], CMD[i, 1] = saturate_command(c, CMD[i, 0], CMD[i, 1])
         else:
@@ -901,21 +1151,23 @@ def stage_torque_limits(i0: int, i1: int, robot: Array, CMD: Array) -> None:
 
 
 @kernel_nogil
-def stage_record(i0: int, i1: int, k: int, kk: int, lp: LoopParams, st: LoopState,
+def stage_record(i0: int, i1: int, k: int, kk: int, lp0: LoopParams, MP: Array, st: LoopState,
                  ac: Accumulators, ref: Array, CMD: Array, traj: Array,
                  slot: NDArray[np.int64], stepf: Array, stepok: NDArray[np.uint8],
                  sbuf: Array, ws: Scratch) -> None:
     for i in range(i0, i1):
+        lp = member_params(lp0, MP, i)
         if st.alive[i] or slot[i] >= 0:
             _record(i, k, kk, lp, st, ac, ref, CMD[i, 0], CMD[i, 1], CMD[i, 4], CMD[i, 5],
                     traj, slot, stepf, stepok, sbuf, ws)
 
 
 @kernel_nogil
-def stage_model_plant(i0: int, i1: int, kk: int, lp: LoopParams, st: LoopState, eps: Array,
-                      pf: Array, CMD: Array, PS: Array) -> None:
+def stage_model_plant(i0: int, i1: int, kk: int, lp0: LoopParams, MP: Array, st: LoopState,
+                      eps: Array, pf: Array, CMD: Array, PS: Array) -> None:
     """PS (N, 9): the model plant's next state of the living members (PS_COLUMNS)."""
     for i in range(i0, i1):
+        lp = member_params(lp0, MP, i)
         if st.alive[i]:
             (PS[i, 0], PS[i, 1], PS[i, 2], PS[i, 3], PS[i, 4], PS[i, 5], PS[i, 6], PS[i, 7],
              PS[i, 8]) = _model_plant(i, kk, lp, st, eps, pf, CMD[i, 0], CMD[i, 1], CMD[i, 4],
@@ -923,22 +1175,24 @@ def stage_model_plant(i0: int, i1: int, kk: int, lp: LoopParams, st: LoopState, 
 
 
 @kernel_nogil
-def stage_accept(i0: int, i1: int, step: int, lp: LoopParams, cs: Constants, st: LoopState,
-                 E: Array, PS: Array) -> None:
+def stage_accept(i0: int, i1: int, step: int, lp0: LoopParams, MP: Array, cs: Constants,
+                 st: LoopState, E: Array, PS: Array) -> None:
     for i in range(i0, i1):
+        lp = member_params(lp0, MP, i)
         if st.alive[i]:
             _accept(i, step, lp, cs, st, E[i, 0], PS[i, 0], PS[i, 1], PS[i, 2], PS[i, 3],
                     PS[i, 4], PS[i, 5], PS[i, 6])
 
 
 @kernel_nogil
-def stage_measure(i0: int, i1: int, step: int, kk: int, lp: LoopParams, cs: Constants,
+def stage_measure(i0: int, i1: int, step: int, kk: int, lp0: LoopParams, MP: Array, cs: Constants,
                   st: LoopState, ac: Accumulators, eps: Array, feps: Array, Zm: Array,
                   code: NDArray[np.int64], rho: Array, rho_given: bool,
                   ws: Scratch) -> None:
     """Zm (N, 6, 16), code (N, 6): every sensor's reading at ``step`` (see _measure_all);
     rho (N, B): a user plant's true ranges when ``rho_given``."""
     for i in range(i0, i1):
+        lp = member_params(lp0, MP, i)
         if st.alive[i]:
             _measure_all(i, step, kk, lp, cs, st, ac, eps, feps, Zm[i], code[i], ws, rho,
                          rho_given)
@@ -947,34 +1201,38 @@ def stage_measure(i0: int, i1: int, step: int, kk: int, lp: LoopParams, cs: Cons
 
 
 @kernel_nogil
-def stage_velocity(i0: int, i1: int, lp: LoopParams, st: LoopState, ac: Accumulators,
+def stage_velocity(i0: int, i1: int, lp0: LoopParams, MP: Array, st: LoopState, ac: Accumulators,
                    Zm: Array, code: NDArray[np.int64], CMD: Array, PS: Array,
-                   VO: Array, ws: Scratch) -> None:
+                   VO: Array, ws: Scratch, bk: Book) -> None:
     """VO (N, 3): the velocity level's code and V̂ before the step (see _velocity_filter)."""
     for i in range(i0, i1):
+        lp = member_params(lp0, MP, i)
         if st.alive[i]:
             rc, VO[i, 1], VO[i, 2] = _velocity_filter(i, lp, st, ac, Zm[i], code[i], PS[i, 7],
-                                                      PS[i, 8], CMD[i, 4], CMD[i, 5], ws)
+                                                      PS[i, 8], CMD[i, 4], CMD[i, 5], ws,
+                                                      bk, -1)
             VO[i, 0] = rc
 
 
 @kernel_nogil
-def stage_pose(i0: int, i1: int, lp: LoopParams, cs: Constants, st: LoopState,
+def stage_pose(i0: int, i1: int, lp0: LoopParams, MP: Array, cs: Constants, st: LoopState,
                ac: Accumulators, Zm: Array, code: NDArray[np.int64], PS: Array, VO: Array,
-               PO: Array, ws: Scratch) -> None:
+               PO: Array, ws: Scratch, bk: Book) -> None:
     """PO (N, 2): the pose level's code and NIS (see _pose_filter)."""
     for i in range(i0, i1):
+        lp = member_params(lp0, MP, i)
         if st.alive[i] and VO[i, 0] >= 0:
             rc, PO[i, 1] = _pose_filter(i, lp, cs, st, ac, Zm[i], code[i], PS[i, 7], PS[i, 8],
-                                        VO[i, 1], VO[i, 2], ws)
+                                        VO[i, 1], VO[i, 2], ws, bk, -1)
             PO[i, 0] = rc
 
 
 @kernel_nogil
-def stage_pose_input(i0: int, i1: int, lp: LoopParams, st: LoopState, PS: Array, VO: Array,
-                     U: Array) -> None:
+def stage_pose_input(i0: int, i1: int, lp0: LoopParams, MP: Array, st: LoopState, PS: Array,
+                     VO: Array, U: Array) -> None:
     """U (N, 2): the pose filter's input (see pose_input)."""
     for i in range(i0, i1):
+        lp = member_params(lp0, MP, i)
         U[i, 0], U[i, 1] = pose_input(lp, st, i, PS[i, 7], PS[i, 8], VO[i, 1], VO[i, 2])
 
 

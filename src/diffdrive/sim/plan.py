@@ -1,0 +1,203 @@
+"""One plan per run: a scenario, its seeds and optional per-member values turned into everything
+a batch needs, once.
+
+The plan holds the loop's parameters and constant arrays (:mod:`diffdrive.sim.build`), each
+member's own numbers (``MP``, :func:`diffdrive.sim.loop.member_params`), the reference, the
+arena, the noise layout and the start (true pose spread, initial estimate and covariance).
+:class:`~diffdrive.sim.engine.Batch`, ``record``, the log replay and ``fit`` all start from a
+plan; nothing else builds those pieces.
+
+**Parameters per member.** ``values`` maps scenario keys (as ``--set`` writes them) to one value
+per member. Member i then runs the scenario with those values, and gives the same bits as a
+batch of that scenario alone: its row of ``MP`` holds exactly the numbers
+:func:`~diffdrive.sim.build.loop_params` makes of it. A key may vary per member when it changes
+only numbers: noise, sensors' σ's and fault probabilities, gates, gains, limits, the filters'
+Q and R, the robot's constants, the start. Keys that change which stages run, a rate, a
+dimension, the reference, the arena or the sigma-point weights cannot; the plan says so in one
+line (:class:`PlanError`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import ValidationError
+
+from diffdrive.control.kernels import USER
+from diffdrive.models import RobotParams
+from diffdrive.scenario.loader import set_key
+from diffdrive.scenario.schema import Scenario
+from diffdrive.sensors.walls import WallMap
+from diffdrive.sim import loop
+from diffdrive.sim.build import (
+    any_faults,
+    build_arena,
+    fault_row_dim,
+    loop_params,
+    noise_dim,
+    robot_params,
+)
+
+Array = NDArray[np.float64]
+
+
+class PlanError(ValueError):
+    """Per-member values the loop cannot run as one batch (one line, naming the keys)."""
+
+
+@dataclass
+class Plan:
+    """Everything a batch of N members needs, built once.
+
+    Attributes:
+        scenario: the batch's scenario (member i's is ``member(i)``).
+        seeds: (N,) the members' seeds.
+        robot: the robot's constants (of the batch's scenario).
+        lp, cs: the loop's parameters and constant arrays.
+        MP: (N, MEMBER_WIDTH) the members' own numbers, or (1, MEMBER_WIDTH) when they share
+            them.
+        values: key → the (N,) values given per member.
+        arena: the wall map, or None.
+        pose: (N, 3) nominal initial poses; pose_std (N, 3) the true pose's spread about them.
+        error_std: (N, 3) the initial estimate's error σ; P0 (N, 3, 3) its covariance;
+            PV0 (N, 2, 2) the velocity KF's; V0 (N, 2) the initial velocity.
+        noise_dim, fault_dim: normals per member and step of the plant and sensors, and of
+            the faults (0 when no fault is on).
+    """
+
+    scenario: Scenario
+    seeds: list[int]
+    robot: RobotParams
+    lp: loop.LoopParams
+    cs: loop.Constants
+    MP: Array
+    values: dict[str, list[Any]]
+    members: list[Scenario] | None
+    arena: WallMap | None
+    pose: Array
+    pose_std: Array
+    error_std: Array
+    P0: Array
+    PV0: Array
+    V0: Array
+    noise_dim: int
+    fault_dim: int
+
+    @property
+    def n(self) -> int:
+        return len(self.seeds)
+
+    def member(self, i: int) -> Scenario:
+        """Member i's scenario."""
+        return self.scenario if self.members is None else self.members[i]
+
+
+def with_values(s: Scenario, values: Mapping[str, Any]) -> Scenario:
+    """``s`` with the keys ``values`` set (dotted, as ``--set`` writes them), validated."""
+    if not values:
+        return s
+    data = s.model_dump(mode="python")
+    for key, v in values.items():
+        set_key(data, key, v.tolist() if isinstance(v, np.ndarray) else v)
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        where = ".".join(str(p) for p in err["loc"])
+        given = ", ".join(f"{k} = {v!r}" for k, v in values.items())
+        raise PlanError(f"{s.name} with {given}: key '{where}': "
+                        f"{err['msg'].removeprefix('Value error, ')}") from None
+
+
+def start_of(s: Scenario, fitted_start: bool = False) -> tuple[Array, Array, Array]:
+    """(nominal pose (3,), the initial estimate's error σ (3,), P0 (3, 3)) of ``s``:
+    P0 = diag(robot.initial_pose_std² + initial_error_std²), floored at
+    ``estimation.initial_variance_floor`` (docs/step.md)."""
+    e = s.estimation
+    var0 = np.asarray(s.robot.initial_pose_std, float) ** 2 + np.asarray(
+        e.initial_error_std, float) ** 2
+    return (np.asarray(s.robot.initial_pose, float), np.asarray(e.initial_error_std, float),
+            np.diag(np.maximum(var0, e.initial_variance_floor)))
+
+
+def make_plan(scenario: Scenario, seeds: Sequence[int] | None = None,
+              values: Mapping[str, Sequence[Any]] | None = None, *, envelope: bool = False,
+              decimate: int = 1, stream: int = -1, replay: bool = False,
+              user_law: bool = False, user_torque: bool = False) -> Plan:
+    """The plan of a batch: ``scenario`` for members with ``seeds`` (default the scenario's
+    seed), member i with ``values[key][i]`` for each key given.
+
+    ``envelope``, ``decimate``, ``stream``: what the loop records (see ``simulate``);
+    ``replay``: the estimation stages on a log (the log-likelihood summed);
+    ``user_law``, ``user_torque``: a user's compiled law takes the law's slot.
+    """
+    s = scenario
+    seeds = [s.seed] if seeds is None else [int(x) for x in seeds]
+    N = len(seeds)
+    given = {k: list(v) for k, v in (values or {}).items()}
+    for k, v in given.items():
+        if len(v) != N:
+            raise PlanError(f"{k}: {len(v)} values per member, expected {N} (one per seed)")
+
+    def params(sc: Scenario) -> tuple[loop.LoopParams, loop.Constants]:
+        lp, cs = loop_params(sc, robot_params(sc), envelope, max(1, int(decimate)), stream)
+        control = lp.control
+        if user_law:
+            control = control._replace(law=USER)
+        if user_torque:
+            control = control._replace(user_torque=True)
+        return lp._replace(control=control, replay=replay), cs
+
+    lp, cs = params(s)
+    members: list[Scenario] | None = None
+    MP = loop.member_row(lp)[None, :]
+    if given and N:
+        cache: dict[tuple[str, ...], tuple[Scenario, loop.LoopParams, loop.Constants]] = {}
+        members, rows = [], []
+        shared = loop.member_structure(lp)
+        for i in range(N):
+            mine = {k: v[i] for k, v in given.items()}
+            tag = tuple(repr(v) for v in mine.values())
+            if tag not in cache:
+                si = with_values(s, mine)
+                lpi, csi = params(si)
+                _check_shared(s, si, lp, lpi, cs, csi, shared, list(given))
+                cache[tag] = (si, lpi, csi)
+            si, lpi, _ = cache[tag]
+            members.append(si)
+            rows.append(loop.member_row(lpi))
+        MP = np.ascontiguousarray(np.vstack(rows))
+    scen = members if members is not None else [s] * N
+    starts = [start_of(m) for m in scen] if members is not None else [start_of(s)] * N
+    pose = np.array([st[0] for st in starts]).reshape(N, 3)
+    err = np.array([st[1] for st in starts]).reshape(N, 3)
+    P0 = np.array([st[2] for st in starts]).reshape(N, 3, 3)
+    pose_std = np.array([m.robot.initial_pose_std for m in scen], float).reshape(N, 3)
+    floor = np.array([m.estimation.initial_variance_floor for m in scen], float)
+    PV0 = floor[:, None, None] * np.eye(2)
+    V0 = np.array([m.robot.initial_velocity for m in scen], float).reshape(N, 2)
+    return Plan(s, seeds, robot_params(s), lp, cs, MP, given, members, build_arena(s), pose,
+                pose_std, err, P0, PV0, V0, noise_dim(s),
+                fault_row_dim(s) if any_faults(s) else 0)
+
+
+def _check_shared(s: Scenario, si: Scenario, lp: loop.LoopParams, lpi: loop.LoopParams,
+                  cs: loop.Constants, csi: loop.Constants, shared: tuple,
+                  keys: list[str]) -> None:
+    """A member's values may change numbers only (module docstring)."""
+    what = ""
+    if loop.member_structure(lpi) != shared:
+        what = "which stages run, a rate or a dimension"
+    elif any(not np.array_equal(a, b) for a, b in zip(cs, csi, strict=True)):
+        what = "the sigma-point weights, the beams or the walls"
+    elif si.reference != s.reference or si.robot.faults != s.robot.faults:
+        what = "the reference or the plant's fault timeline"
+    elif si.arena != s.arena:
+        what = "the arena"
+    if what:
+        raise PlanError(f"{', '.join(keys)}: these values change {what}; they cannot differ "
+                        "between the members of one batch (run them as separate batches)")
