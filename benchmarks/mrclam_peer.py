@@ -1,0 +1,293 @@
+"""Peer: the FilterPy EKF a user would write for one MRCLAM robot, scored against Vicon.
+
+    python benchmarks/mrclam_peer.py /work/shared/data/mrclam/MRCLAM_Dataset6 \
+        [--robots 1,2,3,4,5] [--start S] [--end E] [--gate] [--json PATH]
+
+Dataset: K. Y. K. Leung, Y. Halpern, T. D. Barfoot and H. H. T. Liu, "The UTIAS Multi-Robot
+Cooperative Localization and Mapping Dataset", IJRR 30(8):969–974, 2011.
+
+The filter (:class:`filterpy.kalman.ExtendedKalmanFilter`, state (x, y, θ)):
+
+* started at the Vicon pose at the first odometry row (``truth_at(t_odometry[0])``), P = 1e-4 I;
+* motion: Euler, x' = x + dt (v cos θ, v sin θ, ω), each odometry row's (v, ω) held from its
+  time to the next row's; F = ∂f/∂x; Q = G diag(σ_v², σ_ω²) Gᵀ with G = ∂f/∂(v, ω) (which
+  carries the dt), σ_v = 0.05 m/s, σ_ω = 0.2 rad/s;
+* readings in time order, each applied at its own timestamp: the interval between two
+  odometry rows is predicted in pieces, to the reading's time, update, on to the next;
+  readings before the first or after the last odometry row are not used;
+* update: range and bearing to the reading's landmark (its map position from
+  Landmark_Groundtruth.dat, the map's σ ignored: they are 0.1 mm), R = diag(σ_r², σ_b²) with
+  σ_r = 0.15 m, σ_b = 0.05 rad, the bearing residual wrapped to (−π, π];
+* ``--gate``: a reading whose NIS yᵀ S⁻¹ y exceeds χ²₂(0.99) = 9.21 is skipped.
+
+An estimate (x, P) is recorded at every odometry row, after the readings up to and including
+that row's time. Scored at the rows that the Vicon series spans (``truth_at`` is NaN outside,
+e.g. the last 128 s of robot 1 of dataset 6): position RMSE, heading RMSE (wrapped), mean
+NEES eᵀ P⁻¹ e (3 dof, expectation 3 for a consistent filter). ``µs/row`` is the filter
+loop's wall time over the odometry rows, updates included, reading and scoring excluded.
+
+This module imports only the dataset reader from diffdrive (numpy only), not its filters:
+it is an independent implementation for the engine's figures to be compared against.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT / "src") not in sys.path:  # run from a checkout without installing
+    sys.path.insert(0, str(ROOT / "src"))
+
+from diffdrive.datasets.mrclam import MrclamError, MrclamRobotLog, read_mrclam  # noqa: E402
+
+__all__ = ["CHI2_2_99", "SIGMA", "PeerResult", "PoseEKF", "bearing_residual", "hx_range_bearing",
+           "jacobian_range_bearing", "make_ekf", "predict", "run_peer", "score", "update",
+           "wrap"]
+
+SIGMA = {"v": 0.05, "omega": 0.2, "range": 0.15, "bearing": 0.05}
+CHI2_2_99 = 9.21  # χ²₂ 0.99 quantile (9.2103…)
+P0 = 1e-4
+
+
+def wrap(a: float) -> float:
+    """Scalar angle in (−π, π]."""
+    return a - 2.0 * math.pi * math.floor((a + math.pi) / (2.0 * math.pi)) if not (
+        -math.pi < a <= math.pi) else a
+
+
+class PoseEKF(ExtendedKalmanFilter):
+    """ExtendedKalmanFilter with the nonlinear Euler step as its state prediction.
+
+    FilterPy's ``predict()`` computes x = F x + B u; the unicycle is not linear, so
+    ``predict_x`` is overridden with f(x, u), u = (v, ω, dt). F and Q are set by
+    :func:`predict` before each call, from the prior x (where the Jacobians belong).
+    """
+
+    def predict_x(self, u: Any = 0) -> None:
+        v, w, dt = u
+        th = float(self.x[2, 0])
+        self.x = self.x + dt * np.array([[v * math.cos(th)], [v * math.sin(th)], [w]])
+        self.x[2, 0] = wrap(float(self.x[2, 0]))
+
+
+def make_ekf(x0: np.ndarray, p0: float = P0) -> PoseEKF:
+    """EKF at pose x0 (3,), P = p0 I, R from SIGMA."""
+    ekf = PoseEKF(dim_x=3, dim_z=2)
+    ekf.x = np.asarray(x0, dtype=float).reshape(3, 1).copy()
+    ekf.P = np.eye(3) * p0
+    ekf.R = np.diag([SIGMA["range"] ** 2, SIGMA["bearing"] ** 2])
+    return ekf
+
+
+def predict(ekf: PoseEKF, v: float, w: float, dt: float,
+            sigma_v: float = SIGMA["v"], sigma_w: float = SIGMA["omega"]) -> None:
+    """One Euler step of length dt with (v, ω) held: F, Q at the prior, then FilterPy's
+    predict (x = f(x, u), P = F P Fᵀ + Q)."""
+    th = float(ekf.x[2, 0])
+    c, s = math.cos(th), math.sin(th)
+    ekf.F = np.array([[1.0, 0.0, -v * s * dt],
+                      [0.0, 1.0, v * c * dt],
+                      [0.0, 0.0, 1.0]])
+    g = np.array([[c * dt, 0.0], [s * dt, 0.0], [0.0, dt]])
+    ekf.Q = g @ np.diag([sigma_v ** 2, sigma_w ** 2]) @ g.T
+    ekf.predict(u=(v, w, dt))
+
+
+def hx_range_bearing(x: np.ndarray, lm: np.ndarray) -> np.ndarray:
+    """(2, 1) predicted (range, bearing) of landmark lm = (x, y) from pose x (3, 1)."""
+    dx, dy = lm[0] - x[0, 0], lm[1] - x[1, 0]
+    return np.array([[math.hypot(dx, dy)], [wrap(math.atan2(dy, dx) - x[2, 0])]])
+
+
+def jacobian_range_bearing(x: np.ndarray, lm: np.ndarray) -> np.ndarray:
+    """(2, 3) ∂h/∂x of :func:`hx_range_bearing`."""
+    dx, dy = lm[0] - x[0, 0], lm[1] - x[1, 0]
+    q = dx * dx + dy * dy
+    r = math.sqrt(q)
+    return np.array([[-dx / r, -dy / r, 0.0],
+                     [dy / q, -dx / q, -1.0]])
+
+
+def bearing_residual(z: np.ndarray, hz: np.ndarray) -> np.ndarray:
+    """z − h(x) with the bearing difference wrapped (a reading at −π+ε of a landmark
+    predicted at π−ε is 2ε off, not 2π−2ε)."""
+    y = z - hz
+    y[1, 0] = wrap(float(y[1, 0]))
+    return y
+
+
+def update(ekf: PoseEKF, r: float, b: float, lm: np.ndarray, gate: float | None = None
+           ) -> tuple[bool, float]:
+    """Range-bearing update; returns (applied, NIS). With ``gate``, a reading whose NIS
+    exceeds it is not applied (FilterPy's update has no gate, so S is formed first)."""
+    z = np.array([[r], [b]])
+    h = jacobian_range_bearing(ekf.x, lm)
+    s = h @ ekf.P @ h.T + ekf.R
+    y = bearing_residual(z, hx_range_bearing(ekf.x, lm))
+    nis = float((y.T @ np.linalg.solve(s, y))[0, 0])
+    if gate is not None and nis > gate:
+        return False, nis
+    ekf.update(z, jacobian_range_bearing, hx_range_bearing, args=(lm,), hx_args=(lm,),
+               residual=bearing_residual)
+    ekf.x[2, 0] = wrap(float(ekf.x[2, 0]))
+    return True, nis
+
+
+@dataclass
+class PeerResult:
+    """One robot's run. x: (n, 3) estimates at the odometry rows, P: (n, 3, 3)."""
+
+    robot: int
+    rows: int
+    readings: int
+    applied: int
+    gated: int
+    unused: int
+    seconds: float
+    us_per_row: float
+    scored_rows: int
+    position_rmse: float
+    heading_rmse: float
+    mean_nees: float
+    mean_nis: float
+
+
+def run_peer(log: MrclamRobotLog, gate: bool = False, hold: str = "start"
+             ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """Filter one robot's log. Returns x (n, 3), P (n, 3, 3) at log.t_odometry and counts.
+
+    ``hold="start"`` (the peer as described): row i's (v, ω) drives [t_i, t_{i+1}).
+    ``hold="end"``: row i's (v, ω) drives (t_{i−1}, t_i], the other reading of a velocity
+    log; kept to show how much the gated figures depend on it.
+    """
+    t, v, w = log.t_odometry, log.v, log.omega
+    if hold == "end":
+        v, w = np.r_[v[1:], v[-1]], np.r_[w[1:], w[-1]]
+    elif hold != "start":
+        raise ValueError(f"hold={hold!r}: expected 'start' or 'end'")
+    tm, rr, bb = log.t_meas, log.range, log.bearing
+    lm_xy = log.landmark_xy(log.landmark_id)
+    n, m = t.size, tm.size
+    x0 = log.truth_at(t[:1])[0]
+    if not np.all(np.isfinite(x0)):
+        raise MrclamError(f"robot {log.robot}: no Vicon pose at the first odometry row "
+                          f"(t0 + {t[0] - log.t0:.3f} s) to start the filter from")
+    g = CHI2_2_99 if gate else None
+    ekf = make_ekf(x0)
+    xs = np.empty((n, 3))
+    ps = np.empty((n, 3, 3))
+    j = int(np.searchsorted(tm, t[0], side="left"))  # readings before the first row: unused
+    unused = j
+    applied = gated = 0
+    nis_sum = 0.0
+    tf = float(t[0])
+    t_start = time.perf_counter()
+    for i in range(n):
+        ti = float(t[i])
+        vi, wi = (float(v[i - 1]), float(w[i - 1])) if i else (0.0, 0.0)
+        while j < m and tm[j] <= ti:  # readings in (tf, t_i], each at its own time
+            tj = float(tm[j])
+            if tj > tf:
+                predict(ekf, vi, wi, tj - tf)
+                tf = tj
+            ok, nis = update(ekf, float(rr[j]), float(bb[j]), lm_xy[j], g)
+            nis_sum += nis
+            applied += ok
+            gated += not ok
+            j += 1
+        if ti > tf:
+            predict(ekf, vi, wi, ti - tf)
+            tf = ti
+        xs[i] = ekf.x[:, 0]
+        ps[i] = ekf.P
+    seconds = time.perf_counter() - t_start
+    unused += m - j
+    info = {"readings": m, "applied": applied, "gated": gated, "unused": unused,
+            "seconds": seconds, "us_per_row": 1e6 * seconds / n,
+            "mean_nis": nis_sum / max(applied + gated, 1)}
+    return xs, ps, info
+
+
+def score(log: MrclamRobotLog, x: np.ndarray, p: np.ndarray) -> dict[str, float | int]:
+    """Position RMSE [m], heading RMSE [rad], mean NEES at the odometry rows Vicon spans."""
+    truth = log.truth_at(log.t_odometry)
+    ok = np.all(np.isfinite(truth), axis=1)
+    e = x[ok] - truth[ok]
+    e[:, 2] = np.mod(e[:, 2] + math.pi, 2.0 * math.pi) - math.pi
+    nees = np.einsum("ni,ni->n", e, np.linalg.solve(p[ok], e[:, :, None])[:, :, 0])
+    return {"scored_rows": int(ok.sum()),
+            "position_rmse": float(np.sqrt(np.mean(e[:, 0] ** 2 + e[:, 1] ** 2))),
+            "heading_rmse": float(np.sqrt(np.mean(e[:, 2] ** 2))),
+            "mean_nees": float(np.mean(nees))}
+
+
+def run_robot(folder: Path, robot: int, start: float | None, end: float | None,
+              gate: bool, hold: str = "start") -> PeerResult:
+    log = read_mrclam(folder, robot, start=start, end=end)
+    x, p, info = run_peer(log, gate=gate, hold=hold)
+    s = score(log, x, p)
+    return PeerResult(robot=robot, rows=log.t_odometry.size, **info, **s)  # type: ignore[arg-type]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="FilterPy EKF peer on MRCLAM robots, scored "
+                                 "against Vicon.")
+    ap.add_argument("dataset", type=Path, help="an MRCLAM_DatasetN folder")
+    ap.add_argument("--robots", default="1,2,3,4,5", help="comma-separated (default 1–5)")
+    ap.add_argument("--start", type=float, default=None, help="seconds from t0")
+    ap.add_argument("--end", type=float, default=None, help="seconds from t0")
+    ap.add_argument("--gate", action="store_true", help="skip readings with NIS > 9.21")
+    ap.add_argument("--hold", choices=("start", "end"), default="start",
+                    help="which interval a row's (v, ω) drives: from its time to the next "
+                    "row's (start, default) or from the previous row's to its own (end)")
+    ap.add_argument("--json", type=Path, default=None, help="write the results here")
+    a = ap.parse_args(argv)
+    try:
+        robots = [int(r) for r in a.robots.split(",") if r.strip()]
+    except ValueError:
+        ap.error(f"--robots {a.robots!r}: expected comma-separated robot numbers")
+    results = []
+    last = "the end" if a.end is None else f"t0+{a.end:g} s"
+    window = f"t0+{a.start if a.start is not None else 0:g} s to {last}"
+    print(f"{a.dataset}  window {window}  gate {'NIS ≤ 9.21' if a.gate else 'off'}  "
+          f"hold {a.hold}")
+    print(f"{'robot':>5} {'rows':>6} {'read':>5} {'used':>5} {'gated':>5} {'scored':>6} "
+          f"{'pos RMSE m':>10} {'hdg RMSE rad':>12} {'mean NEES':>9} {'mean NIS':>8} "
+          f"{'µs/row':>7}")
+    for r in robots:
+        try:
+            res = run_robot(a.dataset, r, a.start, a.end, a.gate, a.hold)
+        except MrclamError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        results.append(res)
+        print(f"{res.robot:>5} {res.rows:>6} {res.readings:>5} {res.applied:>5} "
+              f"{res.gated:>5} {res.scored_rows:>6} {res.position_rmse:>10.3f} "
+              f"{res.heading_rmse:>12.3f} {res.mean_nees:>9.1f} {res.mean_nis:>8.2f} "
+              f"{res.us_per_row:>7.1f}", flush=True)
+    rows = sum(x.rows for x in results)
+    us = 1e6 * sum(x.seconds for x in results) / max(rows, 1)
+    print(f"all robots: {us:.1f} µs per odometry row ({rows} rows)")
+    if a.json is not None:
+        a.json.write_text(json.dumps({
+            "command": " ".join(["python", "benchmarks/mrclam_peer.py", *(
+                argv if argv is not None else sys.argv[1:])]),
+            "dataset": str(a.dataset), "start": a.start, "end": a.end, "gate": a.gate,
+            "hold": a.hold,
+            "sigma": SIGMA, "us_per_row": us,
+            "robots": [asdict(x) for x in results]}, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
