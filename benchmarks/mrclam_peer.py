@@ -75,9 +75,11 @@ class PoseEKF(ExtendedKalmanFilter):
 
     def predict_x(self, u: Any = 0) -> None:
         v, w, dt = u
-        th = float(self.x[2, 0])
-        self.x = self.x + dt * np.array([[v * math.cos(th)], [v * math.sin(th)], [w]])
-        self.x[2, 0] = wrap(float(self.x[2, 0]))
+        x: np.ndarray = self.x  # type: ignore[has-type]  # FilterPy is untyped
+        th = float(x[2, 0])
+        x = x + dt * np.array([[v * math.cos(th)], [v * math.sin(th)], [w]])
+        x[2, 0] = wrap(float(x[2, 0]))
+        self.x = x
 
 
 def make_ekf(x0: np.ndarray, p0: float = P0) -> PoseEKF:
