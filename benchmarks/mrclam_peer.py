@@ -26,6 +26,15 @@ e.g. the last 128 s of robot 1 of dataset 6): position RMSE, heading RMSE (wrapp
 NEES eᵀ P⁻¹ e (3 dof, expectation 3 for a consistent filter). ``µs/row`` is the filter
 loop's wall time over the odometry rows, updates included, reading and scoring excluded.
 
+Measured on dataset 6 (whole logs, robots 1–5; ``--at row`` in brackets, the issue's
+reference figures): position RMSE 0.209 0.233 0.335 0.312 0.217 m [0.210 0.233 0.336 0.311
+0.218], mean NEES 22.5–218 [22.1–216]; with ``--gate`` 0.177 0.237 1.623 0.284 0.179 m
+[0.177 0.235 0.182 0.283 0.186], NEES 14.5–300 [14.2–52]. Robot 3 gated diverges with
+``--at reading``: after a 25 s stretch without readings (t0 + 489 s to 514 s) its heading is
+0.3–0.5 rad off with σ_θ ≈ 0.1, every later reading has NIS > 9.21 and is skipped, and the
+filter never recovers (1561 of 4348 readings gated). The hard gate makes the figures that
+fragile: a 10 ms shift of when readings are applied decides whether a robot locks out.
+
 This module imports only the dataset reader from diffdrive (numpy only), not its filters:
 it is an independent implementation for the engine's figures to be compared against.
 """
@@ -164,13 +173,16 @@ class PeerResult:
     mean_nis: float
 
 
-def run_peer(log: MrclamRobotLog, gate: bool = False, hold: str = "start"
-             ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+def run_peer(log: MrclamRobotLog, gate: bool = False, hold: str = "start",
+             at: str = "reading") -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """Filter one robot's log. Returns x (n, 3), P (n, 3, 3) at log.t_odometry and counts.
 
     ``hold="start"`` (the peer as described): row i's (v, ω) drives [t_i, t_{i+1}).
     ``hold="end"``: row i's (v, ω) drives (t_{i−1}, t_i], the other reading of a velocity
     log; kept to show how much the gated figures depend on it.
+    ``at="reading"`` (as described): each reading is applied at its own time, the interval
+    predicted in pieces. ``at="row"``: a reading in (t_{i−1}, t_i] is applied at t_i, after
+    the whole interval's prediction (the choice that reproduces the issue's figures).
     """
     t, v, w = log.t_odometry, log.v, log.omega
     if hold == "end":
@@ -178,6 +190,11 @@ def run_peer(log: MrclamRobotLog, gate: bool = False, hold: str = "start"
     elif hold != "start":
         raise ValueError(f"hold={hold!r}: expected 'start' or 'end'")
     tm, rr, bb = log.t_meas, log.range, log.bearing
+    if at == "row":
+        k = np.searchsorted(t, tm, side="left")
+        tm = np.where(k < t.size, t[np.minimum(k, t.size - 1)], tm)  # after the last: unused
+    elif at != "reading":
+        raise ValueError(f"at={at!r}: expected 'reading' or 'row'")
     lm_xy = log.landmark_xy(log.landmark_id)
     n, m = t.size, tm.size
     x0 = log.truth_at(t[:1])[0]
@@ -234,9 +251,9 @@ def score(log: MrclamRobotLog, x: np.ndarray, p: np.ndarray) -> dict[str, float 
 
 
 def run_robot(folder: Path, robot: int, start: float | None, end: float | None,
-              gate: bool, hold: str = "start") -> PeerResult:
+              gate: bool, hold: str = "start", at: str = "reading") -> PeerResult:
     log = read_mrclam(folder, robot, start=start, end=end)
-    x, p, info = run_peer(log, gate=gate, hold=hold)
+    x, p, info = run_peer(log, gate=gate, hold=hold, at=at)
     s = score(log, x, p)
     return PeerResult(robot=robot, rows=log.t_odometry.size, **info, **s)  # type: ignore[arg-type]
 
@@ -252,6 +269,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--hold", choices=("start", "end"), default="start",
                     help="which interval a row's (v, ω) drives: from its time to the next "
                     "row's (start, default) or from the previous row's to its own (end)")
+    ap.add_argument("--at", choices=("reading", "row"), default="reading",
+                    help="apply a reading at its own time (reading, default) or at the next "
+                    "odometry row's (row)")
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
     a = ap.parse_args(argv)
     try:
@@ -262,13 +282,13 @@ def main(argv: list[str] | None = None) -> int:
     last = "the end" if a.end is None else f"t0+{a.end:g} s"
     window = f"t0+{a.start if a.start is not None else 0:g} s to {last}"
     print(f"{a.dataset}  window {window}  gate {'NIS ≤ 9.21' if a.gate else 'off'}  "
-          f"hold {a.hold}")
+          f"hold {a.hold}  readings at {a.at}")
     print(f"{'robot':>5} {'rows':>6} {'read':>5} {'used':>5} {'gated':>5} {'scored':>6} "
           f"{'pos RMSE m':>10} {'hdg RMSE rad':>12} {'mean NEES':>9} {'mean NIS':>8} "
           f"{'µs/row':>7}")
     for r in robots:
         try:
-            res = run_robot(a.dataset, r, a.start, a.end, a.gate, a.hold)
+            res = run_robot(a.dataset, r, a.start, a.end, a.gate, a.hold, a.at)
         except MrclamError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
@@ -285,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
             "command": " ".join(["python", "benchmarks/mrclam_peer.py", *(
                 argv if argv is not None else sys.argv[1:])]),
             "dataset": str(a.dataset), "start": a.start, "end": a.end, "gate": a.gate,
-            "hold": a.hold,
+            "hold": a.hold, "at": a.at,
             "sigma": SIGMA, "us_per_row": us,
             "robots": [asdict(x) for x in results]}, indent=2) + "\n")
     return 0

@@ -345,3 +345,25 @@ def test_peer_holds_each_rows_velocity(log: MrclamRobotLog) -> None:
     assert info["unused"] == 2 and info["applied"] == 0
     x_end, _, _ = peer.run_peer(lg, hold="end")
     np.testing.assert_allclose(x_end[:, 0], np.r_[0.0, np.cumsum(v[1:] * dtk)], atol=1e-12)
+
+
+def test_peer_applies_a_reading_at_its_own_time_or_at_the_row(log: MrclamRobotLog) -> None:
+    """Rows at 0 and 1 s (v = 0.5, ω = 0.3 held), a reading at 0.5 s: at='reading' predicts
+    0.5 s, updates, predicts 0.5 s; at='row' predicts 1 s, then updates."""
+    lm = np.array([3.0, 1.0])
+    lg = dataclasses.replace(
+        log, t_odometry=np.array([10.0, 11.0]), v=np.array([0.5, 0.0]),
+        omega=np.array([0.3, 0.0]), t_meas=np.array([10.5]), landmark_id=np.array([6]),
+        range=np.array([2.9]), bearing=np.array([0.4]), t_truth=np.array([9.0, 12.0]),
+        truth=np.zeros((2, 3)), landmarks={6: (3.0, 1.0, 0.0, 0.0)})
+    for at, pieces in (("reading", (0.5, 0.5)), ("row", (1.0, 0.0))):
+        x, p, info = peer.run_peer(lg, at=at)
+        ekf = peer.make_ekf(np.zeros(3))
+        peer.predict(ekf, 0.5, 0.3, pieces[0])
+        peer.update(ekf, 2.9, 0.4, lm)
+        if pieces[1]:
+            peer.predict(ekf, 0.5, 0.3, pieces[1])
+        assert info["applied"] == 1
+        np.testing.assert_allclose(x[1], ekf.x[:, 0], rtol=0, atol=1e-15)
+        np.testing.assert_allclose(p[1], ekf.P, rtol=0, atol=1e-18)
+        np.testing.assert_array_equal(x[0], 0.0)  # the row before the reading
