@@ -178,18 +178,6 @@ def _state(plan: Plan, pose0: Array, nominal: Array, V0: Array,
         end=np.full(n, -1, dtype=np.int64))
 
 
-def _accumulators(n: int) -> loop.Accumulators:
-    f = np.zeros
-    i = np.int64
-    return loop.Accumulators(
-        n_recorded=f(n, i), sum_sq=f(n), peak=f(n), final=f(n), max_v=f(n), max_w=f(n),
-        max_tau=f(n), v_s_min=f(n), v_s_max=f(n), V1_prev=np.full(n, np.nan),
-        V1_inc=np.full(n, -np.inf), last_unsettled=np.full(n, -1, i), e_count=f(n, i),
-        e_sum_sq=f(n), e_max=f(n), e_sum_th=f(n), e_sum_nees=f(n), nees_last=f(n),
-        nis_sum=f(n), nis_count=f(n, i), repairs=f(n, i), dropouts=f(n, i), outliers=f(n, i),
-        rejected=f(n, i), updates=f(n, i), loglik=f(n))
-
-
 class _ReferenceBlocks:
     """The reference in blocks of REFERENCE_BLOCK steps, handed out per chunk as (7, rows)."""
 
@@ -322,7 +310,7 @@ class Batch:
         noise = self.noise = NoiseStream(seeds, D, T + 1)
         pose0, nominal, V0 = initial_conditions(plan, initial_poses, noise.initial)
         self.st = _state(plan, pose0, nominal, V0, noise.initial)
-        self.ac = _accumulators(N)
+        self.ac = loop.new_accumulators(N)
         self.robot = robot_vector(p)
         pl = self.plug
         kin, tq = pl.pointers()

@@ -288,6 +288,19 @@ class Accumulators(NamedTuple):
     loglik: Array  # Σ −½(yᵀS⁻¹y + log det S + m log 2π) of the used readings (replay only)
 
 
+def new_accumulators(n: int) -> Accumulators:
+    """Zeroed accumulators of n members."""
+    f = np.zeros
+    i = np.int64
+    return Accumulators(
+        n_recorded=f(n, i), sum_sq=f(n), peak=f(n), final=f(n), max_v=f(n), max_w=f(n),
+        max_tau=f(n), v_s_min=f(n), v_s_max=f(n), V1_prev=np.full(n, np.nan),
+        V1_inc=np.full(n, -np.inf), last_unsettled=np.full(n, -1, i), e_count=f(n, i),
+        e_sum_sq=f(n), e_max=f(n), e_sum_th=f(n), e_sum_nees=f(n), nees_last=f(n),
+        nis_sum=f(n), nis_count=f(n, i), repairs=f(n, i), dropouts=f(n, i), outliers=f(n, i),
+        rejected=f(n, i), updates=f(n, i), loglik=f(n))
+
+
 class Scratch(NamedTuple):
     """One member's scratch, allocated once per chunk; the helpers take its arrays as plain
     arguments (a view created per call costs more than the arithmetic)."""

@@ -1,0 +1,155 @@
+"""Replay: the loop's own estimation stages on recorded readings.
+
+:func:`replay` runs the velocity KF and the pose filter of :mod:`diffdrive.sim.loop` (the
+stages ``_velocity_filter`` and ``_pose_filter``, compiled, with their gates, repairs and
+angle handling) over a log's inputs and readings instead of simulated ones, for N members that
+differ only in their numbers (a plan's per-member values: the candidate noise settings of a
+fit). A run and the replay of its recorded log therefore give the same estimates, bit for bit.
+Every used reading adds its share of the innovation log-likelihood; with ``keep`` the
+estimates, covariances, innovations and what the smoothers need are stored per row.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from diffdrive.sensors.kernels import RANGES, SENSOR_KINDS
+from diffdrive.sim import loop
+from diffdrive.sim.plan import Plan
+
+Array = NDArray[np.float64]
+
+# rows of a log per compiled call (the readings of a chunk are laid out for the loop)
+REPLAY_CHUNK = 4096
+# members at least this many spread over numba.get_num_threads() threads
+PARALLEL_MIN_MEMBERS = 8
+
+
+@dataclass
+class ReplayRun:
+    """What :func:`replay` produced over T + 1 rows for N members (R = N with ``keep``).
+
+    loglik (N,): the innovation log-likelihood of the used readings (−inf where the filter
+    broke down); alive (N,); x (R, T+1, 3), P (R, T+1, 3, 3) the pose posteriors (row 0 the
+    start); V (R, T+1, 2), PV (R, T+1, 2, 2) the velocity KF's; u (R, T+1, 2), Q (R, T+1, 3, 3)
+    the body velocity and additive process noise of the predict that led to each row;
+    nis[kind] (R, T+1) NaN where not updated, y[kind], sd[kind] (R, T+1, m) the innovations and
+    √diag S by component; rejected, updates (N,) the gate's counts.
+    """
+
+    loglik: Array
+    alive: NDArray[np.bool_]
+    x: Array
+    P: Array
+    V: Array
+    PV: Array
+    u: Array
+    Q: Array
+    nis: dict[str, Array] = field(default_factory=dict)
+    y: dict[str, Array] = field(default_factory=dict)
+    sd: dict[str, Array] = field(default_factory=dict)
+    rejected: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    updates: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+
+
+def readings_block(plan: Plan, readings: dict[str, Array], a: int,
+                   b: int) -> tuple[Array, NDArray[np.int64]]:
+    """Rows a … b − 1 of ``readings`` (kind → (T+1, m), NaN where nothing was read) as the
+    loop lays out a step's readings: Z (b − a, 6, 16), code (b − a, 6) READING or NOT_DUE. A
+    range beam that is NaN, or at max_range (or at its float32 value, as a bag stores it), is
+    saturated: the filter drops it, as it drops the loop's own."""
+    n = b - a
+    Z = np.zeros((n, 6, loop.SCRATCH_DIM))
+    code = np.zeros((n, 6), dtype=np.int64)
+    rp = plan.lp.rng
+    for j, kind in enumerate(SENSOR_KINDS):
+        z = readings.get(kind)
+        if z is None:
+            continue
+        rows = np.asarray(z[a:b], dtype=np.float64)
+        m = rows.shape[1]
+        if j == RANGES:
+            top = min(rp.max_range, float(np.float32(rp.max_range)))
+            sat = ~np.isfinite(rows) | (rows >= top)
+            ok = ~sat.all(axis=1)
+            rows = np.where(sat, rp.max_range, rows)
+        else:
+            ok = np.isfinite(rows).all(axis=1)
+        Z[:, j, :m] = np.where(ok[:, None], rows, 0.0)
+        code[ok, j] = loop.READING
+    return Z, code
+
+
+def replay(plan: Plan, inputs: Array, readings: dict[str, Array], *, keep: bool = True,
+           x0: Array | None = None, P0: Array | None = None) -> ReplayRun:
+    """The loop's filters over a log: ``inputs`` (T, 2) held from row k to k + 1 (the wheel
+    rates in kinematic mode, the torques (τ_R, τ_L) in dynamic mode), ``readings`` kind →
+    (T+1, m). Members start at ``x0`` (N, 3) with ``P0`` (N, 3, 3), by default the plan's
+    nominal pose and P0. ``plan`` must be made with ``replay=True``."""
+    if not plan.lp.replay:
+        raise ValueError("replay needs a plan made with replay=True")
+    N, T = plan.n, int(inputs.shape[0])
+    R = N if keep else 0
+    lp, cs, MP = plan.lp, plan.cs, plan.MP
+    x_start = plan.pose.copy() if x0 is None else np.ascontiguousarray(x0, dtype=np.float64)
+    P_start = plan.P0.copy() if P0 is None else np.ascontiguousarray(P0, dtype=np.float64)
+    st = loop.LoopState(
+        pose=np.zeros((N, 3)), V=np.zeros((N, 2)), Vg=np.zeros((N, 2)), v_s=np.zeros(N),
+        xh=x_start.reshape(N, 3).copy(), P=P_start.reshape(N, 3, 3).copy(),
+        Vh=plan.V0.copy(), PV=plan.PV0.copy(), burst=np.zeros((N, 6), dtype=np.bool_),
+        alive=np.ones(N, dtype=np.bool_), status=np.zeros(N, dtype=np.int64),
+        reason=np.zeros(N, dtype=np.int64), end=np.full(N, -1, dtype=np.int64))
+    ac = loop.new_accumulators(N)
+    Rk = max(R, 1)
+    rows = T + 1 if keep else 1
+    x = np.full((Rk, rows, 3), np.nan)
+    P = np.full((Rk, rows, 3, 3), np.nan)
+    V = np.full((Rk, rows, 2), np.nan)
+    PV = np.full((Rk, rows, 2, 2), np.nan)
+    u = np.zeros((Rk, rows, 2))
+    Q = np.zeros((Rk, rows, 3, 3))
+    kinds = [k for k in SENSOR_KINDS if k in readings]
+    width = {k: int(readings[k].shape[1]) for k in kinds}
+    nis = {k: np.full((Rk, rows), np.nan) for k in kinds} if keep else {}
+    ys = {k: np.full((Rk, rows, width[k]), np.nan) for k in kinds} if keep else {}
+    sds = {k: np.full((Rk, rows, width[k]), np.nan) for k in kinds} if keep else {}
+    if keep:
+        x[:, 0], P[:, 0], V[:, 0], PV[:, 0] = st.xh, st.P, st.Vh, st.PV
+    U = np.ascontiguousarray(inputs, dtype=np.float64)
+    threads = numba.get_num_threads() if N >= PARALLEL_MIN_MEMBERS else 1
+    bounds = np.linspace(0, N, threads + 1).astype(int)
+    pool = ThreadPoolExecutor(threads) if threads > 1 else None
+    try:
+        for k0 in range(0, T, REPLAY_CHUNK):
+            k1 = min(k0 + REPLAY_CHUNK, T)
+            Zr, Cr = readings_block(plan, readings, k0, k1 + 1)
+            out = loop.new_replay(R, k1 - k0 + 1)
+            bk = loop.new_book(R, k1 - k0 + 1, loop.SCRATCH_DIM)
+            args = (k0, k1, lp, MP, cs, st, ac, U[k0:k1], Zr, Cr, keep, out, bk)
+            if pool is None:
+                loop.replay_chunk(0, N, *args)
+            else:
+                for f in [pool.submit(loop.replay_chunk, int(a), int(b), *args)
+                          for a, b in zip(bounds[:-1], bounds[1:], strict=True)]:
+                    f.result()
+            if keep:
+                sl = slice(k0 + 1, k1 + 1)
+                x[:, sl], P[:, sl], V[:, sl], PV[:, sl] = out.x[:, 1:], out.P[:, 1:], \
+                    out.V[:, 1:], out.PV[:, 1:]
+                u[:, sl], Q[:, sl] = out.u[:, 1:], out.Q[:, 1:]
+                for k in kinds:
+                    j = SENSOR_KINDS.index(k)
+                    nis[k][:, sl] = bk.nis[:, 1:, j]
+                    ys[k][:, sl] = bk.y[:, 1:, j, :width[k]]
+                    sds[k][:, sl] = bk.sd[:, 1:, j, :width[k]]
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    loglik = np.where(st.alive, ac.loglik, -np.inf)
+    return ReplayRun(loglik, st.alive.copy(), x, P, V, PV, u, Q, nis, ys, sds,
+                     ac.rejected.copy(), ac.updates.copy())
