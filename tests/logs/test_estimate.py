@@ -136,12 +136,15 @@ def test_a_log_without_truth_and_the_json_output(tmp_path: Path,
 
 def test_ranges_of_sigma_points_outside_the_arena_are_the_loops() -> None:
     """A pose outside the walls is ranged as the loop ranges it (from the nearest wall point
-    moved inward), not inf: a wide prior's sigma points must not make the filter NaN."""
-    from diffdrive.logs.offline import loop_ranges
-    from diffdrive.sim.engine import Batch
+    moved inward), not inf: a wide prior's sigma points must not make the filter NaN. The
+    replay calls the loop's own range kernel, checked here on the plan's walls."""
+    from diffdrive.sensors.kernels import ranges
+    from diffdrive.sim.plan import make_plan
 
-    s = load_scenario("pset-trial-5")
-    h = loop_ranges(Batch(s, [1]))
-    r = h(np.array([[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]]))
-    np.testing.assert_allclose(r[0, 0], [0.25, 0.375])  # the 0.5 × 0.75 arena's centre
-    assert np.isfinite(r).all() and r[0, 1, 0] < 1e-6  # outside, facing the wall: ≈ 0
+    plan = make_plan(load_scenario("pset-trial-5"), [1], replay=True)
+    cs, rp = plan.cs, plan.lp.rng
+    r = np.zeros((2, cs.beams.size))
+    for i, (x, y) in enumerate(((0.0, 0.0), (1.0, 0.0))):
+        ranges(x, y, 0.0, cs.beams, cs.starts, cs.ends, cs.lengths, rp, r, i)
+    np.testing.assert_allclose(r[0], [0.25, 0.375])  # the 0.5 × 0.75 arena's centre
+    assert np.isfinite(r).all() and r[1, 0] < 1e-6  # outside, facing the wall: ≈ 0

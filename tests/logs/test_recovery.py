@@ -51,7 +51,10 @@ def test_motor_noise_and_slip_are_recovered_together_where_the_log_separates_the
         "reference.left=[0.0, 5.0, 0.0, 5.0, 0.0]", "reference.right=[5.0, 0.0, 5.0, 0.0, 5.0]",
         "sensors.pose.enabled=true", "sensors.pose.simulate_noise=true",
         "sensors.pose.sigma_xy=1e-5", "sensors.pose.sigma_theta=1e-5",
-        "sensors.ranges.enabled=false", "sensors.heading.enabled=false"])
+        "sensors.ranges.enabled=false", "sensors.heading.enabled=false",
+        # the additive UKF, whose Q is the plant's σ_m² + u²σ_s² written out (the augmented
+        # one's points carry the same noise; on these logs its fit is −8 % on σ_m)
+        "estimation.ukf_noise=additive"])
     names = ["robot.wheel_rate_noise_std", "robot.slip_std"]
     truth = np.array([0.2, 0.1])
     f = fit_noise([record_log(s, 1000 + i) for i in range(10)], s, names,

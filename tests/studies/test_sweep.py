@@ -126,9 +126,14 @@ def test_objective_expressions():
 def test_an_interrupted_sweep_resumes_from_its_completed_points(tmp_path, monkeypatch, capsys):
     from diffdrive.studies import distributed as dist
 
+    # one point per chunk: points otherwise share a batch (the loop's parameters per member)
+    # and a checkpoint holds the points of a completed batch
     cmd = ["sweep", "paper-straight", "--grid", "controller.C2=0.5,1,2,4", "--runs", "5",
-           "--set", "duration=1", "--quiet"]
+           "--set", "duration=1", "--quiet", "--chunk", "5"]
     assert main([*cmd, "--out", str(tmp_path / "whole")]) == 0
+    assert main([*cmd[:-2], "--out", str(tmp_path / "batched")]) == 0
+    for f in ("runs.csv", "sweep.csv"):  # the same results either way
+        assert (tmp_path / "batched" / f).read_bytes() == (tmp_path / "whole" / f).read_bytes()
     real = dist.run_chunk
     ran: list[float] = []
 

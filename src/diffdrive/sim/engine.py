@@ -225,7 +225,8 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
              progress: Callable[[int], None] | None = None, envelope: bool = False,
              stream_to: Path | None = None, decimate: int = 1,
              components: dict[str, Any] | None = None,
-             values: Mapping[str, Sequence[Any]] | None = None) -> Result:
+             values: Mapping[str, Sequence[Any]] | None = None,
+             scenarios: Sequence[Scenario] | None = None) -> Result:
     """Run the closed loop for a batch of members (docs/step.md).
 
     Args:
@@ -245,12 +246,14 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
         values: parameters per member: scenario key → one value per seed. Member i runs the
             scenario with ``values[key][i]`` and gives the same bits as a run of that
             scenario alone (:mod:`diffdrive.sim.plan`).
+        scenarios: or each member's own scenario, variants of ``scenario`` that differ in
+            numbers only (a sweep's points).
     Returns:
         a :class:`Result`; ``Result.engine`` names the loop that ran and
         ``Result.engine_reason`` why it was not the compiled one.
     """
     b = Batch(scenario, seeds, initial_poses, keep, envelope, stream_to, decimate, components,
-              values)
+              values, scenarios)
     for k0 in range(0, b.T + 1, b.chunk):
         size = b.load_chunk(k0)
         if b.plug.engine == "compiled":
@@ -272,7 +275,8 @@ class Batch:
                  keep: Sequence[int] | int | None = None, envelope: bool = False,
                  stream_to: Path | None = None, decimate: int = 1,
                  components: dict[str, Any] | None = None,
-                 values: Mapping[str, Sequence[Any]] | None = None) -> None:
+                 values: Mapping[str, Sequence[Any]] | None = None,
+                 scenarios: Sequence[Scenario] | None = None) -> None:
         s = self.s = scenario
         self.seeds = seeds = [s.seed] if seeds is None else [int(x) for x in seeds]
         N = self.N = len(seeds)
@@ -303,7 +307,7 @@ class Batch:
             s, seeds, values, envelope=envelope, decimate=dec,
             stream=int(kept[0]) % N if self.sink is not None else -1,
             user_law=self.plug.kin is not None,
-            user_torque=self.plug.tq is not None and self.plug.tq.compiled)
+            user_torque=self.plug.tq is not None and self.plug.tq.compiled, scenarios=scenarios)
         lp, cs = self.lp, self.cs = plan.lp, plan.cs
         self.MP = plan.MP
         D = self.D = plan.noise_dim
@@ -314,7 +318,7 @@ class Batch:
         self.robot = robot_vector(p)
         pl = self.plug
         kin, tq = pl.pointers()
-        self.laws = (kin, tq, pl.ks, pl.kp, pl.ts, pl.tp, self.robot)
+        self.laws = (kin, tq, pl.ks, pl.kp, pl.ts, pl.tp, plan.robots)
         if pl.plant is not None:
             pl.plant.reset(self.st.pose.copy(), self.st.V.copy())
         if pl.pose_est is not None:
@@ -410,7 +414,8 @@ class Batch:
                                        pl.kp, lp.dt)
         torques_given = command is not None and np.shape(command)[1] == 4
         torque_here = lp.control.torque and not pl.tq_python and not torques_given
-        loop.stage_command(0, N, k, kk, lp, MP, st, self.ref, *self.laws[:6], self.robot, E, CMD,
+        loop.stage_command(0, N, k, kk, lp, MP, st, self.ref, *self.laws[:6], self.plan.robots,
+                           E, CMD,
                            given, torque_here)
         if lp.control.torque and not torque_here:
             if torques_given:
@@ -419,7 +424,7 @@ class Batch:
                 assert pl.tq is not None
                 CMD[:, 4:6] = pl.tq.target(t, CMD[:, :4].copy(), E[:, 3:5].copy(), pl.ts,
                                            pl.tp, self.robot, lp.dt)
-            loop.stage_torque_limits(0, N, self.robot, CMD)
+            loop.stage_torque_limits(0, N, self.plan.robots, CMD)
         loop.stage_record(0, N, k, kk, lp, MP, st, ac, self.ref, CMD, self.traj, self.slot,
                           self.stepf, self.stepok, self.sbuf, self.ws)
         if k == self.T:

@@ -967,7 +967,7 @@ def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: Loo
         if not st.alive[i] and j < 0:
             return
         eD, v_r, w_r, tau_R, tau_L = _control(i, k, kk, lp, st, ref, kin, tq, ks, kp, ts, tp,
-                                              robot)
+                                              robot[i if robot.shape[0] > 1 else 0])
         _record(i, k, kk, lp, st, ac, ref, v_r, w_r, tau_R, tau_L, traj, slot, stepf, stepok,
                 sbuf, ws)
         if k == T or not st.alive[i]:
@@ -1024,7 +1024,7 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array, cs:
     kin, tq: the user's compiled kinematic and torque laws (function pointers of
     :data:`diffdrive.components.KINEMATIC_SIGNATURE` / ``TORQUE_SIGNATURE``; placeholders
     when the built-in laws run); ks, ts: (N, S) their states; kp, tp: their parameters;
-    robot: (m, I, l, r, τ_max).
+    robot: (N or 1, 5) the members' (m, I, l, r, τ_max).
     """
     ws = _scratch()
     Zm = np.zeros((6, SCRATCH_DIM))
@@ -1153,14 +1153,16 @@ def stage_command(i0: int, i1: int, k: int, kk: int, lp0: LoopParams, MP: Array,
         if torque_here:
             CMD[i, 4], CMD[i, 5] = dynamic_command(c, tq, t, CMD[i, 0], CMD[i, 1], CMD[i, 2],
                                                    CMD[i, 3], E[i, 3], E[i, 4], ts[i], tp,
-                                                   robot, lp.dt)
+                                                   robot[i if robot.shape[0] > 1 else 0],
+                                                   lp.dt)
 
 
 @kernel_nogil
 def stage_torque_limits(i0: int, i1: int, robot: Array, CMD: Array) -> None:
     """A Python torque law's CMD[:, 4:6] saturated at τ_max, as the built-in one's."""
     for i in range(i0, i1):
-        CMD[i, 4], CMD[i, 5] = clip(CMD[i, 4], robot[4]), clip(CMD[i, 5], robot[4])
+        tau_max = robot[i if robot.shape[0] > 1 else 0, 4]
+        CMD[i, 4], CMD[i, 5] = clip(CMD[i, 4], tau_max), clip(CMD[i, 5], tau_max)
 
 
 @kernel_nogil

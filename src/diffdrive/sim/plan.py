@@ -40,6 +40,7 @@ from diffdrive.sim.build import (
     loop_params,
     noise_dim,
     robot_params,
+    robot_vector,
 )
 
 Array = NDArray[np.float64]
@@ -67,6 +68,7 @@ class Plan:
             PV0 (N, 2, 2) the velocity KF's; V0 (N, 2) the initial velocity.
         noise_dim, fault_dim: normals per member and step of the plant and sensors, and of
             the faults (0 when no fault is on).
+        robots: (N or 1, 5) the members' (m, I, l, r, τ_max), what the torque laws are given.
     """
 
     scenario: Scenario
@@ -86,6 +88,7 @@ class Plan:
     V0: Array
     noise_dim: int
     fault_dim: int
+    robots: Array
 
     @property
     def n(self) -> int:
@@ -127,9 +130,12 @@ def start_of(s: Scenario, fitted_start: bool = False) -> tuple[Array, Array, Arr
 def make_plan(scenario: Scenario, seeds: Sequence[int] | None = None,
               values: Mapping[str, Sequence[Any]] | None = None, *, envelope: bool = False,
               decimate: int = 1, stream: int = -1, replay: bool = False,
-              user_law: bool = False, user_torque: bool = False) -> Plan:
+              user_law: bool = False, user_torque: bool = False,
+              scenarios: Sequence[Scenario] | None = None) -> Plan:
     """The plan of a batch: ``scenario`` for members with ``seeds`` (default the scenario's
-    seed), member i with ``values[key][i]`` for each key given.
+    seed), member i with ``values[key][i]`` for each key given, or with its own scenario
+    ``scenarios[i]`` (variants of ``scenario`` that differ in numbers only, such as a sweep's
+    grid points).
 
     ``envelope``, ``decimate``, ``stream``: what the loop records (see ``simulate``);
     ``replay``: the estimation stages on a log (the log-likelihood summed);
@@ -155,21 +161,25 @@ def make_plan(scenario: Scenario, seeds: Sequence[int] | None = None,
     lp, cs = params(s)
     members: list[Scenario] | None = None
     MP = loop.member_row(lp)[None, :]
-    if given and N:
-        cache: dict[tuple[str, ...], tuple[Scenario, loop.LoopParams, loop.Constants]] = {}
+    if scenarios is not None and len(scenarios) != N:
+        raise PlanError(f"{len(scenarios)} member scenarios, expected {N} (one per seed)")
+    if (given or scenarios is not None) and N:
+        cache: dict[Any, tuple[Scenario, Array]] = {}
         members, rows = [], []
         shared = loop.member_structure(lp)
         for i in range(N):
             mine = {k: v[i] for k, v in given.items()}
-            tag = tuple(repr(v) for v in mine.values())
+            tag: Any = (tuple(repr(v) for v in mine.values()) if scenarios is None
+                        else id(scenarios[i]))
             if tag not in cache:
-                si = with_values(s, mine)
+                si = with_values(s if scenarios is None else scenarios[i], mine)
                 lpi, csi = params(si)
-                _check_shared(s, si, lp, lpi, cs, csi, shared, list(given))
-                cache[tag] = (si, lpi, csi)
-            si, lpi, _ = cache[tag]
+                _check_shared(s, si, lpi, cs, csi, shared,
+                              list(given) or ["the member scenarios"])
+                cache[tag] = (si, loop.member_row(lpi))
+            si, row = cache[tag]
             members.append(si)
-            rows.append(loop.member_row(lpi))
+            rows.append(row)
         MP = np.ascontiguousarray(np.vstack(rows))
     scen = members if members is not None else [s] * N
     starts = [start_of(m) for m in scen] if members is not None else [start_of(s)] * N
@@ -180,14 +190,15 @@ def make_plan(scenario: Scenario, seeds: Sequence[int] | None = None,
     floor = np.array([m.estimation.initial_variance_floor for m in scen], float)
     PV0 = floor[:, None, None] * np.eye(2)
     V0 = np.array([m.robot.initial_velocity for m in scen], float).reshape(N, 2)
+    robots = (np.ascontiguousarray([robot_vector(robot_params(m)) for m in members])
+              if members is not None else robot_vector(robot_params(s))[None, :])
     return Plan(s, seeds, robot_params(s), lp, cs, MP, given, members, build_arena(s), pose,
                 pose_std, err, P0, PV0, V0, noise_dim(s),
-                fault_row_dim(s) if any_faults(s) else 0)
+                fault_row_dim(s) if any_faults(s) else 0, robots)
 
 
-def _check_shared(s: Scenario, si: Scenario, lp: loop.LoopParams, lpi: loop.LoopParams,
-                  cs: loop.Constants, csi: loop.Constants, shared: tuple,
-                  keys: list[str]) -> None:
+def _check_shared(s: Scenario, si: Scenario, lpi: loop.LoopParams, cs: loop.Constants,
+                  csi: loop.Constants, shared: tuple, keys: list[str]) -> None:
     """A member's values may change numbers only (module docstring)."""
     what = ""
     if loop.member_structure(lpi) != shared:
@@ -201,3 +212,13 @@ def _check_shared(s: Scenario, si: Scenario, lp: loop.LoopParams, lpi: loop.Loop
     if what:
         raise PlanError(f"{', '.join(keys)}: these values change {what}; they cannot differ "
                         "between the members of one batch (run them as separate batches)")
+
+
+def batchable(scenario: Scenario, variants: Sequence[Scenario]) -> bool:
+    """Whether ``variants`` of ``scenario`` differ in numbers only, so that their members can
+    run as one batch (:func:`make_plan` with ``scenarios``)."""
+    try:
+        make_plan(scenario, [0] * len(variants), scenarios=variants)
+    except PlanError:
+        return False
+    return True

@@ -54,6 +54,9 @@ class Batch:
     seeds: Sequence[int]
     keep: int = 0
     envelope: bool = False
+    #: each member's own scenario (variants of ``scenario`` in numbers only: a sweep's points
+    #: as the members of one batch, :func:`diffdrive.sim.plan.make_plan`), or None
+    scenarios: Sequence[Scenario] | None = None
 
     @property
     def head(self) -> int:
@@ -74,6 +77,7 @@ class Chunk:
     keep: int
     envelope: bool
     head: bool  # runs 0 … H−1 of a batch that records per-step statistics
+    scenarios: tuple[Scenario, ...] | None = None  # the chunk's members' own, if any
 
     @property
     def label(self) -> str:
@@ -109,7 +113,8 @@ def run_chunk(scenario: Scenario, chunk: Chunk, threads: int | None = None) -> C
         import numba
 
         numba.set_num_threads(max(1, min(threads, numba.get_num_threads())))
-    res = simulate(scenario, seeds=list(chunk.seeds), keep=chunk.keep, envelope=chunk.envelope)
+    res = simulate(scenario, seeds=list(chunk.seeds), keep=chunk.keep, envelope=chunk.envelope,
+                   scenarios=chunk.scenarios)
     return ChunkOut(res.metrics, res.status, res.reasons, res.end_step,
                     res if chunk.head else None)
 
@@ -266,8 +271,9 @@ def _chunks(b: int, batch: Batch, size: int) -> list[Chunk]:
     out = []
     for j, (a, z) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
         is_head = head > 0 and a == 0
+        own = tuple(batch.scenarios[a:z]) if batch.scenarios is not None else None
         out.append(Chunk(b, j, a, tuple(seeds[a:z]), batch.keep if is_head else 0,
-                         batch.envelope and is_head, is_head))
+                         batch.envelope and is_head, is_head, own))
     return out
 
 

@@ -27,7 +27,16 @@ from diffdrive.scenario import ScenarioError, load_scenario
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sim.noise import derive_seeds
 from diffdrive.sim.output import write_csv_rows
-from diffdrive.studies.distributed import Batch, ChunkFailure, Executor, Members, run_batches
+from diffdrive.sim.plan import batchable
+from diffdrive.studies.distributed import (
+    DEFAULT_CHUNK,
+    ERROR,
+    Batch,
+    ChunkFailure,
+    Executor,
+    Members,
+    run_batches,
+)
 from diffdrive.studies.objective import STATS, Objective, failed_share
 
 GRID_HELP = "key=a:b:n (linear), key=a..b:n:log, or key=v1,v2,..."
@@ -272,17 +281,50 @@ def run_sweep(spec: str, axes: Sequence[Axis], overrides: Sequence[str], runs: i
                 on_point(b, m)
             todo = [b for b in todo if rows[b] is None]
 
-        def on_todo(j: int, m: Members) -> None:
-            on_point(todo[j], m)
-            if store is not None and not m.failures:
-                store.save(todo[j], m)
+        groups = _groups(pts, todo, len(seeds), chunk)
 
-        run_batches([Batch(pts[b].scenario, seeds) for b in todo], executor, chunk, progress,
-                    on_batch=on_todo)
+        def on_group(j: int, m: Members) -> None:
+            for b, part in _split(m, groups[j], pts, len(seeds)):
+                on_point(b, part)
+                if store is not None and not part.failures:
+                    store.save(b, part)
+
+        run_batches([Batch(pts[g[0]].scenario, list(seeds) * len(g), scenarios=(
+            [pts[b].scenario for b in g for _ in seeds] if len(g) > 1 else None))
+                     for g in groups], executor, chunk, progress, on_batch=on_group)
     finally:
         writer.close()
     return Sweep(spec, list(axes), metric, stat, runs, base_seed,
                  [r for r in rows if r is not None], failures)
+
+
+def _groups(pts: Sequence[Point], todo: list[int], runs: int,
+            chunk: int | None) -> list[list[int]]:
+    """The points to run, in groups whose runs are the members of one batch: points that
+    differ in numbers only share a batch of up to a chunk's members (the loop's parameters per
+    member), so a sweep of many points of few runs is the same work as one Monte Carlo."""
+    if not todo:
+        return []
+    if not batchable(pts[todo[0]].scenario, [pts[b].scenario for b in todo]):
+        return [[b] for b in todo]
+    per = max(1, (int(chunk) if chunk else DEFAULT_CHUNK) // max(runs, 1))
+    return [todo[a:a + per] for a in range(0, len(todo), per)]
+
+
+def _split(m: Members, group: list[int], pts: Sequence[Point],
+           runs: int) -> list[tuple[int, Members]]:
+    """A group's gathered runs, back into one :class:`Members` per point."""
+    if len(group) == 1:
+        return [(group[0], m)]
+    out = []
+    for j, b in enumerate(group):
+        sl = slice(j * runs, (j + 1) * runs)
+        status = m.status[sl]
+        failures = m.failures if np.any(status == ERROR) else []
+        out.append((b, Members(pts[b].scenario, m.seeds[sl],
+                               {k: v[sl] for k, v in m.metrics.items()}, status,
+                               m.reasons[sl], m.end_step[sl], None, list(failures))))
+    return out
 
 
 class _Checkpoint:
