@@ -46,7 +46,8 @@ from numpy.typing import ArrayLike, NDArray
 from diffdrive.estimation import _tcore as tc
 from diffdrive.estimation.kf import KalmanFilter, predict_core
 from diffdrive.estimation.sigma_points import BinaryFn, SigmaPoints, SqrtFn
-from diffdrive.estimation.ukf import MeanFn, _predict_core, _resid_T
+from diffdrive.estimation.ukf import MeanFn, _resid_T
+from diffdrive.estimation.ukf import predict_core as ukf_predict_core
 
 __all__ = ["FixedLagSmoother", "SmootherResult", "erts_smoother", "rts_smoother",
            "urts_smoother"]
@@ -321,7 +322,7 @@ def urts_smoother(
         u = u_at(k + 1)
         if u is not None:
             args = {**base, "u": u if (vectorized or batched) else u[0]}
-        xp, Pp, _, sT, fT, rep = _predict_core(
+        xp, Pp, _, sT, fT, rep = ukf_predict_core(
             x, P, Q_at(k + 1), fx, points, dt_at(k + 1), args, x_mean_fn, residual_x,
             state_add, vectorized, batched, k + 1, sqrt_fn,
         )

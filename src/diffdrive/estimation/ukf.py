@@ -332,7 +332,7 @@ def _sigmas_T(
     return points.assemble_T(xT, OT, add), rep, OT
 
 
-def _predict_core(
+def predict_core(
     xT: Array,
     PT: Array,
     QT: Array | None,
@@ -509,7 +509,7 @@ def ukf_predict(
         unbatched input drops N.
     """
     xT, PT, batched, N, _ = _inputs(x, P, points.n)
-    mT, Pp, _, sT, fT, rep = _predict_core(
+    mT, Pp, _, sT, fT, rep = predict_core(
         xT, PT, _cov_arg(Q, N, "Q"), fx, points, dt, fx_args or {}, x_mean_fn, residual_x,
         state_add, vectorized, batched, step,
     )
@@ -912,7 +912,7 @@ class UnscentedKalmanFilter(FilterBase):
     def _predict_impl(
         self, QT: Array, fx: Model, dt: Any, fx_args: dict[str, Any], step: int
     ) -> tuple[Array, Array, Array, Array, BoolArray]:
-        mT, Pp, Lp, _, fT, rep = _predict_core(
+        mT, Pp, Lp, _, fT, rep = predict_core(
             self.__dict__["_x"], self.__dict__["_P"], QT, fx, self.points_fn, dt, fx_args,
             self.x_mean, self.residual_x, self.state_add, self.vectorized, self._batched,
             step, self.msqrt, self._cached_factor(),

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from diffdrive.estimation import _tcore as tc
 from diffdrive.estimation import sigma_points as sp
 from diffdrive.estimation.smoothers import urts_smoother
-from diffdrive.estimation.ukf import _eval, _predict_core, _resid_T, _sigmas_T, _update_core, _ut_T
+from diffdrive.estimation.ukf import _eval, _resid_T, _sigmas_T, _update_core, _ut_T, predict_core
 from diffdrive.filterpy._common import (
     Hook,
     Likelihood,
@@ -237,7 +237,7 @@ class UnscentedKalmanFilter(Owns, Likelihood):
         n = self._dim_x
         xT, PT = self._state_T()
         step = self._step + 1
-        mT, Pp, Lp, _, _, rep = _predict_core(
+        mT, Pp, Lp, _, _, rep = predict_core(
             xT, PT, sym_T(added_cov(self.Q, n, "Q")), self.fx if fx is None else fx,
             self.points_fn, self._dt if dt is None else dt, fx_args,
             per_member_mean(self.x_mean), self._rx(), None, False, False, step,

@@ -38,12 +38,15 @@ def preset_text(name: str) -> str:
     return (resources.files("diffdrive.scenario") / "presets" / f"{name}.toml").read_text()
 
 
-def _parse_value(raw: str) -> Any:
+def parse_value(raw: str) -> Any:
     """Parse an override value as a TOML value; a bare word is a string."""
     try:
         return tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         return raw
+
+
+_parse_value = parse_value  # studies/tune.py's import, until it takes the public name
 
 
 def _model_at(path: tuple[str, ...]) -> type[BaseModel] | None:
@@ -177,7 +180,7 @@ def load_scenario(spec: str, overrides: list[str] | None = None) -> Scenario:
         key = key.strip()
         if not key:
             raise ScenarioError(f"--set {item!r}: expected key.path=value")
-        set_key(data, key, _parse_value(raw.strip()))
+        set_key(data, key, parse_value(raw.strip()))
     if overrides:
         source = f"{source} (with --set)"
     return validate(data, source)

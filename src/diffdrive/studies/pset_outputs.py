@@ -15,7 +15,7 @@ import numpy as np  # noqa: E402
 from diffdrive.angles import wrap_angle  # noqa: E402
 from diffdrive.studies.pset import TrialResult, nees_bounds  # noqa: E402
 from diffdrive.studies.tables import text, write_table  # noqa: E402
-from diffdrive.viz.figures import _save, draw_robots, error_limits  # noqa: E402
+from diffdrive.viz.figures import draw_robots, error_limits, save  # noqa: E402
 
 
 def table(summary: dict[str, Any]) -> tuple[list[str], list[list[object]]]:
@@ -83,7 +83,7 @@ def plot_paths(tr: TrialResult, path: Path, runs: int = 5) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper left")
     ax.set_title(f"trial {tr.trial}: spiral in the 500 × 750 mm arena")
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def plot_errors(tr: TrialResult, path: Path, run: int = 0) -> Path:
@@ -116,7 +116,7 @@ def plot_errors(tr: TrialResult, path: Path, run: int = 0) -> Path:
     for ax in axes[-1]:
         ax.set_xlabel("t [s]")
     fig.suptitle(f"trial {tr.trial}, run {run}: estimation error and ±3σ", fontsize=11)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def plot_nees(results: dict[int, TrialResult], path: Path) -> Path:
@@ -135,7 +135,7 @@ def plot_nees(results: dict[int, TrialResult], path: Path) -> Path:
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, ncol=2)
     ax.set_title("UKF consistency: NEES below the band = conservative")
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def rmse_table(results: dict[int, TrialResult]) -> tuple[list[str], list[list[object]]]:
@@ -179,7 +179,7 @@ def plot_rmse_bound(results: dict[int, TrialResult], path: Path) -> Path:
     axes[-1, 0].legend(fontsize=7, ncol=4, loc="upper right")
     axes[-1, 0].set_xlabel("t [s]")
     axes[0, 0].set_title("position RMSE over the runs, and the lowest possible (PCRLB)")
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def write_animation(tr: TrialResult, path: Path, run: int = 0) -> Path:

@@ -14,7 +14,8 @@ from numpy.typing import NDArray  # noqa: E402
 Array = NDArray[np.float64]
 
 
-def _save(fig: plt.Figure, path: Path) -> Path:
+def save(fig: plt.Figure, path: Path) -> Path:
+    """The one way a figure is written: tight layout, 110 dpi, then closed. Returns path."""
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -85,7 +86,7 @@ def plot_path(tr: dict[str, Array], path: Path, title: str = "",
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     ax.set_title(title or "path")
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def plot_errors(tr: dict[str, Array], path: Path) -> Path:
@@ -102,7 +103,7 @@ def plot_errors(tr: dict[str, Array], path: Path) -> Path:
         ax.grid(alpha=0.3, which="both")
     axes[-1].set_xlabel("t [s]")
     axes[0].set_title("tracking errors in the robot frame (linear within ±1e-3, log beyond)")
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def plot_velocities(tr: dict[str, Array], path: Path) -> Path:
@@ -119,7 +120,7 @@ def plot_velocities(tr: dict[str, Array], path: Path) -> Path:
         ax.legend(fontsize=8)
     axes[-1].set_xlabel("t [s]")
     axes[0].set_title("velocity command and response")
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def plot_torques(tr: dict[str, Array], path: Path) -> Path:
@@ -132,7 +133,7 @@ def plot_torques(tr: dict[str, Array], path: Path) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title("wheel torques")
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def plot_lyapunov(tr: dict[str, Array], path: Path) -> Path:
@@ -145,7 +146,7 @@ def plot_lyapunov(tr: dict[str, Array], path: Path) -> Path:
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     ax.set_title("Lyapunov functions")
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def plot_estimation(tr: dict[str, Array], path: Path) -> Path:
@@ -167,7 +168,7 @@ def plot_estimation(tr: dict[str, Array], path: Path) -> Path:
     axes[0].legend(fontsize=8, loc="upper right")
     axes[-1].set_xlabel("t [s]")
     axes[0].set_title("estimation error (axes fit the error; the ±3σ band may run off them)")
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def run_figures(tr: dict[str, Array], folder: Path, title: str = "",

@@ -14,7 +14,7 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Ellipse  # noqa: E402
 from matplotlib.ticker import NullLocator  # noqa: E402
 
-from diffdrive.viz.figures import _save  # noqa: E402
+from diffdrive.viz.figures import save  # noqa: E402
 
 
 def _ellipse(mean: Any, P: Any, **kw: Any) -> Ellipse:
@@ -42,7 +42,7 @@ def path_figure(log: Any, est: Any, path: Path, ellipses: int = 20) -> Path:
     ax.set_ylabel("y [m]")
     ax.set_title("path: filter and smoother, 2σ position ellipses")
     ax.legend(loc="best", fontsize=8)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def innovation_figure(log: Any, run: Any, path: Path) -> Path:
@@ -61,7 +61,7 @@ def innovation_figure(log: Any, run: Any, path: Path) -> Path:
         ax.set_title(f"{kind} component {j}: {100 * inside:.0f} % inside ±2σ", fontsize=8)
     axes[0, 0].legend(loc="upper right", fontsize=7)
     axes[-1, 0].set_xlabel("t [s]")
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def surface_figure(a: Any, b: Any, L: Any, names: tuple[str, str], best: Any,
@@ -87,4 +87,4 @@ def surface_figure(a: Any, b: Any, L: Any, names: tuple[str, str], best: Any,
     ax.set_ylabel(names[1])
     ax.set_title("innovation log-likelihood (white: 95 % region)")
     ax.legend(loc="best", fontsize=8)
-    return _save(fig, path)
+    return save(fig, path)

@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
-from diffdrive.viz.figures import _save, draw_robots, line_style  # noqa: E402
+from diffdrive.viz.figures import draw_robots, line_style, save  # noqa: E402
 
 Array = NDArray[np.float64]
 
@@ -25,7 +25,7 @@ def _finish_paths(fig: plt.Figure, ax: plt.Axes, path: Path, title: str) -> Path
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(title or "paths")
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def plot_spaghetti(traj: Mapping[str, Array], path: Path, title: str = "",
@@ -82,7 +82,7 @@ def plot_envelopes(curves: Mapping[str, tuple[Array, Array]], path: Path,
     for ax in axes[-1, :]:
         ax.set_xlabel("t [s]")
     fig.suptitle(title, fontsize=11)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def plot_overlaid_paths(paths: Mapping[str, tuple[Array, ...]], ref: tuple[Array, Array],
@@ -111,7 +111,7 @@ def plot_overlaid_series(series: Mapping[str, tuple[Array, Array]], path: Path, 
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     ax.set_title(title)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def plot_sweep(x: Array, ys: Mapping[str, Array], path: Path, xlabel: str, ylabel: str,
@@ -132,7 +132,7 @@ def plot_sweep(x: Array, ys: Mapping[str, Array], path: Path, xlabel: str, ylabe
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     ax.set_title(title)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def plot_consistency(t: Array, values: Mapping[str, Array], bounds: Mapping[str, tuple[float,
@@ -159,4 +159,4 @@ def plot_consistency(t: Array, values: Mapping[str, Array], bounds: Mapping[str,
         ax.legend(fontsize=8, title=f"{inside:.0f} % of steps inside", title_fontsize=8)
     axes[-1, 0].set_xlabel("t [s]")
     axes[0, 0].set_title(title or "consistency")
-    return _save(fig, path)
+    return save(fig, path)

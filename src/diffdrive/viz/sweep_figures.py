@@ -14,7 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
-from diffdrive.viz.figures import _save  # noqa: E402
+from diffdrive.viz.figures import save  # noqa: E402
 
 Array = NDArray[np.float64]
 
@@ -50,7 +50,7 @@ def plot_heatmap(xvals: Sequence[Any], yvals: Sequence[Any], z: Array, conv: Arr
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=10)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def plot_band(x: Sequence[Any], stats: Mapping[str, Array], conv: Array, path: Path,
@@ -77,7 +77,7 @@ def plot_band(x: Sequence[Any], stats: Mapping[str, Array], conv: Array, path: P
     h2, l2 = ax2.get_legend_handles_labels()
     ax.legend(h1 + h2, l1 + l2, fontsize=8, loc="center left", framealpha=0.9)
     ax.set_title(title, fontsize=10)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def plot_history(values: Array, path: Path, title: str, baseline: float | None = None) -> Path:
@@ -97,7 +97,7 @@ def plot_history(values: Array, path: Path, title: str, baseline: float | None =
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(title, fontsize=10)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def plot_importances(imp: Mapping[str, float], path: Path, title: str) -> Path:
@@ -107,7 +107,7 @@ def plot_importances(imp: Mapping[str, float], path: Path, title: str) -> Path:
     ax.set_xlabel("importance (PED-ANOVA, Optuna)")
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3, axis="x")
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def plot_pareto(a: Array, b: Array, front: NDArray[np.bool_], path: Path, xlabel: str,
@@ -125,4 +125,4 @@ def plot_pareto(a: Array, b: Array, front: NDArray[np.bool_], path: Path, xlabel
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(title, fontsize=10)
-    return _save(fig, path)
+    return save(fig, path)
