@@ -19,7 +19,7 @@ from diffdrive.scenario import load_scenario
 from diffdrive.sim.engine import simulate
 from diffdrive.sim.noise import derive_seeds
 from diffdrive.studies import distributed as dist
-from diffdrive.studies.distributed import Batch, DaskExecutor, run_batches, run_members
+from diffdrive.studies.distributed import BatchSpec, DaskExecutor, run_batches, run_members
 
 distributed = pytest.importorskip("distributed")
 
@@ -142,7 +142,7 @@ def test_a_chunk_that_raises_is_named_and_the_other_runs_are_kept(tmp_path, monk
     ref = simulate(scn, seeds=seeds, keep=0)
     with distributed.LocalCluster(n_workers=2, processes=False, dashboard_address=":0") as lc, \
             distributed.Client(lc) as client:
-        (m,) = run_batches([Batch(scn, seeds)], DaskExecutor(client), chunk=7)
+        (m,) = run_batches([BatchSpec(scn, seeds)], DaskExecutor(client), chunk=7)
     assert [f.label for f in m.failures] == ["chunk 1 (runs 7–13)"]
     assert "injected fault" in m.failures[0].error
     assert list(m.status[7:14]) == ["error"] * 7
@@ -212,7 +212,7 @@ def test_ctrl_c_on_the_client_cancels_the_futures(cluster):
 
     with distributed.Client(cluster) as client:
         with pytest.raises(KeyboardInterrupt):
-            run_batches([Batch(scn, derive_seeds(0, 40))], DaskExecutor(client), chunk=2,
+            run_batches([BatchSpec(scn, derive_seeds(0, 40))], DaskExecutor(client), chunk=2,
                         progress=progress)
         # nothing of the run is left running or held on the cluster
         def ours(dask_scheduler):

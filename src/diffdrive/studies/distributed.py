@@ -1,6 +1,6 @@
 """The one chunked batch runner: every study's members go through :func:`run_batches`.
 
-A study is a list of :class:`Batch` es (one scenario, its members' seeds). Each batch is cut
+A study is a list of :class:`BatchSpec` s (one scenario, its members' seeds). Each batch is cut
 into chunks of members; a chunk carries its own seeds, so a member's numbers do not depend on
 which chunk, worker or process ran it (docs/architecture.md, "Randomness"), and the gathered
 per-run metrics are bit-identical to a single ``simulate`` call whatever the chunking.
@@ -42,13 +42,14 @@ INFLIGHT_PER_THREAD = 2
 WINDOW_REFRESH_S = 2.0  # how often the window follows the cluster's size
 ERROR = "error"  # status of the runs of a chunk that failed twice
 
-__all__ = ["Batch", "ChunkFailure", "DaskExecutor", "InProcess", "Members", "distributed_executor",
-           "run_batches", "run_members", "MissingExtra"]
+__all__ = ["BatchSpec", "ChunkFailure", "DaskExecutor", "InProcess", "Members",
+           "distributed_executor", "run_batches", "run_members", "MissingExtra"]
 
 
 @dataclass(frozen=True)
-class Batch:
-    """Members of one scenario: their seeds, and what the head chunk records."""
+class BatchSpec:
+    """What to run, not the running batch (that is :class:`diffdrive.sim.engine.Batch`): the
+    members of one scenario by their seeds, and what the head chunk records."""
 
     scenario: Scenario
     seeds: Sequence[int]
@@ -61,6 +62,9 @@ class Batch:
         n = len(self.seeds)
         wants = self.envelope or self.keep > 0
         return min(n, max(self.keep, HEAD_RUNS)) if wants else 0
+
+
+Batch = BatchSpec  # studies/sweep.py's import, until it takes the new name
 
 
 @dataclass(frozen=True)
@@ -257,7 +261,7 @@ def distributed_executor(workers: int | None = None, cluster: str | None = None
 
 # -------------------------------------------------------------------------------------- runner
 
-def _chunks(b: int, batch: Batch, size: int) -> list[Chunk]:
+def _chunks(b: int, batch: BatchSpec, size: int) -> list[Chunk]:
     seeds = [int(s) for s in batch.seeds]
     head = batch.head
     bounds = ([0, head] if head else [0]) + list(range(head + size if head else size,
@@ -271,7 +275,7 @@ def _chunks(b: int, batch: Batch, size: int) -> list[Chunk]:
     return out
 
 
-def run_batches(batches: Sequence[Batch], executor: Executor | None = None,
+def run_batches(batches: Sequence[BatchSpec], executor: Executor | None = None,
                 chunk: int | None = None, progress: Callable[[int, int], None] | None = None,
                 on_batch: Callable[[int, Members], None] | None = None) -> list[Members]:
     """Run every batch's members in chunks of ``chunk`` on ``executor``.
@@ -318,7 +322,7 @@ def run_members(scenario: Scenario, seeds: Sequence[int], chunk: int | None = No
                 executor: Executor | None = None, keep: int = 0, envelope: bool = False,
                 progress: Callable[[int, int], None] | None = None) -> Members:
     """One batch through :func:`run_batches`."""
-    return run_batches([Batch(scenario, seeds, keep, envelope)], executor, chunk,
+    return run_batches([BatchSpec(scenario, seeds, keep, envelope)], executor, chunk,
                        progress)[0]
 
 
@@ -326,7 +330,7 @@ class _Gather:
     """A batch's per-run arrays, filled in run order as its chunks arrive (any order); the
     runs of a chunk that failed twice keep NaN metrics and status ``"error"``."""
 
-    def __init__(self, batch: Batch, b: int) -> None:
+    def __init__(self, batch: BatchSpec, b: int) -> None:
         n = len(batch.seeds)
         self.batch, self.b = batch, b
         self.metrics: dict[str, NDArray[Any]] = {}
