@@ -19,8 +19,8 @@ from diffdrive.estimation import (
     wheel_jacobian_input,
     wheel_jacobian_state,
     wheel_step,
-    wheels_to_body,
 )
+from diffdrive.models import RobotParams, wheels_to_body
 
 RES_Z = angle_residual(bearing_indices())
 P0 = np.diag([0.2, 0.3, 0.1])
@@ -144,15 +144,16 @@ def test_unicycle_jacobians_match_finite_differences(dt):
 def test_wheel_jacobians_match_finite_differences():
     rng = np.random.default_rng(3)
     r, l, dt = 0.02, 0.0425, 0.1
+    p = RobotParams(m=1.0, I=1.0, l=l, r=r)
     P = rng.uniform(-1, 1, (10, 3))
     phi = rng.uniform(-5, 5, (10, 2))  # (φ̇_L, φ̇_R)
-    V = wheels_to_body(phi, r, l)
+    V = wheels_to_body(phi, p)
     np.testing.assert_allclose(V[:, 0], r * (phi[:, 1] + phi[:, 0]) / 2)
     np.testing.assert_allclose(V[:, 1], r * (phi[:, 1] - phi[:, 0]) / (2 * l))
-    Gphi = wheel_jacobian_input(P, phi, dt, r, l)
+    Gphi = wheel_jacobian_input(P, phi, dt, p)
     assert Gphi.shape == (10, 3, 2)
-    np.testing.assert_allclose(Gphi, _fd(lambda w: wheel_step(P, w, dt, r, l), phi), atol=1e-8)
+    np.testing.assert_allclose(Gphi, _fd(lambda w: wheel_step(P, w, dt, p), phi), atol=1e-8)
     np.testing.assert_allclose(
-        wheel_jacobian_state(P, phi, dt, r, l),
-        _fd(lambda p: wheel_step(p, phi, dt, r, l), P), atol=1e-8,
+        wheel_jacobian_state(P, phi, dt, p),
+        _fd(lambda x: wheel_step(x, phi, dt, p), P), atol=1e-8,
     )

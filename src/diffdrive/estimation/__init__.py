@@ -24,7 +24,6 @@ from diffdrive.estimation.jacobians import (
     wheel_jacobian_state,
     wheel_rate_jacobian,
     wheel_step,
-    wheels_to_body,
 )
 from diffdrive.estimation.kf import KalmanFilter, KFPrediction, KFUpdate, kf_predict, kf_update
 from diffdrive.estimation.linalg import (
@@ -111,6 +110,5 @@ __all__ = [
     "wheel_jacobian_state",
     "wheel_rate_jacobian",
     "wheel_step",
-    "wheels_to_body",
     "wrap_angle",
 ]

@@ -8,8 +8,12 @@ Unicycle step, pose P = (x, y, θ), body velocities V = (v, ω):
              [0, 1,  dt v cos θ],                 [dt sin θ, 0 ],
              [0, 0,  1         ]]                 [0,        dt]]
 
+The step is the loop's own process model (:func:`diffdrive.estimation.loop.motion`,
+EULER_VELOCITY) broadcast over the batch, so the offline filters and the loop move a pose alike.
+
 Wheel-rate robot, inputs φ̇ = (φ̇_L, φ̇_R) (left first), wheel radius r, half the wheel
-separation l:
+separation l (a :class:`~diffdrive.models.RobotParams`), through
+:func:`diffdrive.models.wheels_to_body`:
 
     v = r (φ̇_R + φ̇_L) / 2,  ω = r (φ̇_R − φ̇_L) / (2 l)
 
@@ -27,6 +31,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from diffdrive._jit import entry
+from diffdrive.estimation.loop import EULER_VELOCITY, motion
+from diffdrive.models.kinematics import wheels_to_body
+from diffdrive.models.params import RobotParams
+
 __all__ = [
     "unicycle_jacobian_input",
     "unicycle_jacobian_state",
@@ -35,7 +44,6 @@ __all__ = [
     "wheel_jacobian_state",
     "wheel_rate_jacobian",
     "wheel_step",
-    "wheels_to_body",
 ]
 
 Array = NDArray[np.float64]
@@ -58,14 +66,19 @@ def _out(a: Array, batched: bool) -> Any:
     return a if batched else a[0]
 
 
+@entry
+def _euler_all(P: Array, V: Array, dt: Array, out: Array) -> None:
+    for i in range(P.shape[0]):  # no process noise (nw = 0); l and r are not read by Euler
+        motion(EULER_VELOCITY, P, i, 0, V[i, 0], V[i, 1], 1.0, 1.0, dt[i], out, i)
+
+
 def unicycle_step(P: ArrayLike, V: ArrayLike, dt: ArrayLike) -> Array:
     """Euler step of the unicycle: P (N, 3), V (N, 2), dt () or (N,) → (N, 3)."""
     Pb, Vb, dtb, batched = _prep(P, V, dt)
-    th = Pb[:, 2]
-    dv = dtb * Vb[:, 0]
-    out = np.stack(
-        [Pb[:, 0] + dv * np.cos(th), Pb[:, 1] + dv * np.sin(th), th + dtb * Vb[:, 1]], axis=-1
-    )
+    out = np.empty((Pb.shape[0], 3))
+    # writable C copies: the kernel's signature takes float64[:, ::1], not _prep's read-only
+    # broadcast views
+    _euler_all(np.array(Pb, order="C"), np.array(Vb, order="C"), np.array(dtb), out)
     return _out(out, batched)  # type: ignore[no-any-return]
 
 
@@ -94,33 +107,26 @@ def unicycle_jacobian_input(P: ArrayLike, V: ArrayLike, dt: ArrayLike) -> Array:
     return _out(G, batched)  # type: ignore[no-any-return]
 
 
-def wheels_to_body(phi_dot: ArrayLike, r: float, l: float) -> Array:
-    """V = (r(φ̇_R + φ̇_L)/2, r(φ̇_R − φ̇_L)/(2l)) for φ̇ = (φ̇_L, φ̇_R): (2,) or (N, 2)."""
-    w = np.asarray(phi_dot, dtype=np.float64)
-    left, right = w[..., 0], w[..., 1]
-    return np.stack([0.5 * r * (right + left), 0.5 * r * (right - left) / l], axis=-1)
-
-
-def wheel_rate_jacobian(r: float, l: float) -> Array:
-    """∂V/∂φ̇ (2, 2), columns (φ̇_L, φ̇_R), of :func:`wheels_to_body` (constant)."""
+def wheel_rate_jacobian(p: RobotParams) -> Array:
+    """∂V/∂φ̇ (2, 2), columns (φ̇_L, φ̇_R), of :func:`diffdrive.models.wheels_to_body`
+    (constant)."""
+    r, l = p.r, p.l
     return np.array([[0.5 * r, 0.5 * r], [-0.5 * r / l, 0.5 * r / l]])
 
 
-def wheel_step(P: ArrayLike, phi_dot: ArrayLike, dt: ArrayLike, r: float, l: float) -> Array:
+def wheel_step(P: ArrayLike, phi_dot: ArrayLike, dt: ArrayLike, p: RobotParams) -> Array:
     """Euler step driven by wheel rates: P (N, 3), φ̇ (N, 2) = (φ̇_L, φ̇_R) → (N, 3)."""
-    return unicycle_step(P, wheels_to_body(phi_dot, r, l), dt)
+    return unicycle_step(P, wheels_to_body(phi_dot, p), dt)
 
 
-def wheel_jacobian_state(
-    P: ArrayLike, phi_dot: ArrayLike, dt: ArrayLike, r: float, l: float
-) -> Array:
+def wheel_jacobian_state(P: ArrayLike, phi_dot: ArrayLike, dt: ArrayLike,
+                         p: RobotParams) -> Array:
     """∂f/∂P of :func:`wheel_step` → (N, 3, 3)."""
-    return unicycle_jacobian_state(P, wheels_to_body(phi_dot, r, l), dt)
+    return unicycle_jacobian_state(P, wheels_to_body(phi_dot, p), dt)
 
 
-def wheel_jacobian_input(
-    P: ArrayLike, phi_dot: ArrayLike, dt: ArrayLike, r: float, l: float
-) -> Array:
+def wheel_jacobian_input(P: ArrayLike, phi_dot: ArrayLike, dt: ArrayLike,
+                         p: RobotParams) -> Array:
     """∂f/∂(φ̇_L, φ̇_R) of :func:`wheel_step` → (N, 3, 2)."""
-    G = unicycle_jacobian_input(P, wheels_to_body(phi_dot, r, l), dt)
-    return np.matmul(G, wheel_rate_jacobian(r, l))
+    G = unicycle_jacobian_input(P, wheels_to_body(phi_dot, p), dt)
+    return np.matmul(G, wheel_rate_jacobian(p))
