@@ -1,9 +1,11 @@
-"""Batched state estimators: KF, EKF, UKF (additive and augmented), numpy only.
+"""State estimators: the batched KF, EKF, UKF (additive and augmented) for users' own models,
+and the loop's compiled filters and particle filter.
 
-Every filter and pure function works on a leading batch axis N of independent filters
+The general-purpose filters work on a leading batch axis N of independent filters
 (x: (N, n), P: (N, n, n)); unbatched input (x: (n,), P: (n, n)) gives unbatched output.
 Names and semantics follow FilterPy; the UKF equations are those of Wan & van der Merwe
-(2000). Modules:
+(2000). They are numpy; ``loop``, ``particle`` and the Euler step of ``jacobians`` are numba
+kernels (:mod:`diffdrive._jit`). Modules:
 
 - :mod:`~diffdrive.estimation.ukf`: UKF classes and pure functions; the vectorised model
   convention and the repair / error reporting are described there;
@@ -11,8 +13,15 @@ Names and semantics follow FilterPy; the UKF equations are those of Wan & van de
 - :mod:`~diffdrive.estimation.sigma_points`: Merwe, Julier and simplex points;
 - :mod:`~diffdrive.estimation.smoothers`: RTS, unscented RTS and fixed-lag smoothers;
 - :mod:`~diffdrive.estimation.angles`: residual / mean / add hooks for angle components;
-- :mod:`~diffdrive.estimation.jacobians`: analytic Jacobians of the robot's Euler step;
-- :mod:`~diffdrive.estimation.linalg`: batched Cholesky, repair, small SPD solves.
+- :mod:`~diffdrive.estimation.jacobians`: the robot's Euler step (the loop's) and its
+  analytic Jacobians, batched;
+- :mod:`~diffdrive.estimation.linalg`: batched Cholesky, repair, small SPD solves;
+- :mod:`~diffdrive.estimation.loop`: the closed loop's KF, UKF and EKF as compiled kernels on
+  one member's small arrays (``diffdrive.sim.loop`` runs them; the tests check them against
+  the batched filters above and FilterPy);
+- :mod:`~diffdrive.estimation.particle`: a batched particle filter (``ParticleFilter`` for any
+  state, ``PoseParticleFilter`` for the loop's pose), imported from its module (not re-exported
+  here).
 """
 
 from diffdrive.estimation.ekf import ExtendedKalmanFilter, ekf_predict, ekf_update
