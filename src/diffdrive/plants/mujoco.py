@@ -33,7 +33,14 @@ from numpy.typing import NDArray
 from diffdrive.components import PlantStep
 from diffdrive.models.params import RobotParams
 from diffdrive.plants import MISSING
-from diffdrive.plants.mjcf import WALL_GROUP, MujocoOptions, MujocoTrapWarning, build_mjcf, check
+from diffdrive.plants.mjcf import (
+    WALL_GROUP,
+    MujocoOptions,
+    MujocoTrapWarning,
+    build_mjcf,
+    check,
+    options_from,
+)
 
 if TYPE_CHECKING:
     from diffdrive.sensors.walls import WallMap
@@ -358,8 +365,8 @@ def from_scenario(s: Any, dt: float, n: int, threads: int | None = None) -> Mujo
     """The plant of scenario ``s``: the robot preset with its overrides, the preset's MuJoCo
     form with ``[robot.mujoco]``, the arena's walls and the model plant's τ_d and motor-noise
     σ; threads: None takes ``robot.mujoco.threads``."""
-    from diffdrive.plants.mjcf import options_from
-    from diffdrive.sim.build import build_arena, robot_params  # at call time: sim calls us
+    # at call time: sim is above plants (docs/architecture.md, "Imports inside functions")
+    from diffdrive.sim.build import build_arena, robot_params
 
     opts = options_from(s.robot.preset, s.robot.mujoco)
     return MujocoPlant(robot_params(s), opts, dt, n,

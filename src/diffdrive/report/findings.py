@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from diffdrive.report.blocks import ReportInputError, read_json
-from diffdrive.report.fmt import fmt_number, fmt_p, fmt_quantity, quantity
+from diffdrive.report.fmt import OPEN_SIDES, fmt_number, fmt_p, fmt_quantity, quantity
 
 MAX_FINDINGS = 8
 SOURCE = "Xu, Yang & Gadsden 2020"
@@ -244,8 +244,6 @@ def _estimate(rel: Path, s: Mapping[str, Any]) -> Iterator[Finding]:
 
 
 def _fit(rel: Path, s: Mapping[str, Any]) -> Iterator[Finding]:
-    from diffdrive.logs.fit import OPEN_SIDES
-
     opened = dict(zip(s["params"], s.get("interval_open") or [""] * len(s["params"]),
                       strict=True))
     written = s.get("fitted_toml_values", {})

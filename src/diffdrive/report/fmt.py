@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from typing import Any
 
 MAX_INLINE_ITEMS = 20
+#: an open side of a fitted interval, as the CLI and the report say it
+OPEN_SIDES = {"low": "below", "high": "above", "both": "on either side"}
 _BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
 
 

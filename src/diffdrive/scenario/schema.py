@@ -10,6 +10,9 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from diffdrive.plants import mujoco_missing
+from diffdrive.plants.mjcf import options_from
+
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
@@ -165,8 +168,6 @@ class RobotConfig(Strict):
     @model_validator(mode="after")
     def _physics(self) -> RobotConfig:
         if self.plant == "mujoco":
-            from diffdrive.plants import mujoco_missing
-
             missing = mujoco_missing()
             if missing:
                 raise ValueError(missing.removeprefix("robot."))
@@ -537,8 +538,6 @@ class Scenario(Strict):
                 'and robot.mode = "dynamic" with controller.dynamic = "torque"'
             )
         if self.robot.plant == "mujoco":
-            from diffdrive.plants.mjcf import options_from
-
             ts = options_from(self.robot.preset, self.robot.mujoco).timestep
             n = self.dt / ts
             if abs(n - round(n)) > 1e-9 * max(1.0, n) or round(n) < 1:
