@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.stats import chi2
 
 pytest.importorskip("mujoco")
 
@@ -44,10 +45,14 @@ def test_turtlebot_circle_tracks_and_reports_saturation() -> None:
 
 def test_paper_straight_ukf_on_mujoco_over_ten_seeds() -> None:
     s = load_scenario("paper-straight-ukf", ["robot.plant=mujoco", "robot.slip_std=0"])
-    r = simulate(s, seeds=list(range(10)))
+    n = 10
+    r = simulate(s, seeds=list(range(n)))
     assert np.all(r.metrics["final_position_error_m"] < 0.05)
     nees = r.metrics["nees_mean"]
-    assert np.all(np.isfinite(nees)) and 1.0 < np.mean(nees) < 10.0
+    # the χ²(3) band of a run-average over n runs (the time average is tighter still): a
+    # filter 3× overconfident (mean NEES ≈ 9) or conservative fails it. Measured: 3.06.
+    lo, hi = chi2.ppf([0.025, 0.975], 3 * n) / n
+    assert np.all(np.isfinite(nees)) and lo < np.mean(nees) < hi, (np.mean(nees), lo, hi)
 
 
 def test_slip_episode_shows_on_encoders_and_the_gate_responds() -> None:

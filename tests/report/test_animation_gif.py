@@ -61,16 +61,27 @@ def test_gif_with_estimate_ellipse_walls_and_beams(tmp_path: Path) -> None:
     assert not list(out.parent.glob(".*tmp*"))  # written atomically
 
 
-def test_150_frames_render_fast(tmp_path: Path) -> None:
-    tr = _traj(3000)
-    beams = {"angles": np.linspace(-1.0, 1.0, 7), "ranges": np.full((3000, 7), 1.2)}
-    t0 = time.perf_counter()
-    out = animate(tr, tmp_path / "a.gif", half_track=0.15, walls=WALLS, beams=beams)
-    elapsed = time.perf_counter() - t0
+def test_a_long_run_is_150_frames_at_the_frame_rate(tmp_path: Path) -> None:
+    n = 3000
+    tr = _traj(n)
+    beams = {"angles": np.linspace(-1.0, 1.0, 7), "ranges": np.full((n, 7), 1.2)}
+    out = animate(tr, tmp_path / "a.gif", half_track=0.15, walls=WALLS, beams=beams, fps=25)
     with Image.open(out) as im:
-        assert 1 < getattr(im, "n_frames", 1) <= 150
-    print(f"150-frame animation rendered in {elapsed:.2f} s")
-    assert elapsed < 20.0  # ~1 s on a laptop; generous for a loaded CI machine
+        assert im.n_frames == 150 == frame_indices(n, 150).size  # the default max_frames
+        durations = []
+        for k in range(im.n_frames):
+            im.seek(k)
+            durations.append(im.info["duration"])
+    assert durations == [1000 / 25] * 150  # ms per frame
+    frames = _frames(out)
+    # the clock moves every frame, so Pillow merged none
+    assert all(not np.array_equal(a, b) for a, b in zip(frames, frames[1:], strict=False))
+    # the beams are drawn on every frame: tab:red at α 0.6 over white is the only colour with
+    # R ≫ G ≈ B (about 160 such pixels a frame; none in the same GIF without beams)
+    for f in frames[::30]:
+        rgb = f.astype(int)
+        red = (rgb[..., 0] - rgb[..., 1] > 60) & (np.abs(rgb[..., 1] - rgb[..., 2]) < 20)
+        assert red.sum() > 50
 
 
 def test_without_estimate_or_extras(tmp_path: Path) -> None:

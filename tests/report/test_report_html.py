@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from diffdrive import __version__
-from diffdrive.report import write_report
+from diffdrive.report import write_report, writer
 from diffdrive.report.fmt import (
     caption_from_name,
     display_unit,
@@ -192,14 +192,31 @@ def test_missing_folder_raises(tmp_path: Path) -> None:
         write_report(f)
 
 
-def test_write_is_atomic_and_rewrites(tmp_path: Path) -> None:
+@pytest.mark.parametrize(("where", "error"), [("fsync", KeyboardInterrupt),
+                                               ("replace", OSError)])
+def test_write_is_atomic_and_rewrites(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                      where: str, error: type[BaseException]) -> None:
     run = make_run(tmp_path / "run")
-    first = _page(run)
-    # the report does not report itself, and leaves no temporary file behind
-    second = _page(run)
+    first = _page(run, title="first")
+    files = sorted(p.name for p in run.iterdir())
+    assert files == ["figures", "metrics.json", "report.html", "scenario.json",
+                     "trajectory.csv"]
+
+    def interrupt(*args: object) -> None:  # after the new page is in the temporary file
+        raise error("interrupted")
+
+    with monkeypatch.context() as m:
+        m.setattr(writer.os, where, interrupt)
+        with pytest.raises(error):
+            write_report(run, title="second")
+    # the old report is intact and no temporary is left
+    assert (run / "report.html").read_text(encoding="utf-8") == first
+    assert sorted(p.name for p in run.iterdir()) == files
+    # uninterrupted, it rewrites; and it does not report itself
+    second = _page(run, title="second")
+    assert "second" in second and second != first
     assert distinct_images(second) == distinct_images(first)
-    assert sorted(p.name for p in run.iterdir()) == [
-        "figures", "metrics.json", "report.html", "scenario.json", "trajectory.csv"]
+    assert sorted(p.name for p in run.iterdir()) == files
 
 
 def test_empty_folder_gives_a_page(tmp_path: Path) -> None:

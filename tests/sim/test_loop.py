@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from diffdrive.control import kinematic_command, shunting_step, torque_law, tracking_error
 from diffdrive.models import get_preset
 from diffdrive.scenario import load_scenario
+from diffdrive.sim.build import build_reference
 from diffdrive.sim.engine import simulate
 
 
@@ -67,7 +68,8 @@ def test_shunting_bound_on_every_step(preset):
     poses = np.asarray(s.robot.initial_pose) + rng.normal(0, [5, 5, 1.5], (n, 3))
     r = simulate(s, seeds=list(range(n)), initial_poses=poses, keep=n)
     c = s.controller
-    v_d_max = 1.0 if s.reference.kind != "figure8" else 1.0
+    t = np.arange(s.steps + 1) * s.dt
+    v_d_max = float(np.abs(build_reference(s)(t).v).max())  # the reference's own speed
     vs = r.trajectories["v_s"]
     assert vs.min() >= -c.D and vs.max() <= c.B
     assert np.abs(r.trajectories["v_cmd"]).max() <= max(c.B, c.D) + v_d_max + 1e-12
