@@ -236,13 +236,54 @@ def test_set_duration_override_of_a_study_is_budgeted(tmp_path, capsys):
     assert code == 2 and "12 runs × 100000000000 steps" in err and "--no-budget" in err
 
 
-def test_every_simulating_command_takes_no_budget(capsys):
-    from diffdrive.cli import build_parser
+class _Budgeted(Exception):
+    """Raised by the stand-in budget check: the command got that far, nothing ran."""
 
-    parser = build_parser()
-    for argv in (["run", "x"], ["montecarlo", "x"], ["compare", "x", "--vary", "a=1,2"],
-                 ["study", "paper"], ["demo"]):
-        assert parser.parse_args([*argv, "--no-budget"]).no_budget is True
+
+# the commands that simulate, with what they need to get to the budget check
+SIMULATING = {
+    "run": ["run", "paper-straight", "--quiet"],
+    "montecarlo": ["montecarlo", "paper-straight", "--runs", "2", "--quiet"],
+    "compare": ["compare", "paper-straight", "--vary", "controller.C2=1,2", "--runs", "2",
+                "--quiet"],
+    "sweep": ["sweep", "paper-straight", "--grid", "controller.C2=1,2", "--runs", "2",
+              "--quiet"],
+    "tune": ["tune", "paper-straight", "--param", "controller.C2=1..2", "--trials", "2",
+             "--quiet"],
+    "demo": ["demo", "--quiet"],
+    "record": ["record", "paper-straight-ukf"],  # --out is the log file
+}
+NOT_SIMULATING = {"report", "estimate", "fit", "presets", "show"}  # logs or files, no budget
+
+
+def test_every_simulating_command_takes_no_budget(tmp_path, monkeypatch):
+    """Every command of the parser is one or the other, and each simulating one (every study
+    included) hands the budget check enabled=True, or False with --no-budget."""
+    import argparse
+
+    from diffdrive import cli
+
+    sub = next(a for a in cli.build_parser()._actions
+               if isinstance(a, argparse._SubParsersAction))
+    assert set(sub.choices) == set(SIMULATING) | NOT_SIMULATING | {"study"}
+    study = sub.choices["study"]._option_string_actions
+    names = next(a.choices for a in sub.choices["study"]._actions if a.dest == "name")
+    assert "--no-budget" in study
+    seen: list[bool] = []
+
+    def check(work: object, enabled: bool = True) -> None:
+        seen.append(enabled)
+        raise _Budgeted
+
+    monkeypatch.setattr(cli, "check_budget", check)
+    argvs = [*SIMULATING.values(), *(["study", n, "--quiet"] for n in sorted(names))]
+    for i, argv in enumerate(argvs):
+        for flag, want in (([], True), (["--no-budget"], False)):
+            seen.clear()
+            with pytest.raises(_Budgeted):
+                main([*argv, *flag, "--out", str(tmp_path / f"o{i}{want}.csv")])
+            assert seen == [want], argv
+    assert not list(tmp_path.iterdir())  # refused before anything was written
 
 
 def test_no_budget_lets_a_refused_run_through(tmp_path, capsys):

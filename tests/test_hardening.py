@@ -41,7 +41,8 @@ MALFORMED = [
     ("seed-negative", "seed = -1\n" + BASE, "seed"),
     ("seed-float", "seed = 1.5\n" + BASE, "seed"),
     ("unknown-top", "durration = 3.0\n" + BASE, "did you mean 'duration'"),
-    ("mass-negative", BASE + "", "robot.m"),
+    ("mass-negative", BASE.replace('preset = "xu2020"', 'preset = "xu2020"\nm = -1.0'),
+     "robot.m"),
     ("inertia-zero", BASE.replace('preset = "xu2020"', 'preset = "xu2020"\nI = 0.0'), "robot.I"),
     ("radius-zero", BASE.replace('preset = "xu2020"', 'preset = "xu2020"\nr = 0.0'), "robot.r"),
     ("half-track-neg", BASE.replace('preset = "xu2020"', 'preset = "xu2020"\nl = -1.0'),
@@ -91,8 +92,6 @@ MALFORMED = [
     ("toml-syntax", BASE + "[controller\nC2 = 1\n", "not valid TOML"),
     ("table-as-value", "duration = 1.0\nrobot = 3\n", "robot"),
 ]
-MALFORMED[10] = ("mass-negative", BASE.replace('preset = "xu2020"', 'preset = "xu2020"\nm = -1.0'),
-                 "robot.m")
 
 
 @pytest.mark.parametrize(("name", "text", "word"), MALFORMED, ids=[m[0] for m in MALFORMED])
@@ -109,8 +108,17 @@ def test_malformed_scenario_is_one_line_and_exit_2(tmp_path, capsys, name, text,
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out")]
 
 
-def test_enough_malformed_cases():
-    assert len(MALFORMED) >= 30
+def test_each_malformed_case_changes_a_valid_scenario():
+    """A ``BASE.replace`` that matches nothing leaves BASE, which loads: such a case would test
+    nothing. BASE itself is valid, and every case is its own text."""
+    import tomllib
+
+    from diffdrive.scenario import validate
+
+    validate(tomllib.loads(BASE), "BASE")
+    names, texts = [m[0] for m in MALFORMED], [m[1] for m in MALFORMED]
+    assert BASE not in texts
+    assert len(set(names)) == len(names) and len(set(texts)) == len(texts)
 
 
 def test_theory_warnings_do_not_stop_the_run(tmp_path, capsys):

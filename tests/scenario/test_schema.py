@@ -62,7 +62,21 @@ def test_refused_in_one_line_naming_file_key_and_value(tmp_path, capsys, name, t
     ["arena.width=2", "arena.height=2", "arena.center=[0, 3.9]"],     # start 0.1 m from a wall
 ])
 def test_the_same_keys_written_as_meant_load(sets):
-    load_scenario("paper-straight", sets)
+    """They load, and each key holds the value it was given (TOML-parsed, as --set reads it)."""
+    from diffdrive.scenario.loader import parse_value
+
+    dumped = load_scenario("paper-straight", sets).model_dump()
+    for kv in sets:
+        key, raw = kv.split("=", 1)
+        got = dumped
+        for part in key.split("."):
+            got = got[part]
+        assert _lists(got) == parse_value(raw), (key, got)
+
+
+def _lists(v: object) -> object:
+    """Tuples as lists, as TOML writes arrays."""
+    return [_lists(x) for x in v] if isinstance(v, tuple | list) else v
 
 
 def test_a_dumped_scenario_validates_again():

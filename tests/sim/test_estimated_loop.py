@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from diffdrive.angles import wrap_angle
 from diffdrive.scenario import load_scenario
 from diffdrive.sim.build import noise_dim
 from diffdrive.sim.engine import simulate
@@ -52,14 +53,27 @@ def test_estimated_loop_matches_filterpy_baseline_on_identical_noise():
 
 
 def test_estimation_columns_and_metrics():
+    """The online metrics are those of the recorded columns, recomputed here with numpy: the
+    errors of (x̂, ŷ, θ̂) and the NEES eᵀP⁻¹e from the six covariance columns, every row."""
     r = simulate(load_scenario("paper-straight-ukf", ["duration=1"]))
     tr = r.member_trajectory(0)
     for k in ("x_hat", "y_hat", "theta_hat", "v_hat", "omega_hat", "P_xx", "P_yy", "P_thth"):
         assert k in tr and np.isfinite(tr[k]).all()
     m = r.member_metrics(0)
-    for k in ("rmse_estimation_position_m", "max_estimation_position_error_m",
-              "rmse_estimation_heading_rad", "nees_mean"):
-        assert k in m and np.isfinite(m[k])
+    e = np.stack([tr["x_hat"] - tr["x"], tr["y_hat"] - tr["y"],
+                  wrap_angle(tr["theta_hat"] - tr["theta"])], axis=-1)
+    d = np.hypot(e[:, 0], e[:, 1])
+    assert m["rmse_estimation_position_m"] == pytest.approx(np.sqrt(np.mean(d**2)), rel=1e-12)
+    assert m["max_estimation_position_error_m"] == pytest.approx(d.max(), rel=1e-12)
+    assert m["rmse_estimation_heading_rad"] == pytest.approx(np.sqrt(np.mean(e[:, 2] ** 2)),
+                                                             rel=1e-12)
+    P = np.empty((len(d), 3, 3))
+    for (a, b), k in {(0, 0): "P_xx", (1, 1): "P_yy", (2, 2): "P_thth", (0, 1): "P_xy",
+                      (0, 2): "P_xtheta", (1, 2): "P_ytheta"}.items():
+        P[:, a, b] = P[:, b, a] = tr[k]
+    nees = np.einsum("ki,ki->k", e, np.linalg.solve(P, e[..., None])[..., 0])
+    np.testing.assert_allclose(tr["nees"], nees, rtol=1e-9)
+    assert m["nees_mean"] == pytest.approx(nees.mean(), rel=1e-9)
 
 
 def test_pose_sensor_rate_shows_in_the_covariance():
