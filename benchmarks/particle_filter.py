@@ -50,7 +50,12 @@ def _setup(filters: int, steps: int) -> dict[str, Any]:
                                                     "ranges": pb.range_model(s)}}
 
 
-def run_ours(d: dict[str, Any], M: int) -> float:
+def _final_error(d: dict[str, Any], x: Any) -> float:
+    """Mean over the filters of the final estimate's distance to the truth [m]."""
+    return float(np.mean(np.hypot(*(np.asarray(x)[:, :2] - d["truth"][-1, :, :2]).T)))
+
+
+def run_ours(d: dict[str, Any], M: int) -> tuple[float, float]:
     from diffdrive.estimation.particle import PoseParticleFilter
     from diffdrive.sim.build import loop_params, robot_params
 
@@ -67,11 +72,11 @@ def run_ours(d: dict[str, Any], M: int) -> float:
         pf.predict(k, np.broadcast_to(d["u"][k], (N, 2)), Qu, s.dt)
         for name in ("heading", "ranges"):
             pf.update(k + 1, d["z"][name][k + 1], ok, d["models"][name])
-        pf.x  # noqa: B018  (the estimate, as the loop reads it every step)
-    return time.perf_counter() - t0
+        x = pf.x  # the estimate, as the loop reads it every step
+    return time.perf_counter() - t0, _final_error(d, x)
 
 
-def run_filterpy_style(d: dict[str, Any], M: int) -> float:
+def run_filterpy_style(d: dict[str, Any], M: int) -> tuple[float, float]:
     from filterpy.monte_carlo import systematic_resample
 
     from diffdrive.angles import wrap_angle
@@ -85,6 +90,7 @@ def run_filterpy_style(d: dict[str, Any], M: int) -> float:
     N = len(d["seeds"])
     models = d["models"]
     t0 = time.perf_counter()
+    xs = np.empty((N, 3))
     for i in range(N):  # one filter at a time, as a FilterPy user writes it
         rng = np.random.default_rng(d["seeds"][i])
         X = rng.multivariate_normal(d["x0"][i], d["P0"], M)
@@ -111,21 +117,24 @@ def run_filterpy_style(d: dict[str, Any], M: int) -> float:
                     idx = systematic_resample(w)
                     X = X[idx]
                     w = np.full(M, 1.0 / M)
-            np.average(X, weights=w, axis=0)
-    return time.perf_counter() - t0
+            xs[i] = np.average(X, weights=w, axis=0)
+    return time.perf_counter() - t0, _final_error(d, xs)
 
 
 def measure(filters: int, particles: int, steps: int, repeats: int) -> dict[str, Any]:
     d = _setup(filters, steps)
     run_ours(d, min(particles, 50))  # compile / load the kernels, untimed
-    ours = [run_ours(d, particles) for _ in range(repeats)]
-    base = [run_filterpy_style(d, particles) for _ in range(max(1, repeats - 1))]
+    ours_r = [run_ours(d, particles) for _ in range(repeats)]
+    base_r = [run_filterpy_style(d, particles) for _ in range(max(1, repeats - 1))]
+    ours, base = [r[0] for r in ours_r], [r[0] for r in base_r]
     ps = filters * particles * steps
     us_ours = 1e6 * statistics.median(ours) / ps
     us_base = 1e6 * statistics.median(base) / ps
     return {"filters": filters, "particles": particles, "steps": steps,
             "us_per_particle_step": {"ours": us_ours, "filterpy_style": us_base},
             "speedup": us_base / us_ours, "seconds": {"ours": ours, "filterpy_style": base},
+            # both solve the same problem: their final position errors [m], mean over filters
+            "final_position_error_m": {"ours": ours_r[-1][1], "filterpy_style": base_r[-1][1]},
             "command": " ".join(["python -m benchmarks.particle_filter", *sys.argv[1:]])}
 
 

@@ -259,7 +259,15 @@ def test_api_example_runs() -> None:
     text = (Path(__file__).resolve().parents[2] / "docs" / "api.md").read_text()
     section = text.split("## Gymnasium environments", 1)[1]
     code = section.split("```python\n", 1)[1].split("```", 1)[0]
-    exec(compile(code, "docs/api.md", "exec"), {})
+    ns: dict = {}
+    exec(compile(code, "docs/api.md", "exec"), ns)
+    # what its comments say: env i is member i of derive_seeds(7, 100) under the paper's law
+    venv, obs = ns["venv"], ns["obs"]
+    ref = simulate(venv.scenario, seeds=derive_seeds(7, 100), keep=100)
+    for field in ("x_hat", "y_hat", "theta_hat"):
+        np.testing.assert_allclose(obs[:, _col(field)], ref.trajectories[field][-1], rtol=TOL,
+                                   atol=TOL, err_msg=field)
+    assert ns["e_D"].shape == (100,)
 
 
 def test_gymnasium_episode_statistics() -> None:
