@@ -99,21 +99,21 @@ def test_jax_rows(quick_run: tuple[str, dict[str, Any]]) -> None:
 
 
 def test_other_rows(quick_run: tuple[str, dict[str, Any]]) -> None:
+    """Each rate is its measured time over its robot-steps, each run's members finished, and
+    the peak RSS is a peak (ru_maxrss never falls)."""
     _, res = quick_run
     base = res["baseline"]["us_per_robot_step"]
     ev = res["every_feature"]
     assert _positive(ev["single"]["median_s"]) and ev["single"]["status"] == "ok"
-    rows = ev["batch"]["rows"]
-    assert {r["threads"] for r in rows} == {"1", "all"}
-    for r in rows:
-        assert _positive(r["us_per_robot_step"])
-        assert r["speedup"] == pytest.approx(base / r["us_per_robot_step"], rel=1e-9)
+    _check_loop_rows(ev["batch"]["rows"], base, {1000})  # --quick: N = 1000
     assert _positive(res["pset_trials"]["median_s"])
     cold = res["cold_start"]
-    assert _positive(cold["import_s"]) and _positive(cold["first_call_s"])
-    assert cold["import_and_first_s"] == pytest.approx(cold["import_s"] + cold["first_call_s"])
+    assert cold["status"] == "ok" and _positive(cold["import_s"])
+    assert _positive(cold["first_call_s"]) and _positive(cold["warm_s"])
     mem = res["memory"]
-    assert _positive(mem["rss_peak_bytes"]) and mem["members_ok"] == mem["n"]
+    assert mem["members_ok"] == mem["n"] and mem["rss_peak_bytes"] >= mem["rss_before_run_bytes"]
+    assert mem["us_per_robot_step"] == pytest.approx(
+        mem["median_s"] / (mem["n"] * mem["steps"]) * 1e6, rel=1e-9)
     for sec in (res["like_for_like"], ev["single"], ev["batch"], cold, mem,
                 res["pset_trials"]):
         assert sec["command"], sec
