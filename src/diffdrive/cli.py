@@ -762,7 +762,6 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
     from diffdrive.logs.estimate import estimate_log, write_estimate
     from diffdrive.logs.fit import (
-        OPEN_SIDES,
         fit_noise,
         fitted_overrides,
         log_likelihood,
@@ -770,6 +769,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     )
     from diffdrive.logs.offline import NOISE_PARAMS, scenario_noise
     from diffdrive.logs.toml_out import to_toml
+    from diffdrive.report.fmt import OPEN_SIDES
     from diffdrive.sim.output import atomic_output, write_json
 
     logs = [_read_log(p, args.mapping) for p in args.logs]

@@ -345,7 +345,6 @@ def fit_noise(logs: Log | Sequence[Log], model: Scenario, params: Sequence[str],
 
 
 #: an open side of an interval, as the CLI and the report say it
-OPEN_SIDES = {"low": "below", "high": "above", "both": "on either side"}
 
 
 def written_values(fit: FitResult, prior: dict[str, float] | None = None) -> Array:

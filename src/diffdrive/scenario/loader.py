@@ -46,7 +46,6 @@ def parse_value(raw: str) -> Any:
         return raw
 
 
-_parse_value = parse_value  # studies/tune.py's import, until it takes the public name
 
 
 def _model_at(path: tuple[str, ...]) -> type[BaseModel] | None:

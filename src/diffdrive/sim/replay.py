@@ -76,10 +76,10 @@ def readings_block(plan: Plan, readings: dict[str, Array], a: int,
         if j == RANGES:
             top = min(rp.max_range, float(np.float32(rp.max_range)))
             sat = ~np.isfinite(rows) | (rows >= top)
-            ok = ~sat.all(axis=1)
+            ok = np.asarray(~sat.all(axis=1), dtype=bool)
             rows = np.where(sat, rp.max_range, rows)
         else:
-            ok = np.isfinite(rows).all(axis=1)
+            ok = np.asarray(np.isfinite(rows).all(axis=1), dtype=bool)
         Z[:, j, :m] = np.where(ok[:, None], rows, 0.0)
         code[ok, j] = loop.READING
     return Z, code

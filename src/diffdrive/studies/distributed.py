@@ -67,7 +67,6 @@ class BatchSpec:
         return min(n, max(self.keep, HEAD_RUNS)) if wants else 0
 
 
-Batch = BatchSpec  # studies/sweep.py's import, until it takes the new name
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ from diffdrive.sim.plan import batchable
 from diffdrive.studies.distributed import (
     DEFAULT_CHUNK,
     ERROR,
-    Batch,
+    BatchSpec,
     ChunkFailure,
     Executor,
     Members,
@@ -289,7 +289,7 @@ def run_sweep(spec: str, axes: Sequence[Axis], overrides: Sequence[str], runs: i
                 if store is not None and not part.failures:
                     store.save(b, part)
 
-        run_batches([Batch(pts[g[0]].scenario, list(seeds) * len(g), scenarios=(
+        run_batches([BatchSpec(pts[g[0]].scenario, list(seeds) * len(g), scenarios=(
             [pts[b].scenario for b in g for _ in seeds] if len(g) > 1 else None))
                      for g in groups], executor, chunk, progress, on_batch=on_group)
     finally:

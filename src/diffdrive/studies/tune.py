@@ -271,12 +271,12 @@ def scenario_toml(spec: str, overrides: Sequence[str], best: Mapping[str, float]
     """The scenario file ``spec`` with the ``--set`` overrides and the best gains written in:
     TOML that ``load_scenario`` reads back to the tuned scenario."""
     from diffdrive.report.fmt import toml_like
-    from diffdrive.scenario.loader import _parse_value, read_scenario_data, set_key
+    from diffdrive.scenario.loader import parse_value, read_scenario_data, set_key
 
     data, _ = read_scenario_data(spec)
     for item in overrides:
         key, raw = item.split("=", 1)
-        set_key(data, key.strip(), _parse_value(raw.strip()))
+        set_key(data, key.strip(), parse_value(raw.strip()))
     for key, v in best.items():
         set_key(data, key, float(v))
     return toml_like(data) + "\n"
