@@ -185,7 +185,7 @@ def member_names() -> list[str]:
 
 def member_structure(lp: LoopParams) -> tuple:
     """``lp`` without the per-member numbers: what every member of a batch shares."""
-    def blank(part: tuple) -> tuple:
+    def blank(part: typing.Any) -> tuple:
         fl = set(_float_fields(type(part)))
         return tuple(None if k in fl else v for k, v in zip(part._fields, part, strict=True))
     return (lp.dt, lp.steps, *(blank(p) for p in _parts(lp)), lp.walls, lp.envelope,
