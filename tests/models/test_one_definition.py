@@ -47,3 +47,28 @@ def test_the_euler_step_is_the_closed_form() -> None:
     phi = rng.uniform(-5, 5, (40, 2))
     np.testing.assert_allclose(wheel_step(P, phi, dt, p),
                                unicycle_step(P, wheels_to_body(phi, p), dt), rtol=1e-15)
+
+
+def _files_with(pattern: str) -> list[str]:
+    pat = re.compile(pattern, re.MULTILINE)
+    return sorted(str(p.relative_to(SRC)) for p in SRC.rglob("*.py") if pat.search(p.read_text()))
+
+
+def test_the_filters_model_is_written_once() -> None:
+    """Q_V, the kinematic and dynamic pose Q, the R floor and P0 each have one home; the log
+    replay, the fit and the studies reach them through the plan (sim/plan.py)."""
+    # Q_V = dt² M⁻¹B̄ diag(σ_τ²) (M⁻¹B̄)ᵀ + 1e-9 I: the input matrix is used in setup only
+    assert _files_with(r"\binput_matrix\(") == ["models/dynamics.py", "sim/build.py"]
+    # the pose filter's Q (G P_V Gᵀ + Q_p, or G_w Q_w G_wᵀ + Q_p): one function of the loop
+    loop_src = (SRC / "sim" / "loop.py").read_text()
+    q_body = loop_src.split("def _process_noise(", 1)[1].split("\n@", 1)[0]
+    calls = re.findall(r"^\s+_gqg\(", loop_src, re.MULTILINE)
+    assert len(calls) == 2 and q_body.count("_gqg(") == 2
+    # the R floor: one constant, no literal floors of a σ elsewhere
+    assert _files_with(r"^MIN_STD\s*=") == ["sensors/kernels.py"]
+    assert _files_with(r"max\([^()]*,\s*1e-6\)") == []
+    # P0 = diag(initial_pose_std² + initial_error_std²), floored: sim.plan.start_of
+    # (fit.py writes a fitted floor into fitted.toml; it computes no P0)
+    assert _files_with(r"\.initial_variance_floor\b") == ["logs/fit.py", "sim/plan.py"]
+    assert "initial_variance_floor" in (SRC / "sim" / "plan.py").read_text().split(
+        "def start_of(", 1)[1].split("\ndef ", 1)[0]

@@ -7,9 +7,9 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from diffdrive.scenario.schema import SENSOR_ORDER, Scenario
+from diffdrive.scenario.schema import SENSOR_KINDS, Scenario
 
-SENSOR = "<sensor>"  # docs/scenario.md's placeholder for each of SENSOR_ORDER
+SENSOR = "<sensor>"  # docs/scenario.md's placeholder for each of SENSOR_KINDS
 
 
 def _num(x: float) -> str:
@@ -113,10 +113,10 @@ def schema_keys() -> tuple[dict[str, tuple[Any, str]], dict[tuple[str, str], tup
     walk(js, "")
     # fold the keys every sensor shares (same default and range) into sensors.<sensor>.…
     per = [{k.split(".", 2)[2]: v for k, v in keys.items() if k.startswith(f"sensors.{s}.")}
-           for s in SENSOR_ORDER]
+           for s in SENSOR_KINDS]
     for rest, val in per[0].items():
         if all(p.get(rest) == val for p in per):
-            for s in SENSOR_ORDER:
+            for s in SENSOR_KINDS:
                 del keys[f"sensors.{s}.{rest}"]
             keys[f"sensors.{SENSOR}.{rest}"] = val
     return keys, ref

@@ -141,11 +141,11 @@ def test_the_example_says_where_it_departs_from_the_defaults():
 
 
 def test_the_readme_lists_the_sensors_a_scenario_accepts():
-    from diffdrive.scenario.schema import SENSOR_ORDER, SensorsConfig
+    from diffdrive.scenario.schema import SENSOR_KINDS, SensorsConfig
 
     readme = (DOC.parents[1] / "README.md").read_text()
     m = re.search(r"^- \*\*Sensors\*\* \(the `\[sensors\.\*\]` tables of a scenario\):(.*?)"
                   r"(?=^- \*\*)", readme, re.S | re.M)
     assert m, "README.md's sensor bullet has moved"
     named = re.findall(r"\(`(\w+)`\)", m.group(1))
-    assert sorted(named) == sorted(SensorsConfig.model_fields) == sorted(SENSOR_ORDER)
+    assert sorted(named) == sorted(SensorsConfig.model_fields) == sorted(SENSOR_KINDS)

@@ -26,9 +26,9 @@ from diffdrive.estimation import (
 from diffdrive.logs.format import Log, LogError
 from diffdrive.models.kinematics import arc_jacobians, arc_step
 from diffdrive.scenario.schema import Scenario
+from diffdrive.sensors.kernels import MIN_STD
 from diffdrive.sim import loop
-from diffdrive.sim.build import MIN_STD
-from diffdrive.sim.plan import make_plan, start_of
+from diffdrive.sim.plan import make_plan
 from diffdrive.sim.replay import replay
 
 Array = NDArray[np.float64]
@@ -159,13 +159,9 @@ FILTER_KEYS = {
 }
 
 
-def noise_values(s: Scenario, noise: dict[str, Any] | None,
-                 N: int) -> tuple[dict[str, list[Any]], Array | None]:
+def noise_values(s: Scenario, noise: dict[str, Any] | None, N: int) -> dict[str, list[Any]]:
     """The per-member values of a plan that give N members the noise ``noise`` (name → scalar
-    or (N,), names of NOISE_PARAMS), each σ floored at MIN_STD; and the members' initial
-    covariances (N, 3, 3) where the initial σ's are among them (None otherwise): a fitted
-    initial σ is not floored at ``initial_variance_floor``, which would make the likelihood
-    flat below it."""
+    or (N,), names of NOISE_PARAMS), each σ floored at MIN_STD."""
     given: dict[str, Array] = {}
     for k, v in (noise or {}).items():
         if k not in NOISE_PARAMS:
@@ -177,16 +173,14 @@ def noise_values(s: Scenario, noise: dict[str, Any] | None,
             values[k] = [[float(a)] * 3 for a in v]
         elif not k.startswith("robot.initial_pose_std"):
             values[FILTER_KEYS.get(k, k)] = [float(a) for a in v]
-    P0 = None
     if any(k.startswith("robot.initial_pose_std") for k in given):
         std0 = np.tile(np.asarray(s.robot.initial_pose_std, dtype=np.float64), (N, 1))
         if "robot.initial_pose_std.xy" in given:
             std0[:, :2] = given["robot.initial_pose_std.xy"][:, None]
         if "robot.initial_pose_std.theta" in given:
             std0[:, 2] = given["robot.initial_pose_std.theta"]
-        var0 = std0 ** 2 + np.asarray(s.estimation.initial_error_std) ** 2
-        P0 = np.maximum(var0, MIN_STD ** 2)[:, :, None] * np.eye(3)
-    return values, P0
+        values["robot.initial_pose_std"] = std0.tolist()
+    return values
 
 
 def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: int = 1,
@@ -195,10 +189,11 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
     parameters ``noise`` (name → scalar or (N,)) override the scenario's. ``keep=False``
     stores nothing per step (the log-likelihood only, for ``fit``)."""
     check_compatible(log, s)
-    values, P0 = noise_values(s, noise, N)
-    plan = make_plan(s, [s.seed] * N, values, replay=True)
-    x0 = np.tile(start_of(s)[0], (N, 1))
-    r = replay(plan, log.inputs[:-1], log.readings, keep=keep, x0=x0, P0=P0)
+    values = noise_values(s, noise, N)
+    # a fitted initial σ is not floored at initial_variance_floor (start_of)
+    fitted0 = any(k.startswith("robot.initial_pose_std") for k in (noise or {}))
+    plan = make_plan(s, [s.seed] * N, values, replay=True, unfloored_start=fitted0)
+    r = replay(plan, log.inputs[:-1], log.readings, keep=keep)
     e = s.estimation
     kin = s.robot.mode == "kinematic"
     names = loop.member_names()

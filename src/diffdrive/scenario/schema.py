@@ -12,6 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from diffdrive.plants import mujoco_missing
 from diffdrive.plants.mjcf import options_from
+from diffdrive.sensors.kernels import SENSOR_KINDS
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
@@ -401,7 +402,6 @@ class RangeFinderConfig(Strict):
 
 
 # the order in which sensors are measured, updated and laid out in the random rows
-SENSOR_ORDER = ("encoders", "wheel_rates", "gyro", "pose", "heading", "ranges")
 
 
 class SensorsConfig(Strict):
@@ -416,7 +416,7 @@ class SensorsConfig(Strict):
     def _keys_of_a_sensor_left_off(self) -> SensorsConfig:
         # A sensor that is off by default ignores its keys: setting them without saying
         # `enabled` is almost always a forgotten `enabled = true`, which would pass silently.
-        for name in SENSOR_ORDER:
+        for name in SENSOR_KINDS:
             sub = getattr(self, name)
             given = sorted(sub.model_fields_set - {"enabled"})
             if not sub.enabled and "enabled" not in sub.model_fields_set and given:
@@ -545,7 +545,7 @@ class Scenario(Strict):
                                  f"physics steps; expected a whole number")
         if self.controller.C2 == 0.0:
             raise ValueError("controller.C2 must not be 0: V1 divides by it")
-        for name in SENSOR_ORDER:
+        for name in SENSOR_KINDS:
             rate = getattr(self.sensors, name).rate_hz
             if rate is not None:
                 ratio = 1.0 / (rate * self.dt) if rate * self.dt > 0.0 else math.inf

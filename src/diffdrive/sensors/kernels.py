@@ -21,6 +21,8 @@ Array = NDArray[np.float64]
 # sensor kinds, in the order they are measured and laid out in the random rows
 ENCODERS, WHEEL_RATES, GYRO, POSE, HEADING, RANGES = 0, 1, 2, 3, 4, 5
 SENSOR_KINDS = ("encoders", "wheel_rates", "gyro", "pose", "heading", "ranges")
+# The floor of every σ a filter assumes: a filter told "no noise" would be singular.
+MIN_STD = 1e-6
 # Contact tolerance of the ray cast, relative to the map's size.
 CONTACT_RTOL = 1e-12
 # A point this far outside the walls still counts as inside (closed set, rounding).

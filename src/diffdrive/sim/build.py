@@ -25,13 +25,19 @@ from diffdrive.references import (
     Waypoints,
     WheelRateProgramme,
 )
-from diffdrive.scenario.schema import SENSOR_ORDER, Scenario
-from diffdrive.sensors.kernels import HEADING, POSE, RANGES, RangeParams, SensorParams
+from diffdrive.scenario.schema import Scenario
+from diffdrive.sensors.kernels import (
+    HEADING,
+    MIN_STD,
+    POSE,
+    RANGES,
+    SENSOR_KINDS,
+    RangeParams,
+    SensorParams,
+)
 from diffdrive.sensors.walls import WallMap
 from diffdrive.sim.loop import Constants, EstimationParams, LoopParams
 
-# Floors of assumed noise: a filter told "no noise" would be singular.
-MIN_STD = 1e-6
 # normals per step: the plant's, then (with estimation) every sensor's
 PLANT_NOISE_DIM = 6
 SENSOR_DIMS = {"encoders": 2, "wheel_rates": 2, "gyro": 1, "pose": 3, "heading": 1}
@@ -99,13 +105,13 @@ def fault_dim(d: int) -> int:
 
 
 def sensor_dims(s: Scenario) -> list[int]:
-    return [SENSOR_DIMS.get(k, 0) or n_beams(s) for k in SENSOR_ORDER]
+    return [SENSOR_DIMS.get(k, 0) or n_beams(s) for k in SENSOR_KINDS]
 
 
 def any_faults(s: Scenario) -> bool:
     """Some sensor's faults are switched on (the fault stream is then drawn)."""
     return s.estimation.enabled and any(
-        _faulty(getattr(s.sensors, k).faults) for k in SENSOR_ORDER)
+        _faulty(getattr(s.sensors, k).faults) for k in SENSOR_KINDS)
 
 
 def _faulty(f: Any) -> bool:
@@ -123,7 +129,7 @@ def _sensors(s: Scenario) -> tuple[SensorParams, SensorParams, SensorParams, Sen
     out = []
     col = PLANT_NOISE_DIM
     fcol = 0
-    for name, dim in zip(SENSOR_ORDER, sensor_dims(s), strict=True):
+    for name, dim in zip(SENSOR_KINDS, sensor_dims(s), strict=True):
         c = getattr(sens, name)
         if name == "encoders":
             sig = [c.sigma_v, c.sigma_omega]

@@ -60,6 +60,7 @@ from diffdrive.sensors.kernels import (
     ENCODERS,
     GYRO,
     HEADING,
+    MIN_STD,
     POSE,
     RANGES,
     WHEEL_RATES,
@@ -491,7 +492,7 @@ def _noise(kind: int, rp: RangeParams, sp: SensorParams, mu: int, zhat: Array, i
         for b in range(mu):
             R[a, b] = 0.0
         if kind == RANGES:
-            R[a, a] = max(range_sigma(zhat[a], rp.R_abs, rp.R_rel), 1e-6) ** 2
+            R[a, a] = max(range_sigma(zhat[a], rp.R_abs, rp.R_rel), MIN_STD) ** 2
         else:
             R[a, a] = _sigma_of(sp, int(idx[a])) ** 2
 

@@ -31,6 +31,7 @@ from diffdrive.control.kernels import USER
 from diffdrive.models import RobotParams
 from diffdrive.scenario.loader import set_key
 from diffdrive.scenario.schema import Scenario
+from diffdrive.sensors.kernels import MIN_STD
 from diffdrive.sensors.walls import WallMap
 from diffdrive.sim import loop
 from diffdrive.sim.build import (
@@ -116,22 +117,25 @@ def with_values(s: Scenario, values: Mapping[str, Any]) -> Scenario:
                         f"{err['msg'].removeprefix('Value error, ')}") from None
 
 
-def start_of(s: Scenario, fitted_start: bool = False) -> tuple[Array, Array, Array]:
+def start_of(s: Scenario, unfloored: bool = False) -> tuple[Array, Array, Array]:
     """(nominal pose (3,), the initial estimate's error σ (3,), P0 (3, 3)) of ``s``:
     P0 = diag(robot.initial_pose_std² + initial_error_std²), floored at
-    ``estimation.initial_variance_floor`` (docs/step.md)."""
+    ``estimation.initial_variance_floor`` (docs/step.md), or with ``unfloored`` at MIN_STD²
+    only (a fitted initial σ: the floor would make the likelihood flat below it)."""
     e = s.estimation
     var0 = np.asarray(s.robot.initial_pose_std, float) ** 2 + np.asarray(
         e.initial_error_std, float) ** 2
+    floor = MIN_STD ** 2 if unfloored else e.initial_variance_floor
     return (np.asarray(s.robot.initial_pose, float), np.asarray(e.initial_error_std, float),
-            np.diag(np.maximum(var0, e.initial_variance_floor)))
+            np.diag(np.maximum(var0, floor)))
 
 
 def make_plan(scenario: Scenario, seeds: Sequence[int] | None = None,
               values: Mapping[str, Sequence[Any]] | None = None, *, envelope: bool = False,
               decimate: int = 1, stream: int = -1, replay: bool = False,
               user_law: bool = False, user_torque: bool = False,
-              scenarios: Sequence[Scenario] | None = None) -> Plan:
+              scenarios: Sequence[Scenario] | None = None,
+              unfloored_start: bool = False) -> Plan:
     """The plan of a batch: ``scenario`` for members with ``seeds`` (default the scenario's
     seed), member i with ``values[key][i]`` for each key given, or with its own scenario
     ``scenarios[i]`` (variants of ``scenario`` that differ in numbers only, such as a sweep's
@@ -139,7 +143,8 @@ def make_plan(scenario: Scenario, seeds: Sequence[int] | None = None,
 
     ``envelope``, ``decimate``, ``stream``: what the loop records (see ``simulate``);
     ``replay``: the estimation stages on a log (the log-likelihood summed);
-    ``user_law``, ``user_torque``: a user's compiled law takes the law's slot.
+    ``user_law``, ``user_torque``: a user's compiled law takes the law's slot;
+    ``unfloored_start``: P0 floored at MIN_STD² only (:func:`start_of`).
     """
     s = scenario
     seeds = [s.seed] if seeds is None else [int(x) for x in seeds]
@@ -182,7 +187,8 @@ def make_plan(scenario: Scenario, seeds: Sequence[int] | None = None,
             rows.append(row)
         MP = np.ascontiguousarray(np.vstack(rows))
     scen = members if members is not None else [s] * N
-    starts = [start_of(m) for m in scen] if members is not None else [start_of(s)] * N
+    starts = ([start_of(m, unfloored_start) for m in scen] if members is not None
+              else [start_of(s, unfloored_start)] * N)
     pose = np.array([st[0] for st in starts]).reshape(N, 3)
     err = np.array([st[1] for st in starts]).reshape(N, 3)
     P0 = np.array([st[2] for st in starts]).reshape(N, 3, 3)

@@ -23,8 +23,8 @@ from diffdrive.components import (
 from diffdrive.control.kernels import NO_KINEMATIC_LAW, NO_TORQUE_LAW
 from diffdrive.models import RobotParams
 from diffdrive.scenario.schema import DYNAMIC_LAWS, KINEMATIC_LAWS, Scenario
-from diffdrive.sensors.kernels import SENSOR_KINDS, RangeParams, SensorParams
-from diffdrive.sim.build import MIN_STD, build_arena, robot_vector
+from diffdrive.sensors.kernels import MIN_STD, SENSOR_KINDS, RangeParams, SensorParams
+from diffdrive.sim.build import build_arena, robot_vector
 
 Array = NDArray[np.float64]
 # estimation.pose_filter = "pf"

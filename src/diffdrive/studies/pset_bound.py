@@ -34,6 +34,7 @@ from diffdrive.sensors import kernels as sk
 from diffdrive.sensors.kernels import HEADING, RANGES, RangeParams
 from diffdrive.sim.build import build_arena, build_reference, loop_params, noise_dim, robot_params
 from diffdrive.sim.noise import INITIAL_DIM, NoiseStream
+from diffdrive.sim.plan import start_of
 
 Array = NDArray[np.float64]
 PF_PARTICLES = 2000
@@ -104,12 +105,8 @@ def readings(s: Scenario, seeds: list[int], truth: Array) -> dict[str, Array]:
 
 def initial_estimate(s: Scenario, e0: Array) -> tuple[Array, Array]:
     """(x̂0 (N, 3), P0 (3, 3)) as the loop sets them (docs/step.md, initial conditions)."""
-    e = s.estimation
-    pn = np.asarray(s.robot.initial_pose, float)
-    x0 = pn + e0[:, 3:6] * np.asarray(e.initial_error_std, float)
-    var = np.asarray(s.robot.initial_pose_std, float) ** 2 + np.asarray(e.initial_error_std,
-                                                                        float) ** 2
-    return x0, np.diag(np.maximum(var, e.initial_variance_floor))
+    pn, err, P0 = start_of(s)
+    return pn + e0[:, 3:6] * err, P0
 
 
 def run_pf(s: Scenario, seeds: list[int], truth: Array, particles: int = PF_PARTICLES,
