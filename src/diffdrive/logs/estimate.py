@@ -13,17 +13,11 @@ from numpy.typing import NDArray
 
 from diffdrive.analysis.stats import chi2_band, effective_samples
 from diffdrive.angles import wrap_angle
-from diffdrive.estimation import (
-    angle_residual,
-    circular_mean,
-    erts_smoother,
-    rts_smoother,
-    urts_smoother,
-)
 from diffdrive.estimation.loop import nees as nees_kernel
 from diffdrive.logs.format import Log
-from diffdrive.logs.offline import FilterRun, ekf_model, fx_arc, fx_euler, run_filter
+from diffdrive.logs.offline import FilterRun, run_filter
 from diffdrive.scenario.schema import Scenario
+from diffdrive.sim import loop
 
 Array = NDArray[np.float64]
 
@@ -57,18 +51,24 @@ def nees_series(x: Array, P: Array, truth: Array) -> Array:
     return out
 
 
-def smooth(run: FilterRun) -> tuple[Array, Array]:
-    """The pose smoother on the filter's own per-step model: the URTS smoother (Särkkä 2008)
-    after the UKF, the extended RTS (Särkkä 2013, Alg. 9.1) after the EKF.
-    Returns (N, T+1, 3), (N, T+1, 3, 3)."""
-    if run.ekf:
-        f, F = ekf_model(run.kinematic, run.dt)
-        r = erts_smoother(run.x, run.P, f, F, run.Qs, run.us, residual_x=angle_residual(2))
-    else:
-        r = urts_smoother(run.x, run.P, fx_arc if run.kinematic else fx_euler, run.points,
-                          run.dt, run.Qs, run.us, x_mean_fn=circular_mean(2),
-                          residual_x=angle_residual(2))
-    return r.x, r.P
+def smooth(run: FilterRun) -> tuple[Array, Array, Array | None, Array | None]:
+    """The smoothers on what the loop's filter stored, compiled (``sim.loop.smooth_run``):
+    the unscented RTS smoother (Särkkä 2008) after the UKF, the extended RTS (Särkkä 2013,
+    Alg. 9.1) after the EKF, each on the filter's own motion kernel and per-step Q; in dynamic
+    mode the RTS smoother of the KF on V. Returns xs (N, T+1, 3), Ps (N, T+1, 3, 3), and
+    Vs (N, T+1, 2), PVs (N, T+1, 2, 2) or None."""
+    assert run.plan is not None and run.inputs is not None
+    plan = run.plan
+    xs, Ps = np.empty_like(run.x), np.empty_like(run.P)
+    dyn = run.V is not None and run.PV is not None
+    V = run.V if run.V is not None else np.zeros(run.x.shape[:2] + (2,))
+    PV = run.PV if run.PV is not None else np.zeros(run.x.shape[:2] + (2, 2))
+    Vs, PVs = np.empty_like(V), np.empty_like(PV)
+    for i in range(run.x.shape[0]):
+        lp = loop.member_params(plan.lp, plan.MP, i)
+        loop.smooth_run(lp, plan.cs, run.x[i], run.P[i], run.us[i], run.Qs[i], V[i], PV[i],
+                        run.inputs, xs[i], Ps[i], Vs[i], PVs[i])
+    return xs, Ps, (Vs if dyn else None), (PVs if dyn else None)
 
 
 def _rmse(x: Array, truth: Array | None) -> float | None:
@@ -81,19 +81,15 @@ def estimate_log(log: Log, model: Scenario, noise: dict[str, Any] | None = None)
     """Filter and smooth ``log`` with the model ``model`` (noise overrides as in
     :func:`~diffdrive.logs.offline.run_filter`)."""
     run = run_filter(log, model, noise, 1)
-    xs, Ps = smooth(run)
+    xs, Ps, Vsm, PVsm = smooth(run)
     x, P = run.x[0], run.P[0]
     T1 = x.shape[0]
     nan = np.full(T1, np.nan)
     nees = nees_series(x, P, log.truth) if log.truth is not None else nan
     nees_s = nees_series(xs[0], Ps[0], log.truth) if log.truth is not None else nan
     V = Vs = PVs = None
-    if run.V is not None and run.PV is not None:
-        # RTS (1965) on the velocity KF: V' = V + BV τ_k, so Fs = I, Bs = BV, us[k] = τ_{k−1}
-        us = np.vstack([np.zeros((1, 2)), np.nan_to_num(log.inputs[:-1])])
-        rv = rts_smoother(run.V[0], run.PV[0], np.eye(2), run.QV[0] if run.QV is not None
-                          else 0.0, run.BV, us)
-        V, Vs, PVs = run.V[0], rv.x, rv.P
+    if run.V is not None and Vsm is not None and PVsm is not None:
+        V, Vs, PVs = run.V[0], Vsm[0], PVsm[0]
     n_eff = effective_samples(nees) if log.truth is not None else None
     summary: dict[str, Any] = {
         "log": log.source, "model": model.name, "steps": log.steps,

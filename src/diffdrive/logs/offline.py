@@ -20,15 +20,12 @@ from numpy.typing import NDArray
 
 from diffdrive.estimation import (
     MerweScaledSigmaPoints,
-    unicycle_jacobian_state,
-    unicycle_step,
 )
 from diffdrive.logs.format import Log, LogError
-from diffdrive.models.kinematics import arc_jacobians, arc_step
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sensors.kernels import MIN_STD
 from diffdrive.sim import loop
-from diffdrive.sim.plan import make_plan
+from diffdrive.sim.plan import Plan, make_plan
 from diffdrive.sim.replay import replay
 
 Array = NDArray[np.float64]
@@ -76,8 +73,9 @@ def scenario_noise(s: Scenario) -> dict[str, float]:
 class FilterRun:
     """The offline filter's output over a log of T+1 rows, for N members.
 
-    x (N, T+1, 3), P (N, T+1, 3, 3): filtered pose; us (N, T+1, 2) the body velocity and
-    Qs (N, T+1, 3, 3) the Q of the predict that led to row k (row 0 unused); loglik (N,) the
+    x (N, T+1, 3), P (N, T+1, 3, 3): filtered pose; us (N, T+1, 2) the pose filter's input
+    (the wheel rates, or V̂) and Qs (N, T+1, 3, 3) the additive Q of the predict that led to
+    row k (row 0 unused); plan: the replay's plan; inputs (T, 2) the log's; loglik (N,) the
     innovation log-likelihood Σ −½(yᵀS⁻¹y + log det S + m log 2π) (Harvey 1989, eq. 3.4.7);
     nis[kind] (N, T+1) (NaN where not updated), dof[kind] (N, T+1) its degrees of freedom;
     y[kind] (N, T+1, m) innovations and sd[kind] (N, T+1, m) √diag S (NaN where not updated).
@@ -100,37 +98,8 @@ class FilterRun:
     PV: Array | None = None  #: (N, T+1, 2, 2)
     QV: Array | None = None  #: (N, 2, 2) its process noise
     BV: Array | None = None  #: (2, 2) its input matrix dt M⁻¹B̄ (V' = V + BV τ)
-
-
-def fx_arc(sig: Array, dt: float, u: Array) -> Array:
-    """The kinematic predict: the exact arc of body velocity u (N, 2) from points (N, S, 3)."""
-    N, S, _ = sig.shape
-    uu = np.repeat(u, S, axis=0)
-    return arc_step(sig.reshape(N * S, 3), uu[:, 0], uu[:, 1], dt).reshape(N, S, 3)
-
-
-def fx_euler(sig: Array, dt: float, u: Array) -> Array:
-    """The dynamic predict: Euler unicycle step of u (N, 2) from points (N, S, 3)."""
-    N, S, _ = sig.shape
-    return unicycle_step(sig.reshape(N * S, 3), np.repeat(u, S, axis=0), dt).reshape(N, S, 3)
-
-
-def ekf_model(kin: bool, dt: float) -> tuple[Any, Any]:
-    """The EKF's f(x, u) and ∂f/∂x on (N, 3) states: the arc (kinematic) or the Euler
-    unicycle (dynamic), the same models as the UKF's."""
-    if kin:
-        def f(x: Array, u: Array) -> Array:
-            return np.asarray(arc_step(x, u[:, 0], u[:, 1], dt))
-
-        def F(x: Array, u: Array) -> Array:
-            return np.asarray(arc_jacobians(x, u[:, 0], u[:, 1], dt)[0])
-    else:
-        def f(x: Array, u: Array) -> Array:
-            return np.asarray(unicycle_step(x, u, dt))
-
-        def F(x: Array, u: Array) -> Array:
-            return np.asarray(unicycle_jacobian_state(x, u, dt))
-    return f, F
+    plan: Plan | None = None
+    inputs: Array | None = None
 
 
 def check_compatible(log: Log, s: Scenario) -> None:
@@ -207,7 +176,8 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
         x=r.x, P=r.P, us=r.u, Qs=r.Q, loglik=r.loglik,
         points=MerweScaledSigmaPoints(3, e.alpha, e.beta, e.kappa), dt=float(s.dt),
         kinematic=kin, ekf=e.pose_filter == "ekf",
-        QV=QV, BV=np.array([[est.bv00, est.bv01], [est.bv10, est.bv11]]))
+        QV=QV, BV=np.array([[est.bv00, est.bv01], [est.bv10, est.bv11]]), plan=plan,
+        inputs=np.ascontiguousarray(log.inputs[:-1], dtype=np.float64))
     if not kin and keep:
         run.V, run.PV = r.V, r.PV
     for k in r.nis:

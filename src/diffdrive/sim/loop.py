@@ -40,11 +40,14 @@ from diffdrive.estimation.loop import (
     correct_unscented,
     ekf_predict,
     gain,
+    inverse_from_cholesky,
     linear_innovation,
     merwe_points,
+    motion,
     nees,
     points_mean,
     repair,
+    residuals,
     ukf_innovation,
     ukf_predict,
 )
@@ -564,6 +567,24 @@ def _process_noise(lp: LoopParams, additive: bool, th_post: float, u0: float, u1
             _diag_q(est.qp0, est.qp1, est.qp2, Q)
 
 
+@stage_kernel
+def _motion_jacobian(lp: LoopParams, x: Array, u0: float, u1: float, F: Array,
+                     G: Array) -> None:
+    """F = ∂f/∂x of the pose filter's motion at x: the arc's (kinematic) or the Euler
+    unicycle's, F = I + dt [[0, 0, −v sin θ], [0, 0, v cos θ], [0, 0, 0]] (dynamic)."""
+    pl = lp.plant
+    dt = lp.dt
+    if pl.kinematic:
+        v, om = wheels_to_body(u0, u1, pl.l, pl.r)
+        arc_jacobians(x[2], v, om, dt, F, G)
+    else:
+        for a in range(3):
+            for b in range(3):
+                F[a, b] = 1.0 if a == b else 0.0
+        F[0, 2] = -dt * u0 * math.sin(x[2])
+        F[1, 2] = dt * u0 * math.cos(x[2])
+
+
 @kernel
 def _pose_predict(lp: LoopParams, x: Array, P: Array, PV: Array, th_post: float, u0: float,
                   u1: float, Wm3: Array, Wc3: Array, WmA: Array, WcA: Array,
@@ -575,15 +596,7 @@ def _pose_predict(lp: LoopParams, x: Array, P: Array, PV: Array, th_post: float,
     Q, F, G, Qw = w.Q, w.F, w.G, w.QW
     _process_noise(lp, est.nw == 0, th_post, u0, u1, PV, w)
     if est.ekf:
-        if pl.kinematic:
-            v, om = wheels_to_body(u0, u1, pl.l, pl.r)
-            arc_jacobians(x[2], v, om, dt, F, G)
-        else:
-            for a in range(3):
-                for b in range(3):
-                    F[a, b] = 1.0 if a == b else 0.0
-            F[0, 2] = -dt * u0 * math.sin(x[2])
-            F[1, 2] = dt * u0 * math.cos(x[2])
+        _motion_jacobian(lp, x, u0, u1, F, G)
         return ekf_predict(x, P, F, Q, est.model, u0, u1, pl.l, pl.r, dt, w.A, w.L, w.T)
     if est.nw == 0:
         return ukf_predict(x, P, Q, Qw, 0, est.model, u0, u1, pl.l, pl.r, dt, est.c3, Wm3, Wc3,
@@ -1039,8 +1052,9 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array, cs:
 class Replay(NamedTuple):
     """What the replay keeps per row of a chunk for members 0 … R − 1 (R = 1 when nothing is
     kept): x (R, C+1, 3), P (R, C+1, 3, 3) the pose posterior; V (R, C+1, 2), PV (R, C+1, 2, 2)
-    the velocity KF's; u (R, C+1, 2) the body velocity and Q (R, C+1, 3, 3) the additive
-    process noise of the predict that led to the row (what the smoothers need)."""
+    the velocity KF's; u (R, C+1, 2) the pose filter's input (wheel rates, or V̂) and
+    Q (R, C+1, 3, 3) the additive process noise of the predict that led to the row (what the
+    smoothers need)."""
 
     x: Array
     P: Array
@@ -1065,7 +1079,6 @@ def _replay_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: 
     """Rows k0 … k1 − 1 of a log for member i: from row k to k + 1, the input U[k − k0] held
     (wheel rates, or torques), then the readings Zr[k + 1 − k0] (6, 16) whose codes
     Cr[k + 1 − k0] (6,) are READING, through the loop's own filter stages."""
-    pl = lp.plant
     for k in range(k0, k1):
         if not st.alive[i]:
             return
@@ -1082,8 +1095,6 @@ def _replay_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: 
         if keep:
             u0, u1 = pose_input(lp, st, i, a0, a1, v0, w0)
             _process_noise(lp, True, th, u0, u1, st.PV[i], ws)
-            if pl.kinematic:
-                u0, u1 = wheels_to_body(u0, u1, pl.l, pl.r)
             out.u[i, kb, 0], out.u[i, kb, 1] = u0, u1
             for a in range(3):
                 out.x[i, kb, a] = st.xh[i, a]
@@ -1262,3 +1273,162 @@ def stage_end(i0: int, i1: int, step: int, kk: int, st: LoopState, ac: Accumulat
                 rc2 = int(PO[i, 0])
                 rc = rc2 if rc2 < 0 else max(rc, rc2)
             _estimate_end(i, step, kk, st, ac, rc, PO[i, 1], stepf, stepok)
+
+
+# ----------------------------------------------------------------------------------------------
+# The smoothers, on what the replay stored: the pose filter's own model (its motion kernel and
+# Jacobian, the additive Q of each predict) run backwards.
+
+
+@kernel
+def _gain_update(xk: Array, Pk: Array, m: Array, Pm: Array, C: Array, xs1: Array, Ps1: Array,
+                 xs: Array, Ps: Array, w: Scratch) -> bool:
+    """The RTS backward step from the predicted (m, Pm) and the cross-covariance C (3, 3):
+    G = C Pm⁻¹, x_s = x_k + G (x_s,k+1 − m), P_s = P_k + G (P_s,k+1 − Pm) Gᵀ (θ residual
+    wrapped). False if Pm is not positive definite."""
+    if not cholesky(Pm, 3, w.L):
+        return False
+    inverse_from_cholesky(w.L, 3, w.SI, w.T)
+    G = w.K
+    for a in range(3):
+        for b in range(3):
+            acc = 0.0
+            for c in range(3):
+                acc += C[a, c] * w.SI[c, b]
+            G[a, b] = acc
+    d = w.e
+    for a in range(3):
+        d[a] = xs1[a] - m[a]
+    d[2] = wrap(d[2])
+    for a in range(3):
+        acc = 0.0
+        for c in range(3):
+            acc += G[a, c] * d[c]
+        xs[a] = xk[a] + acc
+    xs[2] = wrap(xs[2])
+    D = w.A
+    for a in range(3):
+        for b in range(3):
+            D[a, b] = Ps1[a, b] - Pm[a, b]
+    for a in range(3):
+        for b in range(3):
+            acc = 0.0
+            for c in range(3):
+                for e in range(3):
+                    acc += G[a, c] * D[c, e] * G[b, e]
+            Ps[a, b] = Pk[a, b] + acc
+    for a in range(3):
+        for b in range(a + 1, 3):
+            Ps[a, b] = Ps[b, a] = 0.5 * (Ps[a, b] + Ps[b, a])
+    return True
+
+
+@kernel
+def _smooth_step(lp: LoopParams, cs: Constants, xk: Array, Pk: Array, u0: float, u1: float,
+                 Q: Array, xs1: Array, Ps1: Array, xs: Array, Ps: Array, w: Scratch) -> bool:
+    """One backward step of the pose smoother: the unscented RTS smoother (Särkkä 2008, eq. 14)
+    after the UKF, the extended RTS (Särkkä 2013, Alg. 9.1) after the EKF, on the predict of
+    row k to k + 1 (input u, additive Q)."""
+    est = lp.est
+    pl = lp.plant
+    m, Pm, C = w.zhat, w.B, w.C
+    if est.ekf:
+        _motion_jacobian(lp, xk, u0, u1, w.F, w.G)
+        w.T[4, 0], w.T[4, 1], w.T[4, 2] = xk[0], xk[1], xk[2]
+        motion(est.model, w.T, 4, 0, u0, u1, pl.l, pl.r, lp.dt, w.T, 0)
+        m[0], m[1], m[2] = w.T[0, 0], w.T[0, 1], wrap(w.T[0, 2])
+        F = w.F
+        for a in range(3):
+            for b in range(3):
+                acc = 0.0
+                for c in range(3):
+                    acc += Pk[a, c] * F[b, c]
+                C[a, b] = acc  # P Fᵀ
+        for a in range(3):
+            for b in range(3):
+                acc = 0.0
+                for c in range(3):
+                    acc += F[a, c] * C[c, b]
+                Pm[a, b] = acc + Q[a, b]
+    else:
+        W = cs.W
+        X, Y, D, DX = w.X, w.Y, w.D, w.DX
+        if merwe_points(xk, Pk, 3, est.c3, w.L, w.A, X) < 0:
+            return False
+        for p in range(7):
+            motion(est.model, X, p, 0, u0, u1, pl.l, pl.r, lp.dt, Y, p)
+        points_mean(Y, 7, 3, W[0], w.ang3, m, False)
+        residuals(Y, 7, 3, m, w.ang3, D)
+        residuals(X, 7, 3, xk, w.ang3, DX)
+        for a in range(3):
+            for b in range(3):
+                acc = 0.0
+                acx = 0.0
+                for p in range(7):
+                    acc += W[1, p] * D[p, a] * D[p, b]
+                    acx += W[1, p] * DX[p, a] * D[p, b]
+                Pm[a, b] = acc + Q[a, b]
+                C[a, b] = acx
+    return _gain_update(xk, Pk, m, Pm, C, xs1, Ps1, xs, Ps, w)
+
+
+@kernel
+def _smooth_velocity(V: Array, PV: Array, tau: Array, k: int, bv: Array, QV: Array,
+                     Vs1: Array, PVs1: Array, Vs: Array, PVs: Array, w: Scratch) -> None:
+    """The RTS step (Rauch, Tung and Striebel 1965) of the KF on V, V' = V + dt M⁻¹B̄ τ, F = I:
+    P⁻ = P_V,k + Q_V, G = P_V,k (P⁻)⁻¹."""
+    for a in range(2):
+        for b in range(2):
+            w.B[a, b] = PV[k, a, b] + QV[a, b]
+    cholesky(w.B, 2, w.L)
+    inverse_from_cholesky(w.L, 2, w.SI, w.T)
+    for a in range(2):
+        for b in range(2):
+            w.K[a, b] = PV[k, a, 0] * w.SI[0, b] + PV[k, a, 1] * w.SI[1, b]
+    for a in range(2):
+        w.e[a] = Vs1[a] - (V[k, a] + bv[a, 0] * tau[k, 0] + bv[a, 1] * tau[k, 1])
+    for a in range(2):
+        Vs[a] = V[k, a] + w.K[a, 0] * w.e[0] + w.K[a, 1] * w.e[1]
+        for b in range(2):
+            acc = 0.0
+            for c in range(2):
+                for d in range(2):
+                    acc += w.K[a, c] * (PVs1[c, d] - w.B[c, d]) * w.K[b, d]
+            PVs[a, b] = PV[k, a, b] + acc
+
+
+@allocating_kernel
+def smooth_run(lp: LoopParams, cs: Constants, x: Array, P: Array, u: Array, Q: Array,
+               V: Array, PV: Array, tau: Array, xs: Array, Ps: Array, Vs: Array,
+               PVs: Array) -> int:
+    """The smoothers over one member's replay, T + 1 rows: the pose smoother on x, P (T+1, 3[,
+    3]) with the inputs u and process noise Q of each row's predict, and in dynamic mode the
+    RTS of the KF on V (V, PV, the torques tau (T, 2)) into xs, Ps, Vs, PVs. Returns the first
+    row it could not smooth from (its posterior kept), or −1."""
+    ws = _scratch()
+    T1 = x.shape[0]
+    bad = -1
+    for a in range(3):
+        xs[T1 - 1, a] = x[T1 - 1, a]
+        for b in range(3):
+            Ps[T1 - 1, a, b] = P[T1 - 1, a, b]
+    for k in range(T1 - 2, -1, -1):
+        ok = _smooth_step(lp, cs, x[k], P[k], u[k + 1, 0], u[k + 1, 1], Q[k + 1], xs[k + 1],
+                          Ps[k + 1], xs[k], Ps[k], ws)
+        if not ok:
+            bad = k if bad < 0 else bad
+            for a in range(3):
+                xs[k, a] = x[k, a]
+                for b in range(3):
+                    Ps[k, a, b] = P[k, a, b]
+    if not lp.plant.kinematic:
+        est = lp.est
+        bv = np.array([[est.bv00, est.bv01], [est.bv10, est.bv11]])
+        QV = np.array([[est.qv00, est.qv01], [est.qv01, est.qv11]])
+        for a in range(2):
+            Vs[T1 - 1, a] = V[T1 - 1, a]
+            for b in range(2):
+                PVs[T1 - 1, a, b] = PV[T1 - 1, a, b]
+        for k in range(T1 - 2, -1, -1):
+            _smooth_velocity(V, PV, tau, k, bv, QV, Vs[k + 1], PVs[k + 1], Vs[k], PVs[k], ws)
+    return bad
