@@ -8,7 +8,10 @@ write without batching: for each candidate, FilterPy's KalmanFilter on V and
 UnscentedKalmanFilter on the pose, the same models (Euler unicycle, midpoint V̂ input,
 Q = G P_V Gᵀ + Q_p).
 
-    python benchmarks/fit_speed.py [--steps 10000] [--fit]
+    python benchmarks/fit_speed.py [--steps 10000] [--fit] [--set KEY=VALUE ...]
+
+``--set`` records the log with other noise (the fit then starts from 3× the model's values
+all the same): a fit's time should not depend on where the truth lies.
 """
 
 from __future__ import annotations
@@ -86,11 +89,17 @@ def main() -> None:
     ap.add_argument("--fit", action="store_true", help="also time the 4-parameter fit")
     ap.add_argument("--filterpy", type=int, default=2, help="FilterPy candidates to time")
     ap.add_argument("--method", default="newton", choices=("newton", "lbfgs"))
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="record the log with these changes to the scenario")
     a = ap.parse_args()
     s = load_scenario("paper-straight-ukf", [f"duration={a.steps * 0.01}"])
-    log = record_log(s)
+    log = record_log(load_scenario("paper-straight-ukf", [f"duration={a.steps * 0.01}",
+                                                          *a.set]))
     base = scenario_noise(s)
-    out: dict[str, object] = {"steps": log.steps, "cpu_threads": 1}
+    import numba
+
+    out: dict[str, object] = {"steps": log.steps, "recorded_with": a.set,
+                              "cpu_threads": numba.get_num_threads()}
     for M in (1, 9, 64, 256):
         noise = {n: base[n] * np.exp(np.random.default_rng(M).normal(0, 0.3, M))
                  for n in PARAMS}
