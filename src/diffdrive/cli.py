@@ -701,13 +701,13 @@ def cmd_record(args: argparse.Namespace) -> int:
     if not scn.estimation.enabled:
         raise UsageError(f"record: {args.scenario}: key 'estimation.enabled' = false: the loop "
                          "reads no sensors; expected true")
-    if args.out.exists() and not args.overwrite:
-        raise OutputExistsError(str(args.out))
+    from diffdrive.sim.output import atomic_file, atomic_output, claim_output
+
+    claim_output(args.out, overwrite=args.overwrite)  # before the run, as every command
     check_budget([work_for(scn, 1)], not args.no_budget)
     log = record_log(scn, args.seed)
     if fmt == "bag":
         from diffdrive.logs.bag import write_bag
-        from diffdrive.sim.output import atomic_output
 
         with atomic_output(args.out, overwrite=args.overwrite) as tmp_dir:
             tmp_dir.rmdir()  # rosbags creates the bag folder itself
@@ -715,12 +715,8 @@ def cmd_record(args: argparse.Namespace) -> int:
     else:
         from diffdrive.logs.parquet import write_parquet
 
-        tmp = args.out.with_name(f".{args.out.name}.tmp")
-        try:  # never a half-written log: write beside it, then rename
+        with atomic_file(args.out, overwrite=args.overwrite) as tmp:
             (write_parquet if fmt == "parquet" else write_csv)(log, tmp)
-            tmp.replace(args.out)
-        finally:
-            tmp.unlink(missing_ok=True)
     print(f"record: {log.steps} steps of {scn.name}, sensors "
           f"{', '.join(log.readings) or 'none'}: {args.out.resolve()}")
     return 0
@@ -732,9 +728,7 @@ def cmd_estimate(args: argparse.Namespace) -> int:
 
     log = _read_log(args.log, args.mapping)
     scn = load_scenario(args.model, args.overrides)
-    out = args.out or default_out(f"estimate-{args.log.stem}")
-    if out.exists() and not args.overwrite:
-        raise OutputExistsError(str(out))
+    out = _prepare_out(args, f"estimate-{args.log.stem}")
     est = estimate_log(log, scn)
     with atomic_output(out, overwrite=args.overwrite) as tmp:
         write_estimate(est, log, tmp, figures=not args.no_figures)
@@ -758,13 +752,12 @@ def cmd_estimate(args: argparse.Namespace) -> int:
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
-    import numpy as np
 
     from diffdrive.logs.estimate import estimate_log, write_estimate
     from diffdrive.logs.fit import (
         fit_noise,
         fitted_overrides,
-        log_likelihood,
+        likelihood_surface,
         written_values,
     )
     from diffdrive.logs.offline import NOISE_PARAMS, scenario_noise
@@ -778,9 +771,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     for n in names:
         if n not in NOISE_PARAMS:
             raise UsageError(f"fit: --params {n!r}: expected one of {', '.join(NOISE_PARAMS)}")
-    out = args.out or default_out(f"fit-{scn.name}")
-    if out.exists() and not args.overwrite:
-        raise OutputExistsError(str(out))
+    out = _prepare_out(args, f"fit-{scn.name}")
     base = scenario_noise(scn)
     start = {n: base[n] * args.start_scale for n in names}
     before = [estimate_log(lg, scn, start).summary for lg in logs]
@@ -815,14 +806,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
         if len(names) >= 2 and len(surf) == 2 and set(surf) <= set(names):
             from diffdrive.viz.logs import surface_figure
 
+            a, b, L = likelihood_surface(logs, scn, fit, (surf[0], surf[1]), args.grid)
             i, j = names.index(surf[0]), names.index(surf[1])
-            g = args.grid
-            a = fit.value[i] * np.exp(np.linspace(-1.5, 1.5, g))
-            b = fit.value[j] * np.exp(np.linspace(-1.5, 1.5, g))
-            A, B = np.meshgrid(a, b)
-            sig = np.tile(fit.value, (A.size, 1))
-            sig[:, i], sig[:, j] = A.ravel(), B.ravel()
-            L = log_likelihood(logs, scn, names, sig).reshape(A.shape)  # one batch
             surface_figure(a, b, L, (surf[0], surf[1]), (fit.value[i], fit.value[j]), None,
                            tmp / "likelihood_surface.png")
         write_json(tmp / "summary.json", doc)
@@ -838,11 +823,11 @@ def cmd_fit(args: argparse.Namespace) -> int:
     for w in warnings:
         print(f"warning: {w}")
     print(f"log-likelihood {fit.loglik:.2f} after {fit.evaluations} filter evaluations")
-    for i, (b, a) in enumerate(zip(before, doc["after"], strict=True)):
-        nis = ", ".join(f"{k} {b['nis'][k]['mean']:.2f} → {a['nis'][k]['mean']:.2f}"
-                        for k in a["nis"] if a["nis"][k]["mean"] is not None)
-        nees = (f"NEES {b['nees_mean_filter']:.2f} → {a['nees_mean_filter']:.2f}; "
-                if a["nees_mean_filter"] is not None else "")
+    for i, (was, now) in enumerate(zip(before, doc["after"], strict=True)):
+        nis = ", ".join(f"{k} {was['nis'][k]['mean']:.2f} → {now['nis'][k]['mean']:.2f}"
+                        for k in now["nis"] if now["nis"][k]["mean"] is not None)
+        nees = (f"NEES {was['nees_mean_filter']:.2f} → {now['nees_mean_filter']:.2f}; "
+                if now["nees_mean_filter"] is not None else "")
         print(f"log {i}: {nees}NIS {nis}")
     print(f"fitted scenario: {(out / 'fitted.toml').resolve()}")
     return 0

@@ -329,6 +329,21 @@ def log_likelihood(logs: Sequence[Log], model: Scenario, names: Sequence[str],
                    for log in logs], axis=0)
 
 
+def likelihood_surface(logs: Sequence[Log], model: Scenario, fit: FitResult,
+                       pair: tuple[str, str], grid: int = 15,
+                       span: float = 1.5) -> tuple[Array, Array, Array]:
+    """The log-likelihood over a grid of two fitted parameters ``pair``, the others at their
+    fitted values, e^±span about the fit (one batch): (a (g,), b (g,), L (g, g), rows b)."""
+    names = list(fit.names)
+    i, j = names.index(pair[0]), names.index(pair[1])
+    a = fit.value[i] * np.exp(np.linspace(-span, span, grid))
+    b = fit.value[j] * np.exp(np.linspace(-span, span, grid))
+    A, B = np.meshgrid(a, b)
+    sig = np.tile(fit.value, (A.size, 1))
+    sig[:, i], sig[:, j] = A.ravel(), B.ravel()
+    return a, b, log_likelihood(logs, model, names, sig).reshape(A.shape)
+
+
 def fit_noise(logs: Log | Sequence[Log], model: Scenario, params: Sequence[str],
               start: dict[str, float] | None = None, **options: Any) -> FitResult:
     """Fit the noise parameters ``params`` (names of

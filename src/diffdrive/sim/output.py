@@ -183,6 +183,24 @@ def atomic_output(out: Path, overwrite: bool = False) -> Iterator[Path]:
         release_claim(out)
 
 
+@contextmanager
+def atomic_file(out: Path, overwrite: bool = False) -> Iterator[Path]:
+    """:func:`atomic_output` for one file: yield a temporary path beside ``out``, renamed onto
+    it on success, removed on any exception; the claim as for a folder."""
+    out = Path(out)
+    if out.resolve() not in _CLAIMS:
+        claim_output(out, overwrite)
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    try:
+        yield tmp
+        if out.resolve() not in _CLAIMS:
+            claim_output(out, overwrite=True, wait=True)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+        release_claim(out)
+
+
 def write_run(folder: Path, metrics: dict[str, Any],
               trajectory: dict[str, NDArray[Any]] | None, scenario: dict[str, Any],
               figures: Callable[[Path], Any] | None = None) -> None:
