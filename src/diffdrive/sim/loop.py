@@ -163,8 +163,12 @@ _MEMBER_PARTS = (PlantParams, ControlParams, EstimationParams, SensorParams, Sen
                  SensorParams, SensorParams, SensorParams, SensorParams, RangeParams)
 
 
-def _float_fields(cls: type) -> list[str]:
-    return [k for k, v in typing.get_type_hints(cls).items() if v is float]
+_FLOATS = {c: tuple(k for k, v in typing.get_type_hints(c).items() if v is float)
+           for c in set(_MEMBER_PARTS)}
+
+
+def _float_fields(cls: type) -> tuple[str, ...]:
+    return _FLOATS[cls]
 
 
 MEMBER_WIDTH = sum(len(_float_fields(c)) for c in _MEMBER_PARTS)
