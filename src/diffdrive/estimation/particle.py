@@ -247,6 +247,34 @@ def pf_moments(X: Array, logw: Array, angular: NDArray[np.bool_], x: Array, P: A
         _moments(X[i], logw[i], angular, x[i], P[i], S)
 
 
+@kernel
+def pose_motion_one(X: Array, eps: Array, Lq: Array, u0: float, u1: float, model: int,
+                    l: float, r: float, dt: float, qp: Array, e3: Array, additive: bool,
+                    S: Array, out: Array) -> None:
+    """One filter's particles X (M, 3) through :func:`pf_pose_motion`'s move: eps (M, nw)
+    normals, Lq (nw, nw), e3 (M, 3) the pose noise's normals when ``additive``."""
+    M = X.shape[0]
+    nw = eps.shape[1]
+    for j in range(M):
+        S[0, 0] = X[j, 0]
+        S[0, 1] = X[j, 1]
+        S[0, 2] = X[j, 2]
+        for a in range(nw):
+            acc = 0.0
+            for b in range(a + 1):
+                acc += Lq[a, b] * eps[j, b]
+            S[0, 3 + a] = acc
+        motion(model, S, 0, nw, u0, u1, l, r, dt, out, 0)
+        if additive:
+            X[j, 0] = out[0, 0] + qp[0] * e3[j, 0]
+            X[j, 1] = out[0, 1] + qp[1] * e3[j, 1]
+            X[j, 2] = wrap(out[0, 2] + qp[2] * e3[j, 2])
+        else:
+            X[j, 0] = out[0, 0]
+            X[j, 1] = out[0, 1]
+            X[j, 2] = wrap(out[0, 2])
+
+
 @entry
 def pf_pose_motion(X: Array, eps: Array, Lq: Array, u: Array, model: int, l: float, r: float,
                    dt: float, qp: Array, e3: Array, S: Array, out: Array) -> None:
@@ -256,27 +284,10 @@ def pf_pose_motion(X: Array, eps: Array, Lq: Array, u: Array, model: int, l: flo
     and slip (m_L, m_R, s_L, s_R) of the wheel rates, or δ(v, ω)), plus an additive pose noise
     qp (3,) std · e3 (N, M, 3); u (N, 2). S (1, 3 + nw) and out (1, 3) scratch. θ wrapped."""
     N, M, _ = X.shape
-    nw = eps.shape[2]
     additive = e3.shape[1] == M  # else no pose noise (e3 a placeholder)
     for i in range(N):
-        for j in range(M):
-            S[0, 0] = X[i, j, 0]
-            S[0, 1] = X[i, j, 1]
-            S[0, 2] = X[i, j, 2]
-            for a in range(nw):
-                acc = 0.0
-                for b in range(a + 1):
-                    acc += Lq[i, a, b] * eps[i, j, b]
-                S[0, 3 + a] = acc
-            motion(model, S, 0, nw, u[i, 0], u[i, 1], l, r, dt, out, 0)
-            if additive:
-                X[i, j, 0] = out[0, 0] + qp[0] * e3[i, j, 0]
-                X[i, j, 1] = out[0, 1] + qp[1] * e3[i, j, 1]
-                X[i, j, 2] = wrap(out[0, 2] + qp[2] * e3[i, j, 2])
-            else:
-                X[i, j, 0] = out[0, 0]
-                X[i, j, 1] = out[0, 1]
-                X[i, j, 2] = wrap(out[0, 2])
+        pose_motion_one(X[i], eps[i], Lq[i], u[i, 0], u[i, 1], model, l, r, dt, qp,
+                        e3[i] if additive else e3[0], additive, S, out)
 
 
 @kernel
@@ -299,6 +310,23 @@ def _tempered_ess(logw: Array, ll: Array, lam: float) -> float:
     return s1 * s1 / s2
 
 
+@kernel
+def tempering_lambda(logw: Array, ll: Array, target: float, below: float,
+                     iters: int) -> float:
+    """One filter's λ of :func:`pf_tempering_step` (logw, ll (M,))."""
+    if _tempered_ess(logw, ll, 1.0) >= below:
+        return 1.0
+    lo = math.log(1e-8)
+    hi = 0.0
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        if _tempered_ess(logw, ll, math.exp(mid)) >= target:
+            lo = mid
+        else:
+            hi = mid
+    return math.exp(lo)
+
+
 @entry
 def pf_tempering_step(logw: Array, ll: Array, act: NDArray[np.bool_], target: float,
                       below: float, iters: int, lam: Array) -> None:
@@ -306,20 +334,8 @@ def pf_tempering_step(logw: Array, ll: Array, act: NDArray[np.bool_], target: fl
     about the largest λ ∈ [1e-8, 1] with ESS(logw + λ ll) ≥ target, by bisection on log λ
     (the stages' λ span decades). logw, ll (N, M); lam (N,) out."""
     for i in range(logw.shape[0]):
-        if not act[i]:
-            continue
-        if _tempered_ess(logw[i], ll[i], 1.0) >= below:
-            lam[i] = 1.0
-            continue
-        lo = math.log(1e-8)
-        hi = 0.0
-        for _ in range(iters):
-            mid = 0.5 * (lo + hi)
-            if _tempered_ess(logw[i], ll[i], math.exp(mid)) >= target:
-                lo = mid
-            else:
-                hi = mid
-        lam[i] = math.exp(lo)
+        if act[i]:
+            lam[i] = tempering_lambda(logw[i], ll[i], target, below, iters)
 
 
 def resample_indices(weights: ArrayLike, u: ArrayLike, scheme: Resampling = "systematic"
@@ -332,6 +348,69 @@ def resample_indices(weights: ArrayLike, u: ArrayLike, scheme: Resampling = "sys
     idx = np.zeros(w.size, np.int64)
     _indices(lw, np.ascontiguousarray(u, dtype=float), SCHEMES[scheme], idx, np.zeros(w.size))
     return idx
+
+
+@kernel
+def heading_proposal_one(X: Array, eps: Array, Lq: Array, u0: float, u1: float, l: float,
+                         r: float, dt: float, z: float, sig: float, S: Array, out: Array,
+                         ll: Array, A: Array, L: Array, v: Array) -> None:
+    """One filter of :func:`pf_heading_proposal`: X (M, 3), eps (M, 4), Lq (4, 4), the input
+    (u0, u1), the reading z; ll (M,) out."""
+    M = X.shape[0]
+    c = dt * r / (2.0 * l)
+    v[0, 0], v[0, 1], v[0, 2], v[0, 3] = -c, c, -c * u0, c * u1
+    for a in range(4):  # Qg
+        acc = 0.0
+        for b in range(4):
+            q = 0.0
+            for k in range(4):
+                q += Lq[a, k] * Lq[b, k]
+            A[a, b] = q
+            acc += q * v[0, b]
+        v[1, a] = acc
+    s2 = sig * sig
+    for a in range(4):
+        s2 += v[0, a] * v[1, a]
+    for a in range(4):
+        for b in range(4):
+            A[a, b] -= v[1, a] * v[1, b] / s2
+    if not cholesky(A, 4, L):
+        for a in range(4):
+            for b in range(4):
+                L[a, b] = Lq[a, b]
+    logdet = 0.0  # log |L_Σ| − log |L_Q|
+    for a in range(4):
+        logdet += math.log(L[a, a]) - math.log(Lq[a, a])
+    _, w0 = wheels_to_body(u0, u1, l, r)
+    for j in range(M):
+        gain = wrap(z - (X[j, 2] + dt * w0)) / s2
+        q2 = 0.0  # |eps|²
+        for a in range(4):
+            acc = v[1, a] * gain
+            for b in range(a + 1):
+                acc += L[a, b] * eps[j, b]
+            v[2, a] = acc
+            q2 += eps[j, a] * eps[j, a]
+        p2 = 0.0  # |Lq⁻¹ w|², forward substitution
+        for a in range(4):
+            t = v[2, a]
+            for b in range(a):
+                t -= Lq[a, b] * S[0, 3 + b]
+            t /= Lq[a, a]
+            S[0, 3 + a] = t  # temporarily Lq⁻¹ w
+            p2 += t * t
+        S[0, 0] = X[j, 0]
+        S[0, 1] = X[j, 1]
+        S[0, 2] = X[j, 2]
+        for a in range(4):
+            S[0, 3 + a] = v[2, a]
+        motion(ARC_WHEEL_RATES, S, 0, 4, u0, u1, l, r, dt, out, 0)
+        X[j, 0] = out[0, 0]
+        X[j, 1] = out[0, 1]
+        X[j, 2] = wrap(out[0, 2])
+        y = wrap(z - out[0, 2]) / sig
+        ll[j] = (-0.5 * y * y - math.log(sig) - 0.5 * _LOG_2PI
+                 - 0.5 * p2 + 0.5 * q2 + logdet)
 
 
 @entry
@@ -349,62 +428,91 @@ def pf_heading_proposal(X: Array, eps: Array, Lq: Array, u: Array, l: float, r: 
     p(z | θ'(w)) N(w; 0, Q) / q(w) (the ms terms of (u + m)(1 + s) make θ' not quite linear).
     eps (N, M, 4) standard normals; z (N,) readings; S (1, 7), out (1, 3), A, L (4, 4),
     v (3, 4) scratch."""
-    N, M, _ = X.shape
-    c = dt * r / (2.0 * l)
-    for i in range(N):
-        v[0, 0], v[0, 1], v[0, 2], v[0, 3] = -c, c, -c * u[i, 0], c * u[i, 1]
-        for a in range(4):  # Qg
-            acc = 0.0
-            for b in range(4):
-                q = 0.0
-                for k in range(4):
-                    q += Lq[i, a, k] * Lq[i, b, k]
-                A[a, b] = q
-                acc += q * v[0, b]
-            v[1, a] = acc
-        s2 = sig * sig
-        for a in range(4):
-            s2 += v[0, a] * v[1, a]
-        for a in range(4):
-            for b in range(4):
-                A[a, b] -= v[1, a] * v[1, b] / s2
-        if not cholesky(A, 4, L):
-            for a in range(4):
-                for b in range(4):
-                    L[a, b] = Lq[i, a, b]
-        logdet = 0.0  # log |L_Σ| − log |L_Q|
-        for a in range(4):
-            logdet += math.log(L[a, a]) - math.log(Lq[i, a, a])
-        _, w0 = wheels_to_body(u[i, 0], u[i, 1], l, r)
-        for j in range(M):
-            gain = wrap(z[i] - (X[i, j, 2] + dt * w0)) / s2
-            q2 = 0.0  # |eps|²
-            for a in range(4):
-                acc = v[1, a] * gain
-                for b in range(a + 1):
-                    acc += L[a, b] * eps[i, j, b]
-                v[2, a] = acc
-                q2 += eps[i, j, a] * eps[i, j, a]
-            p2 = 0.0  # |Lq⁻¹ w|², forward substitution
-            for a in range(4):
-                t = v[2, a]
-                for b in range(a):
-                    t -= Lq[i, a, b] * S[0, 3 + b]
-                t /= Lq[i, a, a]
-                S[0, 3 + a] = t  # temporarily Lq⁻¹ w
-                p2 += t * t
-            S[0, 0] = X[i, j, 0]
-            S[0, 1] = X[i, j, 1]
-            S[0, 2] = X[i, j, 2]
-            for a in range(4):
-                S[0, 3 + a] = v[2, a]
-            motion(ARC_WHEEL_RATES, S, 0, 4, u[i, 0], u[i, 1], l, r, dt, out, 0)
-            X[i, j, 0] = out[0, 0]
-            X[i, j, 1] = out[0, 1]
-            X[i, j, 2] = wrap(out[0, 2])
-            y = wrap(z[i] - out[0, 2]) / sig
-            ll[i, j] = (-0.5 * y * y - math.log(sig) - 0.5 * _LOG_2PI
-                        - 0.5 * p2 + 0.5 * q2 + logdet)
+    for i in range(X.shape[0]):
+        heading_proposal_one(X[i], eps[i], Lq[i], u[i, 0], u[i, 1], l, r, dt, z[i], sig, S,
+                             out, ll[i], A, L, v)
+
+
+# ---------------------------------------------------------------- the loop's random stream
+
+# The compiled stage's random numbers (docs/step.md, The particle filter): counter-based, so
+# that member i's numbers at step k depend on (key_i, k, purpose, index) only. SplitMix64's
+# output function (Steele, Lea & Flood 2014) of the counter key + (n + 1)·γ.
+_GAMMA = np.uint64(0x9E3779B97F4A7C15)
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_S30, _S27, _S31, _S11 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(11)
+_TWO_M53 = 2.0 ** -53
+# purposes of a step's streams: the motion's normals, the additive pose noise's, then per
+# resampling e of the step its uniforms (PURPOSE_RESAMPLE + 2e) and jitter (… + 2e + 1)
+PURPOSE_MOTION, PURPOSE_POSE_NOISE, PURPOSE_RESAMPLE = 0, 1, 2
+
+
+@kernel
+def _mix64(z: np.uint64) -> np.uint64:
+    z = (z ^ (z >> _S30)) * _M1
+    z = (z ^ (z >> _S27)) * _M2
+    return z ^ (z >> _S31)
+
+
+@kernel
+def stream_key(key: np.uint64, step: int, purpose: int) -> np.uint64:
+    """The key of member ``key``'s stream ``purpose`` at ``step``."""
+    a = _mix64(key + np.uint64(step + 1) * _GAMMA)
+    return _mix64(a ^ (np.uint64(purpose + 1) * _M2))
+
+
+@kernel
+def stream_uniform(sk: np.uint64, n: int) -> float:
+    """Number n of stream ``sk``, uniform on [0, 1) (53 bits)."""
+    return float(_mix64(sk + np.uint64(n + 1) * _GAMMA) >> _S11) * _TWO_M53
+
+
+@kernel
+def stream_uniforms(sk: np.uint64, out: Array) -> None:
+    """out (K,) ← numbers 0 … K − 1 of stream ``sk``."""
+    for q in range(out.shape[0]):
+        out[q] = stream_uniform(sk, q)
+
+
+@kernel
+def stream_normals(sk: np.uint64, out: Array) -> None:
+    """out (M, d) ← standard normals of stream ``sk`` in row-major order, by Marsaglia's polar
+    method on its consecutive uniforms (pairs with s ∉ (0, 1) skipped)."""
+    M, d = out.shape
+    n = M * d
+    c = 0
+    q = 0
+    while q < n:
+        a = 2.0 * stream_uniform(sk, c) - 1.0
+        b = 2.0 * stream_uniform(sk, c + 1) - 1.0
+        c += 2
+        s = a * a + b * b
+        if s >= 1.0 or s == 0.0:
+            continue
+        f = math.sqrt(-2.0 * math.log(s) / s)
+        out[q // d, q % d] = a * f
+        q += 1
+        if q < n:
+            out[q // d, q % d] = b * f
+            q += 1
+
+
+@entry
+def pf_stream_normals(key: np.uint64, step: int, purpose: int, out: Array) -> None:
+    """:func:`stream_normals` of member ``key``'s stream at (step, purpose), out (M, d)."""
+    stream_normals(stream_key(key, step, purpose), out)
+
+
+@entry
+def pf_stream_uniforms(key: np.uint64, step: int, purpose: int, out: Array) -> None:
+    """:func:`stream_uniforms` of member ``key``'s stream at (step, purpose), out (K,)."""
+    stream_uniforms(stream_key(key, step, purpose), out)
+
+
+def member_key(seed: int) -> np.uint64:
+    """Member ``seed``'s particle-filter key: ``SeedSequence([seed, 0x9F])``'s first word."""
+    return np.random.SeedSequence([int(seed), PF_STREAM]).generate_state(1, np.uint64)[0]
 
 
 def regularisation_bandwidth(M: int, n: int) -> float:

@@ -28,7 +28,7 @@ from diffdrive.references import (
 from diffdrive.scenario.schema import SENSOR_ORDER, Scenario
 from diffdrive.sensors.kernels import HEADING, POSE, RANGES, RangeParams, SensorParams
 from diffdrive.sensors.walls import WallMap
-from diffdrive.sim.loop import Constants, EstimationParams, LoopParams
+from diffdrive.sim.loop import NO_PF, Constants, EstimationParams, LoopParams, PFParams
 
 # Floors of assumed noise: a filter told "no noise" would be singular.
 MIN_STD = 1e-6
@@ -239,10 +239,40 @@ def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
     lp = LoopParams(dt=float(s.dt), steps=int(s.steps), plant=plant, control=control,
                     est=est, sensors=sens, rng=rng, walls=arena is not None,
                     envelope=bool(envelope), faults=any_faults(s), decimate=int(decimate),
-                    stream=int(stream), replay=False)
+                    stream=int(stream), replay=False, pf=pf_params(s))
     cs = Constants(W=W, beams=np.asarray(rs.mount_angles, float), starts=starts.copy(),
                    ends=ends.copy(), lengths=lengths, normals=normals.copy())
     return lp, cs
+
+
+# estimation.params of pose_filter = "pf" and their defaults
+PF_OPTIONS: dict[str, float] = {"ess_threshold": 0.5, "regularise": 0.0, "tempering": 1.0,
+                                "proposal": 1.0}
+
+
+def pf_params(s: Scenario) -> PFParams:
+    """The particle filter's settings (``estimation.pose_filter = "pf"``): systematic
+    resampling at ESS < ``ess_threshold`` · M, the regularised jitter (``regularise`` 0/1),
+    progressive correction (``tempering`` 0/1, on by default: a first reading much narrower
+    than the initial spread would otherwise collapse the weights), and the heading reading's
+    proposal (``proposal`` 1, the default, or 0 for the bootstrap) where it applies: kinematic
+    mode, the heading sensor on, no additive pose noise."""
+    from diffdrive.estimation.particle import regularisation_bandwidth
+
+    e = s.estimation
+    if not (e.enabled and e.pose_filter == "pf"):
+        return NO_PF
+    opts = {**PF_OPTIONS, **{k: float(v) for k, v in dict(e.params).items()
+                             if k in PF_OPTIONS}}
+    h = regularisation_bandwidth(int(e.particles), 3)
+    pose_noise = bool(np.any(np.asarray(e.process_pose_std, float) > 0))
+    proposal = bool(opts["proposal"]) and s.robot.mode == "kinematic" and \
+        s.sensors.heading.enabled and not pose_noise
+    return PFParams(on=True, proposal=proposal, tempering=bool(opts["tempering"]),
+                    max_stages=16, scheme=0, pose_noise=pose_noise,
+                    ess_threshold=float(opts["ess_threshold"]),
+                    reg_h=h if opts["regularise"] else 0.0, stage_h=h, collapse_ess=1.5,
+                    temper_below=0.05)
 
 
 def plant_faults(s: Scenario, a: int, b: int) -> np.ndarray:

@@ -37,8 +37,10 @@ if TYPE_CHECKING:
 
 Array = NDArray[np.float64]
 
-# Batches at least this large spread their members over numba.get_num_threads() threads.
+# Batches at least this large spread their members over numba.get_num_threads() threads
+# (with the particle filter, whose member-step costs thousands of the others', from 2).
 PARALLEL_MIN_MEMBERS = 64
+PF_PARALLEL_MIN_MEMBERS = 2
 # Estimator health (docs/step.md, Metrics): a run whose time-averaged NEES exceeds this many
 # times its 3 degrees of freedom, or whose filters rejected more than this fraction of the
 # readings offered to them, is flagged ``estimator_inconsistent`` and warned about.
@@ -310,6 +312,10 @@ class Batch:
         noise = self.noise = NoiseStream(seeds, D, T + 1)
         pose0, nominal, V0 = initial_conditions(plan, initial_poses, noise.initial)
         self.st = _state(plan, pose0, nominal, V0, noise.initial)
+        # the particle filter's particles (a placeholder unless pose_filter = "pf")
+        self.pfs = loop.new_pf_state(lp, seeds, s.estimation.particles, self.st.xh,
+                                     self.st.P)
+        self.pw = loop.new_pf_scratch(lp, self.pfs, int(cs.beams.size))
         self.ac = loop.new_accumulators(N)
         self.robot = robot_vector(p)
         pl = self.plug
@@ -339,7 +345,9 @@ class Batch:
         self.nees_t, self.nis_t = np.zeros(T + 1), np.zeros(T + 1)
         self.nees_n = np.zeros(T + 1, dtype=np.int64)
         self.nis_n = np.zeros(T + 1, dtype=np.int64)
-        threads = numba.get_num_threads() if N >= PARALLEL_MIN_MEMBERS else 1
+        # a particle filter's member is heavy enough to spread small batches over threads
+        parallel = N >= (PF_PARALLEL_MIN_MEMBERS if lp.pf.on else PARALLEL_MIN_MEMBERS)
+        threads = min(numba.get_num_threads(), N) if parallel else 1
         self.bounds = np.linspace(0, N, threads + 1).astype(int)
         self.pool = ThreadPoolExecutor(threads) if threads > 1 else None
         # the step-by-step loop's rows (docs/api.md, Components)
@@ -376,7 +384,7 @@ class Batch:
         args = (self.k0, self.k0 + self.size, self.lp, self.MP, self.cs, self.st, self.ac,
                 self.ref,
                 self.eps, self.feps, self.pf, self.traj, self.slot, self.stepf, self.stepok,
-                self.sbuf, *self.laws)
+                self.sbuf, *self.laws, self.pfs)
         if self.pool is None:
             loop.run_chunk(0, self.N, *args)
         else:
@@ -460,8 +468,8 @@ class Batch:
                               self.PO)
             self.PO[:, 1] = np.nan
         else:
-            loop.stage_pose(0, N, lp, MP, self.cs, st, ac, self.Zm, self.code, self.PS,
-                            self.VO, self.PO, self.ws, self.nobook)
+            loop.stage_pose(0, N, step, lp, MP, self.cs, st, ac, self.Zm, self.code, self.PS,
+                            self.VO, self.PO, self.ws, self.nobook, self.pfs, self.pw)
         loop.stage_end(0, N, step, kk, st, ac, self.VO, self.PO, self.stepf, self.stepok)
 
     def _user_filter(self, f: Any, step: int, kinds: range, u: Array, Qu: Array | None,

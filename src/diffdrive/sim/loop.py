@@ -48,6 +48,24 @@ from diffdrive.estimation.loop import (
     ukf_innovation,
     ukf_predict,
 )
+from diffdrive.estimation.particle import (
+    ALL_ZERO,
+    PURPOSE_MOTION,
+    PURPOSE_POSE_NOISE,
+    PURPOSE_RESAMPLE,
+    USED,
+    _moments,
+    _resample_one,
+    _reweight,
+    heading_proposal_one,
+    member_key,
+    pose_motion_one,
+    stream_key,
+    stream_normals,
+    stream_uniform,
+    stream_uniforms,
+    tempering_lambda,
+)
 from diffdrive.models.kernels import (
     PlantParams,
     arc_jacobians,
@@ -117,6 +135,25 @@ class EstimationParams(NamedTuple):
     primary: int  # the sensor whose NIS is reported (−1: none)
 
 
+class PFParams(NamedTuple):
+    """The particle filter's settings (``estimation.pose_filter = "pf"``), shared by a batch."""
+
+    on: bool
+    proposal: bool  # the heading reading's proposal (kinematic, no additive pose noise)
+    tempering: bool  # progressive correction of the readings
+    max_stages: int
+    scheme: int  # resampling: systematic, stratified, residual (particle.SCHEMES)
+    pose_noise: bool  # process_pose_std > 0: an additive pose noise per step
+    ess_threshold: float  # resample when ESS < ess_threshold · M
+    reg_h: float  # the jitter after an ordinary resampling (0: none)
+    stage_h: float  # the jitter after a tempering stage's resampling
+    collapse_ess: float
+    temper_below: float
+
+
+NO_PF = PFParams(False, False, False, 1, 0, False, 0.5, 0.0, 0.0, 1.5, 0.05)
+
+
 class LoopParams(NamedTuple):
     """Everything constant over a run that is a number (copied for free by the loop)."""
 
@@ -134,6 +171,7 @@ class LoopParams(NamedTuple):
     decimate: int
     stream: int  # the member streamed to CSV, −1 for none
     replay: bool  # the estimation stages on a log's readings: the log-likelihood is summed
+    pf: PFParams = NO_PF
 
 
 class Constants(NamedTuple):
@@ -189,7 +227,7 @@ def member_structure(lp: LoopParams) -> tuple:
         fl = set(_float_fields(type(part)))
         return tuple(None if k in fl else v for k, v in zip(part._fields, part, strict=True))
     return (lp.dt, lp.steps, *(blank(p) for p in _parts(lp)), lp.walls, lp.envelope,
-            lp.faults, lp.decimate, lp.stream, lp.replay)
+            lp.faults, lp.decimate, lp.stream, lp.replay, lp.pf)
 
 
 @kernel
@@ -236,7 +274,8 @@ def member_params(lp: LoopParams, MP: Array, i: int) -> LoopParams:
                       row[120])
     return LoopParams(lp.dt, lp.steps, _plant_of(lp.plant, row, 0),
                       _control_of(lp.control, row, 9), _est_of(lp.est, row, 19), sensors, rng,
-                      lp.walls, lp.envelope, lp.faults, lp.decimate, lp.stream, lp.replay)
+                      lp.walls, lp.envelope, lp.faults, lp.decimate, lp.stream, lp.replay,
+                      lp.pf)
 
 
 class LoopState(NamedTuple):
@@ -885,16 +924,19 @@ def pose_input(lp: LoopParams, st: LoopState, i: int, uL: float, uR: float, v0: 
 
 
 @stage_kernel
-def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accumulators,
-                 Zm: Array, code: NDArray[np.int64], uL: float, uR: float, v0: float,
-                 w0: float, ws: Scratch, bk: Book, kb: int) -> tuple[int, float]:
+def _pose_filter(i: int, step: int, lp: LoopParams, cs: Constants, st: LoopState,
+                 ac: Accumulators, Zm: Array, code: NDArray[np.int64], uL: float, uR: float,
+                 v0: float, w0: float, ws: Scratch, bk: Book, kb: int, pfs: PFState,
+                 pw: PFScratch) -> tuple[int, float]:
     """Step 10, the pose level: the UKF or EKF's time update, then its updates from the pose,
-    heading and range sensors. Returns (−1 failed, 0, or 1 repaired; the NIS of the primary
-    sensor, NaN if none)."""
+    heading and range sensors (or the particle filter, :func:`_pf_filter`). Returns (−1
+    failed, 0, or 1 repaired; the NIS of the primary sensor, NaN if none)."""
     est = lp.est
     xh, P = st.xh[i], st.P[i]
     W = cs.W
     u0, u1 = pose_input(lp, st, i, uL, uR, v0, w0)
+    if lp.pf.on:
+        return _pf_filter(i, step, lp, cs, st, ac, pfs, pw, Zm, code, u0, u1, ws, bk, kb)
     rc = _pose_predict(lp, xh, P, st.PV[i], xh[2], u0, u1, W[0], W[1], W[2], W[3], ws)
     if rc < 0:
         return -1, math.nan
@@ -923,6 +965,359 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
                 ac.nis_sum[i] += nis
                 ac.nis_count[i] += 1
     return (1 if repaired else 0), nis_out
+
+
+
+# ---------------------------------------------------------------------------------------------
+# The particle filter as the pose filter (estimation.pose_filter = "pf"): per member M
+# particles and their log-weights beside LoopState; x̂, P their weighted moments after every
+# step (docs/step.md, The particle filter). Its random numbers are counter-based
+# (estimation.particle.stream_key): member i's at step k depend on (key_i, k) only.
+
+
+class PFState(NamedTuple):
+    """The particles of N members: X (N, M, 3), logw (N, M) normalised log-weights, key (N,)
+    each member's stream key, counts (N, 3) resamplings, collapses, all-zero updates."""
+
+    X: Array
+    logw: Array
+    key: NDArray[np.uint64]
+    counts: NDArray[np.int64]
+
+
+class PFScratch(NamedTuple):
+    """One thread's scratch of the particle filter (M particles, nw input noises, B beams)."""
+
+    ll: Array  # (M,) a reading's log-likelihoods
+    lt: Array  # (M,) the same, finite, for the tempering's λ
+    tmp: Array  # (M, 3)
+    idx: NDArray[np.int64]  # (M,)
+    cum: Array  # (M,)
+    eps: Array  # (M, nw) the motion's normals
+    e3: Array  # (M, 3) the pose noise's normals
+    u: Array  # (M,) the resampling's uniforms
+    jit: Array  # (M, 3) the jitter's normals
+    Zp: Array  # (M, max(B, 3)) the particles' predicted readings
+    S: Array  # (1, 7)
+    out: Array  # (1, 3)
+    A: Array  # (4, 4)
+    L: Array  # (4, 4)
+    v: Array  # (3, 4)
+    Lq: Array  # (4, 4) the input noise's Cholesky factor
+    qp: Array  # (3,) the additive pose noise's σ
+    sx: Array  # (3,)
+    sP: Array  # (3, 3)
+    sL: Array  # (6, 3)
+    sS: Array  # (3, 3)
+    o2: Array  # (2,)
+    ev: NDArray[np.int64]  # (1,) resamplings so far in the step
+    ang: NDArray[np.bool_]  # (3,) which pose components are angles
+
+
+@allocating_kernel
+def _pf_scratch(M: int, nw: int, B: int) -> PFScratch:
+    return PFScratch(np.zeros(M), np.zeros(M), np.zeros((M, 3)), np.zeros(M, dtype=np.int64),
+                     np.zeros(M), np.zeros((M, nw)), np.zeros((M, 3)), np.zeros(M),
+                     np.zeros((M, 3)), np.zeros((M, max(B, 3))), np.zeros((1, 7)),
+                     np.zeros((1, 3)), np.zeros((4, 4)), np.zeros((4, 4)), np.zeros((3, 4)),
+                     np.zeros((4, 4)), np.zeros(3), np.zeros(3), np.zeros((3, 3)),
+                     np.zeros((6, 3)), np.zeros((3, 3)), np.zeros(2),
+                     np.zeros(1, dtype=np.int64), np.array([False, False, True]))
+
+
+def new_pf_scratch(lp: LoopParams, pfs: PFState, beams: int) -> PFScratch:
+    """The step-by-step stages' particle-filter scratch."""
+    return _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2, beams)
+
+
+@kernel
+def _pf_draw_initial(X: Array, logw: Array, key: np.uint64, x: Array, P: Array,
+                     L: Array) -> bool:
+    """One member's particles from N(x, P): x + L e, L the Cholesky factor of P, e the
+    normals of the member's stream at step 0; equal weights."""
+    M = X.shape[0]
+    stream_normals(stream_key(key, 0, PURPOSE_MOTION), X)
+    ok = cholesky(P, 3, L)
+    lw = -math.log(M)
+    for j in range(M):
+        e0, e1, e2 = X[j, 0], X[j, 1], X[j, 2]
+        if ok:
+            X[j, 0] = x[0] + (L[0, 0] * e0 + L[0, 1] * e1 + L[0, 2] * e2)
+            X[j, 1] = x[1] + (L[1, 0] * e0 + L[1, 1] * e1 + L[1, 2] * e2)
+            X[j, 2] = wrap(x[2] + (L[2, 0] * e0 + L[2, 1] * e1 + L[2, 2] * e2))
+        else:
+            X[j, 0], X[j, 1], X[j, 2] = x[0], x[1], wrap(x[2])
+        logw[j] = lw
+    return ok
+
+
+@kernel_nogil
+def _pf_initial(pfs: PFState, xh: Array, P: Array) -> None:
+    L = np.zeros((3, 3))
+    for i in range(pfs.X.shape[0]):
+        _pf_draw_initial(pfs.X[i], pfs.logw[i], pfs.key[i], xh[i], P[i], L)
+
+
+def new_pf_state(lp: LoopParams, seeds: list[int], particles: int, xh: Array,
+                 P: Array) -> PFState:
+    """The members' particles, drawn about (x̂, P) (N, 3), (N, 3, 3) when the particle filter
+    runs, else a placeholder of one particle."""
+    n = len(seeds) if lp.pf.on else 1
+    M = int(particles) if lp.pf.on else 1
+    keys = np.array([member_key(s) for s in seeds] if lp.pf.on else [0], dtype=np.uint64)
+    pfs = PFState(np.zeros((n, M, 3)), np.full((n, M), -math.log(M)), keys,
+                  np.zeros((n, 3), dtype=np.int64))
+    if lp.pf.on:
+        _pf_initial(pfs, np.ascontiguousarray(xh, dtype=np.float64),
+                    np.ascontiguousarray(P, dtype=np.float64))
+    return pfs
+
+
+@kernel
+def _pf_loglik(kind: int, lp: LoopParams, sp: SensorParams, X: Array, Zm: Array,
+               cs: Constants, pw: PFScratch) -> None:
+    """pw.ll (M,) ← Σ_b log N(z_b; h_b(x_j), σ_b²) of the particles for the sensor's reading
+    Zm[kind] (saturated beams left out, angles wrapped, NaN as −inf); pw.Zp[j, b] the
+    predicted readings h_b(x_j)."""
+    rp = lp.rng
+    M = X.shape[0]
+    Zp, ll = pw.Zp, pw.ll
+    m = sp.dim
+    for j in range(M):
+        if kind == RANGES:
+            ranges(X[j, 0], X[j, 1], X[j, 2], cs.beams, cs.starts, cs.ends, cs.lengths, rp,
+                   Zp, j)
+        elif kind == HEADING:
+            Zp[j, 0] = X[j, 2]
+        else:
+            Zp[j, 0], Zp[j, 1], Zp[j, 2] = X[j, 0], X[j, 1], X[j, 2]
+        acc = 0.0
+        for b in range(m):
+            zb = Zm[kind, b]
+            if kind == RANGES and not zb < rp.max_range:
+                continue
+            y = zb - Zp[j, b]
+            if kind == HEADING or (kind == POSE and b == 2):
+                y = wrap(y)
+            if kind == RANGES:
+                sg = max(range_sigma(Zp[j, b], rp.R_abs, rp.R_rel), 1e-6)
+            else:
+                sg = _sigma_of(sp, b)
+            acc += -0.5 * (y / sg) ** 2 - math.log(sg) - 0.5 * LOG_2PI
+        ll[j] = acc if acc == acc else -math.inf
+
+
+@kernel
+def _pf_predictive(kind: int, lp: LoopParams, sp: SensorParams, logw: Array, Zm: Array,
+                   pw: PFScratch, ws: Scratch) -> tuple[float, int]:
+    """The reading's predictive moments from the particles (before the update): ẑ the
+    weighted mean of pw.Zp (circular for angles), S = Σ w (Z − ẑ)(Z − ẑ)ᵀ + R(ẑ) into ws.S, the
+    innovation y = z − ẑ into ws.y, the used components in ws.idx. Returns (NIS = yᵀS⁻¹y, mu)."""
+    rp = lp.rng
+    M = logw.shape[0]
+    Zp, idx, zhat, y, S = pw.Zp, ws.idx, ws.zhat, ws.y, ws.S
+    mu = 0
+    for a in range(sp.dim):
+        if kind == RANGES and not Zm[kind, a] < rp.max_range:
+            continue
+        idx[mu] = a
+        mu += 1
+    if mu == 0:
+        return math.nan, 0
+    for c in range(mu):
+        a = int(idx[c])
+        angular = kind == HEADING or (kind == POSE and a == 2)
+        s0 = 0.0
+        s1 = 0.0
+        for j in range(M):
+            w = math.exp(logw[j])
+            if angular:
+                s0 += w * math.sin(Zp[j, a])
+                s1 += w * math.cos(Zp[j, a])
+            else:
+                s0 += w * Zp[j, a]
+        zhat[c] = math.atan2(s0, s1) if angular else s0
+        d = Zm[kind, a] - zhat[c]
+        y[c] = wrap(d) if angular else d
+        ws.angm[c] = angular
+        for e in range(mu):
+            S[c, e] = 0.0
+    for j in range(M):
+        w = math.exp(logw[j])
+        if w == 0.0:
+            continue
+        for c in range(mu):
+            d = Zp[j, int(idx[c])] - zhat[c]
+            ws.wv[c] = wrap(d) if ws.angm[c] else d
+        for c in range(mu):
+            for e in range(c + 1):
+                S[c, e] += w * ws.wv[c] * ws.wv[e]
+    for c in range(mu):
+        if kind == RANGES:
+            S[c, c] += max(range_sigma(zhat[c], rp.R_abs, rp.R_rel), 1e-6) ** 2
+        else:
+            S[c, c] += _sigma_of(sp, int(idx[c])) ** 2
+        for e in range(c):
+            S[e, c] = S[c, e]
+    L = ws.L
+    if not cholesky(S, mu, L):
+        return math.nan, mu
+    nis = 0.0
+    for c in range(mu):  # |L⁻¹ y|²
+        t = y[c]
+        for e in range(c):
+            t -= L[c, e] * ws.z[e]
+        t /= L[c, c]
+        ws.z[c] = t
+        nis += t * t
+    return nis, mu
+
+
+@kernel
+def _pf_stage(i: int, step: int, lp: LoopParams, ac: Accumulators, X: Array, logw: Array,
+              key: np.uint64, counts: NDArray[np.int64], force: bool,
+              pw: PFScratch) -> bool:
+    """One reweighting by pw.ll, then the resampling when the ESS is low (jitter reg_h), or
+    when ``force``d between tempering stages (jitter stage_h). Returns whether every
+    likelihood was zero (weights kept)."""
+    pp = lp.pf
+    M = X.shape[0]
+    if _reweight(logw, pw.ll, pw.o2) != USED:
+        counts[i, 2] += 1
+        return True
+    if lp.replay:
+        ac.loglik[i] += pw.o2[0]
+    ess = pw.o2[1]
+    if ess < pp.collapse_ess:
+        counts[i, 1] += 1
+    h = -1.0
+    if force:
+        h = pp.stage_h
+    elif ess < pp.ess_threshold * M:
+        h = pp.reg_h
+    if h < 0.0:
+        return False
+    purpose = PURPOSE_RESAMPLE + 2 * pw.ev[0]
+    pw.ev[0] += 1
+    sk = stream_key(key, step, purpose)
+    if pp.scheme == 0:
+        pw.u[0] = stream_uniform(sk, 0)
+    else:
+        stream_uniforms(sk, pw.u)
+    if h > 0.0:
+        stream_normals(stream_key(key, step, purpose + 1), pw.jit)
+    _resample_one(X, logw, pw.u, pp.scheme, h, pw.jit, pw.ang, pw.tmp, pw.idx, pw.cum, pw.sx,
+                  pw.sP, pw.sL)
+    counts[i, 0] += 1
+    return False
+
+
+@kernel
+def _pf_correct(i: int, step: int, kind: int, stages: int, lp: LoopParams, cs: Constants,
+                ac: Accumulators, X: Array, logw: Array, key: np.uint64,
+                counts: NDArray[np.int64], Zm: Array, pw: PFScratch, ws: Scratch,
+                bk: Book, kb: int, given: bool) -> tuple[int, float]:
+    """A reading's update of the particles: the likelihood in up to ``stages`` tempered
+    stages (progressive correction, particle.ParticleFilter.update_with), each from the
+    particles as the previous stage left them; with ``given``, pw.ll already holds the one
+    stage's log-likelihoods (the heading proposal's weights). Returns (USED or ALL_ZERO, the
+    predictive NIS when the sensor is the primary one or the run a replay, else NaN)."""
+    pp = lp.pf
+    sp = lp.sensors[kind]
+    M = X.shape[0]
+    left = 1.0
+    zero_any = False
+    nis = math.nan
+    for stage in range(stages):
+        if not left > 0.0:
+            break
+        if given:
+            for j in range(M):
+                if pw.ll[j] != pw.ll[j]:
+                    pw.ll[j] = -math.inf
+        else:
+            _pf_loglik(kind, lp, sp, X, Zm, cs, pw)
+            if stage == 0 and (kind == lp.est.primary or lp.replay):
+                nis, mu = _pf_predictive(kind, lp, sp, logw, Zm, pw, ws)
+                if lp.replay and kb >= 0 and mu > 0:
+                    bk.nis[i, kb, kind] = nis
+                    for c in range(mu):
+                        b = int(ws.idx[c])
+                        bk.y[i, kb, kind, b] = ws.y[c]
+                        bk.sd[i, kb, kind, b] = math.sqrt(ws.S[c, c])
+        lam = left
+        if stage < stages - 1:
+            for j in range(M):
+                a = pw.ll[j]
+                pw.lt[j] = a if (a == a and abs(a) < math.inf) else -1e300
+            lam = min(left, tempering_lambda(logw, pw.lt, pp.ess_threshold * M,
+                                             pp.temper_below * M, 14))
+        for j in range(M):
+            pw.ll[j] = (pw.ll[j] if lam > 0.0 else 0.0) * lam
+        zero = _pf_stage(i, step, lp, ac, X, logw, key, counts, lam < left, pw)
+        zero_any = zero_any or zero
+        left = 0.0 if zero else left - lam
+        if left < 1e-12:
+            left = 0.0
+    return (ALL_ZERO if zero_any else USED), nis
+
+
+@kernel
+def _pf_filter(i: int, step: int, lp: LoopParams, cs: Constants, st: LoopState,
+               ac: Accumulators, pfs: PFState, pw: PFScratch, Zm: Array,
+               code: NDArray[np.int64], u0: float, u1: float, ws: Scratch, bk: Book,
+               kb: int) -> tuple[int, float]:
+    """Step 10's pose level as a particle filter: the particles moved by the loop's process
+    model with the input (u0, u1) (with the heading reading due, kinematic mode and no
+    additive pose noise, drawn from the reading's proposal and weighted by it), then the
+    updates from the pose, heading and range readings; x̂, P ← their weighted moments.
+    Returns (−1 failed or 0; the primary sensor's NIS, NaN if none)."""
+    pl = lp.plant
+    est = lp.est
+    pp = lp.pf
+    X, logw, key = pfs.X[i], pfs.logw[i], pfs.key[i]
+    counts = pfs.counts
+    dt = lp.dt
+    pw.ev[0] = 0
+    Lq = pw.Lq
+    nw = pw.eps.shape[1]
+    for a in range(4):
+        for b in range(4):
+            Lq[a, b] = 0.0
+    if pl.kinematic:
+        Lq[0, 0], Lq[1, 1] = math.sqrt(est.qw0), math.sqrt(est.qw1)
+        Lq[2, 2], Lq[3, 3] = math.sqrt(est.qw2), math.sqrt(est.qw3)
+    elif not cholesky(st.PV[i], 2, Lq):
+        return -1, math.nan
+    pw.qp[0], pw.qp[1], pw.qp[2] = math.sqrt(est.qp0), math.sqrt(est.qp1), math.sqrt(est.qp2)
+    stream_normals(stream_key(key, step, PURPOSE_MOTION), pw.eps)
+    hs = lp.sensors[HEADING]
+    proposal = pp.proposal and pl.kinematic and code[HEADING] == READING
+    nis_out = math.nan
+    if proposal:
+        heading_proposal_one(X, pw.eps, Lq, u0, u1, pl.l, pl.r, dt, Zm[HEADING, 0], hs.R0,
+                             pw.S, pw.out, pw.ll, pw.A, pw.L, pw.v)
+    else:
+        if pp.pose_noise:
+            stream_normals(stream_key(key, step, PURPOSE_POSE_NOISE), pw.e3)
+        pose_motion_one(X, pw.eps, Lq, u0, u1, est.model, pl.l, pl.r, dt, pw.qp, pw.e3,
+                        pp.pose_noise, pw.S, pw.out)
+    for kind in range(POSE, RANGES + 1):
+        if code[kind] != READING:
+            continue
+        ac.updates[i] += 1
+        given = proposal and kind == HEADING
+        stages = 1 if (given or not pp.tempering) else pp.max_stages
+        rc, nis = _pf_correct(i, step, kind, stages, lp, cs, ac, X, logw, key, counts, Zm,
+                              pw, ws, bk, kb, given)
+        if rc == ALL_ZERO:
+            ac.rejected[i] += 1
+        if kind == est.primary and nis == nis:
+            nis_out = nis
+            ac.nis_sum[i] += nis
+            ac.nis_count[i] += 1
+    _moments(X, logw, pw.ang, st.xh[i], st.P[i], pw.sS)
+    return 0, nis_out
 
 
 @stage_kernel
@@ -957,7 +1352,7 @@ def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: Loo
                 traj: Array, slot: NDArray[np.int64], stepf: Array,
                 stepok: NDArray[np.uint8], sbuf: Array, ws: Scratch, kin: object, tq: object,
                 ks: Array, kp: Array, ts: Array, tp: Array, robot: Array, Zm: Array,
-                code: NDArray[np.int64], bk: Book) -> None:
+                code: NDArray[np.int64], bk: Book, pfs: PFState, pw: PFScratch) -> None:
     """Steps k0 … k1 − 1 of member i (docs/step.md): the command, record step k, then plant,
     neuron, checks and filters to k + 1. ``lp`` is member i's own (:func:`member_params`)."""
     j = slot[i]
@@ -984,7 +1379,8 @@ def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: Loo
                                       -1)
         nis = math.nan
         if rc >= 0:
-            rc2, nis = _pose_filter(i, lp, cs, st, ac, Zm, code, uL, uR, v0, w0, ws, bk, -1)
+            rc2, nis = _pose_filter(i, step, lp, cs, st, ac, Zm, code, uL, uR, v0, w0, ws, bk,
+                                    -1, pfs, pw)
             rc = rc2 if rc2 < 0 else max(rc, rc2)
         _estimate_end(i, step, kk, st, ac, rc, nis, stepf, stepok)
 
@@ -1016,7 +1412,7 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array, cs:
               st: LoopState, ac: Accumulators, ref: Array, eps: Array, feps: Array, pf: Array,
               traj: Array, slot: NDArray[np.int64], stepf: Array, stepok: NDArray[np.uint8],
               sbuf: Array, kin: object, tq: object, ks: Array, kp: Array, ts: Array,
-              tp: Array, robot: Array) -> None:
+              tp: Array, robot: Array, pfs: PFState) -> None:
     """Steps k0 … k1 − 1 for members i0 … i1 − 1, one after the other. It releases the GIL,
     so the engine runs disjoint ranges of members on threads. MP (N or 1, MEMBER_WIDTH): the
     members' own numbers (:func:`member_params`).
@@ -1024,15 +1420,17 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array, cs:
     kin, tq: the user's compiled kinematic and torque laws (function pointers of
     :data:`diffdrive.components.KINEMATIC_SIGNATURE` / ``TORQUE_SIGNATURE``; placeholders
     when the built-in laws run); ks, ts: (N, S) their states; kp, tp: their parameters;
-    robot: (m, I, l, r, τ_max).
+    robot: (m, I, l, r, τ_max). pfs: the particles (:func:`new_pf_state`).
     """
     ws = _scratch()
     Zm = np.zeros((6, SCRATCH_DIM))
     code = np.zeros(6, dtype=np.int64)
     bk = _no_book()
+    pw = _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2, cs.beams.shape[0])
     for i in range(i0, i1):
         _run_member(i, k0, k1, member_params(lp, MP, i), cs, st, ac, ref, eps, feps, pf, traj,
-                    slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot, Zm, code, bk)
+                    slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot, Zm, code, bk,
+                    pfs, pw)
 
 
 class Replay(NamedTuple):
@@ -1060,7 +1458,7 @@ def new_replay(members: int, rows: int) -> Replay:
 @kernel
 def _replay_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: LoopState,
                    ac: Accumulators, U: Array, Zr: Array, Cr: NDArray[np.int64], keep: bool,
-                   out: Replay, bk: Book, ws: Scratch) -> None:
+                   out: Replay, bk: Book, ws: Scratch, pfs: PFState, pw: PFScratch) -> None:
     """Rows k0 … k1 − 1 of a log for member i: from row k to k + 1, the input U[k − k0] held
     (wheel rates, or torques), then the readings Zr[k + 1 − k0] (6, 16) whose codes
     Cr[k + 1 − k0] (6,) are READING, through the loop's own filter stages."""
@@ -1075,8 +1473,8 @@ def _replay_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: 
         rc, v0, w0 = _velocity_filter(i, lp, st, ac, Zr[kk + 1], Cr[kk + 1], a0, a1, a0, a1,
                                       ws, bk, kb)
         if rc >= 0:
-            rc2, _ = _pose_filter(i, lp, cs, st, ac, Zr[kk + 1], Cr[kk + 1], a0, a1, v0, w0,
-                                  ws, bk, kb)
+            rc2, _ = _pose_filter(i, k + 1, lp, cs, st, ac, Zr[kk + 1], Cr[kk + 1], a0, a1, v0,
+                                  w0, ws, bk, kb, pfs, pw)
             rc = rc2 if rc2 < 0 else max(rc, rc2)
         if keep:
             u0, u1 = pose_input(lp, st, i, a0, a1, v0, w0)
@@ -1099,15 +1497,17 @@ def _replay_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: 
 @kernel_nogil
 def replay_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array,
                  cs: Constants, st: LoopState, ac: Accumulators, U: Array, Zr: Array,
-                 Cr: NDArray[np.int64], keep: bool, out: Replay, bk: Book) -> None:
+                 Cr: NDArray[np.int64], keep: bool, out: Replay, bk: Book,
+                 pfs: PFState) -> None:
     """The estimation stages of run_chunk over rows k0 … k1 of a log, for members i0 … i1 − 1
     with their own numbers MP (candidate noise settings of a fit, or one member). ``lp`` has
     ``replay`` set, so every used reading adds to ``ac.loglik``. With ``keep``, row r of the
     chunk goes to row r of ``out`` and ``bk`` (members below their first axis)."""
     ws = _scratch()
+    pw = _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2, cs.beams.shape[0])
     for i in range(i0, i1):
         _replay_member(i, k0, k1, member_params(lp, MP, i), cs, st, ac, U, Zr, Cr,
-                       keep and i < out.x.shape[0], out, bk, ws)
+                       keep and i < out.x.shape[0], out, bk, ws, pfs, pw)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1228,15 +1628,16 @@ def stage_velocity(i0: int, i1: int, lp0: LoopParams, MP: Array, st: LoopState, 
 
 
 @kernel_nogil
-def stage_pose(i0: int, i1: int, lp0: LoopParams, MP: Array, cs: Constants, st: LoopState,
-               ac: Accumulators, Zm: Array, code: NDArray[np.int64], PS: Array, VO: Array,
-               PO: Array, ws: Scratch, bk: Book) -> None:
+def stage_pose(i0: int, i1: int, step: int, lp0: LoopParams, MP: Array, cs: Constants,
+               st: LoopState, ac: Accumulators, Zm: Array, code: NDArray[np.int64], PS: Array,
+               VO: Array, PO: Array, ws: Scratch, bk: Book, pfs: PFState,
+               pw: PFScratch) -> None:
     """PO (N, 2): the pose level's code and NIS (see _pose_filter)."""
     for i in range(i0, i1):
         lp = member_params(lp0, MP, i)
         if st.alive[i] and VO[i, 0] >= 0:
-            rc, PO[i, 1] = _pose_filter(i, lp, cs, st, ac, Zm[i], code[i], PS[i, 7], PS[i, 8],
-                                        VO[i, 1], VO[i, 2], ws, bk, -1)
+            rc, PO[i, 1] = _pose_filter(i, step, lp, cs, st, ac, Zm[i], code[i], PS[i, 7],
+                                        PS[i, 8], VO[i, 1], VO[i, 2], ws, bk, -1, pfs, pw)
             PO[i, 0] = rc
 
 

@@ -27,10 +27,6 @@ from diffdrive.sensors.kernels import SENSOR_KINDS, RangeParams, SensorParams
 from diffdrive.sim.build import MIN_STD, build_arena, robot_vector
 
 Array = NDArray[np.float64]
-# estimation.pose_filter = "pf"
-PF_COMPONENT = "diffdrive.estimation.particle:loop_particle_filter"
-
-
 @dataclass
 class Plug:
     """The components of one run.
@@ -123,9 +119,9 @@ def build_plug(s: Scenario, p: RobotParams, seeds: list[int],
 
     e = s.estimation
     if e.enabled:
-        # "pf" is the package's own particle filter, a Python component like a user's
-        pose = PF_COMPONENT if e.pose_filter == "pf" else e.pose_filter
-        out.pose_est = obj("pose_estimator", pose, ("ukf", "ekf"), dict(e.params))
+        # "pf", the particle filter, is a compiled stage of the loop like the UKF and EKF
+        out.pose_est = obj("pose_estimator", e.pose_filter, ("ukf", "ekf", "pf"),
+                           dict(e.params))
         out.vel_est = obj("velocity_estimator", e.velocity_filter, ("kf",), dict(e.params))
     if s.robot.plant == "mujoco" and "plant" not in given:
         from diffdrive.plants.mujoco import from_context

@@ -105,6 +105,7 @@ def replay(plan: Plan, inputs: Array, readings: dict[str, Array], *, keep: bool 
         alive=np.ones(N, dtype=np.bool_), status=np.zeros(N, dtype=np.int64),
         reason=np.zeros(N, dtype=np.int64), end=np.full(N, -1, dtype=np.int64))
     ac = loop.new_accumulators(N)
+    pfs = loop.new_pf_state(lp, plan.seeds, plan.scenario.estimation.particles, st.xh, st.P)
     Rk = max(R, 1)
     rows = T + 1 if keep else 1
     x = np.full((Rk, rows, 3), np.nan)
@@ -121,7 +122,8 @@ def replay(plan: Plan, inputs: Array, readings: dict[str, Array], *, keep: bool 
     if keep:
         x[:, 0], P[:, 0], V[:, 0], PV[:, 0] = st.xh, st.P, st.Vh, st.PV
     U = np.ascontiguousarray(inputs, dtype=np.float64)
-    threads = numba.get_num_threads() if N >= PARALLEL_MIN_MEMBERS else 1
+    parallel = N >= (2 if lp.pf.on else PARALLEL_MIN_MEMBERS)
+    threads = min(numba.get_num_threads(), N) if parallel else 1
     bounds = np.linspace(0, N, threads + 1).astype(int)
     pool = ThreadPoolExecutor(threads) if threads > 1 else None
     try:
@@ -130,7 +132,7 @@ def replay(plan: Plan, inputs: Array, readings: dict[str, Array], *, keep: bool 
             Zr, Cr = readings_block(plan, readings, k0, k1 + 1)
             out = loop.new_replay(R, k1 - k0 + 1)
             bk = loop.new_book(R, k1 - k0 + 1, loop.SCRATCH_DIM)
-            args = (k0, k1, lp, MP, cs, st, ac, U[k0:k1], Zr, Cr, keep, out, bk)
+            args = (k0, k1, lp, MP, cs, st, ac, U[k0:k1], Zr, Cr, keep, out, bk, pfs)
             if pool is None:
                 loop.replay_chunk(0, N, *args)
             else:
