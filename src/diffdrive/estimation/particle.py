@@ -705,14 +705,20 @@ class ParticleFilter:
             u = np.zeros((self.N, self.M))
             eps = np.zeros((self.N, self.M, self.n)) if h > 0 else np.zeros((self.N, 1, 1))
             for i in np.flatnonzero(which):
-                u[i] = self.rngs[i].random(self.M)
-                if h > 0:
-                    eps[i] = self.rngs[i].standard_normal((self.M, self.n))
+                u[i], e = self.resample_draws(int(i), h > 0)
+                if e is not None:
+                    eps[i] = e
             pf_resample(self.particles, self.logw, which, u, self.scheme, h, eps,
                         self.angular, self._tmp, self._idx, self._cum, self._sx, self._sP,
                         self._sL)
             self.resamples += which
             self.ess[which] = self.M
+
+    def resample_draws(self, i: int, jitter: bool) -> tuple[Array, Array | None]:
+        """Filter i's numbers of one resampling: M uniforms, and with ``jitter`` (M, n)
+        normals for the kernel jitter (from its own generator, in that order)."""
+        u = self.rngs[i].random(self.M)
+        return u, (self.rngs[i].standard_normal((self.M, self.n)) if jitter else None)
 
     def _moments(self) -> None:
         self._stale = True
