@@ -475,27 +475,72 @@ def stream_uniforms(sk: np.uint64, out: Array) -> None:
         out[q] = stream_uniform(sk, q)
 
 
+def _ziggurat_tables() -> tuple[Array, Array]:
+    """Doornik's (2005) ZIGNOR tables of 128 layers: the layers' edges x (129,) and the
+    ratios x[i+1]/x[i] (128,) under which a draw is accepted at once."""
+    C, R, V = 128, 3.442619855899, 9.91256303526217e-3
+    x = np.zeros(C + 1)
+    f = math.exp(-0.5 * R * R)
+    x[0] = V / f
+    x[1] = R
+    for i in range(2, C):
+        x[i] = math.sqrt(-2.0 * math.log(V / x[i - 1] + f))
+        f = math.exp(-0.5 * x[i] * x[i])
+    return x, x[1:] / x[:-1]
+
+
+_ZIG_X, _ZIG_R = _ziggurat_tables()
+_ZIG_TAIL = 3.442619855899
+_M7 = np.uint64(0x7F)
+
+
+@kernel
+def _bits(sk: np.uint64, n: int) -> np.uint64:
+    return _mix64(sk + np.uint64(n + 1) * _GAMMA)
+
+
+@kernel
+def _open01(b: np.uint64) -> float:
+    """A uniform on (0, 1) from the top 53 bits."""
+    return (float(b >> _S11) + 0.5) * _TWO_M53
+
+
 @kernel
 def stream_normals(sk: np.uint64, out: Array) -> None:
-    """out (M, d) ← standard normals of stream ``sk`` in row-major order, by Marsaglia's polar
-    method on its consecutive uniforms (pairs with s ∉ (0, 1) skipped)."""
+    """out (M, d) ← standard normals of stream ``sk`` in row-major order, from its consecutive
+    numbers by the ziggurat method (Marsaglia & Tsang 2000, Doornik's 2005 ZIGNOR form: one
+    64-bit number gives the layer, its low 7 bits, and the abscissa, its top 53; the rare
+    wedge and tail draws take the next numbers)."""
     M, d = out.shape
-    n = M * d
+    X, Rt = _ZIG_X, _ZIG_R
     c = 0
-    q = 0
-    while q < n:
-        a = 2.0 * stream_uniform(sk, c) - 1.0
-        b = 2.0 * stream_uniform(sk, c + 1) - 1.0
-        c += 2
-        s = a * a + b * b
-        if s >= 1.0 or s == 0.0:
-            continue
-        f = math.sqrt(-2.0 * math.log(s) / s)
-        out[q // d, q % d] = a * f
-        q += 1
-        if q < n:
-            out[q // d, q % d] = b * f
-            q += 1
+    for q in range(M * d):
+        while True:
+            b = _bits(sk, c)
+            c += 1
+            u = 2.0 * float(b >> _S11) * _TWO_M53 - 1.0
+            i = int(b & _M7)
+            if abs(u) < Rt[i]:
+                z = u * X[i]
+                break
+            if i == 0:  # the tail beyond R (Marsaglia 1964)
+                while True:
+                    xt = math.log(_open01(_bits(sk, c))) / _ZIG_TAIL
+                    yt = math.log(_open01(_bits(sk, c + 1)))
+                    c += 2
+                    if -2.0 * yt >= xt * xt:
+                        break
+                z = xt - _ZIG_TAIL if u < 0.0 else _ZIG_TAIL - xt
+                break
+            x = u * X[i]
+            f0 = math.exp(-0.5 * (X[i] * X[i] - x * x))
+            f1 = math.exp(-0.5 * (X[i + 1] * X[i + 1] - x * x))
+            w = _open01(_bits(sk, c))
+            c += 1
+            if f1 + w * (f0 - f1) < 1.0:
+                z = x
+                break
+        out[q // d, q % d] = z
 
 
 @entry

@@ -79,8 +79,13 @@ def ray_cast(ox: float, oy: float, angle: float, starts: Array, ends: Array, len
     between them (watertight). A beam collinear with a segment ignores it. An origin on a wall
     sees it at range 0 only if the beam points out through it.
     """
-    ux = math.cos(angle)
-    uy = math.sin(angle)
+    return ray_cast_dir(ox, oy, math.cos(angle), math.sin(angle), starts, ends, lengths, tol)
+
+
+@kernel
+def ray_cast_dir(ox: float, oy: float, ux: float, uy: float, starts: Array, ends: Array,
+                 lengths: Array, tol: float) -> tuple[float, int, float]:
+    """:func:`ray_cast` along the unit direction (ux, uy)."""
     best = math.inf
     best_k = -1
     best_nu = math.nan
@@ -167,10 +172,25 @@ def wall_distance(px: float, py: float, starts: Array, ends: Array,
 def contains(px: float, py: float, starts: Array, ends: Array, lengths: Array,
              include_boundary: bool, atol: float) -> bool:
     """Whether (px, py) lies inside the polygon: the even-odd rule with the half-open
-    convention (a_y > y) != (b_y > y); points within atol of a wall are include_boundary."""
-    d, _, _ = wall_distance(px, py, starts, ends, lengths)
-    if d <= atol:
-        return include_boundary
+    convention (a_y > y) != (b_y > y); points within atol of a wall are include_boundary.
+
+    The distance to the walls is computed only when some wall's line passes within 4 atol
+    (plus the cross product's rounding): a point farther from every line is farther than atol
+    from every segment, so the answer is the same, without a hypot per wall."""
+    near = False
+    for k in range(starts.shape[0]):
+        ex = ends[k, 0] - starts[k, 0]
+        ey = ends[k, 1] - starts[k, 1]
+        dx = px - starts[k, 0]
+        dy = py - starts[k, 1]
+        mag = abs(dx * ey) + abs(dy * ex)
+        if abs(dx * ey - dy * ex) <= 4.0 * atol * lengths[k] + 1e-14 * mag:
+            near = True
+            break
+    if near:
+        d, _, _ = wall_distance(px, py, starts, ends, lengths)
+        if d <= atol:
+            return include_boundary
     inside = False
     for k in range(starts.shape[0]):
         ax = starts[k, 0]
@@ -210,6 +230,21 @@ def ranges(x: float, y: float, th: float, beams: Array, starts: Array, ends: Arr
     px, py = inside_point(x, y, starts, ends, lengths, rp.cx, rp.cy)
     for b in range(beams.shape[0]):
         d, _, _ = ray_cast(px, py, th + beams[b], starts, ends, lengths, rp.tol)
+        out[o, b] = d
+
+
+@kernel
+def ranges_rotated(x: float, y: float, th: float, cb: Array, sb: Array, starts: Array,
+                   ends: Array, lengths: Array, rp: RangeParams, out: Array, o: int) -> None:
+    """:func:`ranges` with the beams' directions by angle addition from cos θ, sin θ and the
+    mount angles' cos cb (B,) and sin sb (B,): one sincos per pose instead of one per beam
+    (the directions agree with cos(θ + β), sin(θ + β) to rounding), for many poses."""
+    px, py = inside_point(x, y, starts, ends, lengths, rp.cx, rp.cy)
+    c = math.cos(th)
+    s = math.sin(th)
+    for b in range(cb.shape[0]):
+        d, _, _ = ray_cast_dir(px, py, c * cb[b] - s * sb[b], s * cb[b] + c * sb[b], starts,
+                               ends, lengths, rp.tol)
         out[o, b] = d
 
 

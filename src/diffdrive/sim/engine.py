@@ -315,7 +315,7 @@ class Batch:
         # the particle filter's particles (a placeholder unless pose_filter = "pf")
         self.pfs = loop.new_pf_state(lp, seeds, s.estimation.particles, self.st.xh,
                                      self.st.P)
-        self.pw = loop.new_pf_scratch(lp, self.pfs, int(cs.beams.size))
+        self.pw = loop.new_pf_scratch(lp, self.pfs, cs.beams)
         self.ac = loop.new_accumulators(N)
         self.robot = robot_vector(p)
         pl = self.plug

@@ -54,7 +54,6 @@ from diffdrive.estimation.particle import (
     PURPOSE_POSE_NOISE,
     PURPOSE_RESAMPLE,
     USED,
-    _moments,
     _resample_one,
     _reweight,
     heading_proposal_one,
@@ -89,6 +88,7 @@ from diffdrive.sensors.kernels import (
     range_sigma,
     ranges,
     ranges_jacobian,
+    ranges_rotated,
 )
 
 Array = NDArray[np.float64]
@@ -1010,24 +1010,29 @@ class PFScratch(NamedTuple):
     sL: Array  # (6, 3)
     sS: Array  # (3, 3)
     o2: Array  # (2,)
+    w: Array  # (M,) the weights exp(logw)
+    cb: Array  # (B,) cos and sin of the beams' mount angles
+    sb: Array
     ev: NDArray[np.int64]  # (1,) resamplings so far in the step
     ang: NDArray[np.bool_]  # (3,) which pose components are angles
 
 
 @allocating_kernel
-def _pf_scratch(M: int, nw: int, B: int) -> PFScratch:
+def _pf_scratch(M: int, nw: int, beams: Array) -> PFScratch:
+    B = beams.shape[0]
     return PFScratch(np.zeros(M), np.zeros(M), np.zeros((M, 3)), np.zeros(M, dtype=np.int64),
                      np.zeros(M), np.zeros((M, nw)), np.zeros((M, 3)), np.zeros(M),
                      np.zeros((M, 3)), np.zeros((M, max(B, 3))), np.zeros((1, 7)),
                      np.zeros((1, 3)), np.zeros((4, 4)), np.zeros((4, 4)), np.zeros((3, 4)),
                      np.zeros((4, 4)), np.zeros(3), np.zeros(3), np.zeros((3, 3)),
-                     np.zeros((6, 3)), np.zeros((3, 3)), np.zeros(2),
-                     np.zeros(1, dtype=np.int64), np.array([False, False, True]))
+                     np.zeros((6, 3)), np.zeros((3, 3)), np.zeros(2), np.zeros(M),
+                     np.cos(beams), np.sin(beams), np.zeros(1, dtype=np.int64), np.array([False, False, True]))
 
 
-def new_pf_scratch(lp: LoopParams, pfs: PFState, beams: int) -> PFScratch:
+def new_pf_scratch(lp: LoopParams, pfs: PFState, beams: Array) -> PFScratch:
     """The step-by-step stages' particle-filter scratch."""
-    return _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2, beams)
+    return _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2,
+                       np.ascontiguousarray(beams, dtype=np.float64))
 
 
 @kernel
@@ -1085,8 +1090,8 @@ def _pf_loglik(kind: int, lp: LoopParams, sp: SensorParams, X: Array, Zm: Array,
     m = sp.dim
     for j in range(M):
         if kind == RANGES:
-            ranges(X[j, 0], X[j, 1], X[j, 2], cs.beams, cs.starts, cs.ends, cs.lengths, rp,
-                   Zp, j)
+            ranges_rotated(X[j, 0], X[j, 1], X[j, 2], pw.cb, pw.sb, cs.starts, cs.ends,
+                           cs.lengths, rp, Zp, j)
         elif kind == HEADING:
             Zp[j, 0] = X[j, 2]
         else:
@@ -1099,11 +1104,13 @@ def _pf_loglik(kind: int, lp: LoopParams, sp: SensorParams, X: Array, Zm: Array,
             y = zb - Zp[j, b]
             if kind == HEADING or (kind == POSE and b == 2):
                 y = wrap(y)
-            if kind == RANGES:
-                sg = max(range_sigma(Zp[j, b], rp.R_abs, rp.R_rel), 1e-6)
+            if kind == RANGES:  # σ² = max(hypot(σ_abs, σ_rel ρ), 1e-6)², without the root
+                rr = rp.R_rel * Zp[j, b]
+                v = max(rp.R_abs * rp.R_abs + rr * rr, 1e-12)
+                acc += -0.5 * (y * y / v) - 0.5 * math.log(v) - 0.5 * LOG_2PI
             else:
                 sg = _sigma_of(sp, b)
-            acc += -0.5 * (y / sg) ** 2 - math.log(sg) - 0.5 * LOG_2PI
+                acc += -0.5 * (y / sg) ** 2 - math.log(sg) - 0.5 * LOG_2PI
         ll[j] = acc if acc == acc else -math.inf
 
 
@@ -1124,13 +1131,16 @@ def _pf_predictive(kind: int, lp: LoopParams, sp: SensorParams, logw: Array, Zm:
         mu += 1
     if mu == 0:
         return math.nan, 0
+    W = pw.w
+    for j in range(M):
+        W[j] = math.exp(logw[j])
     for c in range(mu):
         a = int(idx[c])
         angular = kind == HEADING or (kind == POSE and a == 2)
         s0 = 0.0
         s1 = 0.0
         for j in range(M):
-            w = math.exp(logw[j])
+            w = W[j]
             if angular:
                 s0 += w * math.sin(Zp[j, a])
                 s1 += w * math.cos(Zp[j, a])
@@ -1143,7 +1153,7 @@ def _pf_predictive(kind: int, lp: LoopParams, sp: SensorParams, logw: Array, Zm:
         for e in range(mu):
             S[c, e] = 0.0
     for j in range(M):
-        w = math.exp(logw[j])
+        w = W[j]
         if w == 0.0:
             continue
         for c in range(mu):
@@ -1316,8 +1326,50 @@ def _pf_filter(i: int, step: int, lp: LoopParams, cs: Constants, st: LoopState,
             nis_out = nis
             ac.nis_sum[i] += nis
             ac.nis_count[i] += 1
-    _moments(X, logw, pw.ang, st.xh[i], st.P[i], pw.sS)
+    _pf_moments(X, logw, pw.w, st.xh[i], st.P[i])
     return 0, nis_out
+
+
+@kernel
+def _pf_moments(X: Array, logw: Array, W: Array, x: Array, P: Array) -> None:
+    """:func:`~diffdrive.estimation.particle._moments` of the pose particles (θ circular),
+    each weight exponentiated once (into W): the same operations in the same order."""
+    M = X.shape[0]
+    s0x = 0.0
+    s0y = 0.0
+    s0t = 0.0
+    s1t = 0.0
+    for j in range(M):
+        w = math.exp(logw[j])
+        W[j] = w
+        s0x += w * X[j, 0]
+        s0y += w * X[j, 1]
+        s0t += w * math.sin(X[j, 2])
+        s1t += w * math.cos(X[j, 2])
+    x[0] = s0x
+    x[1] = s0y
+    x[2] = math.atan2(s0t, s1t)
+    p00 = p10 = p11 = p20 = p21 = p22 = 0.0
+    for j in range(M):
+        w = W[j]
+        if w == 0.0:
+            continue
+        d0 = X[j, 0] - x[0]
+        d1 = X[j, 1] - x[1]
+        d2 = wrap(X[j, 2] - x[2])
+        w0 = w * d0
+        p00 += w0 * d0
+        w1 = w * d1
+        p10 += w1 * d0
+        p11 += w1 * d1
+        w2 = w * d2
+        p20 += w2 * d0
+        p21 += w2 * d1
+        p22 += w2 * d2
+    P[0, 0], P[1, 1], P[2, 2] = p00, p11, p22
+    P[1, 0] = P[0, 1] = p10
+    P[2, 0] = P[0, 2] = p20
+    P[2, 1] = P[1, 2] = p21
 
 
 @stage_kernel
@@ -1426,7 +1478,7 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array, cs:
     Zm = np.zeros((6, SCRATCH_DIM))
     code = np.zeros(6, dtype=np.int64)
     bk = _no_book()
-    pw = _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2, cs.beams.shape[0])
+    pw = _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2, cs.beams)
     for i in range(i0, i1):
         _run_member(i, k0, k1, member_params(lp, MP, i), cs, st, ac, ref, eps, feps, pf, traj,
                     slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot, Zm, code, bk,
@@ -1504,7 +1556,7 @@ def replay_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array,
     ``replay`` set, so every used reading adds to ``ac.loglik``. With ``keep``, row r of the
     chunk goes to row r of ``out`` and ``bk`` (members below their first axis)."""
     ws = _scratch()
-    pw = _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2, cs.beams.shape[0])
+    pw = _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2, cs.beams)
     for i in range(i0, i1):
         _replay_member(i, k0, k1, member_params(lp, MP, i), cs, st, ac, U, Zr, Cr,
                        keep and i < out.x.shape[0], out, bk, ws, pfs, pw)
