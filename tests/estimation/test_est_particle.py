@@ -307,7 +307,7 @@ def test_pose_filter_pf_runs_in_the_loop():
     pf = simulate(load_scenario("pset-trial-5", ["estimation.pose_filter=pf",
                                                  "estimation.particles=500"]), seeds=seeds)
     ukf = simulate(load_scenario("pset-trial-5"), seeds=seeds)
-    assert pf.engine == "python" and "particle" in pf.engine_reason
+    assert pf.engine == "compiled" and pf.engine_reason == ""
     assert np.array_equal(pf.status, ukf.status)  # open loop: the same truths
     e_pf, e_ukf = (r.metrics["rmse_estimation_position_m"] for r in (pf, ukf))
     assert np.all(np.isfinite(e_pf)) and e_pf.mean() < 2.0 * e_ukf.mean()

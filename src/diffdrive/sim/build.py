@@ -239,7 +239,7 @@ def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
     lp = LoopParams(dt=float(s.dt), steps=int(s.steps), plant=plant, control=control,
                     est=est, sensors=sens, rng=rng, walls=arena is not None,
                     envelope=bool(envelope), faults=any_faults(s), decimate=int(decimate),
-                    stream=int(stream), replay=False, pf=pf_params(s))
+                    stream=int(stream), replay=False)
     cs = Constants(W=W, beams=np.asarray(rs.mount_angles, float), starts=starts.copy(),
                    ends=ends.copy(), lengths=lengths, normals=normals.copy())
     return lp, cs

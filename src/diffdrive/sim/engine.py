@@ -23,6 +23,7 @@ from diffdrive.sensors.kernels import RANGES, SENSOR_KINDS
 from diffdrive.sim import loop
 from diffdrive.sim.build import (
     build_reference,
+    pf_params,
     plant_faults,
     robot_params,
     robot_vector,
@@ -313,8 +314,8 @@ class Batch:
         pose0, nominal, V0 = initial_conditions(plan, initial_poses, noise.initial)
         self.st = _state(plan, pose0, nominal, V0, noise.initial)
         # the particle filter's particles (a placeholder unless pose_filter = "pf")
-        self.pfs = loop.new_pf_state(lp, seeds, s.estimation.particles, self.st.xh,
-                                     self.st.P)
+        self.pfs = loop.new_pf_state(pf_params(s), seeds, s.estimation.particles,
+                                     self.st.xh, self.st.P)
         self.pw = loop.new_pf_scratch(lp, self.pfs, cs.beams)
         self.ac = loop.new_accumulators(N)
         self.robot = robot_vector(p)
@@ -346,7 +347,7 @@ class Batch:
         self.nees_n = np.zeros(T + 1, dtype=np.int64)
         self.nis_n = np.zeros(T + 1, dtype=np.int64)
         # a particle filter's member is heavy enough to spread small batches over threads
-        parallel = N >= (PF_PARALLEL_MIN_MEMBERS if lp.pf.on else PARALLEL_MIN_MEMBERS)
+        parallel = N >= (PF_PARALLEL_MIN_MEMBERS if self.pfs.pp.on else PARALLEL_MIN_MEMBERS)
         threads = min(numba.get_num_threads(), N) if parallel else 1
         self.bounds = np.linspace(0, N, threads + 1).astype(int)
         self.pool = ThreadPoolExecutor(threads) if threads > 1 else None

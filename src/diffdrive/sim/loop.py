@@ -171,7 +171,6 @@ class LoopParams(NamedTuple):
     decimate: int
     stream: int  # the member streamed to CSV, −1 for none
     replay: bool  # the estimation stages on a log's readings: the log-likelihood is summed
-    pf: PFParams = NO_PF
 
 
 class Constants(NamedTuple):
@@ -227,7 +226,7 @@ def member_structure(lp: LoopParams) -> tuple:
         fl = set(_float_fields(type(part)))
         return tuple(None if k in fl else v for k, v in zip(part._fields, part, strict=True))
     return (lp.dt, lp.steps, *(blank(p) for p in _parts(lp)), lp.walls, lp.envelope,
-            lp.faults, lp.decimate, lp.stream, lp.replay, lp.pf)
+            lp.faults, lp.decimate, lp.stream, lp.replay)
 
 
 @kernel
@@ -274,8 +273,7 @@ def member_params(lp: LoopParams, MP: Array, i: int) -> LoopParams:
                       row[120])
     return LoopParams(lp.dt, lp.steps, _plant_of(lp.plant, row, 0),
                       _control_of(lp.control, row, 9), _est_of(lp.est, row, 19), sensors, rng,
-                      lp.walls, lp.envelope, lp.faults, lp.decimate, lp.stream, lp.replay,
-                      lp.pf)
+                      lp.walls, lp.envelope, lp.faults, lp.decimate, lp.stream, lp.replay)
 
 
 class LoopState(NamedTuple):
@@ -924,19 +922,16 @@ def pose_input(lp: LoopParams, st: LoopState, i: int, uL: float, uR: float, v0: 
 
 
 @stage_kernel
-def _pose_filter(i: int, step: int, lp: LoopParams, cs: Constants, st: LoopState,
-                 ac: Accumulators, Zm: Array, code: NDArray[np.int64], uL: float, uR: float,
-                 v0: float, w0: float, ws: Scratch, bk: Book, kb: int, pfs: PFState,
-                 pw: PFScratch) -> tuple[int, float]:
+def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accumulators,
+                 Zm: Array, code: NDArray[np.int64], uL: float, uR: float, v0: float,
+                 w0: float, ws: Scratch, bk: Book, kb: int) -> tuple[int, float]:
     """Step 10, the pose level: the UKF or EKF's time update, then its updates from the pose,
-    heading and range sensors (or the particle filter, :func:`_pf_filter`). Returns (−1
-    failed, 0, or 1 repaired; the NIS of the primary sensor, NaN if none)."""
+    heading and range sensors. Returns (−1 failed, 0, or 1 repaired; the NIS of the primary
+    sensor, NaN if none). The particle filter's is :func:`_pf_filter`."""
     est = lp.est
     xh, P = st.xh[i], st.P[i]
     W = cs.W
     u0, u1 = pose_input(lp, st, i, uL, uR, v0, w0)
-    if lp.pf.on:
-        return _pf_filter(i, step, lp, cs, st, ac, pfs, pw, Zm, code, u0, u1, ws, bk, kb)
     rc = _pose_predict(lp, xh, P, st.PV[i], xh[2], u0, u1, W[0], W[1], W[2], W[3], ws)
     if rc < 0:
         return -1, math.nan
@@ -977,12 +972,14 @@ def _pose_filter(i: int, step: int, lp: LoopParams, cs: Constants, st: LoopState
 
 class PFState(NamedTuple):
     """The particles of N members: X (N, M, 3), logw (N, M) normalised log-weights, key (N,)
-    each member's stream key, counts (N, 3) resamplings, collapses, all-zero updates."""
+    each member's stream key, counts (N, 3) resamplings, collapses, all-zero updates; pp the
+    filter's settings (beside LoopParams, which the other filters' kernels take by value)."""
 
     X: Array
     logw: Array
     key: NDArray[np.uint64]
     counts: NDArray[np.int64]
+    pp: PFParams
 
 
 class PFScratch(NamedTuple):
@@ -1063,16 +1060,16 @@ def _pf_initial(pfs: PFState, xh: Array, P: Array) -> None:
         _pf_draw_initial(pfs.X[i], pfs.logw[i], pfs.key[i], xh[i], P[i], L)
 
 
-def new_pf_state(lp: LoopParams, seeds: list[int], particles: int, xh: Array,
+def new_pf_state(pp: PFParams, seeds: list[int], particles: int, xh: Array,
                  P: Array) -> PFState:
     """The members' particles, drawn about (x̂, P) (N, 3), (N, 3, 3) when the particle filter
-    runs, else a placeholder of one particle."""
-    n = len(seeds) if lp.pf.on else 1
-    M = int(particles) if lp.pf.on else 1
-    keys = np.array([member_key(s) for s in seeds] if lp.pf.on else [0], dtype=np.uint64)
+    runs (``pp.on``), else a placeholder of one particle."""
+    n = len(seeds) if pp.on else 1
+    M = int(particles) if pp.on else 1
+    keys = np.array([member_key(s) for s in seeds] if pp.on else [0], dtype=np.uint64)
     pfs = PFState(np.zeros((n, M, 3)), np.full((n, M), -math.log(M)), keys,
-                  np.zeros((n, 3), dtype=np.int64))
-    if lp.pf.on:
+                  np.zeros((n, 3), dtype=np.int64), pp)
+    if pp.on:
         _pf_initial(pfs, np.ascontiguousarray(xh, dtype=np.float64),
                     np.ascontiguousarray(P, dtype=np.float64))
     return pfs
@@ -1185,12 +1182,11 @@ def _pf_predictive(kind: int, lp: LoopParams, sp: SensorParams, logw: Array, Zm:
 
 @kernel
 def _pf_stage(i: int, step: int, lp: LoopParams, ac: Accumulators, X: Array, logw: Array,
-              key: np.uint64, counts: NDArray[np.int64], force: bool,
+              key: np.uint64, counts: NDArray[np.int64], force: bool, pp: PFParams,
               pw: PFScratch) -> bool:
     """One reweighting by pw.ll, then the resampling when the ESS is low (jitter reg_h), or
     when ``force``d between tempering stages (jitter stage_h). Returns whether every
     likelihood was zero (weights kept)."""
-    pp = lp.pf
     M = X.shape[0]
     if _reweight(logw, pw.ll, pw.o2) != USED:
         counts[i, 2] += 1
@@ -1225,14 +1221,13 @@ def _pf_stage(i: int, step: int, lp: LoopParams, ac: Accumulators, X: Array, log
 @kernel
 def _pf_correct(i: int, step: int, kind: int, stages: int, lp: LoopParams, cs: Constants,
                 ac: Accumulators, X: Array, logw: Array, key: np.uint64,
-                counts: NDArray[np.int64], Zm: Array, pw: PFScratch, ws: Scratch,
-                bk: Book, kb: int, given: bool) -> tuple[int, float]:
+                counts: NDArray[np.int64], Zm: Array, pp: PFParams, pw: PFScratch,
+                ws: Scratch, bk: Book, kb: int, given: bool) -> tuple[int, float]:
     """A reading's update of the particles: the likelihood in up to ``stages`` tempered
     stages (progressive correction, particle.ParticleFilter.update_with), each from the
     particles as the previous stage left them; with ``given``, pw.ll already holds the one
     stage's log-likelihoods (the heading proposal's weights). Returns (USED or ALL_ZERO, the
     predictive NIS when the sensor is the primary one or the run a replay, else NaN)."""
-    pp = lp.pf
     sp = lp.sensors[kind]
     M = X.shape[0]
     left = 1.0
@@ -1264,7 +1259,7 @@ def _pf_correct(i: int, step: int, kind: int, stages: int, lp: LoopParams, cs: C
                                              pp.temper_below * M, 14))
         for j in range(M):
             pw.ll[j] = (pw.ll[j] if lam > 0.0 else 0.0) * lam
-        zero = _pf_stage(i, step, lp, ac, X, logw, key, counts, lam < left, pw)
+        zero = _pf_stage(i, step, lp, ac, X, logw, key, counts, lam < left, pp, pw)
         zero_any = zero_any or zero
         left = 0.0 if zero else left - lam
         if left < 1e-12:
@@ -1284,7 +1279,7 @@ def _pf_filter(i: int, step: int, lp: LoopParams, cs: Constants, st: LoopState,
     Returns (−1 failed or 0; the primary sensor's NIS, NaN if none)."""
     pl = lp.plant
     est = lp.est
-    pp = lp.pf
+    pp = pfs.pp
     X, logw, key = pfs.X[i], pfs.logw[i], pfs.key[i]
     counts = pfs.counts
     dt = lp.dt
@@ -1319,7 +1314,7 @@ def _pf_filter(i: int, step: int, lp: LoopParams, cs: Constants, st: LoopState,
         given = proposal and kind == HEADING
         stages = 1 if (given or not pp.tempering) else pp.max_stages
         rc, nis = _pf_correct(i, step, kind, stages, lp, cs, ac, X, logw, key, counts, Zm,
-                              pw, ws, bk, kb, given)
+                              pp, pw, ws, bk, kb, given)
         if rc == ALL_ZERO:
             ac.rejected[i] += 1
         if kind == est.primary and nis == nis:
@@ -1404,7 +1399,7 @@ def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: Loo
                 traj: Array, slot: NDArray[np.int64], stepf: Array,
                 stepok: NDArray[np.uint8], sbuf: Array, ws: Scratch, kin: object, tq: object,
                 ks: Array, kp: Array, ts: Array, tp: Array, robot: Array, Zm: Array,
-                code: NDArray[np.int64], bk: Book, pfs: PFState, pw: PFScratch) -> None:
+                code: NDArray[np.int64], bk: Book) -> None:
     """Steps k0 … k1 − 1 of member i (docs/step.md): the command, record step k, then plant,
     neuron, checks and filters to k + 1. ``lp`` is member i's own (:func:`member_params`)."""
     j = slot[i]
@@ -1431,8 +1426,48 @@ def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: Loo
                                       -1)
         nis = math.nan
         if rc >= 0:
-            rc2, nis = _pose_filter(i, step, lp, cs, st, ac, Zm, code, uL, uR, v0, w0, ws, bk,
-                                    -1, pfs, pw)
+            rc2, nis = _pose_filter(i, lp, cs, st, ac, Zm, code, uL, uR, v0, w0, ws, bk, -1)
+            rc = rc2 if rc2 < 0 else max(rc, rc2)
+        _estimate_end(i, step, kk, st, ac, rc, nis, stepf, stepok)
+
+
+
+@kernel
+def _run_member_pf(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: LoopState,
+                ac: Accumulators, ref: Array, eps: Array, feps: Array, pf: Array,
+                traj: Array, slot: NDArray[np.int64], stepf: Array,
+                stepok: NDArray[np.uint8], sbuf: Array, ws: Scratch, kin: object, tq: object,
+                ks: Array, kp: Array, ts: Array, tp: Array, robot: Array, Zm: Array,
+                code: NDArray[np.int64], bk: Book, pfs: PFState, pw: PFScratch) -> None:
+    """:func:`_run_member` with the particle filter as the pose level (a member loop of its
+    own, so that the other filters' loop is compiled as it was)."""
+    j = slot[i]
+    T = lp.steps
+    for k in range(k0, k1):
+        kk = k - k0
+        if not st.alive[i] and j < 0:
+            return
+        eD, v_r, w_r, tau_R, tau_L = _control(i, k, kk, lp, st, ref, kin, tq, ks, kp, ts, tp,
+                                              robot)
+        _record(i, k, kk, lp, st, ac, ref, v_r, w_r, tau_R, tau_L, traj, slot, stepf, stepok,
+                sbuf, ws)
+        if k == T or not st.alive[i]:
+            continue
+        xn, yn, thn, vn, wn, vgn, wgn, uL, uR = _model_plant(i, kk, lp, st, eps, pf, v_r, w_r,
+                                                             tau_R, tau_L)
+        step = k + 1
+        if not _accept(i, step, lp, cs, st, eD, xn, yn, thn, vn, wn, vgn, wgn):
+            continue
+        if not lp.est.on:
+            continue
+        _measure_all(i, step, kk, lp, cs, st, ac, eps, feps, Zm, code, ws, Zm, False)
+        rc, v0, w0 = _velocity_filter(i, lp, st, ac, Zm, code, uL, uR, tau_R, tau_L, ws, bk,
+                                      -1)
+        nis = math.nan
+        if rc >= 0:
+            u0, u1 = pose_input(lp, st, i, uL, uR, v0, w0)
+            rc2, nis = _pf_filter(i, step, lp, cs, st, ac, pfs, pw, Zm, code, u0, u1, ws, bk,
+                                  -1)
             rc = rc2 if rc2 < 0 else max(rc, rc2)
         _estimate_end(i, step, kk, st, ac, rc, nis, stepf, stepok)
 
@@ -1479,10 +1514,15 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array, cs:
     code = np.zeros(6, dtype=np.int64)
     bk = _no_book()
     pw = _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2, cs.beams)
+    if pfs.pp.on:
+        for i in range(i0, i1):
+            _run_member_pf(i, k0, k1, member_params(lp, MP, i), cs, st, ac, ref, eps, feps, pf,
+                           traj, slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot,
+                           Zm, code, bk, pfs, pw)
+        return
     for i in range(i0, i1):
         _run_member(i, k0, k1, member_params(lp, MP, i), cs, st, ac, ref, eps, feps, pf, traj,
-                    slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot, Zm, code, bk,
-                    pfs, pw)
+                    slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot, Zm, code, bk)
 
 
 class Replay(NamedTuple):
@@ -1525,8 +1565,13 @@ def _replay_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: 
         rc, v0, w0 = _velocity_filter(i, lp, st, ac, Zr[kk + 1], Cr[kk + 1], a0, a1, a0, a1,
                                       ws, bk, kb)
         if rc >= 0:
-            rc2, _ = _pose_filter(i, k + 1, lp, cs, st, ac, Zr[kk + 1], Cr[kk + 1], a0, a1, v0,
-                                  w0, ws, bk, kb, pfs, pw)
+            if pfs.pp.on:
+                u0, u1 = pose_input(lp, st, i, a0, a1, v0, w0)
+                rc2, _ = _pf_filter(i, k + 1, lp, cs, st, ac, pfs, pw, Zr[kk + 1], Cr[kk + 1],
+                                    u0, u1, ws, bk, kb)
+            else:
+                rc2, _ = _pose_filter(i, lp, cs, st, ac, Zr[kk + 1], Cr[kk + 1], a0, a1, v0,
+                                      w0, ws, bk, kb)
             rc = rc2 if rc2 < 0 else max(rc, rc2)
         if keep:
             u0, u1 = pose_input(lp, st, i, a0, a1, v0, w0)
@@ -1688,8 +1733,13 @@ def stage_pose(i0: int, i1: int, step: int, lp0: LoopParams, MP: Array, cs: Cons
     for i in range(i0, i1):
         lp = member_params(lp0, MP, i)
         if st.alive[i] and VO[i, 0] >= 0:
-            rc, PO[i, 1] = _pose_filter(i, step, lp, cs, st, ac, Zm[i], code[i], PS[i, 7],
-                                        PS[i, 8], VO[i, 1], VO[i, 2], ws, bk, -1, pfs, pw)
+            if pfs.pp.on:
+                u0, u1 = pose_input(lp, st, i, PS[i, 7], PS[i, 8], VO[i, 1], VO[i, 2])
+                rc, PO[i, 1] = _pf_filter(i, step, lp, cs, st, ac, pfs, pw, Zm[i], code[i], u0,
+                                          u1, ws, bk, -1)
+            else:
+                rc, PO[i, 1] = _pose_filter(i, lp, cs, st, ac, Zm[i], code[i], PS[i, 7],
+                                            PS[i, 8], VO[i, 1], VO[i, 2], ws, bk, -1)
             PO[i, 0] = rc
 
 

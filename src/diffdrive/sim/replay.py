@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 
 from diffdrive.sensors.kernels import RANGES, SENSOR_KINDS
 from diffdrive.sim import loop
+from diffdrive.sim.build import pf_params
 from diffdrive.sim.plan import Plan
 
 Array = NDArray[np.float64]
@@ -105,7 +106,8 @@ def replay(plan: Plan, inputs: Array, readings: dict[str, Array], *, keep: bool 
         alive=np.ones(N, dtype=np.bool_), status=np.zeros(N, dtype=np.int64),
         reason=np.zeros(N, dtype=np.int64), end=np.full(N, -1, dtype=np.int64))
     ac = loop.new_accumulators(N)
-    pfs = loop.new_pf_state(lp, plan.seeds, plan.scenario.estimation.particles, st.xh, st.P)
+    pfs = loop.new_pf_state(pf_params(plan.scenario), plan.seeds,
+                            plan.scenario.estimation.particles, st.xh, st.P)
     Rk = max(R, 1)
     rows = T + 1 if keep else 1
     x = np.full((Rk, rows, 3), np.nan)
@@ -122,7 +124,7 @@ def replay(plan: Plan, inputs: Array, readings: dict[str, Array], *, keep: bool 
     if keep:
         x[:, 0], P[:, 0], V[:, 0], PV[:, 0] = st.xh, st.P, st.Vh, st.PV
     U = np.ascontiguousarray(inputs, dtype=np.float64)
-    parallel = N >= (2 if lp.pf.on else PARALLEL_MIN_MEMBERS)
+    parallel = N >= (2 if pfs.pp.on else PARALLEL_MIN_MEMBERS)
     threads = min(numba.get_num_threads(), N) if parallel else 1
     bounds = np.linspace(0, N, threads + 1).astype(int)
     pool = ThreadPoolExecutor(threads) if threads > 1 else None
