@@ -36,8 +36,8 @@ class StreamPF(PoseParticleFilter):
     (key_i, step, purpose), the step set by ``at``."""
 
     def __init__(self, particles: int, seeds: list[int], kinematic: bool, l: float, r: float,
-                 **kw: bool) -> None:
-        super().__init__(particles, seeds, kinematic, l, r, **kw)
+                 tempering: bool) -> None:
+        super().__init__(particles, seeds, kinematic, l, r, tempering=tempering)
         self.keys = [member_key(s) for s in seeds]
         self.step = 0
         self.ev = np.zeros(self.N, np.int64)

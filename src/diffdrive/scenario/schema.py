@@ -432,8 +432,9 @@ class EstimationConfig(Strict):
     """Seed 1's scheme: a KF on V from τ and the encoders, a UKF (or EKF) on P from V̂."""
 
     enabled: bool = False
-    # or "pf", the particle filter (diffdrive.estimation.particle, on the Python loop), or a
-    # user's pose estimator ("module:attribute", diffdrive.components)
+    # or "pf", the particle filter (a compiled stage of the loop, docs/step.md; its options in
+    # params: ess_threshold, regularise, tempering, proposal), or a user's pose estimator
+    # ("module:attribute", diffdrive.components)
     pose_filter: str = "ukf"
     # particles per member of pose_filter = "pf"
     particles: Annotated[int, Field(ge=1, le=1_000_000)] = 2000

@@ -57,6 +57,12 @@ NOISE_CHUNK_BYTES = 64 * 2**20
 #: Members whose trajectories the engine keeps when the caller does not say.
 DEFAULT_KEEP = 64
 
+# the particle filter (pose_filter = "pf"): bytes per particle of a member (its pose and
+# log-weight), and seconds per particle-step on one core (pset-trial-5: 2 range beams, the
+# heading proposal; measured about 2e-7 s)
+PF_PARTICLE_BYTES = 32
+PF_COST_PARTICLE_S = 2.5e-7
+
 
 class BudgetError(Exception):
     """A command refused by the budget; ``str()`` is the one-line message for the user."""
@@ -105,6 +111,11 @@ def work_for(scenario: Scenario, members: int, keep: int | None = None,
              decimate: int = 1) -> Work:
     """The :class:`Work` of ``simulate(scenario, seeds=<members seeds>, keep=keep, ...)``."""
     kept = min(members, DEFAULT_KEEP if keep is None else keep)
+    e = scenario.estimation
+    if e.enabled and e.pose_filter == "pf":  # the particles (X, log-weights) and their work
+        return Work(members, scenario.steps, True, kept, decimate,
+                    MEMBER_BYTES_ESTIMATION + PF_PARTICLE_BYTES * e.particles,
+                    COST_ESTIMATION_S + PF_COST_PARTICLE_S * e.particles)
     return Work(members, scenario.steps, bool(scenario.estimation.enabled), kept, decimate)
 
 

@@ -549,6 +549,10 @@ class Batch:
                     "nis_sensor": (SENSOR_KINDS[lp.est.primary] if lp.est.primary >= 0
                                    else "none"),
                     "nees_runs": nees_n, "nis_runs": nis_n}
+        if self.pfs.pp.on:  # the particle filter's counts per member
+            c = self.pfs.counts
+            extras["pf"] = {"particles": int(self.pfs.X.shape[1]), "resamples": c[:, 0].copy(),
+                            "collapses": c[:, 1].copy(), "zero_weights": c[:, 2].copy()}
         if self.env is not None:
             extras["envelope"] = self.env
             extras["t"] = np.arange(T + 1, dtype=np.float64) * np.float64(s.dt)

@@ -26,7 +26,6 @@ from diffdrive.analysis.pcrlb import PoseBound, efficiency, pose_pcrlb
 from diffdrive.angles import wrap_angle
 from diffdrive.components import MeasurementModel
 from diffdrive.estimation.loop import nees as loop_nees
-from diffdrive.estimation.particle import PoseParticleFilter
 from diffdrive.models.kinematics import body_to_wheels, clip
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sensors import HeadingSensor, RangeFinders
@@ -114,55 +113,48 @@ def initial_estimate(s: Scenario, e0: Array) -> tuple[Array, Array]:
 
 def run_pf(s: Scenario, seeds: list[int], truth: Array, particles: int = PF_PARTICLES,
            **options: Any) -> dict[str, Any]:
-    """The pose particle filter over a trial, on the loop's readings.
+    """The pose particle filter over a trial: the loop's own compiled stage
+    (``estimation.pose_filter = "pf"``, docs/step.md), run by :func:`simulate` on the same
+    seeds, so on the same truths and readings as the Kalman filters.
 
-    Returns {"x": (T+1, N, 3), "P": (T+1, N, 3, 3), "nees": (T+1, N), "seconds": wall time of
-    the filter, "resamples", "collapses", "zero_weights": (N,) counts}.
+    ``options``: ``tempering`` (bool), ``proposal`` ("heading" or "bootstrap"),
+    ``ess_threshold``, ``regularise`` (bool), as ``estimation.params``.
+    Returns {"x": (T+1, N, 3), "P": (T+1, N, 3, 3), "nees": (T+1, N) against ``truth``,
+    "seconds": wall time of the run, "resamples", "collapses", "zero_weights": (N,) counts}.
     """
+    from diffdrive.sim.engine import simulate
+    from diffdrive.sim.plan import with_values
+
     if s.robot.mode != "kinematic":
         raise ValueError("the problem set's particle filter runs in kinematic mode")
-    lp, _ = loop_params(s, robot_params(s), False, 1, 0)
-    p = robot_params(s)
-    z = readings(s, seeds, truth)
-    x0, P0 = initial_estimate(s, z["e0"])
-    u = commanded_rates(s)
-    est = lp.est
-    Qu = np.diag([est.qw0, est.qw1, est.qw2, est.qw3])
-    models = {"heading": heading_model(s), "ranges": range_model(s)}
-    T, N = s.steps, len(seeds)
-    hs, rs = lp.sensors[HEADING], lp.sensors[RANGES]
-    t0 = time.perf_counter()
     opts = dict(options)
     proposal = opts.pop("proposal", "bootstrap")
-    pf = PoseParticleFilter(particles, seeds, True, p.l, p.r,
-                            np.asarray(s.estimation.process_pose_std, float), **opts)
-    pf.reset(x0, np.broadcast_to(P0, (N, 3, 3)))
-    X = np.zeros((T + 1, N, 3))
-    P = np.zeros((T + 1, N, 3, 3))
-    X[0], P[0] = pf.x, pf.P
-    ok = np.ones(N, bool)
-    heading_proposal = proposal == "heading" and hs.enabled and not np.any(
-        np.asarray(s.estimation.process_pose_std) > 0)
-    for k in range(T):
-        uk = np.broadcast_to(u[k], (N, 2))
-        due = [sp.enabled and (k + 1) % sp.period == 0 for sp in (hs, rs)]
-        if heading_proposal and due[0]:  # predict and heading in one
-            pf.predict_with_heading(k, uk, Qu, s.dt, z["heading"][k + 1], hs.R0, ok)
-        else:
-            pf.predict(k, uk, Qu, s.dt)
-            if due[0]:
-                pf.update(k + 1, z["heading"][k + 1], ok, models["heading"])
-        if due[1]:  # the loop's order: heading, then ranges
-            pf.update(k + 1, z["ranges"][k + 1], ok, models["ranges"])
-        X[k + 1], P[k + 1] = pf.x, pf.P
+    params = {k: float(v) for k, v in opts.items()}
+    params["proposal"] = 1.0 if proposal == "heading" else 0.0
+    params.setdefault("tempering", 0.0)
+    sp = with_values(s, {"estimation.pose_filter": "pf", "estimation.particles": int(particles),
+                         "estimation.params": params})
+    N = len(seeds)
+    t0 = time.perf_counter()
+    r = simulate(sp, seeds, keep=N)
     seconds = time.perf_counter() - t0
+    tr = r.trajectories
+    X = np.stack([tr["x_hat"], tr["y_hat"], tr["theta_hat"]], axis=-1)
+    P = np.zeros(X.shape + (3,))
+    for (a, b), c in zip([(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)],
+                         ["P_xx", "P_yy", "P_thth", "P_xy", "P_xtheta", "P_ytheta"],
+                         strict=True):
+        P[..., a, b] = P[..., b, a] = tr[c]
     e = X - truth
     e[..., 2] = wrap_angle(e[..., 2])
+    T = X.shape[0] - 1
     L, tmp = np.zeros((3, 3)), np.zeros((1, 3))
     nees = np.array([[loop_nees(np.ascontiguousarray(e[k, i]), np.ascontiguousarray(P[k, i]),
                                 3, L, tmp) for i in range(N)] for k in range(T + 1)])
-    return {"x": X, "P": P, "nees": nees, "seconds": seconds, "resamples": pf.resamples,
-            "collapses": pf.collapses, "zero_weights": pf.zero_weights, "particles": particles}
+    pf = r.extras["pf"]
+    return {"x": X, "P": P, "nees": nees, "seconds": seconds, "resamples": pf["resamples"],
+            "collapses": pf["collapses"], "zero_weights": pf["zero_weights"],
+            "particles": particles}
 
 
 def true_noise(s: Scenario) -> dict[str, Any]:
