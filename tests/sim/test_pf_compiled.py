@@ -171,3 +171,25 @@ def test_the_pf_nees_is_in_its_chi2_band() -> None:
     assert float(np.mean(nees < lo)) <= 0.1  # not underconfident either
     assert lo <= float(nees.mean()) <= hi
     assert math.isfinite(float(np.nanmean(r.metrics["nis_mean"])))
+
+
+@pytest.mark.parametrize("name", ["pset-trial-5", "paper-straight-ukf"])
+def test_the_step_by_step_loop_runs_the_same_stage(name: str) -> None:
+    """Batch.python_step (the loop of users' Python components) calls the same particle
+    filter stage: the same bits as run_chunk, kinematic and dynamic mode."""
+    from diffdrive.sim.engine import Batch
+
+    s = load_scenario(name, ["estimation.pose_filter=pf", "estimation.particles=200",
+                             "duration=1", "estimation.enabled=true"])
+    seeds = derive_seeds(3, 2)
+    ref = simulate(s, seeds, keep=2)
+    b = Batch(s, seeds, keep=2)
+    for k0 in range(0, b.T + 1, b.chunk):
+        size = b.load_chunk(k0)
+        for kk in range(size):
+            b.python_step(kk)
+        b.close_chunk()
+    r = b.result()
+    for c in ("x_hat", "y_hat", "theta_hat", "P_xx", "P_thth", "nees"):
+        assert np.array_equal(r.trajectories[c], ref.trajectories[c]), c
+    assert np.all(np.isfinite(ref.metrics["nees_mean"]))
