@@ -10,6 +10,9 @@ bootstrap SIR and systematic resampling at ESS < M/2:
 
 * **ours**: :class:`diffdrive.estimation.particle.PoseParticleFilter`, all N filters in one
   (N, M, 3) array, its per-filter kernels compiled;
+* **loop stage**: the same filter as the loop's compiled stage (``estimation.pose_filter =
+  "pf"`` with ``proposal = 0``, ``tempering = 0``), run by ``simulate`` (the truth's own
+  simulation included, a small share);
 * **FilterPy-style**: what the FilterPy book's particle filter does, one filter after another
   in a Python loop, numpy over the particles, ``filterpy.monte_carlo.systematic_resample``,
   and the project's own sensor classes for h (so both evaluate the same ray casts).
@@ -71,6 +74,17 @@ def run_ours(d: dict[str, Any], M: int) -> float:
     return time.perf_counter() - t0
 
 
+def run_loop_stage(d: dict[str, Any], M: int) -> float:
+    from diffdrive.sim.engine import simulate
+    from diffdrive.sim.plan import with_values
+
+    s = with_values(d["s"], {"estimation.pose_filter": "pf", "estimation.particles": M,
+                             "estimation.params": {"proposal": 0.0, "tempering": 0.0}})
+    t0 = time.perf_counter()
+    simulate(s, d["seeds"], keep=0)
+    return time.perf_counter() - t0
+
+
 def run_filterpy_style(d: dict[str, Any], M: int) -> float:
     from filterpy.monte_carlo import systematic_resample
 
@@ -119,13 +133,18 @@ def measure(filters: int, particles: int, steps: int, repeats: int) -> dict[str,
     d = _setup(filters, steps)
     run_ours(d, min(particles, 50))  # compile / load the kernels, untimed
     ours = [run_ours(d, particles) for _ in range(repeats)]
+    run_loop_stage(d, min(particles, 50))  # compile / load the loop, untimed
+    stage = [run_loop_stage(d, particles) for _ in range(repeats)]
     base = [run_filterpy_style(d, particles) for _ in range(max(1, repeats - 1))]
     ps = filters * particles * steps
     us_ours = 1e6 * statistics.median(ours) / ps
     us_base = 1e6 * statistics.median(base) / ps
+    us_stage = 1e6 * statistics.median(stage) / ps
     return {"filters": filters, "particles": particles, "steps": steps,
-            "us_per_particle_step": {"ours": us_ours, "filterpy_style": us_base},
-            "speedup": us_base / us_ours, "seconds": {"ours": ours, "filterpy_style": base},
+            "us_per_particle_step": {"ours": us_ours, "loop_stage": us_stage,
+                                     "filterpy_style": us_base},
+            "speedup": us_base / us_ours,
+            "seconds": {"ours": ours, "loop_stage": stage, "filterpy_style": base},
             "command": " ".join(["python -m benchmarks.particle_filter", *sys.argv[1:]])}
 
 
@@ -145,6 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"particle filter, {r['filters']} filters × {r['particles']} particles × "
           f"{r['steps']} steps (pset-trial-5)")
     print(f"  ours (batched, compiled)      {u['ours']:8.3f} µs / particle-step")
+    print(f"  the loop's compiled stage     {u['loop_stage']:8.3f} µs / particle-step")
     print(f"  FilterPy-style Python loop    {u['filterpy_style']:8.3f} µs / particle-step")
     print(f"  ratio                         {r['speedup']:8.2f} x")
     if a.json is not None:

@@ -138,7 +138,8 @@ def test_a_recorded_run_replays_to_its_estimates_bit_for_bit(extra: list[str]) -
     from diffdrive.logs.estimate import estimate_log
     from diffdrive.logs.record import record_log
 
-    s = load_scenario("pset-trial-5", ["duration=3", "seed=7", "estimation.initial_error_std=[0,0,0]",
+    s = load_scenario("pset-trial-5", ["duration=3", "seed=7",
+                                       "estimation.initial_error_std=[0,0,0]",
                                        "estimation.pose_filter=pf", "estimation.particles=300"]
                       + extra)
     log = record_log(s, 7, ros=False)

@@ -222,7 +222,7 @@ def member_names() -> list[str]:
 
 def member_structure(lp: LoopParams) -> tuple:
     """``lp`` without the per-member numbers: what every member of a batch shares."""
-    def blank(part: tuple) -> tuple:
+    def blank(part: typing.Any) -> tuple:
         fl = set(_float_fields(type(part)))
         return tuple(None if k in fl else v for k, v in zip(part._fields, part, strict=True))
     return (lp.dt, lp.steps, *(blank(p) for p in _parts(lp)), lp.walls, lp.envelope,
@@ -1023,7 +1023,8 @@ def _pf_scratch(M: int, nw: int, beams: Array) -> PFScratch:
                      np.zeros((1, 3)), np.zeros((4, 4)), np.zeros((4, 4)), np.zeros((3, 4)),
                      np.zeros((4, 4)), np.zeros(3), np.zeros(3), np.zeros((3, 3)),
                      np.zeros((6, 3)), np.zeros((3, 3)), np.zeros(2), np.zeros(M),
-                     np.cos(beams), np.sin(beams), np.zeros(1, dtype=np.int64), np.array([False, False, True]))
+                     np.cos(beams), np.sin(beams), np.zeros(1, dtype=np.int64),
+                     np.array([False, False, True]))
 
 
 def new_pf_scratch(lp: LoopParams, pfs: PFState, beams: Array) -> PFScratch:
@@ -1285,7 +1286,6 @@ def _pf_filter(i: int, step: int, lp: LoopParams, cs: Constants, st: LoopState,
     dt = lp.dt
     pw.ev[0] = 0
     Lq = pw.Lq
-    nw = pw.eps.shape[1]
     for a in range(4):
         for b in range(4):
             Lq[a, b] = 0.0
