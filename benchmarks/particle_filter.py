@@ -10,6 +10,9 @@ bootstrap SIR and systematic resampling at ESS < M/2:
 
 * **ours**: :class:`diffdrive.estimation.particle.PoseParticleFilter`, all N filters in one
   (N, M, 3) array, its per-filter kernels compiled;
+* **loop stage**: the same filter as the loop's compiled stage (``estimation.pose_filter =
+  "pf"`` with ``proposal = 0``, ``tempering = 0``), run by ``simulate`` (the truth's own
+  simulation included, a small share);
 * **FilterPy-style**: what the FilterPy book's particle filter does, one filter after another
   in a Python loop, numpy over the particles, ``filterpy.monte_carlo.systematic_resample``,
   and the project's own sensor classes for h (so both evaluate the same ray casts).
@@ -76,6 +79,17 @@ def run_ours(d: dict[str, Any], M: int) -> tuple[float, float]:
     return time.perf_counter() - t0, _final_error(d, x)
 
 
+def run_loop_stage(d: dict[str, Any], M: int) -> float:
+    from diffdrive.sim.engine import simulate
+    from diffdrive.sim.plan import with_values
+
+    s = with_values(d["s"], {"estimation.pose_filter": "pf", "estimation.particles": M,
+                             "estimation.params": {"proposal": 0.0, "tempering": 0.0}})
+    t0 = time.perf_counter()
+    simulate(s, d["seeds"], keep=0)
+    return time.perf_counter() - t0
+
+
 def run_filterpy_style(d: dict[str, Any], M: int) -> tuple[float, float]:
     from filterpy.monte_carlo import systematic_resample
 
@@ -125,14 +139,19 @@ def measure(filters: int, particles: int, steps: int, repeats: int) -> dict[str,
     d = _setup(filters, steps)
     run_ours(d, min(particles, 50))  # compile / load the kernels, untimed
     ours_r = [run_ours(d, particles) for _ in range(repeats)]
+    run_loop_stage(d, min(particles, 50))  # compile / load the loop, untimed
+    stage = [run_loop_stage(d, particles) for _ in range(repeats)]
     base_r = [run_filterpy_style(d, particles) for _ in range(max(1, repeats - 1))]
     ours, base = [r[0] for r in ours_r], [r[0] for r in base_r]
     ps = filters * particles * steps
     us_ours = 1e6 * statistics.median(ours) / ps
     us_base = 1e6 * statistics.median(base) / ps
+    us_stage = 1e6 * statistics.median(stage) / ps
     return {"filters": filters, "particles": particles, "steps": steps,
-            "us_per_particle_step": {"ours": us_ours, "filterpy_style": us_base},
-            "speedup": us_base / us_ours, "seconds": {"ours": ours, "filterpy_style": base},
+            "us_per_particle_step": {"ours": us_ours, "loop_stage": us_stage,
+                                     "filterpy_style": us_base},
+            "speedup": us_base / us_ours,
+            "seconds": {"ours": ours, "loop_stage": stage, "filterpy_style": base},
             # both solve the same problem: their final position errors [m], mean over filters
             "final_position_error_m": {"ours": ours_r[-1][1], "filterpy_style": base_r[-1][1]},
             "command": " ".join(["python -m benchmarks.particle_filter", *sys.argv[1:]])}
@@ -154,6 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"particle filter, {r['filters']} filters × {r['particles']} particles × "
           f"{r['steps']} steps (pset-trial-5)")
     print(f"  ours (batched, compiled)      {u['ours']:8.3f} µs / particle-step")
+    print(f"  the loop's compiled stage     {u['loop_stage']:8.3f} µs / particle-step")
     print(f"  FilterPy-style Python loop    {u['filterpy_style']:8.3f} µs / particle-step")
     print(f"  ratio                         {r['speedup']:8.2f} x")
     if a.json is not None:

@@ -247,6 +247,34 @@ def pf_moments(X: Array, logw: Array, angular: NDArray[np.bool_], x: Array, P: A
         _moments(X[i], logw[i], angular, x[i], P[i], S)
 
 
+@kernel
+def pose_motion_one(X: Array, eps: Array, Lq: Array, u0: float, u1: float, model: int,
+                    l: float, r: float, dt: float, qp: Array, e3: Array, additive: bool,
+                    S: Array, out: Array) -> None:
+    """One filter's particles X (M, 3) through :func:`pf_pose_motion`'s move: eps (M, nw)
+    normals, Lq (nw, nw), e3 (M, 3) the pose noise's normals when ``additive``."""
+    M = X.shape[0]
+    nw = eps.shape[1]
+    for j in range(M):
+        S[0, 0] = X[j, 0]
+        S[0, 1] = X[j, 1]
+        S[0, 2] = X[j, 2]
+        for a in range(nw):
+            acc = 0.0
+            for b in range(a + 1):
+                acc += Lq[a, b] * eps[j, b]
+            S[0, 3 + a] = acc
+        motion(model, S, 0, nw, u0, u1, l, r, dt, out, 0)
+        if additive:
+            X[j, 0] = out[0, 0] + qp[0] * e3[j, 0]
+            X[j, 1] = out[0, 1] + qp[1] * e3[j, 1]
+            X[j, 2] = wrap(out[0, 2] + qp[2] * e3[j, 2])
+        else:
+            X[j, 0] = out[0, 0]
+            X[j, 1] = out[0, 1]
+            X[j, 2] = wrap(out[0, 2])
+
+
 @entry
 def pf_pose_motion(X: Array, eps: Array, Lq: Array, u: Array, model: int, l: float, r: float,
                    dt: float, qp: Array, e3: Array, S: Array, out: Array) -> None:
@@ -256,27 +284,10 @@ def pf_pose_motion(X: Array, eps: Array, Lq: Array, u: Array, model: int, l: flo
     and slip (m_L, m_R, s_L, s_R) of the wheel rates, or δ(v, ω)), plus an additive pose noise
     qp (3,) std · e3 (N, M, 3); u (N, 2). S (1, 3 + nw) and out (1, 3) scratch. θ wrapped."""
     N, M, _ = X.shape
-    nw = eps.shape[2]
     additive = e3.shape[1] == M  # else no pose noise (e3 a placeholder)
     for i in range(N):
-        for j in range(M):
-            S[0, 0] = X[i, j, 0]
-            S[0, 1] = X[i, j, 1]
-            S[0, 2] = X[i, j, 2]
-            for a in range(nw):
-                acc = 0.0
-                for b in range(a + 1):
-                    acc += Lq[i, a, b] * eps[i, j, b]
-                S[0, 3 + a] = acc
-            motion(model, S, 0, nw, u[i, 0], u[i, 1], l, r, dt, out, 0)
-            if additive:
-                X[i, j, 0] = out[0, 0] + qp[0] * e3[i, j, 0]
-                X[i, j, 1] = out[0, 1] + qp[1] * e3[i, j, 1]
-                X[i, j, 2] = wrap(out[0, 2] + qp[2] * e3[i, j, 2])
-            else:
-                X[i, j, 0] = out[0, 0]
-                X[i, j, 1] = out[0, 1]
-                X[i, j, 2] = wrap(out[0, 2])
+        pose_motion_one(X[i], eps[i], Lq[i], u[i, 0], u[i, 1], model, l, r, dt, qp,
+                        e3[i] if additive else e3[0], additive, S, out)
 
 
 @kernel
@@ -299,6 +310,23 @@ def _tempered_ess(logw: Array, ll: Array, lam: float) -> float:
     return s1 * s1 / s2
 
 
+@kernel
+def tempering_lambda(logw: Array, ll: Array, target: float, below: float,
+                     iters: int) -> float:
+    """One filter's λ of :func:`pf_tempering_step` (logw, ll (M,))."""
+    if _tempered_ess(logw, ll, 1.0) >= below:
+        return 1.0
+    lo = math.log(1e-8)
+    hi = 0.0
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        if _tempered_ess(logw, ll, math.exp(mid)) >= target:
+            lo = mid
+        else:
+            hi = mid
+    return math.exp(lo)
+
+
 @entry
 def pf_tempering_step(logw: Array, ll: Array, act: NDArray[np.bool_], target: float,
                       below: float, iters: int, lam: Array) -> None:
@@ -306,20 +334,8 @@ def pf_tempering_step(logw: Array, ll: Array, act: NDArray[np.bool_], target: fl
     about the largest λ ∈ [1e-8, 1] with ESS(logw + λ ll) ≥ target, by bisection on log λ
     (the stages' λ span decades). logw, ll (N, M); lam (N,) out."""
     for i in range(logw.shape[0]):
-        if not act[i]:
-            continue
-        if _tempered_ess(logw[i], ll[i], 1.0) >= below:
-            lam[i] = 1.0
-            continue
-        lo = math.log(1e-8)
-        hi = 0.0
-        for _ in range(iters):
-            mid = 0.5 * (lo + hi)
-            if _tempered_ess(logw[i], ll[i], math.exp(mid)) >= target:
-                lo = mid
-            else:
-                hi = mid
-        lam[i] = math.exp(lo)
+        if act[i]:
+            lam[i] = tempering_lambda(logw[i], ll[i], target, below, iters)
 
 
 def resample_indices(weights: ArrayLike, u: ArrayLike, scheme: Resampling = "systematic"
@@ -332,6 +348,69 @@ def resample_indices(weights: ArrayLike, u: ArrayLike, scheme: Resampling = "sys
     idx = np.zeros(w.size, np.int64)
     _indices(lw, np.ascontiguousarray(u, dtype=float), SCHEMES[scheme], idx, np.zeros(w.size))
     return idx
+
+
+@kernel
+def heading_proposal_one(X: Array, eps: Array, Lq: Array, u0: float, u1: float, l: float,
+                         r: float, dt: float, z: float, sig: float, S: Array, out: Array,
+                         ll: Array, A: Array, L: Array, v: Array) -> None:
+    """One filter of :func:`pf_heading_proposal`: X (M, 3), eps (M, 4), Lq (4, 4), the input
+    (u0, u1), the reading z; ll (M,) out."""
+    M = X.shape[0]
+    c = dt * r / (2.0 * l)
+    v[0, 0], v[0, 1], v[0, 2], v[0, 3] = -c, c, -c * u0, c * u1
+    for a in range(4):  # Qg
+        acc = 0.0
+        for b in range(4):
+            q = 0.0
+            for k in range(4):
+                q += Lq[a, k] * Lq[b, k]
+            A[a, b] = q
+            acc += q * v[0, b]
+        v[1, a] = acc
+    s2 = sig * sig
+    for a in range(4):
+        s2 += v[0, a] * v[1, a]
+    for a in range(4):
+        for b in range(4):
+            A[a, b] -= v[1, a] * v[1, b] / s2
+    if not cholesky(A, 4, L):
+        for a in range(4):
+            for b in range(4):
+                L[a, b] = Lq[a, b]
+    logdet = 0.0  # log |L_Σ| − log |L_Q|
+    for a in range(4):
+        logdet += math.log(L[a, a]) - math.log(Lq[a, a])
+    _, w0 = wheels_to_body(u0, u1, l, r)
+    for j in range(M):
+        gain = wrap(z - (X[j, 2] + dt * w0)) / s2
+        q2 = 0.0  # |eps|²
+        for a in range(4):
+            acc = v[1, a] * gain
+            for b in range(a + 1):
+                acc += L[a, b] * eps[j, b]
+            v[2, a] = acc
+            q2 += eps[j, a] * eps[j, a]
+        p2 = 0.0  # |Lq⁻¹ w|², forward substitution
+        for a in range(4):
+            t = v[2, a]
+            for b in range(a):
+                t -= Lq[a, b] * S[0, 3 + b]
+            t /= Lq[a, a]
+            S[0, 3 + a] = t  # temporarily Lq⁻¹ w
+            p2 += t * t
+        S[0, 0] = X[j, 0]
+        S[0, 1] = X[j, 1]
+        S[0, 2] = X[j, 2]
+        for a in range(4):
+            S[0, 3 + a] = v[2, a]
+        motion(ARC_WHEEL_RATES, S, 0, 4, u0, u1, l, r, dt, out, 0)
+        X[j, 0] = out[0, 0]
+        X[j, 1] = out[0, 1]
+        X[j, 2] = wrap(out[0, 2])
+        y = wrap(z - out[0, 2]) / sig
+        ll[j] = (-0.5 * y * y - math.log(sig) - 0.5 * _LOG_2PI
+                 - 0.5 * p2 + 0.5 * q2 + logdet)
 
 
 @entry
@@ -349,62 +428,136 @@ def pf_heading_proposal(X: Array, eps: Array, Lq: Array, u: Array, l: float, r: 
     p(z | θ'(w)) N(w; 0, Q) / q(w) (the ms terms of (u + m)(1 + s) make θ' not quite linear).
     eps (N, M, 4) standard normals; z (N,) readings; S (1, 7), out (1, 3), A, L (4, 4),
     v (3, 4) scratch."""
-    N, M, _ = X.shape
-    c = dt * r / (2.0 * l)
-    for i in range(N):
-        v[0, 0], v[0, 1], v[0, 2], v[0, 3] = -c, c, -c * u[i, 0], c * u[i, 1]
-        for a in range(4):  # Qg
-            acc = 0.0
-            for b in range(4):
-                q = 0.0
-                for k in range(4):
-                    q += Lq[i, a, k] * Lq[i, b, k]
-                A[a, b] = q
-                acc += q * v[0, b]
-            v[1, a] = acc
-        s2 = sig * sig
-        for a in range(4):
-            s2 += v[0, a] * v[1, a]
-        for a in range(4):
-            for b in range(4):
-                A[a, b] -= v[1, a] * v[1, b] / s2
-        if not cholesky(A, 4, L):
-            for a in range(4):
-                for b in range(4):
-                    L[a, b] = Lq[i, a, b]
-        logdet = 0.0  # log |L_Σ| − log |L_Q|
-        for a in range(4):
-            logdet += math.log(L[a, a]) - math.log(Lq[i, a, a])
-        _, w0 = wheels_to_body(u[i, 0], u[i, 1], l, r)
-        for j in range(M):
-            gain = wrap(z[i] - (X[i, j, 2] + dt * w0)) / s2
-            q2 = 0.0  # |eps|²
-            for a in range(4):
-                acc = v[1, a] * gain
-                for b in range(a + 1):
-                    acc += L[a, b] * eps[i, j, b]
-                v[2, a] = acc
-                q2 += eps[i, j, a] * eps[i, j, a]
-            p2 = 0.0  # |Lq⁻¹ w|², forward substitution
-            for a in range(4):
-                t = v[2, a]
-                for b in range(a):
-                    t -= Lq[i, a, b] * S[0, 3 + b]
-                t /= Lq[i, a, a]
-                S[0, 3 + a] = t  # temporarily Lq⁻¹ w
-                p2 += t * t
-            S[0, 0] = X[i, j, 0]
-            S[0, 1] = X[i, j, 1]
-            S[0, 2] = X[i, j, 2]
-            for a in range(4):
-                S[0, 3 + a] = v[2, a]
-            motion(ARC_WHEEL_RATES, S, 0, 4, u[i, 0], u[i, 1], l, r, dt, out, 0)
-            X[i, j, 0] = out[0, 0]
-            X[i, j, 1] = out[0, 1]
-            X[i, j, 2] = wrap(out[0, 2])
-            y = wrap(z[i] - out[0, 2]) / sig
-            ll[i, j] = (-0.5 * y * y - math.log(sig) - 0.5 * _LOG_2PI
-                        - 0.5 * p2 + 0.5 * q2 + logdet)
+    for i in range(X.shape[0]):
+        heading_proposal_one(X[i], eps[i], Lq[i], u[i, 0], u[i, 1], l, r, dt, z[i], sig, S,
+                             out, ll[i], A, L, v)
+
+
+# ---------------------------------------------------------------- the loop's random stream
+
+# The compiled stage's random numbers (docs/step.md, The particle filter): counter-based, so
+# that member i's numbers at step k depend on (key_i, k, purpose, index) only. SplitMix64's
+# output function (Steele, Lea & Flood 2014) of the counter key + (n + 1)·γ.
+_GAMMA = np.uint64(0x9E3779B97F4A7C15)
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_S30, _S27, _S31, _S11 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(11)
+_TWO_M53 = 2.0 ** -53
+# purposes of a step's streams: the motion's normals, the additive pose noise's, then per
+# resampling e of the step its uniforms (PURPOSE_RESAMPLE + 2e) and jitter (… + 2e + 1)
+PURPOSE_MOTION, PURPOSE_POSE_NOISE, PURPOSE_RESAMPLE = 0, 1, 2
+
+
+@kernel
+def _mix64(z: np.uint64) -> np.uint64:
+    z = (z ^ (z >> _S30)) * _M1
+    z = (z ^ (z >> _S27)) * _M2
+    return z ^ (z >> _S31)
+
+
+@kernel
+def stream_key(key: np.uint64, step: int, purpose: int) -> np.uint64:
+    """The key of member ``key``'s stream ``purpose`` at ``step``."""
+    a = _mix64(key + np.uint64(step + 1) * _GAMMA)
+    return _mix64(a ^ (np.uint64(purpose + 1) * _M2))
+
+
+@kernel
+def stream_uniform(sk: np.uint64, n: int) -> float:
+    """Number n of stream ``sk``, uniform on [0, 1) (53 bits)."""
+    return float(_mix64(sk + np.uint64(n + 1) * _GAMMA) >> _S11) * _TWO_M53
+
+
+@kernel
+def stream_uniforms(sk: np.uint64, out: Array) -> None:
+    """out (K,) ← numbers 0 … K − 1 of stream ``sk``."""
+    for q in range(out.shape[0]):
+        out[q] = stream_uniform(sk, q)
+
+
+def _ziggurat_tables() -> tuple[Array, Array]:
+    """Doornik's (2005) ZIGNOR tables of 128 layers: the layers' edges x (129,) and the
+    ratios x[i+1]/x[i] (128,) under which a draw is accepted at once."""
+    C, R, V = 128, 3.442619855899, 9.91256303526217e-3
+    x = np.zeros(C + 1)
+    f = math.exp(-0.5 * R * R)
+    x[0] = V / f
+    x[1] = R
+    for i in range(2, C):
+        x[i] = math.sqrt(-2.0 * math.log(V / x[i - 1] + f))
+        f = math.exp(-0.5 * x[i] * x[i])
+    return x, x[1:] / x[:-1]
+
+
+_ZIG_X, _ZIG_R = _ziggurat_tables()
+_ZIG_TAIL = 3.442619855899
+_M7 = np.uint64(0x7F)
+
+
+@kernel
+def _bits(sk: np.uint64, n: int) -> np.uint64:
+    return _mix64(sk + np.uint64(n + 1) * _GAMMA)
+
+
+@kernel
+def _open01(b: np.uint64) -> float:
+    """A uniform on (0, 1) from the top 53 bits."""
+    return (float(b >> _S11) + 0.5) * _TWO_M53
+
+
+@kernel
+def stream_normals(sk: np.uint64, out: Array) -> None:
+    """out (M, d) ← standard normals of stream ``sk`` in row-major order, from its consecutive
+    numbers by the ziggurat method (Marsaglia & Tsang 2000, Doornik's 2005 ZIGNOR form: one
+    64-bit number gives the layer, its low 7 bits, and the abscissa, its top 53; the rare
+    wedge and tail draws take the next numbers)."""
+    M, d = out.shape
+    X, Rt = _ZIG_X, _ZIG_R
+    c = 0
+    for q in range(M * d):
+        while True:
+            b = _bits(sk, c)
+            c += 1
+            u = 2.0 * float(b >> _S11) * _TWO_M53 - 1.0
+            i = int(b & _M7)
+            if abs(u) < Rt[i]:
+                z = u * X[i]
+                break
+            if i == 0:  # the tail beyond R (Marsaglia 1964)
+                while True:
+                    xt = math.log(_open01(_bits(sk, c))) / _ZIG_TAIL
+                    yt = math.log(_open01(_bits(sk, c + 1)))
+                    c += 2
+                    if -2.0 * yt >= xt * xt:
+                        break
+                z = xt - _ZIG_TAIL if u < 0.0 else _ZIG_TAIL - xt
+                break
+            x = u * X[i]
+            f0 = math.exp(-0.5 * (X[i] * X[i] - x * x))
+            f1 = math.exp(-0.5 * (X[i + 1] * X[i + 1] - x * x))
+            w = _open01(_bits(sk, c))
+            c += 1
+            if f1 + w * (f0 - f1) < 1.0:
+                z = x
+                break
+        out[q // d, q % d] = z
+
+
+@entry
+def pf_stream_normals(key: np.uint64, step: int, purpose: int, out: Array) -> None:
+    """:func:`stream_normals` of member ``key``'s stream at (step, purpose), out (M, d)."""
+    stream_normals(stream_key(key, step, purpose), out)
+
+
+@entry
+def pf_stream_uniforms(key: np.uint64, step: int, purpose: int, out: Array) -> None:
+    """:func:`stream_uniforms` of member ``key``'s stream at (step, purpose), out (K,)."""
+    stream_uniforms(stream_key(key, step, purpose), out)
+
+
+def member_key(seed: int) -> np.uint64:
+    """Member ``seed``'s particle-filter key: ``SeedSequence([seed, 0x9F])``'s first word."""
+    return np.random.SeedSequence([int(seed), PF_STREAM]).generate_state(1, np.uint64)[0]
 
 
 def regularisation_bandwidth(M: int, n: int) -> float:
@@ -597,14 +750,20 @@ class ParticleFilter:
             u = np.zeros((self.N, self.M))
             eps = np.zeros((self.N, self.M, self.n)) if h > 0 else np.zeros((self.N, 1, 1))
             for i in np.flatnonzero(which):
-                u[i] = self.rngs[i].random(self.M)
-                if h > 0:
-                    eps[i] = self.rngs[i].standard_normal((self.M, self.n))
+                u[i], e = self.resample_draws(int(i), h > 0)
+                if e is not None:
+                    eps[i] = e
             pf_resample(self.particles, self.logw, which, u, self.scheme, h, eps,
                         self.angular, self._tmp, self._idx, self._cum, self._sx, self._sP,
                         self._sL)
             self.resamples += which
             self.ess[which] = self.M
+
+    def resample_draws(self, i: int, jitter: bool) -> tuple[Array, Array | None]:
+        """Filter i's numbers of one resampling: M uniforms, and with ``jitter`` (M, n)
+        normals for the kernel jitter (from its own generator, in that order)."""
+        u = self.rngs[i].random(self.M)
+        return u, (self.rngs[i].standard_normal((self.M, self.n)) if jitter else None)
 
     def _moments(self) -> None:
         self._stale = True

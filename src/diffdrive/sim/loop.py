@@ -51,6 +51,23 @@ from diffdrive.estimation.loop import (
     ukf_innovation,
     ukf_predict,
 )
+from diffdrive.estimation.particle import (
+    ALL_ZERO,
+    PURPOSE_MOTION,
+    PURPOSE_POSE_NOISE,
+    PURPOSE_RESAMPLE,
+    USED,
+    _resample_one,
+    _reweight,
+    heading_proposal_one,
+    member_key,
+    pose_motion_one,
+    stream_key,
+    stream_normals,
+    stream_uniform,
+    stream_uniforms,
+    tempering_lambda,
+)
 from diffdrive.models.kernels import (
     PlantParams,
     arc_jacobians,
@@ -75,6 +92,7 @@ from diffdrive.sensors.kernels import (
     range_sigma,
     ranges,
     ranges_jacobian,
+    ranges_rotated,
 )
 
 Array = NDArray[np.float64]
@@ -119,6 +137,25 @@ class EstimationParams(NamedTuple):
     c3: float  # n + λ of the 3-state points
     cA: float  # of the augmented points
     primary: int  # the sensor whose NIS is reported (−1: none)
+
+
+class PFParams(NamedTuple):
+    """The particle filter's settings (``estimation.pose_filter = "pf"``), shared by a batch."""
+
+    on: bool
+    proposal: bool  # the heading reading's proposal (kinematic, no additive pose noise)
+    tempering: bool  # progressive correction of the readings
+    max_stages: int
+    scheme: int  # resampling: systematic, stratified, residual (particle.SCHEMES)
+    pose_noise: bool  # process_pose_std > 0: an additive pose noise per step
+    ess_threshold: float  # resample when ESS < ess_threshold · M
+    reg_h: float  # the jitter after an ordinary resampling (0: none)
+    stage_h: float  # the jitter after a tempering stage's resampling
+    collapse_ess: float
+    temper_below: float
+
+
+NO_PF = PFParams(False, False, False, 1, 0, False, 0.5, 0.0, 0.0, 1.5, 0.05)
 
 
 class LoopParams(NamedTuple):
@@ -908,7 +945,7 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
                  w0: float, ws: Scratch, bk: Book, kb: int) -> tuple[int, float]:
     """Step 10, the pose level: the UKF or EKF's time update, then its updates from the pose,
     heading and range sensors. Returns (−1 failed, 0, or 1 repaired; the NIS of the primary
-    sensor, NaN if none)."""
+    sensor, NaN if none). The particle filter's is :func:`_pf_filter`."""
     est = lp.est
     xh, P = st.xh[i], st.P[i]
     W = cs.W
@@ -941,6 +978,411 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
                 ac.nis_sum[i] += nis
                 ac.nis_count[i] += 1
     return (1 if repaired else 0), nis_out
+
+
+
+# ---------------------------------------------------------------------------------------------
+# The particle filter as the pose filter (estimation.pose_filter = "pf"): per member M
+# particles and their log-weights beside LoopState; x̂, P their weighted moments after every
+# step (docs/step.md, The particle filter). Its random numbers are counter-based
+# (estimation.particle.stream_key): member i's at step k depend on (key_i, k) only.
+
+
+class PFState(NamedTuple):
+    """The particles of N members: X (N, M, 3), logw (N, M) normalised log-weights, key (N,)
+    each member's stream key, counts (N, 3) resamplings, collapses, all-zero updates; pp the
+    filter's settings (beside LoopParams, which the other filters' kernels take by value)."""
+
+    X: Array
+    logw: Array
+    key: NDArray[np.uint64]
+    counts: NDArray[np.int64]
+    pp: PFParams
+
+
+class PFScratch(NamedTuple):
+    """One thread's scratch of the particle filter (M particles, nw input noises, B beams)."""
+
+    ll: Array  # (M,) a reading's log-likelihoods
+    lt: Array  # (M,) the same, finite, for the tempering's λ
+    tmp: Array  # (M, 3)
+    idx: NDArray[np.int64]  # (M,)
+    cum: Array  # (M,)
+    eps: Array  # (M, nw) the motion's normals
+    e3: Array  # (M, 3) the pose noise's normals
+    u: Array  # (M,) the resampling's uniforms
+    jit: Array  # (M, 3) the jitter's normals
+    Zp: Array  # (M, max(B, 3)) the particles' predicted readings
+    S: Array  # (1, 7)
+    out: Array  # (1, 3)
+    A: Array  # (4, 4)
+    L: Array  # (4, 4)
+    v: Array  # (3, 4)
+    Lq: Array  # (4, 4) the input noise's Cholesky factor
+    qp: Array  # (3,) the additive pose noise's σ
+    sx: Array  # (3,)
+    sP: Array  # (3, 3)
+    sL: Array  # (6, 3)
+    sS: Array  # (3, 3)
+    o2: Array  # (2,)
+    w: Array  # (M,) the weights exp(logw)
+    cb: Array  # (B,) cos and sin of the beams' mount angles
+    sb: Array
+    ev: NDArray[np.int64]  # (1,) resamplings so far in the step
+    ang: NDArray[np.bool_]  # (3,) which pose components are angles
+
+
+@allocating_kernel
+def _pf_scratch(M: int, nw: int, beams: Array) -> PFScratch:
+    B = beams.shape[0]
+    return PFScratch(np.zeros(M), np.zeros(M), np.zeros((M, 3)), np.zeros(M, dtype=np.int64),
+                     np.zeros(M), np.zeros((M, nw)), np.zeros((M, 3)), np.zeros(M),
+                     np.zeros((M, 3)), np.zeros((M, max(B, 3))), np.zeros((1, 7)),
+                     np.zeros((1, 3)), np.zeros((4, 4)), np.zeros((4, 4)), np.zeros((3, 4)),
+                     np.zeros((4, 4)), np.zeros(3), np.zeros(3), np.zeros((3, 3)),
+                     np.zeros((6, 3)), np.zeros((3, 3)), np.zeros(2), np.zeros(M),
+                     np.cos(beams), np.sin(beams), np.zeros(1, dtype=np.int64),
+                     np.array([False, False, True]))
+
+
+def new_pf_scratch(lp: LoopParams, pfs: PFState, beams: Array) -> PFScratch:
+    """The step-by-step stages' particle-filter scratch."""
+    return _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2,
+                       np.ascontiguousarray(beams, dtype=np.float64))
+
+
+@kernel
+def _pf_draw_initial(X: Array, logw: Array, key: np.uint64, x: Array, P: Array,
+                     L: Array) -> bool:
+    """One member's particles from N(x, P): x + L e, L the Cholesky factor of P, e the
+    normals of the member's stream at step 0; equal weights."""
+    M = X.shape[0]
+    stream_normals(stream_key(key, 0, PURPOSE_MOTION), X)
+    ok = cholesky(P, 3, L)
+    lw = -math.log(M)
+    for j in range(M):
+        e0, e1, e2 = X[j, 0], X[j, 1], X[j, 2]
+        if ok:
+            X[j, 0] = x[0] + (L[0, 0] * e0 + L[0, 1] * e1 + L[0, 2] * e2)
+            X[j, 1] = x[1] + (L[1, 0] * e0 + L[1, 1] * e1 + L[1, 2] * e2)
+            X[j, 2] = wrap(x[2] + (L[2, 0] * e0 + L[2, 1] * e1 + L[2, 2] * e2))
+        else:
+            X[j, 0], X[j, 1], X[j, 2] = x[0], x[1], wrap(x[2])
+        logw[j] = lw
+    return ok
+
+
+@kernel_nogil
+def _pf_initial(pfs: PFState, xh: Array, P: Array) -> None:
+    L = np.zeros((3, 3))
+    for i in range(pfs.X.shape[0]):
+        _pf_draw_initial(pfs.X[i], pfs.logw[i], pfs.key[i], xh[i], P[i], L)
+
+
+def new_pf_state(pp: PFParams, seeds: list[int], particles: int, xh: Array,
+                 P: Array) -> PFState:
+    """The members' particles, drawn about (x̂, P) (N, 3), (N, 3, 3) when the particle filter
+    runs (``pp.on``), else a placeholder of one particle."""
+    n = len(seeds) if pp.on else 1
+    M = int(particles) if pp.on else 1
+    keys = np.array([member_key(s) for s in seeds] if pp.on else [0], dtype=np.uint64)
+    pfs = PFState(np.zeros((n, M, 3)), np.full((n, M), -math.log(M)), keys,
+                  np.zeros((n, 3), dtype=np.int64), pp)
+    if pp.on:
+        _pf_initial(pfs, np.ascontiguousarray(xh, dtype=np.float64),
+                    np.ascontiguousarray(P, dtype=np.float64))
+    return pfs
+
+
+@kernel
+def _pf_loglik(kind: int, lp: LoopParams, sp: SensorParams, X: Array, Zm: Array,
+               cs: Constants, pw: PFScratch) -> None:
+    """pw.ll (M,) ← Σ_b log N(z_b; h_b(x_j), σ_b²) of the particles for the sensor's reading
+    Zm[kind] (saturated beams left out, angles wrapped, NaN as −inf); pw.Zp[j, b] the
+    predicted readings h_b(x_j)."""
+    rp = lp.rng
+    M = X.shape[0]
+    Zp, ll = pw.Zp, pw.ll
+    m = sp.dim
+    for j in range(M):
+        if kind == RANGES:
+            ranges_rotated(X[j, 0], X[j, 1], X[j, 2], pw.cb, pw.sb, cs.starts, cs.ends,
+                           cs.lengths, rp, Zp, j)
+        elif kind == HEADING:
+            Zp[j, 0] = X[j, 2]
+        else:
+            Zp[j, 0], Zp[j, 1], Zp[j, 2] = X[j, 0], X[j, 1], X[j, 2]
+        acc = 0.0
+        for b in range(m):
+            zb = Zm[kind, b]
+            if kind == RANGES and not zb < rp.max_range:
+                continue
+            y = zb - Zp[j, b]
+            if kind == HEADING or (kind == POSE and b == 2):
+                y = wrap(y)
+            if kind == RANGES:  # σ² = max(hypot(σ_abs, σ_rel ρ), 1e-6)², without the root
+                rr = rp.R_rel * Zp[j, b]
+                v = max(rp.R_abs * rp.R_abs + rr * rr, 1e-12)
+                acc += -0.5 * (y * y / v) - 0.5 * math.log(v) - 0.5 * LOG_2PI
+            else:
+                sg = _sigma_of(sp, b)
+                acc += -0.5 * (y / sg) ** 2 - math.log(sg) - 0.5 * LOG_2PI
+        ll[j] = acc if acc == acc else -math.inf
+
+
+@kernel
+def _pf_predictive(kind: int, lp: LoopParams, sp: SensorParams, logw: Array, Zm: Array,
+                   pw: PFScratch, ws: Scratch) -> tuple[float, int]:
+    """The reading's predictive moments from the particles (before the update): ẑ the
+    weighted mean of pw.Zp (circular for angles), S = Σ w (Z − ẑ)(Z − ẑ)ᵀ + R(ẑ) into ws.S, the
+    innovation y = z − ẑ into ws.y, the used components in ws.idx. Returns (NIS = yᵀS⁻¹y, mu)."""
+    rp = lp.rng
+    M = logw.shape[0]
+    Zp, idx, zhat, y, S = pw.Zp, ws.idx, ws.zhat, ws.y, ws.S
+    mu = 0
+    for a in range(sp.dim):
+        if kind == RANGES and not Zm[kind, a] < rp.max_range:
+            continue
+        idx[mu] = a
+        mu += 1
+    if mu == 0:
+        return math.nan, 0
+    W = pw.w
+    for j in range(M):
+        W[j] = math.exp(logw[j])
+    for c in range(mu):
+        a = int(idx[c])
+        angular = kind == HEADING or (kind == POSE and a == 2)
+        s0 = 0.0
+        s1 = 0.0
+        for j in range(M):
+            w = W[j]
+            if angular:
+                s0 += w * math.sin(Zp[j, a])
+                s1 += w * math.cos(Zp[j, a])
+            else:
+                s0 += w * Zp[j, a]
+        zhat[c] = math.atan2(s0, s1) if angular else s0
+        d = Zm[kind, a] - zhat[c]
+        y[c] = wrap(d) if angular else d
+        ws.angm[c] = angular
+        for e in range(mu):
+            S[c, e] = 0.0
+    for j in range(M):
+        w = W[j]
+        if w == 0.0:
+            continue
+        for c in range(mu):
+            d = Zp[j, int(idx[c])] - zhat[c]
+            ws.wv[c] = wrap(d) if ws.angm[c] else d
+        for c in range(mu):
+            for e in range(c + 1):
+                S[c, e] += w * ws.wv[c] * ws.wv[e]
+    for c in range(mu):
+        if kind == RANGES:
+            S[c, c] += max(range_sigma(zhat[c], rp.R_abs, rp.R_rel), 1e-6) ** 2
+        else:
+            S[c, c] += _sigma_of(sp, int(idx[c])) ** 2
+        for e in range(c):
+            S[e, c] = S[c, e]
+    L = ws.L
+    if not cholesky(S, mu, L):
+        return math.nan, mu
+    nis = 0.0
+    for c in range(mu):  # |L⁻¹ y|²
+        t = y[c]
+        for e in range(c):
+            t -= L[c, e] * ws.z[e]
+        t /= L[c, c]
+        ws.z[c] = t
+        nis += t * t
+    return nis, mu
+
+
+@kernel
+def _pf_stage(i: int, step: int, lp: LoopParams, ac: Accumulators, X: Array, logw: Array,
+              key: np.uint64, counts: NDArray[np.int64], force: bool, pp: PFParams,
+              pw: PFScratch) -> bool:
+    """One reweighting by pw.ll, then the resampling when the ESS is low (jitter reg_h), or
+    when ``force``d between tempering stages (jitter stage_h). Returns whether every
+    likelihood was zero (weights kept)."""
+    M = X.shape[0]
+    if _reweight(logw, pw.ll, pw.o2) != USED:
+        counts[i, 2] += 1
+        return True
+    if lp.replay:
+        ac.loglik[i] += pw.o2[0]
+    ess = pw.o2[1]
+    if ess < pp.collapse_ess:
+        counts[i, 1] += 1
+    h = -1.0
+    if force:
+        h = pp.stage_h
+    elif ess < pp.ess_threshold * M:
+        h = pp.reg_h
+    if h < 0.0:
+        return False
+    purpose = PURPOSE_RESAMPLE + 2 * pw.ev[0]
+    pw.ev[0] += 1
+    sk = stream_key(key, step, purpose)
+    if pp.scheme == 0:
+        pw.u[0] = stream_uniform(sk, 0)
+    else:
+        stream_uniforms(sk, pw.u)
+    if h > 0.0:
+        stream_normals(stream_key(key, step, purpose + 1), pw.jit)
+    _resample_one(X, logw, pw.u, pp.scheme, h, pw.jit, pw.ang, pw.tmp, pw.idx, pw.cum, pw.sx,
+                  pw.sP, pw.sL)
+    counts[i, 0] += 1
+    return False
+
+
+@kernel
+def _pf_correct(i: int, step: int, kind: int, stages: int, lp: LoopParams, cs: Constants,
+                ac: Accumulators, X: Array, logw: Array, key: np.uint64,
+                counts: NDArray[np.int64], Zm: Array, pp: PFParams, pw: PFScratch,
+                ws: Scratch, bk: Book, kb: int, given: bool) -> tuple[int, float]:
+    """A reading's update of the particles: the likelihood in up to ``stages`` tempered
+    stages (progressive correction, particle.ParticleFilter.update_with), each from the
+    particles as the previous stage left them; with ``given``, pw.ll already holds the one
+    stage's log-likelihoods (the heading proposal's weights). Returns (USED or ALL_ZERO, the
+    predictive NIS when the sensor is the primary one or the run a replay, else NaN)."""
+    sp = lp.sensors[kind]
+    M = X.shape[0]
+    left = 1.0
+    zero_any = False
+    nis = math.nan
+    for stage in range(stages):
+        if not left > 0.0:
+            break
+        if given:
+            for j in range(M):
+                if pw.ll[j] != pw.ll[j]:
+                    pw.ll[j] = -math.inf
+        else:
+            _pf_loglik(kind, lp, sp, X, Zm, cs, pw)
+            if stage == 0 and (kind == lp.est.primary or lp.replay):
+                nis, mu = _pf_predictive(kind, lp, sp, logw, Zm, pw, ws)
+                if lp.replay and kb >= 0 and mu > 0:
+                    bk.nis[i, kb, kind] = nis
+                    for c in range(mu):
+                        b = int(ws.idx[c])
+                        bk.y[i, kb, kind, b] = ws.y[c]
+                        bk.sd[i, kb, kind, b] = math.sqrt(ws.S[c, c])
+        lam = left
+        if stage < stages - 1:
+            for j in range(M):
+                a = pw.ll[j]
+                pw.lt[j] = a if (a == a and abs(a) < math.inf) else -1e300
+            lam = min(left, tempering_lambda(logw, pw.lt, pp.ess_threshold * M,
+                                             pp.temper_below * M, 14))
+        for j in range(M):
+            pw.ll[j] = (pw.ll[j] if lam > 0.0 else 0.0) * lam
+        zero = _pf_stage(i, step, lp, ac, X, logw, key, counts, lam < left, pp, pw)
+        zero_any = zero_any or zero
+        left = 0.0 if zero else left - lam
+        if left < 1e-12:
+            left = 0.0
+    return (ALL_ZERO if zero_any else USED), nis
+
+
+@kernel
+def _pf_filter(i: int, step: int, lp: LoopParams, cs: Constants, st: LoopState,
+               ac: Accumulators, pfs: PFState, pw: PFScratch, Zm: Array,
+               code: NDArray[np.int64], u0: float, u1: float, ws: Scratch, bk: Book,
+               kb: int) -> tuple[int, float]:
+    """Step 10's pose level as a particle filter: the particles moved by the loop's process
+    model with the input (u0, u1) (with the heading reading due, kinematic mode and no
+    additive pose noise, drawn from the reading's proposal and weighted by it), then the
+    updates from the pose, heading and range readings; x̂, P ← their weighted moments.
+    Returns (−1 failed or 0; the primary sensor's NIS, NaN if none)."""
+    pl = lp.plant
+    est = lp.est
+    pp = pfs.pp
+    X, logw, key = pfs.X[i], pfs.logw[i], pfs.key[i]
+    counts = pfs.counts
+    dt = lp.dt
+    pw.ev[0] = 0
+    Lq = pw.Lq
+    for a in range(4):
+        for b in range(4):
+            Lq[a, b] = 0.0
+    if pl.kinematic:
+        Lq[0, 0], Lq[1, 1] = math.sqrt(est.qw0), math.sqrt(est.qw1)
+        Lq[2, 2], Lq[3, 3] = math.sqrt(est.qw2), math.sqrt(est.qw3)
+    elif not cholesky(st.PV[i], 2, Lq):
+        return -1, math.nan
+    pw.qp[0], pw.qp[1], pw.qp[2] = math.sqrt(est.qp0), math.sqrt(est.qp1), math.sqrt(est.qp2)
+    stream_normals(stream_key(key, step, PURPOSE_MOTION), pw.eps)
+    hs = lp.sensors[HEADING]
+    proposal = pp.proposal and pl.kinematic and code[HEADING] == READING
+    nis_out = math.nan
+    if proposal:
+        heading_proposal_one(X, pw.eps, Lq, u0, u1, pl.l, pl.r, dt, Zm[HEADING, 0], hs.R0,
+                             pw.S, pw.out, pw.ll, pw.A, pw.L, pw.v)
+    else:
+        if pp.pose_noise:
+            stream_normals(stream_key(key, step, PURPOSE_POSE_NOISE), pw.e3)
+        pose_motion_one(X, pw.eps, Lq, u0, u1, est.model, pl.l, pl.r, dt, pw.qp, pw.e3,
+                        pp.pose_noise, pw.S, pw.out)
+    for kind in range(POSE, RANGES + 1):
+        if code[kind] != READING:
+            continue
+        ac.updates[i] += 1
+        given = proposal and kind == HEADING
+        stages = 1 if (given or not pp.tempering) else pp.max_stages
+        rc, nis = _pf_correct(i, step, kind, stages, lp, cs, ac, X, logw, key, counts, Zm,
+                              pp, pw, ws, bk, kb, given)
+        if rc == ALL_ZERO:
+            ac.rejected[i] += 1
+        if kind == est.primary and nis == nis:
+            nis_out = nis
+            ac.nis_sum[i] += nis
+            ac.nis_count[i] += 1
+    _pf_moments(X, logw, pw.w, st.xh[i], st.P[i])
+    return 0, nis_out
+
+
+@kernel
+def _pf_moments(X: Array, logw: Array, W: Array, x: Array, P: Array) -> None:
+    """:func:`~diffdrive.estimation.particle._moments` of the pose particles (θ circular),
+    each weight exponentiated once (into W): the same operations in the same order."""
+    M = X.shape[0]
+    s0x = 0.0
+    s0y = 0.0
+    s0t = 0.0
+    s1t = 0.0
+    for j in range(M):
+        w = math.exp(logw[j])
+        W[j] = w
+        s0x += w * X[j, 0]
+        s0y += w * X[j, 1]
+        s0t += w * math.sin(X[j, 2])
+        s1t += w * math.cos(X[j, 2])
+    x[0] = s0x
+    x[1] = s0y
+    x[2] = math.atan2(s0t, s1t)
+    p00 = p10 = p11 = p20 = p21 = p22 = 0.0
+    for j in range(M):
+        w = W[j]
+        if w == 0.0:
+            continue
+        d0 = X[j, 0] - x[0]
+        d1 = X[j, 1] - x[1]
+        d2 = wrap(X[j, 2] - x[2])
+        w0 = w * d0
+        p00 += w0 * d0
+        w1 = w * d1
+        p10 += w1 * d0
+        p11 += w1 * d1
+        w2 = w * d2
+        p20 += w2 * d0
+        p21 += w2 * d1
+        p22 += w2 * d2
+    P[0, 0], P[1, 1], P[2, 2] = p00, p11, p22
+    P[1, 0] = P[0, 1] = p10
+    P[2, 0] = P[0, 2] = p20
+    P[2, 1] = P[1, 2] = p21
 
 
 @stage_kernel
@@ -1007,6 +1449,47 @@ def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: Loo
         _estimate_end(i, step, kk, st, ac, rc, nis, stepf, stepok)
 
 
+
+@kernel
+def _run_member_pf(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: LoopState,
+                ac: Accumulators, ref: Array, eps: Array, feps: Array, pf: Array,
+                traj: Array, slot: NDArray[np.int64], stepf: Array,
+                stepok: NDArray[np.uint8], sbuf: Array, ws: Scratch, kin: object, tq: object,
+                ks: Array, kp: Array, ts: Array, tp: Array, robot: Array, Zm: Array,
+                code: NDArray[np.int64], bk: Book, pfs: PFState, pw: PFScratch) -> None:
+    """:func:`_run_member` with the particle filter as the pose level (a member loop of its
+    own, so that the other filters' loop is compiled as it was)."""
+    j = slot[i]
+    T = lp.steps
+    for k in range(k0, k1):
+        kk = k - k0
+        if not st.alive[i] and j < 0:
+            return
+        eD, v_r, w_r, tau_R, tau_L = _control(i, k, kk, lp, st, ref, kin, tq, ks, kp, ts, tp,
+                                              robot)
+        _record(i, k, kk, lp, st, ac, ref, v_r, w_r, tau_R, tau_L, traj, slot, stepf, stepok,
+                sbuf, ws)
+        if k == T or not st.alive[i]:
+            continue
+        xn, yn, thn, vn, wn, vgn, wgn, uL, uR = _model_plant(i, kk, lp, st, eps, pf, v_r, w_r,
+                                                             tau_R, tau_L)
+        step = k + 1
+        if not _accept(i, step, lp, cs, st, eD, xn, yn, thn, vn, wn, vgn, wgn):
+            continue
+        if not lp.est.on:
+            continue
+        _measure_all(i, step, kk, lp, cs, st, ac, eps, feps, Zm, code, ws, Zm, False)
+        rc, v0, w0 = _velocity_filter(i, lp, st, ac, Zm, code, uL, uR, tau_R, tau_L, ws, bk,
+                                      -1)
+        nis = math.nan
+        if rc >= 0:
+            u0, u1 = pose_input(lp, st, i, uL, uR, v0, w0)
+            rc2, nis = _pf_filter(i, step, lp, cs, st, ac, pfs, pw, Zm, code, u0, u1, ws, bk,
+                                  -1)
+            rc = rc2 if rc2 < 0 else max(rc, rc2)
+        _estimate_end(i, step, kk, st, ac, rc, nis, stepf, stepok)
+
+
 @kernel
 def _nmax(a: float, b: float) -> float:
     """np.maximum: NaN-propagating."""
@@ -1034,7 +1517,7 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array, cs:
               st: LoopState, ac: Accumulators, ref: Array, eps: Array, feps: Array, pf: Array,
               traj: Array, slot: NDArray[np.int64], stepf: Array, stepok: NDArray[np.uint8],
               sbuf: Array, kin: object, tq: object, ks: Array, kp: Array, ts: Array,
-              tp: Array, robot: Array) -> None:
+              tp: Array, robot: Array, pfs: PFState) -> None:
     """Steps k0 … k1 − 1 for members i0 … i1 − 1, one after the other. It releases the GIL,
     so the engine runs disjoint ranges of members on threads. MP (N or 1, MEMBER_WIDTH): the
     members' own numbers (:func:`member_params`).
@@ -1042,12 +1525,20 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array, cs:
     kin, tq: the user's compiled kinematic and torque laws (function pointers of
     :data:`diffdrive.components.KINEMATIC_SIGNATURE` / ``TORQUE_SIGNATURE``; placeholders
     when the built-in laws run); ks, ts: (N, S) their states; kp, tp: their parameters;
-    robot: (N or 1, 5) the members' (m, I, l, r, τ_max).
+    robot: (N or 1, 5) the members' (m, I, l, r, τ_max). pfs: the particles
+    (:func:`new_pf_state`).
     """
     ws = _scratch()
     Zm = np.zeros((6, SCRATCH_DIM))
     code = np.zeros(6, dtype=np.int64)
     bk = _no_book()
+    pw = _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2, cs.beams)
+    if pfs.pp.on:
+        for i in range(i0, i1):
+            _run_member_pf(i, k0, k1, member_params(lp, MP, i), cs, st, ac, ref, eps, feps, pf,
+                           traj, slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot,
+                           Zm, code, bk, pfs, pw)
+        return
     for i in range(i0, i1):
         _run_member(i, k0, k1, member_params(lp, MP, i), cs, st, ac, ref, eps, feps, pf, traj,
                     slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot, Zm, code, bk)
@@ -1079,7 +1570,7 @@ def new_replay(members: int, rows: int) -> Replay:
 @kernel
 def _replay_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: LoopState,
                    ac: Accumulators, U: Array, Zr: Array, Cr: NDArray[np.int64], keep: bool,
-                   out: Replay, bk: Book, ws: Scratch) -> None:
+                   out: Replay, bk: Book, ws: Scratch, pfs: PFState, pw: PFScratch) -> None:
     """Rows k0 … k1 − 1 of a log for member i: from row k to k + 1, the input U[k − k0] held
     (wheel rates, or torques), then the readings Zr[k + 1 − k0] (6, 16) whose codes
     Cr[k + 1 − k0] (6,) are READING, through the loop's own filter stages."""
@@ -1093,8 +1584,13 @@ def _replay_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: 
         rc, v0, w0 = _velocity_filter(i, lp, st, ac, Zr[kk + 1], Cr[kk + 1], a0, a1, a0, a1,
                                       ws, bk, kb)
         if rc >= 0:
-            rc2, _ = _pose_filter(i, lp, cs, st, ac, Zr[kk + 1], Cr[kk + 1], a0, a1, v0, w0,
-                                  ws, bk, kb)
+            if pfs.pp.on:
+                u0, u1 = pose_input(lp, st, i, a0, a1, v0, w0)
+                rc2, _ = _pf_filter(i, k + 1, lp, cs, st, ac, pfs, pw, Zr[kk + 1], Cr[kk + 1],
+                                    u0, u1, ws, bk, kb)
+            else:
+                rc2, _ = _pose_filter(i, lp, cs, st, ac, Zr[kk + 1], Cr[kk + 1], a0, a1, v0,
+                                      w0, ws, bk, kb)
             rc = rc2 if rc2 < 0 else max(rc, rc2)
         if keep:
             u0, u1 = pose_input(lp, st, i, a0, a1, v0, w0)
@@ -1115,15 +1611,17 @@ def _replay_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: 
 @kernel_nogil
 def replay_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array,
                  cs: Constants, st: LoopState, ac: Accumulators, U: Array, Zr: Array,
-                 Cr: NDArray[np.int64], keep: bool, out: Replay, bk: Book) -> None:
+                 Cr: NDArray[np.int64], keep: bool, out: Replay, bk: Book,
+                 pfs: PFState) -> None:
     """The estimation stages of run_chunk over rows k0 … k1 of a log, for members i0 … i1 − 1
     with their own numbers MP (candidate noise settings of a fit, or one member). ``lp`` has
     ``replay`` set, so every used reading adds to ``ac.loglik``. With ``keep``, row r of the
     chunk goes to row r of ``out`` and ``bk`` (members below their first axis)."""
     ws = _scratch()
+    pw = _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2, cs.beams)
     for i in range(i0, i1):
         _replay_member(i, k0, k1, member_params(lp, MP, i), cs, st, ac, U, Zr, Cr,
-                       keep and i < out.x.shape[0], out, bk, ws)
+                       keep and i < out.x.shape[0], out, bk, ws, pfs, pw)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1246,15 +1744,21 @@ def stage_velocity(i0: int, i1: int, lp0: LoopParams, MP: Array, st: LoopState, 
 
 
 @kernel_nogil
-def stage_pose(i0: int, i1: int, lp0: LoopParams, MP: Array, cs: Constants, st: LoopState,
-               ac: Accumulators, Zm: Array, code: NDArray[np.int64], PS: Array, VO: Array,
-               PO: Array, ws: Scratch, bk: Book) -> None:
+def stage_pose(i0: int, i1: int, step: int, lp0: LoopParams, MP: Array, cs: Constants,
+               st: LoopState, ac: Accumulators, Zm: Array, code: NDArray[np.int64], PS: Array,
+               VO: Array, PO: Array, ws: Scratch, bk: Book, pfs: PFState,
+               pw: PFScratch) -> None:
     """PO (N, 2): the pose level's code and NIS (see _pose_filter)."""
     for i in range(i0, i1):
         lp = member_params(lp0, MP, i)
         if st.alive[i] and VO[i, 0] >= 0:
-            rc, PO[i, 1] = _pose_filter(i, lp, cs, st, ac, Zm[i], code[i], PS[i, 7], PS[i, 8],
-                                        VO[i, 1], VO[i, 2], ws, bk, -1)
+            if pfs.pp.on:
+                u0, u1 = pose_input(lp, st, i, PS[i, 7], PS[i, 8], VO[i, 1], VO[i, 2])
+                rc, PO[i, 1] = _pf_filter(i, step, lp, cs, st, ac, pfs, pw, Zm[i], code[i], u0,
+                                          u1, ws, bk, -1)
+            else:
+                rc, PO[i, 1] = _pose_filter(i, lp, cs, st, ac, Zm[i], code[i], PS[i, 7],
+                                            PS[i, 8], VO[i, 1], VO[i, 2], ws, bk, -1)
             PO[i, 0] = rc
 
 
