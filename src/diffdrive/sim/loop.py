@@ -1466,7 +1466,7 @@ def _run_member_pf(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: 
         if not st.alive[i] and j < 0:
             return
         eD, v_r, w_r, tau_R, tau_L = _control(i, k, kk, lp, st, ref, kin, tq, ks, kp, ts, tp,
-                                              robot)
+                                              robot[i if robot.shape[0] > 1 else 0])
         _record(i, k, kk, lp, st, ac, ref, v_r, w_r, tau_R, tau_L, traj, slot, stepf, stepok,
                 sbuf, ws)
         if k == T or not st.alive[i]:

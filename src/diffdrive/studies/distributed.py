@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from diffdrive._extras import MissingExtra, require
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sim.engine import Result, simulate
+from diffdrive.sim.plan import batchable
 
 # Runs of a batch's head chunk (envelope, consistency, kept trajectories) when it has that many.
 HEAD_RUNS = 1000
@@ -146,6 +147,35 @@ class Members:
                       h.trajectories if h is not None else {},
                       h.kept if h is not None else np.zeros(0, np.int64),
                       extras=dict(h.extras) if h is not None else {}, end_step=self.end_step)
+
+
+def split_members(m: Members, scenarios: Sequence[Scenario], runs: int) -> list[Members]:
+    """The gathered runs of one batch whose members are ``runs`` seeds of each of
+    ``scenarios`` in turn (the variants' runs as the members of one batch), back into one
+    :class:`Members` per variant. A chunk's failure goes to the variants whose runs it held."""
+    out = []
+    for j, scn in enumerate(scenarios):
+        sl = slice(j * runs, (j + 1) * runs)
+        status = m.status[sl]
+        failures = list(m.failures) if np.any(status == ERROR) else []
+        out.append(Members(scn, m.seeds[sl], {k: v[sl] for k, v in m.metrics.items()}, status,
+                           m.reasons[sl], m.end_step[sl], None, failures))
+    return out
+
+
+def run_variants(scenarios: Sequence[Scenario], seeds: Sequence[int],
+                 executor: Executor | None = None, chunk: int | None = None,
+                 progress: Callable[[int, int], None] | None = None) -> list[Members]:
+    """Every variant on the same ``seeds``. Variants that differ in numbers only run as the
+    members of one batch (:func:`diffdrive.sim.plan.batchable`), so G variants of R runs cost
+    what one batch of G·R runs costs; others run one batch each."""
+    scns = list(scenarios)
+    if len(scns) > 1 and batchable(scns[0], scns):
+        spec = BatchSpec(scns[0], list(seeds) * len(scns),
+                         scenarios=[s for s in scns for _ in seeds])
+        (m,) = run_batches([spec], executor, chunk, progress)
+        return split_members(m, scns, len(seeds))
+    return run_batches([BatchSpec(s, seeds) for s in scns], executor, chunk, progress)
 
 
 # ----------------------------------------------------------------------------------- executors

@@ -30,12 +30,12 @@ from diffdrive.sim.output import write_csv_rows
 from diffdrive.sim.plan import batchable
 from diffdrive.studies.distributed import (
     DEFAULT_CHUNK,
-    ERROR,
     BatchSpec,
     ChunkFailure,
     Executor,
     Members,
     run_batches,
+    split_members,
 )
 from diffdrive.studies.objective import STATS, Objective, failed_share
 
@@ -316,15 +316,8 @@ def _split(m: Members, group: list[int], pts: Sequence[Point],
     """A group's gathered runs, back into one :class:`Members` per point."""
     if len(group) == 1:
         return [(group[0], m)]
-    out = []
-    for j, b in enumerate(group):
-        sl = slice(j * runs, (j + 1) * runs)
-        status = m.status[sl]
-        failures = m.failures if np.any(status == ERROR) else []
-        out.append((b, Members(pts[b].scenario, m.seeds[sl],
-                               {k: v[sl] for k, v in m.metrics.items()}, status,
-                               m.reasons[sl], m.end_step[sl], None, list(failures))))
-    return out
+    return list(zip(group, split_members(m, [pts[b].scenario for b in group], runs),
+                    strict=True))
 
 
 class _Checkpoint:

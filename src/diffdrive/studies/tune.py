@@ -2,10 +2,13 @@
 
 A trial sets the tuned keys, runs R members on the tuning seeds (``derive_seeds(seed, R)``,
 the same for every trial: common random numbers) through the chunked runner, and scores them
-with an :class:`~diffdrive.studies.objective.Objective`. A trial in which any run fails
-(diverges, leaves the arena) is pruned unless the objective prices failures itself with
-``failed``. The best gains are then checked on held-out seeds (runs R … R + H − 1 of the same
-derived stream, never seen while tuning) against the scenario's own gains.
+with an :class:`~diffdrive.studies.objective.Objective`. Trials are asked a generation at a
+time (:func:`generation_size`), and a generation's settings run as the members of one batch
+(the loop's parameters per member), so G trials cost what one batch of G·R runs costs. A
+trial in which any run fails (diverges, leaves the arena) is pruned unless the objective
+prices failures itself with ``failed``. The best gains are then checked on held-out seeds
+(runs R … R + H − 1 of the same derived stream, never seen while tuning) against the
+scenario's own gains.
 
 The study lives in one SQLite file. Started again with the same file and setup, ``tune`` counts
 the trials already finished there and runs only the rest (a trial killed mid-way is left
@@ -30,12 +33,13 @@ from diffdrive._extras import require
 from diffdrive.scenario import ScenarioError, load_scenario
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sim.noise import derive_seeds
-from diffdrive.studies.distributed import Executor, run_members
+from diffdrive.studies.distributed import Executor, Members, run_members, run_variants
 from diffdrive.studies.objective import Objective, failed_share
 
 STUDY_NAME = "diffdrive-tune"
 SAMPLERS = ("tpe", "cmaes")
 HEARTBEAT_S = 30  # a trial whose process stopped beating this long ago twice is failed
+GENERATION = 8  # TPE's trials per batch (see generation_size)
 _NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _PARAM = re.compile(rf"^([A-Za-z_][\w.]*)=({_NUM})\.\.({_NUM})(:log)?$")
 
@@ -99,13 +103,15 @@ def open_study(storage: Path, setup: dict[str, Any], seed: int, sampler: str) ->
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     # the heartbeat that fails a killed process's trial is marked experimental; it is the point
     warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
+    # trials are asked and told a generation at a time, their heartbeats recorded by _Heartbeat
+    warnings.filterwarnings("ignore", message="Heartbeat of storage is supposed to be used")
     url = f"sqlite:///{Path(storage).resolve()}"
     rdb = optuna.storages.RDBStorage(url, heartbeat_interval=HEARTBEAT_S,
                                      grace_period=2 * HEARTBEAT_S,
                                      engine_kwargs={"connect_args": {"timeout": 60}})
     _wal(rdb.engine)
     smp = (optuna.samplers.CmaEsSampler(seed=seed, warn_independent_sampling=False)
-           if sampler == "cmaes" else optuna.samplers.TPESampler(seed=seed))
+           if sampler == "cmaes" else optuna.samplers.TPESampler(seed=seed, constant_liar=True))
     study = optuna.create_study(storage=rdb, study_name=STUDY_NAME, direction="minimize",
                                 sampler=smp, load_if_exists=True)
     old = study.user_attrs.get("setup")
@@ -146,13 +152,54 @@ def _sets(params: Sequence[Param], values: Mapping[str, float]) -> list[str]:
     return [f"{p.key}={values[p.key]!r}" for p in params]
 
 
-def evaluate(scn: Scenario, seeds: Sequence[int], objective: ObjectiveFn,
-             executor: Executor | None, chunk: int | None) -> tuple[float, float, Any]:
-    """(objective, failed share, members) of ``scn`` on ``seeds``."""
-    m = run_members(scn, seeds, chunk, executor)
+def score(m: Members, objective: ObjectiveFn) -> tuple[float, float, Members]:
+    """(objective, failed share, members) of one setting's runs."""
     if not m.metrics:  # every chunk failed
         return math.nan, 1.0, m
     return float(objective(m.metrics, m.status)), failed_share(m.status), m
+
+
+def evaluate(scn: Scenario, seeds: Sequence[int], objective: ObjectiveFn,
+             executor: Executor | None, chunk: int | None) -> tuple[float, float, Members]:
+    """(objective, failed share, members) of ``scn`` on ``seeds``."""
+    return score(run_members(scn, seeds, chunk, executor), objective)
+
+
+def generation_size(sampler: str, n_params: int) -> int:
+    """Trials asked together and run as the members of one batch: CMA-ES's own population
+    4 + ⌊3 ln n⌋ (Hansen 2016, eq. 48), so a generation is one batch; TPE's GENERATION (its
+    sampler then lies constantly about the trials in flight, Optuna's ``constant_liar``)."""
+    if sampler == "cmaes":
+        return 4 + int(3 * math.log(max(n_params, 1)))
+    return GENERATION
+
+
+class _Heartbeat:
+    """Records the heartbeat of the trials in flight every HEARTBEAT_S / 2 (what
+    ``study.optimize`` does for one trial), so a killed process's trials go stale and are
+    failed by the next process (``fail_stale_trials``)."""
+
+    def __init__(self, storage: Any, trial_ids: list[int]) -> None:
+        import threading
+
+        self.storage, self.ids = storage, trial_ids
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while True:
+            for t in self.ids:
+                self.storage.record_heartbeat(t)
+            if self.stop.wait(HEARTBEAT_S / 2):
+                return
+
+    def __enter__(self) -> _Heartbeat:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop.set()
+        self.thread.join()
 
 
 def run_tune(spec: str, params: Sequence[Param], objective: str | ObjectiveFn,
@@ -187,14 +234,7 @@ def run_tune(spec: str, params: Sequence[Param], objective: str | ObjectiveFn,
     study = open_study(storage, setup, s0, sampler)
     before = _finished(study)
 
-    def trial_fn(trial: Any) -> float:
-        vals = {p.key: trial.suggest_float(p.key, p.lo, p.hi, log=p.log) for p in params}
-        try:
-            scn = load_scenario(spec, [*overrides, *_sets(params, vals)])
-        except ScenarioError as exc:
-            trial.set_user_attr("reason", str(exc))
-            raise optuna.TrialPruned(str(exc)) from None
-        value, failed, m = evaluate(scn, tune_seeds, fn, executor, chunk)
+    def tell(trial: Any, value: float, failed: float, m: Members) -> None:
         trial.set_user_attr("failed_share", failed)
         if obj is not None and m.metrics:
             for k, v in obj.term_values(m.metrics).items():
@@ -202,22 +242,34 @@ def run_tune(spec: str, params: Sequence[Param], objective: str | ObjectiveFn,
         if (failed > 0 and not prices_failures) or not math.isfinite(value):
             reason = f"{failed * 100:.0f} % of runs failed" if failed else "no finite value"
             trial.set_user_attr("reason", reason)
-            raise optuna.TrialPruned(reason)
-        return value
-
-    def report(study: Any, trial: Any) -> None:
-        if progress is not None:
-            progress(min(_finished(study), trials), trials)
+            study.tell(trial, state=TrialState.PRUNED)
+        else:
+            study.tell(trial, value)
 
     ran = max(0, trials - before)
-    if ran:
+    if ran and progress is not None:
+        progress(before, trials)
+    # a generation of trials at a time (ask and tell): their runs are the members of one batch
+    gen = generation_size(sampler, len(params))
+    while (left := trials - _finished(study)) > 0:
+        asked = [study.ask() for _ in range(min(gen, left))]
+        # Optuna's storage and trial ids, what its own optimize() hands its heartbeat thread
+        with _Heartbeat(study._storage, [t._trial_id for t in asked]):
+            valid, scns = [], []
+            for trial in asked:
+                vals = {p.key: trial.suggest_float(p.key, p.lo, p.hi, log=p.log)
+                        for p in params}
+                try:
+                    scns.append(load_scenario(spec, [*overrides, *_sets(params, vals)]))
+                    valid.append(trial)
+                except ScenarioError as exc:
+                    trial.set_user_attr("reason", str(exc))
+                    study.tell(trial, state=TrialState.PRUNED)
+            for trial, m in zip(valid, run_variants(scns, tune_seeds, executor, chunk)
+                                if scns else [], strict=True):
+                tell(trial, *score(m, fn))
         if progress is not None:
-            progress(before, trials)
-        # on a cluster, as many trials at once as it has threads (each trial's chunks on it)
-        jobs = executor.threads if executor is not None else 1
-        study.optimize(trial_fn, n_trials=ran, n_jobs=jobs, callbacks=[
-            report, optuna.study.MaxTrialsCallback(
-                trials, states=(TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL))])
+            progress(min(_finished(study), trials), trials)
     done = [t for t in study.get_trials(deepcopy=False) if t.state == TrialState.COMPLETE]
     if not done:
         raise ScenarioError(f"tune {spec}: no trial completed (every trial's runs failed or "
