@@ -29,6 +29,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ["README.md", "docs/api.md", "docs/tutorial.md"]
+SLOW_DOCS = {"README.md", "docs/api.md"}  # their commands and studies take tens of seconds
 RUNS = ("python", "bash")
 # what a doc's blocks must leave in their folder: the tutorial's figures
 PRODUCES = {"docs/tutorial.md": ["path.png", "envelope.png", "final-error.png"]}
@@ -76,7 +77,8 @@ def test_the_block_parser_and_the_skip_marker():
                    ("python", 13, "b = 2\n", None)]  # a marker without a reason skips nothing
 
 
-@pytest.mark.parametrize("doc", DOCS)
+@pytest.mark.parametrize("doc", [pytest.param(d, marks=pytest.mark.slow) if d in SLOW_DOCS
+                                 else d for d in DOCS])
 def test_every_code_block_runs(doc, tmp_path, monkeypatch):
     path = ROOT / doc
     runnable = [b for b in blocks(path.read_text()) if b.lang in RUNS]

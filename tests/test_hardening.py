@@ -294,6 +294,7 @@ def test_ctrl_c_leaves_previous_results(tmp_path):
     assert not list(tmp_path.glob(".r.*"))
 
 
+@pytest.mark.slow
 def test_long_run_streams_with_flat_memory(tmp_path):
     """One hour at 100 Hz (360 000 steps): the trajectory streams to disk, memory stays flat."""
     script = tmp_path / "long.py"

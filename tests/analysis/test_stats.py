@@ -1,6 +1,7 @@
 """analysis.stats: the effective sample count of a series, and the NEES band it gives one log."""
 
 import numpy as np
+import pytest
 
 
 def test_effective_samples_of_an_ar1_series_is_its_closed_form() -> None:
@@ -20,6 +21,7 @@ def test_effective_samples_of_an_ar1_series_is_its_closed_form() -> None:
         assert abs(effective_samples(x) / want - 1) < 0.12, (rho, effective_samples(x), want)
 
 
+@pytest.mark.slow
 def test_the_nees_band_of_one_log_covers_a_consistent_filter() -> None:
     """The filter with the logs' true noise: over 20 pset-trial-5 logs, its time-averaged NEES
     lies in the effective-sample band of its own log in 14 (30 of 40 on other seeds), where

@@ -47,6 +47,7 @@ def _is_spd(P: np.ndarray) -> bool:
     return True
 
 
+@pytest.mark.slow
 def test_ten_thousand_random_steps_stay_symmetric_positive_definite():
     """10 000 steps of 8 members with random inputs, near-singular P0 and R, α = 1e-3."""
     rng = np.random.default_rng(0)

@@ -20,6 +20,7 @@ def _ok(demo_folder: tuple[Path, object]) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_first_screen_shows_the_findings_and_a_figure(demo_folder, tmp_path):
     if find_chromium() is None:
         if os.environ.get("DIFFDRIVE_REQUIRE_BROWSER") == "1":
@@ -40,6 +41,7 @@ def test_first_screen_shows_the_findings_and_a_figure(demo_folder, tmp_path):
     assert r["screenshot_nonblank"]
 
 
+@pytest.mark.slow
 def test_the_check_sees_raw_labels_and_a_missing_findings_block(demo_folder, tmp_path):
     """Not vacuous: a key=value label, or findings pushed below the fold, are caught."""
     if find_chromium() is None:
@@ -54,6 +56,7 @@ def test_the_check_sees_raw_labels_and_a_missing_findings_block(demo_folder, tmp
     assert not r["first_screen"]["findings"] and r["first_screen"]["figures"] == 0
 
 
+@pytest.mark.slow
 def test_findings_come_from_the_results(demo_folder, tmp_path):
     """Change a number in a summary.json: the finding's number and verdict follow."""
     src = _ok(demo_folder)

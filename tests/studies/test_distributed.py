@@ -66,6 +66,7 @@ def test_head_chunk_does_not_depend_on_the_chunking():
     assert np.array_equal(a.extras["envelope"], b.extras["envelope"], equal_nan=True)
 
 
+@pytest.mark.slow
 def test_montecarlo_and_sweep_runs_csv_identical_on_two_workers_and_one_with_chunk_7(
         tmp_path, cluster, monkeypatch):
     monkeypatch.setattr(dist, "HEAD_RUNS", 8)  # a head chunk and chunks after it, at 30 runs
@@ -101,6 +102,7 @@ def _dies_once(scn, chunk, threads=None):
 _REAL_RUN_CHUNK = dist.run_chunk
 
 
+@pytest.mark.slow
 def test_a_worker_killed_mid_run_leaves_a_complete_result(tmp_path, monkeypatch):
     import cloudpickle
 

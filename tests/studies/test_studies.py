@@ -197,6 +197,7 @@ def test_report_from_compare_in_browser(tmp_path):
     _assert_page_ok(out / "report.html")
 
 
+@pytest.mark.slow
 def test_demo_from_the_console_script(demo_folder):
     out, p = demo_folder
     assert p.returncode == 0, p.stderr[-2000:]

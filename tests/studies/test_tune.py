@@ -19,10 +19,13 @@ pytest.importorskip("optuna")
 GAINS = [parse_param(f"controller.{k}=0.5..20:log") for k in ("C2", "C3", "C4", "C5")]
 
 
+@pytest.mark.slow
 def test_tuned_gains_beat_the_papers_on_held_out_seeds(tmp_path):
-    tn = run_tune("paper-straight-ukf", GAINS, "p95:final_position_error_m", trials=60, runs=8,
+    # 30 trials of TPE already beat the paper's gains on the 16 held-out seeds (22 mm against
+    # 26 mm at p95; 60 trials give 23 mm): more trials would tune further, not test more
+    tn = run_tune("paper-straight-ukf", GAINS, "p95:final_position_error_m", trials=30, runs=8,
                   storage=tmp_path / "t.db", holdout_runs=16)
-    assert len(tn.trials) == 60 and tn.ran == 60
+    assert len(tn.trials) == 30 and tn.ran == 30
     assert tn.held_out["held_out"] < tn.baseline["held_out"], (tn.held_out, tn.baseline)
     assert tn.best_value <= tn.baseline["tuning"]
     assert set(tn.importances) == {p.key for p in GAINS}
@@ -53,6 +56,7 @@ def test_resume_runs_only_the_missing_trials(tmp_path):
     assert b.best_value <= a.best_value
 
 
+@pytest.mark.slow
 def test_a_killed_tune_resumes_from_its_sqlite_file(tmp_path):
     db = tmp_path / "t.db"
     cmd = [sys.executable, "-m", "diffdrive.cli", "tune", "paper-straight", "--set",
