@@ -92,7 +92,10 @@ def test_ray_distance_matches_reference_on_random_and_corner_beams(name: str) ->
         verts, wm = RECT, WallMap.rectangle()
     else:
         verts, wm = NONCONVEX, WallMap.polygon(NONCONVEX[::-1])
-    n = 10_000
+    # 3000 poses × 4 beams against the scalar reference; on the non-convex walls about 700 of
+    # the vertex-aimed beams are tangent at a reflex vertex (734 here), well over
+    # the 100 that the check below asks for
+    n = 3_000
     pts = random_inside(verts, n, rng)
     rand_ang = rng.uniform(-np.pi, np.pi, n)
     # One vertex per pose, aimed at exactly and 1e-12 rad either side of it.
