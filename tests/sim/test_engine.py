@@ -20,7 +20,8 @@ def test_every_preset_runs_on_the_compiled_loop(name, tmp_path):
     assert r.engine == "compiled"
     assert r.status[0] in ("ok", "left_arena"), r.reasons
     out = tmp_path / name
-    assert main(["run", name, "--set", "duration=1", "--out", str(out), "--quiet"]) == 0
+    assert main(["run", name, "--set", "duration=1", "--out", str(out), "--quiet",
+                 "--no-figures"]) == 0  # the status is what is compared
     assert json.loads((out / "metrics.json").read_text())["status"] == str(r.status[0])
 
 

@@ -124,7 +124,7 @@ def test_pset_trials_headline_and_consistency(trial):
     """The presets pset-trial-1..5 through simulate, 40 runs each on the presets' seeds."""
     from diffdrive.studies.pset import filter_summary, nees_bounds, run_trial
 
-    tr = run_trial(trial, 40)
+    tr = run_trial(trial, 40, particles=0)  # the checks read the UKF's results only
     ukf = filter_summary(tr, "ukf")
     # the write-up's headline: every run under 20 mm from t = 1 s on (a correct UKF: ~10 mm)
     assert ukf["max_position_error_after_1s_m"] < 0.020
