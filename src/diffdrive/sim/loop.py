@@ -860,10 +860,13 @@ LOG_2PI = math.log(2.0 * math.pi)
 
 @kernel
 def _book(i: int, kb: int, kind: int, m: int, nis: float, idx: Array, compact: bool,
-          ws: Scratch, ac: Accumulators, bk: Book) -> None:
+          ws: Scratch, ac: Accumulators, bk: Book | None) -> None:
     """A used reading's share of the innovation log-likelihood,
     −½(yᵀS⁻¹y + log det S + m log 2π) (Harvey 1989, eq. 3.4.7), from ws.y and ws.S; with
-    kb ≥ 0 its NIS, innovation and √diag S into row kb of the book."""
+    kb ≥ 0 its NIS, innovation and √diag S into row kb of the book. The simulation passes
+    no book (None): numba then compiles this call away."""
+    if bk is None:
+        return
     L = ws.L
     logdet = 0.0
     if cholesky(ws.S, m, L):
@@ -884,7 +887,8 @@ def _book(i: int, kb: int, kind: int, m: int, nis: float, idx: Array, compact: b
 @stage_kernel
 def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm: Array,
                      code: NDArray[np.int64], uL: float, uR: float, tau_R: float,
-                     tau_L: float, ws: Scratch, bk: Book, kb: int) -> tuple[int, float, float]:
+                     tau_L: float, ws: Scratch, bk: Book | None,
+                     kb: int) -> tuple[int, float, float]:
     """Step 10, the velocity level: the KF on V̂ (predict from τ, update from the wheel
     sensors), or in kinematic mode V̂ from the commanded wheel rates. Returns (−1 failed, 0, or
     1 repaired; V̂ before the step)."""
@@ -922,8 +926,7 @@ def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm
             ac.rejected[i] += 1
         else:
             repaired = repaired or rc == 1
-            if lp.replay:
-                _book(i, kb, kind, sp.dim, nis, ws.idx, False, ws, ac, bk)
+            _book(i, kb, kind, sp.dim, nis, ws.idx, False, ws, ac, bk)
     return (1 if repaired else 0), v0, w0
 
 
@@ -942,7 +945,7 @@ def pose_input(lp: LoopParams, st: LoopState, i: int, uL: float, uR: float, v0: 
 @stage_kernel
 def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accumulators,
                  Zm: Array, code: NDArray[np.int64], uL: float, uR: float, v0: float,
-                 w0: float, ws: Scratch, bk: Book, kb: int) -> tuple[int, float]:
+                 w0: float, ws: Scratch, bk: Book | None, kb: int) -> tuple[int, float]:
     """Step 10, the pose level: the UKF or EKF's time update, then its updates from the pose,
     heading and range sensors. Returns (−1 failed, 0, or 1 repaired; the NIS of the primary
     sensor, NaN if none). The particle filter's is :func:`_pf_filter`."""
@@ -971,8 +974,7 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
             ac.rejected[i] += 1
         elif rc < SKIPPED:
             repaired = repaired or rc == 1
-            if lp.replay:
-                _book(i, kb, kind, mu, nis, ws.idx, True, ws, ac, bk)
+            _book(i, kb, kind, mu, nis, ws.idx, True, ws, ac, bk)
             if kind == est.primary:
                 nis_out = nis
                 ac.nis_sum[i] += nis
@@ -1417,7 +1419,7 @@ def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: Loo
                 traj: Array, slot: NDArray[np.int64], stepf: Array,
                 stepok: NDArray[np.uint8], sbuf: Array, ws: Scratch, kin: object, tq: object,
                 ks: Array, kp: Array, ts: Array, tp: Array, robot: Array, Zm: Array,
-                code: NDArray[np.int64], bk: Book) -> None:
+                code: NDArray[np.int64], bk: Book | None) -> None:
     """Steps k0 … k1 − 1 of member i (docs/step.md): the command, record step k, then plant,
     neuron, checks and filters to k + 1. ``lp`` is member i's own (:func:`member_params`)."""
     j = slot[i]
@@ -1539,9 +1541,10 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array, cs:
                            traj, slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot,
                            Zm, code, bk, pfs, pw)
         return
-    for i in range(i0, i1):
+    for i in range(i0, i1):  # no book: the readings' booking compiles away (see _book)
         _run_member(i, k0, k1, member_params(lp, MP, i), cs, st, ac, ref, eps, feps, pf, traj,
-                    slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot, Zm, code, bk)
+                    slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot, Zm, code,
+                    None)
 
 
 class Replay(NamedTuple):
@@ -1732,7 +1735,7 @@ def stage_measure(i0: int, i1: int, step: int, kk: int, lp0: LoopParams, MP: Arr
 @kernel_nogil
 def stage_velocity(i0: int, i1: int, lp0: LoopParams, MP: Array, st: LoopState, ac: Accumulators,
                    Zm: Array, code: NDArray[np.int64], CMD: Array, PS: Array,
-                   VO: Array, ws: Scratch, bk: Book) -> None:
+                   VO: Array, ws: Scratch, bk: Book | None) -> None:
     """VO (N, 3): the velocity level's code and V̂ before the step (see _velocity_filter)."""
     for i in range(i0, i1):
         lp = member_params(lp0, MP, i)
