@@ -18,7 +18,10 @@ The mapping (a TOML file, or the ``diffdrive.toml`` that ``record`` puts in the 
     [bag.beams]
     ranges = [0, 1]             # the LaserScan indices of the model's beams, in order
 
-Times are the messages' header stamps relative to the first input's. Floats of
+Times are the messages' header stamps relative to the first input's. With ``version = 2`` in
+``[bag]`` (``dt`` then optional) the rows are the messages' own stamps, in integer nanoseconds
+(t = ns / 1e9), not a grid: each stamp is a row, its input the last input message's (held), and
+``inputs = "velocity"`` takes the inputs from a nav_msgs/Odometry twist (v, ω). Floats of
 sensor_msgs/LaserScan and Range are float32 in ROS, and angles travel as quaternions: a bag
 round trip is exact for positions, velocities and torques, and for ranges and angles it is
 :func:`ros_representable`, which ``record`` applies already, so that a recorded log's bag
@@ -34,7 +37,15 @@ from typing import Any
 
 import numpy as np
 
-from diffdrive.logs.format import INPUTS, SENSOR_COLUMNS, Log, LogError, validate
+from diffdrive.logs.format import (
+    MODES,
+    SENSOR_COLUMNS,
+    VERSION,
+    VERSION_TIMED,
+    Log,
+    LogError,
+    validate,
+)
 
 MAPPING_NAME = "diffdrive.toml"
 DEFAULT_TOPICS = {"inputs": "/wheel_command", "encoders": "/odom",
@@ -47,6 +58,8 @@ MSGTYPE = {"inputs": "sensor_msgs/msg/JointState", "encoders": "nav_msgs/msg/Odo
 #: other message types a kind may come in (a truth of the pose only: v, ω blank)
 ALSO_READ = {"truth": ("geometry_msgs/msg/PoseStamped",)}
 RANGE_MSG = "sensor_msgs/msg/Range"
+#: the inputs' type with inputs = "velocity" (the odometry's twist)
+VELOCITY_MSG = "nav_msgs/msg/Odometry"
 
 
 def _typestore() -> Any:
@@ -116,11 +129,20 @@ def read_mapping(path: str | Path, source: str) -> dict[str, Any]:
     bag = doc.get("bag")
     if not isinstance(bag, dict):
         raise LogError(f"{p}: key 'bag': missing, expected a [bag] table")
-    if bag.get("mode") not in INPUTS:
+    if bag.get("version", VERSION) not in (VERSION, VERSION_TIMED):
+        raise LogError(f"{p}: key 'bag.version' = {bag.get('version')!r}: expected {VERSION} "
+                       f"or {VERSION_TIMED}")
+    if bag.get("mode") not in MODES:
         raise LogError(f"{p}: key 'bag.mode' = {bag.get('mode')!r}: expected kinematic or "
                        "dynamic")
-    if not isinstance(bag.get("dt"), int | float) or not bag["dt"] > 0:
+    timed = bag.get("version", VERSION) == VERSION_TIMED
+    if (not timed or "dt" in bag) and (not isinstance(bag.get("dt"), int | float)
+                                       or not bag["dt"] > 0):
         raise LogError(f"{p}: key 'bag.dt' = {bag.get('dt')!r}: expected a positive number")
+    if bag.get("inputs", "commands") not in ("commands", "velocity") or (
+            bag.get("inputs") == "velocity" and (not timed or bag["mode"] != "kinematic")):
+        raise LogError(f"{p}: key 'bag.inputs' = {bag.get('inputs')!r}: expected \"velocity\" "
+                       "with version = 2 and mode = \"kinematic\", or none")
     topics = bag.get("topics", {})
     for k in topics:
         if k not in DEFAULT_TOPICS:
@@ -139,7 +161,10 @@ def read_bag(path: str | Path, mapping: str | Path | None = None) -> Log:
     path = Path(path)
     src = str(path)
     bag = read_mapping(mapping or path / MAPPING_NAME, src)
-    mode, dt, topics = bag["mode"], float(bag["dt"]), dict(bag["topics"])
+    mode, topics = bag["mode"], dict(bag["topics"])
+    dt = float(bag.get("dt", math.nan))
+    version = int(bag.get("version", VERSION))
+    velocity = bag.get("inputs") == "velocity"
     beams = list(bag.get("beams", {}).get("ranges", []))
     try:
         reader = Reader(path)
@@ -155,23 +180,28 @@ def read_bag(path: str | Path, mapping: str | Path | None = None) -> Log:
                 if n not in by_topic:
                     raise LogError(f"{src}: topic {n!r} (bag.topics.{kind}): not in the bag; "
                                    f"it has {', '.join(sorted(by_topic)) or 'no topics'}")
-                exp = (RANGE_MSG,) if isinstance(t, list) else (MSGTYPE[kind],
-                                                                 *ALSO_READ.get(kind, ()))
+                exp = (RANGE_MSG,) if isinstance(t, list) else (
+                    (VELOCITY_MSG,) if kind == "inputs" and velocity
+                    else (MSGTYPE[kind], *ALSO_READ.get(kind, ())))
                 if by_topic[n].msgtype not in exp:
                     raise LogError(f"{src}: topic {n!r}: type {by_topic[n].msgtype}, expected "
                                    f"{' or '.join(exp)}")
             wanted[kind] = names
         rows: dict[str, dict[int, list[float]]] = {k: {} for k in topics}
         stamps: list[tuple[str, float, list[float], int]] = []
+        nss: list[int] = []
         for conn, _, raw in reader.messages([by_topic[n] for ns in wanted.values() for n in ns]):
             msg = ts.deserialize_cdr(raw, conn.msgtype)
             t = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
             for kind, names in wanted.items():
                 if conn.topic in names:
-                    stamps.append((kind, t, _values(kind, msg, mode, beams, src),
+                    stamps.append((kind, t, _values(kind, msg, mode, beams, src, velocity),
                                    names.index(conn.topic)))
+                    nss.append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
     finally:
         reader.close()
+    if version == VERSION_TIMED:
+        return _timed_log(src, mode, dt, topics, wanted, beams, stamps, nss, velocity)
     t_in = [t for k, t, _, _ in stamps if k == "inputs"]
     if not t_in:
         raise LogError(f"{src}: topic {topics['inputs']!r}: no messages, expected the inputs")
@@ -209,7 +239,48 @@ def read_bag(path: str | Path, mapping: str | Path | None = None) -> Log:
     return log
 
 
-def _values(kind: str, msg: Any, mode: str, beams: list[int], src: str) -> list[float]:
+def _timed_log(src: str, mode: str, dt: float, topics: dict[str, Any],
+               wanted: dict[str, list[str]], beams: list[int],
+               stamps: list[tuple[str, float, list[float], int]], nss: list[int],
+               velocity: bool) -> Log:
+    """A version-2 log of a bag's messages: a row per distinct stamp from the first input's
+    on, t = (ns − ns₀) / 1e9 (integer nanoseconds, so a write-read round trip keeps every
+    time); each row's input the last input message's at or before it (held)."""
+    ns_in = [n for (k, _, _, _), n in zip(stamps, nss, strict=True) if k == "inputs"]
+    if not ns_in:
+        raise LogError(f"{src}: topic {topics['inputs']!r}: no messages, expected the inputs")
+    ns0 = min(ns_in)
+    grid = np.unique(np.asarray([n - ns0 for n in nss if n >= ns0], dtype=np.int64))
+    T1 = grid.size
+    row = {int(n): k for k, n in enumerate(grid)}
+    width = {k: (2 if k == "inputs" else 5 if k == "truth" else
+                 len(wanted[k]) if (k == "ranges" and len(wanted[k]) > 1) else
+                 len(beams) if k == "ranges" else len(SENSOR_COLUMNS[k])) for k in topics}
+    tables = {k: np.full((T1, m), np.nan) for k, m in width.items()}
+    for (kind, _, vals, j), n in zip(stamps, nss, strict=True):
+        if n < ns0:
+            continue
+        k = row[n - ns0]
+        if kind == "ranges" and len(wanted[kind]) > 1:
+            tables[kind][k, j] = vals[0]
+        else:
+            tables[kind][k, :len(vals)] = vals
+    inputs = tables.pop("inputs")
+    have = np.isfinite(inputs).all(axis=1)
+    last = np.maximum.accumulate(np.where(have, np.arange(T1), 0))
+    inputs = inputs[last]  # held from the last input message (row 0 has one)
+    truth = tables.pop("truth", None)
+    log = Log(mode, dt, grid.astype(np.float64) / 1e9, inputs, tables, truth, src,  # type: ignore[arg-type]
+              VERSION_TIMED, "velocity" if velocity else "commands")
+    validate(log)
+    return log
+
+
+def _values(kind: str, msg: Any, mode: str, beams: list[int], src: str,
+            velocity: bool = False) -> list[float]:
+    if kind == "inputs" and velocity:  # nav_msgs/Odometry: the twist's (v, ω)
+        tw = msg.twist.twist
+        return [float(tw.linear.x), float(tw.angular.z)]
     if kind == "inputs":
         a = msg.velocity if mode == "kinematic" else msg.effort
         if len(a) != 2:
@@ -266,6 +337,7 @@ def ros_representable(log: Log) -> Log:
     sensor's σ. Idempotent: rounding twice is rounding once.
     """
     angles = np.vectorize(ros_angle, otypes=[np.float64])
+    T1 = log.t.size
     s = {}
     for kind, a in _series(log).items():
         a = np.array(a, dtype=np.float64)
@@ -276,11 +348,13 @@ def ros_representable(log: Log) -> Log:
         if j is not None and a.shape[0]:
             a[:, j] = angles(a[:, j])
         s[kind] = a
-    T1 = log.t.size
     truth = s.pop("truth", None)
     inputs = s.pop("inputs")
-    return Log(log.mode, log.dt, np.arange(T1, dtype=np.float64) * log.dt, inputs, s, truth,
-               log.source)
+    if log.version == VERSION_TIMED:  # the stamps in integer ns from the first row's
+        t = np.round((log.t - log.t[0]) * 1e9) / 1e9
+    else:
+        t = np.arange(T1, dtype=np.float64) * log.dt
+    return Log(log.mode, log.dt, t, inputs, s, truth, log.source, log.version, log.inputs_kind)
 
 
 def write_bag(log: Log, path: str | Path, name: str | None = None) -> Path:
@@ -323,6 +397,8 @@ def write_bag(log: Log, path: str | Path, name: str | None = None) -> Path:
                                          linear_acceleration_covariance=z9)
 
     def make(kind: str, t: float, v: Any) -> Any:
+        if kind == "inputs" and log.inputs_kind == "velocity":
+            return make("encoders", t, v)  # nav_msgs/Odometry: the twist
         if kind == "inputs":
             if log.mode == "kinematic":
                 return joint(t, v, "velocity")
@@ -351,7 +427,9 @@ def write_bag(log: Log, path: str | Path, name: str | None = None) -> Path:
 
     series = _series(log)
     with Writer(path, version=9) as w:
-        conns = {k: w.add_connection(DEFAULT_TOPICS[k], MSGTYPE[k], typestore=ts)
+        types = {k: VELOCITY_MSG if (k == "inputs" and log.inputs_kind == "velocity")
+                 else MSGTYPE[k] for k in series}
+        conns = {k: w.add_connection(DEFAULT_TOPICS[k], types[k], typestore=ts)
                  for k in series}
         sent = {k: _sent(k, a) for k, a in series.items()}
         for k in range(log.t.size):
@@ -360,8 +438,15 @@ def write_bag(log: Log, path: str | Path, name: str | None = None) -> Path:
                 if sent[kind][k]:
                     msg = make(kind, t, a[k])
                     w.write(conns[kind], int(round(t * 1e9)),
-                            ts.serialize_cdr(msg, MSGTYPE[kind]))
-    lines = ["[bag]", f'mode = "{log.mode}"', f"dt = {log.dt!r}", "", "[bag.topics]"]
+                            ts.serialize_cdr(msg, types[kind]))
+    lines = ["[bag]", f'mode = "{log.mode}"']
+    if log.version == VERSION_TIMED:
+        lines += [f"version = {VERSION_TIMED}"]
+        if log.inputs_kind == "velocity":
+            lines += ['inputs = "velocity"']
+    if log.version == VERSION or math.isfinite(log.dt):
+        lines += [f"dt = {log.dt!r}"]
+    lines += ["", "[bag.topics]"]
     lines += [f'{k} = "{DEFAULT_TOPICS[k]}"' for k in series]
     if "ranges" in series:
         lines += ["", "[bag.beams]", f"ranges = {list(range(series['ranges'].shape[1]))}"]

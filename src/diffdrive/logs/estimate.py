@@ -64,10 +64,13 @@ def smooth(run: FilterRun) -> tuple[Array, Array, Array | None, Array | None]:
     V = run.V if run.V is not None else np.zeros(run.x.shape[:2] + (2,))
     PV = run.PV if run.PV is not None else np.zeros(run.x.shape[:2] + (2, 2))
     Vs, PVs = np.empty_like(V), np.empty_like(PV)
+    dts = (run.dts if run.dts is not None
+           else np.full(run.inputs.shape[0], plan.lp.dt))
     for i in range(run.x.shape[0]):
         lp = loop.member_params(plan.lp, plan.MP, i)
-        loop.smooth_run(lp, plan.cs, run.x[i], run.P[i], run.us[i], run.Qs[i], V[i], PV[i],
-                        run.inputs, xs[i], Ps[i], Vs[i], PVs[i])
+        rp = loop.replay_params_of(plan.rp, plan.RP, i)
+        loop.smooth_run(lp, rp, plan.cs, run.x[i], run.P[i], run.us[i], run.Qs[i], V[i], PV[i],
+                        run.inputs, dts, xs[i], Ps[i], Vs[i], PVs[i])
     return xs, Ps, (Vs if dyn else None), (PVs if dyn else None)
 
 

@@ -1,5 +1,5 @@
-"""The log format (version 1): a CSV file a robot's recorder, `diffdrive record`, or a ROS 2
-bag's conversion writes, and `diffdrive estimate` / `fit` read. Layout (docs/logs.md):
+"""The log format (versions 1 and 2): a CSV file a robot's recorder, `diffdrive record`, or a
+ROS 2 bag's conversion writes, and `diffdrive estimate` / `fit` read. Layout (docs/logs.md):
 
     # diffdrive-log 1 mode=kinematic dt=0.1
     t,u_left,u_right,heading.theta,ranges.0,ranges.1,truth.x,truth.y,truth.theta
@@ -9,7 +9,9 @@ bag's conversion writes, and `diffdrive estimate` / `fit` read. Layout (docs/log
 
 Row k is time t_k. The inputs of row k are held over [t_k, t_k+1) (the last row's may be
 blank); a sensor's columns hold its reading at t_k, blank where it was not sampled (or was
-lost); the truth columns, when present, the true state at t_k.
+lost); the truth columns, when present, the true state at t_k. Version 1 has one step dt
+(t_k = k·dt); version 2 (``# diffdrive-log 2 mode=kinematic inputs=velocity``) has a time per
+row, at any intervals, and optionally the odometry's (v, ω) as the inputs.
 """
 
 from __future__ import annotations
@@ -26,14 +28,19 @@ from numpy.typing import NDArray
 from diffdrive.sensors.kernels import SENSOR_KINDS
 
 Array = NDArray[np.float64]
-VERSION = 1
+VERSION = 1  #: the version of a log of one step dt (what `record` writes)
+VERSION_TIMED = 2  #: a time per row, irregular; velocity inputs
+VERSIONS = (VERSION, VERSION_TIMED)
 MAGIC = "# diffdrive-log"
+MODES = ("kinematic", "dynamic")
+InputsKind = Literal["commands", "velocity"]
 
 #: input columns and units per mode (kinematic: the commanded wheel rates after the limit;
-#: dynamic: the commanded torques)
+#: dynamic: the commanded torques), and of velocity inputs (version 2: the odometry's v, ω)
 INPUTS: dict[str, tuple[tuple[str, str], ...]] = {
     "kinematic": (("u_left", "rad/s"), ("u_right", "rad/s")),
     "dynamic": (("tau_right", "N m"), ("tau_left", "N m")),
+    "velocity": (("v", "m/s"), ("omega", "rad/s")),
 }
 #: each sensor's columns and units, in SENSOR_KINDS order (ranges: one column per beam)
 SENSOR_COLUMNS: dict[str, tuple[tuple[str, str], ...]] = {
@@ -57,6 +64,8 @@ class Log:
 
     t (T+1,) [s]; inputs (T+1, 2) in the mode's units (NaN where blank); readings: sensor
     kind → (T+1, m) with NaN where not sampled; truth (T+1, 5) (x, y, θ, v, ω) or None.
+    version 1: t_k = k·dt; version 2: t at any increasing times (dt the nominal step, or NaN),
+    and ``inputs_kind`` "velocity": the inputs are the odometry's (v, ω) [m/s, rad/s].
     """
 
     mode: Literal["kinematic", "dynamic"]
@@ -66,15 +75,22 @@ class Log:
     readings: dict[str, Array] = field(default_factory=dict)
     truth: Array | None = None
     source: str = "<memory>"
+    version: int = VERSION
+    inputs_kind: InputsKind = "commands"
 
     @property
     def steps(self) -> int:
         return int(self.t.size - 1)
 
+    @property
+    def input_columns(self) -> tuple[tuple[str, str], ...]:
+        """The inputs' (name, unit)s: the mode's commands, or (v, ω)."""
+        return INPUTS["velocity" if self.inputs_kind == "velocity" else self.mode]
+
     def columns(self) -> list[tuple[str, str, Array]]:
         """(name, unit, values) of every column, in file order."""
         cols: list[tuple[str, str, Array]] = [("t", "s", self.t)]
-        for j, (n, u) in enumerate(INPUTS[self.mode]):
+        for j, (n, u) in enumerate(self.input_columns):
             cols.append((n, u, self.inputs[:, j]))
         for kind in SENSOR_KINDS:
             if kind not in self.readings:
@@ -100,7 +116,7 @@ def write_csv(log: Log, path: str | Path) -> Path:
     path = Path(path)
     cols = log.columns()
     with path.open("w", newline="") as fh:
-        fh.write(f"{MAGIC} {VERSION} mode={log.mode} dt={log.dt!r}\n")
+        fh.write(header_line(log) + "\n")
         w = csv.writer(fh)
         w.writerow([c[0] for c in cols])
         w.writerow([c[1] for c in cols])
@@ -108,6 +124,17 @@ def write_csv(log: Log, path: str | Path) -> Path:
         for row in data:
             w.writerow([_cell(v) for v in row])
     return path
+
+
+def header_line(log: Log) -> str:
+    """The CSV's line 1: ``# diffdrive-log 1 mode=… dt=…``, or version 2's
+    ``# diffdrive-log 2 mode=… [dt=…] [inputs=velocity]`` (dt, the nominal step, if known)."""
+    if log.version == VERSION:
+        return f"{MAGIC} {VERSION} mode={log.mode} dt={log.dt!r}"
+    line = f"{MAGIC} {VERSION_TIMED} mode={log.mode}"
+    if math.isfinite(log.dt):
+        line += f" dt={log.dt!r}"
+    return line + (" inputs=velocity" if log.inputs_kind == "velocity" else "")
 
 
 def _expected_unit(name: str) -> str | None:
@@ -135,23 +162,48 @@ class Header:
     mode: str | None
     dt: str | None
     at: dict[str, str]
+    inputs: str | None = None
 
 
-def check_header(src: str, head: Header) -> tuple[str, float]:
-    """The header's version, mode and dt checked (every format): (mode, dt)."""
-    if head.version != str(VERSION):
+@dataclass(frozen=True)
+class Checked:
+    """A header's checked values."""
+
+    version: int
+    mode: str
+    dt: float  #: NaN: a version-2 log without a nominal step
+    inputs_kind: InputsKind
+
+
+def check_header(src: str, head: Header) -> Checked:
+    """The header's version, mode, dt and inputs checked (every format)."""
+    if head.version not in [str(v) for v in VERSIONS]:
         raise LogError(f"{src}: {head.at['version']}: log version "
                        f"{head.version if head.version is not None else '(none)'!r}, "
-                       f"expected {VERSION}")
+                       f"expected {VERSION} or {VERSION_TIMED}")
+    version = int(head.version)
     mode = head.mode or ""
-    if mode not in INPUTS:
+    if mode not in MODES:
         raise LogError(f"{src}: {head.at['mode']}: mode={mode!r}, expected kinematic or dynamic")
+    at_in = head.at.get("inputs", head.at["mode"])
+    if head.inputs is not None and version == VERSION:
+        raise LogError(f"{src}: {at_in}: inputs={head.inputs!r} in a version-1 log, expected "
+                       f"version {VERSION_TIMED} for velocity inputs")
+    if head.inputs not in (None, "commands", "velocity"):
+        raise LogError(f"{src}: {at_in}: inputs={head.inputs!r}, expected velocity (or none: "
+                       "the mode's wheel rates or torques)")
+    kind: InputsKind = "velocity" if head.inputs == "velocity" else "commands"
+    if kind == "velocity" and mode != "kinematic":
+        raise LogError(f"{src}: {at_in}: inputs=velocity with mode={mode}, expected "
+                       "mode=kinematic (velocity inputs have no torque dynamics)")
+    if head.dt is None and version == VERSION_TIMED:
+        return Checked(version, mode, math.nan, kind)
     try:
         dt = float(head.dt or "")
     except ValueError:
         raise LogError(f"{src}: {head.at['dt']}: dt={head.dt!r}, expected a number of "
                        "seconds") from None
-    return mode, dt
+    return Checked(version, mode, dt, kind)
 
 
 def build_log(src: str, head: Header, names: list[str], units: list[str],
@@ -161,7 +213,8 @@ def build_log(src: str, head: Header, names: list[str], units: list[str],
 
     names, units: one per column; data: one (T+1,) float64 array per column, NaN where blank.
     """
-    mode, dt = check_header(src, head)
+    hd = check_header(src, head)
+    mode = hd.mode
     if len(units) != len(names):
         raise LogError(f"{src}: {head.at['units']}: {len(units)} units for {len(names)} "
                        "columns")
@@ -178,11 +231,13 @@ def build_log(src: str, head: Header, names: list[str], units: list[str],
 
     def need(n: str) -> Array:
         if n not in col:
-            raise LogError(f"{src}: column {n!r}: missing (expected for mode={mode})")
+            raise LogError(f"{src}: column {n!r}: missing (expected for mode={mode}"
+                           f"{' inputs=velocity' if hd.inputs_kind == 'velocity' else ''})")
         return col[n]
 
     t = need("t")
-    inputs = np.column_stack([need(n) for n, _ in INPUTS[mode]])
+    inputs = np.column_stack([need(n) for n, _ in
+                              INPUTS["velocity" if hd.inputs_kind == "velocity" else mode]])
     readings: dict[str, Array] = {}
     for kind in SENSOR_KINDS:
         if kind == "ranges":
@@ -199,7 +254,8 @@ def build_log(src: str, head: Header, names: list[str], units: list[str],
     truth = None
     if any(n.startswith("truth.") for n in col):
         truth = np.column_stack([need(f"truth.{n}") for n, _ in TRUTH_COLUMNS])
-    log = Log(mode, dt, t, inputs, readings, truth, src)  # type: ignore[arg-type]
+    log = Log(mode, hd.dt, t, inputs, readings, truth, src,  # type: ignore[arg-type]
+              hd.version, hd.inputs_kind)
     validate(log)
     return log
 
@@ -214,11 +270,14 @@ def read_csv(path: str | Path) -> Log:
         why = exc.strerror if isinstance(exc, OSError) else "not a text file"
         raise LogError(f"{src}: cannot read the log ({why})") from None
     if not lines or not lines[0].startswith(MAGIC):
-        raise LogError(f"{src}: line 1: expected the header '{MAGIC} {VERSION} mode=… dt=…'")
+        raise LogError(f"{src}: line 1: expected the header '{MAGIC} {VERSION} mode=… dt=…' "
+                       f"or '{MAGIC} {VERSION_TIMED} mode=…'")
     head = lines[0][len(MAGIC):].split()
     meta = dict(kv.split("=", 1) for kv in head[1:] if "=" in kv)
-    at = {"version": "line 1", "mode": "line 1", "dt": "line 1", "units": "line 3"}
-    header = Header(head[0] if head else None, meta.get("mode"), meta.get("dt"), at)
+    at = {"version": "line 1", "mode": "line 1", "dt": "line 1", "units": "line 3",
+          "inputs": "line 1"}
+    header = Header(head[0] if head else None, meta.get("mode"), meta.get("dt"), at,
+                    meta.get("inputs"))
     check_header(src, header)  # a bad header before anything else in the file
     if len(lines) < 4:
         raise LogError(f"{src}: expected a column line, a unit line and at least one row")
@@ -251,13 +310,29 @@ def validate(log: Log) -> None:
         k = int(np.flatnonzero(d <= 0)[0]) + 1
         raise LogError(f"{src}: column 't', row {k}: {float(log.t[k])!r} after "
                        f"{float(log.t[k - 1])!r}, expected increasing time")
-    if not (log.dt > 0 and np.allclose(d, log.dt, rtol=1e-6, atol=1e-9)):
+    if log.version not in VERSIONS:
+        raise LogError(f"{src}: log version {log.version!r}, expected {VERSION} or "
+                       f"{VERSION_TIMED}")
+    if log.version == VERSION_TIMED:
+        if math.isfinite(log.dt) and not log.dt > 0:
+            raise LogError(f"{src}: dt={log.dt!r}, expected a positive nominal step (or none)")
+    elif not (log.dt > 0 and np.allclose(d, log.dt, rtol=1e-6, atol=1e-9)):
         k = int(np.flatnonzero(~np.isclose(d, log.dt, rtol=1e-6, atol=1e-9))[0]) + 1
         raise LogError(f"{src}: column 't', row {k}: step {float(d[k - 1])!r} s, expected the "
-                       f"header's dt={log.dt!r} (a log has one step)")
-    if log.inputs.shape != (T1, 2) or not np.isfinite(log.inputs[:-1]).all():
-        raise LogError(f"{src}: columns {[n for n, _ in INPUTS[log.mode]]}: expected a "
-                       "value on every row but the last")
+                       f"header's dt={log.dt!r} (a version-1 log has one step; version 2 "
+                       "takes any increasing times)")
+    names = [n for n, _ in log.input_columns]
+    if log.inputs.shape != (T1, 2):
+        raise LogError(f"{src}: columns {names}: {log.inputs.shape} inputs, expected "
+                       f"({T1}, 2)")
+    bad = ~np.isfinite(log.inputs[:-1])
+    if bad.any():
+        k, j = (int(a) for a in np.argwhere(bad)[0])
+        cell = float(log.inputs[k, j])
+        raise LogError(f"{src}: column {names[j]!r}, row {k}: "
+                       f"{'blank or NaN' if math.isnan(cell) else repr(cell)}, expected a "
+                       "finite number on "
+                       "every row but the last (the input held to the next row)")
     for kind, z in log.readings.items():
         if kind not in SENSOR_KINDS or z.ndim != 2 or z.shape[0] != T1:
             raise LogError(f"{src}: sensor {kind!r}: expected (rows, components) readings")

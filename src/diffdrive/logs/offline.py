@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 from diffdrive.estimation import (
     MerweScaledSigmaPoints,
 )
-from diffdrive.logs.format import Log, LogError
+from diffdrive.logs.format import VERSION, Log, LogError
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sensors.kernels import MIN_STD
 from diffdrive.sim import loop
@@ -31,6 +31,10 @@ from diffdrive.sim.replay import replay
 Array = NDArray[np.float64]
 POSE_KINDS = ("pose", "heading", "ranges")
 VEL_KINDS = ("encoders", "wheel_rates", "gyro")
+
+#: the velocity inputs' noise parameters (scenario keys of robot.velocity_noise)
+VELOCITY_NOISE = tuple(f"robot.velocity_noise.{k}" for k in (
+    "sigma_v", "sigma_omega", "alpha1", "alpha2", "alpha3", "alpha4"))
 
 #: the noise parameters `fit` can estimate, and how each is read from a scenario
 NOISE_PARAMS = (
@@ -43,6 +47,9 @@ NOISE_PARAMS = (
     "sensors.heading.sigma", "sensors.ranges.sigma_abs", "sensors.ranges.sigma_rel",
     # the initial covariance: the σ of the initial pose's x and y [m], and of its θ [rad]
     "robot.initial_pose_std.xy", "robot.initial_pose_std.theta",
+    # velocity inputs (robot.inputs = "velocity"): constant σ_v [m/s], σ_ω [rad/s], and the
+    # odometry motion model's α₁ … α₄ (var(v) = σ_v² + α₁v² + α₂ω², var(ω) = σ_ω² + α₃v² + α₄ω²)
+    *VELOCITY_NOISE,
 )
 
 
@@ -66,6 +73,7 @@ def scenario_noise(s: Scenario) -> dict[str, float]:
         "sensors.ranges.sigma_rel": float(sn.ranges.sigma_rel),
         "robot.initial_pose_std.xy": float(max(rb.initial_pose_std[0], rb.initial_pose_std[1])),
         "robot.initial_pose_std.theta": float(rb.initial_pose_std[2]),
+        **{k: float(getattr(rb.velocity_noise, k.rsplit(".", 1)[1])) for k in VELOCITY_NOISE},
     }
 
 
@@ -94,6 +102,7 @@ class FilterRun:
     dt: float = 0.0
     kinematic: bool = True
     ekf: bool = False  #: the pose filter was the EKF (smoothed by the extended RTS)
+    dts: Array | None = None  #: (T,) the interval of each row's predict [s]
     V: Array | None = None  #: (N, T+1, 2) the velocity KF's posteriors (dynamic mode)
     PV: Array | None = None  #: (N, T+1, 2, 2)
     QV: Array | None = None  #: (N, 2, 2) its process noise
@@ -103,12 +112,17 @@ class FilterRun:
 
 
 def check_compatible(log: Log, s: Scenario) -> None:
-    """The log and the model agree on mode, dt and the range finder's beams."""
+    """The log and the model agree on mode, inputs, dt (version 1) and the range finder's
+    beams."""
     mode = s.robot.mode
     if log.mode != mode:
         raise LogError(f"{log.source}: header mode={log.mode}, expected the model "
                        f"{s.name}'s mode={mode}")
-    if not math.isclose(log.dt, s.dt, rel_tol=1e-9):
+    if (log.inputs_kind == "velocity") != (s.robot.inputs == "velocity"):
+        raise LogError(f"{log.source}: header inputs={log.inputs_kind}, expected the model "
+                       f"{s.name}'s robot.inputs={s.robot.inputs} (set robot.inputs = "
+                       f"\"{log.inputs_kind}\" to filter this log)")
+    if log.version == VERSION and not math.isclose(log.dt, s.dt, rel_tol=1e-9):
         raise LogError(f"{log.source}: header dt={log.dt!r}, expected the model {s.name}'s "
                        f"dt={s.dt!r}")
     if "ranges" in log.readings:
@@ -117,6 +131,19 @@ def check_compatible(log: Log, s: Scenario) -> None:
             raise LogError(f"{log.source}: columns 'ranges.*': "
                            f"{log.readings['ranges'].shape[1]} beams, expected {B} "
                            f"(sensors.ranges.mount_angles of {s.name})")
+
+
+def intervals(log: Log, dt: float) -> Array | None:
+    """(T,) the interval of each row's predict, t_k+1 − t_k, or None for a version-1 log (the
+    model's dt throughout). An interval that differs from the model's ``dt`` by no more than
+    the rounding of the times themselves (4 ε (|t_k+1| + dt), times written as decimals of k·dt)
+    is taken as ``dt``, so that the replay runs the model's own numbers on it: a version-2 log
+    at one step gives the version-1 estimate bit for bit."""
+    if log.version == VERSION:
+        return None
+    d = np.diff(log.t)
+    tol = 4.0 * np.finfo(np.float64).eps * (np.abs(log.t[1:]) + dt)
+    return np.where(np.abs(d - dt) <= tol, dt, d)
 
 
 #: where the filter reads each noise parameter in a scenario (the estimation's own σ where the
@@ -162,7 +189,8 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
     # a fitted initial σ is not floored at initial_variance_floor (start_of)
     fitted0 = any(k.startswith("robot.initial_pose_std") for k in (noise or {}))
     plan = make_plan(s, [s.seed] * N, values, replay=True, unfloored_start=fitted0)
-    r = replay(plan, log.inputs[:-1], log.readings, keep=keep)
+    dts = intervals(log, float(s.dt))
+    r = replay(plan, log.inputs[:-1], log.readings, keep=keep, dt=dts)
     e = s.estimation
     kin = s.robot.mode == "kinematic"
     names = loop.member_names()
@@ -176,6 +204,7 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
         x=r.x, P=r.P, us=r.u, Qs=r.Q, loglik=r.loglik,
         points=MerweScaledSigmaPoints(3, e.alpha, e.beta, e.kappa), dt=float(s.dt),
         kinematic=kin, ekf=e.pose_filter == "ekf",
+        dts=np.full(log.steps, float(s.dt)) if dts is None else dts,
         QV=QV, BV=np.array([[est.bv00, est.bv01], [est.bv10, est.bv11]]), plan=plan,
         inputs=np.ascontiguousarray(log.inputs[:-1], dtype=np.float64))
     if not kin and keep:

@@ -1,10 +1,13 @@
-"""The log format (version 1) as a Parquet file (the ``parquet`` extra: pyarrow): the CSV's
+"""The log format (versions 1 and 2) as a Parquet file (the ``parquet`` extra: pyarrow): the CSV's
 columns, names and values, one float64 column each, null where the CSV has a blank cell; the
 CSV's header in the schema's key-value metadata (docs/logs.md)::
 
     diffdrive.format = "diffdrive-log"     diffdrive.version = "1"
     diffdrive.mode = "kinematic"           diffdrive.dt = "0.1"
     diffdrive.unit.t = "s"                 diffdrive.unit.u_left = "rad/s"   (one per column)
+
+and for version 2 ``diffdrive.version = "2"``, ``diffdrive.dt`` optional (the nominal step) and
+``diffdrive.inputs = "velocity"`` for the odometry's (v, ω) as the inputs.
 
 Reading checks exactly what the CSV reader checks (:func:`~diffdrive.logs.format.build_log`).
 """
@@ -17,11 +20,20 @@ from typing import Any
 import numpy as np
 
 from diffdrive._extras import require
-from diffdrive.logs.format import VERSION, Header, Log, LogError, build_log, check_header, validate
+from diffdrive.logs.format import (
+    VERSION,
+    Header,
+    Log,
+    LogError,
+    build_log,
+    check_header,
+    validate,
+)
 
 FORMAT_KEY, FORMAT_NAME = "diffdrive.format", "diffdrive-log"
 VERSION_KEY, MODE_KEY, DT_KEY, UNIT_KEY = ("diffdrive.version", "diffdrive.mode",
                                            "diffdrive.dt", "diffdrive.unit.")
+INPUTS_KEY = "diffdrive.inputs"
 
 
 def _arrow() -> tuple[Any, Any]:
@@ -30,14 +42,17 @@ def _arrow() -> tuple[Any, Any]:
 
 
 def write_parquet(log: Log, path: str | Path) -> Path:
-    """Write ``log`` to ``path`` as a version-1 Parquet log (float64 values as they are, so
+    """Write ``log`` to ``path`` as a Parquet log of its version (float64 values as they are, so
     the round trip is exact; a non-finite value is null, as it is a blank CSV cell)."""
     pa, pq = _arrow()
     validate(log)
     path = Path(path)
     cols = log.columns()
-    meta = {FORMAT_KEY: FORMAT_NAME, VERSION_KEY: str(VERSION), MODE_KEY: log.mode,
-            DT_KEY: repr(float(log.dt))}
+    meta = {FORMAT_KEY: FORMAT_NAME, VERSION_KEY: str(log.version), MODE_KEY: log.mode}
+    if log.version == VERSION or np.isfinite(log.dt):
+        meta[DT_KEY] = repr(float(log.dt))
+    if log.inputs_kind == "velocity":
+        meta[INPUTS_KEY] = "velocity"
     meta |= {UNIT_KEY + n: u for n, u, _ in cols}
     arrays = [pa.array(np.asarray(v, dtype=np.float64), type=pa.float64(),
                        mask=~np.isfinite(v)) for _, _, v in cols]
@@ -47,7 +62,7 @@ def write_parquet(log: Log, path: str | Path) -> Path:
 
 
 def read_parquet(path: str | Path) -> Log:
-    """Read and validate a version-1 Parquet log; :class:`LogError` names what is wrong."""
+    """Read and validate a version-1 or -2 Parquet log; :class:`LogError` names what is wrong."""
     pa, pq = _arrow()
     path = Path(path)
     src = str(path)
@@ -67,7 +82,8 @@ def read_parquet(path: str | Path) -> Log:
                        f"metadata, expected {FORMAT_NAME!r}")
     head = Header(meta.get(VERSION_KEY), meta.get(MODE_KEY), meta.get(DT_KEY),
                   {"version": f"key {VERSION_KEY!r}", "mode": f"key {MODE_KEY!r}",
-                   "dt": f"key {DT_KEY!r}", "units": f"keys '{UNIT_KEY}*'"})
+                   "dt": f"key {DT_KEY!r}", "units": f"keys '{UNIT_KEY}*'",
+                   "inputs": f"key {INPUTS_KEY!r}"}, meta.get(INPUTS_KEY))
     check_header(src, head)  # a bad header before the columns
     names = [str(n) for n in table.column_names]
     units = []

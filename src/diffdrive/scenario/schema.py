@@ -131,6 +131,20 @@ class MujocoConfig(Strict):
     threads: Annotated[int, Field(ge=1, le=4096)] | None = None
 
 
+class VelocityNoise(Strict):
+    """The noise of logged (v, ω) inputs (robot.inputs = "velocity"), held over each interval:
+    constant σ_v [m/s], σ_ω [rad/s], and the velocity-proportional variances of the odometry
+    motion model (Thrun, Burgard & Fox 2005, §5.4): var(v) = σ_v² + α₁v² + α₂ω²,
+    var(ω) = σ_ω² + α₃v² + α₄ω² (α₁, α₄ dimensionless; α₂ [m²/rad²], α₃ [rad²/m²])."""
+
+    sigma_v: BoundedNonNegative = 0.05
+    sigma_omega: BoundedNonNegative = 0.05
+    alpha1: BoundedNonNegative = 0.0
+    alpha2: BoundedNonNegative = 0.0
+    alpha3: BoundedNonNegative = 0.0
+    alpha4: BoundedNonNegative = 0.0
+
+
 class RobotConfig(Strict):
     preset: Literal["xu2020", "ucla-pset", "turtlebot3-burger"] = "xu2020"
     # MuJoCo's settings when plant = "mujoco"
@@ -156,6 +170,12 @@ class RobotConfig(Strict):
     # at (u + w_m)(1 + w_s) for a command u (the problem set's process noise).
     wheel_rate_noise_std: BoundedNonNegative = 0.0
     faults: PlantFaults = PlantFaults()
+    # What drives the pose: "commands" (the mode's wheel rates or torques), or "velocity": the
+    # odometry's (v, ω), held over each interval, through the Euler unicycle (logs only:
+    # `estimate`, `fit`; docs/logs.md, "Velocity inputs"). Needs mode = "kinematic".
+    inputs: Literal["commands", "velocity"] = "commands"
+    # the velocity inputs' noise: var(v) = σ_v² + α₁v² + α₂ω², var(ω) = σ_ω² + α₃v² + α₄ω²
+    velocity_noise: VelocityNoise = VelocityNoise()
     # "model": the project's own plant; "mujoco": MuJoCo's physics under the same loop
     # ([robot.mujoco]); or a user's plant component (diffdrive.components)
     plant: str = "model"
@@ -168,6 +188,10 @@ class RobotConfig(Strict):
 
     @model_validator(mode="after")
     def _physics(self) -> RobotConfig:
+        if self.inputs == "velocity" and self.mode != "kinematic":
+            raise ValueError(f"inputs = \"velocity\" with mode = \"{self.mode}\": the logged "
+                             "(v, ω) drive the pose directly, with no torque dynamics; expected "
+                             "mode = \"kinematic\"")
         if self.plant == "mujoco":
             missing = mujoco_missing()
             if missing:

@@ -36,7 +36,15 @@ from diffdrive.sensors.kernels import (
     SensorParams,
 )
 from diffdrive.sensors.walls import WallMap
-from diffdrive.sim.loop import NO_PF, Constants, EstimationParams, LoopParams, PFParams
+from diffdrive.sim.loop import (
+    NO_PF,
+    QV_FLOOR,
+    Constants,
+    EstimationParams,
+    LoopParams,
+    PFParams,
+    ReplayParams,
+)
 
 # normals per step: the plant's, then (with estimation) every sensor's
 PLANT_NOISE_DIM = 6
@@ -174,7 +182,10 @@ def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
                 stream: int) -> tuple[LoopParams, Constants]:
     """The loop's constants, all from the scenario: its numbers and its arrays."""
     rb = s.robot
-    kinematic = rb.mode == "kinematic"
+    # velocity inputs run the dynamic mode's pose filter (Euler unicycle on V̂ with covariance
+    # P_V), V̂ and P_V the logged (v, ω) and their noise (loop._velocity_input)
+    velocity = rb.inputs == "velocity"
+    kinematic = rb.mode == "kinematic" and not velocity
     integrator = rb.integrator
     if integrator == "auto":
         integrator = "exact" if kinematic else "rk4"
@@ -197,12 +208,13 @@ def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
     # the velocity KF: Q_V = dt² M⁻¹B̄ diag(σ_τ², σ_τ²) (M⁻¹B̄)ᵀ + 1e-9 I
     MB = input_matrix(p)
     tq = max(rb.torque_noise_std if e.torque_noise_std is None else e.torque_noise_std, MIN_STD)
-    Q_V = (s.dt ** 2) * MB @ np.diag([tq ** 2, tq ** 2]) @ MB.T + 1e-9 * np.eye(2)
+    Q_V = (s.dt ** 2) * MB @ np.diag([tq ** 2, tq ** 2]) @ MB.T + QV_FLOOR * np.eye(2)
     sm = max(rb.wheel_rate_noise_std if e.wheel_rate_noise_std is None
              else e.wheel_rate_noise_std, MIN_STD)
     ss = max(rb.slip_std if e.slip_std is None else e.slip_std, MIN_STD)
     Q_w = np.diag([sm ** 2, sm ** 2, ss ** 2, ss ** 2])
-    augmented = (e.ukf_noise or ("augmented" if kinematic else "additive")) == "augmented"
+    augmented = (e.ukf_noise or ("augmented" if rb.mode == "kinematic" else "additive")
+                 ) == "augmented"
     nw = (4 if kinematic else 2) if (augmented and e.pose_filter == "ukf") else 0
     c3, Wm3, Wc3 = _weights(3, e)
     cA, WmA, WcA = _weights(3 + nw, e) if nw else (c3, Wm3, Wc3)
@@ -219,7 +231,7 @@ def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
     est = EstimationParams(
         on=bool(e.enabled), ekf=e.pose_filter == "ekf", nw=nw,
         model=ARC_WHEEL_RATES if kinematic else EULER_VELOCITY,
-        midpoint=e.velocity_input == "midpoint", qv00=float(Q_V[0, 0]),
+        midpoint=e.velocity_input == "midpoint" and not velocity, qv00=float(Q_V[0, 0]),
         qv01=float(0.5 * (Q_V[0, 1] + Q_V[1, 0])), qv11=float(Q_V[1, 1]),
         bv00=float(Bv[0, 0]), bv01=float(Bv[0, 1]), bv10=float(Bv[1, 0]),
         bv11=float(Bv[1, 1]), qp0=float(qp[0]), qp1=float(qp[1]), qp2=float(qp[2]),
@@ -249,6 +261,24 @@ def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
     cs = Constants(W=W, beams=np.asarray(rs.mount_angles, float), starts=starts.copy(),
                    ends=ends.copy(), lengths=lengths, normals=normals.copy())
     return lp, cs
+
+
+def replay_params(s: Scenario) -> ReplayParams:
+    """The replay's own numbers (:class:`~diffdrive.sim.loop.ReplayParams`): the dt-free
+    factors of Q_V and of the KF's input matrix (as :func:`loop_params` writes them for the
+    model's dt), and the velocity inputs' noise (its σ's floored at MIN_STD, as every σ the
+    filters assume)."""
+    rb, e = s.robot, s.estimation
+    MB = input_matrix(robot_params(s))
+    tq = max(rb.torque_noise_std if e.torque_noise_std is None else e.torque_noise_std, MIN_STD)
+    S = MB @ np.diag([tq ** 2, tq ** 2]) @ MB.T
+    vn = rb.velocity_noise
+    return ReplayParams(
+        velocity=rb.inputs == "velocity", sq00=float(S[0, 0]),
+        sq01=float(0.5 * (S[0, 1] + S[1, 0])), sq11=float(S[1, 1]), mb00=float(MB[0, 0]),
+        mb01=float(MB[0, 1]), mb10=float(MB[1, 0]), mb11=float(MB[1, 1]),
+        sigma_v=max(float(vn.sigma_v), MIN_STD), sigma_omega=max(float(vn.sigma_omega), MIN_STD),
+        a1=float(vn.alpha1), a2=float(vn.alpha2), a3=float(vn.alpha3), a4=float(vn.alpha4))
 
 
 # estimation.params of pose_filter = "pf" and their defaults

@@ -284,6 +284,76 @@ def member_params(lp: LoopParams, MP: Array, i: int) -> LoopParams:
                       lp.walls, lp.envelope, lp.faults, lp.decimate, lp.stream, lp.replay)
 
 
+# ---------------------------------------------------------------------------------------------
+# The replay's own numbers. A version-2 log gives each row its own interval Δt, so the replay
+# rebuilds, per row, the numbers of LoopParams that depend on dt: the velocity KF's Q_V and input
+# matrix (sim/build.py), the per-step pose noise Q_p, and lp.dt itself (the motion kernel, its
+# Jacobian, the Q of _process_noise). It keeps their dt-free factors here, one row per member
+# (a fit's candidates may differ in σ_τ or the robot's constants), and the velocity-input noise
+# (robot.inputs = "velocity": the logged (v, ω) drive the pose filter). The simulation loop never
+# sees these: run_chunk is unchanged.
+
+#: the velocity KF's floor on Q_V, 1e-9 I (sim/build.py)
+QV_FLOOR = 1e-9
+
+
+class ReplayParams(NamedTuple):
+    """Per member: the dt-free factors of the dt-dependent numbers and the velocity-input
+    noise (docs/logs.md, "Velocity inputs")."""
+
+    velocity: bool  # the inputs are the logged (v, ω), held over the row's interval
+    sq00: float  # S = M⁻¹B̄ diag(σ_τ², σ_τ²) (M⁻¹B̄)ᵀ: Q_V(Δt) = Δt² S + 1e-9 I
+    sq01: float
+    sq11: float
+    mb00: float  # M⁻¹B̄: the KF's input matrix is Δt M⁻¹B̄
+    mb01: float
+    mb10: float
+    mb11: float
+    sigma_v: float  # velocity inputs: var(v) = σ_v² + α₁v² + α₂ω²,
+    sigma_omega: float  # var(ω) = σ_ω² + α₃v² + α₄ω² (Thrun et al. 2005, §5.4)
+    a1: float
+    a2: float
+    a3: float
+    a4: float
+
+
+REPLAY_WIDTH = len(_FLOATS.setdefault(ReplayParams, tuple(
+    k for k, v in typing.get_type_hints(ReplayParams).items() if v is float)))
+
+
+def replay_row(rp: ReplayParams) -> Array:
+    """The (REPLAY_WIDTH,) numbers of ``rp`` that may differ per member."""
+    return np.array([float(getattr(rp, k)) for k in _FLOATS[ReplayParams]], dtype=np.float64)
+
+
+@kernel
+def replay_params_of(rp: ReplayParams, RP: Array, i: int) -> ReplayParams:
+    """Member i's replay numbers: row i of RP (N or 1, REPLAY_WIDTH)."""
+    r = RP[i if RP.shape[0] > 1 else 0]
+    return ReplayParams(rp.velocity, r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8],
+                        r[9], r[10], r[11], r[12])
+
+
+@kernel
+def at_dt(lp: LoopParams, rp: ReplayParams, dt: float) -> LoopParams:
+    """``lp`` for an interval of ``dt`` seconds: ``lp`` itself when dt is its own (so a log of
+    the model's step replays bit for bit as before); else with Q_V = dt² S + 1e-9 I, the input
+    matrix dt M⁻¹B̄ (as sim/build.py writes them for the model's dt), and Q_p scaled by
+    dt / lp.dt (process_pose_std is a σ per model step: a random walk's variance grows with
+    the time it runs)."""
+    if dt == lp.dt:
+        return lp
+    e = lp.est
+    d2 = dt * dt
+    f = dt / lp.dt
+    est = EstimationParams(e.on, e.ekf, e.nw, e.model, e.midpoint, d2 * rp.sq00 + QV_FLOOR,
+                           d2 * rp.sq01, d2 * rp.sq11 + QV_FLOOR, dt * rp.mb00, dt * rp.mb01,
+                           dt * rp.mb10, dt * rp.mb11, e.qp0 * f, e.qp1 * f, e.qp2 * f, e.qw0,
+                           e.qw1, e.qw2, e.qw3, e.c3, e.cA, e.primary)
+    return LoopParams(dt, lp.steps, lp.plant, lp.control, est, lp.sensors, lp.rng, lp.walls,
+                      lp.envelope, lp.faults, lp.decimate, lp.stream, lp.replay)
+
+
 class LoopState(NamedTuple):
     """Everything that evolves, for N members."""
 
@@ -1466,7 +1536,7 @@ def _run_member_pf(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: 
         if not st.alive[i] and j < 0:
             return
         eD, v_r, w_r, tau_R, tau_L = _control(i, k, kk, lp, st, ref, kin, tq, ks, kp, ts, tp,
-                                              robot)
+                                              robot[i if robot.shape[0] > 1 else 0])
         _record(i, k, kk, lp, st, ac, ref, v_r, w_r, tau_R, tau_L, traj, slot, stepf, stepok,
                 sbuf, ws)
         if k == T or not st.alive[i]:
@@ -1568,21 +1638,42 @@ def new_replay(members: int, rows: int) -> Replay:
 
 
 @kernel
-def _replay_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: LoopState,
-                   ac: Accumulators, U: Array, Zr: Array, Cr: NDArray[np.int64], keep: bool,
-                   out: Replay, bk: Book, ws: Scratch, pfs: PFState, pw: PFScratch) -> None:
-    """Rows k0 … k1 − 1 of a log for member i: from row k to k + 1, the input U[k − k0] held
-    (wheel rates, or torques), then the readings Zr[k + 1 − k0] (6, 16) whose codes
+def _velocity_input(i: int, rp: ReplayParams, st: LoopState, v: float, om: float) -> None:
+    """Velocity inputs: V̂ = the logged (v, ω) held over the interval, P_V their noise,
+    diag(σ_v² + α₁v² + α₂ω², σ_ω² + α₃v² + α₄ω²) (the odometry motion model's
+    velocity-proportional variances, Thrun, Burgard & Fox 2005, §5.4, Table 5.3, with the
+    constant σ's added). The pose filter's dynamic-mode predict then takes them: Euler
+    unicycle, Q = G P_V Gᵀ + Q_p, G = ∂f/∂(v, ω) = Δt [[cos θ̂, 0], [sin θ̂, 0], [0, 1]]."""
+    st.Vh[i, 0], st.Vh[i, 1] = v, om
+    v2, w2 = v * v, om * om
+    st.PV[i, 0, 0] = rp.sigma_v * rp.sigma_v + rp.a1 * v2 + rp.a2 * w2
+    st.PV[i, 1, 1] = rp.sigma_omega * rp.sigma_omega + rp.a3 * v2 + rp.a4 * w2
+    st.PV[i, 0, 1] = st.PV[i, 1, 0] = 0.0
+
+
+@kernel
+def _replay_member(i: int, k0: int, k1: int, lp0: LoopParams, rp: ReplayParams,
+                   cs: Constants, st: LoopState, ac: Accumulators, U: Array, DT: Array,
+                   Zr: Array, Cr: NDArray[np.int64], keep: bool, out: Replay, bk: Book,
+                   ws: Scratch, pfs: PFState, pw: PFScratch) -> None:
+    """Rows k0 … k1 − 1 of a log for member i: from row k to k + 1, over the interval
+    DT[k − k0] (``lp0`` rebuilt for it, :func:`at_dt`), the input U[k − k0] held (wheel rates,
+    torques, or (v, ω)), then the readings Zr[k + 1 − k0] (6, 16) whose codes
     Cr[k + 1 − k0] (6,) are READING, through the loop's own filter stages."""
     for k in range(k0, k1):
         if not st.alive[i]:
             return
         kk = k - k0
         kb = kk + 1 if keep else -1
+        lp = at_dt(lp0, rp, DT[kk])
         a0, a1 = U[kk, 0], U[kk, 1]
         th = st.xh[i, 2]
-        rc, v0, w0 = _velocity_filter(i, lp, st, ac, Zr[kk + 1], Cr[kk + 1], a0, a1, a0, a1,
-                                      ws, bk, kb)
+        if rp.velocity:
+            _velocity_input(i, rp, st, a0, a1)
+            rc, v0, w0 = 0, a0, a1
+        else:
+            rc, v0, w0 = _velocity_filter(i, lp, st, ac, Zr[kk + 1], Cr[kk + 1], a0, a1, a0,
+                                          a1, ws, bk, kb)
         if rc >= 0:
             if pfs.pp.on:
                 u0, u1 = pose_input(lp, st, i, a0, a1, v0, w0)
@@ -1610,18 +1701,20 @@ def _replay_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: 
 
 @kernel_nogil
 def replay_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array,
-                 cs: Constants, st: LoopState, ac: Accumulators, U: Array, Zr: Array,
-                 Cr: NDArray[np.int64], keep: bool, out: Replay, bk: Book,
-                 pfs: PFState) -> None:
+                 rp: ReplayParams, RP: Array, cs: Constants, st: LoopState, ac: Accumulators,
+                 U: Array, DT: Array, Zr: Array, Cr: NDArray[np.int64], keep: bool,
+                 out: Replay, bk: Book, pfs: PFState) -> None:
     """The estimation stages of run_chunk over rows k0 … k1 of a log, for members i0 … i1 − 1
-    with their own numbers MP (candidate noise settings of a fit, or one member). ``lp`` has
-    ``replay`` set, so every used reading adds to ``ac.loglik``. With ``keep``, row r of the
-    chunk goes to row r of ``out`` and ``bk`` (members below their first axis)."""
+    with their own numbers MP and RP (candidate noise settings of a fit, or one member), row k
+    to k + 1 over the interval DT[k − k0]. ``lp`` has ``replay`` set, so every used reading
+    adds to ``ac.loglik``. With ``keep``, row r of the chunk goes to row r of ``out`` and
+    ``bk`` (members below their first axis)."""
     ws = _scratch()
     pw = _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2, cs.beams)
     for i in range(i0, i1):
-        _replay_member(i, k0, k1, member_params(lp, MP, i), cs, st, ac, U, Zr, Cr,
-                       keep and i < out.x.shape[0], out, bk, ws, pfs, pw)
+        _replay_member(i, k0, k1, member_params(lp, MP, i), replay_params_of(rp, RP, i), cs,
+                       st, ac, U, DT, Zr, Cr, keep and i < out.x.shape[0], out, bk, ws, pfs,
+                       pw)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1906,13 +1999,14 @@ def _smooth_velocity(V: Array, PV: Array, tau: Array, k: int, bv: Array, QV: Arr
 
 
 @allocating_kernel
-def smooth_run(lp: LoopParams, cs: Constants, x: Array, P: Array, u: Array, Q: Array,
-               V: Array, PV: Array, tau: Array, xs: Array, Ps: Array, Vs: Array,
-               PVs: Array) -> int:
+def smooth_run(lp: LoopParams, rp: ReplayParams, cs: Constants, x: Array, P: Array,
+               u: Array, Q: Array, V: Array, PV: Array, tau: Array, DT: Array, xs: Array,
+               Ps: Array, Vs: Array, PVs: Array) -> int:
     """The smoothers over one member's replay, T + 1 rows: the pose smoother on x, P (T+1, 3[,
     3]) with the inputs u and process noise Q of each row's predict, and in dynamic mode the
-    RTS of the KF on V (V, PV, the torques tau (T, 2)) into xs, Ps, Vs, PVs. Returns the first
-    row it could not smooth from (its posterior kept), or −1."""
+    RTS of the KF on V (V, PV, the torques tau (T, 2)) into xs, Ps, Vs, PVs; row k to k + 1
+    over the interval DT[k] (:func:`at_dt`). Returns the first row it could not smooth from
+    (its posterior kept), or −1."""
     ws = _scratch()
     T1 = x.shape[0]
     bad = -1
@@ -1921,22 +2015,24 @@ def smooth_run(lp: LoopParams, cs: Constants, x: Array, P: Array, u: Array, Q: A
         for b in range(3):
             Ps[T1 - 1, a, b] = P[T1 - 1, a, b]
     for k in range(T1 - 2, -1, -1):
-        ok = _smooth_step(lp, cs, x[k], P[k], u[k + 1, 0], u[k + 1, 1], Q[k + 1], xs[k + 1],
-                          Ps[k + 1], xs[k], Ps[k], ws)
+        ok = _smooth_step(at_dt(lp, rp, DT[k]), cs, x[k], P[k], u[k + 1, 0], u[k + 1, 1],
+                          Q[k + 1], xs[k + 1], Ps[k + 1], xs[k], Ps[k], ws)
         if not ok:
             bad = k if bad < 0 else bad
             for a in range(3):
                 xs[k, a] = x[k, a]
                 for b in range(3):
                     Ps[k, a, b] = P[k, a, b]
-    if not lp.plant.kinematic:
-        est = lp.est
-        bv = np.array([[est.bv00, est.bv01], [est.bv10, est.bv11]])
-        QV = np.array([[est.qv00, est.qv01], [est.qv01, est.qv11]])
+    if not lp.plant.kinematic and not rp.velocity:
+        bv = np.zeros((2, 2))
+        QV = np.zeros((2, 2))
         for a in range(2):
             Vs[T1 - 1, a] = V[T1 - 1, a]
             for b in range(2):
                 PVs[T1 - 1, a, b] = PV[T1 - 1, a, b]
         for k in range(T1 - 2, -1, -1):
+            est = at_dt(lp, rp, DT[k]).est
+            bv[0, 0], bv[0, 1], bv[1, 0], bv[1, 1] = est.bv00, est.bv01, est.bv10, est.bv11
+            QV[0, 0], QV[0, 1], QV[1, 0], QV[1, 1] = est.qv00, est.qv01, est.qv01, est.qv11
             _smooth_velocity(V, PV, tau, k, bv, QV, Vs[k + 1], PVs[k + 1], Vs[k], PVs[k], ws)
     return bad

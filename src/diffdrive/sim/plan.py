@@ -40,6 +40,7 @@ from diffdrive.sim.build import (
     fault_row_dim,
     loop_params,
     noise_dim,
+    replay_params,
     robot_params,
     robot_vector,
 )
@@ -70,6 +71,9 @@ class Plan:
         noise_dim, fault_dim: normals per member and step of the plant and sensors, and of
             the faults (0 when no fault is on).
         robots: (N or 1, 5) the members' (m, I, l, r, τ_max), what the torque laws are given.
+        rp, RP: the replay's own numbers (:class:`~diffdrive.sim.loop.ReplayParams`: the
+            dt-free factors for a log's own intervals, the velocity inputs' noise), and the
+            members' rows of them (N or 1, REPLAY_WIDTH).
     """
 
     scenario: Scenario
@@ -90,6 +94,8 @@ class Plan:
     noise_dim: int
     fault_dim: int
     robots: Array
+    rp: loop.ReplayParams
+    RP: Array
 
     @property
     def n(self) -> int:
@@ -163,6 +169,13 @@ def make_plan(scenario: Scenario, seeds: Sequence[int] | None = None,
             control = control._replace(user_torque=True)
         return lp._replace(control=control, replay=replay), cs
 
+    if s.robot.inputs == "velocity" and not replay:
+        raise PlanError(f"{s.name}: robot.inputs = \"velocity\" drives the pose filter from a "
+                        "log's (v, ω); the simulated plant takes wheel rates or torques "
+                        "(expected robot.inputs = \"commands\" to simulate or record)")
+    if s.robot.inputs == "velocity" and s.estimation.pose_filter == "pf":
+        raise PlanError(f"{s.name}: robot.inputs = \"velocity\" with estimation.pose_filter = "
+                        "\"pf\": expected the ukf or the ekf")
     lp, cs = params(s)
     members: list[Scenario] | None = None
     MP = loop.member_row(lp)[None, :]
@@ -198,9 +211,12 @@ def make_plan(scenario: Scenario, seeds: Sequence[int] | None = None,
     V0 = np.array([m.robot.initial_velocity for m in scen], float).reshape(N, 2)
     robots = (np.ascontiguousarray([robot_vector(robot_params(m)) for m in members])
               if members is not None else robot_vector(robot_params(s))[None, :])
+    rp = replay_params(s)
+    RP = (np.ascontiguousarray([loop.replay_row(replay_params(m)) for m in members])
+          if members is not None else loop.replay_row(rp)[None, :])
     return Plan(s, seeds, robot_params(s), lp, cs, MP, given, members, build_arena(s), pose,
                 pose_std, err, P0, PV0, V0, noise_dim(s),
-                fault_row_dim(s) if any_faults(s) else 0, robots)
+                fault_row_dim(s) if any_faults(s) else 0, robots, rp, RP)
 
 
 def _check_shared(s: Scenario, si: Scenario, lpi: loop.LoopParams, cs: loop.Constants,

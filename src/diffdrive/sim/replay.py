@@ -87,14 +87,20 @@ def readings_block(plan: Plan, readings: dict[str, Array], a: int,
 
 
 def replay(plan: Plan, inputs: Array, readings: dict[str, Array], *, keep: bool = True,
-           x0: Array | None = None, P0: Array | None = None) -> ReplayRun:
+           x0: Array | None = None, P0: Array | None = None,
+           dt: Array | None = None) -> ReplayRun:
     """The loop's filters over a log: ``inputs`` (T, 2) held from row k to k + 1 (the wheel
-    rates in kinematic mode, the torques (τ_R, τ_L) in dynamic mode), ``readings`` kind →
-    (T+1, m). Members start at ``x0`` (N, 3) with ``P0`` (N, 3, 3), by default the plan's
-    nominal pose and P0. ``plan`` must be made with ``replay=True``."""
+    rates in kinematic mode, the torques (τ_R, τ_L) in dynamic mode, (v, ω) with
+    robot.inputs = "velocity"), ``readings`` kind → (T+1, m). Row k to k + 1 spans ``dt[k]``
+    seconds (T,), by default the model's dt throughout; an interval equal to the model's dt
+    runs the plan's own numbers, any other those rebuilt for it (``loop.at_dt``). Members start
+    at ``x0`` (N, 3) with ``P0`` (N, 3, 3), by default the plan's nominal pose and P0.
+    ``plan`` must be made with ``replay=True``."""
     if not plan.lp.replay:
         raise ValueError("replay needs a plan made with replay=True")
     N, T = plan.n, int(inputs.shape[0])
+    DT = (np.full(T, plan.lp.dt) if dt is None
+          else np.ascontiguousarray(dt, dtype=np.float64).reshape(T))
     R = N if keep else 0
     lp, cs, MP = plan.lp, plan.cs, plan.MP
     x_start = plan.pose.copy() if x0 is None else np.ascontiguousarray(x0, dtype=np.float64)
@@ -134,7 +140,8 @@ def replay(plan: Plan, inputs: Array, readings: dict[str, Array], *, keep: bool 
             Zr, Cr = readings_block(plan, readings, k0, k1 + 1)
             out = loop.new_replay(R, k1 - k0 + 1)
             bk = loop.new_book(R, k1 - k0 + 1, loop.SCRATCH_DIM)
-            args = (k0, k1, lp, MP, cs, st, ac, U[k0:k1], Zr, Cr, keep, out, bk, pfs)
+            args = (k0, k1, lp, MP, plan.rp, plan.RP, cs, st, ac, U[k0:k1], DT[k0:k1], Zr, Cr,
+                    keep, out, bk, pfs)
             if pool is None:
                 loop.replay_chunk(0, N, *args)
             else:
