@@ -17,7 +17,8 @@ def read(path: str | Path, mapping: str | None = None) -> Log:
     """Read a log (version 1 or 2): a Parquet file (``.parquet``,
     :mod:`diffdrive.logs.parquet`), a CSV file (any other file), or a ROS 2 bag folder (with
     its topic mapping, default the bag's diffdrive.toml; :mod:`diffdrive.logs.bag`). All
-    three go through the same checks (:func:`~diffdrive.logs.format.build_log`, :func:`validate`)."""
+    three go through the same checks (:func:`~diffdrive.logs.format.build_log`,
+    :func:`validate`)."""
     if Path(path).is_dir():
         from diffdrive.logs.bag import read_bag
 
