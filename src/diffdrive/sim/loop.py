@@ -1483,6 +1483,33 @@ def _estimate_end(i: int, step: int, kk: int, st: LoopState, ac: Accumulators, r
         stepok[2, kk + 1, i] = 1
 
 
+@stage_kernel
+def _to_readings(i: int, k: int, kk: int, lp: LoopParams, cs: Constants, st: LoopState,
+                 ac: Accumulators, ref: Array, eps: Array, feps: Array, pf: Array,
+                 traj: Array, slot: NDArray[np.int64], stepf: Array,
+                 stepok: NDArray[np.uint8], sbuf: Array, ws: Scratch, kin: object,
+                 tq: object, ks: Array, kp: Array, ts: Array, tp: Array, robot: Array,
+                 Zm: Array, code: NDArray[np.int64]) -> tuple[bool, float, float, float,
+                                                              float]:
+    """Step k of member i up to the filters (docs/step.md): the command, record step k, then
+    plant, neuron, checks and the readings at k + 1. Returns (whether the filters run; the
+    plant's wheel rates u_L, u_R; the torques τ_R, τ_L)."""
+    eD, v_r, w_r, tau_R, tau_L = _control(i, k, kk, lp, st, ref, kin, tq, ks, kp, ts, tp,
+                                          robot[i if robot.shape[0] > 1 else 0])
+    _record(i, k, kk, lp, st, ac, ref, v_r, w_r, tau_R, tau_L, traj, slot, stepf, stepok,
+            sbuf, ws)
+    if k == lp.steps or not st.alive[i]:
+        return False, 0.0, 0.0, 0.0, 0.0
+    xn, yn, thn, vn, wn, vgn, wgn, uL, uR = _model_plant(i, kk, lp, st, eps, pf, v_r, w_r,
+                                                         tau_R, tau_L)
+    if not _accept(i, k + 1, lp, cs, st, eD, xn, yn, thn, vn, wn, vgn, wgn):
+        return False, 0.0, 0.0, 0.0, 0.0
+    if not lp.est.on:
+        return False, 0.0, 0.0, 0.0, 0.0
+    _measure_all(i, k + 1, kk, lp, cs, st, ac, eps, feps, Zm, code, ws, Zm, False)
+    return True, uL, uR, tau_R, tau_L
+
+
 @kernel
 def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: LoopState,
                 ac: Accumulators, ref: Array, eps: Array, feps: Array, pf: Array,
@@ -1490,76 +1517,57 @@ def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: Loo
                 stepok: NDArray[np.uint8], sbuf: Array, ws: Scratch, kin: object, tq: object,
                 ks: Array, kp: Array, ts: Array, tp: Array, robot: Array, Zm: Array,
                 code: NDArray[np.int64], bk: Book | None) -> None:
-    """Steps k0 … k1 − 1 of member i (docs/step.md): the command, record step k, then plant,
-    neuron, checks and filters to k + 1. ``lp`` is member i's own (:func:`member_params`)."""
+    """Steps k0 … k1 − 1 of member i (docs/step.md): up to the readings
+    (:func:`_to_readings`), then the velocity and pose filters to k + 1. ``lp`` is member
+    i's own (:func:`member_params`)."""
     j = slot[i]
-    T = lp.steps
     for k in range(k0, k1):
         kk = k - k0
         if not st.alive[i] and j < 0:
             return
-        eD, v_r, w_r, tau_R, tau_L = _control(i, k, kk, lp, st, ref, kin, tq, ks, kp, ts, tp,
-                                              robot[i if robot.shape[0] > 1 else 0])
-        _record(i, k, kk, lp, st, ac, ref, v_r, w_r, tau_R, tau_L, traj, slot, stepf, stepok,
-                sbuf, ws)
-        if k == T or not st.alive[i]:
+        on, uL, uR, tau_R, tau_L = _to_readings(i, k, kk, lp, cs, st, ac, ref, eps, feps, pf,
+                                                traj, slot, stepf, stepok, sbuf, ws, kin, tq,
+                                                ks, kp, ts, tp, robot, Zm, code)
+        if not on:
             continue
-        xn, yn, thn, vn, wn, vgn, wgn, uL, uR = _model_plant(i, kk, lp, st, eps, pf, v_r, w_r,
-                                                             tau_R, tau_L)
-        step = k + 1
-        if not _accept(i, step, lp, cs, st, eD, xn, yn, thn, vn, wn, vgn, wgn):
-            continue
-        if not lp.est.on:
-            continue
-        _measure_all(i, step, kk, lp, cs, st, ac, eps, feps, Zm, code, ws, Zm, False)
         rc, v0, w0 = _velocity_filter(i, lp, st, ac, Zm, code, uL, uR, tau_R, tau_L, ws, bk,
                                       -1)
         nis = math.nan
         if rc >= 0:
             rc2, nis = _pose_filter(i, lp, cs, st, ac, Zm, code, uL, uR, v0, w0, ws, bk, -1)
             rc = rc2 if rc2 < 0 else max(rc, rc2)
-        _estimate_end(i, step, kk, st, ac, rc, nis, stepf, stepok)
-
+        _estimate_end(i, k + 1, kk, st, ac, rc, nis, stepf, stepok)
 
 
 @kernel
 def _run_member_pf(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: LoopState,
-                ac: Accumulators, ref: Array, eps: Array, feps: Array, pf: Array,
-                traj: Array, slot: NDArray[np.int64], stepf: Array,
-                stepok: NDArray[np.uint8], sbuf: Array, ws: Scratch, kin: object, tq: object,
-                ks: Array, kp: Array, ts: Array, tp: Array, robot: Array, Zm: Array,
-                code: NDArray[np.int64], bk: Book, pfs: PFState, pw: PFScratch) -> None:
+                   ac: Accumulators, ref: Array, eps: Array, feps: Array, pf: Array,
+                   traj: Array, slot: NDArray[np.int64], stepf: Array,
+                   stepok: NDArray[np.uint8], sbuf: Array, ws: Scratch, kin: object,
+                   tq: object, ks: Array, kp: Array, ts: Array, tp: Array, robot: Array,
+                   Zm: Array, code: NDArray[np.int64], bk: Book, pfs: PFState,
+                   pw: PFScratch) -> None:
     """:func:`_run_member` with the particle filter as the pose level (a member loop of its
     own, so that the other filters' loop is compiled as it was)."""
     j = slot[i]
-    T = lp.steps
     for k in range(k0, k1):
         kk = k - k0
         if not st.alive[i] and j < 0:
             return
-        eD, v_r, w_r, tau_R, tau_L = _control(i, k, kk, lp, st, ref, kin, tq, ks, kp, ts, tp,
-                                              robot[i if robot.shape[0] > 1 else 0])
-        _record(i, k, kk, lp, st, ac, ref, v_r, w_r, tau_R, tau_L, traj, slot, stepf, stepok,
-                sbuf, ws)
-        if k == T or not st.alive[i]:
+        on, uL, uR, tau_R, tau_L = _to_readings(i, k, kk, lp, cs, st, ac, ref, eps, feps, pf,
+                                                traj, slot, stepf, stepok, sbuf, ws, kin, tq,
+                                                ks, kp, ts, tp, robot, Zm, code)
+        if not on:
             continue
-        xn, yn, thn, vn, wn, vgn, wgn, uL, uR = _model_plant(i, kk, lp, st, eps, pf, v_r, w_r,
-                                                             tau_R, tau_L)
-        step = k + 1
-        if not _accept(i, step, lp, cs, st, eD, xn, yn, thn, vn, wn, vgn, wgn):
-            continue
-        if not lp.est.on:
-            continue
-        _measure_all(i, step, kk, lp, cs, st, ac, eps, feps, Zm, code, ws, Zm, False)
         rc, v0, w0 = _velocity_filter(i, lp, st, ac, Zm, code, uL, uR, tau_R, tau_L, ws, bk,
                                       -1)
         nis = math.nan
         if rc >= 0:
             u0, u1 = pose_input(lp, st, i, uL, uR, v0, w0)
-            rc2, nis = _pf_filter(i, step, lp, cs, st, ac, pfs, pw, Zm, code, u0, u1, ws, bk,
+            rc2, nis = _pf_filter(i, k + 1, lp, cs, st, ac, pfs, pw, Zm, code, u0, u1, ws, bk,
                                   -1)
             rc = rc2 if rc2 < 0 else max(rc, rc2)
-        _estimate_end(i, step, kk, st, ac, rc, nis, stepf, stepok)
+        _estimate_end(i, k + 1, kk, st, ac, rc, nis, stepf, stepok)
 
 
 @kernel
