@@ -258,3 +258,22 @@ def test_cmaes_reaches_the_statsmodels_optimum() -> None:
     res = _CV(z).fit(method="lbfgs", maxiter=1000, disp=False, pgtol=1e-10, factr=10.0)
     np.testing.assert_allclose(ours.value, res.params, rtol=1e-3)
     assert ours.message.startswith("CMA-ES: ")
+
+
+def test_newton_stops_on_a_flat_direction_and_keeps_the_identified_parameter() -> None:
+    """ℓ = −½·100(θ₀ − 0.2)² − 5 e^{2θ₁} plus 1e-5 of evaluation noise (a filter's rounding):
+    θ₁ rises ever more slowly towards its lower bound, its curvature under the stencil's noise.
+    Newton stops within a bounded number of iterations on the gain rule; θ₀ keeps its value
+    and its curvature interval, and θ₁'s interval is open below."""
+    def f(th: np.ndarray) -> np.ndarray:
+        noise = 1e-5 * np.sin(1e6 * th[:, 0] + 3.7e6 * th[:, 1])
+        return -50.0 * (th[:, 0] - 0.2) ** 2 - 5.0 * np.exp(2 * th[:, 1]) + noise
+
+    r = fit_core(f, ["a", "b"], np.exp(np.array([1.2, 0.5])))
+    iterations = int(r.message.split("converged in ")[1].split(" ")[0])
+    assert iterations <= 20 and "L-BFGS-B" not in r.message, r.message
+    np.testing.assert_allclose(np.log(r.value[0]), 0.2, atol=1e-3)  # 0.01 sd
+    np.testing.assert_allclose(np.log([r.lower[0], r.upper[0]]), 0.2 + np.array([-1, 1]) * 0.196,
+                               atol=3e-3)
+    assert r.extra["interval_open"] == ["", "low"]
+    assert r.evaluations < 20 * 13 + 100

@@ -31,6 +31,9 @@ from diffdrive.scenario.schema import Scenario
 Array = NDArray[np.float64]
 Z95 = 1.959963984540054  # the standard normal's 97.5 % point
 CHI2_1_95 = Z95 ** 2  # χ²₁'s 95 % point
+#: Newton stops when its last step gained and its next one promises less than this (in ℓ;
+#: the intervals' cut is χ²₁(0.95)/2 = 1.92 below ℓ̂)
+GAIN_TOL = 1e-3
 LogLik = Callable[[Array], Array]  # Θ (M, p) log-parameters → (M,) log-likelihood
 
 
@@ -108,6 +111,7 @@ def _newton(loglik: LogLik, th0: Array, h: float, bounds: tuple[float, float], t
             continue
         if not np.isfinite(Lt[0]):
             return th, Lt, hessian_from(Lt, p, h), False, "non-finite at the start"
+        gain = float(Lt[0] - best_L[0]) if best_L.size else math.inf
         best_th, best_L, best_H, halvings = th.copy(), Lt, hessian_from(Lt, p, h), 0
         g = np.array([(Lt[1 + 2 * i] - Lt[2 + 2 * i]) / (2 * h) for i in range(p)])
         w, V = np.linalg.eigh(-best_H)
@@ -120,6 +124,11 @@ def _newton(loglik: LogLik, th0: Array, h: float, bounds: tuple[float, float], t
         # converged: a tiny step, or a tiny predicted gain (a flat, unidentified direction)
         if np.max(np.abs(step)) < tol or 0.5 * float(g @ step) < 1e-5:
             return best_th, best_L, best_H, True, f"converged in {it + 1} iterations"
+        # or the last step gained, and the next one promises, less than GAIN_TOL: what is
+        # left is a flat direction crept along at the stencil's noise (docs/logs.md)
+        if gain < GAIN_TOL and 0.5 * float(g @ step) < GAIN_TOL:
+            return (best_th, best_L, best_H, True,
+                    f"converged in {it + 1} iterations (gain below {GAIN_TOL:g})")
         th = th + step
     return best_th, best_L, best_H, False, f"stopped after {maxiter} iterations"
 
@@ -204,7 +213,8 @@ def fit_core(loglik: LogLik, names: Sequence[str], start: Array, *, h: float = 1
         inside = (th > bounds[0] + 1e-6) & (th < bounds[1] - 1e-6)  # not pinned at a bound
         decrement = float(np.sum((V.T @ np.where(inside, g, 0.0)) ** 2
                                  / np.maximum(np.abs(w), 1e-12)))
-        if not (ok and np.all(w > 0) and decrement < 1e-3):
+        flat = msg.endswith("(gain below " + f"{GAIN_TOL:g})")
+        if not (ok and (flat or (np.all(w > 0) and decrement < 1e-3))):
             # Newton stopped away from a maximum (a non-concave region where its step
             # halving found no gain): L-BFGS-B goes on from its best point
             th, L, H, ok, msg2 = _lbfgs(loglik, th, h, bounds, maxiter, count)
