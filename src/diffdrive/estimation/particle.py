@@ -38,7 +38,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from diffdrive._jit import entry, kernel
 from diffdrive.angles import wrap, wrap_angle
-from diffdrive.components import Context, MeasurementModel, pose_estimator
+from diffdrive.components import MeasurementModel
 from diffdrive.estimation.loop import ARC_WHEEL_RATES, EULER_VELOCITY, cholesky, motion
 from diffdrive.models.kernels import wheels_to_body
 
@@ -857,23 +857,6 @@ class PoseParticleFilter(ParticleFilter):
         pf_pose_motion(self.particles, self.normals(nw), L, ua, self.model, self.l, self.r,
                        float(dt), self.qp, e3, self._S, self._o)
         self._moments()
-
-
-@pose_estimator(name="pf")
-def loop_particle_filter(ctx: Context) -> PoseParticleFilter:
-    """``estimation.pose_filter = "pf"``: the loop's pose filter as a particle filter of
-    ``estimation.particles`` per member, seeded from the members' seeds, with the scenario's
-    ``process_pose_std`` and progressive correction on (a first reading much narrower than
-    the initial spread would otherwise collapse the weights). ``estimation.params`` may set
-    ``ess_threshold``, ``regularise`` (0/1) and ``tempering`` (0/1)."""
-    s = ctx.scenario
-    e = s.estimation
-    opts = dict(ctx.params)
-    return PoseParticleFilter(
-        int(e.particles), ctx.seeds, s.robot.mode == "kinematic", float(ctx.robot[2]),
-        float(ctx.robot[3]), np.asarray(e.process_pose_std, float),
-        ess_threshold=float(opts.get("ess_threshold", 0.5)),
-        regularise=bool(opts.get("regularise", 0.0)), tempering=bool(opts.get("tempering", 1.0)))
 
 
 def gaussian_loglik(X: Array, z: ArrayLike, model: MeasurementModel) -> Array:

@@ -11,6 +11,7 @@ import math
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 from scipy.stats import chi2
 
 from diffdrive.control.kernels import LAWS, USER, ControlParams
@@ -46,6 +47,7 @@ from diffdrive.sim.loop import (
     ReplayParams,
 )
 
+Array = NDArray[np.float64]
 # normals per step: the plant's, then (with estimation) every sensor's
 PLANT_NOISE_DIM = 6
 SENSOR_DIMS = {"encoders": 2, "wheel_rates": 2, "gyro": 1, "pose": 3, "heading": 1}
@@ -206,8 +208,7 @@ def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
     e = s.estimation
     sens = _sensors(s)
     # the velocity KF: Q_V = dt² M⁻¹B̄ diag(σ_τ², σ_τ²) (M⁻¹B̄)ᵀ + 1e-9 I
-    MB = input_matrix(p)
-    tq = max(rb.torque_noise_std if e.torque_noise_std is None else e.torque_noise_std, MIN_STD)
+    MB, tq = torque_noise(s, p)
     Q_V = (s.dt ** 2) * MB @ np.diag([tq ** 2, tq ** 2]) @ MB.T + QV_FLOOR * np.eye(2)
     sm = max(rb.wheel_rate_noise_std if e.wheel_rate_noise_std is None
              else e.wheel_rate_noise_std, MIN_STD)
@@ -263,14 +264,21 @@ def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
     return lp, cs
 
 
+def torque_noise(s: Scenario, p: RobotParams) -> tuple[Array, float]:
+    """The velocity KF's input matrix M⁻¹B̄ (2, 2) and the torque σ it assumes: the
+    estimation's own where given, else the robot's, floored at MIN_STD."""
+    rb, e = s.robot, s.estimation
+    tq = max(rb.torque_noise_std if e.torque_noise_std is None else e.torque_noise_std, MIN_STD)
+    return input_matrix(p), float(tq)
+
+
 def replay_params(s: Scenario) -> ReplayParams:
     """The replay's own numbers (:class:`~diffdrive.sim.loop.ReplayParams`): the dt-free
     factors of Q_V and of the KF's input matrix (as :func:`loop_params` writes them for the
     model's dt), and the velocity inputs' noise (its σ's floored at MIN_STD, as every σ the
     filters assume)."""
-    rb, e = s.robot, s.estimation
-    MB = input_matrix(robot_params(s))
-    tq = max(rb.torque_noise_std if e.torque_noise_std is None else e.torque_noise_std, MIN_STD)
+    rb = s.robot
+    MB, tq = torque_noise(s, robot_params(s))
     S = MB @ np.diag([tq ** 2, tq ** 2]) @ MB.T
     vn = rb.velocity_noise
     return ReplayParams(

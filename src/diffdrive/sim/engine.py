@@ -23,7 +23,6 @@ from diffdrive.sensors.kernels import RANGES, SENSOR_KINDS
 from diffdrive.sim import loop
 from diffdrive.sim.build import (
     build_reference,
-    pf_params,
     plant_faults,
     robot_params,
     robot_vector,
@@ -169,16 +168,16 @@ def kept_members(n: int, keep: Sequence[int] | int | None) -> NDArray[np.int64]:
     return np.asarray(keep, dtype=np.int64)
 
 
-def _state(plan: Plan, pose0: Array, nominal: Array, V0: Array,
-           initial: Array) -> loop.LoopState:
-    n = plan.n
-    xh = nominal + initial[:, 3:6] * plan.error_std
-    return loop.LoopState(
-        pose=np.ascontiguousarray(pose0), V=V0.copy(), Vg=V0.copy(), v_s=np.zeros(n),
-        xh=np.ascontiguousarray(xh), P=plan.P0.copy(), Vh=V0.copy(), PV=plan.PV0.copy(),
-        burst=np.zeros((n, 6), dtype=np.bool_), alive=np.ones(n, dtype=np.bool_),
-        status=np.zeros(n, dtype=np.int64), reason=np.zeros(n, dtype=np.int64),
-        end=np.full(n, -1, dtype=np.int64))
+def on_threads(pool: ThreadPoolExecutor | None, bounds: NDArray[np.int64], fn: Any,
+               *args: Any) -> None:
+    """``fn(i0, i1, *args)`` on each range of members [bounds[j], bounds[j+1]) on the pool's
+    threads (the kernels release the GIL), or on all members here without a pool."""
+    if pool is None:
+        fn(0, int(bounds[-1]), *args)
+        return
+    for f in [pool.submit(fn, int(a), int(b), *args)
+              for a, b in zip(bounds[:-1], bounds[1:], strict=True)]:
+        f.result()
 
 
 class _ReferenceBlocks:
@@ -316,10 +315,8 @@ class Batch:
         D = self.D = plan.noise_dim
         noise = self.noise = NoiseStream(seeds, D, T + 1)
         pose0, nominal, V0 = initial_conditions(plan, initial_poses, noise.initial)
-        self.st = _state(plan, pose0, nominal, V0, noise.initial)
-        # the particle filter's particles (a placeholder unless pose_filter = "pf")
-        self.pfs = loop.new_pf_state(pf_params(s), seeds, s.estimation.particles,
-                                     self.st.xh, self.st.P)
+        self.st = plan.state(pose0, nominal + noise.initial[:, 3:6] * plan.error_std)
+        self.pfs = plan.particles(self.st)
         self.pw = loop.new_pf_scratch(lp, self.pfs, cs.beams)
         self.ac = loop.new_accumulators(N)
         self.robot = robot_vector(p)
@@ -390,13 +387,7 @@ class Batch:
                 self.ref,
                 self.eps, self.feps, self.pf, self.traj, self.slot, self.stepf, self.stepok,
                 self.sbuf, *self.laws, self.pfs)
-        if self.pool is None:
-            loop.run_chunk(0, self.N, *args)
-        else:
-            futures = [self.pool.submit(loop.run_chunk, int(a), int(b), *args)
-                       for a, b in zip(self.bounds[:-1], self.bounds[1:], strict=True)]
-            for f in futures:
-                f.result()
+        on_threads(self.pool, self.bounds, loop.run_chunk, *args)
 
     def errors(self, kk: int) -> Array:
         """(N, 5) (e_D, e_L, e_θ, v, ω) of row kk of the loaded chunk, from the feedback state."""

@@ -40,6 +40,7 @@ from diffdrive.sim.build import (
     fault_row_dim,
     loop_params,
     noise_dim,
+    pf_params,
     replay_params,
     robot_params,
     robot_vector,
@@ -74,6 +75,7 @@ class Plan:
         rp, RP: the replay's own numbers (:class:`~diffdrive.sim.loop.ReplayParams`: the
             dt-free factors for a log's own intervals, the velocity inputs' noise), and the
             members' rows of them (N or 1, REPLAY_WIDTH).
+        pf: the particle filter's settings (off unless ``estimation.pose_filter = "pf"``).
     """
 
     scenario: Scenario
@@ -96,6 +98,26 @@ class Plan:
     robots: Array
     rp: loop.ReplayParams
     RP: Array
+    pf: loop.PFParams
+
+    def state(self, pose: Array, xh: Array) -> loop.LoopState:
+        """The loop's state at the start: true poses and estimates (N, 3), copied (the loop
+        writes them in place), the plan's P0, the initial velocity with its P_V, every member
+        alive."""
+        n = self.n
+        return loop.LoopState(
+            pose=np.array(pose, dtype=np.float64), V=self.V0.copy(), Vg=self.V0.copy(),
+            v_s=np.zeros(n), xh=np.array(xh, dtype=np.float64), P=self.P0.copy(),
+            Vh=self.V0.copy(),
+            PV=self.PV0.copy(), burst=np.zeros((n, 6), dtype=np.bool_),
+            alive=np.ones(n, dtype=np.bool_), status=np.zeros(n, dtype=np.int64),
+            reason=np.zeros(n, dtype=np.int64), end=np.full(n, -1, dtype=np.int64))
+
+    def particles(self, st: loop.LoopState) -> loop.PFState:
+        """The particle filter's particles about the estimates of ``st`` (a placeholder of one
+        particle unless the particle filter runs)."""
+        return loop.new_pf_state(self.pf, self.seeds, self.scenario.estimation.particles,
+                                 st.xh, st.P)
 
     @property
     def n(self) -> int:
@@ -177,46 +199,48 @@ def make_plan(scenario: Scenario, seeds: Sequence[int] | None = None,
         raise PlanError(f"{s.name}: robot.inputs = \"velocity\" with estimation.pose_filter = "
                         "\"pf\": expected the ukf or the ekf")
     lp, cs = params(s)
-    members: list[Scenario] | None = None
-    MP = loop.member_row(lp)[None, :]
+
+    def own(sc: Scenario, lpi: loop.LoopParams) -> tuple[Array, ...]:
+        """A member's numbers: its loop row, start (nominal pose, error σ, P0), true pose
+        spread, P_V floor, initial velocity, robot constants and replay row."""
+        pose, err, P0 = start_of(sc, unfloored_start)
+        return (loop.member_row(lpi), pose, err, P0, np.asarray(sc.robot.initial_pose_std, float),
+                np.asarray(sc.estimation.initial_variance_floor, float),
+                np.asarray(sc.robot.initial_velocity, float),
+                robot_vector(robot_params(sc)), loop.replay_row(replay_params(sc)))
+
     if scenarios is not None and len(scenarios) != N:
         raise PlanError(f"{len(scenarios)} member scenarios, expected {N} (one per seed)")
+    members: list[Scenario] | None = None
     if (given or scenarios is not None) and N:
-        cache: dict[Any, tuple[Scenario, Array]] = {}
-        members, rows = [], []
+        cache: dict[Any, tuple[Scenario, tuple[Array, ...]]] = {}
+        members, parts = [], []
         shared = loop.member_structure(lp)
         for i in range(N):
             mine = {k: v[i] for k, v in given.items()}
             tag: Any = (tuple(repr(v) for v in mine.values()) if scenarios is None
                         else id(scenarios[i]))
-            if tag not in cache:
+            if tag not in cache:  # each distinct member once
                 si = with_values(s if scenarios is None else scenarios[i], mine)
                 lpi, csi = params(si)
                 _check_shared(s, si, lpi, cs, csi, shared,
                               list(given) or ["the member scenarios"])
-                cache[tag] = (si, loop.member_row(lpi))
-            si, row = cache[tag]
-            members.append(si)
-            rows.append(row)
-        MP = np.ascontiguousarray(np.vstack(rows))
-    scen = members if members is not None else [s] * N
-    starts = ([start_of(m, unfloored_start) for m in scen] if members is not None
-              else [start_of(s, unfloored_start)] * N)
-    pose = np.array([st[0] for st in starts]).reshape(N, 3)
-    err = np.array([st[1] for st in starts]).reshape(N, 3)
-    P0 = np.array([st[2] for st in starts]).reshape(N, 3, 3)
-    pose_std = np.array([m.robot.initial_pose_std for m in scen], float).reshape(N, 3)
-    floor = np.array([m.estimation.initial_variance_floor for m in scen], float)
+                cache[tag] = (si, own(si, lpi))
+            members.append(cache[tag][0])
+            parts.append(cache[tag][1])
+        cols = [np.ascontiguousarray(np.stack(c)) for c in zip(*parts, strict=True)]
+        MP, pose, err, P0, pose_std, floor, V0, robots, RP = cols
+    else:  # one row of numbers for all; the start per member
+        row, p0, e0, P00, sd0, f0, v0, rob, rrow = own(s, lp)
+        MP, robots, RP = row[None, :], rob[None, :], rrow[None, :]
+        pose, err, P0, pose_std, V0 = (np.tile(a, (N,) + (1,) * a.ndim)
+                                       for a in (p0, e0, P00, sd0, v0))
+        floor = np.full(N, float(f0))
     PV0 = floor[:, None, None] * np.eye(2)
-    V0 = np.array([m.robot.initial_velocity for m in scen], float).reshape(N, 2)
-    robots = (np.ascontiguousarray([robot_vector(robot_params(m)) for m in members])
-              if members is not None else robot_vector(robot_params(s))[None, :])
     rp = replay_params(s)
-    RP = (np.ascontiguousarray([loop.replay_row(replay_params(m)) for m in members])
-          if members is not None else loop.replay_row(rp)[None, :])
     return Plan(s, seeds, robot_params(s), lp, cs, MP, given, members, build_arena(s), pose,
                 pose_std, err, P0, PV0, V0, noise_dim(s),
-                fault_row_dim(s) if any_faults(s) else 0, robots, rp, RP)
+                fault_row_dim(s) if any_faults(s) else 0, robots, rp, RP, pf_params(s))
 
 
 def _check_shared(s: Scenario, si: Scenario, lpi: loop.LoopParams, cs: loop.Constants,

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from diffdrive.sensors.kernels import RANGES, SENSOR_KINDS
 from diffdrive.sim import loop
-from diffdrive.sim.build import pf_params
+from diffdrive.sim.engine import on_threads
 from diffdrive.sim.plan import Plan
 
 Array = NDArray[np.float64]
@@ -38,7 +38,7 @@ class ReplayRun:
     loglik (N,): the innovation log-likelihood of the used readings (−inf where the filter
     broke down); alive (N,); x (R, T+1, 3), P (R, T+1, 3, 3) the pose posteriors (row 0 the
     start); V (R, T+1, 2), PV (R, T+1, 2, 2) the velocity KF's; u (R, T+1, 2), Q (R, T+1, 3, 3)
-    the body velocity and additive process noise of the predict that led to each row;
+    the pose filter's input and additive process noise of the predict that led to each row;
     nis[kind] (R, T+1) NaN where not updated, y[kind], sd[kind] (R, T+1, m) the innovations and
     √diag S by component; rejected, updates (N,) the gate's counts.
     """
@@ -87,15 +87,13 @@ def readings_block(plan: Plan, readings: dict[str, Array], a: int,
 
 
 def replay(plan: Plan, inputs: Array, readings: dict[str, Array], *, keep: bool = True,
-           x0: Array | None = None, P0: Array | None = None,
            dt: Array | None = None) -> ReplayRun:
     """The loop's filters over a log: ``inputs`` (T, 2) held from row k to k + 1 (the wheel
     rates in kinematic mode, the torques (τ_R, τ_L) in dynamic mode, (v, ω) with
     robot.inputs = "velocity"), ``readings`` kind → (T+1, m). Row k to k + 1 spans ``dt[k]``
     seconds (T,), by default the model's dt throughout; an interval equal to the model's dt
     runs the plan's own numbers, any other those rebuilt for it (``loop.at_dt``). Members start
-    at ``x0`` (N, 3) with ``P0`` (N, 3, 3), by default the plan's nominal pose and P0.
-    ``plan`` must be made with ``replay=True``."""
+    at the plan's nominal pose with its P0. ``plan`` must be made with ``replay=True``."""
     if not plan.lp.replay:
         raise ValueError("replay needs a plan made with replay=True")
     N, T = plan.n, int(inputs.shape[0])
@@ -103,17 +101,9 @@ def replay(plan: Plan, inputs: Array, readings: dict[str, Array], *, keep: bool 
           else np.ascontiguousarray(dt, dtype=np.float64).reshape(T))
     R = N if keep else 0
     lp, cs, MP = plan.lp, plan.cs, plan.MP
-    x_start = plan.pose.copy() if x0 is None else np.ascontiguousarray(x0, dtype=np.float64)
-    P_start = plan.P0.copy() if P0 is None else np.ascontiguousarray(P0, dtype=np.float64)
-    st = loop.LoopState(
-        pose=np.zeros((N, 3)), V=np.zeros((N, 2)), Vg=np.zeros((N, 2)), v_s=np.zeros(N),
-        xh=x_start.reshape(N, 3).copy(), P=P_start.reshape(N, 3, 3).copy(),
-        Vh=plan.V0.copy(), PV=plan.PV0.copy(), burst=np.zeros((N, 6), dtype=np.bool_),
-        alive=np.ones(N, dtype=np.bool_), status=np.zeros(N, dtype=np.int64),
-        reason=np.zeros(N, dtype=np.int64), end=np.full(N, -1, dtype=np.int64))
+    st = plan.state(plan.pose, plan.pose)  # a log starts at the nominal pose
     ac = loop.new_accumulators(N)
-    pfs = loop.new_pf_state(pf_params(plan.scenario), plan.seeds,
-                            plan.scenario.estimation.particles, st.xh, st.P)
+    pfs = plan.particles(st)
     Rk = max(R, 1)
     rows = T + 1 if keep else 1
     x = np.full((Rk, rows, 3), np.nan)
@@ -132,7 +122,7 @@ def replay(plan: Plan, inputs: Array, readings: dict[str, Array], *, keep: bool 
     U = np.ascontiguousarray(inputs, dtype=np.float64)
     parallel = N >= (2 if pfs.pp.on else PARALLEL_MIN_MEMBERS)
     threads = min(numba.get_num_threads(), N) if parallel else 1
-    bounds = np.linspace(0, N, threads + 1).astype(int)
+    bounds = np.linspace(0, N, threads + 1).astype(np.int64)
     pool = ThreadPoolExecutor(threads) if threads > 1 else None
     try:
         for k0 in range(0, T, REPLAY_CHUNK):
@@ -142,12 +132,7 @@ def replay(plan: Plan, inputs: Array, readings: dict[str, Array], *, keep: bool 
             bk = loop.new_book(R, k1 - k0 + 1, loop.SCRATCH_DIM)
             args = (k0, k1, lp, MP, plan.rp, plan.RP, cs, st, ac, U[k0:k1], DT[k0:k1], Zr, Cr,
                     keep, out, bk, pfs)
-            if pool is None:
-                loop.replay_chunk(0, N, *args)
-            else:
-                for f in [pool.submit(loop.replay_chunk, int(a), int(b), *args)
-                          for a, b in zip(bounds[:-1], bounds[1:], strict=True)]:
-                    f.result()
+            on_threads(pool, bounds, loop.replay_chunk, *args)
             if keep:
                 sl = slice(k0 + 1, k1 + 1)
                 x[:, sl], P[:, sl], V[:, sl], PV[:, sl] = out.x[:, 1:], out.P[:, 1:], \
