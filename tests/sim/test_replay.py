@@ -18,6 +18,11 @@ CASES = [
     ("pset-trial-5", ["estimation.ukf_noise=additive"]),
     ("pset-trial-5", ["estimation.pose_filter=ekf"]),
     ("every-feature", []),  # faults, gates, gyro, wheel rates, stuck wheel
+    ("mrclam-like", []),  # the landmark camera, several readings a step, EKF
+    ("mrclam-like", ["estimation.pose_filter=ukf"]),
+    ("mrclam-like", ["estimation.pose_filter=ukf", "estimation.ukf_noise=additive",
+                     "sensors.landmarks.mount=[0.1,0.02]", "sensors.landmarks.range_bias=0.05",
+                     "sensors.landmarks.range_scale=1.02", "estimation.gate_prob=0.99"]),
 ]
 
 

@@ -341,6 +341,9 @@ def ros_representable(log: Log) -> Log:
     s = {}
     for kind, a in _series(log).items():
         a = np.array(a, dtype=np.float64)
+        if kind == "landmarks":  # no ROS message carries them: kept as they are
+            s[kind] = a
+            continue
         a[~_sent(kind, a)] = np.nan
         if kind == "ranges":
             a = a.astype(np.float32).astype(np.float64)
@@ -362,6 +365,9 @@ def write_bag(log: Log, path: str | Path, name: str | None = None) -> Path:
     storage file's stem when ``path`` is a temporary folder that will be renamed to it."""
     from rosbags.rosbag2 import Writer
 
+    if "landmarks" in log.readings:
+        raise LogError(f"{log.source}: sensor 'landmarks': no ROS 2 message type carries "
+                       "landmark readings here; expected --format csv or parquet")
     ts = _typestore()
     T = ts.types
     path = Path(path)

@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from scipy.optimize import minimize
 
 from diffdrive.logs.format import Log
-from diffdrive.logs.offline import NOISE_PARAMS, run_filter, scenario_noise
+from diffdrive.logs.offline import FILTER_KEYS, NOISE_PARAMS, run_filter, scenario_noise
 from diffdrive.scenario.schema import Scenario
 
 Array = NDArray[np.float64]
@@ -407,9 +407,9 @@ def fitted_overrides(fit: FitResult, model: Scenario | None = None) -> dict[str,
         elif n == "robot.initial_pose_std.theta":
             init[2] = v
             out["robot.initial_pose_std"] = init
-        elif n.startswith("robot."):
+        elif n in FILTER_KEYS:  # the plant's σ and the filter's own alike
             out[n] = v
-            out["estimation." + n.split(".", 1)[1]] = v
+            out[FILTER_KEYS[n]] = v
         elif n == "estimation.process_pose_std":
             out[n] = [v, v, v]
         else:

@@ -50,6 +50,8 @@ SENSOR_COLUMNS: dict[str, tuple[tuple[str, str], ...]] = {
     "pose": (("x", "m"), ("y", "m"), ("theta", "rad")),
     "heading": (("theta", "rad"),),
 }
+#: a landmark slot's columns: ``landmarks.id0, landmarks.range0, landmarks.bearing0, …``
+LANDMARK_COLUMNS = (("id", "-"), ("range", "m"), ("bearing", "rad"))
 TRUTH_COLUMNS = (("x", "m"), ("y", "m"), ("theta", "rad"), ("v", "m/s"), ("omega", "rad/s"))
 
 
@@ -96,13 +98,22 @@ class Log:
             if kind not in self.readings:
                 continue
             z = self.readings[kind]
-            names = SENSOR_COLUMNS.get(kind) or tuple((str(b), "m") for b in range(z.shape[1]))
-            for j, (n, u) in enumerate(names):
+            for j, (n, u) in enumerate(sensor_columns(kind, z.shape[1])):
                 cols.append((f"{kind}.{n}", u, z[:, j]))
         if self.truth is not None:
             for j, (n, u) in enumerate(TRUTH_COLUMNS):
                 cols.append((f"truth.{n}", u, self.truth[:, j]))
         return cols
+
+
+def sensor_columns(kind: str, width: int) -> tuple[tuple[str, str], ...]:
+    """The (name, unit) of a sensor's ``width`` columns: its fixed ones, a beam's range each
+    (``ranges.0`` …), or the landmark slots' (id, range, bearing) triples (``landmarks.id0`` …)."""
+    if kind == "ranges":
+        return tuple((str(b), "m") for b in range(width))
+    if kind == "landmarks":
+        return tuple((f"{n}{s}", u) for s in range(width // 3) for n, u in LANDMARK_COLUMNS)
+    return SENSOR_COLUMNS[kind]
 
 
 def _cell(v: float) -> str:
@@ -150,6 +161,9 @@ def _expected_unit(name: str) -> str | None:
         return dict(TRUTH_COLUMNS).get(comp)
     if kind == "ranges":
         return "m" if comp.isdigit() else None
+    if kind == "landmarks":
+        base = comp.rstrip("0123456789")
+        return dict(LANDMARK_COLUMNS).get(base) if base != comp else None
     return dict(SENSOR_COLUMNS.get(kind, ())).get(comp)
 
 
@@ -247,6 +261,16 @@ def build_log(src: str, head: Header, names: list[str], units: list[str],
                     raise LogError(f"{src}: column 'ranges.*': beams {beams}, expected "
                                    f"0 … {len(beams) - 1}")
                 readings[kind] = np.column_stack([col[f"ranges.{b}"] for b in beams])
+            continue
+        if kind == "landmarks":
+            slots = sorted(int(n.removeprefix("landmarks.id")) for n in col
+                           if n.startswith("landmarks.id") and n[12:].isdigit())
+            if slots:
+                if slots != list(range(len(slots))):
+                    raise LogError(f"{src}: column 'landmarks.id*': slots {slots}, expected "
+                                   f"0 … {len(slots) - 1}")
+                readings[kind] = np.column_stack(
+                    [need(f"landmarks.{n}{s}") for s in slots for n, _ in LANDMARK_COLUMNS])
             continue
         comps = [f"{kind}.{n}" for n, _ in SENSOR_COLUMNS[kind]]
         if any(c in col for c in comps):

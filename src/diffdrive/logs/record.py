@@ -7,9 +7,9 @@ from __future__ import annotations
 import numpy as np
 
 from diffdrive.logs.bag import ros_representable
-from diffdrive.logs.format import SENSOR_COLUMNS, Log
+from diffdrive.logs.format import Log
 from diffdrive.scenario.schema import Scenario
-from diffdrive.sensors.kernels import SENSOR_KINDS
+from diffdrive.sensors.kernels import LANDMARK_SLOTS, LANDMARKS, SENSOR_KINDS
 from diffdrive.sim import loop
 from diffdrive.sim.engine import Batch
 
@@ -33,7 +33,10 @@ def record_log(scenario: Scenario, seed: int | None = None, ros: bool = True) ->
     T, kin = b.T, b.lp.plant.kinematic
     t = np.arange(T + 1, dtype=np.float64) * float(s.dt)
     inputs = np.full((T + 1, 2), np.nan)
-    dims = {kind: b.lp.sensors[j].dim for j, kind in enumerate(SENSOR_KINDS)}
+    # a step's landmark readings go into the log's slots (id, range, bearing) as the loop
+    # packed them after their count
+    dims = {kind: (3 * LANDMARK_SLOTS if j == LANDMARKS else b.lp.sensors[j].dim)
+            for j, kind in enumerate(SENSOR_KINDS)}
     on = {kind: b.lp.sensors[j].enabled and dims[kind] > 0 and not (kin and j <= 2)
           for j, kind in enumerate(SENSOR_KINDS)}
     readings = {kind: np.full((T + 1, dims[kind]), np.nan) for kind in SENSOR_KINDS if on[kind]}
@@ -56,13 +59,16 @@ def record_log(scenario: Scenario, seed: int | None = None, ros: bool = True) ->
             truth[k + 1, :3], truth[k + 1, 3:] = b.st.pose[0], b.st.V[0]
             for j, kind in enumerate(SENSOR_KINDS):
                 if on[kind] and b.code[0, j] == loop.READING:
-                    readings[kind][k + 1] = b.Zm[0, j, :dims[kind]]
+                    if j == LANDMARKS:
+                        n_read = int(b.Zm[0, j, 0])
+                        readings[kind][k + 1, :3 * n_read] = b.Zm[0, j, 1:1 + 3 * n_read]
+                    else:
+                        readings[kind][k + 1] = b.Zm[0, j, :dims[kind]]
         b.close_chunk()
         if last < T:
             break
         k0 += size
     n = last + 1
-    assert set(SENSOR_COLUMNS) | {"ranges"} >= set(readings)
     log = Log("kinematic" if kin else "dynamic", float(s.dt), t[:n], inputs[:n],
               {k: z[:n] for k, z in readings.items()}, truth[:n], f"record:{s.name}")
     return ros_representable(log) if ros else log

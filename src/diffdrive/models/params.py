@@ -60,6 +60,16 @@ PRESETS: dict[str, RobotParams] = {
         wheel_rate_max=0.22 / 0.033,
         tau_max=1.4,
     ),
+    # iRobot Create (the UTIAS MRCLAM robots; iRobot Create Open Interface manual): 258 mm
+    # between the wheels, 0.5 m/s at most; the wheel radius (36 mm), 2.5 kg and I of a solid
+    # 330 mm disc are assumed.
+    "irobot-create": RobotParams(
+        m=2.5,
+        I=2.5 * 0.165**2 / 2.0,
+        l=0.129,
+        r=0.036,
+        wheel_rate_max=0.5 / 0.036,
+    ),
 }
 
 

@@ -284,6 +284,7 @@ def build_mjcf(robot: RobotParams, opts: MujocoOptions, *, kinematic: bool = Fal
 PRESETS: dict[str, MujocoOptions] = {
     "xu2020": MujocoOptions(),
     "ucla-pset": MujocoOptions(),
+    "irobot-create": MujocoOptions(),
     # the XL430-W250's envelope: 1.4 N m at stall, no load at the robot's 0.22 m/s
     "turtlebot3-burger": MujocoOptions(motor="dc", stall_torque=1.4,
                                        no_load_speed=0.22 / 0.033),

@@ -148,11 +148,51 @@ def read_scenario_data(spec: str) -> tuple[dict[str, Any], str]:
         names = ", ".join(preset_names())
         raise ScenarioError(f"{spec}: no such file or preset (presets: {names})")
     try:
-        return tomllib.loads(path.read_text()), str(path)
+        data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"{path}: cannot read: {exc}") from None
+    _inline_landmark_map(data, path)
+    return data, str(path)
+
+
+def _inline_landmark_map(data: dict[str, Any], path: Path) -> None:
+    """``sensors.landmarks.map_file`` (a CSV of id, x, y[, σ] rows, a header line allowed,
+    relative to the scenario file) read into ``sensors.landmarks.map``."""
+    lm = data.get("sensors", {}).get("landmarks", {}) if isinstance(
+        data.get("sensors"), dict) else {}
+    if not isinstance(lm, dict) or "map_file" not in lm:
+        return
+    name = lm.pop("map_file")
+    if "map" in lm:
+        raise ScenarioError(f"{path}: sensors.landmarks has both map and map_file = {name!r}: "
+                            "expected one of them")
+    if not isinstance(name, str):
+        raise ScenarioError(f"{path}: sensors.landmarks.map_file = {name!r}: expected a path")
+    f = (path.parent / name) if not Path(name).is_absolute() else Path(name)
+    rows: list[list[float]] = []
+    try:
+        lines = f.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{path}: sensors.landmarks.map_file = {name!r}: cannot read: "
+                            f"{exc}") from None
+    for n, line in enumerate(lines, 1):
+        cells = [c.strip() for c in line.replace(";", ",").split(",") if c.strip()]
+        if not cells or line.lstrip().startswith("#"):
+            continue
+        try:
+            vals = [float(c) for c in cells]
+        except ValueError:
+            if not rows and n == 1:  # a header line
+                continue
+            raise ScenarioError(f"{f}: line {n}: {line.strip()!r}: expected id, x, y[, sigma]"
+                                " numbers") from None
+        if len(vals) not in (3, 4) or not all(math.isfinite(v) for v in vals):
+            raise ScenarioError(f"{f}: line {n}: {line.strip()!r}: expected id, x, y[, sigma]"
+                                " finite numbers")
+        rows.append(vals)
+    lm["map"] = rows
 
 
 def validate(data: dict[str, Any], source: str) -> Scenario:

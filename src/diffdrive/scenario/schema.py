@@ -146,7 +146,7 @@ class VelocityNoise(Strict):
 
 
 class RobotConfig(Strict):
-    preset: Literal["xu2020", "ucla-pset", "turtlebot3-burger"] = "xu2020"
+    preset: Literal["xu2020", "ucla-pset", "turtlebot3-burger", "irobot-create"] = "xu2020"
     # MuJoCo's settings when plant = "mujoco"
     mujoco: MujocoConfig = MujocoConfig()
     # Overrides of the preset's parameters; None keeps the preset's value.
@@ -425,6 +425,50 @@ class RangeFinderConfig(Strict):
     faults: SensorFaults = SensorFaults()
 
 
+# the largest landmark id a map may use (the loop looks landmarks up by id)
+MAX_LANDMARK_ID = 1_000_000
+
+
+class LandmarkSensorConfig(Strict):
+    """A camera reading range and bearing to landmarks known by id (UTIAS MRCLAM's robots):
+    z = (range_scale ρ + range_bias, β + bearing_offset), (ρ, β) from the camera at ``mount``
+    (x, y) [m] in the robot's frame, σ's sigma_range [m] and sigma_bearing [rad]. It sees the
+    landmarks within max_range and a field of view ``fov`` (full angle) [rad], at most
+    LANDMARK_SLOTS per step in simulation. The map: ``map`` = [[id, x, y], ...] inline (ids
+    whole numbers ≥ 0), or ``map_file``, a CSV (id, x, y[, σ]) beside the scenario file; a
+    reading of an id not in the map is skipped and counted."""
+
+    enabled: bool = False
+    simulate_noise: bool = True
+    sigma_range: BoundedNonNegative = 0.15
+    sigma_bearing: BoundedNonNegative = 0.05
+    range_bias: Bounded = 0.0
+    range_scale: Annotated[float, Field(gt=0.0, le=1e3)] = 1.0
+    bearing_offset: Bounded = 0.0
+    mount: Point = (0.0, 0.0)
+    max_range: Annotated[float, Field(gt=0.0)] = math.inf
+    fov: Annotated[float, Field(gt=0.0, le=2.0 * math.pi)] = 2.0 * math.pi
+    map: list[Annotated[list[Bounded], Field(min_length=3, max_length=4)]] = []
+    map_file: str | None = None  # inlined into ``map`` by the loader
+    rate_hz: Rate | None = None
+    faults: SensorFaults = SensorFaults()
+
+    @model_validator(mode="after")
+    def _map(self) -> LandmarkSensorConfig:
+        seen: set[int] = set()
+        for k, row in enumerate(self.map):
+            i = row[0]
+            if i != int(i) or not 0 <= i <= MAX_LANDMARK_ID:
+                raise ValueError(f"map[{k}]: id {i:g} must be a whole number in "
+                                 f"[0, {MAX_LANDMARK_ID}]")
+            if int(i) in seen:
+                raise ValueError(f"map[{k}]: id {int(i)} appears twice")
+            seen.add(int(i))
+        if self.enabled and not self.map:
+            raise ValueError("map is empty: expected [[id, x, y], ...] or map_file")
+        return self
+
+
 # the order in which sensors are measured, updated and laid out in the random rows
 
 
@@ -435,6 +479,7 @@ class SensorsConfig(Strict):
     pose: PoseSensorConfig = PoseSensorConfig()
     heading: HeadingSensorConfig = HeadingSensorConfig()
     ranges: RangeFinderConfig = RangeFinderConfig()
+    landmarks: LandmarkSensorConfig = LandmarkSensorConfig()
 
     @model_validator(mode="after")
     def _keys_of_a_sensor_left_off(self) -> SensorsConfig:

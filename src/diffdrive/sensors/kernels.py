@@ -14,13 +14,19 @@ import numpy as np
 from numpy.typing import NDArray
 
 from diffdrive._jit import entry, kernel
+from diffdrive.angles import wrap
 from diffdrive.models.kernels import body_to_wheels
 
 Array = NDArray[np.float64]
 
 # sensor kinds, in the order they are measured and laid out in the random rows
-ENCODERS, WHEEL_RATES, GYRO, POSE, HEADING, RANGES = 0, 1, 2, 3, 4, 5
-SENSOR_KINDS = ("encoders", "wheel_rates", "gyro", "pose", "heading", "ranges")
+ENCODERS, WHEEL_RATES, GYRO, POSE, HEADING, RANGES, LANDMARKS = 0, 1, 2, 3, 4, 5, 6
+SENSOR_KINDS = ("encoders", "wheel_rates", "gyro", "pose", "heading", "ranges", "landmarks")
+N_SENSORS = len(SENSOR_KINDS)
+# The landmark readings of one step: at most this many, as (id, range, bearing) triples after
+# their count (the row of a step's readings, READING_WIDTH values).
+LANDMARK_SLOTS = 8
+READING_WIDTH = 1 + 3 * LANDMARK_SLOTS
 # The floor of every σ a filter assumes: a filter told "no noise" would be singular.
 MIN_STD = 1e-6
 # Contact tolerance of the ray cast, relative to the map's size.
@@ -68,6 +74,20 @@ class RangeParams(NamedTuple):
     tol: float  # contact tolerance of the ray cast
     cx: float  # the walls' vertex centroid
     cy: float
+
+
+class LandmarkParams(NamedTuple):
+    """The landmark sensor's geometry and calibration (its σ's and range bias are its
+    SensorParams'): a camera at (mount_x, mount_y) in the robot's frame reads a landmark at
+    range ρ and bearing β as z = (range_scale ρ + bias, wrap(β + bearing_offset)); it sees the
+    landmarks within max_range and |β| ≤ half_fov. The map travels as arrays beside it."""
+
+    range_scale: float
+    bearing_offset: float
+    mount_x: float
+    mount_y: float
+    max_range: float
+    half_fov: float
 
 
 @kernel
@@ -225,22 +245,12 @@ def inside_point(px: float, py: float, starts: Array, ends: Array, lengths: Arra
 
 
 @kernel
-def ranges(x: float, y: float, th: float, beams: Array, starts: Array, ends: Array,
-           lengths: Array, rp: RangeParams, out: Array, o: int) -> None:
-    """Noise-free ranges of the beams (mount angles ``beams``) from the pose, into
-    out[o, 0:B] (not clipped to max_range)."""
-    px, py = inside_point(x, y, starts, ends, lengths, rp.cx, rp.cy)
-    for b in range(beams.shape[0]):
-        d, _, _ = ray_cast(px, py, th + beams[b], starts, ends, lengths, rp.tol)
-        out[o, b] = d
-
-
-@kernel
 def ranges_rotated(x: float, y: float, th: float, cb: Array, sb: Array, starts: Array,
                    ends: Array, lengths: Array, rp: RangeParams, out: Array, o: int) -> None:
-    """:func:`ranges` with the beams' directions by angle addition from cos θ, sin θ and the
-    mount angles' cos cb (B,) and sin sb (B,): one sincos per pose instead of one per beam
-    (the directions agree with cos(θ + β), sin(θ + β) to rounding), for many poses."""
+    """Noise-free ranges of the beams from the pose into out[o, 0:B] (not clipped to
+    max_range; a point outside the walls ranged from just inside, :func:`inside_point`), the
+    beams' directions by angle addition from cos θ, sin θ and the mount angles' cos cb (B,)
+    and sin sb (B,): one sincos per pose instead of one per beam."""
     px, py = inside_point(x, y, starts, ends, lengths, rp.cx, rp.cy)
     c = math.cos(th)
     s = math.sin(th)
@@ -330,17 +340,166 @@ def range_reading(rho: float, eps: float, sigma_abs: float, sigma_rel: float,
     return min(max(rho + range_sigma(rho, sigma_abs, sigma_rel) * eps, 0.0), max_range)
 
 
+# ---------------------------------------------------------------------------------------------
+# The measurement models, one per sensor and written once: h (the noise-free reading), its
+# Jacobian, which components are angles, which readings are usable and the R a filter assumes.
+# The loop's simulation, its UKF, EKF and particle filter (and so the log replay and the fit),
+# the bound and the Python models of diffdrive.sensors.models all call these; a new sensor is a
+# new kind here (docs/architecture.md, "Adding a sensor").
+
+
 @kernel
-def measure(kind: int, sp: SensorParams, rp: RangeParams, l: float, r: float, pose: Array,
-            V: Array, Vg: Array, eps: Array, beams: Array, starts: Array, ends: Array,
-            lengths: Array, z: Array, Y: Array, cast: bool) -> int:
+def velocity_jacobian(kind: int, l: float, r: float, H: Array) -> None:
+    """H (2, 2) of a velocity-level sensor on V = (v, ω): encoders I, wheel rates
+    [[1/r, −l/r], [1/r, l/r]] (of body_to_wheels), gyro [0, 1] (row 0)."""
+    if kind == ENCODERS:
+        H[0, 0], H[0, 1], H[1, 0], H[1, 1] = 1.0, 0.0, 0.0, 1.0
+    elif kind == WHEEL_RATES:
+        H[0, 0], H[0, 1] = 1.0 / r, -l / r
+        H[1, 0], H[1, 1] = 1.0 / r, l / r
+    else:
+        H[0, 0], H[0, 1] = 0.0, 1.0
+
+
+@kernel
+def camera_position(x: float, y: float, th: float, lm: LandmarkParams) -> tuple[float, float]:
+    """The landmark camera's position in the world from the robot's pose."""
+    c = math.cos(th)
+    s = math.sin(th)
+    return x + lm.mount_x * c - lm.mount_y * s, y + lm.mount_x * s + lm.mount_y * c
+
+
+@kernel
+def landmark_geometry(x: float, y: float, th: float, lx: float, ly: float,
+                      lm: LandmarkParams) -> tuple[float, float]:
+    """The true range ρ and bearing β ∈ (−π, π] from the camera to the landmark (lx, ly)."""
+    cx, cy = camera_position(x, y, th, lm)
+    dx = lx - cx
+    dy = ly - cy
+    return math.hypot(dx, dy), wrap(math.atan2(dy, dx) - th)
+
+
+@kernel
+def landmark_jacobian(x: float, y: float, th: float, lx: float, ly: float, bias: float,
+                      lm: LandmarkParams, H: Array, o: int) -> tuple[float, float]:
+    """h = (scale ρ + bias, wrap(β + offset)) of the landmark (lx, ly) and its Jacobian
+    rows into H[o:o+2, 0:3]: with (dx, dy) from the camera c(x) to the landmark and q = ρ²,
+    ∂ρ/∂(x, y) = −(dx, dy)/ρ, ∂ρ/∂θ = −(dx ċx + dy ċy)/ρ, ∂β/∂(x, y) = (dy, −dx)/q,
+    ∂β/∂θ = (dy ċx − dx ċy)/q − 1, where ċ = ∂c/∂θ."""
+    c = math.cos(th)
+    s = math.sin(th)
+    cx = x + lm.mount_x * c - lm.mount_y * s
+    cy = y + lm.mount_x * s + lm.mount_y * c
+    dcx = -lm.mount_x * s - lm.mount_y * c
+    dcy = lm.mount_x * c - lm.mount_y * s
+    dx = lx - cx
+    dy = ly - cy
+    q = dx * dx + dy * dy
+    rho = math.sqrt(q)
+    k = lm.range_scale
+    H[o, 0] = -k * dx / rho
+    H[o, 1] = -k * dy / rho
+    H[o, 2] = -k * (dx * dcx + dy * dcy) / rho
+    H[o + 1, 0] = dy / q
+    H[o + 1, 1] = -dx / q
+    H[o + 1, 2] = (dy * dcx - dx * dcy) / q - 1.0
+    return k * rho + bias, wrap(math.atan2(dy, dx) - th + lm.bearing_offset)
+
+
+@kernel
+def expected(kind: int, x: float, y: float, th: float, lx: float, ly: float,
+             sp: SensorParams, rp: RangeParams, lm: LandmarkParams, cb: Array, sb: Array,
+             starts: Array, ends: Array, lengths: Array, out: Array, o: int) -> None:
+    """h(x) of a pose-level sensor into out[o, :dim]: the pose, the heading, the ranges of the
+    beams (mount angles' cos cb, sin sb; not clipped to max_range) or the landmark (lx, ly)'s
+    (range, bearing)."""
+    if kind == POSE:
+        out[o, 0], out[o, 1], out[o, 2] = x, y, th
+    elif kind == HEADING:
+        out[o, 0] = th
+    elif kind == RANGES:
+        ranges_rotated(x, y, th, cb, sb, starts, ends, lengths, rp, out, o)
+    else:
+        rho, beta = landmark_geometry(x, y, th, lx, ly, lm)
+        out[o, 0] = lm.range_scale * rho + sp.bias
+        out[o, 1] = wrap(beta + lm.bearing_offset)
+
+
+@kernel
+def expected_jacobian(kind: int, x: float, y: float, th: float, lx: float, ly: float,
+                      sp: SensorParams, rp: RangeParams, lm: LandmarkParams, beams: Array,
+                      starts: Array, ends: Array, lengths: Array, normals: Array, out: Array,
+                      H: Array, J: Array) -> None:
+    """h(x) into out[0, :dim] and its Jacobian into H[:dim, 0:3] (J (3,) scratch)."""
+    if kind == RANGES:
+        ranges_jacobian(x, y, th, beams, starts, ends, lengths, normals, rp, out, 0, H, J)
+        return
+    if kind == LANDMARKS:
+        out[0, 0], out[0, 1] = landmark_jacobian(x, y, th, lx, ly, sp.bias, lm, H, 0)
+        return
+    for a in range(sp.dim):
+        for b in range(3):
+            H[a, b] = 0.0
+    if kind == POSE:
+        H[0, 0], H[1, 1], H[2, 2] = 1.0, 1.0, 1.0
+        out[0, 0], out[0, 1], out[0, 2] = x, y, th
+    else:
+        H[0, 2] = 1.0
+        out[0, 0] = th
+
+
+@kernel
+def is_angle(kind: int, a: int) -> bool:
+    """Whether component a of the sensor's reading is an angle (residuals wrapped)."""
+    return kind == HEADING or (kind == POSE and a == 2) or (kind == LANDMARKS and a == 1)
+
+
+@kernel
+def reads_state(kind: int) -> bool:
+    """h copies state components (pose, heading): its angles are symmetric about the centre
+    sigma point's, which the unscented mean may use."""
+    return kind == POSE or kind == HEADING
+
+
+@kernel
+def usable(kind: int, rp: RangeParams, z: float) -> bool:
+    """Whether a component's reading carries information: a range beam at or beyond max_range
+    (no return) or NaN does not."""
+    if kind == RANGES:
+        return z < rp.max_range
+    return z == z
+
+
+@kernel
+def assumed_sigma(sp: SensorParams, a: int) -> float:
+    """The filter's assumed σ of component a (floored at MIN_STD by the plan)."""
+    return sp.R0 if a == 0 else (sp.R1 if a == 1 else sp.R2)
+
+
+@kernel
+def variance(kind: int, sp: SensorParams, rp: RangeParams, zhat: float, a: int) -> float:
+    """The filter's R[a, a]: σ_a², or for a range beam max(σ(ẑ), MIN_STD)² at the predicted
+    range ẑ."""
+    if kind == RANGES:
+        return max(range_sigma(zhat, rp.R_abs, rp.R_rel), MIN_STD) ** 2
+    return assumed_sigma(sp, a) ** 2
+
+
+@kernel
+def measure(kind: int, sp: SensorParams, rp: RangeParams, lm: LandmarkParams, l: float,
+            r: float, pose: Array, V: Array, Vg: Array, eps: Array, cb: Array, sb: Array,
+            starts: Array, ends: Array, lengths: Array, marks: Array, mark_ids: Array,
+            z: Array, Y: Array, ids: Array, cast: bool) -> int:
     """The measurement of sensor ``kind`` of the true state, noise included, into z (angles
     not yet wrapped): encoders (v, ω) of V, wheel rates (φ̇_L, φ̇_R) of V, the gyro on the
-    ground yaw rate Vg[1] plus its bias, the pose, the heading, the ranges of the beams.
+    ground yaw rate Vg[1] plus its bias, and h(pose) of the pose-level sensors (:func:`expected`)
+    plus noise: the pose, the heading, the ranges of the beams, and (range, bearing) pairs of
+    the landmarks in view (map order, at most LANDMARK_SLOTS; their ids into ``ids``).
 
-    eps: the step's random row, the sensor's normals from ``sp.noise_col``. Y: (≥ 1, B)
+    eps: the step's random row, the sensor's normals from ``sp.noise_col``. Y: (≥ 1, ≥ B)
     scratch; with ``cast`` false, Y[0, :B] already holds the true ranges (a plant's own ray
-    cast) instead of this map's. Returns the measurement's dimension.
+    cast) instead of this map's. marks (K, 2): landmark positions by id; mark_ids (L,): the
+    map's ids. Returns the measurement's dimension (2 per landmark seen).
     """
     col = sp.noise_col
     if kind == ENCODERS:
@@ -355,20 +514,37 @@ def measure(kind: int, sp: SensorParams, rp: RangeParams, l: float, r: float, po
     if kind == GYRO:
         z[0] = reading(Vg[1] + sp.bias, sp.sigma0, eps[col])
         return 1
-    if kind == POSE:
-        z[0] = reading(pose[0], sp.sigma0, eps[col])
-        z[1] = reading(pose[1], sp.sigma1, eps[col + 1])
-        z[2] = reading(pose[2], sp.sigma2, eps[col + 2])
-        return 3
-    if kind == HEADING:
-        z[0] = reading(pose[2], sp.sigma0, eps[col])
-        return 1
-    if cast:
-        ranges(pose[0], pose[1], pose[2], beams, starts, ends, lengths, rp, Y, 0)
-    nb = beams.shape[0]
-    for b in range(nb):
-        z[b] = range_reading(Y[0, b], eps[col + b], rp.sigma_abs, rp.sigma_rel, rp.max_range)
-    return nb
+    if kind == LANDMARKS:
+        k = 0
+        for j in range(mark_ids.shape[0]):
+            if k == LANDMARK_SLOTS:
+                break
+            mid = int(mark_ids[j])
+            rho, beta = landmark_geometry(pose[0], pose[1], pose[2], marks[mid, 0],
+                                          marks[mid, 1], lm)
+            if not (rho <= lm.max_range and abs(beta) <= lm.half_fov):
+                continue
+            ids[k] = mid
+            z[2 * k] = max(reading(lm.range_scale * rho + sp.bias, sp.sigma0,
+                                   eps[col + 2 * k]), 0.0)
+            z[2 * k + 1] = reading(beta + lm.bearing_offset, sp.sigma1, eps[col + 2 * k + 1])
+            k += 1
+        return 2 * k
+    if kind == RANGES:
+        if cast:
+            expected(kind, pose[0], pose[1], pose[2], 0.0, 0.0, sp, rp, lm, cb, sb, starts,
+                     ends, lengths, Y, 0)
+        nb = cb.shape[0]
+        for b in range(nb):
+            z[b] = range_reading(Y[0, b], eps[col + b], rp.sigma_abs, rp.sigma_rel,
+                                 rp.max_range)
+        return nb
+    expected(kind, pose[0], pose[1], pose[2], 0.0, 0.0, sp, rp, lm, cb, sb, starts, ends,
+             lengths, Y, 0)
+    for a in range(sp.dim):
+        z[a] = reading(Y[0, a], sp.sigma0 if a == 0 else (sp.sigma1 if a == 1 else sp.sigma2),
+                       eps[col + a])
+    return sp.dim
 
 
 @entry
@@ -415,12 +591,34 @@ def contains_all(px: Array, py: Array, starts: Array, ends: Array, lengths: Arra
 
 
 @entry
-def ranges_all(poses: Array, beams: Array, starts: Array, ends: Array, lengths: Array,
+def ranges_all(poses: Array, cb: Array, sb: Array, starts: Array, ends: Array, lengths: Array,
                rp: RangeParams, out: Array) -> None:
-    """:func:`ranges` of every pose (K, 3) into out (K, B): the loop's range model (a point
-    outside the walls ranged from just inside), for particles and bounds."""
+    """The range finders' h (:func:`expected`) of every pose (K, 3) into out (K, B); cb, sb
+    (B,) the cos and sin of the beams' mount angles."""
     for i in range(poses.shape[0]):
-        ranges(poses[i, 0], poses[i, 1], poses[i, 2], beams, starts, ends, lengths, rp, out, i)
+        ranges_rotated(poses[i, 0], poses[i, 1], poses[i, 2], cb, sb, starts, ends, lengths,
+                       rp, out, i)
+
+
+@entry
+def expected_all(kind: int, poses: Array, lx: Array, ly: Array, sp: SensorParams,
+                 rp: RangeParams, lm: LandmarkParams, beams: Array, cb: Array, sb: Array,
+                 starts: Array, ends: Array, lengths: Array, normals: Array, out: Array,
+                 H: Array, jacobian: bool, row: Array, J: Array) -> None:
+    """h of a pose-level sensor at every pose (K, 3) into out (K, dim), and with
+    ``jacobian`` its Jacobian into H (K, dim, 3); lx, ly (K,) the landmark each pose's
+    reading names (landmark sensor); row (1, dim), J (3,) scratch. The Python measurement
+    models (diffdrive.sensors.models) call this."""
+    for i in range(poses.shape[0]):
+        x, y, th = poses[i, 0], poses[i, 1], poses[i, 2]
+        if jacobian:
+            expected_jacobian(kind, x, y, th, lx[i], ly[i], sp, rp, lm, beams, starts, ends,
+                              lengths, normals, row, H[i], J)
+            for a in range(out.shape[1]):
+                out[i, a] = row[0, a]
+        else:
+            expected(kind, x, y, th, lx[i], ly[i], sp, rp, lm, cb, sb, starts, ends, lengths,
+                     out, i)
 
 
 @entry

@@ -29,10 +29,13 @@ from diffdrive.references import (
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sensors.kernels import (
     HEADING,
+    LANDMARK_SLOTS,
+    LANDMARKS,
     MIN_STD,
     POSE,
     RANGES,
     SENSOR_KINDS,
+    LandmarkParams,
     RangeParams,
     SensorParams,
 )
@@ -50,7 +53,9 @@ from diffdrive.sim.loop import (
 Array = NDArray[np.float64]
 # normals per step: the plant's, then (with estimation) every sensor's
 PLANT_NOISE_DIM = 6
-SENSOR_DIMS = {"encoders": 2, "wheel_rates": 2, "gyro": 1, "pose": 3, "heading": 1}
+# a reading's components (a landmark reading: range and bearing)
+SENSOR_DIMS = {"encoders": 2, "wheel_rates": 2, "gyro": 1, "pose": 3, "heading": 1,
+               "landmarks": 2}
 
 
 def robot_params(s: Scenario) -> RobotParams:
@@ -102,19 +107,30 @@ def n_beams(s: Scenario) -> int:
     return len(s.sensors.ranges.mount_angles)
 
 
+def noise_widths(s: Scenario) -> list[int]:
+    """Normals per step of each sensor in the random row: its dimension, the beams' count,
+    and for the landmark camera (only when it is on, so that the rows of scenarios without
+    it are as they were) LANDMARK_SLOTS readings' worth."""
+    lm = 2 * LANDMARK_SLOTS if s.sensors.landmarks.enabled else 0
+    return [lm if k == "landmarks" else (n_beams(s) if k == "ranges" else SENSOR_DIMS[k])
+            for k in SENSOR_KINDS]
+
+
 def noise_dim(s: Scenario) -> int:
     """Normals per member and step (docs/step.md, Random numbers)."""
     if not s.estimation.enabled:
         return PLANT_NOISE_DIM
-    return PLANT_NOISE_DIM + sum(SENSOR_DIMS.values()) + n_beams(s)
+    return PLANT_NOISE_DIM + sum(noise_widths(s))
 
 
 def fault_dim(d: int) -> int:
-    """Fault normals of a sensor of dimension d: 4 uniforms, d spike, 3 Student-t."""
-    return 4 + d + 3
+    """Fault normals of a sensor of d noise columns: 4 uniforms, d spike, 3 Student-t (none for
+    a sensor without columns)."""
+    return 4 + d + 3 if d else 0
 
 
 def sensor_dims(s: Scenario) -> list[int]:
+    """Each sensor's reading dimension (the gate's degrees of freedom)."""
     return [SENSOR_DIMS.get(k, 0) or n_beams(s) for k in SENSOR_KINDS]
 
 
@@ -139,7 +155,7 @@ def _sensors(s: Scenario) -> tuple[SensorParams, SensorParams, SensorParams, Sen
     out = []
     col = PLANT_NOISE_DIM
     fcol = 0
-    for name, dim in zip(SENSOR_KINDS, sensor_dims(s), strict=True):
+    for name, dim, width in zip(SENSOR_KINDS, sensor_dims(s), noise_widths(s), strict=True):
         c = getattr(sens, name)
         if name == "encoders":
             sig = [c.sigma_v, c.sigma_omega]
@@ -149,6 +165,8 @@ def _sensors(s: Scenario) -> tuple[SensorParams, SensorParams, SensorParams, Sen
             sig = [c.sigma_xy, c.sigma_xy, c.sigma_theta]
         elif name == "ranges":
             sig = [0.0] * dim  # σ(ρ) comes from RangeParams
+        elif name == "landmarks":
+            sig = [c.sigma_range, c.sigma_bearing]
         else:
             sig = [c.sigma]
         sigma = np.asarray(sig + [0.0, 0.0], float)[:3]
@@ -161,18 +179,19 @@ def _sensors(s: Scenario) -> tuple[SensorParams, SensorParams, SensorParams, Sen
             enabled=bool(e.enabled and c.enabled), period=_period(c.rate_hz, s.dt), dim=dim,
             sigma0=float(sigma[0]), sigma1=float(sigma[1]), sigma2=float(sigma[2]),
             R0=float(R_sigma[0]), R1=float(R_sigma[1]), R2=float(R_sigma[2]),
-            bias=float(getattr(c, "bias", 0.0)), noise_col=col,
+            bias=float(c.range_bias if name == "landmarks" else getattr(c, "bias", 0.0)),
+            noise_col=col,
             fault_col=fcol, faults_on=_faulty(f), dropout_prob=float(f.dropout_prob),
             burst_prob=float(f.burst_prob), burst_leave=1.0 / float(f.burst_mean_steps),
             outlier_prob=float(f.outlier_prob), outlier_size=float(f.outlier_size),
             student_t=f.outlier_kind == "student_t", position_only=name == "pose", gate=gate))
-        col += dim
-        fcol += fault_dim(dim)
+        col += width
+        fcol += fault_dim(width)
     return tuple(out)  # type: ignore[return-value]
 
 
 def fault_row_dim(s: Scenario) -> int:
-    return sum(fault_dim(d) for d in sensor_dims(s))
+    return sum(fault_dim(d) for d in noise_widths(s))
 
 
 def _weights(n: int, e: Any) -> tuple[float, np.ndarray, np.ndarray]:
@@ -220,7 +239,7 @@ def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
     c3, Wm3, Wc3 = _weights(3, e)
     cA, WmA, WcA = _weights(3 + nw, e) if nw else (c3, Wm3, Wc3)
     primary = -1
-    for kind in (POSE, RANGES, HEADING):
+    for kind in (POSE, RANGES, LANDMARKS, HEADING):
         if sens[kind].enabled:
             primary = kind
             break
@@ -255,13 +274,34 @@ def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
         sigma_rel=float(rs.sigma_rel) if rs.simulate_noise else 0.0,
         R_abs=max(float(rs.sigma_abs), MIN_STD), R_rel=float(rs.sigma_rel),
         max_range=float(rs.max_range), tol=float(tol), cx=cx, cy=cy)
+    lc = s.sensors.landmarks
+    lm = LandmarkParams(range_scale=float(lc.range_scale),
+                        bearing_offset=float(lc.bearing_offset), mount_x=float(lc.mount[0]),
+                        mount_y=float(lc.mount[1]), max_range=float(lc.max_range),
+                        half_fov=0.5 * float(lc.fov))
     lp = LoopParams(dt=float(s.dt), steps=int(s.steps), plant=plant, control=control,
-                    est=est, sensors=sens, rng=rng, walls=arena is not None,
+                    est=est, sensors=sens, rng=rng, lm=lm, walls=arena is not None,
                     envelope=bool(envelope), faults=any_faults(s), decimate=int(decimate),
                     stream=int(stream), replay=False)
-    cs = Constants(W=W, beams=np.asarray(rs.mount_angles, float), starts=starts.copy(),
-                   ends=ends.copy(), lengths=lengths, normals=normals.copy())
+    beams = np.asarray(rs.mount_angles, float)
+    marks, mark_ids = landmark_map(s)
+    cs = Constants(W=W, beams=beams, starts=starts.copy(), ends=ends.copy(), lengths=lengths,
+                   normals=normals.copy(), cb=np.cos(beams), sb=np.sin(beams), marks=marks,
+                   mark_ids=mark_ids)
     return lp, cs
+
+
+def landmark_map(s: Scenario) -> tuple[Array, Array]:
+    """The landmark map as the loop looks it up: positions by id (K, 2), NaN where the map
+    has no such id (K = largest id + 1), and the ids (L,) in map order."""
+    rows = s.sensors.landmarks.map
+    if not rows:
+        return np.full((1, 2), np.nan), np.zeros(0)
+    ids = np.array([int(r[0]) for r in rows])
+    marks = np.full((int(ids.max()) + 1, 2), np.nan)
+    for r in rows:
+        marks[int(r[0])] = r[1], r[2]
+    return marks, ids.astype(np.float64)
 
 
 def torque_noise(s: Scenario, p: RobotParams) -> tuple[Array, float]:

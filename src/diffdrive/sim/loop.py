@@ -77,22 +77,28 @@ from diffdrive.models.kernels import (
 )
 from diffdrive.sensors.kernels import (
     ARENA_ATOL,
-    ENCODERS,
     GYRO,
     HEADING,
-    MIN_STD,
+    LANDMARK_SLOTS,
+    LANDMARKS,
+    N_SENSORS,
     POSE,
     RANGES,
-    WHEEL_RATES,
+    READING_WIDTH,
+    LandmarkParams,
     RangeParams,
     SensorParams,
     apply_faults,
+    assumed_sigma,
     contains,
+    expected,
+    expected_jacobian,
+    is_angle,
     measure,
-    range_sigma,
-    ranges,
-    ranges_jacobian,
-    ranges_rotated,
+    reads_state,
+    usable,
+    variance,
+    velocity_jacobian,
 )
 
 Array = NDArray[np.float64]
@@ -167,8 +173,9 @@ class LoopParams(NamedTuple):
     control: ControlParams
     est: EstimationParams
     sensors: tuple[SensorParams, SensorParams, SensorParams, SensorParams, SensorParams,
-                   SensorParams]
+                   SensorParams, SensorParams]
     rng: RangeParams
+    lm: LandmarkParams
     walls: bool  # an arena: leaving it stops the member
     envelope: bool
     faults: bool  # some sensor has faults: the fault rows are real
@@ -186,6 +193,10 @@ class Constants(NamedTuple):
     ends: Array  # (K, 2)
     lengths: Array  # (K,)
     normals: Array  # (K, 2) outward unit normals
+    cb: Array  # (B,) cos and sin of the beams' mount angles
+    sb: Array
+    marks: Array  # (K, 2) the landmarks' positions by id (NaN: no landmark of that id)
+    mark_ids: Array  # (L,) the map's ids, in map order
 
 
 # ---------------------------------------------------------------------------------------------
@@ -196,8 +207,8 @@ class Constants(NamedTuple):
 # row once per chunk, so a member runs the same arithmetic as a batch of its own values alone.
 # The integers and booleans (which stage runs, rates, dimensions) are the batch's own.
 
-_MEMBER_PARTS = (PlantParams, ControlParams, EstimationParams, SensorParams, SensorParams,
-                 SensorParams, SensorParams, SensorParams, SensorParams, RangeParams)
+_MEMBER_PARTS = (PlantParams, ControlParams, EstimationParams, *(SensorParams,) * N_SENSORS,
+                 RangeParams, LandmarkParams)
 
 
 _FLOATS = {c: tuple(k for k, v in typing.get_type_hints(c).items() if v is float)
@@ -209,10 +220,15 @@ def _float_fields(cls: type) -> tuple[str, ...]:
 
 
 MEMBER_WIDTH = sum(len(_float_fields(c)) for c in _MEMBER_PARTS)
+# where each part's numbers start in a member's row
+_SENSOR_WIDTH = len(_float_fields(SensorParams))
+_SENSORS_AT = sum(len(_float_fields(c)) for c in _MEMBER_PARTS[:3])
+_RANGES_AT = _SENSORS_AT + N_SENSORS * _SENSOR_WIDTH
+_LANDMARKS_AT = _RANGES_AT + len(_float_fields(RangeParams))
 
 
 def _parts(lp: LoopParams) -> list[tuple]:
-    return [lp.plant, lp.control, lp.est, *lp.sensors, lp.rng]
+    return [lp.plant, lp.control, lp.est, *lp.sensors, lp.rng, lp.lm]
 
 
 def member_row(lp: LoopParams) -> Array:
@@ -222,8 +238,9 @@ def member_row(lp: LoopParams) -> Array:
 
 
 def member_names() -> list[str]:
-    """Names of the row's columns, ``plant.m`` … ``sensors[5].gate`` … ``rng.cy``."""
-    heads = ["plant", "control", "est"] + [f"sensors[{j}]" for j in range(6)] + ["rng"]
+    """Names of the row's columns, ``plant.m`` … ``sensors[5].gate`` … ``lm.half_fov``."""
+    heads = (["plant", "control", "est"] + [f"sensors[{j}]" for j in range(N_SENSORS)]
+             + ["rng", "lm"])
     return [f"{h}.{k}" for h, c in zip(heads, _MEMBER_PARTS, strict=True)
             for k in _float_fields(c)]
 
@@ -273,15 +290,20 @@ def member_params(lp: LoopParams, MP: Array, i: int) -> LoopParams:
     its only row when MP has one."""
     row = MP[i if MP.shape[0] > 1 else 0]
     ss = lp.sensors
-    o = 35
-    sensors = (_sensor_of(ss[0], row, o), _sensor_of(ss[1], row, o + 13),
-               _sensor_of(ss[2], row, o + 26), _sensor_of(ss[3], row, o + 39),
-               _sensor_of(ss[4], row, o + 52), _sensor_of(ss[5], row, o + 65))
-    rng = RangeParams(row[113], row[114], row[115], row[116], row[117], row[118], row[119],
-                      row[120])
+    o = _SENSORS_AT
+    w = _SENSOR_WIDTH
+    sensors = (_sensor_of(ss[0], row, o), _sensor_of(ss[1], row, o + w),
+               _sensor_of(ss[2], row, o + 2 * w), _sensor_of(ss[3], row, o + 3 * w),
+               _sensor_of(ss[4], row, o + 4 * w), _sensor_of(ss[5], row, o + 5 * w),
+               _sensor_of(ss[6], row, o + 6 * w))
+    g = _RANGES_AT
+    rng = RangeParams(row[g], row[g + 1], row[g + 2], row[g + 3], row[g + 4], row[g + 5],
+                      row[g + 6], row[g + 7])
+    g = _LANDMARKS_AT
+    lm = LandmarkParams(row[g], row[g + 1], row[g + 2], row[g + 3], row[g + 4], row[g + 5])
     return LoopParams(lp.dt, lp.steps, _plant_of(lp.plant, row, 0),
                       _control_of(lp.control, row, 9), _est_of(lp.est, row, 19), sensors, rng,
-                      lp.walls, lp.envelope, lp.faults, lp.decimate, lp.stream, lp.replay)
+                      lm, lp.walls, lp.envelope, lp.faults, lp.decimate, lp.stream, lp.replay)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -350,8 +372,8 @@ def at_dt(lp: LoopParams, rp: ReplayParams, dt: float) -> LoopParams:
                            d2 * rp.sq01, d2 * rp.sq11 + QV_FLOOR, dt * rp.mb00, dt * rp.mb01,
                            dt * rp.mb10, dt * rp.mb11, e.qp0 * f, e.qp1 * f, e.qp2 * f, e.qw0,
                            e.qw1, e.qw2, e.qw3, e.c3, e.cA, e.primary)
-    return LoopParams(dt, lp.steps, lp.plant, lp.control, est, lp.sensors, lp.rng, lp.walls,
-                      lp.envelope, lp.faults, lp.decimate, lp.stream, lp.replay)
+    return LoopParams(dt, lp.steps, lp.plant, lp.control, est, lp.sensors, lp.rng, lp.lm,
+                      lp.walls, lp.envelope, lp.faults, lp.decimate, lp.stream, lp.replay)
 
 
 class LoopState(NamedTuple):
@@ -365,7 +387,7 @@ class LoopState(NamedTuple):
     P: Array  # (N, 3, 3)
     Vh: Array  # (N, 2) velocity estimate
     PV: Array  # (N, 2, 2)
-    burst: NDArray[np.bool_]  # (N, 6) in a burst of lost samples, per sensor
+    burst: NDArray[np.bool_]  # (N, N_SENSORS) in a burst of lost samples, per sensor
     alive: NDArray[np.bool_]  # (N,)
     status: NDArray[np.int64]  # (N,) OK | DIVERGED | LEFT_ARENA
     reason: NDArray[np.int64]  # (N,) index into REASONS
@@ -401,6 +423,7 @@ class Accumulators(NamedTuple):
     rejected: NDArray[np.int64]
     updates: NDArray[np.int64]  # readings offered to a filter (used or rejected)
     loglik: Array  # Σ −½(yᵀS⁻¹y + log det S + m log 2π) of the used readings (replay only)
+    unknown: NDArray[np.int64]  # landmark readings of an id not in the map (skipped)
 
 
 def new_accumulators(n: int) -> Accumulators:
@@ -413,7 +436,7 @@ def new_accumulators(n: int) -> Accumulators:
         V1_inc=np.full(n, -np.inf), last_unsettled=np.full(n, -1, i), e_count=f(n, i),
         e_sum_sq=f(n), e_max=f(n), e_sum_th=f(n), e_sum_nees=f(n), nees_last=f(n),
         nis_sum=f(n), nis_count=f(n, i), repairs=f(n, i), dropouts=f(n, i), outliers=f(n, i),
-        rejected=f(n, i), updates=f(n, i), loglik=f(n))
+        rejected=f(n, i), updates=f(n, i), loglik=f(n), unknown=f(n, i))
 
 
 class Scratch(NamedTuple):
@@ -450,6 +473,7 @@ class Scratch(NamedTuple):
     idx: Array
     ang3: NDArray[np.bool_]
     angm: NDArray[np.bool_]
+    ids: Array  # (LANDMARK_SLOTS,) the ids of a step's simulated landmark readings
 
 
 SCRATCH_DIM = 16
@@ -469,7 +493,8 @@ def _scratch() -> Scratch:
                    _mat(), _mat(), _mat(), _mat(), _mat(), _mat(), _mat(), _mat(), _mat(),
                    _mat(), _mat(), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n),
                    np.zeros(3), np.zeros(3), np.zeros(N_BASE + N_EST), np.zeros(n),
-                   np.array([False, False, True]), np.zeros(n, dtype=np.bool_))
+                   np.array([False, False, True]), np.zeros(n, dtype=np.bool_),
+                   np.zeros(LANDMARK_SLOTS))
 
 
 def new_scratch() -> Scratch:
@@ -478,29 +503,17 @@ def new_scratch() -> Scratch:
 
 
 @kernel
-def _sigma_of(sp: SensorParams, a: int) -> float:
-    """The filter's assumed σ of component a."""
-    return sp.R0 if a == 0 else (sp.R1 if a == 1 else sp.R2)
-
-
-@kernel
 def _velocity_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Array, P: Array,
                      z: Array, y: Array, H: Array, R: Array, S: Array, SI: Array, C: Array,
                      K: Array, L: Array, T: Array, A: Array, B: Array) -> tuple[int, float]:
-    """A KF update of V̂ from a wheel sensor's z: encoders H = I, wheel rates
-    H = [[1/r, −l/r], [1/r, l/r]], gyro H = [0, 1]. Returns (the repair code, or GATED; NIS)."""
+    """A KF update of V̂ from a wheel sensor's z (H of sensors.kernels.velocity_jacobian).
+    Returns (the repair code, or GATED; NIS)."""
     pl = lp.plant
-    if kind == ENCODERS:
-        H[0, 0], H[0, 1], H[1, 0], H[1, 1] = 1.0, 0.0, 0.0, 1.0
-    elif kind == WHEEL_RATES:
-        H[0, 0], H[0, 1] = 1.0 / pl.r, -pl.l / pl.r
-        H[1, 0], H[1, 1] = 1.0 / pl.r, pl.l / pl.r
-    else:
-        H[0, 0], H[0, 1] = 0.0, 1.0
+    velocity_jacobian(kind, pl.l, pl.r, H)
     for a in range(m):
         y[a] = z[a] - (H[a, 0] * x[0] + H[a, 1] * x[1])
         for b in range(m):
-            R[a, b] = _sigma_of(sp, a) ** 2 if a == b else 0.0
+            R[a, b] = assumed_sigma(sp, a) ** 2 if a == b else 0.0
     rc, nis = linear_innovation(P, 2, H, m, R, y, S, SI, C, L, T)
     if rc < 0:
         return -1, nis
@@ -515,20 +528,24 @@ def _velocity_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Arr
 
 @kernel
 def _pose_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Array, P: Array,
-                 Wm: Array, Wc: Array, beams: Array, starts: Array, ends: Array,
-                 lengths: Array, normals: Array, w: Scratch) -> tuple[int, float, int]:
-    """An update of (x̂, P) from the pose, heading or range sensor's z (w.z, m values).
+                 Wm: Array, Wc: Array, lx: float, ly: float, cs: Constants,
+                 w: Scratch) -> tuple[int, float, int]:
+    """An update of (x̂, P) from a pose-level sensor's z (w.z, m values; (lx, ly) the
+    landmark a landmark reading names), through the sensor's measurement model
+    (sensors.kernels: expected, expected_jacobian, variance, is_angle, usable).
 
-    Saturated beams are dropped: the mu used components are w.idx[:mu]. Returns (repair code,
-    SKIPPED or GATED; NIS; mu), with the innovation and S left in w.y, w.S.
+    Unusable components (saturated beams) are dropped: the mu used components are
+    w.idx[:mu]. Returns (repair code, SKIPPED or GATED; NIS; mu), with the innovation and S
+    left in w.y, w.S.
     """
     est = lp.est
     rp = lp.rng
+    lm = lp.lm
     z, zhat, y, idx, angm, R = w.z, w.zhat, w.y, w.idx, w.angm, w.R
     # the used components, compacted into the first mu slots of z
     mu = 0
     for a in range(m):
-        if kind == RANGES and z[a] >= rp.max_range:
+        if not usable(kind, rp, z[a]):
             continue
         idx[mu] = a
         z[mu] = z[a]
@@ -536,30 +553,20 @@ def _pose_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Array, 
     if mu == 0:
         return SKIPPED, math.nan, 0
     for a in range(mu):
-        angm[a] = (kind == POSE and a == 2) or kind == HEADING
+        angm[a] = is_angle(kind, int(idx[a]))
     if est.ekf:
         H = w.H
+        expected_jacobian(kind, x[0], x[1], x[2], lx, ly, sp, rp, lm, cs.beams, cs.starts,
+                          cs.ends, cs.lengths, cs.normals, w.DZ, w.T, w.J)
         for a in range(mu):
-            for b in range(3):
-                H[a, b] = 0.0
-        if kind == POSE:
-            H[0, 0], H[1, 1], H[2, 2] = 1.0, 1.0, 1.0
-            zhat[0], zhat[1], zhat[2] = x[0], x[1], x[2]
-        elif kind == HEADING:
-            H[0, 2] = 1.0
-            zhat[0] = x[2]
-        else:
-            ranges_jacobian(x[0], x[1], x[2], beams, starts, ends, lengths, normals, rp, w.DZ,
-                            0, w.T, w.J)
-            for a in range(mu):
-                b = int(idx[a])
-                zhat[a] = w.DZ[0, b]
-                for c in range(3):
-                    H[a, c] = w.T[b, c]
+            b = int(idx[a])
+            zhat[a] = w.DZ[0, b]
+            for c in range(3):
+                H[a, c] = w.T[b, c]
         for a in range(mu):
             d = z[a] - zhat[a]
             y[a] = wrap(d) if angm[a] else d
-        _noise(kind, rp, sp, mu, zhat, idx, R)
+        _noise(kind, sp, rp, mu, zhat, idx, R)
         rc, nis = linear_innovation(P, 3, H, mu, R, y, w.S, w.SI, w.C, w.L, w.T)
         if rc < 0:
             return -1, math.nan, mu
@@ -573,19 +580,16 @@ def _pose_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Array, 
         if rc0 < 0:
             return -1, math.nan, mu
         for s in range(7):
-            if kind == POSE:
-                Y[s, 0], Y[s, 1], Y[s, 2] = X[s, 0], X[s, 1], X[s, 2]
-            elif kind == HEADING:
-                Y[s, 0] = X[s, 2]
-            else:
-                ranges(X[s, 0], X[s, 1], X[s, 2], beams, starts, ends, lengths, rp, Y, s)
+            expected(kind, X[s, 0], X[s, 1], X[s, 2], lx, ly, sp, rp, lm, cs.cb, cs.sb,
+                     cs.starts, cs.ends, cs.lengths, Y, s)
             for a in range(mu):
                 Z[s, a] = Y[s, int(idx[a])]
-        if kind == RANGES:  # R at the predicted ranges
+        direct = reads_state(kind)
+        if not direct:  # R at the predicted reading
             points_mean(Z, 7, mu, Wm, angm, zhat, False)
-        _noise(kind, rp, sp, mu, zhat, idx, R)
+        _noise(kind, sp, rp, mu, zhat, idx, R)
         rc, nis = ukf_innovation(x, X, 7, 3, Z, mu, z, R, Wm, Wc, w.ang3, angm, zhat, w.DX,
-                                 w.DZ, y, w.S, w.SI, w.C, w.L, w.T, kind != RANGES)
+                                 w.DZ, y, w.S, w.SI, w.C, w.L, w.T, direct)
         if rc < 0:
             return -1, math.nan, mu
         if nis > sp.gate:
@@ -599,16 +603,13 @@ def _pose_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Array, 
 
 
 @kernel
-def _noise(kind: int, rp: RangeParams, sp: SensorParams, mu: int, zhat: Array, idx: Array,
+def _noise(kind: int, sp: SensorParams, rp: RangeParams, mu: int, zhat: Array, idx: Array,
            R: Array) -> None:
-    """The filter's R for the used components: diag(R_σ²), or σ(ẑ)² for the ranges."""
+    """The filter's R for the used components (sensors.kernels.variance), diagonal."""
     for a in range(mu):
         for b in range(mu):
             R[a, b] = 0.0
-        if kind == RANGES:
-            R[a, a] = max(range_sigma(zhat[a], rp.R_abs, rp.R_rel), MIN_STD) ** 2
-        else:
-            R[a, a] = _sigma_of(sp, int(idx[a])) ** 2
+        R[a, a] = variance(kind, sp, rp, zhat[a], int(idx[a]))
 
 
 @kernel
@@ -880,12 +881,13 @@ def _measure_all(i: int, step: int, kk: int, lp: LoopParams, cs: Constants, st: 
                  ac: Accumulators, eps: Array, feps: Array, Zm: Array,
                  code: NDArray[np.int64], ws: Scratch, rho: Array, rho_given: bool) -> None:
     """Step 10's readings at step + 1 of every sensor due, faults applied, angles wrapped:
-    Zm (6, ≥ 8) rows per sensor kind, code (6,) NOT_DUE | READING | LOST. With
+    Zm (N_SENSORS, READING_WIDTH) rows per sensor kind (the landmarks' row: their count, then
+    (id, range, bearing) triples), code (N_SENSORS,) NOT_DUE | READING | LOST. With
     ``rho_given``, rho[i] (B,) are the true ranges (a user plant's own ray cast)."""
     pl = lp.plant
     fk = feps[i, kk] if lp.faults else feps[0, 0]
     z = ws.z
-    for kind in range(6):
+    for kind in range(N_SENSORS):
         code[kind] = NOT_DUE
         sp = lp.sensors[kind]
         if not sp.enabled or step % sp.period != 0 or (kind <= GYRO and pl.kinematic):
@@ -895,9 +897,10 @@ def _measure_all(i: int, step: int, kk: int, lp: LoopParams, cs: Constants, st: 
             for b in range(cs.beams.size):
                 ws.Y[0, b] = rho[i, b]
             cast = False
-        m = measure(kind, sp, lp.rng, pl.l, pl.r, st.pose[i], st.V[i], st.Vg[i], eps[i, kk],
-                    cs.beams, cs.starts, cs.ends, cs.lengths, z, ws.Y, cast)
-        if sp.faults_on:
+        m = measure(kind, sp, lp.rng, lp.lm, pl.l, pl.r, st.pose[i], st.V[i], st.Vg[i],
+                    eps[i, kk], cs.cb, cs.sb, cs.starts, cs.ends, cs.lengths, cs.marks,
+                    cs.mark_ids, z, ws.Y, ws.ids, cast)
+        if sp.faults_on and m > 0:
             lost, out, b = apply_faults(z, m, fk, sp.fault_col, sp, st.burst[i, kind])
             st.burst[i, kind] = b
             if out:
@@ -906,19 +909,51 @@ def _measure_all(i: int, step: int, kk: int, lp: LoopParams, cs: Constants, st: 
                 ac.dropouts[i] += 1
                 code[kind] = LOST
                 continue
-        if kind == POSE:
-            z[2] = wrap(z[2])
-        elif kind == HEADING:
-            z[0] = wrap(z[0])
+        if kind == LANDMARKS:
+            k = m // 2
+            Zm[kind, 0] = k
+            for j in range(k):
+                Zm[kind, 1 + 3 * j] = ws.ids[j]
+                Zm[kind, 2 + 3 * j] = z[2 * j]
+                Zm[kind, 3 + 3 * j] = wrap(z[2 * j + 1])
+            if k > 0:
+                code[kind] = READING
+            continue
         for a in range(m):
-            Zm[kind, a] = z[a]
+            Zm[kind, a] = wrap(z[a]) if is_angle(kind, a) else z[a]
         code[kind] = READING
+
+
+@kernel
+def readings_of(kind: int, Zm: Array) -> int:
+    """How many readings the sensor's row of Zm holds: the landmarks' count, else one."""
+    return int(Zm[kind, 0]) if kind == LANDMARKS else 1
+
+
+@kernel
+def unpack_reading(kind: int, j: int, Zm: Array, cs: Constants, dim: int,
+                   z: Array) -> tuple[bool, float, float]:
+    """Reading j of the sensor's row of Zm into z (dim,): (whether it can be used, and the
+    position of the landmark it names). A landmark id outside the map, or NaN, is unknown."""
+    if kind != LANDMARKS:
+        for a in range(dim):
+            z[a] = Zm[kind, a]
+        return True, 0.0, 0.0
+    mark_id = Zm[kind, 1 + 3 * j]
+    z[0], z[1] = Zm[kind, 2 + 3 * j], Zm[kind, 3 + 3 * j]
+    if not (mark_id >= 0.0 and mark_id < cs.marks.shape[0]):
+        return False, math.nan, math.nan
+    k = int(mark_id)
+    if k != mark_id or cs.marks[k, 0] != cs.marks[k, 0]:
+        return False, math.nan, math.nan
+    return True, cs.marks[k, 0], cs.marks[k, 1]
 
 
 class Book(NamedTuple):
     """What the replay keeps of each used reading, for members 0 … R − 1 (R = 1 and nothing
-    kept when ``kb`` < 0): nis (R, T+1, 6) NaN where not updated; y, sd (R, T+1, 6, 16) the
-    innovation and √diag S by component."""
+    kept when ``kb`` < 0): nis (R, T+1, N_SENSORS) NaN where not updated (a row's landmark
+    readings summed); y, sd (R, T+1, N_SENSORS, 16) the innovation and √diag S by component
+    (landmark slot s at 2s, 2s + 1)."""
 
     nis: Array
     y: Array
@@ -930,7 +965,7 @@ LOG_2PI = math.log(2.0 * math.pi)
 
 @kernel
 def _book(i: int, kb: int, kind: int, m: int, nis: float, idx: Array, compact: bool,
-          ws: Scratch, ac: Accumulators, bk: Book | None) -> None:
+          o: int, ws: Scratch, ac: Accumulators, bk: Book | None) -> None:
     """A used reading's share of the innovation log-likelihood,
     −½(yᵀS⁻¹y + log det S + m log 2π) (Harvey 1989, eq. 3.4.7), from ws.y and ws.S; with
     kb ≥ 0 its NIS, innovation and √diag S into row kb of the book. The simulation passes
@@ -947,9 +982,11 @@ def _book(i: int, kb: int, kind: int, m: int, nis: float, idx: Array, compact: b
     ac.loglik[i] += -0.5 * (nis + logdet + m * LOG_2PI)
     if kb < 0:
         return
-    bk.nis[i, kb, kind] = nis
+    # several landmark readings in one row: their NIS add up (independent readings)
+    prev = bk.nis[i, kb, kind]
+    bk.nis[i, kb, kind] = nis if prev != prev else prev + nis
     for a in range(m):
-        b = int(idx[a]) if compact else a
+        b = o + (int(idx[a]) if compact else a)
         bk.y[i, kb, kind, b] = ws.y[a]
         bk.sd[i, kb, kind, b] = math.sqrt(ws.S[a, a])
 
@@ -996,7 +1033,7 @@ def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm
             ac.rejected[i] += 1
         else:
             repaired = repaired or rc == 1
-            _book(i, kb, kind, sp.dim, nis, ws.idx, False, ws, ac, bk)
+            _book(i, kb, kind, sp.dim, nis, ws.idx, False, 0, ws, ac, bk)
     return (1 if repaired else 0), v0, w0
 
 
@@ -1029,26 +1066,29 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
     repaired = rc > 0
     nis_out = math.nan
     z = ws.z
-    for kind in range(POSE, RANGES + 1):
+    for kind in range(POSE, N_SENSORS):
         if code[kind] != READING:
             continue
         sp = lp.sensors[kind]
-        ac.updates[i] += 1
-        for a in range(sp.dim):
-            z[a] = Zm[kind, a]
-        rc, nis, mu = _pose_update(kind, lp, sp, sp.dim, xh, P, W[0], W[1], cs.beams,
-                                   cs.starts, cs.ends, cs.lengths, cs.normals, ws)
-        if rc < 0:
-            return -1, math.nan
-        if rc == GATED:
-            ac.rejected[i] += 1
-        elif rc < SKIPPED:
-            repaired = repaired or rc == 1
-            _book(i, kb, kind, mu, nis, ws.idx, True, ws, ac, bk)
-            if kind == est.primary:
-                nis_out = nis
-                ac.nis_sum[i] += nis
-                ac.nis_count[i] += 1
+        for j in range(readings_of(kind, Zm)):
+            known, lx, ly = unpack_reading(kind, j, Zm, cs, sp.dim, z)
+            if not known:
+                ac.unknown[i] += 1
+                continue
+            ac.updates[i] += 1
+            rc, nis, mu = _pose_update(kind, lp, sp, sp.dim, xh, P, W[0], W[1], lx, ly, cs,
+                                       ws)
+            if rc < 0:
+                return -1, math.nan
+            if rc == GATED:
+                ac.rejected[i] += 1
+            elif rc < SKIPPED:
+                repaired = repaired or rc == 1
+                _book(i, kb, kind, mu, nis, ws.idx, True, 2 * j, ws, ac, bk)
+                if kind == est.primary:
+                    nis_out = nis
+                    ac.nis_sum[i] += nis
+                    ac.nis_count[i] += 1
     return (1 if repaired else 0), nis_out
 
 
@@ -1098,29 +1138,25 @@ class PFScratch(NamedTuple):
     sS: Array  # (3, 3)
     o2: Array  # (2,)
     w: Array  # (M,) the weights exp(logw)
-    cb: Array  # (B,) cos and sin of the beams' mount angles
-    sb: Array
     ev: NDArray[np.int64]  # (1,) resamplings so far in the step
     ang: NDArray[np.bool_]  # (3,) which pose components are angles
 
 
 @allocating_kernel
-def _pf_scratch(M: int, nw: int, beams: Array) -> PFScratch:
-    B = beams.shape[0]
+def _pf_scratch(M: int, nw: int, B: int) -> PFScratch:
     return PFScratch(np.zeros(M), np.zeros(M), np.zeros((M, 3)), np.zeros(M, dtype=np.int64),
                      np.zeros(M), np.zeros((M, nw)), np.zeros((M, 3)), np.zeros(M),
                      np.zeros((M, 3)), np.zeros((M, max(B, 3))), np.zeros((1, 7)),
                      np.zeros((1, 3)), np.zeros((4, 4)), np.zeros((4, 4)), np.zeros((3, 4)),
                      np.zeros((4, 4)), np.zeros(3), np.zeros(3), np.zeros((3, 3)),
                      np.zeros((6, 3)), np.zeros((3, 3)), np.zeros(2), np.zeros(M),
-                     np.cos(beams), np.sin(beams), np.zeros(1, dtype=np.int64),
+                     np.zeros(1, dtype=np.int64),
                      np.array([False, False, True]))
 
 
 def new_pf_scratch(lp: LoopParams, pfs: PFState, beams: Array) -> PFScratch:
     """The step-by-step stages' particle-filter scratch."""
-    return _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2,
-                       np.ascontiguousarray(beams, dtype=np.float64))
+    return _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2, int(beams.shape[0]))
 
 
 @kernel
@@ -1167,43 +1203,33 @@ def new_pf_state(pp: PFParams, seeds: list[int], particles: int, xh: Array,
 
 
 @kernel
-def _pf_loglik(kind: int, lp: LoopParams, sp: SensorParams, X: Array, Zm: Array,
-               cs: Constants, pw: PFScratch) -> None:
-    """pw.ll (M,) ← Σ_b log N(z_b; h_b(x_j), σ_b²) of the particles for the sensor's reading
-    Zm[kind] (saturated beams left out, angles wrapped, NaN as −inf); pw.Zp[j, b] the
-    predicted readings h_b(x_j)."""
+def _pf_loglik(kind: int, lp: LoopParams, sp: SensorParams, X: Array, z: Array, lx: float,
+               ly: float, cs: Constants, pw: PFScratch) -> None:
+    """pw.ll (M,) ← Σ_b log N(z_b; h_b(x_j), R_b) of the particles for the sensor's reading
+    z (dim,) (the sensor's measurement model; unusable components left out, angles wrapped,
+    NaN as −inf); pw.Zp[j, b] the predicted readings h_b(x_j)."""
     rp = lp.rng
     M = X.shape[0]
     Zp, ll = pw.Zp, pw.ll
     m = sp.dim
     for j in range(M):
-        if kind == RANGES:
-            ranges_rotated(X[j, 0], X[j, 1], X[j, 2], pw.cb, pw.sb, cs.starts, cs.ends,
-                           cs.lengths, rp, Zp, j)
-        elif kind == HEADING:
-            Zp[j, 0] = X[j, 2]
-        else:
-            Zp[j, 0], Zp[j, 1], Zp[j, 2] = X[j, 0], X[j, 1], X[j, 2]
+        expected(kind, X[j, 0], X[j, 1], X[j, 2], lx, ly, sp, rp, lp.lm, cs.cb, cs.sb,
+                 cs.starts, cs.ends, cs.lengths, Zp, j)
         acc = 0.0
         for b in range(m):
-            zb = Zm[kind, b]
-            if kind == RANGES and not zb < rp.max_range:
+            zb = z[b]
+            if not usable(kind, rp, zb):
                 continue
             y = zb - Zp[j, b]
-            if kind == HEADING or (kind == POSE and b == 2):
+            if is_angle(kind, b):
                 y = wrap(y)
-            if kind == RANGES:  # σ² = max(hypot(σ_abs, σ_rel ρ), 1e-6)², without the root
-                rr = rp.R_rel * Zp[j, b]
-                v = max(rp.R_abs * rp.R_abs + rr * rr, 1e-12)
-                acc += -0.5 * (y * y / v) - 0.5 * math.log(v) - 0.5 * LOG_2PI
-            else:
-                sg = _sigma_of(sp, b)
-                acc += -0.5 * (y / sg) ** 2 - math.log(sg) - 0.5 * LOG_2PI
+            v = variance(kind, sp, rp, Zp[j, b], b)
+            acc += -0.5 * (y * y / v) - 0.5 * math.log(v) - 0.5 * LOG_2PI
         ll[j] = acc if acc == acc else -math.inf
 
 
 @kernel
-def _pf_predictive(kind: int, lp: LoopParams, sp: SensorParams, logw: Array, Zm: Array,
+def _pf_predictive(kind: int, lp: LoopParams, sp: SensorParams, logw: Array, z: Array,
                    pw: PFScratch, ws: Scratch) -> tuple[float, int]:
     """The reading's predictive moments from the particles (before the update): ẑ the
     weighted mean of pw.Zp (circular for angles), S = Σ w (Z − ẑ)(Z − ẑ)ᵀ + R(ẑ) into ws.S, the
@@ -1213,7 +1239,7 @@ def _pf_predictive(kind: int, lp: LoopParams, sp: SensorParams, logw: Array, Zm:
     Zp, idx, zhat, y, S = pw.Zp, ws.idx, ws.zhat, ws.y, ws.S
     mu = 0
     for a in range(sp.dim):
-        if kind == RANGES and not Zm[kind, a] < rp.max_range:
+        if not usable(kind, rp, z[a]):
             continue
         idx[mu] = a
         mu += 1
@@ -1224,7 +1250,7 @@ def _pf_predictive(kind: int, lp: LoopParams, sp: SensorParams, logw: Array, Zm:
         W[j] = math.exp(logw[j])
     for c in range(mu):
         a = int(idx[c])
-        angular = kind == HEADING or (kind == POSE and a == 2)
+        angular = is_angle(kind, a)
         s0 = 0.0
         s1 = 0.0
         for j in range(M):
@@ -1235,7 +1261,7 @@ def _pf_predictive(kind: int, lp: LoopParams, sp: SensorParams, logw: Array, Zm:
             else:
                 s0 += w * Zp[j, a]
         zhat[c] = math.atan2(s0, s1) if angular else s0
-        d = Zm[kind, a] - zhat[c]
+        d = z[a] - zhat[c]
         y[c] = wrap(d) if angular else d
         ws.angm[c] = angular
         for e in range(mu):
@@ -1251,10 +1277,7 @@ def _pf_predictive(kind: int, lp: LoopParams, sp: SensorParams, logw: Array, Zm:
             for e in range(c + 1):
                 S[c, e] += w * ws.wv[c] * ws.wv[e]
     for c in range(mu):
-        if kind == RANGES:
-            S[c, c] += max(range_sigma(zhat[c], rp.R_abs, rp.R_rel), 1e-6) ** 2
-        else:
-            S[c, c] += _sigma_of(sp, int(idx[c])) ** 2
+        S[c, c] += variance(kind, sp, rp, zhat[c], int(idx[c]))
         for e in range(c):
             S[e, c] = S[c, e]
     L = ws.L
@@ -1312,8 +1335,9 @@ def _pf_stage(i: int, step: int, lp: LoopParams, ac: Accumulators, X: Array, log
 @kernel
 def _pf_correct(i: int, step: int, kind: int, stages: int, lp: LoopParams, cs: Constants,
                 ac: Accumulators, X: Array, logw: Array, key: np.uint64,
-                counts: NDArray[np.int64], Zm: Array, pp: PFParams, pw: PFScratch,
-                ws: Scratch, bk: Book, kb: int, given: bool) -> tuple[int, float]:
+                counts: NDArray[np.int64], z: Array, lx: float, ly: float, pp: PFParams,
+                pw: PFScratch, ws: Scratch, bk: Book, kb: int, o: int,
+                given: bool) -> tuple[int, float]:
     """A reading's update of the particles: the likelihood in up to ``stages`` tempered
     stages (progressive correction, particle.ParticleFilter.update_with), each from the
     particles as the previous stage left them; with ``given``, pw.ll already holds the one
@@ -1332,13 +1356,14 @@ def _pf_correct(i: int, step: int, kind: int, stages: int, lp: LoopParams, cs: C
                 if pw.ll[j] != pw.ll[j]:
                     pw.ll[j] = -math.inf
         else:
-            _pf_loglik(kind, lp, sp, X, Zm, cs, pw)
+            _pf_loglik(kind, lp, sp, X, z, lx, ly, cs, pw)
             if stage == 0 and (kind == lp.est.primary or lp.replay):
-                nis, mu = _pf_predictive(kind, lp, sp, logw, Zm, pw, ws)
+                nis, mu = _pf_predictive(kind, lp, sp, logw, z, pw, ws)
                 if lp.replay and kb >= 0 and mu > 0:
-                    bk.nis[i, kb, kind] = nis
+                    prev = bk.nis[i, kb, kind]
+                    bk.nis[i, kb, kind] = nis if prev != prev else prev + nis
                     for c in range(mu):
-                        b = int(ws.idx[c])
+                        b = o + int(ws.idx[c])
                         bk.y[i, kb, kind, b] = ws.y[c]
                         bk.sd[i, kb, kind, b] = math.sqrt(ws.S[c, c])
         lam = left
@@ -1397,20 +1422,27 @@ def _pf_filter(i: int, step: int, lp: LoopParams, cs: Constants, st: LoopState,
             stream_normals(stream_key(key, step, PURPOSE_POSE_NOISE), pw.e3)
         pose_motion_one(X, pw.eps, Lq, u0, u1, est.model, pl.l, pl.r, dt, pw.qp, pw.e3,
                         pp.pose_noise, pw.S, pw.out)
-    for kind in range(POSE, RANGES + 1):
+    z = ws.z
+    for kind in range(POSE, N_SENSORS):
         if code[kind] != READING:
             continue
-        ac.updates[i] += 1
-        given = proposal and kind == HEADING
-        stages = 1 if (given or not pp.tempering) else pp.max_stages
-        rc, nis = _pf_correct(i, step, kind, stages, lp, cs, ac, X, logw, key, counts, Zm,
-                              pp, pw, ws, bk, kb, given)
-        if rc == ALL_ZERO:
-            ac.rejected[i] += 1
-        if kind == est.primary and nis == nis:
-            nis_out = nis
-            ac.nis_sum[i] += nis
-            ac.nis_count[i] += 1
+        sp = lp.sensors[kind]
+        for j in range(readings_of(kind, Zm)):
+            known, lx, ly = unpack_reading(kind, j, Zm, cs, sp.dim, z)
+            if not known:
+                ac.unknown[i] += 1
+                continue
+            ac.updates[i] += 1
+            given = proposal and kind == HEADING
+            stages = 1 if (given or not pp.tempering) else pp.max_stages
+            rc, nis = _pf_correct(i, step, kind, stages, lp, cs, ac, X, logw, key, counts, z,
+                                  lx, ly, pp, pw, ws, bk, kb, 2 * j, given)
+            if rc == ALL_ZERO:
+                ac.rejected[i] += 1
+            if kind == est.primary and nis == nis:
+                nis_out = nis
+                ac.nis_sum[i] += nis
+                ac.nis_count[i] += 1
     _pf_moments(X, logw, pw.w, st.xh[i], st.P[i])
     return 0, nis_out
 
@@ -1580,16 +1612,17 @@ def _nmax(a: float, b: float) -> float:
 
 @allocating_kernel
 def _no_book() -> Book:
-    return Book(np.zeros((1, 1, 6)), np.zeros((1, 1, 6, 1)), np.zeros((1, 1, 6, 1)))
+    return Book(np.zeros((1, 1, N_SENSORS)), np.zeros((1, 1, N_SENSORS, 1)),
+                np.zeros((1, 1, N_SENSORS, 1)))
 
 
 def new_book(members: int, rows: int, width: int) -> Book:
     """A replay's book of ``rows`` rows for ``members`` members (members = 0: none kept)."""
     if members == 0:
         return _no_book()
-    return Book(np.full((members, rows, 6), np.nan),
-                np.full((members, rows, 6, width), np.nan),
-                np.full((members, rows, 6, width), np.nan))
+    return Book(np.full((members, rows, N_SENSORS), np.nan),
+                np.full((members, rows, N_SENSORS, width), np.nan),
+                np.full((members, rows, N_SENSORS, width), np.nan))
 
 
 @kernel_nogil
@@ -1609,10 +1642,10 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array, cs:
     (:func:`new_pf_state`).
     """
     ws = _scratch()
-    Zm = np.zeros((6, SCRATCH_DIM))
-    code = np.zeros(6, dtype=np.int64)
+    Zm = np.zeros((N_SENSORS, READING_WIDTH))
+    code = np.zeros(N_SENSORS, dtype=np.int64)
     bk = _no_book()
-    pw = _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2, cs.beams)
+    pw = _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2, cs.beams.shape[0])
     if pfs.pp.on:
         for i in range(i0, i1):
             _run_member_pf(i, k0, k1, member_params(lp, MP, i), cs, st, ac, ref, eps, feps, pf,
@@ -1669,8 +1702,8 @@ def _replay_member(i: int, k0: int, k1: int, lp0: LoopParams, rp: ReplayParams,
                    ws: Scratch, pfs: PFState, pw: PFScratch) -> None:
     """Rows k0 … k1 − 1 of a log for member i: from row k to k + 1, over the interval
     DT[k − k0] (``lp0`` rebuilt for it, :func:`at_dt`), the input U[k − k0] held (wheel rates,
-    torques, or (v, ω)), then the readings Zr[k + 1 − k0] (6, 16) whose codes
-    Cr[k + 1 − k0] (6,) are READING, through the loop's own filter stages."""
+    torques, or (v, ω)), then the readings Zr[k + 1 − k0] (N_SENSORS, READING_WIDTH)
+    whose codes Cr[k + 1 − k0] (N_SENSORS,) are READING, through the loop's own filter stages."""
     for k in range(k0, k1):
         if not st.alive[i]:
             return
@@ -1721,7 +1754,7 @@ def replay_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array,
     adds to ``ac.loglik``. With ``keep``, row r of the chunk goes to row r of ``out`` and
     ``bk`` (members below their first axis)."""
     ws = _scratch()
-    pw = _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2, cs.beams)
+    pw = _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2, cs.beams.shape[0])
     for i in range(i0, i1):
         _replay_member(i, k0, k1, member_params(lp, MP, i), replay_params_of(rp, RP, i), cs,
                        st, ac, U, DT, Zr, Cr, keep and i < out.x.shape[0], out, bk, ws, pfs,

@@ -109,7 +109,7 @@ class Plan:
             pose=np.array(pose, dtype=np.float64), V=self.V0.copy(), Vg=self.V0.copy(),
             v_s=np.zeros(n), xh=np.array(xh, dtype=np.float64), P=self.P0.copy(),
             Vh=self.V0.copy(),
-            PV=self.PV0.copy(), burst=np.zeros((n, 6), dtype=np.bool_),
+            PV=self.PV0.copy(), burst=np.zeros((n, loop.N_SENSORS), dtype=np.bool_),
             alive=np.ones(n, dtype=np.bool_), status=np.zeros(n, dtype=np.int64),
             reason=np.zeros(n, dtype=np.int64), end=np.full(n, -1, dtype=np.int64))
 
@@ -249,8 +249,8 @@ def _check_shared(s: Scenario, si: Scenario, lpi: loop.LoopParams, cs: loop.Cons
     what = ""
     if loop.member_structure(lpi) != shared:
         what = "which stages run, a rate or a dimension"
-    elif any(not np.array_equal(a, b) for a, b in zip(cs, csi, strict=True)):
-        what = "the sigma-point weights, the beams or the walls"
+    elif any(not np.array_equal(a, b, equal_nan=True) for a, b in zip(cs, csi, strict=True)):
+        what = "the sigma-point weights, the beams, the walls or the landmark map"
     elif si.reference != s.reference or si.robot.faults != s.robot.faults:
         what = "the reference or the plant's fault timeline"
     elif si.arena != s.arena:

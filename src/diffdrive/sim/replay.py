@@ -18,7 +18,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from diffdrive.sensors.kernels import RANGES, SENSOR_KINDS
+from diffdrive.sensors.kernels import LANDMARKS, RANGES, SENSOR_KINDS
 from diffdrive.sim import loop
 from diffdrive.sim.engine import on_threads
 from diffdrive.sim.plan import Plan
@@ -40,7 +40,8 @@ class ReplayRun:
     start); V (R, T+1, 2), PV (R, T+1, 2, 2) the velocity KF's; u (R, T+1, 2), Q (R, T+1, 3, 3)
     the pose filter's input and additive process noise of the predict that led to each row;
     nis[kind] (R, T+1) NaN where not updated, y[kind], sd[kind] (R, T+1, m) the innovations and
-    √diag S by component; rejected, updates (N,) the gate's counts.
+    √diag S by component (a landmark slot s at components 2s, 2s + 1); rejected, updates (N,)
+    the gate's counts; unknown (N,) landmark readings of ids not in the map, skipped.
     """
 
     loglik: Array
@@ -56,17 +57,20 @@ class ReplayRun:
     sd: dict[str, Array] = field(default_factory=dict)
     rejected: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
     updates: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    unknown: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 def readings_block(plan: Plan, readings: dict[str, Array], a: int,
                    b: int) -> tuple[Array, NDArray[np.int64]]:
     """Rows a … b − 1 of ``readings`` (kind → (T+1, m), NaN where nothing was read) as the
-    loop lays out a step's readings: Z (b − a, 6, 16), code (b − a, 6) READING or NOT_DUE. A
-    range beam that is NaN, or at max_range (or at its float32 value, as a bag stores it), is
-    saturated: the filter drops it, as it drops the loop's own."""
+    loop lays out a step's readings: Z (b − a, N_SENSORS, READING_WIDTH), code
+    (b − a, N_SENSORS) READING or NOT_DUE. A range beam that is NaN, or at max_range (or at its
+    float32 value, as a bag stores it), is saturated: the filter drops it, as it drops the
+    loop's own. The landmarks' (T+1, 3 S) slots (id, range, bearing) with a NaN are empty; a
+    row's others are packed, in slot order, after their count."""
     n = b - a
-    Z = np.zeros((n, 6, loop.SCRATCH_DIM))
-    code = np.zeros((n, 6), dtype=np.int64)
+    Z = np.zeros((n, loop.N_SENSORS, loop.READING_WIDTH))
+    code = np.zeros((n, loop.N_SENSORS), dtype=np.int64)
     rp = plan.lp.rng
     for j, kind in enumerate(SENSOR_KINDS):
         z = readings.get(kind)
@@ -74,6 +78,17 @@ def readings_block(plan: Plan, readings: dict[str, Array], a: int,
             continue
         rows = np.asarray(z[a:b], dtype=np.float64)
         m = rows.shape[1]
+        if j == LANDMARKS:
+            slots = rows.reshape(n, m // 3, 3)
+            full = np.isfinite(slots).all(axis=2)
+            count = full.sum(axis=1)
+            order = np.argsort(~full, axis=1, kind="stable")  # the full slots first, in order
+            packed = np.take_along_axis(slots, order[:, :, None], axis=1)
+            packed = np.where(full[np.arange(n)[:, None], order][:, :, None], packed, 0.0)
+            Z[:, j, 0] = count
+            Z[:, j, 1:1 + m] = packed.reshape(n, m)
+            code[count > 0, j] = loop.READING
+            continue
         if j == RANGES:
             top = min(rp.max_range, float(np.float32(rp.max_range)))
             sat = ~np.isfinite(rows) | (rows >= top)
@@ -113,7 +128,9 @@ def replay(plan: Plan, inputs: Array, readings: dict[str, Array], *, keep: bool 
     u = np.zeros((Rk, rows, 2))
     Q = np.zeros((Rk, rows, 3, 3))
     kinds = [k for k in SENSOR_KINDS if k in readings]
-    width = {k: int(readings[k].shape[1]) for k in kinds}
+    # what the book keeps per reading: its components (a landmark slot's range and bearing)
+    width = {k: int(readings[k].shape[1]) * (2 if k == "landmarks" else 3) // 3
+             for k in kinds}
     nis = {k: np.full((Rk, rows), np.nan) for k in kinds} if keep else {}
     ys = {k: np.full((Rk, rows, width[k]), np.nan) for k in kinds} if keep else {}
     sds = {k: np.full((Rk, rows, width[k]), np.nan) for k in kinds} if keep else {}
@@ -148,4 +165,4 @@ def replay(plan: Plan, inputs: Array, readings: dict[str, Array], *, keep: bool 
             pool.shutdown()
     loglik = np.where(st.alive, ac.loglik, -np.inf)
     return ReplayRun(loglik, st.alive.copy(), x, P, V, PV, u, Q, nis, ys, sds,
-                     ac.rejected.copy(), ac.updates.copy())
+                     ac.rejected.copy(), ac.updates.copy(), ac.unknown.copy())

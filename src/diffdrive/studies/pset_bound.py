@@ -57,7 +57,7 @@ def range_model(s: Scenario) -> MeasurementModel:
     the walls ranged from just inside), σ(ρ) with the filter's assumed σ_abs, σ_rel."""
     lp, cs = loop_params(s, robot_params(s), False, 1, 0)
     rp = lp.rng
-    geo = (cs.beams, cs.starts, cs.ends, cs.lengths)
+    geo = (cs.cb, cs.sb, cs.starts, cs.ends, cs.lengths)
 
     def h(X: Array) -> Array:
         P = np.ascontiguousarray(np.asarray(X, float).reshape(-1, 3))
