@@ -477,12 +477,12 @@ def assumed_sigma(sp: SensorParams, a: int) -> float:
 
 
 @kernel
-def variance(kind: int, sp: SensorParams, rp: RangeParams, zhat: float, a: int) -> float:
-    """The filter's R[a, a]: σ_a², or for a range beam max(σ(ẑ), MIN_STD)² at the predicted
-    range ẑ."""
+def reading_sigma(kind: int, sp: SensorParams, rp: RangeParams, zhat: float, a: int) -> float:
+    """The σ a filter assumes for component a (its R[a, a] = σ²): σ_a, or for a range beam
+    max(σ(ẑ), MIN_STD) at the predicted range ẑ."""
     if kind == RANGES:
-        return max(range_sigma(zhat, rp.R_abs, rp.R_rel), MIN_STD) ** 2
-    return assumed_sigma(sp, a) ** 2
+        return max(range_sigma(zhat, rp.R_abs, rp.R_rel), MIN_STD)
+    return assumed_sigma(sp, a)
 
 
 @kernel

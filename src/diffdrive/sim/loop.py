@@ -95,9 +95,9 @@ from diffdrive.sensors.kernels import (
     expected_jacobian,
     is_angle,
     measure,
+    reading_sigma,
     reads_state,
     usable,
-    variance,
     velocity_jacobian,
 )
 
@@ -532,7 +532,7 @@ def _pose_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Array, 
                  w: Scratch) -> tuple[int, float, int]:
     """An update of (x̂, P) from a pose-level sensor's z (w.z, m values; (lx, ly) the
     landmark a landmark reading names), through the sensor's measurement model
-    (sensors.kernels: expected, expected_jacobian, variance, is_angle, usable).
+    (sensors.kernels: expected, expected_jacobian, reading_sigma, is_angle, usable).
 
     Unusable components (saturated beams) are dropped: the mu used components are
     w.idx[:mu]. Returns (repair code, SKIPPED or GATED; NIS; mu), with the innovation and S
@@ -605,11 +605,11 @@ def _pose_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Array, 
 @kernel
 def _noise(kind: int, sp: SensorParams, rp: RangeParams, mu: int, zhat: Array, idx: Array,
            R: Array) -> None:
-    """The filter's R for the used components (sensors.kernels.variance), diagonal."""
+    """The filter's R for the used components (sensors.kernels.reading_sigma²), diagonal."""
     for a in range(mu):
         for b in range(mu):
             R[a, b] = 0.0
-        R[a, a] = variance(kind, sp, rp, zhat[a], int(idx[a]))
+        R[a, a] = reading_sigma(kind, sp, rp, zhat[a], int(idx[a])) ** 2
 
 
 @kernel
@@ -1138,6 +1138,7 @@ class PFScratch(NamedTuple):
     sS: Array  # (3, 3)
     o2: Array  # (2,)
     w: Array  # (M,) the weights exp(logw)
+    z: Array  # (READING_WIDTH,) the reading being used (ws.z is the predictive's scratch)
     ev: NDArray[np.int64]  # (1,) resamplings so far in the step
     ang: NDArray[np.bool_]  # (3,) which pose components are angles
 
@@ -1150,7 +1151,7 @@ def _pf_scratch(M: int, nw: int, B: int) -> PFScratch:
                      np.zeros((1, 3)), np.zeros((4, 4)), np.zeros((4, 4)), np.zeros((3, 4)),
                      np.zeros((4, 4)), np.zeros(3), np.zeros(3), np.zeros((3, 3)),
                      np.zeros((6, 3)), np.zeros((3, 3)), np.zeros(2), np.zeros(M),
-                     np.zeros(1, dtype=np.int64),
+                     np.zeros(READING_WIDTH), np.zeros(1, dtype=np.int64),
                      np.array([False, False, True]))
 
 
@@ -1223,8 +1224,8 @@ def _pf_loglik(kind: int, lp: LoopParams, sp: SensorParams, X: Array, z: Array, 
             y = zb - Zp[j, b]
             if is_angle(kind, b):
                 y = wrap(y)
-            v = variance(kind, sp, rp, Zp[j, b], b)
-            acc += -0.5 * (y * y / v) - 0.5 * math.log(v) - 0.5 * LOG_2PI
+            sg = reading_sigma(kind, sp, rp, Zp[j, b], b)
+            acc += -0.5 * (y / sg) ** 2 - math.log(sg) - 0.5 * LOG_2PI
         ll[j] = acc if acc == acc else -math.inf
 
 
@@ -1277,7 +1278,7 @@ def _pf_predictive(kind: int, lp: LoopParams, sp: SensorParams, logw: Array, z: 
             for e in range(c + 1):
                 S[c, e] += w * ws.wv[c] * ws.wv[e]
     for c in range(mu):
-        S[c, c] += variance(kind, sp, rp, zhat[c], int(idx[c]))
+        S[c, c] += reading_sigma(kind, sp, rp, zhat[c], int(idx[c])) ** 2
         for e in range(c):
             S[e, c] = S[c, e]
     L = ws.L
@@ -1422,7 +1423,7 @@ def _pf_filter(i: int, step: int, lp: LoopParams, cs: Constants, st: LoopState,
             stream_normals(stream_key(key, step, PURPOSE_POSE_NOISE), pw.e3)
         pose_motion_one(X, pw.eps, Lq, u0, u1, est.model, pl.l, pl.r, dt, pw.qp, pw.e3,
                         pp.pose_noise, pw.S, pw.out)
-    z = ws.z
+    z = pw.z
     for kind in range(POSE, N_SENSORS):
         if code[kind] != READING:
             continue

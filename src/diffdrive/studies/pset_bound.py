@@ -28,10 +28,10 @@ from diffdrive.components import MeasurementModel
 from diffdrive.estimation.loop import nees as loop_nees
 from diffdrive.models.kinematics import body_to_wheels, clip
 from diffdrive.scenario.schema import Scenario
-from diffdrive.sensors import HeadingSensor, RangeFinders
+from diffdrive.sensors import HeadingSensor
 from diffdrive.sensors import kernels as sk
 from diffdrive.sensors.kernels import HEADING, RANGES, RangeParams
-from diffdrive.sim.build import build_arena, build_reference, loop_params, noise_dim, robot_params
+from diffdrive.sim.build import build_reference, loop_params, noise_dim, robot_params
 from diffdrive.sim.noise import INITIAL_DIM, NoiseStream
 from diffdrive.sim.plan import start_of
 
@@ -89,16 +89,19 @@ def readings(s: Scenario, seeds: list[int], truth: Array) -> dict[str, Array]:
     stream = NoiseStream(seeds, noise_dim(s), T + 1)
     hs, rs = lp.sensors[HEADING], lp.sensors[RANGES]
     rp = lp.rng
-    arena = build_arena(s)
     heading = HeadingSensor(hs.sigma0)
-    rf = RangeFinders(tuple(cs.beams.tolist()), arena, rp.max_range, rp.sigma_abs, rp.sigma_rel)
+    h_ranges = range_model(s).h  # the loop's own range model (sensors.kernels.expected)
     B = int(cs.beams.shape[0])
     zh = np.zeros((T + 1, N, 1))
     zr = np.zeros((T + 1, N, B))
     for k in range(T):
         row = stream.step()
         zh[k + 1] = heading.measure(truth[k + 1], row[:, hs.noise_col:hs.noise_col + 1])
-        zr[k + 1] = rf.measure(truth[k + 1], row[:, rs.noise_col:rs.noise_col + B])
+        rho = np.ascontiguousarray(h_ranges(truth[k + 1])).reshape(-1)
+        eps = np.ascontiguousarray(row[:, rs.noise_col:rs.noise_col + B]).reshape(-1)
+        out = np.empty_like(rho)
+        sk.range_readings(rho, eps, rp.sigma_abs, rp.sigma_rel, rp.max_range, out)
+        zr[k + 1] = out.reshape(N, B)
     return {"heading": zh, "ranges": zr, "e0": np.asarray(stream.initial[:, :INITIAL_DIM])}
 
 
