@@ -69,8 +69,15 @@ def _dask_args(p: argparse.ArgumentParser) -> None:
 
 def _scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="a preset name (see `diffdrive presets`) or a TOML file")
+    _overlay_arg(p)
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE", help="override a scenario key, e.g. controller.C2=4")
+
+
+def _overlay_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--overlay", dest="overlays", action="append", default=[], type=Path,
+                   metavar="FILE", help="a TOML file of scenario keys laid over the scenario "
+                   "before --set, key by key (e.g. fit's fitted_params.toml); repeatable")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -190,6 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mapping", default=None,
                    help="a bag's topic mapping (TOML; default the bag's diffdrive.toml)")
     p.add_argument("--model", required=True, help="the scenario whose model and noise to use")
+    _overlay_arg(p)
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE", help="override a key of the model's scenario")
     _common(p)
@@ -200,11 +208,13 @@ def build_parser() -> argparse.ArgumentParser:
                    "ROS 2 bag folders), fitted jointly")
     p.add_argument("--mapping", default=None, help="the bags' topic mapping (TOML)")
     p.add_argument("--model", required=True, help="the scenario whose model to fit")
+    _overlay_arg(p)
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE", help="override a key of the model's scenario")
-    p.add_argument("--params", required=True,
+    p.add_argument("--params", default=None,
                    help="comma-separated noise parameters, e.g. "
-                        "robot.slip_std,sensors.heading.sigma")
+                        "robot.slip_std,sensors.heading.sigma (default the model's [fit] "
+                        "params)")
     p.add_argument("--start-scale", type=float, default=1.0,
                    help="start from the model's σ's times this factor")
     p.add_argument("--surface", default=None, metavar="A,B",
@@ -220,6 +230,25 @@ def build_parser() -> argparse.ArgumentParser:
                    help="95 %% intervals from the likelihood ratio (profile, default; a side "
                         "the logs do not bound stays open) or from the curvature at the optimum")
     _common(p)
+
+    p = sub.add_parser("import", help="a dataset's robot as a log and a scenario "
+                       "(docs/logs.md)")
+    datasets = p.add_subparsers(dest="dataset_kind", required=True, parser_class=_Parser)
+    p = datasets.add_parser("mrclam", help="one robot of a UTIAS MRCLAM dataset: "
+                            "FOLDER/log.parquet and FOLDER/scenario.toml")
+    p.add_argument("dataset", type=Path, help="an MRCLAM_DatasetN folder")
+    p.add_argument("--robot", type=int, required=True, help="the robot's number (1-5)")
+    p.add_argument("--start", type=float, default=None,
+                   help="seconds from the robot's first odometry row (default its start)")
+    p.add_argument("--end", type=float, default=None,
+                   help="seconds from the robot's first odometry row (default its end)")
+    p.add_argument("--out", type=Path, required=True, help="the folder to write")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing folder")
+    p.add_argument("--max-gap", type=float, default=None, metavar="SECONDS",
+                   help="the longest odometry gap to hold the input over (default 5 s)")
+    p.add_argument("--no-truth", action="store_true",
+                   help="no Vicon truth columns; keeps the odometry outside the Vicon span")
+    p.add_argument("--json", action="store_true", help="print machine-readable output")
 
     sub.add_parser("presets", help="list the shipped presets")
 
@@ -757,6 +786,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from diffdrive.logs.fit import (
         fit_noise,
         fitted_overrides,
+        fitted_params_toml,
         likelihood_surface,
         written_values,
     )
@@ -767,10 +797,16 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
     logs = [_read_log(p, args.mapping) for p in args.logs]
     scn = load_scenario(args.model, args.overrides)
-    names = [n.strip() for n in args.params.split(",") if n.strip()]
+    if args.params is not None:
+        names, where = [n.strip() for n in args.params.split(",") if n.strip()], "--params"
+    elif scn.fit is not None and scn.fit.params:
+        names, where = list(scn.fit.params), f"{args.model}: key 'fit.params' ="
+    else:
+        raise UsageError(f"fit: --params not given and {args.model} has no [fit] params: "
+                         "expected --params A,B or a [fit] table with params = [\"A\", \"B\"]")
     for n in names:
         if n not in NOISE_PARAMS:
-            raise UsageError(f"fit: --params {n!r}: expected one of {', '.join(NOISE_PARAMS)}")
+            raise UsageError(f"fit: {where} {n!r}: expected one of {', '.join(NOISE_PARAMS)}")
     out = _prepare_out(args, f"fit-{scn.name}")
     base = scenario_noise(scn)
     start = {n: base[n] * args.start_scale for n in names}
@@ -802,6 +838,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     with atomic_output(out, overwrite=args.overwrite) as tmp:
         write_json(tmp / "summary.json", doc)
         (tmp / "fitted.toml").write_text(to_toml(fitted.model_dump(mode="json")))
+        (tmp / "fitted_params.toml").write_text(fitted_params_toml(over, fit.names))
         surf = args.surface.split(",") if args.surface else names[:2]
         if len(names) >= 2 and len(surf) == 2 and set(surf) <= set(names):
             from diffdrive.viz.logs import surface_figure
@@ -830,10 +867,53 @@ def cmd_fit(args: argparse.Namespace) -> int:
                 if now["nees_mean_filter"] is not None else "")
         print(f"log {i}: {nees}NIS {nis}")
     print(f"fitted scenario: {(out / 'fitted.toml').resolve()}")
+    print(f"fitted keys (--overlay): {(out / 'fitted_params.toml').resolve()}")
     return 0
 
 
+def cmd_import(args: argparse.Namespace) -> int:
+    from diffdrive._extras import require
+    from diffdrive.datasets.mrclam import MrclamError
+    from diffdrive.datasets.mrclam_import import (
+        DEFAULT_MAX_GAP,
+        import_mrclam,
+        import_summary,
+        write_import,
+    )
+    from diffdrive.sim.output import atomic_output, claim_output
+
+    require("pyarrow", "parquet")  # log.parquet: before the work, not after it
+    claim_output(args.out, overwrite=args.overwrite)
+    try:
+        imp = import_mrclam(args.dataset, args.robot, args.start, args.end,
+                            max_gap=DEFAULT_MAX_GAP if args.max_gap is None else args.max_gap,
+                            truth=not args.no_truth)
+    except MrclamError as exc:
+        raise UsageError(str(exc)) from None
+    with atomic_output(args.out, overwrite=args.overwrite) as tmp:
+        write_import(imp, tmp)
+    if args.json:
+        _print_json({"out": str(args.out), **import_summary(imp)})
+        return 0
+    print(f"import mrclam: {imp.summary_line()}")
+    print(imp.skip_line())
+    print(f"log: {(args.out / 'log.parquet').resolve()}")
+    print(f"scenario: {(args.out / 'scenario.toml').resolve()}")
+    return 0
+
+
+def _lay_overlays(args: argparse.Namespace) -> None:
+    """--overlay FILE …: their keys go before --set's (each overlay checked on its own)."""
+    paths = getattr(args, "overlays", None)
+    if paths:
+        from diffdrive.scenario.overlay import check_overlays
+
+        spec = args.model if hasattr(args, "model") else args.scenario
+        args.overrides = [*check_overlays(spec, paths), *args.overrides]
+
+
 COMMANDS = {"run": cmd_run, "record": cmd_record, "estimate": cmd_estimate, "fit": cmd_fit,
+            "import": cmd_import,
             "demo": cmd_demo, "report": cmd_report,
             "montecarlo": cmd_montecarlo, "compare": cmd_compare, "study": cmd_study,
             "sweep": cmd_sweep, "tune": cmd_tune,
@@ -844,6 +924,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``diffdrive`` console script."""
     try:
         args = build_parser().parse_args(argv)
+        _lay_overlays(args)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", category=RuntimeWarning)
             return COMMANDS[args.command](args)

@@ -49,7 +49,7 @@ def landmark_slots(tz: ArrayLike, z: ArrayLike, slots: int = LANDMARK_SLOTS,
                        "times, expected (times, 3): (id, range, bearing) per reading")
     if not np.isfinite(t).all():
         k = int(np.flatnonzero(~np.isfinite(t))[0])
-        raise LogError(f"{source}: readings {LANDMARKS!r}: reading {k}: time {t[k]!r}, "
+        raise LogError(f"{source}: readings {LANDMARKS!r}: reading {k}: time {float(t[k])!r}, "
                        "expected a finite time")
     order = np.argsort(t, kind="stable")
     t, v = t[order], v[order]

@@ -123,10 +123,29 @@ def estimate_log(log: Log, model: Scenario, noise: dict[str, Any] | None = None)
     return Estimate(x, P, xs[0], Ps[0], nees, nees_s, run, summary, V, Vs, PVs)
 
 
+#: the TUM trajectory files `estimate` writes beside estimates.csv when the log has truth
+TUM_FILES = {"filter": "filter.tum", "smoother": "smoother.tum", "truth": "truth.tum"}
+
+
+def write_tum_files(est: Estimate, log: Log, folder: Path) -> None:
+    """The filter's and the smoother's estimates and the log's truth as TUM trajectory files
+    (:func:`diffdrive.datasets.tum.write_tum`; ``evo_ape tum truth.tum filter.tum``), one pose
+    per row of the log at its time, so that evo's APE RMSE (no alignment) over them is the
+    summary's ``rmse_position_filter_m`` / ``_smoother_m``. The log must have truth; an
+    estimate that is not finite throughout (a diverged filter) is not written."""
+    from diffdrive.datasets.tum import write_tum
+
+    assert log.truth is not None
+    for tag, x in (("filter", est.x), ("smoother", est.xs), ("truth", log.truth)):
+        if np.isfinite(x[:, :3]).all():  # a diverged estimate has no trajectory to score
+            write_tum(folder / TUM_FILES[tag], log.t, x[:, 0], x[:, 1], x[:, 2])
+
+
 def write_estimate(est: Estimate, log: Log, folder: Path, figures: bool = True,
                    title: str | None = None, summary: str = "summary.json") -> None:
-    """estimates.csv (filtered and smoothed means and covariances, NIS, NEES), summary.json,
-    the figures and the report into ``folder``."""
+    """estimates.csv (filtered and smoothed means and covariances, NIS, NEES), the TUM files
+    (:func:`write_tum_files`, when the log has truth), summary.json, the figures and the report
+    into ``folder``."""
     from diffdrive.sim.output import write_csv, write_json
 
     cols: dict[str, Any] = {"t": log.t}
@@ -143,6 +162,8 @@ def write_estimate(est: Estimate, log: Log, folder: Path, figures: bool = True,
     if log.truth is not None:
         cols["nees.filter"], cols["nees.smoother"] = est.nees, est.nees_s
     write_csv(folder / "estimates.csv", cols)
+    if log.truth is not None:
+        write_tum_files(est, log, folder)
     # the report's findings read an estimate's summary.json by its "study" mark
     write_json(folder / summary, {"study": "estimate", **est.summary}
                if summary == "summary.json" else est.summary)

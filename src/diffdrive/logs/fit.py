@@ -419,3 +419,21 @@ def fitted_overrides(fit: FitResult, model: Scenario | None = None) -> dict[str,
                   float(model.estimation.initial_variance_floor))
         out["estimation.initial_variance_floor"] = max(low, 1e-12)
     return out
+
+
+def fitted_params_toml(overrides: dict[str, Any], names: Sequence[str] = ()) -> str:
+    """fitted_params.toml: only the keys a fit sets (:func:`fitted_overrides`: dotted scenario
+    key → value) as nested TOML tables, to lay over another scenario with ``--overlay`` (the
+    keys as ``--set`` would give them, so the fitted scenario is the model with this file over
+    it). ``names``: the fitted parameters, for the file's comment."""
+    from diffdrive.logs.toml_out import to_toml
+
+    nested: dict[str, Any] = {}
+    for key, value in overrides.items():
+        *parents, leaf = key.split(".")
+        node = nested
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    head = "# diffdrive fit: the fitted keys" + (f" ({', '.join(names)})" if names else "")
+    return f"{head}; lay over a scenario with --overlay\n" + to_toml(nested)

@@ -532,6 +532,23 @@ class ArenaConfig(Strict):
                 f"({self.center[0]:g}, {self.center[1]:g})")
 
 
+class FitConfig(Strict):
+    """[fit]: what `diffdrive fit` learns of this model when --params is not given."""
+
+    # noise parameters (names of diffdrive.logs.offline.NOISE_PARAMS, checked by `fit`)
+    params: list[str] = []
+
+    @field_validator("params")
+    @classmethod
+    def _distinct(cls, v: list[str]) -> list[str]:
+        for i, n in enumerate(v):
+            if not n.strip():
+                raise ValueError(f"a parameter name, not {n!r} (item {i})")
+            if n in v[:i]:
+                raise ValueError(f"each parameter once; {n!r} is given twice")
+        return v
+
+
 class Scenario(Strict):
     name: str = "scenario"
     description: str = ""
@@ -544,6 +561,7 @@ class Scenario(Strict):
     arena: ArenaConfig | None = None
     sensors: SensorsConfig = SensorsConfig()
     estimation: EstimationConfig = EstimationConfig()
+    fit: FitConfig | None = None
 
     @model_validator(mode="after")
     def _consistent(self) -> Scenario:
