@@ -142,3 +142,46 @@ def test_a_landmark_log_round_trips_through_csv_and_parquet(tmp_path: Path) -> N
         assert np.array_equal(back.t, log.t)
         assert np.array_equal(back.readings[LANDMARKS], log.readings[LANDMARKS],
                               equal_nan=True)
+
+
+def _docs_example() -> str:
+    """docs/logs.md's ten-line example of a user's own robot."""
+    import re
+
+    text = (Path(__file__).resolve().parents[2] / "docs" / "logs.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
+    mine = [b for b in blocks if "odom.txt" in b]
+    assert len(mine) == 1
+    return mine[0]
+
+
+def test_the_docs_example_is_about_ten_lines() -> None:
+    code = _docs_example()
+    assert len(code.strip().splitlines()) <= 10
+    assert "from_arrays" in code and '"landmarks"' in code
+
+
+@needs_sensor
+def test_the_docs_example_runs_on_the_excerpt(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                              ) -> None:
+    """The example on MRCLAM's files turned into its three text files: its log is the
+    importer's, truth aside (the example's is np.interp on the unwrapped angle)."""
+    from diffdrive.datasets import read_mrclam
+    from diffdrive.datasets.mrclam_import import import_mrclam
+    from diffdrive.logs import read
+
+    ex = Path(__file__).resolve().parents[1] / "data" / "mrclam" / "MRCLAM_Dataset6_excerpt"
+    rec = read_mrclam(ex, 1)
+    np.savetxt(tmp_path / "odom.txt", np.column_stack([rec.t_odometry, rec.v, rec.omega]),
+               fmt="%.17g")
+    np.savetxt(tmp_path / "camera.txt", np.column_stack(
+        [rec.t_meas, rec.landmark_id, rec.range, rec.bearing]), fmt="%.17g")
+    np.savetxt(tmp_path / "mocap.txt", np.column_stack([rec.t_truth, rec.truth]), fmt="%.17g")
+    monkeypatch.chdir(tmp_path)
+    exec(compile(_docs_example(), "docs/logs.md", "exec"), {})
+    log = read(tmp_path / "my_robot.parquet")
+    imp = import_mrclam(ex, 1)
+    assert np.array_equal(log.t, imp.log.t)
+    assert np.array_equal(log.readings[LANDMARKS], imp.log.readings[LANDMARKS], equal_nan=True)
+    assert log.truth is not None and imp.log.truth is not None
+    np.testing.assert_allclose(log.truth[:, :2], imp.log.truth[:, :2], atol=1e-9)
