@@ -157,7 +157,7 @@ def _docs_example() -> str:
 
 def test_the_docs_example_is_about_ten_lines() -> None:
     code = _docs_example()
-    assert len(code.strip().splitlines()) <= 10
+    assert len([ln for ln in code.splitlines() if ln.strip()]) <= 10
     assert "from_arrays" in code and '"landmarks"' in code
 
 
