@@ -35,6 +35,13 @@ reference figures): position RMSE 0.209 0.233 0.335 0.312 0.217 m [0.210 0.233 0
 filter never recovers (1561 of 4348 readings gated). The hard gate makes the figures that
 fragile: a 10 ms shift of when readings are applied decides whether a robot locks out.
 
+From a study: ``peer_ekf(read_mrclam(folder, robot), gate)`` or ``peer_ekf(log, gate,
+landmarks=map)`` on the log ``diffdrive import mrclam`` writes (its rows, the engine's; the
+estimates at the odometry rows are the same, tests/test_benchmark_mrclam_peer.py) returns the
+RMSEs, the mean NEES and the timing as a dict. Checked again with it on dataset 6, whole logs,
+no gate: 0.209 0.233 0.335 0.312 0.217 m, NEES 22.5 46.3 218 21.7 102, 10–12 µs/row on a
+shared machine.
+
 This module imports only the dataset reader from diffdrive (numpy only), not its filters:
 it is an independent implementation for the engine's figures to be compared against.
 """
@@ -60,8 +67,8 @@ if str(ROOT / "src") not in sys.path:  # run from a checkout without installing
 from diffdrive.datasets.mrclam import MrclamError, MrclamRobotLog, read_mrclam  # noqa: E402
 
 __all__ = ["CHI2_2_99", "SIGMA", "PeerResult", "PoseEKF", "bearing_residual", "hx_range_bearing",
-           "jacobian_range_bearing", "make_ekf", "predict", "run_peer", "score", "update",
-           "wrap"]
+           "jacobian_range_bearing", "make_ekf", "peer_ekf", "predict", "run_peer", "score",
+           "update", "wrap"]
 
 SIGMA = {"v": 0.05, "omega": 0.2, "range": 0.15, "bearing": 0.05}
 CHI2_2_99 = 9.21  # χ²₂ 0.99 quantile (9.2103…)
@@ -248,6 +255,45 @@ def score(log: MrclamRobotLog, x: np.ndarray, p: np.ndarray) -> dict[str, float 
             "position_rmse": float(np.sqrt(np.mean(e[:, 0] ** 2 + e[:, 1] ** 2))),
             "heading_rmse": float(np.sqrt(np.mean(e[:, 2] ** 2))),
             "mean_nees": float(np.mean(nees))}
+
+
+def _record_of_log(log: Any, landmarks: dict[int, tuple[float, float]]) -> MrclamRobotLog:
+    """A diffdrive log (version 2, velocity inputs, landmark readings in slots, truth) as the
+    reader's record, so that the peer runs on the rows the engine filters: every row is an
+    "odometry" row (a reading row holds the input before it, so predicting to it changes
+    nothing but where the interval is cut), each filled slot a reading at its row's time."""
+    lm = np.asarray(log.readings["landmarks"], dtype=np.float64)
+    k, s = np.nonzero(np.isfinite(lm[:, 0::3]))  # row-major: rows in order, slots in order
+    if log.truth is None:
+        raise ValueError(f"{log.source}: no truth columns; the peer is scored against them")
+    t = np.asarray(log.t, dtype=np.float64)
+    return MrclamRobotLog(
+        folder=Path(log.source), robot=0, t0=float(t[0]), start=None, end=None,
+        t_odometry=t, v=np.asarray(log.inputs[:, 0]), omega=np.asarray(log.inputs[:, 1]),
+        t_meas=t[k], landmark_id=lm[k, 3 * s].astype(np.int64), range=lm[k, 3 * s + 1],
+        bearing=lm[k, 3 * s + 2],
+        landmarks={int(i): (float(x), float(y), 0.0, 0.0) for i, (x, y) in landmarks.items()},
+        t_truth=t, truth=np.asarray(log.truth[:, :3]), skipped_robot=0, skipped_unknown=0,
+        skipped_nonfinite=0, skipped_bearing=0)
+
+
+def peer_ekf(log_or_arrays: Any, gate: bool = False,
+             landmarks: dict[int, tuple[float, float]] | None = None) -> dict[str, Any]:
+    """The peer on one robot, for a study: ``log_or_arrays`` is the reader's
+    :class:`MrclamRobotLog` (its own odometry rows and readings), or a diffdrive log of
+    ``import mrclam`` (``landmarks``: id → (x, y), the scenario's map; then the peer runs on
+    the log's rows and is scored on them, as ``estimate`` scores the engine). ``gate``: the
+    99 % NIS gate. Returns position_rmse [m], heading_rmse [rad], mean_nees, scored_rows,
+    rows, readings, applied, gated, unused, seconds (the filter loop's wall time),
+    us_per_row and mean_nis."""
+    if isinstance(log_or_arrays, MrclamRobotLog):
+        rec = log_or_arrays
+    else:
+        if landmarks is None:
+            raise ValueError("peer_ekf: a diffdrive log needs landmarks= (id → (x, y))")
+        rec = _record_of_log(log_or_arrays, landmarks)
+    x, p, info = run_peer(rec, gate=gate)
+    return {"rows": int(rec.t_odometry.size), **info, **score(rec, x, p)}
 
 
 def run_robot(folder: Path, robot: int, start: float | None, end: float | None,
