@@ -1,11 +1,6 @@
 """`diffdrive import mrclam` (diffdrive.datasets.mrclam_import) on the committed excerpt
 (tests/data/mrclam/MRCLAM_Dataset6_excerpt: the first 120 s of robot 1 of dataset 6, Leung et
-al., IJRR 30(8):969–974, 2011), checked against the files parsed line by line here.
-
-The log's checks for the landmark sensor's columns belong to that sensor (format.validate); the
-tests of the layout run without them (``_layout``), those that write, read and filter the log
-only where the sensor is in the checkout.
-"""
+al., IJRR 30(8):969–974, 2011), checked against the files parsed line by line here."""
 
 from __future__ import annotations
 
@@ -22,14 +17,9 @@ import pytest
 from diffdrive.cli import main
 from diffdrive.datasets.mrclam import MrclamError
 from diffdrive.datasets.mrclam_import import FIT_PARAMS, START_NOISE, import_mrclam
-from diffdrive.logs import arrays
 from diffdrive.logs.arrays import LANDMARKS
-from diffdrive.sensors.kernels import SENSOR_KINDS
 
 EXCERPT = Path(__file__).resolve().parents[1] / "data" / "mrclam" / "MRCLAM_Dataset6_excerpt"
-HAVE_SENSOR = LANDMARKS in SENSOR_KINDS
-needs_sensor = pytest.mark.skipif(not HAVE_SENSOR, reason="the landmark sensor (sensor kind "
-                                  "'landmarks') is not in this checkout yet")
 
 
 def _table(path: Path) -> list[list[float]]:
@@ -39,13 +29,6 @@ def _table(path: Path) -> list[list[float]]:
         if line:
             rows.append([float(c) for c in line.split()])
     return rows
-
-
-@pytest.fixture()
-def layout(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The layout alone, in a checkout without the landmark sensor's log checks."""
-    if not HAVE_SENSOR:
-        monkeypatch.setattr(arrays, "validate", lambda log: None)
 
 
 @pytest.fixture()
@@ -66,7 +49,7 @@ def _edit(path: Path, fn: object) -> None:
     path.write_text("\n".join(head + ["\t".join(r) for r in rows]) + "\n")
 
 
-def test_the_log_holds_every_odometry_row_and_landmark_reading(layout: None) -> None:
+def test_the_log_holds_every_odometry_row_and_landmark_reading() -> None:
     imp = import_mrclam(EXCERPT, 1)
     log = imp.log
     odo = _table(EXCERPT / "Robot1_Odometry.dat")
@@ -104,7 +87,7 @@ def test_the_log_holds_every_odometry_row_and_landmark_reading(layout: None) -> 
     assert "skipped: 31 readings of other robots' barcodes" == imp.skip_line()
 
 
-def test_truth_is_vicon_interpolated_on_the_circle(layout: None) -> None:
+def test_truth_is_vicon_interpolated_on_the_circle() -> None:
     imp = import_mrclam(EXCERPT, 1)
     log = imp.log
     gt = np.array(_table(EXCERPT / "Robot1_Groundtruth.dat"))
@@ -120,7 +103,7 @@ def test_truth_is_vicon_interpolated_on_the_circle(layout: None) -> None:
     assert np.isnan(log.truth[:, 3:]).all()
 
 
-def test_the_scenario_is_the_robot_its_map_its_start_and_what_to_fit(layout: None) -> None:
+def test_the_scenario_is_the_robot_its_map_its_start_and_what_to_fit() -> None:
     imp = import_mrclam(EXCERPT, 1, start=10.0, end=70.0)
     doc = tomllib.loads(imp.scenario)
     lm = _table(EXCERPT / "Landmark_Groundtruth.dat")
@@ -145,7 +128,7 @@ def test_the_scenario_is_the_robot_its_map_its_start_and_what_to_fit(layout: Non
     assert math.isclose(doc["duration"], round(imp.log.t[-1] - imp.log.t[0], 2), abs_tol=0.011)
 
 
-def test_bad_readings_are_counted_and_skipped(copy: Path, layout: None) -> None:
+def test_bad_readings_are_counted_and_skipped(copy: Path) -> None:
     def damage(rows: list[list[str]]) -> list[list[str]]:
         landmark_rows = [i for i, r in enumerate(rows) if r[1] in ("61", "90", "72")]
         rows[landmark_rows[0]][1] = "99"           # a barcode in no table
@@ -166,7 +149,7 @@ def test_bad_readings_are_counted_and_skipped(copy: Path, layout: None) -> None:
                                "2 with a bearing outside [−π, π]")
 
 
-def test_a_repeated_odometry_time_keeps_the_later_row(copy: Path, layout: None) -> None:
+def test_a_repeated_odometry_time_keeps_the_later_row(copy: Path) -> None:
     def repeat(rows: list[list[str]]) -> list[list[str]]:
         rows.insert(101, [rows[100][0], "0.5", "0.25"])  # a second row at row 100's time
         return rows
@@ -180,7 +163,7 @@ def test_a_repeated_odometry_time_keeps_the_later_row(copy: Path, layout: None) 
     assert "1 odometry rows at a time already seen (the later kept)" in imp.skip_line()
 
 
-def test_odometry_outside_the_vicon_span_is_cut_or_kept(copy: Path, layout: None) -> None:
+def test_odometry_outside_the_vicon_span_is_cut_or_kept(copy: Path) -> None:
     gt = _table(copy / "Robot1_Groundtruth.dat")
     t_end = gt[-1][0]
     _edit(copy / "Robot1_Groundtruth.dat", lambda rows: rows[:-2000])  # Vicon ends earlier
@@ -196,8 +179,7 @@ def test_odometry_outside_the_vicon_span_is_cut_or_kept(copy: Path, layout: None
     assert kept.skipped["odometry_no_truth"] == 0
 
 
-def test_a_gap_in_the_odometry_is_refused_with_the_way_round_it(copy: Path,
-                                                                 layout: None) -> None:
+def test_a_gap_in_the_odometry_is_refused_with_the_way_round_it(copy: Path) -> None:
     odo = _table(copy / "Robot1_Odometry.dat")
     t0 = odo[0][0]
     _edit(copy / "Robot1_Odometry.dat",
@@ -249,7 +231,6 @@ def test_time_running_backwards_is_one_line(copy: Path, tmp_path: Path,
     assert not (tmp_path / "imp").exists()
 
 
-@needs_sensor
 def test_import_then_estimate_and_fit(tmp_path: Path, capsys: pytest.CaptureFixture[str]
                                       ) -> None:
     from diffdrive.logs import read

@@ -9,14 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from diffdrive.logs import arrays
 from diffdrive.logs.arrays import LANDMARK_SLOTS, LANDMARKS, from_arrays, landmark_slots
 from diffdrive.logs.format import LogError
-from diffdrive.sensors.kernels import SENSOR_KINDS
-
-HAVE_SENSOR = LANDMARKS in SENSOR_KINDS
-needs_sensor = pytest.mark.skipif(not HAVE_SENSOR, reason="the landmark sensor (sensor kind "
-                                  "'landmarks') is not in this checkout yet")
 
 
 def _readings() -> tuple[np.ndarray, np.ndarray]:
@@ -70,15 +64,7 @@ def test_landmark_slots_refuse_a_bad_shape_and_time() -> None:
     assert times.shape == (0,) and rows.shape == (0, 3 * LANDMARK_SLOTS)
 
 
-def _layout(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The layout alone: the log's checks (the landmark sensor's, in format.validate) are not
-    this test's subject, and are not in every checkout yet."""
-    if not HAVE_SENSOR:
-        monkeypatch.setattr(arrays, "validate", lambda log: None)
-
-
-def test_from_arrays_rows_inputs_and_readings(monkeypatch: pytest.MonkeyPatch) -> None:
-    _layout(monkeypatch)
+def test_from_arrays_rows_inputs_and_readings() -> None:
     t_in = np.array([0.4, 1.0, 1.7, 3.0, 3.5])
     U = np.column_stack([np.arange(5) * 0.01, np.arange(5) * -0.1])
     t, z = _readings()
@@ -124,13 +110,11 @@ def test_from_arrays_rows_inputs_and_readings(monkeypatch: pytest.MonkeyPatch) -
 
 def test_from_arrays_refuses_a_truth_function_of_the_wrong_shape(
         monkeypatch: pytest.MonkeyPatch) -> None:
-    _layout(monkeypatch)
     with pytest.raises(LogError, match="truth: shape \\(2, 2\\), expected \\(3, 3\\)"):
         from_arrays([0.0, 1.0], np.zeros((2, 2)), {"pose": ([0.5], [[0.0, 0.0, 0.0]])},
                     truth=lambda tq: np.zeros((2, 2)))
 
 
-@needs_sensor
 def test_a_landmark_log_round_trips_through_csv_and_parquet(tmp_path: Path) -> None:
     from diffdrive.logs import read, write
 
@@ -161,7 +145,6 @@ def test_the_docs_example_is_about_ten_lines() -> None:
     assert "from_arrays" in code and '"landmarks"' in code
 
 
-@needs_sensor
 def test_the_docs_example_runs_on_the_excerpt(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
                                               ) -> None:
     """The example on MRCLAM's files turned into its three text files: its log is the

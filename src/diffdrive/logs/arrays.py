@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from diffdrive.logs.format import MODES, VERSION_TIMED, InputsKind, Log, LogError, validate
+from diffdrive.sensors.kernels import LANDMARK_SLOTS
 
 Array = NDArray[np.float64]
 
@@ -24,8 +25,6 @@ Reading = ArrayLike | tuple[ArrayLike, ArrayLike]
 
 #: the landmark sensor's kind; its readings as (times, values) are (id, range, bearing) each
 LANDMARKS = "landmarks"
-#: landmark readings per row (the landmark sensor's slots: columns id{s}, range{s}, bearing{s})
-LANDMARK_SLOTS = 8
 
 
 def _rows(a: ArrayLike) -> Array:

@@ -330,10 +330,13 @@ def validate(log: Log) -> None:
         k = int(np.flatnonzero(~np.isfinite(log.t))[0])
         raise LogError(f"{src}: column 't', row {k}: blank or non-finite time")
     d = np.diff(log.t)
-    if (d <= 0).any():
-        k = int(np.flatnonzero(d <= 0)[0]) + 1
+    # version 2: rows at one time (readings beyond one row's slots) are 0 s apart
+    back = (d < 0) if log.version == VERSION_TIMED else (d <= 0)
+    if back.any():
+        k = int(np.flatnonzero(back)[0]) + 1
         raise LogError(f"{src}: column 't', row {k}: {float(log.t[k])!r} after "
-                       f"{float(log.t[k - 1])!r}, expected increasing time")
+                       f"{float(log.t[k - 1])!r}, expected increasing time"
+                       + (" (equal times allowed)" if log.version == VERSION_TIMED else ""))
     if log.version not in VERSIONS:
         raise LogError(f"{src}: log version {log.version!r}, expected {VERSION} or "
                        f"{VERSION_TIMED}")
