@@ -108,8 +108,7 @@ def test_from_arrays_rows_inputs_and_readings() -> None:
     assert np.isnan(log.truth[:, 3:]).all()
 
 
-def test_from_arrays_refuses_a_truth_function_of_the_wrong_shape(
-        monkeypatch: pytest.MonkeyPatch) -> None:
+def test_from_arrays_refuses_a_truth_function_of_the_wrong_shape() -> None:
     with pytest.raises(LogError, match="truth: shape \\(2, 2\\), expected \\(3, 3\\)"):
         from_arrays([0.0, 1.0], np.zeros((2, 2)), {"pose": ([0.5], [[0.0, 0.0, 0.0]])},
                     truth=lambda tq: np.zeros((2, 2)))
