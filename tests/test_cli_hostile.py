@@ -253,7 +253,7 @@ SIMULATING = {
     "demo": ["demo", "--quiet"],
     "record": ["record", "paper-straight-ukf"],  # --out is the log file
 }
-NOT_SIMULATING = {"report", "estimate", "fit", "presets", "show"}  # logs or files, no budget
+NOT_SIMULATING = {"report", "estimate", "fit", "import", "presets", "show"}  # logs or files
 
 
 def test_every_simulating_command_takes_no_budget(tmp_path, monkeypatch):

@@ -138,13 +138,13 @@ def test_ranges_of_sigma_points_outside_the_arena_are_the_loops() -> None:
     """A pose outside the walls is ranged as the loop ranges it (from the nearest wall point
     moved inward), not inf: a wide prior's sigma points must not make the filter NaN. The
     replay calls the loop's own range kernel, checked here on the plan's walls."""
-    from diffdrive.sensors.kernels import ranges
+    from diffdrive.sensors.kernels import ranges_all
     from diffdrive.sim.plan import make_plan
 
     plan = make_plan(load_scenario("pset-trial-5"), [1], replay=True)
     cs, rp = plan.cs, plan.lp.rng
     r = np.zeros((2, cs.beams.size))
-    for i, (x, y) in enumerate(((0.0, 0.0), (1.0, 0.0))):
-        ranges(x, y, 0.0, cs.beams, cs.starts, cs.ends, cs.lengths, rp, r, i)
+    ranges_all(np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]), cs.cb, cs.sb, cs.starts, cs.ends,
+               cs.lengths, rp, r)
     np.testing.assert_allclose(r[0], [0.25, 0.375])  # the 0.5 × 0.75 arena's centre
     assert np.isfinite(r).all() and r[1, 0] < 1e-6  # outside, facing the wall: ≈ 0

@@ -43,7 +43,8 @@ def test_member_params_puts_every_number_of_the_row_in_its_field() -> None:
     lp = make_plan(load_scenario("every-feature")).lp
     row = np.arange(1.0, loop.MEMBER_WIDTH + 1.0)
     got = loop.member_params(lp, row[None, :], 0)
-    parts = {"plant": got.plant, "control": got.control, "est": got.est, "rng": got.rng}
+    parts = {"plant": got.plant, "control": got.control, "est": got.est, "rng": got.rng,
+             "lm": got.lm}
     parts.update({f"sensors[{j}]": sp for j, sp in enumerate(got.sensors)})
     names = loop.member_names()
     assert len(names) == loop.MEMBER_WIDTH == len(set(names))
