@@ -149,7 +149,7 @@ def _period(rate: float | None, dt: float) -> int:
 
 
 def _sensors(s: Scenario) -> tuple[SensorParams, SensorParams, SensorParams, SensorParams,
-                                   SensorParams, SensorParams]:
+                                   SensorParams, SensorParams, SensorParams]:
     e = s.estimation
     sens = s.sensors
     out = []

@@ -329,7 +329,7 @@ class Batch:
             pl.pose_est.reset(self.st.xh.copy(), self.st.P.copy())
         if pl.vel_est is not None:
             pl.vel_est.reset(self.st.Vh.copy(), self.st.PV.copy())
-        self.models = measurement_models(s, lp.sensors, lp.rng, p) if (
+        self.models = measurement_models(lp, cs) if (
             pl.pose_est is not None or pl.vel_est is not None) else []
 
         ref = pl.reference if pl.reference is not None else build_reference(s, seeds)

@@ -198,6 +198,11 @@ def make_plan(scenario: Scenario, seeds: Sequence[int] | None = None,
     if s.robot.inputs == "velocity" and s.estimation.pose_filter == "pf":
         raise PlanError(f"{s.name}: robot.inputs = \"velocity\" with estimation.pose_filter = "
                         "\"pf\": expected the ukf or the ekf")
+    if s.sensors.landmarks.enabled and s.estimation.enabled and s.estimation.pose_filter not in (
+            "ukf", "ekf", "pf"):
+        raise PlanError(f"{s.name}: sensors.landmarks with estimation.pose_filter = "
+                        f"{s.estimation.pose_filter!r}: a user's pose estimator is not handed "
+                        "landmark readings; expected the ukf, the ekf or the pf")
     lp, cs = params(s)
 
     def own(sc: Scenario, lpi: loop.LoopParams) -> tuple[Array, ...]:

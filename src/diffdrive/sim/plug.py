@@ -23,8 +23,9 @@ from diffdrive.components import (
 from diffdrive.control.kernels import NO_KINEMATIC_LAW, NO_TORQUE_LAW
 from diffdrive.models import RobotParams
 from diffdrive.scenario.schema import DYNAMIC_LAWS, KINEMATIC_LAWS, Scenario
-from diffdrive.sensors.kernels import MIN_STD, SENSOR_KINDS, RangeParams, SensorParams
-from diffdrive.sim.build import build_arena, robot_vector
+from diffdrive.sensors.models import sensor_models
+from diffdrive.sim.build import robot_vector
+from diffdrive.sim.loop import Constants, LoopParams
 
 Array = NDArray[np.float64]
 @dataclass
@@ -138,45 +139,10 @@ def build_plug(s: Scenario, p: RobotParams, seeds: list[int],
     return out
 
 
-def measurement_models(s: Scenario, sensors: tuple[SensorParams, ...], rng: RangeParams,
-                       p: RobotParams) -> list[MeasurementModel]:
-    """What a user's estimator is told of each sensor (SENSOR_KINDS order)."""
-    from diffdrive.models.kinematics import body_to_wheels
-    from diffdrive.sensors.range_finder import RangeFinders
-
+def measurement_models(lp: LoopParams, cs: Constants) -> list[MeasurementModel]:
+    """What a user's estimator is told of each sensor (SENSOR_KINDS order): the loop's own
+    measurement models (diffdrive.sensors.models)."""
     out = []
-    arena = build_arena(s)
-    for kind, sp in zip(SENSOR_KINDS, sensors, strict=True):
-        R = np.array([sp.R0, sp.R1, sp.R2])[:max(sp.dim, 1)]
-        ang = np.zeros(max(sp.dim, 1), dtype=bool)
-
-        def const(z: Array, R: Array = R) -> Array:
-            return np.broadcast_to(R, np.shape(z)).copy()
-
-        h: Any
-        sigma: Any = const
-        if kind == "encoders":
-            h = lambda V: np.asarray(V, float)[..., :2].copy()  # noqa: E731
-        elif kind == "wheel_rates":
-            h = lambda V: body_to_wheels(V, p)  # noqa: E731
-        elif kind == "gyro":
-            h = lambda V: np.asarray(V, float)[..., 1:2].copy()  # noqa: E731
-        elif kind == "pose":
-            h = lambda x: np.asarray(x, float)[..., :3].copy()  # noqa: E731
-            ang = np.array([False, False, True])
-        elif kind == "heading":
-            h = lambda x: np.asarray(x, float)[..., 2:3].copy()  # noqa: E731
-            ang = np.array([True])
-        else:
-            if arena is None:
-                out.append(MeasurementModel(kind, sp.dim, lambda x: np.zeros((0,)), const,
-                                            ang, rng.max_range))
-                continue
-            rf = RangeFinders(s.sensors.ranges.mount_angles, arena, rng.max_range,
-                              rng.R_abs, rng.R_rel)
-            h = rf.h
-
-            def sigma(z: Array, rf: RangeFinders = rf) -> Array:
-                return np.maximum(rf.sigma(z), MIN_STD)
-        out.append(MeasurementModel(kind, sp.dim, h, sigma, ang, rng.max_range))
+    for kind, m in sensor_models(lp, cs).items():
+        out.append(MeasurementModel(kind, m.dim, m.h, m.sigma, m.angular, m.max_range))
     return out

@@ -80,7 +80,7 @@ def readings_block(plan: Plan, readings: dict[str, Array], a: int,
         m = rows.shape[1]
         if j == LANDMARKS:
             slots = rows.reshape(n, m // 3, 3)
-            full = np.isfinite(slots).all(axis=2)
+            full: NDArray[np.bool_] = np.asarray(np.isfinite(slots).all(axis=2))
             count = full.sum(axis=1)
             order = np.argsort(~full, axis=1, kind="stable")  # the full slots first, in order
             packed = np.take_along_axis(slots, order[:, :, None], axis=1)

@@ -28,9 +28,9 @@ from diffdrive.components import MeasurementModel
 from diffdrive.estimation.loop import nees as loop_nees
 from diffdrive.models.kinematics import body_to_wheels, clip
 from diffdrive.scenario.schema import Scenario
-from diffdrive.sensors import HeadingSensor
 from diffdrive.sensors import kernels as sk
 from diffdrive.sensors.kernels import HEADING, RANGES, RangeParams
+from diffdrive.sensors.models import sensor_models
 from diffdrive.sim.build import build_reference, loop_params, noise_dim, robot_params
 from diffdrive.sim.noise import INITIAL_DIM, NoiseStream
 from diffdrive.sim.plan import start_of
@@ -52,52 +52,43 @@ def commanded_rates(s: Scenario) -> Array:
     return clip(body_to_wheels(np.column_stack([ref.v, ref.omega]), p), p.wheel_rate_max)
 
 
-def range_model(s: Scenario) -> MeasurementModel:
-    """The pose filters' range-finder model: the loop's ray cast from poses (a point outside
-    the walls ranged from just inside), σ(ρ) with the filter's assumed σ_abs, σ_rel."""
+def _model(s: Scenario, kind: str) -> MeasurementModel:
+    """The pose filters' model of one sensor: the loop's own (diffdrive.sensors.models), with
+    the filter's assumed σ's."""
     lp, cs = loop_params(s, robot_params(s), False, 1, 0)
-    rp = lp.rng
-    geo = (cs.cb, cs.sb, cs.starts, cs.ends, cs.lengths)
+    m = sensor_models(lp, cs)[kind]
+    return MeasurementModel(kind, m.dim, m.h, m.sigma, m.angular, m.max_range)
 
-    def h(X: Array) -> Array:
-        P = np.ascontiguousarray(np.asarray(X, float).reshape(-1, 3))
-        out = np.zeros((P.shape[0], cs.beams.shape[0]))
-        sk.ranges_all(P, *geo, rp, out)
-        return out.reshape(*np.shape(X)[:-1], cs.beams.shape[0])
 
-    def sigma(Z: Array) -> Array:
-        return np.hypot(rp.R_abs, rp.R_rel * np.asarray(Z, float))
-
-    B = int(cs.beams.shape[0])
-    return MeasurementModel("ranges", B, h, sigma, np.zeros(B, bool), rp.max_range)
+def range_model(s: Scenario) -> MeasurementModel:
+    """The range finders: the loop's ray cast from poses (a point outside the walls ranged from
+    just inside), σ(ρ) = max(hypot(σ_abs, σ_rel ρ), MIN_STD)."""
+    return _model(s, "ranges")
 
 
 def heading_model(s: Scenario) -> MeasurementModel:
-    """The pose filters' heading model: h = θ (wrapped), the filter's assumed σ."""
-    lp, _ = loop_params(s, robot_params(s), False, 1, 0)
-    sig = lp.sensors[HEADING].R0
-    sensor = HeadingSensor(sig)
-    return MeasurementModel("heading", 1, sensor.h, lambda Z: np.full(np.shape(Z), sig),
-                            np.ones(1, bool), math.inf)
+    """The heading: h = θ, the filter's assumed σ."""
+    return _model(s, "heading")
 
 
 def readings(s: Scenario, seeds: list[int], truth: Array) -> dict[str, Array]:
-    """The readings the loop's filters used, regenerated: {"heading": (T+1, N, 1), "ranges":
-    (T+1, N, B)} (row 0 unused), "e0": (N, 8) the initial normals."""
+    """The readings the loop's filters used, regenerated from the loop's measurement models
+    and its noise stream: {"heading": (T+1, N, 1), "ranges": (T+1, N, B)} (row 0 unused),
+    "e0": (N, 8) the initial normals."""
     lp, cs = loop_params(s, robot_params(s), False, 1, 0)
     T, N = s.steps, len(seeds)
     stream = NoiseStream(seeds, noise_dim(s), T + 1)
     hs, rs = lp.sensors[HEADING], lp.sensors[RANGES]
     rp = lp.rng
-    heading = HeadingSensor(hs.sigma0)
-    h_ranges = range_model(s).h  # the loop's own range model (sensors.kernels.expected)
+    models = sensor_models(lp, cs)
     B = int(cs.beams.shape[0])
     zh = np.zeros((T + 1, N, 1))
     zr = np.zeros((T + 1, N, B))
     for k in range(T):
         row = stream.step()
-        zh[k + 1] = heading.measure(truth[k + 1], row[:, hs.noise_col:hs.noise_col + 1])
-        rho = np.ascontiguousarray(h_ranges(truth[k + 1])).reshape(-1)
+        zh[k + 1] = wrap_angle(models["heading"].h(truth[k + 1])
+                               + hs.sigma0 * row[:, hs.noise_col:hs.noise_col + 1])
+        rho = np.ascontiguousarray(models["ranges"].h(truth[k + 1])).reshape(-1)
         eps = np.ascontiguousarray(row[:, rs.noise_col:rs.noise_col + B]).reshape(-1)
         out = np.empty_like(rho)
         sk.range_readings(rho, eps, rp.sigma_abs, rp.sigma_rel, rp.max_range, out)
