@@ -40,6 +40,14 @@ def stage_kernel(f: F) -> F:
     return cast(F, numba.njit(inline="always", **_KERNEL_OPTIONS)(f))
 
 
+def inline_kernel(f: F) -> F:
+    """:func:`kernel` inlined into its callers at numba's IR level, for the small dispatch
+    functions called inside the filters' innermost loops (a sensor's h per sigma point or
+    particle): a call there passes the sensor's parameters and arrays by value each time,
+    which costs more than the branch it dispatches."""
+    return cast(F, numba.njit(inline="always", **_KERNEL_OPTIONS)(f))
+
+
 def typed_kernel(signature: str) -> Callable[[F], F]:
     """:func:`kernel` compiled for one signature only. Without it numba compiles a version for
     every integer constant a caller passes (``Literal[int](3)``, ``Literal[int](2)``, …), which

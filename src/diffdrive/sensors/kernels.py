@@ -13,7 +13,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from diffdrive._jit import entry, kernel
+from diffdrive._jit import entry, inline_kernel, kernel
 from diffdrive.angles import wrap
 from diffdrive.models.kernels import body_to_wheels
 
@@ -406,7 +406,7 @@ def landmark_jacobian(x: float, y: float, th: float, lx: float, ly: float, bias:
     return k * rho + bias, wrap(math.atan2(dy, dx) - th + lm.bearing_offset)
 
 
-@kernel
+@inline_kernel
 def expected(kind: int, x: float, y: float, th: float, lx: float, ly: float,
              sp: SensorParams, rp: RangeParams, lm: LandmarkParams, cb: Array, sb: Array,
              starts: Array, ends: Array, lengths: Array, out: Array, o: int) -> None:
@@ -425,7 +425,7 @@ def expected(kind: int, x: float, y: float, th: float, lx: float, ly: float,
         out[o, 1] = wrap(beta + lm.bearing_offset)
 
 
-@kernel
+@inline_kernel
 def expected_jacobian(kind: int, x: float, y: float, th: float, lx: float, ly: float,
                       sp: SensorParams, rp: RangeParams, lm: LandmarkParams, beams: Array,
                       starts: Array, ends: Array, lengths: Array, normals: Array, out: Array,
@@ -448,20 +448,20 @@ def expected_jacobian(kind: int, x: float, y: float, th: float, lx: float, ly: f
         out[0, 0] = th
 
 
-@kernel
+@inline_kernel
 def is_angle(kind: int, a: int) -> bool:
     """Whether component a of the sensor's reading is an angle (residuals wrapped)."""
     return kind == HEADING or (kind == POSE and a == 2) or (kind == LANDMARKS and a == 1)
 
 
-@kernel
+@inline_kernel
 def reads_state(kind: int) -> bool:
     """h copies state components (pose, heading): its angles are symmetric about the centre
     sigma point's, which the unscented mean may use."""
     return kind == POSE or kind == HEADING
 
 
-@kernel
+@inline_kernel
 def usable(kind: int, rp: RangeParams, z: float) -> bool:
     """Whether a component's reading carries information: a range beam at or beyond max_range
     (no return) or NaN does not."""
@@ -470,13 +470,13 @@ def usable(kind: int, rp: RangeParams, z: float) -> bool:
     return z == z
 
 
-@kernel
+@inline_kernel
 def assumed_sigma(sp: SensorParams, a: int) -> float:
     """The filter's assumed σ of component a (floored at MIN_STD by the plan)."""
     return sp.R0 if a == 0 else (sp.R1 if a == 1 else sp.R2)
 
 
-@kernel
+@inline_kernel
 def reading_sigma(kind: int, sp: SensorParams, rp: RangeParams, zhat: float, a: int) -> float:
     """The σ a filter assumes for component a (its R[a, a] = σ²): σ_a, or for a range beam
     max(σ(ẑ), MIN_STD) at the predicted range ẑ."""

@@ -10,12 +10,11 @@ import numpy as np
 import pytest
 
 from diffdrive.datasets import read_mrclam
-from diffdrive.logs import arrays
-from diffdrive.logs.arrays import LANDMARKS
-from diffdrive.sensors.kernels import SENSOR_KINDS
 
-peer = pytest.importorskip("benchmarks.mrclam_peer")
-EXCERPT = Path(__file__).resolve().parent / "data" / "mrclam" / "MRCLAM_Dataset6_excerpt"
+pytest.importorskip("filterpy")
+from diffdrive.studies import mrclam_peer as peer  # noqa: E402
+
+EXCERPT = Path(__file__).resolve().parents[1] / "data" / "mrclam" / "MRCLAM_Dataset6_excerpt"
 
 
 def test_peer_ekf_is_the_peer_s_run_and_score() -> None:
@@ -30,12 +29,9 @@ def test_peer_ekf_is_the_peer_s_run_and_score() -> None:
         assert d["rows"] == rec.t_odometry.size and d["seconds"] > 0
 
 
-def test_peer_ekf_on_the_imported_log_is_the_peer_on_the_files(
-        monkeypatch: pytest.MonkeyPatch) -> None:
+def test_peer_ekf_on_the_imported_log_is_the_peer_on_the_files() -> None:
     from diffdrive.datasets.mrclam_import import import_mrclam
 
-    if LANDMARKS not in SENSOR_KINDS:  # the layout alone, without the sensor's log checks
-        monkeypatch.setattr(arrays, "validate", lambda log: None)
     imp = import_mrclam(EXCERPT, 1, end=60.0)
     rec = imp.record
     lm = {i: v[:2] for i, v in rec.landmarks.items()}
