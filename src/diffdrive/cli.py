@@ -21,7 +21,7 @@ from typing import Any, NoReturn
 
 from diffdrive import __version__
 from diffdrive._extras import MissingExtra
-from diffdrive.logs.format import LogError
+from diffdrive.logs.format import LogError, LogWarning
 from diffdrive.scenario import ScenarioError, load_scenario, preset_names, theory_warnings
 from diffdrive.sim.budget import BudgetError, Work, work_for
 from diffdrive.sim.budget import check as check_budget
@@ -723,13 +723,14 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_estimate(args: argparse.Namespace) -> int:
-    from diffdrive.logs.estimate import estimate_log, write_estimate
+    from diffdrive.logs.estimate import check_finite, estimate_log, write_estimate
     from diffdrive.sim.output import atomic_output
 
     log = _read_log(args.log, args.mapping)
     scn = load_scenario(args.model, args.overrides)
     out = _prepare_out(args, f"estimate-{args.log.stem}")
     est = estimate_log(log, scn)
+    check_finite(est)
     with atomic_output(out, overwrite=args.overwrite) as tmp:
         write_estimate(est, log, tmp, figures=not args.no_figures)
     s = est.summary
@@ -752,6 +753,7 @@ def cmd_estimate(args: argparse.Namespace) -> int:
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
+    import numpy as np
 
     from diffdrive.logs.estimate import estimate_log, write_estimate
     from diffdrive.logs.fit import (
@@ -776,6 +778,10 @@ def cmd_fit(args: argparse.Namespace) -> int:
     start = {n: base[n] * args.start_scale for n in names}
     before = [estimate_log(lg, scn, start).summary for lg in logs]
     fit = fit_noise(logs, scn, names, start, method=args.method, intervals=args.intervals)
+    if not (np.isfinite(fit.loglik) and np.isfinite(fit.value).all()):
+        raise LogError(f"fit: {', '.join(str(p) for p in args.logs)}: the log-likelihood at the "
+                       f"end is {fit.loglik!r}, expected a finite number; no fitted.toml "
+                       "written")
     over = fitted_overrides(fit, scn)
     fitted = load_scenario(args.model, args.overrides + [
         f"{k}={json.dumps(v)}" for k, v in over.items()])
@@ -798,6 +804,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
            fit.evaluations, "optimizer": fit.message, **fit.extra, "warnings": warnings,
            "fitted_toml_values": dict(zip(names, written.tolist(), strict=True)),
            "logs": [str(p) for p in args.logs],
+           "skipped_readings": {lg.source: dict(lg.skipped) for lg in logs if lg.skipped},
            "before": before, "after": [e.summary for e in after_est]}
     with atomic_output(out, overwrite=args.overwrite) as tmp:
         write_json(tmp / "summary.json", doc)
@@ -840,12 +847,29 @@ COMMANDS = {"run": cmd_run, "record": cmd_record, "estimate": cmd_estimate, "fit
             "presets": cmd_presets, "show": cmd_show}
 
 
+def _one_line_warnings() -> None:
+    """Show a diffdrive warning (a log's skipped readings) as one line on stderr, others as
+    before (inside ``warnings.catch_warnings``, which restores the hook)."""
+    shown = warnings.showwarning
+
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+             file: Any = None, line: str | None = None) -> None:
+        if issubclass(category, LogWarning):
+            print(f"diffdrive: warning: {message}", file=sys.stderr)
+        else:
+            shown(message, category, filename, lineno, file, line)
+
+    warnings.showwarning = show
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``diffdrive`` console script."""
     try:
         args = build_parser().parse_args(argv)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", category=RuntimeWarning)
+            warnings.simplefilter("always", category=LogWarning)
+            _one_line_warnings()
             return COMMANDS[args.command](args)
     except (ScenarioError, UsageError, LogError) as exc:
         print(f"diffdrive: error: {exc}", file=sys.stderr)

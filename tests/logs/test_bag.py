@@ -138,3 +138,16 @@ def test_missing_topic_one_line_exit_2(tmp_path: Path,
     assert len(err.splitlines()) == 1
     assert str(bag) in err and "topic '/laser' (bag.topics.ranges): not in the bag" in err
     assert not (tmp_path / "o").exists()
+
+
+def test_a_negative_range_in_a_bag_is_a_counted_skip(tmp_path: Path) -> None:
+    """The bag reader screens the readings as the CSV reader does (one implementation)."""
+    from diffdrive.logs.format import LogWarning
+
+    log = record_log(load_scenario("pset-trial-5", ["duration=1.0"]))
+    k = int(np.flatnonzero(np.isfinite(log.readings["ranges"][:, 0]))[1])
+    log.readings["ranges"][k, 0] = -1.0
+    path = write_bag(log, tmp_path / "neg")
+    with pytest.warns(LogWarning, match=r"column 'ranges.0': 1 reading skipped"):
+        back = read_bag(path)
+    assert back.skipped == {"ranges.0": 1} and np.isnan(back.readings["ranges"][k, 0])

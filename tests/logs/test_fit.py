@@ -277,3 +277,83 @@ def test_newton_stops_on_a_flat_direction_and_keeps_the_identified_parameter() -
                                atol=3e-3)
     assert r.extra["interval_open"] == ["", "low"]
     assert r.evaluations < 20 * 13 + 100
+
+
+def _record_csvs(tmp_path):  # type: ignore[no-untyped-def]
+    """A pset-trial-5 log as three CSVs: the clean one with one range cell blank, and the same
+    cell at 1e308 m and at −1 m."""
+    from diffdrive.logs import write_csv
+    from diffdrive.logs.record import record_log
+    from diffdrive.scenario import load_scenario
+
+    log = record_log(load_scenario("pset-trial-5", ["duration=5.0"]), 3)
+    z = log.readings["ranges"]
+    k = int(np.flatnonzero(np.isfinite(z[:, 0]))[3])
+    paths = {}
+    for name, value in (("blank", np.nan), ("huge", 1e308), ("negative", -1.0)):
+        log.readings["ranges"] = z.copy()
+        log.readings["ranges"][k, 0] = value
+        paths[name] = write_csv(log, tmp_path / f"{name}.csv")
+    return paths
+
+
+def test_a_non_physical_range_is_skipped_and_the_fit_is_the_clean_logs(
+        tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    """One range cell of 1e308 (finite, but its σ_rel·r overflows) or of −1 m: the reader
+    skips it with one warning line, and fit writes exactly what it writes for the log with
+    that cell blank (before: sensors.heading.sigma 0.222, sensors.ranges.sigma_rel 0.247)."""
+    import json
+
+    from diffdrive.cli import main
+
+    paths = _record_csvs(tmp_path)
+    toml, skipped = {}, {}
+    for name, path in paths.items():
+        assert main(["fit", str(path), "--model", "pset-trial-5", "--set", "duration=5.0",
+                     "--params", "sensors.heading.sigma,sensors.ranges.sigma_rel",
+                     "--start-scale", "10", "--grid", "3", "--out",
+                     str(tmp_path / f"fit-{name}")]) == 0
+        err = [ln for ln in capsys.readouterr().err.splitlines() if ln]
+        assert len(err) == (name != "blank"), err
+        if err:
+            assert err[0].startswith(f"diffdrive: warning: {path}: column 'ranges.0': 1 "
+                                     "reading skipped"), err
+        toml[name] = (tmp_path / f"fit-{name}" / "fitted.toml").read_text()
+        skipped[name] = json.loads((tmp_path / f"fit-{name}" / "summary.json").read_text()
+                                   )["skipped_readings"]
+    assert toml["huge"] == toml["blank"] and toml["negative"] == toml["blank"]
+    assert skipped == {"blank": {}, "huge": {str(paths["huge"]): {"ranges.0": 1}},
+                       "negative": {str(paths["negative"]): {"ranges.0": 1}}}
+
+
+def test_fit_writes_nothing_from_a_likelihood_that_is_not_finite(
+        tmp_path, capsys, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """At the start (nothing to climb) and at the end: one line, exit 2, no fitted.toml."""
+    import diffdrive.logs.fit as fitmod
+    from diffdrive.cli import main
+
+    path = _record_csvs(tmp_path)["blank"]
+    argv = ["fit", str(path), "--model", "pset-trial-5", "--set", "duration=5.0",
+            "--params", "sensors.ranges.sigma_rel", "--out", str(tmp_path / "fit")]
+    real = fitmod.log_likelihood
+    monkeypatch.setattr(fitmod, "log_likelihood",
+                        lambda *a: np.full(np.atleast_2d(a[3]).shape[0], np.nan))
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"diffdrive: error: {path}: the log-likelihood at the start σ's is nan, "
+                   "expected a finite number: an input or reading the model cannot explain; "
+                   "nothing fitted"]
+    assert not (tmp_path / "fit").exists()
+    monkeypatch.setattr(fitmod, "log_likelihood", real)
+    fit_noise = fitmod.fit_noise
+
+    def diverged(*a, **k):  # type: ignore[no-untyped-def]
+        f = fit_noise(*a, **k)
+        f.loglik = -np.inf
+        return f
+    monkeypatch.setattr(fitmod, "fit_noise", diverged)
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "the log-likelihood at the end is -inf" in err[0], err
+    assert "no fitted.toml written" in err[0]
+    assert not (tmp_path / "fit").exists()

@@ -105,3 +105,97 @@ def test_record_is_budgeted_and_needs_estimation(tmp_path: Path,
     assert main(["record", "paper-straight", "--out", str(out)]) == 2
     assert "'estimation.enabled' = false" in capsys.readouterr().err
     assert not out.exists()
+
+
+def _poisoned(log, cells):  # type: ignore[no-untyped-def]
+    """A copy of ``log`` with readings[kind][row, col] = value for each (kind, row, col, value),
+    each on a row where that reading was taken."""
+    import copy
+
+    out = copy.deepcopy(log)
+    for kind, n, col, value in cells:
+        rows = np.flatnonzero(np.isfinite(out.readings[kind][:, col]))
+        out.readings[kind][rows[n], col] = value
+    return out
+
+
+def test_unphysical_readings_are_counted_skips_with_one_warning_per_column(
+        pset_log, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """A range < 0, a range of 1e308, an infinite range and a heading outside [−π, π]: each
+    is set to NaN (not read), counted per column in ``log.skipped``, one LogWarning per column
+    naming the file, the column and the count; every other cell is the file's."""
+    from diffdrive.logs.format import LogWarning
+
+    bad = _poisoned(pset_log, [("ranges", 2, 0, -1.0), ("ranges", 5, 0, 1e308),
+                               ("ranges", 3, 1, 123.25), ("heading", 1, 0, 4.0)])
+    path = write_csv(bad, tmp_path / "bad.csv")  # then 'inf', which write_csv never writes
+    path.write_text(path.read_text().replace("123.25", "inf"))
+    with pytest.warns(LogWarning) as caught:
+        back = read_csv(path)
+    lines = sorted(str(w.message) for w in caught)
+    assert len(lines) == 3, lines
+    assert lines[0].startswith(f"{path}: column 'heading.theta': 1 reading skipped")
+    assert "expected an angle within [−π, π]" in lines[0]
+    assert lines[1].startswith(f"{path}: column 'ranges.0': 2 readings skipped")
+    assert lines[2].startswith(f"{path}: column 'ranges.1': 1 reading skipped")
+    assert back.skipped == {"ranges.0": 2, "ranges.1": 1, "heading.theta": 1}
+    for kind, z in pset_log.readings.items():
+        moved = ~np.isnan(z) & np.isnan(back.readings[kind])
+        assert moved.sum() == {"ranges": 3, "heading": 1}[kind]
+        same = ~moved
+        np.testing.assert_array_equal(back.readings[kind][same], z[same])
+
+
+def test_clean_logs_skip_nothing(pset_log, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """A recorded log's angles are within [−π, π] to the last ulp and its ranges ≥ 0."""
+    import warnings
+
+    from diffdrive.logs.format import LogWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", LogWarning)
+        assert read_csv(write_csv(pset_log, tmp_path / "a.csv")).skipped == {}
+
+
+def test_from_arrays_screens_without_touching_the_callers_array() -> None:
+    from diffdrive.logs import from_arrays
+    from diffdrive.logs.format import LogWarning
+
+    z = np.array([[0.1, 0.0, 0.0], [np.nan] * 3, [0.2, 1e7, 0.0]])
+    given = z.copy()
+    with pytest.warns(LogWarning, match=r"column 'pose.y': 1 reading skipped"):
+        log = from_arrays([0.0, 0.1, 0.2], [[0.1, 0.0]] * 3, {"pose": z})
+    np.testing.assert_array_equal(z, given)
+    assert np.isnan(log.readings["pose"][2, 1]) and log.skipped == {"pose.y": 1}
+
+
+def test_estimate_prints_the_skip_as_one_line(pset_log, tmp_path: Path,  # type: ignore[no-untyped-def]
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    path = write_csv(_poisoned(pset_log, [("ranges", 2, 0, -1.0)]), tmp_path / "neg.csv")
+    assert main(["estimate", str(path), "--model", "pset-trial-5", "--set", "duration=3.0",
+                 "--no-figures", "--out", str(tmp_path / "e")]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"diffdrive: warning: {path}: column 'ranges.0': 1 reading skipped (first on "
+                   "row 3: -1.0; expected a range 0 … 1e+06 m); a skipped reading is read as "
+                   "not sampled (docs/logs.md, Readings)"]
+    import json
+
+    doc = json.loads((tmp_path / "e" / "summary.json").read_text())
+    assert doc["skipped_readings"] == {"ranges.0": 1}
+
+
+def test_estimate_refuses_outputs_that_are_not_finite(pset_log, tmp_path: Path,  # type: ignore[no-untyped-def]
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    """A truth x of 1e308 m is finite, so the reader takes it (truth is not a reading); the
+    RMSE overflows: one line, exit 2, no results folder."""
+    import copy
+
+    bad = copy.deepcopy(pset_log)
+    bad.truth[3, 0] = 1e308
+    path = write_csv(bad, tmp_path / "far.csv")
+    assert main(["estimate", str(path), "--model", "pset-trial-5", "--set", "duration=3.0",
+                 "--no-figures", "--out", str(tmp_path / "e")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is not finite (filter RMSE inf, smoother RMSE inf" in err[0], err
+    assert err[0].startswith(f"diffdrive: error: {path}: the estimate with the model")
+    assert not (tmp_path / "e").exists()

@@ -165,3 +165,16 @@ def test_record_parquet_and_estimate_fit_accept_it(tmp_path: Path,
                  "--params", "sensors.heading.sigma", "--out", str(tmp_path / "f"),
                  "--quiet"]) == 0
     assert (tmp_path / "f" / "fitted.toml").is_file()
+
+
+def test_a_negative_range_in_parquet_is_a_counted_skip(csv_log: Path, tmp_path: Path) -> None:
+    """The Parquet reader screens the readings as the CSV reader does (one implementation)."""
+    from diffdrive.logs.format import LogWarning
+
+    log = read_csv(csv_log)
+    k = int(np.flatnonzero(np.isfinite(log.readings["ranges"][:, 1]))[0])
+    log.readings["ranges"][k, 1] = -1.0
+    path = write(log, tmp_path / "neg.parquet")
+    with pytest.warns(LogWarning, match=rf"{path}: column 'ranges.1': 1 reading skipped"):
+        back = read(path)
+    assert back.skipped == {"ranges.1": 1} and np.isnan(back.readings["ranges"][k, 1])

@@ -14,7 +14,7 @@ from collections.abc import Mapping
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from diffdrive.logs.format import MODES, VERSION_TIMED, InputsKind, Log, LogError, validate
+from diffdrive.logs.format import MODES, VERSION_TIMED, InputsKind, Log, LogError, accept
 
 Array = NDArray[np.float64]
 
@@ -84,5 +84,4 @@ def from_arrays(t: ArrayLike, inputs: ArrayLike, readings: Mapping[str, Reading]
         tr[:, :g.shape[1]] = g
     log = Log(mode, float(dt), times, U[np.maximum(idx, 0)], out, tr, source,  # type: ignore[arg-type]
               VERSION_TIMED, inputs_kind)
-    validate(log)
-    return log
+    return accept(log)

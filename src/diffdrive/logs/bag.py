@@ -44,7 +44,7 @@ from diffdrive.logs.format import (
     VERSION_TIMED,
     Log,
     LogError,
-    validate,
+    accept,
 )
 
 MAPPING_NAME = "diffdrive.toml"
@@ -235,8 +235,7 @@ def read_bag(path: str | Path, mapping: str | Path | None = None) -> Log:
     if "truth" in topics:
         truth = table("truth", 5)
     log = Log(mode, dt, np.arange(T1, dtype=np.float64) * dt, inputs, readings, truth, src)
-    validate(log)
-    return log
+    return accept(log)
 
 
 def _timed_log(src: str, mode: str, dt: float, topics: dict[str, Any],
@@ -272,8 +271,7 @@ def _timed_log(src: str, mode: str, dt: float, topics: dict[str, Any],
     truth = tables.pop("truth", None)
     log = Log(mode, dt, grid.astype(np.float64) / 1e9, inputs, tables, truth, src,  # type: ignore[arg-type]
               VERSION_TIMED, "velocity" if velocity else "commands")
-    validate(log)
-    return log
+    return accept(log)
 
 
 def _values(kind: str, msg: Any, mode: str, beams: list[int], src: str,

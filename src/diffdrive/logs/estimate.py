@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 from diffdrive.analysis.stats import chi2_band, effective_samples
 from diffdrive.angles import wrap_angle
 from diffdrive.estimation.loop import nees as nees_kernel
-from diffdrive.logs.format import Log
+from diffdrive.logs.format import Log, LogError
 from diffdrive.logs.offline import FilterRun, run_filter
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sim import loop
@@ -106,6 +106,7 @@ def estimate_log(log: Log, model: Scenario, noise: dict[str, Any] | None = None)
         "nees_band_95": chi2_band(3, n_eff) if n_eff is not None else None,
         "nees_effective_steps": n_eff,
         "nis": {},
+        "skipped_readings": dict(log.skipped),  # column → readings not physical (docs/logs.md)
     }
     if V is not None and Vs is not None and log.truth is not None:
         for tag, a in (("filter", V), ("smoother", Vs)):
@@ -121,6 +122,27 @@ def estimate_log(log: Log, model: Scenario, noise: dict[str, Any] | None = None)
                                 "band_95": chi2_band(max(dof, 1),
                                                      effective_samples(v[0][ok]))}
     return Estimate(x, P, xs[0], Ps[0], nees, nees_s, run, summary, V, Vs, PVs)
+
+
+#: the summary's numbers that must be finite (where they exist) for an estimate to be written
+FINITE_KEYS = {"log_likelihood": "log-likelihood", "rmse_position_filter_m": "filter RMSE",
+               "rmse_position_smoother_m": "smoother RMSE", "nees_mean_filter": "filter NEES",
+               "nees_mean_smoother": "smoother NEES"}
+
+
+def check_finite(est: Estimate) -> None:
+    """Raise :class:`~diffdrive.logs.format.LogError` (one line) when an output of ``est`` that
+    exists is not finite: an input, a truth or a model the filter cannot follow, whose numbers
+    would be written as if they meant something."""
+    s = est.summary
+    bad = [f"{label} {s[k]!r}" for k, label in FINITE_KEYS.items()
+           if s.get(k) is not None and not np.isfinite(s[k])]
+    if not np.isfinite(est.x).all() or not np.isfinite(est.xs).all():
+        bad.append("the estimates")
+    if bad:
+        raise LogError(f"{s['log']}: the estimate with the model {s['model']} is not finite "
+                       f"({', '.join(bad)}): an input, truth or model σ the filter cannot follow; "
+                       "expected finite outputs, nothing written")
 
 
 def write_estimate(est: Estimate, log: Log, folder: Path, figures: bool = True,

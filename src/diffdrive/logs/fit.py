@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize
 
-from diffdrive.logs.format import Log
+from diffdrive.logs.format import Log, LogError
 from diffdrive.logs.offline import NOISE_PARAMS, run_filter, scenario_noise
 from diffdrive.scenario.schema import Scenario
 
@@ -365,6 +365,12 @@ def fit_noise(logs: Log | Sequence[Log], model: Scenario, params: Sequence[str],
             raise KeyError(f"--params {n!r}: expected one of {', '.join(NOISE_PARAMS)}")
     base = scenario_noise(model)
     x0 = np.array([max((start or {}).get(n, base[n]), 1e-6) for n in params])
+    for log in logs:  # a likelihood that is not finite at the start has nothing to climb
+        L0 = float(log_likelihood([log], model, params, x0[None])[0])
+        if not math.isfinite(L0):
+            raise LogError(f"{log.source}: the log-likelihood at the start σ's is {L0!r}, "
+                           "expected a finite number: an input or reading the model cannot "
+                           "explain; nothing fitted")
     return fit_core(lambda th: log_likelihood(logs, model, params, np.exp(th)), params, x0,
                     **options)
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -51,11 +52,23 @@ SENSOR_COLUMNS: dict[str, tuple[tuple[str, str], ...]] = {
     "heading": (("theta", "rad"),),
 }
 TRUTH_COLUMNS = (("x", "m"), ("y", "m"), ("theta", "rad"), ("v", "m/s"), ("omega", "rad/s"))
+#: the largest magnitude of a physical reading [m, m/s, rad/s]: no wheeled robot reads a range
+#: of 1000 km or a speed of 1000 km/s, and a value past it would overflow the filter's squares
+READING_LIMIT = 1e6
+#: the slack on an angle's [−π, π] [rad]: float32 and quaternion round trips land a few ulps out
+ANGLE_SLACK = 1e-6
+#: the components of each sensor that are angles
+ANGLE_COMPONENTS = {"pose": (2,), "heading": (0,)}
 
 
 class LogError(ValueError):
     """A log that cannot be read: one line naming the file, the column and what was
     expected (exit 2 from the CLI)."""
+
+
+class LogWarning(UserWarning):
+    """Readings of a log that were skipped (read as not sampled): one line naming the file, the
+    column, how many and what was expected (the CLI prints it as a warning line)."""
 
 
 @dataclass
@@ -77,6 +90,8 @@ class Log:
     source: str = "<memory>"
     version: int = VERSION
     inputs_kind: InputsKind = "commands"
+    #: column → readings skipped when the log was read (:func:`screen_readings`)
+    skipped: dict[str, int] = field(default_factory=dict)
 
     @property
     def steps(self) -> int:
@@ -96,13 +111,17 @@ class Log:
             if kind not in self.readings:
                 continue
             z = self.readings[kind]
-            names = SENSOR_COLUMNS.get(kind) or tuple((str(b), "m") for b in range(z.shape[1]))
-            for j, (n, u) in enumerate(names):
+            for j, (n, u) in enumerate(reading_columns(kind, z.shape[1])):
                 cols.append((f"{kind}.{n}", u, z[:, j]))
         if self.truth is not None:
             for j, (n, u) in enumerate(TRUTH_COLUMNS):
                 cols.append((f"truth.{n}", u, self.truth[:, j]))
         return cols
+
+
+def reading_columns(kind: str, m: int) -> tuple[tuple[str, str], ...]:
+    """The (component, unit)s of sensor ``kind``'s m columns (ranges: one per beam)."""
+    return SENSOR_COLUMNS.get(kind) or tuple((str(b), "m") for b in range(m))
 
 
 def _cell(v: float) -> str:
@@ -256,8 +275,53 @@ def build_log(src: str, head: Header, names: list[str], units: list[str],
         truth = np.column_stack([need(f"truth.{n}") for n, _ in TRUTH_COLUMNS])
     log = Log(mode, hd.dt, t, inputs, readings, truth, src,  # type: ignore[arg-type]
               hd.version, hd.inputs_kind)
+    return accept(log)
+
+
+def accept(log: Log) -> Log:
+    """A log as every reader gives it: :func:`validate` (a one-line :class:`LogError`), then
+    :func:`screen_readings` (the readings that are not physical skipped and counted)."""
     validate(log)
+    screen_readings(log)
     return log
+
+
+def screen_readings(log: Log) -> dict[str, int]:
+    """Skip the readings that are not physical, by the policy of docs/logs.md ("Readings"):
+    a reading must be finite, of magnitude at most :data:`READING_LIMIT`, a range ≥ 0, an
+    angle (pose θ, heading) within [−π, π] (± :data:`ANGLE_SLACK`). A reading that fails is
+    set to NaN (not sampled: the filter does not use it), counted in ``log.skipped`` (column →
+    count) and reported by one :class:`LogWarning` per column, naming the file, the column,
+    the count, the first bad value and what was expected. Returns ``log.skipped``."""
+    for kind in list(log.readings):
+        z = log.readings[kind]
+        for j, (n, u) in enumerate(reading_columns(kind, z.shape[1])):
+            col = z[:, j]
+            with np.errstate(invalid="ignore"):
+                if kind == "ranges":
+                    ok, want = (col >= 0) & (col <= READING_LIMIT), \
+                        f"a range 0 … {READING_LIMIT:g} m"
+                elif j in ANGLE_COMPONENTS.get(kind, ()):
+                    ok, want = np.abs(col) <= math.pi + ANGLE_SLACK, "an angle within [−π, π] rad"
+                else:
+                    ok, want = np.abs(col) <= READING_LIMIT, \
+                        f"a finite reading of magnitude ≤ {READING_LIMIT:g} {u}"
+            bad = ~ok & ~np.isnan(col)
+            count = int(bad.sum())
+            if not count:
+                continue
+            if z is log.readings[kind]:  # never the caller's own array (from_arrays)
+                z = log.readings[kind] = z.copy()
+            first = int(np.flatnonzero(bad)[0])
+            value = float(z[first, j])
+            z[bad, j] = np.nan
+            name = f"{kind}.{n}"
+            log.skipped[name] = log.skipped.get(name, 0) + count
+            warnings.warn(LogWarning(
+                f"{log.source}: column {name!r}: {count} reading{'s' if count > 1 else ''} "
+                f"skipped (first on row {first}: {value!r}; expected {want}); a skipped "
+                "reading is read as not sampled (docs/logs.md, Readings)"), stacklevel=2)
+    return log.skipped
 
 
 def read_csv(path: str | Path) -> Log:
