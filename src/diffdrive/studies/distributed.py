@@ -98,6 +98,8 @@ class ChunkOut:
     reasons: list[str]
     end_step: NDArray[np.int64]
     head: Result | None = None
+    engine: str = "compiled"  #: the loop that ran (:attr:`Result.engine`)
+    engine_reason: str = ""
 
 
 @dataclass(frozen=True)
@@ -120,7 +122,7 @@ def run_chunk(scenario: Scenario, chunk: Chunk, threads: int | None = None) -> C
     res = simulate(scenario, seeds=list(chunk.seeds), keep=chunk.keep, envelope=chunk.envelope,
                    scenarios=chunk.scenarios)
     return ChunkOut(res.metrics, res.status, res.reasons, res.end_step,
-                    res if chunk.head else None)
+                    res if chunk.head else None, res.engine, res.engine_reason)
 
 
 @dataclass
@@ -135,6 +137,8 @@ class Members:
     end_step: NDArray[np.int64]
     head: Result | None
     failures: list[ChunkFailure] = field(default_factory=list)
+    engine: str = "compiled"  #: the loop its chunks ran on, and why not the compiled one
+    engine_reason: str = ""
 
     @property
     def n(self) -> int:
@@ -146,7 +150,8 @@ class Members:
         return Result(self.scenario, self.seeds, self.metrics, self.status, self.reasons,
                       h.trajectories if h is not None else {},
                       h.kept if h is not None else np.zeros(0, np.int64),
-                      extras=dict(h.extras) if h is not None else {}, end_step=self.end_step)
+                      extras=dict(h.extras) if h is not None else {}, end_step=self.end_step,
+                      engine=self.engine, engine_reason=self.engine_reason)
 
 
 def split_members(m: Members, scenarios: Sequence[Scenario], runs: int) -> list[Members]:
@@ -159,7 +164,8 @@ def split_members(m: Members, scenarios: Sequence[Scenario], runs: int) -> list[
         status = m.status[sl]
         failures = list(m.failures) if np.any(status == ERROR) else []
         out.append(Members(scn, m.seeds[sl], {k: v[sl] for k, v in m.metrics.items()}, status,
-                           m.reasons[sl], m.end_step[sl], None, failures))
+                           m.reasons[sl], m.end_step[sl], None, failures, m.engine,
+                           m.engine_reason))
     return out
 
 
@@ -375,6 +381,7 @@ class _Gather:
         self.head: Result | None = None
         self.failures: list[tuple[int, ChunkFailure]] = []
         self.dtypes: dict[str, np.dtype[Any]] = {}
+        self.engine, self.engine_reason = "compiled", ""  # every chunk of a batch runs alike
 
     def _column(self, k: str, v: NDArray[Any]) -> NDArray[Any]:
         if k not in self.metrics:  # NaN-able from the start: a later chunk may fail
@@ -397,6 +404,7 @@ class _Gather:
         self.end[sl] = p.end_step
         if p.head is not None:
             self.head = p.head
+        self.engine, self.engine_reason = p.engine, p.engine_reason
 
     def members(self) -> Members:
         metrics = self.metrics
@@ -404,4 +412,5 @@ class _Gather:
             metrics = {k: v.astype(self.dtypes[k], copy=False) for k, v in metrics.items()}
         return Members(self.batch.scenario, [int(s) for s in self.batch.seeds], metrics,
                        self.status, self.reasons, self.end, self.head,
-                       [f for _, f in sorted(self.failures, key=lambda x: x[0])])
+                       [f for _, f in sorted(self.failures, key=lambda x: x[0])], self.engine,
+                       self.engine_reason)

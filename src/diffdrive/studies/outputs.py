@@ -110,7 +110,12 @@ def compare_text(results: Sequence[tuple[Variant, MonteCarlo]], baseline: int = 
                          f"{r['wins']}/{r['losses']}/{r['ties']}", fmt_p(r["p_value"])])
         out += text(["variant", "metric", "mean diff", "95 % CI", "lower/higher/tied", "p"],
                     prows) + "\n"
-    return out + text([header[i] for i in keep], [[row[i] for i in keep] for row in rows])
+    out += text([header[i] for i in keep], [[row[i] for i in keep] for row in rows])
+    for v, mc in results:  # as montecarlo says it: a variant off the compiled loop, and why
+        if mc.summary.get("engine_reason"):
+            out += (f"\n{v.label}: engine {mc.summary['engine']} "
+                    f"({mc.summary['engine_reason']})")
+    return out
 
 
 def write_compare(folder: Path, results: Sequence[tuple[Variant, MonteCarlo]],
