@@ -25,7 +25,7 @@ from diffdrive.logs.format import LogError, LogWarning
 from diffdrive.scenario import ScenarioError, load_scenario, preset_names, theory_warnings
 from diffdrive.sim.budget import BudgetError, Work, work_for
 from diffdrive.sim.budget import check as check_budget
-from diffdrive.sim.output import OutputExistsError, release_claim
+from diffdrive.sim.output import OutputExistsError, release_claim, safe_name
 from diffdrive.studies.registry import STUDIES
 
 
@@ -40,8 +40,9 @@ class _Parser(argparse.ArgumentParser):
 
 
 def default_out(name: str) -> Path:
-    """A fresh results folder: results/<name>-<timestamp>."""
-    return Path("results") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    """A fresh results folder: results/<name>-<timestamp>, the name made a safe folder name
+    (:func:`~diffdrive.sim.output.safe_name`: a scenario's name is a name, never a path)."""
+    return Path("results") / f"{safe_name(name)}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -542,7 +543,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     holdout = args.runs if args.holdout is None else args.holdout
     check_budget([work_for(scn, args.runs * args.trials + 2 * holdout + args.runs, keep=0)],
                  not args.no_budget)
-    storage = args.storage or Path("results") / f"{scn.name}-tune.db"
+    storage = args.storage or Path("results") / f"{safe_name(scn.name)}-tune.db"
     storage.parent.mkdir(parents=True, exist_ok=True)
     out = _prepare_out(args, f"{scn.name}-tune")
     with _executor(args) as ex, chunk_bar(f"tune {scn.name}", disable=args.quiet,

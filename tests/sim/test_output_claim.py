@@ -95,3 +95,25 @@ def test_a_claim_left_by_a_dead_process_is_taken_over(tmp_path):
     assert claim_output(tmp_path / "r") == tmp_path / "r"
     assert (tmp_path / ".r.claim").read_text().split()[1] == str(os.getpid())
     release_claim()
+
+
+@pytest.mark.parametrize("name, safe", [
+    ("../../../escaped-name", "_._._escaped-name"),
+    ("/tmp/absolute", "_tmp_absolute"),
+    ("a/b", "a_b"),
+    ("a\\b", "a_b"),
+    ("a\x00b", "a_b"),
+    ("tab\there\nnewline\x7f", "tab_here_newline_"),
+    ("..", "scenario"),
+    ("", "scenario"),
+    (".hidden.", "hidden"),
+    ("plain name-1.5", "plain name-1.5"),
+    ("x" * 300, "x" * 120),
+])
+def test_safe_name_is_one_folder_name(name: str, safe: str) -> None:
+    from diffdrive.sim.output import safe_name
+
+    got = safe_name(name)
+    assert got == safe
+    assert "/" not in got and "\\" not in got and ".." not in got and "\x00" not in got
+    assert not Path(got).is_absolute() and Path(got).name == got

@@ -10,10 +10,12 @@ import csv
 import json
 import math
 import os
+import re
 import shutil
 import socket
 import tempfile
 import time
+import unicodedata
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -68,6 +70,22 @@ def _cell(v: Any) -> Any:
     if isinstance(v, float | np.floating):
         return repr(float(v)) if math.isfinite(v) else ""
     return v
+
+
+#: the longest folder name :func:`safe_name` gives (a file name's limit is 255 bytes; the
+#: timestamp and suffixes the CLI adds need room)
+NAME_CHARS = 120
+
+
+def safe_name(name: str) -> str:
+    """``name`` (a scenario's) as one folder name that stays where it is put: separators
+    (``/``, ``\\``), control characters and NUL become ``_``, a run of dots becomes one dot,
+    leading and trailing dots and spaces go (so no ``..``, no hidden or absolute name), at most
+    :data:`NAME_CHARS` characters; "scenario" if nothing is left."""
+    out = "".join("_" if c in "/\\" or unicodedata.category(c).startswith("C") else c
+                  for c in name)
+    out = re.sub(r"\.{2,}", ".", out).strip(" .")[:NAME_CHARS].rstrip(" .")
+    return out or "scenario"
 
 
 # Folders this process has claimed (see claim_output), released when their results are in place.
