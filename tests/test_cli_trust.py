@@ -42,3 +42,42 @@ def test_a_scenario_name_is_a_folder_name_not_a_path(
     assert (work / out / "metrics.json").is_file()
     if not existed:
         assert not any(absolute.parent.glob("diffdrive-absolute-name*"))
+
+
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGHUP"])
+def test_a_signal_mid_run_ends_it_like_ctrl_c(tmp_path: Path, signame: str) -> None:
+    """SIGTERM (timeout, SLURM, docker stop) or SIGHUP sent while `run` streams its trajectory
+    into the temporary folder: one line, exit 128 + the signal's number, and neither the
+    temporary folder nor the claim file nor the results folder is left."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    signum = getattr(signal, signame)
+    out = tmp_path / "res"
+    src = Path(__file__).resolve().parents[1] / "src"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(src), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    # 2·10⁶ rows: streamed to trajectory.csv for far longer than the test waits
+    p = subprocess.Popen([sys.executable, "-m", "diffdrive.cli", "run", "paper-straight",
+                          "--set", "duration=20000", "--out", str(out), "--no-figures",
+                          "--quiet", "--no-budget"], stderr=subprocess.PIPE, text=True,
+                         env=env, cwd=tmp_path)
+    try:
+        deadline = time.monotonic() + 300
+        while not list(tmp_path.glob(".res.tmp-*/trajectory.csv")):
+            assert p.poll() is None, p.communicate()[1]
+            assert time.monotonic() < deadline, "the run never started writing"
+            time.sleep(0.05)
+        assert (tmp_path / ".res.claim").exists()
+        p.send_signal(signum)
+        _, err = p.communicate(timeout=300)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 128 + signum, err
+    assert err.strip().splitlines() == [f"diffdrive: stopped by {signame}; no results were "
+                                        "written"]
+    assert sorted(x.name for x in tmp_path.iterdir()) == []

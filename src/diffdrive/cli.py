@@ -1,7 +1,8 @@
 """The ``diffdrive`` command line: a thin layer over the library.
 
 Exit codes: 0 success, 2 invalid input (one line on stderr naming the file and key) or a run
-refused by the budget (one line naming --no-budget), 1 failure.
+refused by the budget (one line naming --no-budget), 1 failure; 130 Ctrl-C, 128 + the signal's
+number for SIGTERM (143) and SIGHUP (129), with nothing written.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import inspect
 import json
 import re
 import shutil
+import signal
 import sys
 import time
 import warnings
@@ -31,6 +33,42 @@ from diffdrive.studies.registry import STUDIES
 
 class UsageError(Exception):
     """Bad command-line input; exit code 2."""
+
+
+class Stopped(KeyboardInterrupt):
+    """SIGTERM or SIGHUP (what ``timeout``, SLURM, ``docker stop`` and a closed terminal send),
+    raised where the run is, so that it ends as Ctrl-C ends it: the temporary folders and the
+    claims removed on the way out (``sim.output.atomic_output``), one line, and the exit status
+    128 + the signal's number."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+
+
+@contextmanager
+def _stop_on_signals() -> Iterator[None]:
+    """SIGTERM and SIGHUP raise :class:`Stopped` in the main thread while the command runs; a
+    second one while the first unwinds is ignored, so that the clean-up finishes."""
+
+    def stop(signum: int, frame: object) -> None:
+        for s in STOP_SIGNALS:
+            signal.signal(s, signal.SIG_IGN)
+        raise Stopped(signum)
+
+    try:
+        old = {s: signal.signal(s, stop) for s in STOP_SIGNALS}
+    except ValueError:  # not the main thread (main() called from a worker thread)
+        yield
+        return
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -867,7 +905,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``diffdrive`` console script."""
     try:
         args = build_parser().parse_args(argv)
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), _stop_on_signals():
             warnings.simplefilter("ignore", category=RuntimeWarning)
             warnings.simplefilter("always", category=LogWarning)
             _one_line_warnings()
@@ -884,9 +922,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"diffdrive: error: {where}: the output folder {what}; pass --overwrite to "
               "replace it", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("diffdrive: interrupted; no results were written", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM / SIGHUP (Stopped)
+        signum = exc.signum if isinstance(exc, Stopped) else signal.SIGINT
+        how = ("interrupted" if signum == signal.SIGINT
+               else f"stopped by {signal.Signals(signum).name}")
+        print(f"diffdrive: {how}; no results were written", file=sys.stderr)
+        return 128 + int(signum)
     except MissingExtra as exc:
         print(f"diffdrive: error: {exc}", file=sys.stderr)
         return 2
