@@ -140,3 +140,54 @@ def test_a_storage_of_another_setup_is_refused(tmp_path, capsys):
     assert main([*base, "--param", "controller.C2=1..3", "--out", str(tmp_path / "b")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "params differ" in err[0] and "--storage" in err[0]
+
+
+@pytest.mark.parametrize("content", [b"not a database at all " * 200,
+                                     b"SQLite format 3\x00" + b"\xff" * 4000])
+def test_a_corrupt_storage_is_one_line_exit_2(tmp_path, capsys, content):
+    db = tmp_path / "t.db"
+    db.write_bytes(content)
+    assert main(["tune", "paper-straight", "--set", "duration=0.5", "--trials", "2", "--runs",
+                 "2", "--param", "controller.C2=1..2", "--storage", str(db), "--out",
+                 str(tmp_path / "x"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"diffdrive: error: --storage {db}: not a readable Optuna study file (file "
+                   "is not a database); expected one written by diffdrive tune, or a new file"]
+    assert not (tmp_path / "x").exists()
+    assert db.read_bytes() == content  # left as it was
+
+
+OPEN = """
+import sys, time
+from pathlib import Path
+from diffdrive.studies.tune import open_study
+start = float(sys.argv[2])
+while time.time() < start:  # both processes past their imports, then at once
+    time.sleep(0.001)
+study = open_study(Path(sys.argv[1]), {"setup": 1}, 0, "tpe")
+print(study.study_name)
+"""
+
+
+def test_two_processes_creating_one_new_storage_at_once_both_open_it(tmp_path):
+    """Without the creation lock one of the two died in about half the rounds (sqlite3
+    OperationalError: table studies already exists, or the alembic_version UNIQUE
+    constraint); with it, every round both open the one study."""
+    import os
+    from pathlib import Path
+
+    src = Path(__file__).resolve().parents[2] / "src"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(src), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    for i in range(4):
+        db = tmp_path / f"t{i}.db"
+        start = time.time() + 5.0
+        ps = [subprocess.Popen([sys.executable, "-c", OPEN, str(db), repr(start)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               env=env) for _ in range(2)]
+        outs = [p.communicate(timeout=120) for p in ps]
+        for p, (out, err) in zip(ps, outs, strict=True):
+            assert p.returncode == 0, err
+            assert out.strip() == "diffdrive-tune"
+        with sqlite3.connect(db) as con:
+            assert con.execute("select count(*) from studies").fetchone() == (1,)

@@ -19,9 +19,11 @@ same file share the study.
 from __future__ import annotations
 
 import math
+import os
 import re
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -98,31 +100,59 @@ def _setup(spec: str, overrides: Sequence[str], params: Sequence[Param], objecti
 
 
 def open_study(storage: Path, setup: dict[str, Any], seed: int, sampler: str) -> Any:
-    """Create or load the study in ``storage``; refuse one set up differently."""
+    """Create or load the study in ``storage``; refuse one set up differently, and a file that
+    is not a study's (one line). Processes that start on one new file at once create it one
+    after the other (:func:`_creating`), so that each then finds the other's schema."""
     optuna = require("optuna", "tune")
+    from sqlalchemy.exc import SQLAlchemyError
+
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     # the heartbeat that fails a killed process's trial is marked experimental; it is the point
     warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
     # trials are asked and told a generation at a time, their heartbeats recorded by _Heartbeat
     warnings.filterwarnings("ignore", message="Heartbeat of storage is supposed to be used")
     url = f"sqlite:///{Path(storage).resolve()}"
-    rdb = optuna.storages.RDBStorage(url, heartbeat_interval=HEARTBEAT_S,
-                                     grace_period=2 * HEARTBEAT_S,
-                                     engine_kwargs={"connect_args": {"timeout": 60}})
-    _wal(rdb.engine)
     smp = (optuna.samplers.CmaEsSampler(seed=seed, warn_independent_sampling=False)
            if sampler == "cmaes" else optuna.samplers.TPESampler(seed=seed, constant_liar=True))
-    study = optuna.create_study(storage=rdb, study_name=STUDY_NAME, direction="minimize",
-                                sampler=smp, load_if_exists=True)
-    old = study.user_attrs.get("setup")
-    if old is None:
-        study.set_user_attr("setup", setup)
-    elif old != setup:
+    try:
+        with _creating(Path(storage)):
+            rdb = optuna.storages.RDBStorage(url, heartbeat_interval=HEARTBEAT_S,
+                                             grace_period=2 * HEARTBEAT_S,
+                                             engine_kwargs={"connect_args": {"timeout": 60}})
+            _wal(rdb.engine)
+            study = optuna.create_study(storage=rdb, study_name=STUDY_NAME,
+                                        direction="minimize", sampler=smp, load_if_exists=True)
+            old = study.user_attrs.get("setup")
+            if old is None:
+                study.set_user_attr("setup", setup)
+    except (SQLAlchemyError, RuntimeError) as exc:  # not SQLite, damaged, another schema
+        why = str(getattr(exc, "orig", None) or exc).strip().splitlines()
+        raise ScenarioError(f"--storage {storage}: not a readable Optuna study file "
+                            f"({why[0] if why else type(exc).__name__}); expected one written "
+                            "by diffdrive tune, or a new file") from None
+    if old is not None and old != setup:
         diff = [k for k in setup if old.get(k) != setup[k]]
         raise ScenarioError(f"--storage {storage}: holds a study set up differently "
                             f"({', '.join(diff)} differ); give another file to start afresh")
     optuna.storages.fail_stale_trials(study)
     return study
+
+
+@contextmanager
+def _creating(storage: Path) -> Iterator[None]:
+    """An exclusive lock (``flock``) on ``.<storage name>.lock`` beside the storage while a
+    process opens it: Optuna creates the schema unguarded, so two processes on one new file
+    would both create its tables (``table studies already exists``). The lock file stays (a
+    file removed while another process waits on it would let a third one in)."""
+    import fcntl
+
+    lock = storage.with_name(f".{storage.name}.lock")
+    fd = os.open(lock, os.O_CREAT | os.O_RDWR, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def _wal(engine: Any) -> None:
