@@ -81,3 +81,54 @@ def test_a_signal_mid_run_ends_it_like_ctrl_c(tmp_path: Path, signame: str) -> N
     assert err.strip().splitlines() == [f"diffdrive: stopped by {signame}; no results were "
                                         "written"]
     assert sorted(x.name for x in tmp_path.iterdir()) == []
+
+
+LATE = '''
+import sys
+import numpy as np
+
+def _command(e):
+    return np.tile([0.5, 0.0, 0.0, 0.0], (len(e), 1))
+
+def raises_later(t, e, ref, V, state, params, dt):
+    if t > 0.05:
+        raise RuntimeError("boom at t > 0.05")
+    return _command(e)
+
+def wrong_shape_later(t, e, ref, V, state, params, dt):
+    return np.zeros((len(e), 3)) if t > 0.05 else _command(e)
+
+def exits_later(t, e, ref, V, state, params, dt):
+    if t > 0.05:
+        sys.exit(0)
+    return _command(e)
+
+def exits_at_once(t, e, ref, V, state, params, dt):
+    raise SystemExit(0)
+'''
+
+
+@pytest.mark.parametrize("law, expect", [
+    ("raises_later", "failed (RuntimeError: boom at t > 0.05)"),
+    ("wrong_shape_later", "returned shape (1, 3), expected (1, 4)"),
+    ("exits_later", "failed (SystemExit: 0)"),
+    ("exits_at_once", "a dry call with N = 1 failed (SystemExit: 0)"),
+])
+def test_a_law_that_fails_during_the_run_is_one_line_exit_2(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
+        law: str, expect: str) -> None:
+    """The dry call (N = 1, t = 0) passes for the first three; the run's step then fails.
+    SystemExit(0) from a law never ends the process with status 0 and nothing written."""
+    (tmp_path / "latelaws.py").write_text(LATE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("DIFFDRIVE_ALLOW_CODE", "latelaws")
+    out = tmp_path / "res"
+    code = main(["run", "paper-straight", "--set", "duration=0.5", "--set",
+                 f"controller.kinematic=latelaws:{law}", "--no-figures", "--quiet", "--out",
+                 str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2, err
+    assert len(err) == 1 and expect in err[0] and f"latelaws:{law}" in err[0], err
+    if law != "exits_at_once":
+        assert "at step 6 (t = 0.06 s)" in err[0], err
+    assert not out.exists() and list(tmp_path.glob(".res*")) == []

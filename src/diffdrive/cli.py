@@ -23,6 +23,7 @@ from typing import Any, NoReturn
 
 from diffdrive import __version__
 from diffdrive._extras import MissingExtra
+from diffdrive.components import ComponentError
 from diffdrive.logs.format import LogError, LogWarning
 from diffdrive.scenario import ScenarioError, load_scenario, preset_names, theory_warnings
 from diffdrive.sim.budget import BudgetError, Work, work_for
@@ -915,6 +916,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except BudgetError as exc:
         print(f"diffdrive: refused: {exc}", file=sys.stderr)
+        return 2
+    except ComponentError as exc:  # a user's component that failed during the run
+        print(f"diffdrive: error: {exc}; no results were written", file=sys.stderr)
         return 2
     except OutputExistsError as exc:
         what = "is in use by another run" if "in use" in str(exc) else "exists"

@@ -207,7 +207,19 @@ _SIGNATURES = {"kinematic": KINEMATIC_SIGNATURE, "dynamic": TORQUE_SIGNATURE}
 
 
 class ComponentError(ValueError):
-    """A component reference that cannot be used; the message is one line."""
+    """A component reference that cannot be used, or a component that failed; the message is
+    one line."""
+
+
+#: what a user's code may raise that ends in one line: any Exception, and SystemExit (a law's
+#: ``sys.exit(0)`` must not end the run with status 0 and nothing written)
+USER_ERRORS = (Exception, SystemExit)
+
+
+def error_line(exc: BaseException) -> str:
+    """``Type: first line of the message``."""
+    lines = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {lines[0]}" if lines else type(exc).__name__
 
 
 @dataclass(frozen=True)
@@ -249,6 +261,22 @@ class Component:
         values = dict(self.params)
         values.update(given)
         return np.array([float(v) for v in values.values()], dtype=np.float64)
+
+    def call(self, k: int, t: float, rows: int, *args: Any) -> Array:
+        """A Python law's command at step ``k`` (time ``t``) for ``rows`` members: the law
+        called with ``args``, its output checked for the slot's shape (rows, 4) or (rows, 2).
+        Raises :class:`ComponentError` (one line naming the law, the step and the error) for
+        an error of the law's own (``SystemExit`` included) or a wrong shape."""
+        want = (rows, 4 if self.slot == "kinematic" else 2)
+        where = f"the {self.slot} law {self.name!r} at step {k} (t = {t:g} s)"
+        try:
+            out = np.asarray(self.target(*args), dtype=np.float64)
+        except USER_ERRORS as exc:
+            raise ComponentError(f"{where} failed ({error_line(exc)}); the {self.slot} protocol is "
+                                 "in docs/api.md") from None
+        if out.shape != want:
+            raise ComponentError(f"{where} returned shape {out.shape}, expected {want}")
+        return out
 
     def states(self, n: int, params: Array) -> Array:
         """(n, max(state_size, 1)) initial states (a placeholder column when stateless)."""
@@ -368,8 +396,8 @@ def check_law(comp: Component, params: Array, robot: Array) -> None:
                 out = f(0.0, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0, state[0], params, 0.01)
             else:
                 out = f(0.0, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0, state[0], params, robot, 0.01)
-        except Exception as exc:
-            raise ComponentError(f"a dry call failed ({type(exc).__name__}: {exc})") from None
+        except USER_ERRORS as exc:
+            raise ComponentError(f"a dry call failed ({error_line(exc)})") from None
         return
     try:
         if comp.slot == "kinematic":
@@ -380,9 +408,8 @@ def check_law(comp: Component, params: Array, robot: Array) -> None:
             out = comp.target(0.0, np.array([[0.1, 0.0, 0.0, 0.0]]), np.zeros((1, 2)), state,
                               params, robot, 0.01)
             want = (1, 2)
-    except Exception as exc:
-        raise ComponentError(f"a dry call with N = 1 failed ({type(exc).__name__}: "
-                             f"{str(exc).splitlines()[0] if str(exc) else ''}); the "
+    except USER_ERRORS as exc:
+        raise ComponentError(f"a dry call with N = 1 failed ({error_line(exc)}); the "
                              f"{comp.slot} protocol is in docs/api.md") from None
     shape = np.shape(out)
     if shape != want:

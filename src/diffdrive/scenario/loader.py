@@ -6,7 +6,9 @@ value and what was expected; the CLI prints it and exits with code 2.
 
 from __future__ import annotations
 
+import datetime
 import difflib
+import json
 import math
 import tomllib
 from importlib import resources
@@ -44,6 +46,13 @@ def parse_value(raw: str) -> Any:
         return tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         return raw
+    except RecursionError:
+        raise ScenarioError(f"--set value {_short(raw)}: nested too deeply to read; "
+                            "expected a number, a string, a boolean or a shallow array") from None
+
+
+def _short(text: str, n: int = 40) -> str:
+    return repr(text if len(text) <= n else text[:n - 3] + "...")
 
 
 
@@ -126,7 +135,7 @@ def set_key(data: dict[str, Any], dotted: str, value: Any) -> None:
 
 
 def _reject_non_finite(source: str, data: Any, path: str = "") -> None:
-    """TOML allows nan and inf; no scenario key accepts them."""
+    """TOML allows nan and inf; no scenario key accepts them. Nor a TOML date or time."""
     if isinstance(data, dict):
         for k, v in data.items():
             _reject_non_finite(source, v, f"{path}.{k}" if path else k)
@@ -135,6 +144,9 @@ def _reject_non_finite(source: str, data: Any, path: str = "") -> None:
             _reject_non_finite(source, v, path)
     elif isinstance(data, float) and not math.isfinite(data):
         raise ScenarioError(f"{source}: key '{path}' = {data}: expected a finite number")
+    elif isinstance(data, datetime.date | datetime.time):
+        raise ScenarioError(f"{source}: key '{path}' = {data.isoformat()}: a TOML date or "
+                            "time, expected a number, a string or a boolean")
 
 
 def read_scenario_data(spec: str) -> tuple[dict[str, Any], str]:
@@ -151,15 +163,28 @@ def read_scenario_data(spec: str) -> tuple[dict[str, Any], str]:
         return tomllib.loads(path.read_text()), str(path)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ScenarioError(f"{path}: nested too deeply to read; expected a scenario's "
+                            "tables and arrays") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"{path}: cannot read: {exc}") from None
 
 
 def validate(data: dict[str, Any], source: str) -> Scenario:
-    """Validate a scenario dict; raise ScenarioError with the first problem on one line."""
-    _reject_non_finite(source, data)
+    """Validate a scenario dict; raise ScenarioError with the first problem on one line.
+
+    Types are strict (pydantic's strict mode, on the data as JSON, so that an array is a
+    tuple's value): a boolean is not a number (``dt = true``), a string is not one
+    (``dt = "0.02"``), a number is not a boolean (``enabled = 1``), a float is not an integer
+    (``seed = 1.0``); an integer is a float's value (``duration = 10``)."""
     try:
-        return Scenario.model_validate(data)
+        _reject_non_finite(source, data)
+        text = json.dumps(data)
+    except RecursionError:
+        raise ScenarioError(f"{source}: nested too deeply to read; expected a scenario's "
+                            "tables and arrays") from None
+    try:
+        return Scenario.model_validate_json(text, strict=True)
     except ValidationError as exc:
         raise ScenarioError(_format_error(source, exc.errors()[0], data)) from None
 

@@ -210,6 +210,19 @@ class LineReference(Strict):
     speed: BoundedPositive = 1.0
 
 
+def _finite_jerk(size: float, rate: float, keys: str) -> None:
+    """A periodic reference of amplitude ``size`` [m] at angular rate ``rate`` [rad/s] has
+    derivatives up to size·rate³ (its jerk, which the loop's feedforward uses): each must be a
+    float, or the run would stop on an overflow."""
+    try:
+        jerk = size * rate ** 3
+    except OverflowError:
+        jerk = math.inf
+    if not (math.isfinite(rate) and math.isfinite(jerk)):
+        raise ValueError(f"{keys}: the reference's angular rate {rate:.3g} rad/s gives a jerk "
+                         f"beyond a float's range; expected a slower or larger reference")
+
+
 class CircleReference(Strict):
     kind: Literal["circle"] = "circle"
     center: Point = (0.0, 0.0)
@@ -218,6 +231,12 @@ class CircleReference(Strict):
     phase: Bounded = 0.0
     clockwise: bool = False
 
+    @model_validator(mode="after")
+    def _representable(self) -> CircleReference:
+        _finite_jerk(self.radius, self.speed / self.radius,
+                     f"reference.radius = {self.radius!r} with reference.speed = {self.speed!r}")
+        return self
+
 
 class Figure8Reference(Strict):
     kind: Literal["figure8"] = "figure8"
@@ -225,6 +244,12 @@ class Figure8Reference(Strict):
     a: BoundedPositive = 3.0
     b: BoundedPositive = 3.0
     period: BoundedPositive = 30.0
+
+    @model_validator(mode="after")
+    def _representable(self) -> Figure8Reference:
+        _finite_jerk(4.0 * max(self.a, self.b), 2.0 * math.pi / self.period,
+                     f"reference.period = {self.period!r}")
+        return self
 
 
 class WaypointReference(Strict):

@@ -410,8 +410,8 @@ class Batch:
         elif pl.kin_python:
             assert pl.kin is not None
             ref = np.ascontiguousarray(np.broadcast_to(self.ref[3:7, kk], (N, 4)))
-            CMD[:, :4] = pl.kin.target(t, E[:, :3].copy(), ref, E[:, 3:5].copy(), pl.ks,
-                                       pl.kp, lp.dt)
+            CMD[:, :4] = pl.kin.call(k, t, N, t, E[:, :3].copy(), ref, E[:, 3:5].copy(),
+                                     pl.ks, pl.kp, lp.dt)
         torques_given = command is not None and np.shape(command)[1] == 4
         torque_here = lp.control.torque and not pl.tq_python and not torques_given
         loop.stage_command(0, N, k, kk, lp, MP, st, self.ref, *self.laws[:6], self.plan.robots,
@@ -422,8 +422,8 @@ class Batch:
                 CMD[:, 4:6] = np.asarray(command, dtype=np.float64)[:, 2:4]
             else:
                 assert pl.tq is not None
-                CMD[:, 4:6] = pl.tq.target(t, CMD[:, :4].copy(), E[:, 3:5].copy(), pl.ts,
-                                           pl.tp, self.robot, lp.dt)
+                CMD[:, 4:6] = pl.tq.call(k, t, N, t, CMD[:, :4].copy(), E[:, 3:5].copy(),
+                                         pl.ts, pl.tp, self.robot, lp.dt)
             loop.stage_torque_limits(0, N, self.plan.robots, CMD)
         loop.stage_record(0, N, k, kk, lp, MP, st, ac, self.ref, CMD, self.traj, self.slot,
                           self.stepf, self.stepok, self.sbuf, self.ws)

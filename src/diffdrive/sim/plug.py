@@ -15,9 +15,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from diffdrive.components import (
+    USER_ERRORS,
     Component,
+    ComponentError,
     Context,
     MeasurementModel,
+    error_line,
     resolve,
 )
 from diffdrive.control.kernels import NO_KINEMATIC_LAW, NO_TORQUE_LAW
@@ -113,7 +116,11 @@ def build_plug(s: Scenario, p: RobotParams, seeds: list[int],
         factory = thing.target if isinstance(thing, Component) else thing
         label = thing.name if isinstance(thing, Component) else getattr(thing, "__name__",
                                                                          slot)
-        made = factory(Context(s, n, dict(params), robot, float(s.dt), list(seeds)))
+        try:
+            made = factory(Context(s, n, dict(params), robot, float(s.dt), list(seeds)))
+        except USER_ERRORS as exc:  # a factory's own error, as a law's dry call's
+            raise ComponentError(f"the {slot.replace('_', ' ')} {label!r}: its factory failed "
+                                 f"({error_line(exc)})") from None
         out.reasons.append(f"the {slot.replace('_', ' ')} {label!r} is a Python component")
         return made
 

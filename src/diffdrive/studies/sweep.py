@@ -105,6 +105,10 @@ def _value(raw: str) -> Any:
 def _toml(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
+    if isinstance(v, float) and v.is_integer() and abs(v) < 2.0 ** 53 and repr(v) != "-0.0":
+        # a linear or log axis gives floats: a whole one is written whole, so that an integer
+        # key (types are strict) takes it, and a float key the same value
+        return str(int(v))
     if isinstance(v, int | float):
         return repr(float(v)) if isinstance(v, float) else str(v)
     if isinstance(v, list):
