@@ -132,3 +132,91 @@ def test_a_law_that_fails_during_the_run_is_one_line_exit_2(
     if law != "exits_at_once":
         assert "at step 6 (t = 0.06 s)" in err[0], err
     assert not out.exists() and list(tmp_path.glob(".res*")) == []
+
+
+SIDE = '''
+import os
+import numpy as np
+open(os.environ["SIDE_EFFECT_FILE"], "w").write("imported")
+
+def my_law(t, e, ref, V, state, params, dt):
+    return np.tile([0.5, 0.0, 0.0, 0.0], (len(e), 1))
+'''
+
+
+def _side(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    (tmp_path / "sidefx.py").write_text(SIDE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("SIDE_EFFECT_FILE", str(tmp_path / "imported.txt"))
+    monkeypatch.delenv("DIFFDRIVE_ALLOW_CODE", raising=False)
+    return tmp_path / "imported.txt"
+
+
+@pytest.mark.parametrize("key, value", [
+    ("controller.kinematic", "sidefx:my_law"),
+    ("reference.function", "code:interact"),
+    ("estimation.pose_filter", "sidefx:my_law"),
+])
+def test_a_module_outside_diffdrive_is_refused_unless_allowed(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
+        key: str, value: str) -> None:
+    """Not imported (no side effect), one line that says how to allow it, exit 2."""
+    marker = _side(tmp_path, monkeypatch)
+    scn = tmp_path / "stranger.toml"
+    table, _, leaf = key.rpartition(".")
+    body = (f'[reference]\nkind = "custom"\nfunction = "{value}"\n' if table == "reference"
+            else f'[{table}]\n{leaf} = "{value}"\n')
+    scn.write_text("duration = 0.3\n" + body)
+    assert main(["run", str(scn), "--no-figures", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    module = value.split(":")[0]
+    assert len(err) == 1, err
+    assert f"pass --allow-code {module} or set DIFFDRIVE_ALLOW_CODE={module}" in err[0], err
+    assert str(scn) in err[0] and "outside diffdrive" in err[0]
+    assert not marker.exists() and not (tmp_path / "o").exists()
+
+
+def test_allow_code_and_the_environment_variable_allow_it(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    marker = _side(tmp_path, monkeypatch)
+    argv = ["run", "paper-straight", "--set", "duration=0.3", "--set",
+            "controller.kinematic=sidefx:my_law", "--no-figures", "--quiet"]
+    assert main([*argv, "--allow-code", "other", "--allow-code", "sidefx", "--out",
+                 str(tmp_path / "a")]) == 0
+    assert marker.exists()
+    import os
+
+    assert "DIFFDRIVE_ALLOW_CODE" not in os.environ  # the flag's allowance ends with the command
+    monkeypatch.setenv("DIFFDRIVE_ALLOW_CODE", "x, sidefx")
+    assert main([*argv, "--out", str(tmp_path / "b")]) == 0
+    monkeypatch.setenv("DIFFDRIVE_ALLOW_CODE", "sidefx_not")
+    assert main([*argv, "--out", str(tmp_path / "c")]) == 2  # a name, not a prefix
+    capsys.readouterr()
+
+
+def test_a_scenario_folder_holds_its_own_components(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """"./laws.py:my_law" is the file beside the scenario, from any working folder, with no
+    PYTHONPATH; it still needs the allow (its stem)."""
+    marker = _side(tmp_path, monkeypatch)
+    folder = tmp_path / "project"
+    folder.mkdir()
+    (folder / "laws.py").write_text(SIDE)
+    (tmp_path / "sidefx.py").unlink()
+    (folder / "mine.toml").write_text('duration = 0.3\n[controller]\nkinematic = '
+                                      '"./laws.py:my_law"\n')
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    argv = ["run", str(folder / "mine.toml"), "--no-figures", "--quiet", "--json"]
+    assert main([*argv, "--out", "o1"]) == 2
+    err = capsys.readouterr().err
+    assert "pass --allow-code laws or set DIFFDRIVE_ALLOW_CODE=laws" in err
+    assert not marker.exists()
+    assert main([*argv, "--allow-code", "laws", "--out", "o2"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["metrics"]["engine"] == "python" and marker.exists()
+    written = json.loads((work / "o2" / "scenario.json").read_text())
+    assert written["controller"]["kinematic"] == f"{folder / 'laws.py'}:my_law"

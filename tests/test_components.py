@@ -17,6 +17,14 @@ from diffdrive.scenario import ScenarioError, load_scenario
 SLIDING = "diffdrive.examples.sliding_mode:sliding_mode"
 
 
+@pytest.fixture(autouse=True)
+def _allow_the_test_modules(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The users' modules of these tests are allowed, as a user allows theirs (the refusal of
+    a module not allowed is tested in tests/test_cli_trust.py); the CLI's subprocesses inherit
+    it."""
+    monkeypatch.setenv("DIFFDRIVE_ALLOW_CODE", "no_such_module_xyz,nosuchpkg_q,userlaws")
+
+
 def test_resolves_module_attribute_and_entry_point() -> None:
     a = resolve(SLIDING, "kinematic")
     b = resolve("sliding_mode", "kinematic")  # the entry point the package registers

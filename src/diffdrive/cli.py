@@ -23,7 +23,7 @@ from typing import Any, NoReturn
 
 from diffdrive import __version__
 from diffdrive._extras import MissingExtra
-from diffdrive.components import ComponentError
+from diffdrive.components import ComponentError, allowing
 from diffdrive.logs.format import LogError, LogWarning
 from diffdrive.scenario import ScenarioError, load_scenario, preset_names, theory_warnings
 from diffdrive.sim.budget import BudgetError, Work, work_for
@@ -111,6 +111,15 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="a preset name (see `diffdrive presets`) or a TOML file")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE", help="override a scenario key, e.g. controller.C2=4")
+    _allow_arg(p)
+
+
+def _allow_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--allow-code", dest="allow_code", action="append", default=[],
+                   metavar="MODULE",
+                   help="let the scenario run components of MODULE (a module outside "
+                        "diffdrive, or the stem of a ./FILE.py of the scenario's folder); "
+                        "repeatable; also DIFFDRIVE_ALLOW_CODE=A,B (docs/api.md, Trust)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -192,6 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=None, help="Monte Carlo runs where it applies")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE", help="override a scenario key of the study's scenarios")
+    _allow_arg(p)
     p.add_argument("--animate", action="store_true",
                    help="pset-trials: animation.gif of trial 5 with walls and beams")
     p.add_argument("--particles", type=int, default=None,
@@ -232,6 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True, help="the scenario whose model and noise to use")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE", help="override a key of the model's scenario")
+    _allow_arg(p)
     _common(p)
     p.add_argument("--no-figures", action="store_true", help="skip the figures and the report")
 
@@ -242,6 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True, help="the scenario whose model to fit")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE", help="override a key of the model's scenario")
+    _allow_arg(p)
     p.add_argument("--params", required=True,
                    help="comma-separated noise parameters, e.g. "
                         "robot.slip_std,sensors.heading.sigma")
@@ -906,7 +918,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``diffdrive`` console script."""
     try:
         args = build_parser().parse_args(argv)
-        with warnings.catch_warnings(), _stop_on_signals():
+        with warnings.catch_warnings(), _stop_on_signals(), \
+                allowing(getattr(args, "allow_code", [])):
             warnings.simplefilter("ignore", category=RuntimeWarning)
             warnings.simplefilter("always", category=LogWarning)
             _one_line_warnings()

@@ -31,8 +31,11 @@ from __future__ import annotations
 
 import importlib
 import importlib.metadata
-from collections.abc import Callable
+import os
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
@@ -211,6 +214,10 @@ class ComponentError(ValueError):
     one line."""
 
 
+class UntrustedCode(ComponentError):
+    """A component whose code the user has not allowed to run (:func:`check_allowed`)."""
+
+
 #: what a user's code may raise that ends in one line: any Exception, and SystemExit (a law's
 #: ``sys.exit(0)`` must not end the run with status 0 and nothing written)
 USER_ERRORS = (Exception, SystemExit)
@@ -343,16 +350,110 @@ def _pointer(f: Any, slot: str) -> Any:
     return _POINTERS[key][1]
 
 
+# ----------------------------------------------------------------------------------------------
+# Trust: which code a scenario may run
+
+#: the environment variable that allows modules outside diffdrive (comma-separated), as
+#: ``--allow-code MODULE`` does; never read from a scenario file
+ALLOW_ENV = "DIFFDRIVE_ALLOW_CODE"
+#: a component in a file of the scenario's own folder: ``"./laws.py:my_law"``
+FILE_SUFFIX = ".py"
+
+
+def allowed_code() -> list[str]:
+    """The modules (and files) allowed to run as components: :data:`ALLOW_ENV`'s entries."""
+    return [a.strip() for a in os.environ.get(ALLOW_ENV, "").split(",") if a.strip()]
+
+
+@contextmanager
+def allowing(modules: Sequence[str]) -> Iterator[None]:
+    """Allow ``modules`` (module names, or paths of component files) inside the block, on top
+    of :data:`ALLOW_ENV`. They are added to the environment variable itself, so that worker
+    processes started inside the block (``--workers``) allow them too; it is restored after.
+    This is the trusted caller's decision (the command line's ``--allow-code``), never a
+    scenario's."""
+    old = os.environ.get(ALLOW_ENV)
+    given = [str(Path(m).resolve()) if m.endswith(FILE_SUFFIX) else m
+             for m in (m.strip() for m in modules) if m]
+    if given:
+        os.environ[ALLOW_ENV] = ",".join([*allowed_code(), *given])
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(ALLOW_ENV, None)
+        else:
+            os.environ[ALLOW_ENV] = old
+
+
+def _is_allowed(module: str, path: Path | None) -> bool:
+    """diffdrive's own modules always; another module when it or a package holding it is
+    allowed; a file when its path or its module name (the file's stem) is allowed."""
+    if path is None and (module == "diffdrive" or module.startswith("diffdrive.")):
+        return True
+    for a in allowed_code():
+        if a.endswith(FILE_SUFFIX):
+            if path is not None and Path(a).resolve() == path:
+                return True
+        elif module == a or module.startswith(a + "."):
+            return True
+    return False
+
+
+def check_allowed(module: str, name: str, path: Path | None = None) -> None:
+    """Raise :class:`ComponentError` unless the user allowed ``module`` (``path``: the file of
+    a scenario-folder component) to run; the message says how to allow it."""
+    if _is_allowed(module, path):
+        return
+    flag = module if path is None else path.stem
+    what = f"module {module!r}" if path is None else f"file {str(path)!r}"
+    raise UntrustedCode(f"a module you allow: {what} is outside diffdrive, and a scenario runs "
+                        f"such code only when you allow it: pass --allow-code {flag} or set "
+                        f"{ALLOW_ENV}={flag} (docs/api.md, Trust)")
+
+
+def _import_file(path: Path) -> Any:
+    """A component file of a scenario's folder, imported once per process under a name of its
+    own (``diffdrive_scenario_<stem>_<hash of the path>``)."""
+    import hashlib
+    import importlib.util
+    import sys
+
+    key = f"diffdrive_scenario_{path.stem}_{hashlib.sha1(str(path).encode()).hexdigest()[:8]}"
+    if key in sys.modules:
+        return sys.modules[key]
+    spec = importlib.util.spec_from_file_location(key, path)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"{path} is not a Python file")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[key] = mod
+    try:
+        spec.loader.exec_module(mod)
+    except BaseException:
+        del sys.modules[key]
+        raise
+    return mod
+
+
 def resolve(name: str, slot: str) -> Component:
-    """The component a scenario names: ``"package.module:attribute"`` or an entry point of
-    :data:`ENTRY_POINT_GROUP`. Raises :class:`ComponentError` (one line)."""
+    """The component a scenario names: ``"package.module:attribute"``, a file
+    ``"/path/laws.py:attribute"`` (the loader makes a scenario's ``"./laws.py:…"`` absolute,
+    from the scenario file's folder) or an entry point of :data:`ENTRY_POINT_GROUP`. Code
+    outside diffdrive runs only when allowed (:func:`check_allowed`). Raises
+    :class:`ComponentError` (one line)."""
     if ":" in name:
-        module, _, attr = name.partition(":")
+        module, _, attr = name.rpartition(":") if name.count(":") > 1 else name.partition(":")
+        path = Path(module) if module.endswith(FILE_SUFFIX) else None
+        if path is not None and not path.is_absolute():
+            raise ComponentError(f"{name!r}: a component file must be given from the "
+                                 "scenario's folder as './file.py:attribute'")
+        check_allowed(path.stem if path is not None else module, name, path)
         try:
-            mod = importlib.import_module(module)
-        except Exception as exc:  # ImportError, or the module's own error
-            raise ComponentError(f"cannot import module {module!r} ({type(exc).__name__}: "
-                                 f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+            mod = (_import_file(path) if path is not None
+                   else importlib.import_module(module))
+        except USER_ERRORS as exc:  # ImportError, or the module's own error
+            raise ComponentError(f"cannot import module {module!r} ({error_line(exc)})"
+                                 ) from None
         obj: Any = mod
         for part in attr.split("."):
             if not hasattr(obj, part):
@@ -364,9 +465,10 @@ def resolve(name: str, slot: str) -> Component:
         if not eps:
             raise ComponentError(f"{name!r} is neither a built-in, nor 'module:attribute', nor "
                                  f"a registered {ENTRY_POINT_GROUP!r} entry point")
+        check_allowed(eps[0].module, name)
         try:
             obj = eps[0].load()
-        except Exception as exc:
+        except USER_ERRORS as exc:
             raise ComponentError(f"entry point {name!r} does not load ({exc})") from None
     comp = obj if isinstance(obj, Component) else Component(slot, obj, name=name)
     if comp.slot != slot:

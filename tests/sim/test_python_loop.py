@@ -154,6 +154,7 @@ def test_a_custom_reference_equals_the_built_in_line(tmp_path: Any, monkeypatch:
     mod = tmp_path / "myrefs.py"
     mod.write_text("from tests_ref_impl import line_reference\n")
     monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("DIFFDRIVE_ALLOW_CODE", "myrefs")  # the user's own module, allowed
     (tmp_path / "tests_ref_impl.py").write_text(
         "import numpy as np\n"
         "def line_reference(ctx):\n"

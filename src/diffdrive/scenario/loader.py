@@ -207,4 +207,27 @@ def load_scenario(spec: str, overrides: list[str] | None = None) -> Scenario:
         set_key(data, key, parse_value(raw.strip()))
     if overrides:
         source = f"{source} (with --set)"
+    folder = Path(spec).resolve().parent if Path(spec).is_file() else Path.cwd()
+    _anchor_component_files(data, folder)
     return validate(data, source)
+
+
+#: the keys that name a component (docs/scenario.md); their "./file.py:attribute" values are
+#: files of the scenario's folder
+COMPONENT_KEYS = ("controller.kinematic", "controller.dynamic", "estimation.pose_filter",
+                  "estimation.velocity_filter", "robot.plant", "reference.function")
+
+
+def _anchor_component_files(data: dict[str, Any], folder: Path) -> None:
+    """A component ``"./laws.py:my_law"`` (or ``"../…"``) is a file of the scenario file's
+    folder (the current folder for a preset): its path made absolute, so that it names the
+    same file from anywhere (a worker, a written scenario.json)."""
+    for key in COMPONENT_KEYS:
+        *parents, last = key.split(".")
+        node: Any = data
+        for part in parents:
+            node = node.get(part) if isinstance(node, dict) else None
+        value = node.get(last) if isinstance(node, dict) else None
+        if isinstance(value, str) and value.startswith(("./", "../")) and ":" in value:
+            file, _, attr = value.rpartition(":")
+            node[last] = f"{(folder / file).resolve()}:{attr}"

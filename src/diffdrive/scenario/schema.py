@@ -47,7 +47,7 @@ def component_name(value: str, builtins: tuple[str, ...], slot: str) -> str:
     load time with one line."""
     if value in builtins:
         return value
-    from diffdrive.components import ComponentError, check_law, resolve
+    from diffdrive.components import ComponentError, UntrustedCode, check_law, resolve
 
     try:
         comp = resolve(value, slot)
@@ -56,6 +56,8 @@ def component_name(value: str, builtins: tuple[str, ...], slot: str) -> str:
 
             check_law(comp, comp.parameter_vector({}, slot),
                       np.array([10.0, 1.0, 0.25, 0.05, 100.0]))
+    except UntrustedCode as exc:  # says itself what to do
+        raise ValueError(str(exc)) from None
     except ComponentError as exc:
         raise ValueError(f"{value!r}: {exc} (expected one of {list(builtins)}, or a component "
                          "'module:attribute')") from None
