@@ -1,7 +1,8 @@
 """The ``diffdrive`` command line: a thin layer over the library.
 
 Exit codes: 0 success, 2 invalid input (one line on stderr naming the file and key) or a run
-refused by the budget (one line naming --no-budget), 1 failure.
+refused by the budget (one line naming --no-budget), 1 failure; 130 Ctrl-C, 128 + the signal's
+number for SIGTERM (143) and SIGHUP (129), with nothing written.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import inspect
 import json
 import re
 import shutil
+import signal
 import sys
 import time
 import warnings
@@ -21,16 +23,53 @@ from typing import Any, NoReturn
 
 from diffdrive import __version__
 from diffdrive._extras import MissingExtra
-from diffdrive.logs.format import LogError
+from diffdrive.components import ComponentError, allowing
+from diffdrive.logs.format import LogError, LogWarning
 from diffdrive.scenario import ScenarioError, load_scenario, preset_names, theory_warnings
 from diffdrive.sim.budget import BudgetError, Work, work_for
 from diffdrive.sim.budget import check as check_budget
-from diffdrive.sim.output import OutputExistsError, release_claim
+from diffdrive.sim.output import OutputExistsError, release_claim, safe_name
 from diffdrive.studies.registry import STUDIES
 
 
 class UsageError(Exception):
     """Bad command-line input; exit code 2."""
+
+
+class Stopped(KeyboardInterrupt):
+    """SIGTERM or SIGHUP (what ``timeout``, SLURM, ``docker stop`` and a closed terminal send),
+    raised where the run is, so that it ends as Ctrl-C ends it: the temporary folders and the
+    claims removed on the way out (``sim.output.atomic_output``), one line, and the exit status
+    128 + the signal's number."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+
+
+@contextmanager
+def _stop_on_signals() -> Iterator[None]:
+    """SIGTERM and SIGHUP raise :class:`Stopped` in the main thread while the command runs; a
+    second one while the first unwinds is ignored, so that the clean-up finishes."""
+
+    def stop(signum: int, frame: object) -> None:
+        for s in STOP_SIGNALS:
+            signal.signal(s, signal.SIG_IGN)
+        raise Stopped(signum)
+
+    try:
+        old = {s: signal.signal(s, stop) for s in STOP_SIGNALS}
+    except ValueError:  # not the main thread (main() called from a worker thread)
+        yield
+        return
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -40,8 +79,9 @@ class _Parser(argparse.ArgumentParser):
 
 
 def default_out(name: str) -> Path:
-    """A fresh results folder: results/<name>-<timestamp>."""
-    return Path("results") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    """A fresh results folder: results/<name>-<timestamp>, the name made a safe folder name
+    (:func:`~diffdrive.sim.output.safe_name`: a scenario's name is a name, never a path)."""
+    return Path("results") / f"{safe_name(name)}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -72,6 +112,15 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
     _overlay_arg(p)
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE", help="override a scenario key, e.g. controller.C2=4")
+    _allow_arg(p)
+
+
+def _allow_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--allow-code", dest="allow_code", action="append", default=[],
+                   metavar="MODULE",
+                   help="let the scenario run components of MODULE (a module outside "
+                        "diffdrive, or the stem of a ./FILE.py of the scenario's folder); "
+                        "repeatable; also DIFFDRIVE_ALLOW_CODE=A,B (docs/api.md, Trust)")
 
 
 def _overlay_arg(p: argparse.ArgumentParser) -> None:
@@ -159,6 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=None, help="Monte Carlo runs where it applies")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE", help="override a scenario key of the study's scenarios")
+    _allow_arg(p)
     p.add_argument("--animate", action="store_true",
                    help="pset-trials: animation.gif of trial 5 with walls and beams")
     p.add_argument("--particles", type=int, default=None,
@@ -200,6 +250,7 @@ def build_parser() -> argparse.ArgumentParser:
     _overlay_arg(p)
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE", help="override a key of the model's scenario")
+    _allow_arg(p)
     _common(p)
     p.add_argument("--no-figures", action="store_true", help="skip the figures and the report")
 
@@ -211,6 +262,7 @@ def build_parser() -> argparse.ArgumentParser:
     _overlay_arg(p)
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE", help="override a key of the model's scenario")
+    _allow_arg(p)
     p.add_argument("--params", default=None,
                    help="comma-separated noise parameters, e.g. "
                         "robot.slip_std,sensors.heading.sigma (default the model's [fit] "
@@ -571,7 +623,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     holdout = args.runs if args.holdout is None else args.holdout
     check_budget([work_for(scn, args.runs * args.trials + 2 * holdout + args.runs, keep=0)],
                  not args.no_budget)
-    storage = args.storage or Path("results") / f"{scn.name}-tune.db"
+    storage = args.storage or Path("results") / f"{safe_name(scn.name)}-tune.db"
     storage.parent.mkdir(parents=True, exist_ok=True)
     out = _prepare_out(args, f"{scn.name}-tune")
     with _executor(args) as ex, chunk_bar(f"tune {scn.name}", disable=args.quiet,
@@ -752,13 +804,14 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_estimate(args: argparse.Namespace) -> int:
-    from diffdrive.logs.estimate import estimate_log, write_estimate
+    from diffdrive.logs.estimate import check_finite, estimate_log, write_estimate
     from diffdrive.sim.output import atomic_output
 
     log = _read_log(args.log, args.mapping)
     scn = load_scenario(args.model, args.overrides)
     out = _prepare_out(args, f"estimate-{args.log.stem}")
     est = estimate_log(log, scn)
+    check_finite(est)
     with atomic_output(out, overwrite=args.overwrite) as tmp:
         write_estimate(est, log, tmp, figures=not args.no_figures)
     s = est.summary
@@ -781,6 +834,7 @@ def cmd_estimate(args: argparse.Namespace) -> int:
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
+    import numpy as np
 
     from diffdrive.logs.estimate import estimate_log, write_estimate
     from diffdrive.logs.fit import (
@@ -812,6 +866,10 @@ def cmd_fit(args: argparse.Namespace) -> int:
     start = {n: base[n] * args.start_scale for n in names}
     before = [estimate_log(lg, scn, start).summary for lg in logs]
     fit = fit_noise(logs, scn, names, start, method=args.method, intervals=args.intervals)
+    if not (np.isfinite(fit.loglik) and np.isfinite(fit.value).all()):
+        raise LogError(f"fit: {', '.join(str(p) for p in args.logs)}: the log-likelihood at the "
+                       f"end is {fit.loglik!r}, expected a finite number; no fitted.toml "
+                       "written")
     over = fitted_overrides(fit, scn)
     fitted = load_scenario(args.model, args.overrides + [
         f"{k}={json.dumps(v)}" for k, v in over.items()])
@@ -834,6 +892,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
            fit.evaluations, "optimizer": fit.message, **fit.extra, "warnings": warnings,
            "fitted_toml_values": dict(zip(names, written.tolist(), strict=True)),
            "logs": [str(p) for p in args.logs],
+           "skipped_readings": {lg.source: dict(lg.skipped) for lg in logs if lg.skipped},
            "before": before, "after": [e.summary for e in after_est]}
     with atomic_output(out, overwrite=args.overwrite) as tmp:
         write_json(tmp / "summary.json", doc)
@@ -920,13 +979,31 @@ COMMANDS = {"run": cmd_run, "record": cmd_record, "estimate": cmd_estimate, "fit
             "presets": cmd_presets, "show": cmd_show}
 
 
+def _one_line_warnings() -> None:
+    """Show a diffdrive warning (a log's skipped readings) as one line on stderr, others as
+    before (inside ``warnings.catch_warnings``, which restores the hook)."""
+    shown = warnings.showwarning
+
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+             file: Any = None, line: str | None = None) -> None:
+        if issubclass(category, LogWarning):
+            print(f"diffdrive: warning: {message}", file=sys.stderr)
+        else:
+            shown(message, category, filename, lineno, file, line)
+
+    warnings.showwarning = show
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``diffdrive`` console script."""
     try:
         args = build_parser().parse_args(argv)
         _lay_overlays(args)
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), _stop_on_signals(), \
+                allowing(getattr(args, "allow_code", [])):
             warnings.simplefilter("ignore", category=RuntimeWarning)
+            warnings.simplefilter("always", category=LogWarning)
+            _one_line_warnings()
             return COMMANDS[args.command](args)
     except (ScenarioError, UsageError, LogError) as exc:
         print(f"diffdrive: error: {exc}", file=sys.stderr)
@@ -934,15 +1011,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BudgetError as exc:
         print(f"diffdrive: refused: {exc}", file=sys.stderr)
         return 2
+    except ComponentError as exc:  # a user's component that failed during the run
+        print(f"diffdrive: error: {exc}; no results were written", file=sys.stderr)
+        return 2
     except OutputExistsError as exc:
         what = "is in use by another run" if "in use" in str(exc) else "exists"
         where = str(exc).split(": in use")[0]
         print(f"diffdrive: error: {where}: the output folder {what}; pass --overwrite to "
               "replace it", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("diffdrive: interrupted; no results were written", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM / SIGHUP (Stopped)
+        signum = exc.signum if isinstance(exc, Stopped) else signal.SIGINT
+        how = ("interrupted" if signum == signal.SIGINT
+               else f"stopped by {signal.Signals(signum).name}")
+        print(f"diffdrive: {how}; no results were written", file=sys.stderr)
+        return 128 + int(signum)
     except MissingExtra as exc:
         print(f"diffdrive: error: {exc}", file=sys.stderr)
         return 2
