@@ -202,8 +202,16 @@ def build_parser() -> argparse.ArgumentParser:
     _dask_args(p)
 
     p = sub.add_parser("study", help="the papers' studies: speed-jump, paper, pset-trials; "
-                       "plant-gap (the model plant against MuJoCo)")
+                       "plant-gap (the model plant against MuJoCo); mrclam (real robots)")
     p.add_argument("name", choices=sorted(STUDIES), help="which study")
+    p.add_argument("data", nargs="*", type=Path, default=[],
+                   help="mrclam: one MRCLAM dataset folder (fit on each log's first --split "
+                        "seconds, test on the rest) or two (fit on the first, test on the "
+                        "second)")
+    p.add_argument("--robots", default=None, help="mrclam: comma-separated robots (default "
+                   "1–5)")
+    p.add_argument("--split", type=float, default=None,
+                   help="mrclam: seconds of each log to fit on (default 450)")
     _common(p)
     p.add_argument("--runs", type=int, default=None, help="Monte Carlo runs where it applies")
     p.add_argument("--set", dest="overrides", action="append", default=[],
@@ -677,13 +685,22 @@ def cmd_study(args: argparse.Namespace) -> int:
         _positive("runs", args.runs)
     _check_dask(args)
     study = STUDIES[args.name]
+    if args.name != "mrclam" and (args.data or args.robots is not None
+                                  or args.split is not None):
+        raise UsageError(f"study {args.name}: dataset folders, --robots and --split are the "
+                         "mrclam study's; expected none")
     if not study.distributed and (args.workers is not None or args.cluster is not None):
         flag = "--workers" if args.workers is not None else "--cluster"
         names = ", ".join(n for n, st in STUDIES.items() if st.distributed)
         raise UsageError(f"study {args.name}: {flag}: this study runs in one process; expected "
                          f"no {flag} (studies that distribute their runs: {names})")
     out = _prepare_out(args, args.name)
-    prepared = study.prepare(args)
+    try:
+        prepared = study.prepare(args)
+    except ValueError as exc:
+        if args.name != "mrclam":
+            raise
+        raise UsageError(str(exc)) from None
     check_budget(_study_work(args.name, args, prepared), not args.no_budget)
     with progress_bar(2, f"study {args.name}", disable=args.quiet, unit="stage") as bar:
         with _executor(args) as ex:

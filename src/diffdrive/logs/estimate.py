@@ -124,6 +124,15 @@ def estimate_log(log: Log, model: Scenario, noise: dict[str, Any] | None = None)
     return Estimate(x, P, xs[0], Ps[0], nees, nees_s, run, summary, V, Vs, PVs)
 
 
+def landmark_positions(est: Estimate) -> Array | None:
+    """(L, 2) the model's landmark map, for the figures (None without the landmark sensor)."""
+    plan = est.run.plan
+    lm = plan.scenario.sensors.landmarks if plan is not None else None
+    if lm is None or not lm.enabled or not lm.map:
+        return None
+    return np.array([[r[1], r[2]] for r in lm.map], dtype=np.float64)
+
+
 #: the TUM trajectory files `estimate` writes beside estimates.csv when the log has truth
 TUM_FILES = {"filter": "filter.tum", "smoother": "smoother.tum", "truth": "truth.tum"}
 
@@ -190,9 +199,11 @@ def write_estimate(est: Estimate, log: Log, folder: Path, figures: bool = True,
     write_json(folder / summary, {"study": "estimate", **est.summary}
                if summary == "summary.json" else est.summary)
     if figures:
-        from diffdrive.viz.logs import innovation_figure, path_figure
+        from diffdrive.viz.logs import error_figure, innovation_figure, path_figure
 
-        path_figure(log, est, folder / "path.png")
+        path_figure(log, est, folder / "path.png", landmarks=landmark_positions(est))
+        if log.truth is not None:
+            error_figure(log, est, folder / "errors.png")
         innovation_figure(log, est.run, folder / "innovations.png")
         from diffdrive.report import write_report
 

@@ -246,5 +246,53 @@ class PlantGapStudy:
         return text(*table(result))
 
 
+class MrclamStudy:
+    """Real robots: noise fitted on one part of each robot's log (or one dataset), used on the
+    rest (or another), scored against Vicon beside the FilterPy peer (studies/mrclam.py)."""
+
+    distributed = False
+
+    def prepare(self, args: argparse.Namespace) -> Any:
+        from diffdrive.datasets.mrclam import MrclamError
+        from diffdrive.studies.mrclam import ROBOTS, SPLIT_S, prepare
+
+        data = list(getattr(args, "data", None) or [])
+        robots = list(ROBOTS)
+        if getattr(args, "robots", None):
+            try:
+                robots = [int(r) for r in args.robots.split(",") if r.strip()]
+            except ValueError:
+                raise ValueError(f"study mrclam: --robots {args.robots!r}: expected "
+                                 "comma-separated robot numbers") from None
+        split = SPLIT_S if getattr(args, "split", None) is None else float(args.split)
+        try:
+            import filterpy  # noqa: F401  (the peer)
+        except ImportError:
+            raise ValueError("study mrclam: the FilterPy peer needs filterpy; expected it "
+                             "installed (pip install 'diffdrive[bench]')") from None
+        try:
+            prepare(data, robots, split)
+        except MrclamError as exc:
+            raise ValueError(str(exc)) from None
+        return data, robots, split
+
+    def run(self, prepared: Any, args: argparse.Namespace) -> Any:
+        from diffdrive.studies.mrclam import run_study
+
+        data, robots, split = prepared
+        return run_study(data, robots, split)
+
+    def write(self, folder: Path, result: Any) -> dict[str, Any]:
+        from diffdrive.studies.mrclam import write
+
+        return write(folder, result)
+
+    def text(self, result: Any) -> str:
+        from diffdrive.studies.mrclam import text
+
+        return text(result)
+
+
 STUDIES: dict[str, Study] = {"speed-jump": SpeedJumpStudy(), "pset-trials": PsetStudy(),
-                             "paper": PaperStudy(), "plant-gap": PlantGapStudy()}
+                             "paper": PaperStudy(), "plant-gap": PlantGapStudy(),
+                             "mrclam": MrclamStudy()}
