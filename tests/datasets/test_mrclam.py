@@ -283,7 +283,7 @@ def test_empty_window() -> None:
 
 # --- the FilterPy peer, one predict + update against a hand computation ---------------------
 
-peer = pytest.importorskip("benchmarks.mrclam_peer")
+peer = pytest.importorskip("diffdrive.studies.mrclam_peer")
 
 
 def test_peer_one_step_closed_form() -> None:

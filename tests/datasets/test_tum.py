@@ -32,7 +32,7 @@ def test_write_tum_layout(tmp_path: Path) -> None:
 def test_evo_ape_equals_numpy_rmse(tmp_path: Path) -> None:
     evo_metrics = pytest.importorskip("evo.core.metrics")
     file_interface = pytest.importorskip("evo.tools.file_interface")
-    peer = pytest.importorskip("benchmarks.mrclam_peer")
+    peer = pytest.importorskip("diffdrive.studies.mrclam_peer")
     log = read_mrclam(EXCERPT, 1, end=60.0)
     x, p, _ = peer.run_peer(log)
     truth = log.truth_at(log.t_odometry)
