@@ -348,7 +348,7 @@ def range_reading(rho: float, eps: float, sigma_abs: float, sigma_rel: float,
 # new kind here (docs/architecture.md, "Adding a sensor").
 
 
-@kernel
+@inline_kernel
 def velocity_jacobian(kind: int, l: float, r: float, H: Array) -> None:
     """H (2, 2) of a velocity-level sensor on V = (v, ω): encoders I, wheel rates
     [[1/r, −l/r], [1/r, l/r]] (of body_to_wheels), gyro [0, 1] (row 0)."""

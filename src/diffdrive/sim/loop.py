@@ -21,7 +21,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from diffdrive._jit import allocating_kernel, kernel, kernel_nogil, stage_kernel
+from diffdrive._jit import allocating_kernel, inline_kernel, kernel, kernel_nogil, stage_kernel
 from diffdrive.angles import wrap
 from diffdrive.control.kernels import (
     BIOINSPIRED,
@@ -503,12 +503,13 @@ def new_scratch() -> Scratch:
 
 
 @kernel
-def _velocity_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Array, P: Array,
+def _velocity_update(kind: int, pl: PlantParams, sp: SensorParams, m: int, x: Array, P: Array,
                      z: Array, y: Array, H: Array, R: Array, S: Array, SI: Array, C: Array,
                      K: Array, L: Array, T: Array, A: Array, B: Array) -> tuple[int, float]:
     """A KF update of V̂ from a wheel sensor's z (H of sensors.kernels.velocity_jacobian).
-    Returns (the repair code, or GATED; NIS)."""
-    pl = lp.plant
+    Returns (the repair code, or GATED; NIS). It takes the plant's numbers, not LoopParams: a
+    call passes its arguments by value, and the loop's whole parameters cost more to pass than
+    this update costs to run."""
     velocity_jacobian(kind, pl.l, pl.r, H)
     for a in range(m):
         y[a] = z[a] - (H[a, 0] * x[0] + H[a, 1] * x[1])
@@ -527,8 +528,10 @@ def _velocity_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Arr
 
 
 @kernel
-def _pose_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Array, P: Array,
-                 Wm: Array, Wc: Array, lx: float, ly: float, cs: Constants,
+def _pose_update(kind: int, est: EstimationParams, rp: RangeParams, lm: LandmarkParams,
+                 sp: SensorParams, m: int, x: Array, P: Array, Wm: Array, Wc: Array,
+                 lx: float, ly: float, beams: Array, cb: Array, sb: Array, starts: Array,
+                 ends: Array, lengths: Array, normals: Array,
                  w: Scratch) -> tuple[int, float, int]:
     """An update of (x̂, P) from a pose-level sensor's z (w.z, m values; (lx, ly) the
     landmark a landmark reading names), through the sensor's measurement model
@@ -536,11 +539,9 @@ def _pose_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Array, 
 
     Unusable components (saturated beams) are dropped: the mu used components are
     w.idx[:mu]. Returns (repair code, SKIPPED or GATED; NIS; mu), with the innovation and S
-    left in w.y, w.S.
+    left in w.y, w.S. (The parts of LoopParams and Constants it uses, not the tuples: see
+    :func:`_velocity_update`.)
     """
-    est = lp.est
-    rp = lp.rng
-    lm = lp.lm
     z, zhat, y, idx, angm, R = w.z, w.zhat, w.y, w.idx, w.angm, w.R
     # the used components, compacted into the first mu slots of z
     mu = 0
@@ -556,8 +557,8 @@ def _pose_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Array, 
         angm[a] = is_angle(kind, int(idx[a]))
     if est.ekf:
         H = w.H
-        expected_jacobian(kind, x[0], x[1], x[2], lx, ly, sp, rp, lm, cs.beams, cs.starts,
-                          cs.ends, cs.lengths, cs.normals, w.DZ, w.T, w.J)
+        expected_jacobian(kind, x[0], x[1], x[2], lx, ly, sp, rp, lm, beams, starts, ends,
+                          lengths, normals, w.DZ, w.T, w.J)
         for a in range(mu):
             b = int(idx[a])
             zhat[a] = w.DZ[0, b]
@@ -580,8 +581,8 @@ def _pose_update(kind: int, lp: LoopParams, sp: SensorParams, m: int, x: Array, 
         if rc0 < 0:
             return -1, math.nan, mu
         for s in range(7):
-            expected(kind, X[s, 0], X[s, 1], X[s, 2], lx, ly, sp, rp, lm, cs.cb, cs.sb,
-                     cs.starts, cs.ends, cs.lengths, Y, s)
+            expected(kind, X[s, 0], X[s, 1], X[s, 2], lx, ly, sp, rp, lm, cb, sb, starts, ends,
+                     lengths, Y, s)
             for a in range(mu):
                 Z[s, a] = Y[s, int(idx[a])]
         direct = reads_state(kind)
@@ -638,14 +639,11 @@ def _diag_q(q0: float, q1: float, q2: float, out: Array) -> None:
 
 
 @stage_kernel
-def _process_noise(lp: LoopParams, additive: bool, th_post: float, u0: float, u1: float,
-                   PV: Array, w: Scratch) -> None:
+def _process_noise(est: EstimationParams, pl: PlantParams, dt: float, additive: bool,
+                   th_post: float, u0: float, u1: float, PV: Array, w: Scratch) -> None:
     """The pose filter's process noise at the posterior heading θ̂ (docs/step.md step 10):
     additive, w.Q the whole of it; augmented, w.Q = Q_p and w.QW the noise the points carry
     (P_V, or the wheel-rate noise diag(q_w))."""
-    est = lp.est
-    pl = lp.plant
-    dt = lp.dt
     Q, F, G, Qw = w.Q, w.F, w.G, w.QW
     if not pl.kinematic:
         if additive:  # Q = G P_V Gᵀ + Q_p, G = dt [[cos θ̂, 0], [sin θ̂, 0], [0, 1]]
@@ -680,12 +678,10 @@ def _process_noise(lp: LoopParams, additive: bool, th_post: float, u0: float, u1
 
 
 @stage_kernel
-def _motion_jacobian(lp: LoopParams, x: Array, u0: float, u1: float, F: Array,
+def _motion_jacobian(pl: PlantParams, dt: float, x: Array, u0: float, u1: float, F: Array,
                      G: Array) -> None:
     """F = ∂f/∂x of the pose filter's motion at x: the arc's (kinematic) or the Euler
     unicycle's, F = I + dt [[0, 0, −v sin θ], [0, 0, v cos θ], [0, 0, 0]] (dynamic)."""
-    pl = lp.plant
-    dt = lp.dt
     if pl.kinematic:
         v, om = wheels_to_body(u0, u1, pl.l, pl.r)
         arc_jacobians(x[2], v, om, dt, F, G)
@@ -698,17 +694,15 @@ def _motion_jacobian(lp: LoopParams, x: Array, u0: float, u1: float, F: Array,
 
 
 @kernel
-def _pose_predict(lp: LoopParams, x: Array, P: Array, PV: Array, th_post: float, u0: float,
-                  u1: float, Wm3: Array, Wc3: Array, WmA: Array, WcA: Array,
-                  w: Scratch) -> int:
-    """The pose filter's time update (docs/step.md step 10): Q, then UKF or EKF."""
-    est = lp.est
-    pl = lp.plant
-    dt = lp.dt
+def _pose_predict(est: EstimationParams, pl: PlantParams, dt: float, x: Array, P: Array,
+                  PV: Array, th_post: float, u0: float, u1: float, Wm3: Array, Wc3: Array,
+                  WmA: Array, WcA: Array, w: Scratch) -> int:
+    """The pose filter's time update (docs/step.md step 10): Q, then UKF or EKF. (The parts
+    of LoopParams it uses: see :func:`_velocity_update`.)"""
     Q, F, G, Qw = w.Q, w.F, w.G, w.QW
-    _process_noise(lp, est.nw == 0, th_post, u0, u1, PV, w)
+    _process_noise(est, pl, dt, est.nw == 0, th_post, u0, u1, PV, w)
     if est.ekf:
-        _motion_jacobian(lp, x, u0, u1, F, G)
+        _motion_jacobian(pl, dt, x, u0, u1, F, G)
         return ekf_predict(x, P, F, Q, est.model, u0, u1, pl.l, pl.r, dt, w.A, w.L, w.T)
     if est.nw == 0:
         return ukf_predict(x, P, Q, Qw, 0, est.model, u0, u1, pl.l, pl.r, dt, est.c3, Wm3, Wc3,
@@ -924,13 +918,13 @@ def _measure_all(i: int, step: int, kk: int, lp: LoopParams, cs: Constants, st: 
         code[kind] = READING
 
 
-@kernel
+@inline_kernel
 def readings_of(kind: int, Zm: Array) -> int:
     """How many readings the sensor's row of Zm holds: the landmarks' count, else one."""
     return int(Zm[kind, 0]) if kind == LANDMARKS else 1
 
 
-@kernel
+@inline_kernel
 def unpack_reading(kind: int, j: int, Zm: Array, cs: Constants, dim: int,
                    z: Array) -> tuple[bool, float, float]:
     """Reading j of the sensor's row of Zm into z (dim,): (whether it can be used, and the
@@ -1025,7 +1019,7 @@ def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm
         ac.updates[i] += 1
         for a in range(sp.dim):
             z[a] = Zm[kind, a]
-        rc, nis = _velocity_update(kind, lp, sp, sp.dim, Vh, PV, z, ws.y, ws.H, ws.R, ws.S,
+        rc, nis = _velocity_update(kind, lp.plant, sp, sp.dim, Vh, PV, z, ws.y, ws.H, ws.R, ws.S,
                                    ws.SI, ws.C, ws.K, ws.L, ws.T, ws.A, ws.B)
         if rc < 0:
             return -1, v0, w0
@@ -1060,7 +1054,8 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
     xh, P = st.xh[i], st.P[i]
     W = cs.W
     u0, u1 = pose_input(lp, st, i, uL, uR, v0, w0)
-    rc = _pose_predict(lp, xh, P, st.PV[i], xh[2], u0, u1, W[0], W[1], W[2], W[3], ws)
+    rc = _pose_predict(lp.est, lp.plant, lp.dt, xh, P, st.PV[i], xh[2], u0, u1, W[0], W[1],
+                       W[2], W[3], ws)
     if rc < 0:
         return -1, math.nan
     repaired = rc > 0
@@ -1076,8 +1071,9 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
                 ac.unknown[i] += 1
                 continue
             ac.updates[i] += 1
-            rc, nis, mu = _pose_update(kind, lp, sp, sp.dim, xh, P, W[0], W[1], lx, ly, cs,
-                                       ws)
+            rc, nis, mu = _pose_update(kind, lp.est, lp.rng, lp.lm, sp, sp.dim, xh, P, W[0],
+                                       W[1], lx, ly, cs.beams, cs.cb, cs.sb, cs.starts,
+                                       cs.ends, cs.lengths, cs.normals, ws)
             if rc < 0:
                 return -1, math.nan
             if rc == GATED:
@@ -1730,7 +1726,7 @@ def _replay_member(i: int, k0: int, k1: int, lp0: LoopParams, rp: ReplayParams,
             rc = rc2 if rc2 < 0 else max(rc, rc2)
         if keep:
             u0, u1 = pose_input(lp, st, i, a0, a1, v0, w0)
-            _process_noise(lp, True, th, u0, u1, st.PV[i], ws)
+            _process_noise(lp.est, lp.plant, lp.dt, True, th, u0, u1, st.PV[i], ws)
             out.u[i, kb, 0], out.u[i, kb, 1] = u0, u1
             for a in range(3):
                 out.x[i, kb, a] = st.xh[i, a]
@@ -1979,7 +1975,7 @@ def _smooth_step(lp: LoopParams, cs: Constants, xk: Array, Pk: Array, u0: float,
     pl = lp.plant
     m, Pm, C = w.zhat, w.B, w.C
     if est.ekf:
-        _motion_jacobian(lp, xk, u0, u1, w.F, w.G)
+        _motion_jacobian(lp.plant, lp.dt, xk, u0, u1, w.F, w.G)
         w.T[4, 0], w.T[4, 1], w.T[4, 2] = xk[0], xk[1], xk[2]
         motion(est.model, w.T, 4, 0, u0, u1, pl.l, pl.r, lp.dt, w.T, 0)
         m[0], m[1], m[2] = w.T[0, 0], w.T[0, 1], wrap(w.T[0, 2])
