@@ -359,20 +359,34 @@ def test_fit_writes_nothing_from_a_likelihood_that_is_not_finite(
     assert not (tmp_path / "fit").exists()
 
 
+MRCLAM_CASES = {
+    "wheel-rates": ([], {"robot.wheel_rate_noise_std": 0.2}),
+    "velocity-inputs": (["robot.inputs=velocity", "robot.velocity_noise.sigma_v=0.02",
+                         "robot.velocity_noise.sigma_omega=0.05"],
+                        {"robot.velocity_noise.sigma_v": 0.02,
+                         "robot.velocity_noise.sigma_omega": 0.05}),
+}
+
+
 @pytest.mark.slow
-def test_fit_recovers_the_landmark_camera_and_motion_sigmas_of_a_simulated_mrclam_robot() -> None:
-    """The mrclam-like preset (σ_r 0.1 m, σ_b 0.03 rad, wheel-rate σ 0.2 rad/s), recorded on
-    two seeds: the three σ's fitted jointly from 2× off land within 20 % of the truth, each
-    interval covering it (the fit checked where the truth is known)."""
+@pytest.mark.parametrize("case", sorted(MRCLAM_CASES))
+def test_fit_recovers_the_landmark_camera_and_motion_sigmas_of_a_simulated_mrclam_robot(
+        case: str) -> None:
+    """The mrclam-like preset (σ_r 0.1 m, σ_b 0.03 rad; the motion's noise: the wheel rates'
+    σ, or the odometry's σ_v, σ_ω with velocity inputs), recorded on two seeds: the σ's fitted
+    jointly from 2× off land within 20 % of the truth, each interval covering it (the fit
+    checked where the truth is known)."""
     from diffdrive.logs.fit import fit_noise
     from diffdrive.logs.record import record_log
     from diffdrive.scenario import load_scenario
 
-    s = load_scenario("mrclam-like", ["duration=40"])
+    extra, motion = MRCLAM_CASES[case]
+    s = load_scenario("mrclam-like", ["duration=40", *extra])
     logs = [record_log(s, seed) for seed in (31, 32)]
-    names = ["sensors.landmarks.sigma_range", "sensors.landmarks.sigma_bearing",
-             "robot.wheel_rate_noise_std"]
-    true = np.array([0.1, 0.03, 0.2])
+    truth = {"sensors.landmarks.sigma_range": 0.1, "sensors.landmarks.sigma_bearing": 0.03,
+             **motion}
+    names = list(truth)
+    true = np.array([truth[n] for n in names])
     f = fit_noise(logs, s, names, dict(zip(names, 2 * true, strict=True)))
     assert np.all(np.abs(f.value / true - 1) < 0.2), f.table()
     assert np.all((f.lower <= true) & (true <= f.upper)), f.table()

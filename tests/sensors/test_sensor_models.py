@@ -88,8 +88,12 @@ def test_an_unknown_landmark_id_has_no_position() -> None:
         m.h(np.zeros(3))
 
 
-@pytest.mark.parametrize("extra", [[], ["estimation.pose_filter=ukf"]],
-                         ids=["ekf", "ukf"])
+VELOCITY = ["robot.inputs=velocity", "robot.velocity_noise.sigma_v=0.02",
+            "robot.velocity_noise.sigma_omega=0.05"]
+
+
+@pytest.mark.parametrize("extra", [[], ["estimation.pose_filter=ukf"], VELOCITY],
+                         ids=["ekf", "ukf", "ekf-velocity-inputs"])
 def test_the_landmark_filter_is_consistent_on_simulated_runs(extra: list[str]) -> None:
     """Mean NEES over 40 runs × the run's steps within the two-sided 99 % band of χ²(3 · n)/n
     for n = 40 independent runs (each run's time-mean NEES counted as one draw of mean 3), and

@@ -23,6 +23,9 @@ CASES = [
     ("mrclam-like", ["estimation.pose_filter=ukf", "estimation.ukf_noise=additive",
                      "sensors.landmarks.mount=[0.1,0.02]", "sensors.landmarks.range_bias=0.05",
                      "sensors.landmarks.range_scale=1.02", "estimation.gate_prob=0.99"]),
+    # velocity inputs simulated: the odometry's (v, ω) with their noise drive the pose filter
+    ("mrclam-like", ["robot.inputs=velocity", "robot.velocity_noise.sigma_v=0.02",
+                     "robot.velocity_noise.alpha4=0.01"]),
 ]
 
 

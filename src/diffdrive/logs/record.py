@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from diffdrive.logs.bag import ros_representable
-from diffdrive.logs.format import Log
+from diffdrive.logs.format import VERSION, VERSION_TIMED, Log
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sensors.kernels import LANDMARK_SLOTS, LANDMARKS, SENSOR_KINDS
 from diffdrive.sim import loop
@@ -31,6 +31,7 @@ def record_log(scenario: Scenario, seed: int | None = None, ros: bool = True) ->
                          "expected a scenario with estimation on")
     b = Batch(s, [s.seed if seed is None else int(seed)])
     T, kin = b.T, b.lp.plant.kinematic
+    odometry = b.lp.est.odometry  # velocity inputs: the log's inputs are the odometry's (v, ω)
     t = np.arange(T + 1, dtype=np.float64) * float(s.dt)
     inputs = np.full((T + 1, 2), np.nan)
     # a step's landmark readings go into the log's slots (id, range, bearing) as the loop
@@ -52,7 +53,7 @@ def record_log(scenario: Scenario, seed: int | None = None, ros: bool = True) ->
             if k == T:
                 break
             # PS[:, 7:9] the limited command wheel rates (u_L, u_R); CMD[:, 4:6] (τ_R, τ_L)
-            inputs[k] = b.PS[0, 7:9] if kin else b.CMD[0, 4:6]
+            inputs[k] = b.st.Vh[0] if odometry else (b.PS[0, 7:9] if kin else b.CMD[0, 4:6])
             if not b.st.alive[0]:
                 last = k
                 break
@@ -70,5 +71,6 @@ def record_log(scenario: Scenario, seed: int | None = None, ros: bool = True) ->
         k0 += size
     n = last + 1
     log = Log("kinematic" if kin else "dynamic", float(s.dt), t[:n], inputs[:n],
-              {k: z[:n] for k, z in readings.items()}, truth[:n], f"record:{s.name}")
+              {k: z[:n] for k, z in readings.items()}, truth[:n], f"record:{s.name}",
+              VERSION_TIMED if odometry else VERSION, "velocity" if odometry else "commands")
     return ros_representable(log) if ros else log

@@ -117,10 +117,11 @@ def noise_widths(s: Scenario) -> list[int]:
 
 
 def noise_dim(s: Scenario) -> int:
-    """Normals per member and step (docs/step.md, Random numbers)."""
+    """Normals per member and step (docs/step.md, Random numbers): the plant's, every
+    sensor's, and with velocity inputs the odometry's two, last."""
     if not s.estimation.enabled:
         return PLANT_NOISE_DIM
-    return PLANT_NOISE_DIM + sum(noise_widths(s))
+    return PLANT_NOISE_DIM + sum(noise_widths(s)) + (2 if s.robot.inputs == "velocity" else 0)
 
 
 def fault_dim(d: int) -> int:
@@ -204,16 +205,18 @@ def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
     """The loop's constants, all from the scenario: its numbers and its arrays."""
     rb = s.robot
     # velocity inputs run the dynamic mode's pose filter (Euler unicycle on V̂ with covariance
-    # P_V), V̂ and P_V the logged (v, ω) and their noise (loop._velocity_input)
+    # P_V), V̂ and P_V the odometry's (v, ω) and their noise (loop._velocity_input): logged, or
+    # in simulation the plant's (kinematic) velocity read with that noise
     velocity = rb.inputs == "velocity"
-    kinematic = rb.mode == "kinematic" and not velocity
+    plant_kinematic = rb.mode == "kinematic"
+    kinematic = plant_kinematic and not velocity  # the pose filter moves on the wheel rates
     integrator = rb.integrator
     if integrator == "auto":
-        integrator = "exact" if kinematic else "rk4"
+        integrator = "exact" if plant_kinematic else "rk4"
     plant = PlantParams(
         m=float(p.m), I=float(p.I), l=float(p.l), r=float(p.r),
         wheel_rate_max=float(p.wheel_rate_max), tau_max=float(p.tau_max),
-        kinematic=kinematic, exact=integrator == "exact",
+        kinematic=plant_kinematic, exact=integrator == "exact",
         torque_std=float(rb.torque_noise_std), slip_std=float(rb.slip_std),
         motor_std=float(rb.wheel_rate_noise_std),
         slip_on=bool(rb.slip_std > 0.0 or rb.faults.slip))
@@ -223,7 +226,7 @@ def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
         A=float(c.A), B=float(c.B), D=float(c.D), C4=float(c.C4), C5=float(c.C5),
         v_max=math.inf if c.v_max is None else float(c.v_max),
         omega_max=math.inf if c.omega_max is None else float(c.omega_max),
-        torque=not kinematic, user_torque=False)
+        torque=not plant_kinematic, user_torque=False)
     e = s.estimation
     sens = _sensors(s)
     # the velocity KF: Q_V = dt² M⁻¹B̄ diag(σ_τ², σ_τ²) (M⁻¹B̄)ᵀ + 1e-9 I
@@ -248,6 +251,7 @@ def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
     W[2, :WmA.size], W[3, :WcA.size] = WmA, WcA
     qp = np.asarray(e.process_pose_std, float) ** 2
     Bv = s.dt * MB
+    vn = rb.velocity_noise
     est = EstimationParams(
         on=bool(e.enabled), ekf=e.pose_filter == "ekf", nw=nw,
         model=ARC_WHEEL_RATES if kinematic else EULER_VELOCITY,
@@ -256,7 +260,10 @@ def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
         bv00=float(Bv[0, 0]), bv01=float(Bv[0, 1]), bv10=float(Bv[1, 0]),
         bv11=float(Bv[1, 1]), qp0=float(qp[0]), qp1=float(qp[1]), qp2=float(qp[2]),
         qw0=float(Q_w[0, 0]), qw1=float(Q_w[1, 1]), qw2=float(Q_w[2, 2]),
-        qw3=float(Q_w[3, 3]), c3=c3, cA=cA, primary=primary)
+        qw3=float(Q_w[3, 3]), c3=c3, cA=cA, primary=primary, wheel_input=kinematic,
+        odometry=velocity, odo_col=PLANT_NOISE_DIM + sum(noise_widths(s)),
+        sigma_v=max(float(vn.sigma_v), MIN_STD), sigma_omega=max(float(vn.sigma_omega), MIN_STD),
+        a1=float(vn.alpha1), a2=float(vn.alpha2), a3=float(vn.alpha3), a4=float(vn.alpha4))
     rs = s.sensors.ranges
     arena = build_arena(s)
     if arena is None:
@@ -315,18 +322,12 @@ def torque_noise(s: Scenario, p: RobotParams) -> tuple[Array, float]:
 def replay_params(s: Scenario) -> ReplayParams:
     """The replay's own numbers (:class:`~diffdrive.sim.loop.ReplayParams`): the dt-free
     factors of Q_V and of the KF's input matrix (as :func:`loop_params` writes them for the
-    model's dt), and the velocity inputs' noise (its σ's floored at MIN_STD, as every σ the
-    filters assume)."""
-    rb = s.robot
+    model's dt)."""
     MB, tq = torque_noise(s, robot_params(s))
     S = MB @ np.diag([tq ** 2, tq ** 2]) @ MB.T
-    vn = rb.velocity_noise
     return ReplayParams(
-        velocity=rb.inputs == "velocity", sq00=float(S[0, 0]),
-        sq01=float(0.5 * (S[0, 1] + S[1, 0])), sq11=float(S[1, 1]), mb00=float(MB[0, 0]),
-        mb01=float(MB[0, 1]), mb10=float(MB[1, 0]), mb11=float(MB[1, 1]),
-        sigma_v=max(float(vn.sigma_v), MIN_STD), sigma_omega=max(float(vn.sigma_omega), MIN_STD),
-        a1=float(vn.alpha1), a2=float(vn.alpha2), a3=float(vn.alpha3), a4=float(vn.alpha4))
+        sq00=float(S[0, 0]), sq01=float(0.5 * (S[0, 1] + S[1, 0])), sq11=float(S[1, 1]),
+        mb00=float(MB[0, 0]), mb01=float(MB[0, 1]), mb10=float(MB[1, 0]), mb11=float(MB[1, 1]))
 
 
 # estimation.params of pose_filter = "pf" and their defaults

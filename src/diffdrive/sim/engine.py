@@ -456,7 +456,7 @@ class Batch:
                                 self.VO, self.ws, self.nobook)
         if pl.pose_est is not None:
             loop.stage_pose_input(0, N, lp, MP, st, self.PS, self.VO, self.U)
-            if lp.plant.kinematic:
+            if lp.est.wheel_input:
                 e = lp.est
                 Qu = np.tile(np.diag([e.qw0, e.qw1, e.qw2, e.qw3]), (N, 1, 1))
             else:

@@ -95,6 +95,7 @@ from diffdrive.sensors.kernels import (
     expected_jacobian,
     is_angle,
     measure,
+    reading,
     reading_sigma,
     reads_state,
     usable,
@@ -143,6 +144,15 @@ class EstimationParams(NamedTuple):
     c3: float  # n + λ of the 3-state points
     cA: float  # of the augmented points
     primary: int  # the sensor whose NIS is reported (−1: none)
+    wheel_input: bool  # the pose filter moves on the commanded wheel rates (kinematic mode)
+    odometry: bool  # velocity inputs: the pose filter moves on the odometry's (v, ω)
+    odo_col: int  # velocity inputs in simulation: the odometry's normals in the random row
+    sigma_v: float  # velocity inputs: var(v) = σ_v² + α₁v² + α₂ω²,
+    sigma_omega: float  # var(ω) = σ_ω² + α₃v² + α₄ω² (Thrun et al. 2005, §5.4)
+    a1: float
+    a2: float
+    a3: float
+    a4: float
 
 
 class PFParams(NamedTuple):
@@ -273,7 +283,9 @@ def _est_of(e: EstimationParams, row: Array, o: int) -> EstimationParams:
     return EstimationParams(e.on, e.ekf, e.nw, e.model, e.midpoint, row[o + 0], row[o + 1],
                             row[o + 2], row[o + 3], row[o + 4], row[o + 5], row[o + 6],
                             row[o + 7], row[o + 8], row[o + 9], row[o + 10], row[o + 11],
-                            row[o + 12], row[o + 13], row[o + 14], row[o + 15], e.primary)
+                            row[o + 12], row[o + 13], row[o + 14], row[o + 15], e.primary,
+                            e.wheel_input, e.odometry, e.odo_col, row[o + 16], row[o + 17],
+                            row[o + 18], row[o + 19], row[o + 20], row[o + 21])
 
 
 @kernel
@@ -320,10 +332,9 @@ QV_FLOOR = 1e-9
 
 
 class ReplayParams(NamedTuple):
-    """Per member: the dt-free factors of the dt-dependent numbers and the velocity-input
-    noise (docs/logs.md, "Velocity inputs")."""
+    """Per member: the dt-free factors of the dt-dependent numbers (the velocity inputs'
+    noise is the filter's, EstimationParams; docs/logs.md, "Velocity inputs")."""
 
-    velocity: bool  # the inputs are the logged (v, ω), held over the row's interval
     sq00: float  # S = M⁻¹B̄ diag(σ_τ², σ_τ²) (M⁻¹B̄)ᵀ: Q_V(Δt) = Δt² S + 1e-9 I
     sq01: float
     sq11: float
@@ -331,12 +342,6 @@ class ReplayParams(NamedTuple):
     mb01: float
     mb10: float
     mb11: float
-    sigma_v: float  # velocity inputs: var(v) = σ_v² + α₁v² + α₂ω²,
-    sigma_omega: float  # var(ω) = σ_ω² + α₃v² + α₄ω² (Thrun et al. 2005, §5.4)
-    a1: float
-    a2: float
-    a3: float
-    a4: float
 
 
 REPLAY_WIDTH = len(_FLOATS.setdefault(ReplayParams, tuple(
@@ -352,8 +357,7 @@ def replay_row(rp: ReplayParams) -> Array:
 def replay_params_of(rp: ReplayParams, RP: Array, i: int) -> ReplayParams:
     """Member i's replay numbers: row i of RP (N or 1, REPLAY_WIDTH)."""
     r = RP[i if RP.shape[0] > 1 else 0]
-    return ReplayParams(rp.velocity, r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8],
-                        r[9], r[10], r[11], r[12])
+    return ReplayParams(r[0], r[1], r[2], r[3], r[4], r[5], r[6])
 
 
 @kernel
@@ -371,7 +375,9 @@ def at_dt(lp: LoopParams, rp: ReplayParams, dt: float) -> LoopParams:
     est = EstimationParams(e.on, e.ekf, e.nw, e.model, e.midpoint, d2 * rp.sq00 + QV_FLOOR,
                            d2 * rp.sq01, d2 * rp.sq11 + QV_FLOOR, dt * rp.mb00, dt * rp.mb01,
                            dt * rp.mb10, dt * rp.mb11, e.qp0 * f, e.qp1 * f, e.qp2 * f, e.qw0,
-                           e.qw1, e.qw2, e.qw3, e.c3, e.cA, e.primary)
+                           e.qw1, e.qw2, e.qw3, e.c3, e.cA, e.primary, e.wheel_input,
+                           e.odometry, e.odo_col, e.sigma_v, e.sigma_omega, e.a1, e.a2, e.a3,
+                           e.a4)
     return LoopParams(dt, lp.steps, lp.plant, lp.control, est, lp.sensors, lp.rng, lp.lm,
                       lp.walls, lp.envelope, lp.faults, lp.decimate, lp.stream, lp.replay)
 
@@ -645,7 +651,7 @@ def _process_noise(est: EstimationParams, pl: PlantParams, dt: float, additive: 
     additive, w.Q the whole of it; augmented, w.Q = Q_p and w.QW the noise the points carry
     (P_V, or the wheel-rate noise diag(q_w))."""
     Q, F, G, Qw = w.Q, w.F, w.G, w.QW
-    if not pl.kinematic:
+    if not est.wheel_input:
         if additive:  # Q = G P_V Gᵀ + Q_p, G = dt [[cos θ̂, 0], [sin θ̂, 0], [0, 1]]
             c = math.cos(th_post)
             s = math.sin(th_post)
@@ -678,11 +684,11 @@ def _process_noise(est: EstimationParams, pl: PlantParams, dt: float, additive: 
 
 
 @stage_kernel
-def _motion_jacobian(pl: PlantParams, dt: float, x: Array, u0: float, u1: float, F: Array,
-                     G: Array) -> None:
+def _motion_jacobian(pl: PlantParams, wheel_input: bool, dt: float, x: Array, u0: float,
+                     u1: float, F: Array, G: Array) -> None:
     """F = ∂f/∂x of the pose filter's motion at x: the arc's (kinematic) or the Euler
     unicycle's, F = I + dt [[0, 0, −v sin θ], [0, 0, v cos θ], [0, 0, 0]] (dynamic)."""
-    if pl.kinematic:
+    if wheel_input:
         v, om = wheels_to_body(u0, u1, pl.l, pl.r)
         arc_jacobians(x[2], v, om, dt, F, G)
     else:
@@ -702,7 +708,7 @@ def _pose_predict(est: EstimationParams, pl: PlantParams, dt: float, x: Array, P
     Q, F, G, Qw = w.Q, w.F, w.G, w.QW
     _process_noise(est, pl, dt, est.nw == 0, th_post, u0, u1, PV, w)
     if est.ekf:
-        _motion_jacobian(pl, dt, x, u0, u1, F, G)
+        _motion_jacobian(pl, est.wheel_input, dt, x, u0, u1, F, G)
         return ekf_predict(x, P, F, Q, est.model, u0, u1, pl.l, pl.r, dt, w.A, w.L, w.T)
     if est.nw == 0:
         return ukf_predict(x, P, Q, Qw, 0, est.model, u0, u1, pl.l, pl.r, dt, est.c3, Wm3, Wc3,
@@ -877,8 +883,18 @@ def _measure_all(i: int, step: int, kk: int, lp: LoopParams, cs: Constants, st: 
     """Step 10's readings at step + 1 of every sensor due, faults applied, angles wrapped:
     Zm (N_SENSORS, READING_WIDTH) rows per sensor kind (the landmarks' row: their count, then
     (id, range, bearing) triples), code (N_SENSORS,) NOT_DUE | READING | LOST. With
-    ``rho_given``, rho[i] (B,) are the true ranges (a user plant's own ray cast)."""
+    ``rho_given``, rho[i] (B,) are the true ranges (a user plant's own ray cast). With
+    velocity inputs, the odometry's (v, ω) of the step: the plant's velocity V plus its noise
+    (:func:`_velocity_input`'s variances at the true V), into V̂ and P_V."""
     pl = lp.plant
+    e = lp.est
+    if e.odometry:
+        v, om = st.V[i, 0], st.V[i, 1]
+        v2, w2 = v * v, om * om
+        sv = math.sqrt(e.sigma_v * e.sigma_v + e.a1 * v2 + e.a2 * w2)
+        sw = math.sqrt(e.sigma_omega * e.sigma_omega + e.a3 * v2 + e.a4 * w2)
+        _velocity_input(i, e, st, reading(v, sv, eps[i, kk, e.odo_col]),
+                        reading(om, sw, eps[i, kk, e.odo_col + 1]))
     fk = feps[i, kk] if lp.faults else feps[0, 0]
     z = ws.z
     for kind in range(N_SENSORS):
@@ -996,7 +1012,9 @@ def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm
     pl = lp.plant
     est = lp.est
     Vh, PV = st.Vh[i], st.PV[i]
-    if pl.kinematic:
+    if est.odometry:  # V̂, P_V the odometry's, set with the step's readings
+        return 0, Vh[0], Vh[1]
+    if est.wheel_input:
         Vh[0], Vh[1] = wheels_to_body(uL, uR, pl.l, pl.r)
         return 0, 0.0, 0.0
     # KF on V: V̂ ← V̂ + dt M⁻¹B̄ τ, P_V ← P_V + Q_V (F = I)
@@ -1036,7 +1054,7 @@ def pose_input(lp: LoopParams, st: LoopState, i: int, uL: float, uR: float, v0: 
                w0: float) -> tuple[float, float]:
     """The pose filter's input: the commanded wheel rates (kinematic mode), else V̂'s
     trapezoid (V̂_k + V̂_k+1)/2 or V̂_k+1 (``estimation.velocity_input``)."""
-    if lp.plant.kinematic:
+    if lp.est.wheel_input:
         return uL, uR
     if lp.est.midpoint:
         return 0.5 * (v0 + st.Vh[i, 0]), 0.5 * (w0 + st.Vh[i, 1])
@@ -1153,7 +1171,7 @@ def _pf_scratch(M: int, nw: int, B: int) -> PFScratch:
 
 def new_pf_scratch(lp: LoopParams, pfs: PFState, beams: Array) -> PFScratch:
     """The step-by-step stages' particle-filter scratch."""
-    return _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2, int(beams.shape[0]))
+    return _pf_scratch(pfs.X.shape[1], 4 if lp.est.wheel_input else 2, int(beams.shape[0]))
 
 
 @kernel
@@ -1401,7 +1419,7 @@ def _pf_filter(i: int, step: int, lp: LoopParams, cs: Constants, st: LoopState,
     for a in range(4):
         for b in range(4):
             Lq[a, b] = 0.0
-    if pl.kinematic:
+    if est.wheel_input:
         Lq[0, 0], Lq[1, 1] = math.sqrt(est.qw0), math.sqrt(est.qw1)
         Lq[2, 2], Lq[3, 3] = math.sqrt(est.qw2), math.sqrt(est.qw3)
     elif not cholesky(st.PV[i], 2, Lq):
@@ -1409,7 +1427,7 @@ def _pf_filter(i: int, step: int, lp: LoopParams, cs: Constants, st: LoopState,
     pw.qp[0], pw.qp[1], pw.qp[2] = math.sqrt(est.qp0), math.sqrt(est.qp1), math.sqrt(est.qp2)
     stream_normals(stream_key(key, step, PURPOSE_MOTION), pw.eps)
     hs = lp.sensors[HEADING]
-    proposal = pp.proposal and pl.kinematic and code[HEADING] == READING
+    proposal = pp.proposal and est.wheel_input and code[HEADING] == READING
     nis_out = math.nan
     if proposal:
         heading_proposal_one(X, pw.eps, Lq, u0, u1, pl.l, pl.r, dt, Zm[HEADING, 0], hs.R0,
@@ -1642,7 +1660,7 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array, cs:
     Zm = np.zeros((N_SENSORS, READING_WIDTH))
     code = np.zeros(N_SENSORS, dtype=np.int64)
     bk = _no_book()
-    pw = _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2, cs.beams.shape[0])
+    pw = _pf_scratch(pfs.X.shape[1], 4 if lp.est.wheel_input else 2, cs.beams.shape[0])
     if pfs.pp.on:
         for i in range(i0, i1):
             _run_member_pf(i, k0, k1, member_params(lp, MP, i), cs, st, ac, ref, eps, feps, pf,
@@ -1679,7 +1697,7 @@ def new_replay(members: int, rows: int) -> Replay:
 
 
 @kernel
-def _velocity_input(i: int, rp: ReplayParams, st: LoopState, v: float, om: float) -> None:
+def _velocity_input(i: int, e: EstimationParams, st: LoopState, v: float, om: float) -> None:
     """Velocity inputs: V̂ = the logged (v, ω) held over the interval, P_V their noise,
     diag(σ_v² + α₁v² + α₂ω², σ_ω² + α₃v² + α₄ω²) (the odometry motion model's
     velocity-proportional variances, Thrun, Burgard & Fox 2005, §5.4, Table 5.3, with the
@@ -1687,8 +1705,8 @@ def _velocity_input(i: int, rp: ReplayParams, st: LoopState, v: float, om: float
     unicycle, Q = G P_V Gᵀ + Q_p, G = ∂f/∂(v, ω) = Δt [[cos θ̂, 0], [sin θ̂, 0], [0, 1]]."""
     st.Vh[i, 0], st.Vh[i, 1] = v, om
     v2, w2 = v * v, om * om
-    st.PV[i, 0, 0] = rp.sigma_v * rp.sigma_v + rp.a1 * v2 + rp.a2 * w2
-    st.PV[i, 1, 1] = rp.sigma_omega * rp.sigma_omega + rp.a3 * v2 + rp.a4 * w2
+    st.PV[i, 0, 0] = e.sigma_v * e.sigma_v + e.a1 * v2 + e.a2 * w2
+    st.PV[i, 1, 1] = e.sigma_omega * e.sigma_omega + e.a3 * v2 + e.a4 * w2
     st.PV[i, 0, 1] = st.PV[i, 1, 0] = 0.0
 
 
@@ -1709,8 +1727,8 @@ def _replay_member(i: int, k0: int, k1: int, lp0: LoopParams, rp: ReplayParams,
         lp = at_dt(lp0, rp, DT[kk])
         a0, a1 = U[kk, 0], U[kk, 1]
         th = st.xh[i, 2]
-        if rp.velocity:
-            _velocity_input(i, rp, st, a0, a1)
+        if lp.est.odometry:
+            _velocity_input(i, lp.est, st, a0, a1)
             rc, v0, w0 = 0, a0, a1
         else:
             rc, v0, w0 = _velocity_filter(i, lp, st, ac, Zr[kk + 1], Cr[kk + 1], a0, a1, a0,
@@ -1751,7 +1769,7 @@ def replay_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array,
     adds to ``ac.loglik``. With ``keep``, row r of the chunk goes to row r of ``out`` and
     ``bk`` (members below their first axis)."""
     ws = _scratch()
-    pw = _pf_scratch(pfs.X.shape[1], 4 if lp.plant.kinematic else 2, cs.beams.shape[0])
+    pw = _pf_scratch(pfs.X.shape[1], 4 if lp.est.wheel_input else 2, cs.beams.shape[0])
     for i in range(i0, i1):
         _replay_member(i, k0, k1, member_params(lp, MP, i), replay_params_of(rp, RP, i), cs,
                        st, ac, U, DT, Zr, Cr, keep and i < out.x.shape[0], out, bk, ws, pfs,
@@ -1975,7 +1993,7 @@ def _smooth_step(lp: LoopParams, cs: Constants, xk: Array, Pk: Array, u0: float,
     pl = lp.plant
     m, Pm, C = w.zhat, w.B, w.C
     if est.ekf:
-        _motion_jacobian(lp.plant, lp.dt, xk, u0, u1, w.F, w.G)
+        _motion_jacobian(lp.plant, lp.est.wheel_input, lp.dt, xk, u0, u1, w.F, w.G)
         w.T[4, 0], w.T[4, 1], w.T[4, 2] = xk[0], xk[1], xk[2]
         motion(est.model, w.T, 4, 0, u0, u1, pl.l, pl.r, lp.dt, w.T, 0)
         m[0], m[1], m[2] = w.T[0, 0], w.T[0, 1], wrap(w.T[0, 2])
@@ -2064,7 +2082,7 @@ def smooth_run(lp: LoopParams, rp: ReplayParams, cs: Constants, x: Array, P: Arr
                 xs[k, a] = x[k, a]
                 for b in range(3):
                     Ps[k, a, b] = P[k, a, b]
-    if not lp.plant.kinematic and not rp.velocity:
+    if not lp.est.wheel_input and not lp.est.odometry:
         bv = np.zeros((2, 2))
         QV = np.zeros((2, 2))
         for a in range(2):

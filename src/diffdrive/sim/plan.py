@@ -191,10 +191,6 @@ def make_plan(scenario: Scenario, seeds: Sequence[int] | None = None,
             control = control._replace(user_torque=True)
         return lp._replace(control=control, replay=replay), cs
 
-    if s.robot.inputs == "velocity" and not replay:
-        raise PlanError(f"{s.name}: robot.inputs = \"velocity\" drives the pose filter from a "
-                        "log's (v, ω); the simulated plant takes wheel rates or torques "
-                        "(expected robot.inputs = \"commands\" to simulate or record)")
     if s.robot.inputs == "velocity" and s.estimation.pose_filter == "pf":
         raise PlanError(f"{s.name}: robot.inputs = \"velocity\" with estimation.pose_filter = "
                         "\"pf\": expected the ukf or the ekf")
