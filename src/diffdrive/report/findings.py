@@ -264,9 +264,32 @@ def _fit(rel: Path, s: Mapping[str, Any]) -> Iterator[Finding]:
                                 "The fitted filter on the first log")
 
 
+def _mrclam(rel: Path, s: Mapping[str, Any]) -> Iterator[Finding]:
+    bars = _get(s, "bars")
+    share, nees_max = _num(bars["rmse_share_of_better_peer"]), _num(bars["nees_max"])
+    smooth = _num(bars["smoother_share_of_filter"])
+    for r in _get(s, "robots"):
+        rmse, best = _num(r["rmse_position_filter_m"]), _num(r["best_peer_rmse_m"])
+        nees, rs = _num(r["nees_mean_filter"]), _num(r["rmse_position_smoother_m"])
+        ok = r.get("checks", {})
+        yield Finding(
+            text=(f"Robot {r['robot']}, fitted on {r['fit_on']}, used on {r['test_on']}: filter "
+                  f"position RMSE {fmt_quantity(rmse, 'm')}, {fmt_number(rmse / best)} × the "
+                  f"better FilterPy peer's {fmt_quantity(best, 'm')}; mean NEES "
+                  f"{fmt_number(nees)} (3 dof); the smoother's RMSE "
+                  f"{fmt_number(rs / rmse)} × the filter's."),
+            value=f"{fmt_number(rmse / best)} × peer, NEES {fmt_number(nees)}",
+            claim=(f"RMSE ≤ {fmt_number(share)} × the better peer, NEES ≤ {fmt_number(nees_max)}, "
+                   f"smoother ≤ {fmt_number(smooth)} × filter"),
+            passed=bool(ok.get("rmse_vs_peer") and ok.get("nees") and ok.get("smoother")),
+            source=str(rel / "summary.json"),
+            figure=str(rel / "figures" / f"robot{r['robot']}_errors.png"),
+            figure_caption=f"Robot {r['robot']}: errors against Vicon with ±2σ")
+
+
 STUDY_RULES: dict[str, Callable[[Path, Mapping[str, Any]], Iterator[Finding]]] = {
     "speed-jump": _speed_jump, "paper": _paper, "pset-trials": _pset, "estimate": _estimate,
-    "fit": _fit}
+    "fit": _fit, "mrclam": _mrclam}
 
 
 def _kind(folder: Path) -> tuple[str, Any] | None:

@@ -147,7 +147,7 @@ def rows(results: list[RobotResult]) -> list[list[object]]:
 
 
 def summary(results: list[RobotResult]) -> dict[str, Any]:
-    return {"study": "mrclam", "split_s": results[0].fit_on if results else None,
+    return {"study": "mrclam",
             "bars": {"rmse_share_of_better_peer": PEER_SHARE, "nees_max": NEES_MAX,
                      "smoother_share_of_filter": SMOOTHER_SHARE},
             "robots": [{"robot": r.robot, "fit_on": r.fit_on, "test_on": r.test_on,
@@ -170,7 +170,8 @@ def write(folder: Path, results: list[RobotResult]) -> dict[str, Any]:
     for r in results:
         assert r.estimate is not None and r.log is not None
         marks = np.array(list(r.landmarks.values()))
-        path_figure(r.log, r.estimate, figs / f"robot{r.robot}_path.png", landmarks=marks)
+        path_figure(r.log, r.estimate, figs / f"robot{r.robot}_path.png", landmarks=marks,
+                    title=f"robot {r.robot}, {r.test_on}: the path over Vicon, 2σ ellipses")
         error_figure(r.log, r.estimate, figs / f"robot{r.robot}_errors.png",
                      f"robot {r.robot}, {r.test_on}: errors against Vicon, ±2σ")
     write_report(folder, title="UTIAS MRCLAM: noise fitted on one part, used on another, "

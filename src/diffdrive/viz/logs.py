@@ -25,7 +25,7 @@ def _ellipse(mean: Any, P: Any, **kw: Any) -> Ellipse:
 
 
 def path_figure(log: Any, est: Any, path: Path, ellipses: int = 20,
-                landmarks: Any = None) -> Path:
+                landmarks: Any = None, title: str = "") -> Path:
     """The filter's and the smoother's paths over the truth (when the log has it), their 2σ
     position ellipses, the pose readings and ``landmarks`` (L, 2) (the landmark map)."""
     fig, ax = plt.subplots(figsize=(7, 6))
@@ -46,7 +46,7 @@ def path_figure(log: Any, est: Any, path: Path, ellipses: int = 20,
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_title("path: filter and smoother, 2σ position ellipses")
+    ax.set_title(title or "path: filter and smoother, 2σ position ellipses")
     ax.legend(loc="best", fontsize=8)
     return save(fig, path)
 
