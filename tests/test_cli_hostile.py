@@ -276,7 +276,10 @@ def test_every_simulating_command_takes_no_budget(tmp_path, monkeypatch):
         raise _Budgeted
 
     monkeypatch.setattr(cli, "check_budget", check)
-    argvs = [*SIMULATING.values(), *(["study", n, "--quiet"] for n in sorted(names))]
+    excerpt = Path(__file__).resolve().parent / "data" / "mrclam" / "MRCLAM_Dataset6_excerpt"
+    data = {"mrclam": [str(excerpt), "--robots", "1"]}  # the study of a dataset folder
+    argvs = [*SIMULATING.values(),
+             *(["study", n, *data.get(n, []), "--quiet"] for n in sorted(names))]
     for i, argv in enumerate(argvs):
         for flag, want in (([], True), (["--no-budget"], False)):
             seen.clear()
