@@ -89,3 +89,22 @@ def kernel_nogil(f: F) -> F:
     """:func:`allocating_kernel` that releases the GIL, so that Python threads can run it side
     by side."""
     return cast(F, numba.njit(cache=True, error_model="numpy", nogil=True)(f))
+
+
+def needs_compile(source: str, name: str) -> bool:
+    """Whether the compiled function ``name`` of the module file ``source`` has no on-disk
+    cache that numba can load (none yet, or older than its source), so that its first call
+    compiles: numba keeps ``<module>.<name>-<line>.py<ver>.nbi`` beside the source (in
+    ``__pycache__``) or under ``NUMBA_CACHE_DIR``."""
+    import os
+    from pathlib import Path
+
+    src = Path(source)
+    stem = f"{src.stem}.{name}-*.nbi"
+    root = os.environ.get("NUMBA_CACHE_DIR")
+    found = list(Path(root).rglob(stem)) if root else list((src.parent / "__pycache__").glob(stem))
+    try:
+        mtime = src.stat().st_mtime
+    except OSError:
+        return False
+    return not any(p.stat().st_mtime >= mtime for p in found)

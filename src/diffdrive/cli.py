@@ -1011,6 +1011,28 @@ def _one_line_warnings() -> None:
     warnings.showwarning = show
 
 
+#: the compiled loop's entry each command's first call compiles (docs/performance.md, cold start)
+COMPILED_ENTRY = {**dict.fromkeys(("run", "montecarlo", "compare", "sweep", "tune", "record",
+                                   "demo", "study"), "run_chunk"),
+                  **dict.fromkeys(("estimate", "fit"), "replay_chunk")}
+
+
+def _compiling_line(args: argparse.Namespace) -> None:
+    """One line on stderr when the command's compiled loop is not in numba's cache yet: the
+    first run on a machine compiles it for minutes, silently otherwise."""
+    from diffdrive._jit import needs_compile
+    from diffdrive.sim import loop
+
+    name = COMPILED_ENTRY.get(args.command)
+    if name is None or getattr(args, "quiet", False) or getattr(args, "json", False):
+        return
+    if args.command == "study" and args.name == "mrclam":
+        name = "replay_chunk"
+    if needs_compile(loop.__file__, name):
+        print("diffdrive: compiling the loop for this machine: this happens once, and takes a "
+              "few minutes; later runs start in seconds", file=sys.stderr, flush=True)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``diffdrive`` console script."""
     try:
@@ -1021,6 +1043,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             warnings.simplefilter("ignore", category=RuntimeWarning)
             warnings.simplefilter("always", category=LogWarning)
             _one_line_warnings()
+            _compiling_line(args)
             return COMMANDS[args.command](args)
     except (ScenarioError, UsageError, LogError) as exc:
         print(f"diffdrive: error: {exc}", file=sys.stderr)
