@@ -360,7 +360,7 @@ def replay_params_of(rp: ReplayParams, RP: Array, i: int) -> ReplayParams:
     return ReplayParams(r[0], r[1], r[2], r[3], r[4], r[5], r[6])
 
 
-@kernel
+@inline_kernel
 def at_dt(lp: LoopParams, rp: ReplayParams, dt: float) -> LoopParams:
     """``lp`` for an interval of ``dt`` seconds: ``lp`` itself when dt is its own (so a log of
     the model's step replays bit for bit as before); else with Q_V = dt² S + 1e-9 I, the input

@@ -69,7 +69,8 @@ def readings_block(plan: Plan, readings: dict[str, Array], a: int,
     loop's own. The landmarks' (T+1, 3 S) slots (id, range, bearing) with a NaN are empty; a
     row's others are packed, in slot order, after their count."""
     n = b - a
-    Z = np.zeros((n, loop.N_SENSORS, loop.READING_WIDTH))
+    # only a READING slot is read: the rest may hold anything (no zero fill of the whole block)
+    Z = np.empty((n, loop.N_SENSORS, loop.READING_WIDTH))
     code = np.zeros((n, loop.N_SENSORS), dtype=np.int64)
     rp = plan.lp.rng
     for j, kind in enumerate(SENSOR_KINDS):
@@ -82,11 +83,13 @@ def readings_block(plan: Plan, readings: dict[str, Array], a: int,
             slots = rows.reshape(n, m // 3, 3)
             full: NDArray[np.bool_] = np.asarray(np.isfinite(slots).all(axis=2))
             count = full.sum(axis=1)
-            order = np.argsort(~full, axis=1, kind="stable")  # the full slots first, in order
-            packed = np.take_along_axis(slots, order[:, :, None], axis=1)
-            packed = np.where(full[np.arange(n)[:, None], order][:, :, None], packed, 0.0)
             Z[:, j, 0] = count
-            Z[:, j, 1:1 + m] = packed.reshape(n, m)
+            if (full[:, 1:] <= full[:, :-1]).all():  # the full slots lead, as logs write them
+                Z[:, j, 1:1 + m] = rows
+            else:  # pack the full slots first, in order
+                order = np.argsort(~full, axis=1, kind="stable")
+                Z[:, j, 1:1 + m] = np.take_along_axis(slots, order[:, :, None],
+                                                      axis=1).reshape(n, m)
             code[count > 0, j] = loop.READING
             continue
         if j == RANGES:
@@ -96,7 +99,7 @@ def readings_block(plan: Plan, readings: dict[str, Array], a: int,
             rows = np.where(sat, rp.max_range, rows)
         else:
             ok = np.asarray(np.isfinite(rows).all(axis=1), dtype=bool)
-        Z[:, j, :m] = np.where(ok[:, None], rows, 0.0)
+        Z[:, j, :m] = rows
         code[ok, j] = loop.READING
     return Z, code
 
