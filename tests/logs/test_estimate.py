@@ -148,3 +148,21 @@ def test_ranges_of_sigma_points_outside_the_arena_are_the_loops() -> None:
                cs.lengths, rp, r)
     np.testing.assert_allclose(r[0], [0.25, 0.375])  # the 0.5 × 0.75 arena's centre
     assert np.isfinite(r).all() and r[1, 0] < 1e-6  # outside, facing the wall: ≈ 0
+
+
+def test_a_landmark_reading_of_an_id_not_in_the_map_is_skipped_and_counted() -> None:
+    """Three readings renamed to ids the map lacks (99, a NaN id is an empty slot instead):
+    the estimate counts exactly those as unknown and offers the filter three readings fewer."""
+    from diffdrive.logs.record import record_log
+    from diffdrive.scenario import load_scenario
+
+    s = load_scenario("mrclam-like", ["duration=6"])
+    log = record_log(s, 3, ros=False)
+    base = estimate_log(log, s).summary
+    z = log.readings["landmarks"]
+    rows = np.flatnonzero(np.isfinite(z[:, 0]))[:3]
+    z[rows, 0] = 99.0
+    est = estimate_log(log, s).summary
+    assert base["unknown_landmark_readings"] == 0
+    assert est["unknown_landmark_readings"] == 3
+    assert est["filter_updates"] == base["filter_updates"] - 3

@@ -107,6 +107,10 @@ def estimate_log(log: Log, model: Scenario, noise: dict[str, Any] | None = None)
         "nees_effective_steps": n_eff,
         "nis": {},
         "skipped_readings": dict(log.skipped),  # column → readings not physical (docs/logs.md)
+        "filter_updates": int(run.updates[0]) if run.updates is not None else None,
+        "gate_rejections": int(run.rejected[0]) if run.rejected is not None else None,
+        # landmark readings naming an id the model's map does not have: skipped, counted
+        "unknown_landmark_readings": int(run.unknown[0]) if run.unknown is not None else None,
     }
     if V is not None and Vs is not None and log.truth is not None:
         for tag, a in (("filter", V), ("smoother", Vs)):

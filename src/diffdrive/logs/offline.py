@@ -112,6 +112,11 @@ class FilterRun:
     BV: Array | None = None  #: (2, 2) its input matrix dt M⁻¹B̄ (V' = V + BV τ)
     plan: Plan | None = None
     inputs: Array | None = None
+    #: (N,) readings offered to the filters, those the gate rejected, and landmark readings of
+    #: an id not in the model's map (skipped)
+    updates: NDArray[np.int64] | None = None
+    rejected: NDArray[np.int64] | None = None
+    unknown: NDArray[np.int64] | None = None
 
 
 def check_compatible(log: Log, s: Scenario) -> None:
@@ -209,7 +214,8 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
         kinematic=kin, ekf=e.pose_filter == "ekf",
         dts=np.full(log.steps, float(s.dt)) if dts is None else dts,
         QV=QV, BV=np.array([[est.bv00, est.bv01], [est.bv10, est.bv11]]), plan=plan,
-        inputs=np.ascontiguousarray(log.inputs[:-1], dtype=np.float64))
+        inputs=np.ascontiguousarray(log.inputs[:-1], dtype=np.float64),
+        updates=r.updates, rejected=r.rejected, unknown=r.unknown)
     if not kin and keep:
         run.V, run.PV = r.V, r.PV
     for k in r.nis:
