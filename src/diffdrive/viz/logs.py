@@ -90,7 +90,7 @@ def innovation_figure(log: Any, run: Any, path: Path) -> Path:
     for ax, (kind, label, cols) in zip(axes[:, 0], rows, strict=True):
         y = run.y[kind][0][:, cols].reshape(-1)
         sd = run.sd[kind][0][:, cols].reshape(-1)
-        tt = np.repeat(log.t, len(cols))
+        tt = np.repeat(log.t - log.t[0], len(cols))  # seconds from the log's start
         ok = np.isfinite(y)
         order = np.argsort(tt[ok], kind="stable")
         t, yo, so = tt[ok][order], y[ok][order], sd[ok][order]
