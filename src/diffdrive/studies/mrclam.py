@@ -22,7 +22,8 @@ import numpy as np
 from diffdrive.datasets.mrclam import MrclamError
 from diffdrive.datasets.mrclam_import import MrclamImport, check_folder, import_mrclam
 from diffdrive.logs.estimate import Estimate, estimate_log
-from diffdrive.logs.fit import FitResult, fit_noise, fitted_overrides
+from diffdrive.logs.fit import FitResult, fit_noise, written_values
+from diffdrive.logs.offline import scenario_noise
 from diffdrive.scenario import Scenario
 from diffdrive.scenario.loader import validate
 from diffdrive.studies.tables import write_table
@@ -105,8 +106,10 @@ def run_robot(data: list[Path], robot: int, split: float) -> RobotResult:
     t0 = time.perf_counter()
     fit: FitResult = fit_noise([fit_imp.log], fit_model, params)
     fit_s = time.perf_counter() - t0
-    values = {k: v for k, v in fitted_overrides(fit, fit_model).items()}
-    noise = dict(zip(fit.names, fit.value.tolist(), strict=True))
+    # what fitted_params.toml would hold: the estimates, or the model's value where the log
+    # leaves a side open (logs.fit.written_values), as a user's --overlay would lay them
+    noise = dict(zip(fit.names, written_values(fit, scenario_noise(fit_model)).tolist(),
+                     strict=True))
     t0 = time.perf_counter()
     est = estimate_log(test_imp.log, test_model, noise)
     est_s = time.perf_counter() - t0
@@ -120,9 +123,9 @@ def run_robot(data: list[Path], robot: int, split: float) -> RobotResult:
         p = peer_ekf(test_imp.log, gate, landmarks)
         peer[tag] = {"position_rmse": float(p["position_rmse"]),
                      "mean_nees": float(p["mean_nees"]), "seconds": float(p["seconds"])}
-    return RobotResult(robot, fit_on, test_on, {k: float(v) for k, v in values.items()
-                                                if isinstance(v, float)}, fit_s, est_s,
-                       engine, peer, int(test_imp.log.t.size), est, test_imp.log, landmarks)
+    return RobotResult(robot, fit_on, test_on, {k: float(v) for k, v in noise.items()}, fit_s,
+                       est_s, engine, peer, int(test_imp.log.t.size), est, test_imp.log,
+                       landmarks)
 
 
 def run_study(data: list[Path], robots: list[int], split: float = SPLIT_S) -> list[RobotResult]:
