@@ -166,3 +166,17 @@ def test_a_landmark_reading_of_an_id_not_in_the_map_is_skipped_and_counted() -> 
     assert base["unknown_landmark_readings"] == 0
     assert est["unknown_landmark_readings"] == 3
     assert est["filter_updates"] == base["filter_updates"] - 3
+
+
+def test_a_log_with_more_landmark_slots_than_a_row_takes_is_one_line() -> None:
+    from diffdrive.logs.arrays import from_arrays
+    from diffdrive.logs.format import LogError
+    from diffdrive.sensors.kernels import LANDMARK_SLOTS
+
+    s = load_scenario("mrclam-like", ["robot.inputs=velocity"])
+    t = np.arange(4) * 0.05
+    z = np.full((4, 3 * (LANDMARK_SLOTS + 1)), np.nan)
+    z[1, :3] = 6, 4.0, 0.1
+    log = from_arrays(t, np.full((4, 2), 0.05), {"landmarks": z})
+    with pytest.raises(LogError, match="9 slots, expected at most 8"):
+        estimate_log(log, s)

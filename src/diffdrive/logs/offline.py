@@ -23,7 +23,7 @@ from diffdrive.estimation import (
 )
 from diffdrive.logs.format import VERSION, Log, LogError
 from diffdrive.scenario.schema import Scenario
-from diffdrive.sensors.kernels import MIN_STD
+from diffdrive.sensors.kernels import LANDMARK_SLOTS, MIN_STD
 from diffdrive.sim import loop
 from diffdrive.sim.plan import Plan, make_plan
 from diffdrive.sim.replay import replay
@@ -133,6 +133,12 @@ def check_compatible(log: Log, s: Scenario) -> None:
     if log.version == VERSION and not math.isclose(log.dt, s.dt, rel_tol=1e-9):
         raise LogError(f"{log.source}: header dt={log.dt!r}, expected the model {s.name}'s "
                        f"dt={s.dt!r}")
+    if "landmarks" in log.readings:
+        slots = log.readings["landmarks"].shape[1] // 3
+        if slots > LANDMARK_SLOTS or log.readings["landmarks"].shape[1] % 3:
+            raise LogError(f"{log.source}: columns 'landmarks.*': {slots} slots, expected at "
+                           f"most {LANDMARK_SLOTS} (id, range, bearing) slots a row (more "
+                           "readings at one time go into further rows at that time)")
     if "ranges" in log.readings:
         B = len(s.sensors.ranges.mount_angles)
         if log.readings["ranges"].shape[1] != B:
