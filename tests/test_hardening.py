@@ -286,14 +286,16 @@ def test_ctrl_c_leaves_previous_results(tmp_path):
     assert main(["run", "paper-straight", "--set", "duration=1", "--out", str(out), "--quiet",
                  "--no-figures"]) == 0
     before = (out / "metrics.json").read_bytes()
+    # a run long enough (minutes) that the interrupt lands while it runs on any machine: a
+    # 600 s one finished within the second this test waited on a warm cache
     p = subprocess.Popen([sys.executable, "-m", "diffdrive.cli", "run", "paper-straight",
-                          "--set", "duration=600", "--out", str(out), "--overwrite",
-                          "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         cwd=tmp_path)
+                          "--set", "duration=20000", "--out", str(out), "--overwrite",
+                          "--quiet", "--no-figures"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, cwd=tmp_path)
     deadline = time.time() + 60
     while time.time() < deadline and not list(tmp_path.glob(".r.tmp-*")):
         time.sleep(0.1)
-    time.sleep(1.0)
+    time.sleep(0.3)
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=60)
     assert p.returncode == 130, err
