@@ -220,3 +220,24 @@ def test_a_scenario_folder_holds_its_own_components(
     assert doc["metrics"]["engine"] == "python" and marker.exists()
     written = json.loads((work / "o2" / "scenario.json").read_text())
     assert written["controller"]["kinematic"] == f"{folder / 'laws.py'}:my_law"
+
+
+def test_an_interrupt_dropped_inside_a_callback_still_stops_the_run(tmp_path: Path) -> None:
+    """numba's compiler calls Python from C, and an interrupt raised there is printed and
+    dropped: the one the handler recorded is raised again before the results are committed,
+    so the command ends as an interrupted one (exit 128 + the signal, nothing written). The
+    recorded-but-dropped interrupt is what a signal during compilation leaves."""
+    import signal
+
+    from diffdrive.cli import Stopped, main
+    from diffdrive.sim import output
+
+    out = tmp_path / "res"
+    output.note_stop(Stopped(signal.SIGTERM))  # raised where it was dropped, as in a callback
+    assert main(["run", "paper-straight", "--set", "duration=0.1", "--out", str(out),
+                 "--quiet", "--no-figures"]) == 128 + signal.SIGTERM
+    assert not out.exists() and not list(tmp_path.glob(".res*"))
+    # once it ended a command, nothing is pending: the next run writes its results
+    assert main(["run", "paper-straight", "--set", "duration=0.1", "--out", str(out),
+                 "--quiet", "--no-figures"]) == 0
+    assert (out / "metrics.json").is_file()

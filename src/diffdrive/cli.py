@@ -55,13 +55,23 @@ def _stop_on_signals() -> Iterator[None]:
     """SIGTERM and SIGHUP raise :class:`Stopped` in the main thread while the command runs; a
     second one while the first unwinds is ignored, so that the clean-up finishes."""
 
+    from diffdrive.sim.output import note_stop
+
     def stop(signum: int, frame: object) -> None:
         for s in STOP_SIGNALS:
             signal.signal(s, signal.SIG_IGN)
-        raise Stopped(signum)
+        exc = Stopped(signum)
+        note_stop(exc)  # raised again before results are committed, if it lands in a callback
+        raise exc
+
+    def interrupt(signum: int, frame: object) -> None:
+        exc = KeyboardInterrupt()
+        note_stop(exc)
+        raise exc
 
     try:
         old = {s: signal.signal(s, stop) for s in STOP_SIGNALS}
+        old[signal.SIGINT] = signal.signal(signal.SIGINT, interrupt)
     except ValueError:  # not the main thread (main() called from a worker thread)
         yield
         return
@@ -1061,6 +1071,9 @@ def main(argv: Sequence[str] | None = None) -> int:
               "replace it", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM / SIGHUP (Stopped)
+        from diffdrive.sim.output import clear_pending_stop
+
+        clear_pending_stop()
         signum = exc.signum if isinstance(exc, Stopped) else signal.SIGINT
         how = ("interrupted" if signum == signal.SIGINT
                else f"stopped by {signal.Signals(signum).name}")

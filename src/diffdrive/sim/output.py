@@ -170,6 +170,30 @@ def release_claim(out: Path | None = None) -> None:
             lock.unlink(missing_ok=True)
 
 
+#: an interrupt (Ctrl-C, SIGTERM, SIGHUP) the CLI received: raised in the main thread where the
+#: run is, but numba's compiler runs Python callbacks from C, and an exception raised inside one
+#: is printed and dropped; atomic_output raises it again before it commits, so an interrupted
+#: run never writes its results
+_PENDING_STOP: list[BaseException] = []
+
+
+def note_stop(exc: BaseException) -> None:
+    """Record an interrupt that is being raised (:data:`_PENDING_STOP`)."""
+    _PENDING_STOP[:] = [exc]
+
+
+def clear_pending_stop() -> None:
+    """Forget a recorded interrupt (it ended the command)."""
+    _PENDING_STOP.clear()
+
+
+def raise_pending_stop() -> None:
+    """Raise a recorded interrupt that did not end the run (it landed where it was dropped)."""
+    if _PENDING_STOP:
+        exc = _PENDING_STOP.pop()
+        raise exc
+
+
 @contextmanager
 def atomic_output(out: Path, overwrite: bool = False) -> Iterator[Path]:
     """Yield a temporary folder beside ``out``; on success it replaces ``out`` in one rename.
@@ -185,6 +209,7 @@ def atomic_output(out: Path, overwrite: bool = False) -> Iterator[Path]:
     os.chmod(tmp, 0o777 & ~umask)  # mkdtemp's 0700 would outlive the rename
     try:
         yield tmp
+        raise_pending_stop()
         if out.resolve() not in _CLAIMS:  # --overwrite of a folder another run held
             claim_output(out, overwrite=True, wait=True)
         if out.exists():
@@ -194,7 +219,9 @@ def atomic_output(out: Path, overwrite: bool = False) -> Iterator[Path]:
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(tmp, out)
-    except BaseException:
+    except BaseException as exc:
+        if _PENDING_STOP and _PENDING_STOP[0] is exc:  # it ended the run: nothing pending
+            _PENDING_STOP.clear()
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     finally:
