@@ -601,6 +601,14 @@ def ranges_all(poses: Array, cb: Array, sb: Array, starts: Array, ends: Array, l
 
 
 @entry
+def reading_sigmas(kind: int, sp: SensorParams, rp: RangeParams, Z: Array, out: Array) -> None:
+    """:func:`reading_sigma` of every predicted reading Z (K, m) into out (K, m)."""
+    for i in range(Z.shape[0]):
+        for a in range(Z.shape[1]):
+            out[i, a] = reading_sigma(kind, sp, rp, Z[i, a], a)
+
+
+@entry
 def expected_all(kind: int, poses: Array, lx: Array, ly: Array, sp: SensorParams,
                  rp: RangeParams, lm: LandmarkParams, beams: Array, cb: Array, sb: Array,
                  starts: Array, ends: Array, lengths: Array, normals: Array, out: Array,

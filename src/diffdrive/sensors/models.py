@@ -118,10 +118,10 @@ class SensorModel:
         """The σ the filters assume per component of predicted readings (…, dim): constant,
         or for a range beam max(hypot(σ_abs, σ_rel ẑ), MIN_STD)."""
         Z = np.asarray(zhat, dtype=np.float64)
-        if self.kind == "ranges":
-            return np.maximum(np.hypot(self.rp.R_abs, self.rp.R_rel * Z), sk.MIN_STD)
-        s = np.array([sk.assumed_sigma(self.sp, a) for a in range(self.dim)])
-        return np.broadcast_to(s, Z.shape).copy()
+        flat = np.ascontiguousarray(np.broadcast_to(Z, Z.shape).reshape(-1, self.dim))
+        out = np.empty_like(flat)
+        sk.reading_sigmas(self.code, self.sp, self.rp, flat, out)
+        return out.reshape(Z.shape)
 
     def R(self, zhat: ArrayLike) -> Array:
         """(…, dim, dim) the assumed R at predicted readings (diagonal)."""

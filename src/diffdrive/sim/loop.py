@@ -890,11 +890,9 @@ def _measure_all(i: int, step: int, kk: int, lp: LoopParams, cs: Constants, st: 
     e = lp.est
     if e.odometry:
         v, om = st.V[i, 0], st.V[i, 1]
-        v2, w2 = v * v, om * om
-        sv = math.sqrt(e.sigma_v * e.sigma_v + e.a1 * v2 + e.a2 * w2)
-        sw = math.sqrt(e.sigma_omega * e.sigma_omega + e.a3 * v2 + e.a4 * w2)
-        _velocity_input(i, e, st, reading(v, sv, eps[i, kk, e.odo_col]),
-                        reading(om, sw, eps[i, kk, e.odo_col + 1]))
+        var_v, var_w = odometry_variances(e, v, om)
+        _velocity_input(i, e, st, reading(v, math.sqrt(var_v), eps[i, kk, e.odo_col]),
+                        reading(om, math.sqrt(var_w), eps[i, kk, e.odo_col + 1]))
     fk = feps[i, kk] if lp.faults else feps[0, 0]
     z = ws.z
     for kind in range(N_SENSORS):
@@ -941,21 +939,23 @@ def readings_of(kind: int, Zm: Array) -> int:
 
 
 @inline_kernel
-def unpack_reading(kind: int, j: int, Zm: Array, cs: Constants, dim: int,
-                   z: Array) -> tuple[bool, float, float]:
-    """Reading j of the sensor's row of Zm into z (dim,): (whether it can be used, and the
-    position of the landmark it names). A landmark id outside the map, or NaN, is unknown."""
+def unpack_reading(i: int, kind: int, j: int, Zm: Array, cs: Constants, dim: int, z: Array,
+                   ac: Accumulators) -> tuple[bool, float, float]:
+    """Reading j of the sensor's row of Zm into z (dim,), counted for member i as offered to
+    the filter, or as unknown: (whether it can be used, and the position of the landmark it
+    names). A landmark id outside the map, or NaN, is unknown."""
     if kind != LANDMARKS:
         for a in range(dim):
             z[a] = Zm[kind, a]
+        ac.updates[i] += 1
         return True, 0.0, 0.0
     mark_id = Zm[kind, 1 + 3 * j]
     z[0], z[1] = Zm[kind, 2 + 3 * j], Zm[kind, 3 + 3 * j]
-    if not (mark_id >= 0.0 and mark_id < cs.marks.shape[0]):
+    k = int(mark_id) if (mark_id >= 0.0 and mark_id < cs.marks.shape[0]) else -1
+    if k < 0 or k != mark_id or cs.marks[k, 0] != cs.marks[k, 0]:
+        ac.unknown[i] += 1
         return False, math.nan, math.nan
-    k = int(mark_id)
-    if k != mark_id or cs.marks[k, 0] != cs.marks[k, 0]:
-        return False, math.nan, math.nan
+    ac.updates[i] += 1
     return True, cs.marks[k, 0], cs.marks[k, 1]
 
 
@@ -1084,11 +1084,9 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
             continue
         sp = lp.sensors[kind]
         for j in range(readings_of(kind, Zm)):
-            known, lx, ly = unpack_reading(kind, j, Zm, cs, sp.dim, z)
+            known, lx, ly = unpack_reading(i, kind, j, Zm, cs, sp.dim, z, ac)
             if not known:
-                ac.unknown[i] += 1
                 continue
-            ac.updates[i] += 1
             rc, nis, mu = _pose_update(kind, lp.est, lp.rng, lp.lm, sp, sp.dim, xh, P, W[0],
                                        W[1], lx, ly, cs.beams, cs.cb, cs.sb, cs.starts,
                                        cs.ends, cs.lengths, cs.normals, ws)
@@ -1443,11 +1441,9 @@ def _pf_filter(i: int, step: int, lp: LoopParams, cs: Constants, st: LoopState,
             continue
         sp = lp.sensors[kind]
         for j in range(readings_of(kind, Zm)):
-            known, lx, ly = unpack_reading(kind, j, Zm, cs, sp.dim, z)
+            known, lx, ly = unpack_reading(i, kind, j, Zm, cs, sp.dim, z, ac)
             if not known:
-                ac.unknown[i] += 1
                 continue
-            ac.updates[i] += 1
             given = proposal and kind == HEADING
             stages = 1 if (given or not pp.tempering) else pp.max_stages
             rc, nis = _pf_correct(i, step, kind, stages, lp, cs, ac, X, logw, key, counts, z,
@@ -1704,10 +1700,17 @@ def _velocity_input(i: int, e: EstimationParams, st: LoopState, v: float, om: fl
     constant σ's added). The pose filter's dynamic-mode predict then takes them: Euler
     unicycle, Q = G P_V Gᵀ + Q_p, G = ∂f/∂(v, ω) = Δt [[cos θ̂, 0], [sin θ̂, 0], [0, 1]]."""
     st.Vh[i, 0], st.Vh[i, 1] = v, om
-    v2, w2 = v * v, om * om
-    st.PV[i, 0, 0] = e.sigma_v * e.sigma_v + e.a1 * v2 + e.a2 * w2
-    st.PV[i, 1, 1] = e.sigma_omega * e.sigma_omega + e.a3 * v2 + e.a4 * w2
+    st.PV[i, 0, 0], st.PV[i, 1, 1] = odometry_variances(e, v, om)
     st.PV[i, 0, 1] = st.PV[i, 1, 0] = 0.0
+
+
+@inline_kernel
+def odometry_variances(e: EstimationParams, v: float, om: float) -> tuple[float, float]:
+    """The odometry's (var(v), var(ω)) at (v, ω): σ_v² + α₁v² + α₂ω², σ_ω² + α₃v² + α₄ω²
+    (Thrun, Burgard & Fox 2005, §5.4, with the constant σ's added)."""
+    v2, w2 = v * v, om * om
+    return (e.sigma_v * e.sigma_v + e.a1 * v2 + e.a2 * w2,
+            e.sigma_omega * e.sigma_omega + e.a3 * v2 + e.a4 * w2)
 
 
 @kernel
