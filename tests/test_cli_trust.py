@@ -241,3 +241,28 @@ def test_an_interrupt_dropped_inside_a_callback_still_stops_the_run(tmp_path: Pa
     assert main(["run", "paper-straight", "--set", "duration=0.1", "--out", str(out),
                  "--quiet", "--no-figures"]) == 0
     assert (out / "metrics.json").is_file()
+
+
+def test_a_dropped_interrupt_is_not_printed_as_an_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    """While a command runs, an interrupt Python could not raise (inside a C callback) is not
+    handed to the unraisable hook, since it is raised again; any other unraisable error
+    still is."""
+    import signal
+    import sys
+    from types import SimpleNamespace
+
+    from diffdrive.cli import Stopped, _stop_on_signals
+
+    seen: list[BaseException] = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: seen.append(u.exc_value))
+
+    def args(exc: BaseException) -> SimpleNamespace:
+        return SimpleNamespace(exc_type=type(exc), exc_value=exc, exc_traceback=None,
+                               err_msg="Exception ignored in", object=None)
+
+    boom = ValueError("boom")
+    with _stop_on_signals():
+        sys.unraisablehook(args(Stopped(signal.SIGTERM)))
+        sys.unraisablehook(args(KeyboardInterrupt()))
+        sys.unraisablehook(args(boom))
+    assert seen == [boom]

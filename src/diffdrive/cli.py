@@ -69,15 +69,23 @@ def _stop_on_signals() -> Iterator[None]:
         note_stop(exc)
         raise exc
 
+    default_hook = sys.unraisablehook
+
+    def quiet(u: Any) -> None:  # the dropped interrupt is raised again; it is not an error
+        if not isinstance(u.exc_value, KeyboardInterrupt):
+            default_hook(u)
+
     try:
         old = {s: signal.signal(s, stop) for s in STOP_SIGNALS}
         old[signal.SIGINT] = signal.signal(signal.SIGINT, interrupt)
+        sys.unraisablehook = quiet
     except ValueError:  # not the main thread (main() called from a worker thread)
         yield
         return
     try:
         yield
     finally:
+        sys.unraisablehook = default_hook
         for s, h in old.items():
             signal.signal(s, h)
 
