@@ -152,6 +152,8 @@ def numpy_ekf(log: Log, s: Scenario, x0: np.ndarray, P0: np.ndarray
         G = dt * np.array([[math.cos(th), 0], [math.sin(th), 0], [0, 1]])
         M = np.diag([vn.sigma_v ** 2 + vn.alpha1 * v ** 2 + vn.alpha2 * om ** 2,
                      vn.sigma_omega ** 2 + vn.alpha3 * v ** 2 + vn.alpha4 * om ** 2])
+        if vn.form == "continuous":  # densities: the held value's variance over dt is q / dt
+            M = M / dt
         x = x + dt * np.array([v * math.cos(th), v * math.sin(th), om])
         x[2] = wrap(x[2])
         P = F @ P @ F.T + G @ M @ G.T + np.diag(qp) * dt / s.dt
@@ -172,8 +174,10 @@ def numpy_ekf(log: Log, s: Scenario, x0: np.ndarray, P0: np.ndarray
     return np.array(xs), np.array(Ps), ll
 
 
-def test_the_replay_over_irregular_intervals_is_an_ekf_on_the_held_velocity() -> None:
+@pytest.mark.parametrize("form", ["discrete", "continuous"])
+def test_the_replay_over_irregular_intervals_is_an_ekf_on_the_held_velocity(form: str) -> None:
     s = velocity_model(["estimation.pose_filter=ekf", "robot.velocity_noise.sigma_v=0.05",
+                        f"robot.velocity_noise.form={form}",
                         "robot.velocity_noise.sigma_omega=0.1",
                         "robot.velocity_noise.alpha1=0.01", "robot.velocity_noise.alpha2=0.02",
                         "robot.velocity_noise.alpha3=0.03", "robot.velocity_noise.alpha4=0.04",
@@ -193,6 +197,27 @@ def test_the_replay_over_irregular_intervals_is_an_ekf_on_the_held_velocity() ->
     np.testing.assert_allclose(run.x[0], x, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(run.P[0], P, rtol=1e-9, atol=1e-15)
     assert run.loglik[0] == pytest.approx(ll, rel=1e-9)
+
+
+@pytest.mark.parametrize("form", ["discrete", "continuous"])
+def test_continuous_noise_grows_with_the_time_driven_not_the_rows(form: str) -> None:
+    """Straight along x (θ = 0, ω = 0), no readings: P_xx(T) − P_xx(0) is σ_v² T for white
+    noise of density σ_v² whatever the rows' spacing, and σ_v² Σ Δt² (the textbook's held
+    value) otherwise; P_θθ likewise with σ_ω. Closed forms, rows 10 ms and 50 ms apart."""
+    s = velocity_model(["estimation.pose_filter=ekf", "sensors.pose.enabled=false",
+                        "robot.initial_pose=[0,0,0]", f"robot.velocity_noise.form={form}",
+                        "robot.velocity_noise.sigma_v=0.03",
+                        "robot.velocity_noise.sigma_omega=0.02",
+                        "estimation.process_pose_std=[0,0,0]"])
+    for step in (0.01, 0.05):
+        t = np.arange(0.0, 2.0 + step / 2, step)
+        log = from_arrays(t, np.column_stack([np.full(t.size, 0.2), np.zeros(t.size)]))
+        P = run_filter(log, s).P[0]
+        grown = P[-1] - P[0]
+        dts = np.diff(log.t)
+        drive = 2.0 if form == "continuous" else float((dts ** 2).sum())
+        assert grown[0, 0] == pytest.approx(0.03 ** 2 * drive, rel=1e-9)
+        assert grown[2, 2] == pytest.approx(0.02 ** 2 * drive, rel=1e-9)
 
 
 def test_the_velocity_noise_is_fit_able() -> None:

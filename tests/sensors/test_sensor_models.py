@@ -80,7 +80,43 @@ def test_the_range_sigma_grows_with_the_range() -> None:
     np.testing.assert_allclose(R[1], np.diag(np.hypot(0.001, 0.03 * z[1]) ** 2), rtol=1e-15)
 
 
-def test_an_unknown_landmark_id_has_no_position() -> None:
+def test_the_landmark_range_sigma_grows_with_the_range() -> None:
+    m = _models("mrclam-like", ["sensors.landmarks.sigma_range=0.05",
+                                "sensors.landmarks.sigma_range_rel=0.04",
+                                "sensors.landmarks.sigma_bearing=0.01"])["landmarks"]
+    z = np.array([[0.5, 0.1], [2.0, -0.3], [6.0, 0.0]])  # (range, bearing) readings
+    np.testing.assert_allclose(m.sigma(z)[:, 0], np.sqrt(0.05 ** 2 + (0.04 * z[:, 0]) ** 2),
+                               rtol=1e-15)
+    np.testing.assert_allclose(m.sigma(z)[:, 1], 0.01, rtol=1e-15)
+
+
+def test_simulated_landmark_ranges_spread_as_their_sigma() -> None:
+    """The simulated range's error, binned by range, has the sd hypot(σ_range, σ_rel ρ):
+    each bin's sample variance within its χ² 99.9 % band."""
+    from diffdrive.logs.record import record_log
+
+    s = load_scenario("mrclam-like", ["duration=600", "sensors.landmarks.sigma_range=0.02",
+                                      "sensors.landmarks.sigma_range_rel=0.05"])
+    log = record_log(s, 3, ros=False)
+    assert log.truth is not None
+    marks = {int(i): (x, y) for i, x, y in s.sensors.landmarks.map}
+    slots = log.readings["landmarks"].reshape(log.t.size, -1, 3)
+    rho, err = [], []
+    for k, j in zip(*np.nonzero(np.isfinite(slots[:, :, 0])), strict=True):
+        i, z, _ = slots[k, j]
+        x, y = marks[int(i)]
+        r = math.hypot(x - log.truth[k, 0], y - log.truth[k, 1])  # camera at the centre
+        rho.append(r)
+        err.append(z - r)
+    rho_a, err_a = np.array(rho), np.array(err)
+    edges = np.quantile(rho_a, [0.0, 0.25, 0.5, 0.75, 1.0])
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        e = err_a[(rho_a >= lo) & (rho_a < hi)]
+        sd = np.sqrt(0.02 ** 2 + (0.05 * rho_a[(rho_a >= lo) & (rho_a < hi)]) ** 2)
+        stat = float(((e / sd) ** 2).sum())  # χ²(n) when each error has its own σ
+        a, b = chi2.ppf([0.0005, 0.9995], e.size)
+        assert e.size > 200 and a <= stat <= b, (lo, hi, e.size, stat, a, b)
+
     m = _models("mrclam-like")["landmarks"]
     xy = m.landmark_xy([6, 20, 5, 21, 6.5, np.nan])
     assert np.isfinite(xy[:2]).all() and np.isnan(xy[2:]).all()
@@ -92,8 +128,11 @@ VELOCITY = ["robot.inputs=velocity", "robot.velocity_noise.sigma_v=0.02",
             "robot.velocity_noise.sigma_omega=0.05"]
 
 
-@pytest.mark.parametrize("extra", [[], ["estimation.pose_filter=ukf"], VELOCITY],
-                         ids=["ekf", "ukf", "ekf-velocity-inputs"])
+@pytest.mark.parametrize("extra", [
+    [], ["estimation.pose_filter=ukf"], VELOCITY,
+    [*VELOCITY, "robot.velocity_noise.form=continuous", "sensors.landmarks.sigma_range=0.03",
+     "sensors.landmarks.sigma_range_rel=0.04"]],
+    ids=["ekf", "ukf", "ekf-velocity-inputs", "ekf-continuous-range-proportional"])
 def test_the_landmark_filter_is_consistent_on_simulated_runs(extra: list[str]) -> None:
     """Mean NEES over 40 runs × the run's steps within the two-sided 99 % band of χ²(3 · n)/n
     for n = 40 independent runs (each run's time-mean NEES counted as one draw of mean 3), and

@@ -45,7 +45,8 @@ NOISE_PARAMS = (
     "sensors.encoders.sigma_v", "sensors.encoders.sigma_omega", "sensors.wheel_rates.sigma",
     "sensors.gyro.sigma", "sensors.pose.sigma_xy", "sensors.pose.sigma_theta",
     "sensors.heading.sigma", "sensors.ranges.sigma_abs", "sensors.ranges.sigma_rel",
-    "sensors.landmarks.sigma_range", "sensors.landmarks.sigma_bearing",
+    "sensors.landmarks.sigma_range", "sensors.landmarks.sigma_range_rel",
+    "sensors.landmarks.sigma_bearing",
     # the initial covariance: the σ of the initial pose's x and y [m], and of its θ [rad]
     "robot.initial_pose_std.xy", "robot.initial_pose_std.theta",
     # velocity inputs (robot.inputs = "velocity"): constant σ_v [m/s], σ_ω [rad/s], and the
@@ -73,6 +74,7 @@ def scenario_noise(s: Scenario) -> dict[str, float]:
         "sensors.ranges.sigma_abs": float(sn.ranges.sigma_abs),
         "sensors.ranges.sigma_rel": float(sn.ranges.sigma_rel),
         "sensors.landmarks.sigma_range": float(sn.landmarks.sigma_range),
+        "sensors.landmarks.sigma_range_rel": float(sn.landmarks.sigma_range_rel),
         "sensors.landmarks.sigma_bearing": float(sn.landmarks.sigma_bearing),
         "robot.initial_pose_std.xy": float(max(rb.initial_pose_std[0], rb.initial_pose_std[1])),
         "robot.initial_pose_std.theta": float(rb.initial_pose_std[2]),

@@ -137,8 +137,14 @@ class VelocityNoise(Strict):
     """The noise of logged (v, ω) inputs (robot.inputs = "velocity"), held over each interval:
     constant σ_v [m/s], σ_ω [rad/s], and the velocity-proportional variances of the odometry
     motion model (Thrun, Burgard & Fox 2005, §5.4): var(v) = σ_v² + α₁v² + α₂ω²,
-    var(ω) = σ_ω² + α₃v² + α₄ω² (α₁, α₄ dimensionless; α₂ [m²/rad²], α₃ [rad²/m²])."""
+    var(ω) = σ_ω² + α₃v² + α₄ω² (α₁, α₄ dimensionless; α₂ [m²/rad²], α₃ [rad²/m²]).
 
+    ``form``: "discrete" (these are the variances of each held value, whatever the interval:
+    the textbook's and FilterPy users' form) or "continuous" (they are white-noise densities:
+    σ_v [m/√s], σ_ω [rad/√s], the α's times 1 s; a value held for Δt has them / Δt, so the
+    pose's variance grows in proportion to the time driven, docs/model.md)."""
+
+    form: Literal["discrete", "continuous"] = "discrete"
     sigma_v: BoundedNonNegative = 0.05
     sigma_omega: BoundedNonNegative = 0.05
     alpha1: BoundedNonNegative = 0.0
@@ -459,7 +465,8 @@ MAX_LANDMARK_ID = 1_000_000
 class LandmarkSensorConfig(Strict):
     """A camera reading range and bearing to landmarks known by id (UTIAS MRCLAM's robots):
     z = (range_scale ρ + range_bias, β + bearing_offset), (ρ, β) from the camera at ``mount``
-    (x, y) [m] in the robot's frame, σ's sigma_range [m] and sigma_bearing [rad]. It sees the
+    (x, y) [m] in the robot's frame, σ's hypot(sigma_range, sigma_range_rel ρ) [m] and
+    sigma_bearing [rad]. It sees the
     landmarks within max_range and a field of view ``fov`` (full angle) [rad], at most
     LANDMARK_SLOTS per step in simulation. The map: ``map`` = [[id, x, y], ...] inline (ids
     whole numbers ≥ 0), or ``map_file``, a CSV (id, x, y[, σ]) beside the scenario file; a
@@ -469,6 +476,8 @@ class LandmarkSensorConfig(Strict):
     simulate_noise: bool = True
     sigma_range: BoundedNonNegative = 0.15
     sigma_bearing: BoundedNonNegative = 0.05
+    # σ_r(ρ) = hypot(sigma_range, sigma_range_rel ρ): the range's error grows with the range
+    sigma_range_rel: BoundedNonNegative = 0.0
     range_bias: Bounded = 0.0
     range_scale: Annotated[float, Field(gt=0.0, le=1e3)] = 1.0
     bearing_offset: Bounded = 0.0

@@ -80,7 +80,10 @@ class LandmarkParams(NamedTuple):
     """The landmark sensor's geometry and calibration (its σ's and range bias are its
     SensorParams'): a camera at (mount_x, mount_y) in the robot's frame reads a landmark at
     range ρ and bearing β as z = (range_scale ρ + bias, wrap(β + bearing_offset)); it sees the
-    landmarks within max_range and |β| ≤ half_fov. The map travels as arrays beside it."""
+    landmarks within max_range and |β| ≤ half_fov. The range's σ grows with the range:
+    σ_r(ρ) = hypot(σ_range, sigma_rel ρ) simulated, hypot(R0, R_rel ẑ) assumed (a camera's
+    range from a barcode's apparent size, whose error grows with distance). The map travels
+    as arrays beside it."""
 
     range_scale: float
     bearing_offset: float
@@ -88,6 +91,8 @@ class LandmarkParams(NamedTuple):
     mount_y: float
     max_range: float
     half_fov: float
+    sigma_rel: float  # simulated σ_r's part proportional to the range (0 without noise)
+    R_rel: float  # the filter's assumed one
 
 
 @kernel
@@ -477,11 +482,15 @@ def assumed_sigma(sp: SensorParams, a: int) -> float:
 
 
 @inline_kernel
-def reading_sigma(kind: int, sp: SensorParams, rp: RangeParams, zhat: float, a: int) -> float:
+def reading_sigma(kind: int, sp: SensorParams, rp: RangeParams, lm: LandmarkParams,
+                  zhat: float, a: int) -> float:
     """The σ a filter assumes for component a (its R[a, a] = σ²): σ_a, or for a range beam
-    max(σ(ẑ), MIN_STD) at the predicted range ẑ."""
+    max(σ(ẑ), MIN_STD) at the predicted range ẑ, for a landmark's range hypot(σ_range,
+    R_rel ẑ)."""
     if kind == RANGES:
         return max(range_sigma(zhat, rp.R_abs, rp.R_rel), MIN_STD)
+    if kind == LANDMARKS and a == 0:
+        return range_sigma(zhat, sp.R0, lm.R_rel)
     return assumed_sigma(sp, a)
 
 
@@ -525,7 +534,8 @@ def measure(kind: int, sp: SensorParams, rp: RangeParams, lm: LandmarkParams, l:
             if not (rho <= lm.max_range and abs(beta) <= lm.half_fov):
                 continue
             ids[k] = mid
-            z[2 * k] = max(reading(lm.range_scale * rho + sp.bias, sp.sigma0,
+            r0 = lm.range_scale * rho + sp.bias
+            z[2 * k] = max(reading(r0, range_sigma(r0, sp.sigma0, lm.sigma_rel),
                                    eps[col + 2 * k]), 0.0)
             z[2 * k + 1] = reading(beta + lm.bearing_offset, sp.sigma1, eps[col + 2 * k + 1])
             k += 1
@@ -601,11 +611,12 @@ def ranges_all(poses: Array, cb: Array, sb: Array, starts: Array, ends: Array, l
 
 
 @entry
-def reading_sigmas(kind: int, sp: SensorParams, rp: RangeParams, Z: Array, out: Array) -> None:
+def reading_sigmas(kind: int, sp: SensorParams, rp: RangeParams, lm: LandmarkParams, Z: Array,
+                   out: Array) -> None:
     """:func:`reading_sigma` of every predicted reading Z (K, m) into out (K, m)."""
     for i in range(Z.shape[0]):
         for a in range(Z.shape[1]):
-            out[i, a] = reading_sigma(kind, sp, rp, Z[i, a], a)
+            out[i, a] = reading_sigma(kind, sp, rp, lm, Z[i, a], a)
 
 
 @entry

@@ -116,11 +116,12 @@ class SensorModel:
 
     def sigma(self, zhat: ArrayLike) -> Array:
         """The σ the filters assume per component of predicted readings (…, dim): constant,
-        or for a range beam max(hypot(σ_abs, σ_rel ẑ), MIN_STD)."""
+        or for a range beam max(hypot(σ_abs, σ_rel ẑ), MIN_STD), for a landmark's range
+        hypot(σ_range, σ_range_rel ẑ)."""
         Z = np.asarray(zhat, dtype=np.float64)
         flat = np.ascontiguousarray(np.broadcast_to(Z, Z.shape).reshape(-1, self.dim))
         out = np.empty_like(flat)
-        sk.reading_sigmas(self.code, self.sp, self.rp, flat, out)
+        sk.reading_sigmas(self.code, self.sp, self.rp, self.lm, flat, out)
         return out.reshape(Z.shape)
 
     def R(self, zhat: ArrayLike) -> Array:

@@ -262,6 +262,7 @@ def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
         qw0=float(Q_w[0, 0]), qw1=float(Q_w[1, 1]), qw2=float(Q_w[2, 2]),
         qw3=float(Q_w[3, 3]), c3=c3, cA=cA, primary=primary, wheel_input=kinematic,
         odometry=velocity, odo_col=PLANT_NOISE_DIM + sum(noise_widths(s)),
+        odo_density=vn.form == "continuous",
         sigma_v=max(float(vn.sigma_v), MIN_STD), sigma_omega=max(float(vn.sigma_omega), MIN_STD),
         a1=float(vn.alpha1), a2=float(vn.alpha2), a3=float(vn.alpha3), a4=float(vn.alpha4))
     rs = s.sensors.ranges
@@ -285,7 +286,9 @@ def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
     lm = LandmarkParams(range_scale=float(lc.range_scale),
                         bearing_offset=float(lc.bearing_offset), mount_x=float(lc.mount[0]),
                         mount_y=float(lc.mount[1]), max_range=float(lc.max_range),
-                        half_fov=0.5 * float(lc.fov))
+                        half_fov=0.5 * float(lc.fov),
+                        sigma_rel=float(lc.sigma_range_rel) if lc.simulate_noise else 0.0,
+                        R_rel=float(lc.sigma_range_rel))
     lp = LoopParams(dt=float(s.dt), steps=int(s.steps), plant=plant, control=control,
                     est=est, sensors=sens, rng=rng, lm=lm, walls=arena is not None,
                     envelope=bool(envelope), faults=any_faults(s), decimate=int(decimate),

@@ -147,6 +147,7 @@ class EstimationParams(NamedTuple):
     wheel_input: bool  # the pose filter moves on the commanded wheel rates (kinematic mode)
     odometry: bool  # velocity inputs: the pose filter moves on the odometry's (v, ω)
     odo_col: int  # velocity inputs in simulation: the odometry's normals in the random row
+    odo_density: bool  # the odometry's σ's are white-noise densities (per √s): var ∝ 1/Δt
     sigma_v: float  # velocity inputs: var(v) = σ_v² + α₁v² + α₂ω²,
     sigma_omega: float  # var(ω) = σ_ω² + α₃v² + α₄ω² (Thrun et al. 2005, §5.4)
     a1: float
@@ -284,7 +285,8 @@ def _est_of(e: EstimationParams, row: Array, o: int) -> EstimationParams:
                             row[o + 2], row[o + 3], row[o + 4], row[o + 5], row[o + 6],
                             row[o + 7], row[o + 8], row[o + 9], row[o + 10], row[o + 11],
                             row[o + 12], row[o + 13], row[o + 14], row[o + 15], e.primary,
-                            e.wheel_input, e.odometry, e.odo_col, row[o + 16], row[o + 17],
+                            e.wheel_input, e.odometry, e.odo_col, e.odo_density, row[o + 16],
+                            row[o + 17],
                             row[o + 18], row[o + 19], row[o + 20], row[o + 21])
 
 
@@ -312,7 +314,8 @@ def member_params(lp: LoopParams, MP: Array, i: int) -> LoopParams:
     rng = RangeParams(row[g], row[g + 1], row[g + 2], row[g + 3], row[g + 4], row[g + 5],
                       row[g + 6], row[g + 7])
     g = _LANDMARKS_AT
-    lm = LandmarkParams(row[g], row[g + 1], row[g + 2], row[g + 3], row[g + 4], row[g + 5])
+    lm = LandmarkParams(row[g], row[g + 1], row[g + 2], row[g + 3], row[g + 4], row[g + 5],
+                        row[g + 6], row[g + 7])
     return LoopParams(lp.dt, lp.steps, _plant_of(lp.plant, row, 0),
                       _control_of(lp.control, row, 9), _est_of(lp.est, row, 19), sensors, rng,
                       lm, lp.walls, lp.envelope, lp.faults, lp.decimate, lp.stream, lp.replay)
@@ -376,8 +379,8 @@ def at_dt(lp: LoopParams, rp: ReplayParams, dt: float) -> LoopParams:
                            d2 * rp.sq01, d2 * rp.sq11 + QV_FLOOR, dt * rp.mb00, dt * rp.mb01,
                            dt * rp.mb10, dt * rp.mb11, e.qp0 * f, e.qp1 * f, e.qp2 * f, e.qw0,
                            e.qw1, e.qw2, e.qw3, e.c3, e.cA, e.primary, e.wheel_input,
-                           e.odometry, e.odo_col, e.sigma_v, e.sigma_omega, e.a1, e.a2, e.a3,
-                           e.a4)
+                           e.odometry, e.odo_col, e.odo_density, e.sigma_v, e.sigma_omega, e.a1,
+                           e.a2, e.a3, e.a4)
     return LoopParams(dt, lp.steps, lp.plant, lp.control, est, lp.sensors, lp.rng, lp.lm,
                       lp.walls, lp.envelope, lp.faults, lp.decimate, lp.stream, lp.replay)
 
@@ -573,7 +576,7 @@ def _pose_update(kind: int, est: EstimationParams, rp: RangeParams, lm: Landmark
         for a in range(mu):
             d = z[a] - zhat[a]
             y[a] = wrap(d) if angm[a] else d
-        _noise(kind, sp, rp, mu, zhat, idx, R)
+        _noise(kind, sp, rp, lm, mu, zhat, idx, R)
         rc, nis = linear_innovation(P, 3, H, mu, R, y, w.S, w.SI, w.C, w.L, w.T)
         if rc < 0:
             return -1, math.nan, mu
@@ -594,7 +597,7 @@ def _pose_update(kind: int, est: EstimationParams, rp: RangeParams, lm: Landmark
         direct = reads_state(kind)
         if not direct:  # R at the predicted reading
             points_mean(Z, 7, mu, Wm, angm, zhat, False)
-        _noise(kind, sp, rp, mu, zhat, idx, R)
+        _noise(kind, sp, rp, lm, mu, zhat, idx, R)
         rc, nis = ukf_innovation(x, X, 7, 3, Z, mu, z, R, Wm, Wc, w.ang3, angm, zhat, w.DX,
                                  w.DZ, y, w.S, w.SI, w.C, w.L, w.T, direct)
         if rc < 0:
@@ -610,13 +613,13 @@ def _pose_update(kind: int, est: EstimationParams, rp: RangeParams, lm: Landmark
 
 
 @kernel
-def _noise(kind: int, sp: SensorParams, rp: RangeParams, mu: int, zhat: Array, idx: Array,
-           R: Array) -> None:
+def _noise(kind: int, sp: SensorParams, rp: RangeParams, lm: LandmarkParams, mu: int,
+           zhat: Array, idx: Array, R: Array) -> None:
     """The filter's R for the used components (sensors.kernels.reading_sigma²), diagonal."""
     for a in range(mu):
         for b in range(mu):
             R[a, b] = 0.0
-        R[a, a] = reading_sigma(kind, sp, rp, zhat[a], int(idx[a])) ** 2
+        R[a, a] = reading_sigma(kind, sp, rp, lm, zhat[a], int(idx[a])) ** 2
 
 
 @kernel
@@ -890,8 +893,8 @@ def _measure_all(i: int, step: int, kk: int, lp: LoopParams, cs: Constants, st: 
     e = lp.est
     if e.odometry:
         v, om = st.V[i, 0], st.V[i, 1]
-        var_v, var_w = odometry_variances(e, v, om)
-        _velocity_input(i, e, st, reading(v, math.sqrt(var_v), eps[i, kk, e.odo_col]),
+        var_v, var_w = odometry_variances(e, v, om, lp.dt)
+        _velocity_input(i, e, lp.dt, st, reading(v, math.sqrt(var_v), eps[i, kk, e.odo_col]),
                         reading(om, math.sqrt(var_w), eps[i, kk, e.odo_col + 1]))
     fk = feps[i, kk] if lp.faults else feps[0, 0]
     z = ws.z
@@ -1236,7 +1239,7 @@ def _pf_loglik(kind: int, lp: LoopParams, sp: SensorParams, X: Array, z: Array, 
             y = zb - Zp[j, b]
             if is_angle(kind, b):
                 y = wrap(y)
-            sg = reading_sigma(kind, sp, rp, Zp[j, b], b)
+            sg = reading_sigma(kind, sp, rp, lp.lm, Zp[j, b], b)
             acc += -0.5 * (y / sg) ** 2 - math.log(sg) - 0.5 * LOG_2PI
         ll[j] = acc if acc == acc else -math.inf
 
@@ -1290,7 +1293,7 @@ def _pf_predictive(kind: int, lp: LoopParams, sp: SensorParams, logw: Array, z: 
             for e in range(c + 1):
                 S[c, e] += w * ws.wv[c] * ws.wv[e]
     for c in range(mu):
-        S[c, c] += reading_sigma(kind, sp, rp, zhat[c], int(idx[c])) ** 2
+        S[c, c] += reading_sigma(kind, sp, rp, lp.lm, zhat[c], int(idx[c])) ** 2
         for e in range(c):
             S[e, c] = S[c, e]
     L = ws.L
@@ -1693,24 +1696,37 @@ def new_replay(members: int, rows: int) -> Replay:
 
 
 @kernel
-def _velocity_input(i: int, e: EstimationParams, st: LoopState, v: float, om: float) -> None:
-    """Velocity inputs: V̂ = the logged (v, ω) held over the interval, P_V their noise,
-    diag(σ_v² + α₁v² + α₂ω², σ_ω² + α₃v² + α₄ω²) (the odometry motion model's
-    velocity-proportional variances, Thrun, Burgard & Fox 2005, §5.4, Table 5.3, with the
-    constant σ's added). The pose filter's dynamic-mode predict then takes them: Euler
-    unicycle, Q = G P_V Gᵀ + Q_p, G = ∂f/∂(v, ω) = Δt [[cos θ̂, 0], [sin θ̂, 0], [0, 1]]."""
+def _velocity_input(i: int, e: EstimationParams, dt: float, st: LoopState, v: float,
+                    om: float) -> None:
+    """Velocity inputs: V̂ = the logged (v, ω) held over the interval of ``dt`` s, P_V their
+    noise (:func:`odometry_variances`). The pose filter's dynamic-mode predict then takes them:
+    Euler unicycle, Q = G P_V Gᵀ + Q_p, G = ∂f/∂(v, ω) = Δt [[cos θ̂, 0], [sin θ̂, 0], [0, 1]]."""
     st.Vh[i, 0], st.Vh[i, 1] = v, om
-    st.PV[i, 0, 0], st.PV[i, 1, 1] = odometry_variances(e, v, om)
+    st.PV[i, 0, 0], st.PV[i, 1, 1] = odometry_variances(e, v, om, dt)
     st.PV[i, 0, 1] = st.PV[i, 1, 0] = 0.0
 
 
+#: the shortest interval a density's variance is spread over [s] (a row 0 s after the last
+#: moves nothing: G = 0 there, and var / Δt stays finite)
+ODO_DT_FLOOR = 1e-6
+
+
 @inline_kernel
-def odometry_variances(e: EstimationParams, v: float, om: float) -> tuple[float, float]:
-    """The odometry's (var(v), var(ω)) at (v, ω): σ_v² + α₁v² + α₂ω², σ_ω² + α₃v² + α₄ω²
-    (Thrun, Burgard & Fox 2005, §5.4, with the constant σ's added)."""
+def odometry_variances(e: EstimationParams, v: float, om: float,
+                       dt: float) -> tuple[float, float]:
+    """The odometry's (var(v), var(ω)) at (v, ω) held for ``dt`` s: σ_v² + α₁v² + α₂ω²,
+    σ_ω² + α₃v² + α₄ω² (Thrun, Burgard & Fox 2005, §5.4, Table 5.3, with the constant σ's
+    added). With ``odo_density`` these are the white-noise densities of v and ω (σ's per √s,
+    α's in s) and the held value's variance is them / Δt, so that the pose's variance grows in
+    proportion to the time driven, whatever the rows' spacing (continuous-time noise; the
+    textbook form's G P_V Gᵀ grows with Δt², so 10 ms rows add almost none and 1 s gaps a lot)."""
     v2, w2 = v * v, om * om
-    return (e.sigma_v * e.sigma_v + e.a1 * v2 + e.a2 * w2,
-            e.sigma_omega * e.sigma_omega + e.a3 * v2 + e.a4 * w2)
+    qv = e.sigma_v * e.sigma_v + e.a1 * v2 + e.a2 * w2
+    qw = e.sigma_omega * e.sigma_omega + e.a3 * v2 + e.a4 * w2
+    if e.odo_density:
+        f = 1.0 / max(dt, ODO_DT_FLOOR)
+        return qv * f, qw * f
+    return qv, qw
 
 
 @kernel
@@ -1731,7 +1747,7 @@ def _replay_member(i: int, k0: int, k1: int, lp0: LoopParams, rp: ReplayParams,
         a0, a1 = U[kk, 0], U[kk, 1]
         th = st.xh[i, 2]
         if lp.est.odometry:
-            _velocity_input(i, lp.est, st, a0, a1)
+            _velocity_input(i, lp.est, lp.dt, st, a0, a1)
             rc, v0, w0 = 0, a0, a1
         else:
             rc, v0, w0 = _velocity_filter(i, lp, st, ac, Zr[kk + 1], Cr[kk + 1], a0, a1, a0,
