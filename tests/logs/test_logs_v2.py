@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.stats import chi2, multivariate_normal
 
 from diffdrive.cli import main
 from diffdrive.logs import from_arrays, read, write
@@ -138,6 +139,9 @@ def numpy_ekf(log: Log, s: Scenario, x0: np.ndarray, P0: np.ndarray
     §5.4's α's added to the constant σ's), the pose sensor's updates (H = I, θ residual
     wrapped), and the innovation log-likelihood."""
     vn = s.robot.velocity_noise
+    e = s.estimation
+    gate = math.inf if e.gate_prob is None else float(chi2.ppf(e.gate_prob, 3))
+    eps, kappa = e.outlier_prob, e.outlier_scale
     qp = np.asarray(s.estimation.process_pose_std) ** 2
     R = np.diag([s.sensors.pose.sigma_xy ** 2, s.sensors.pose.sigma_xy ** 2,
                  s.sensors.pose.sigma_theta ** 2])
@@ -162,6 +166,13 @@ def numpy_ekf(log: Log, s: Scenario, x0: np.ndarray, P0: np.ndarray
             y = z - x
             y[2] = wrap(y[2])
             S = P + R
+            nis = float(y @ np.linalg.solve(S, y))
+            if nis > gate:  # rejected: the contaminated normal's outlier share, if any
+                if eps is not None:
+                    ll += math.log(eps) + float(multivariate_normal(cov=kappa ** 2 * S).logpdf(y))
+                xs.append(x.copy())
+                Ps.append(P.copy())
+                continue
             K = P @ np.linalg.inv(S)
             x = x + K @ y
             x[2] = wrap(x[2])
@@ -218,6 +229,32 @@ def test_continuous_noise_grows_with_the_time_driven_not_the_rows(form: str) -> 
         drive = 2.0 if form == "continuous" else float((dts ** 2).sum())
         assert grown[0, 0] == pytest.approx(0.03 ** 2 * drive, rel=1e-9)
         assert grown[2, 2] == pytest.approx(0.02 ** 2 * drive, rel=1e-9)
+
+
+@pytest.mark.parametrize("eps", [None, 0.02])
+def test_a_gated_reading_adds_the_contaminated_normal_s_outlier_share(eps: float | None
+                                                                       ) -> None:
+    """Readings the 99 % gate rejects (a tenth of them moved by 1 m) add log ε N(y; 0, κ²S) to
+    the likelihood with estimation.outlier_prob = ε, nothing without it: against the numpy
+    EKF's scipy densities."""
+    extra = [] if eps is None else [f"estimation.outlier_prob={eps}",
+                                    "estimation.outlier_scale=5"]
+    s = velocity_model(["estimation.pose_filter=ekf", "estimation.gate_prob=0.99",
+                        "sensors.pose.sigma_xy=0.05", "sensors.pose.sigma_theta=0.02", *extra])
+    t = irregular_times(300, 9)
+    rng = np.random.default_rng(10)
+    U = np.column_stack([0.3 + 0.1 * np.sin(t), 0.4 * np.cos(0.7 * t)])
+    tz = np.sort(rng.uniform(0.0, t[-1], 80))
+    z = np.column_stack([0.3 * tz + rng.normal(0, 0.05, 80), rng.normal(0, 0.05, 80),
+                         rng.normal(0, 0.02, 80)])
+    z[::10, 0] += 1.0
+    log = from_arrays(t, U, {"pose": (tz, z)})
+    run = run_filter(log, s)
+    assert run.plan is not None and run.rejected is not None
+    assert run.rejected[0] >= 8  # the moved readings at least
+    x, P, ll = numpy_ekf(log, s, run.plan.pose[0], run.plan.P0[0])
+    np.testing.assert_allclose(run.x[0], x, rtol=1e-9, atol=1e-12)
+    assert run.loglik[0] == pytest.approx(ll, rel=1e-9)
 
 
 def test_the_velocity_noise_is_fit_able() -> None:

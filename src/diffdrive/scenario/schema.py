@@ -564,6 +564,11 @@ class EstimationConfig(Strict):
     # NIS gate: a measurement whose NIS exceeds the χ²(dof) quantile of this probability is
     # rejected (and counted); None turns gating off.
     gate_prob: Annotated[float, Field(gt=0.5, lt=1.0)] | None = None
+    # What a gated reading adds to a log's innovation likelihood (fit): the outlier share
+    # log ε N(y; 0, κ² S) of the contaminated normal (1 − ε) N(0, S) + ε N(0, κ² S), with
+    # ε = outlier_prob and κ = outlier_scale; None: nothing (docs/logs.md, "Outliers in a fit").
+    outlier_prob: Annotated[float, Field(gt=0.0, lt=0.5)] | None = None
+    outlier_scale: Annotated[float, Field(gt=1.0, le=1e3)] = 10.0
     # The KF's assumed τ_d per wheel [N m]; None: the robot's true torque_noise_std.
     torque_noise_std: BoundedNonNegative | None = None
     # Kinematic mode: the pose filter's assumed motor noise and slip; None: the robot's.

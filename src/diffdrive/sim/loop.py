@@ -154,6 +154,8 @@ class EstimationParams(NamedTuple):
     a2: float
     a3: float
     a4: float
+    out_logp: float  # log ε of the likelihood's outliers (−inf: a gated reading adds nothing)
+    out_k2: float  # κ²: the outliers' covariance is κ² S
 
 
 class PFParams(NamedTuple):
@@ -287,7 +289,8 @@ def _est_of(e: EstimationParams, row: Array, o: int) -> EstimationParams:
                             row[o + 12], row[o + 13], row[o + 14], row[o + 15], e.primary,
                             e.wheel_input, e.odometry, e.odo_col, e.odo_density, row[o + 16],
                             row[o + 17],
-                            row[o + 18], row[o + 19], row[o + 20], row[o + 21])
+                            row[o + 18], row[o + 19], row[o + 20], row[o + 21], row[o + 22],
+                            row[o + 23])
 
 
 @kernel
@@ -380,7 +383,7 @@ def at_dt(lp: LoopParams, rp: ReplayParams, dt: float) -> LoopParams:
                            dt * rp.mb10, dt * rp.mb11, e.qp0 * f, e.qp1 * f, e.qp2 * f, e.qw0,
                            e.qw1, e.qw2, e.qw3, e.c3, e.cA, e.primary, e.wheel_input,
                            e.odometry, e.odo_col, e.odo_density, e.sigma_v, e.sigma_omega, e.a1,
-                           e.a2, e.a3, e.a4)
+                           e.a2, e.a3, e.a4, e.out_logp, e.out_k2)
     return LoopParams(dt, lp.steps, lp.plant, lp.control, est, lp.sensors, lp.rng, lp.lm,
                       lp.walls, lp.envelope, lp.faults, lp.decimate, lp.stream, lp.replay)
 
@@ -581,7 +584,7 @@ def _pose_update(kind: int, est: EstimationParams, rp: RangeParams, lm: Landmark
         if rc < 0:
             return -1, math.nan, mu
         if nis > sp.gate:
-            return GATED, math.nan, mu
+            return GATED, nis, mu
         gain(w.C, 3, w.SI, mu, w.K)
         rc2 = correct_joseph(x, P, 3, w.K, H, R, mu, y, 2, w.A, w.B, w.L)
     else:
@@ -603,7 +606,7 @@ def _pose_update(kind: int, est: EstimationParams, rp: RangeParams, lm: Landmark
         if rc < 0:
             return -1, math.nan, mu
         if nis > sp.gate:
-            return GATED, math.nan, mu
+            return GATED, nis, mu
         gain(w.C, 3, w.SI, mu, w.K)
         rc2 = correct_unscented(x, P, 3, w.K, w.C, mu, y, 2, w.A, w.L)
         rc = max(rc, rc0)
@@ -977,6 +980,28 @@ LOG_2PI = math.log(2.0 * math.pi)
 
 
 @kernel
+def _book_gated(i: int, m: int, nis: float, est: EstimationParams, ws: Scratch,
+                ac: Accumulators, bk: Book | None) -> None:
+    """A reading the gate rejected, in the innovation log-likelihood: its outlier share
+    log ε + log N(y; 0, κ²S) of the contaminated normal (1 − ε) N(0, S) + ε N(0, κ²S)
+    (Box & Tiao 1968) whose inliers the gate passes (docs/logs.md, "Outliers in a fit"):
+    a fit then pays for every reading its σ's push past the gate, where a likelihood without
+    it (ε = 0, out_logp −inf: the reading adds nothing) pays nothing and learns σ's too small.
+    ws.S holds the reading's S (m × m) and ``nis`` its yᵀS⁻¹y. Replay only (``bk``)."""
+    if bk is None or est.out_logp == -math.inf:
+        return
+    L = ws.L
+    logdet = 0.0
+    if cholesky(ws.S, m, L):
+        for a in range(m):
+            logdet += 2.0 * math.log(L[a, a])
+    else:
+        logdet = math.nan
+    ac.loglik[i] += est.out_logp - 0.5 * (nis / est.out_k2 + logdet
+                                          + m * (LOG_2PI + math.log(est.out_k2)))
+
+
+@kernel
 def _book(i: int, kb: int, kind: int, m: int, nis: float, idx: Array, compact: bool,
           o: int, ws: Scratch, ac: Accumulators, bk: Book | None) -> None:
     """A used reading's share of the innovation log-likelihood,
@@ -1046,6 +1071,7 @@ def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm
             return -1, v0, w0
         if rc == GATED:
             ac.rejected[i] += 1
+            _book_gated(i, sp.dim, nis, lp.est, ws, ac, bk)
         else:
             repaired = repaired or rc == 1
             _book(i, kb, kind, sp.dim, nis, ws.idx, False, 0, ws, ac, bk)
@@ -1097,6 +1123,7 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
                 return -1, math.nan
             if rc == GATED:
                 ac.rejected[i] += 1
+                _book_gated(i, mu, nis, lp.est, ws, ac, bk)
             elif rc < SKIPPED:
                 repaired = repaired or rc == 1
                 _book(i, kb, kind, mu, nis, ws.idx, True, 2 * j, ws, ac, bk)
