@@ -142,6 +142,7 @@ def numpy_ekf(log: Log, s: Scenario, x0: np.ndarray, P0: np.ndarray
     e = s.estimation
     gate = math.inf if e.gate_prob is None else float(chi2.ppf(e.gate_prob, 3))
     eps, kappa = e.outlier_prob, e.outlier_scale
+    streak = 0
     qp = np.asarray(s.estimation.process_pose_std) ** 2
     R = np.diag([s.sensors.pose.sigma_xy ** 2, s.sensors.pose.sigma_xy ** 2,
                  s.sensors.pose.sigma_theta ** 2])
@@ -170,9 +171,14 @@ def numpy_ekf(log: Log, s: Scenario, x0: np.ndarray, P0: np.ndarray
             if nis > gate:  # rejected: the contaminated normal's outlier share, if any
                 if eps is not None:
                     ll += math.log(eps) + float(multivariate_normal(cov=kappa ** 2 * S).logpdf(y))
+                streak += 1  # a lock-out's recovery: P inflated after a run of rejections
+                if e.recovery_after and streak >= e.recovery_after:
+                    P = P * e.recovery_inflate
+                    streak = 0
                 xs.append(x.copy())
                 Ps.append(P.copy())
                 continue
+            streak = 0
             K = P @ np.linalg.inv(S)
             x = x + K @ y
             x[2] = wrap(x[2])
@@ -255,6 +261,40 @@ def test_a_gated_reading_adds_the_contaminated_normal_s_outlier_share(eps: float
     x, P, ll = numpy_ekf(log, s, run.plan.pose[0], run.plan.P0[0])
     np.testing.assert_allclose(run.x[0], x, rtol=1e-9, atol=1e-12)
     assert run.loglik[0] == pytest.approx(ll, rel=1e-9)
+
+
+@pytest.mark.parametrize("after", [0, 5])
+def test_a_gate_lock_out_is_recovered_from_by_inflating_p(after: int) -> None:
+    """The pose readings jump by 0.8 m half-way (the robot was moved) and stay there: the 99 %
+    gate then rejects every later reading for good, unless recovery_after rejections in a
+    row inflate P (×4 each time) until one passes; against the numpy EKF with the same rule,
+    and the estimate back on the readings at the end."""
+    s = velocity_model(["estimation.pose_filter=ekf", "estimation.gate_prob=0.99",
+                        f"estimation.recovery_after={after}", "estimation.recovery_inflate=4",
+                        "robot.velocity_noise.sigma_v=0.01",
+                        "robot.velocity_noise.sigma_omega=0.01",
+                        "sensors.pose.sigma_xy=0.02", "sensors.pose.sigma_theta=0.01"])
+    t = irregular_times(600, 11)
+    rng = np.random.default_rng(12)
+    U = np.column_stack([np.full(t.size, 0.3), np.zeros(t.size)])
+    tz = np.sort(rng.uniform(0.0, t[-1], 200))
+    z = np.column_stack([0.3 * tz + rng.normal(0, 0.02, 200), rng.normal(0, 0.02, 200),
+                         rng.normal(0, 0.01, 200)])
+    moved = tz > t[-1] / 2
+    z[moved, 1] += 0.8
+    log = from_arrays(t, U, {"pose": (tz, z)})
+    run = run_filter(log, s)
+    assert run.plan is not None and run.recoveries is not None and run.rejected is not None
+    x, P, _ = numpy_ekf(log, s, run.plan.pose[0], run.plan.P0[0])
+    np.testing.assert_allclose(run.x[0], x, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(run.P[0], P, rtol=1e-9, atol=1e-15)
+    off = abs(run.x[0, -1, 1] - 0.8)
+    if after:
+        assert run.recoveries[0] >= 1 and off < 0.05
+        assert run.rejected[0] < moved.sum() / 2  # not locked out
+    else:
+        assert run.recoveries[0] == 0 and off > 0.7  # locked out: still where it was
+        assert run.rejected[0] >= moved.sum() - 2
 
 
 def test_the_velocity_noise_is_fit_able() -> None:

@@ -111,6 +111,7 @@ def estimate_log(log: Log, model: Scenario, noise: dict[str, Any] | None = None)
         "gate_rejections": int(run.rejected[0]) if run.rejected is not None else None,
         # landmark readings naming an id the model's map does not have: skipped, counted
         "unknown_landmark_readings": int(run.unknown[0]) if run.unknown is not None else None,
+        "gate_recoveries": int(run.recoveries[0]) if run.recoveries is not None else None,
     }
     if V is not None and Vs is not None and log.truth is not None:
         for tag, a in (("filter", V), ("smoother", Vs)):

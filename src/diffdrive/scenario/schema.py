@@ -569,6 +569,12 @@ class EstimationConfig(Strict):
     # ε = outlier_prob and κ = outlier_scale; None: nothing (docs/logs.md, "Outliers in a fit").
     outlier_prob: Annotated[float, Field(gt=0.0, lt=0.5)] | None = None
     outlier_scale: Annotated[float, Field(gt=1.0, le=1e3)] = 10.0
+    # A gate lock-out's way out: after this many pose-level readings rejected in a row, the
+    # pose filter's P is multiplied by recovery_inflate (again after each further run of as
+    # many), so that a reading passes and pulls the estimate back; counted as `recoveries`.
+    # 0: off. Needs gate_prob.
+    recovery_after: Annotated[int, Field(ge=0, le=10**9)] = 0
+    recovery_inflate: Annotated[float, Field(gt=1.0, le=1e6)] = 4.0
     # The KF's assumed τ_d per wheel [N m]; None: the robot's true torque_noise_std.
     torque_noise_std: BoundedNonNegative | None = None
     # Kinematic mode: the pose filter's assumed motor noise and slip; None: the robot's.

@@ -266,7 +266,8 @@ def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
         sigma_v=max(float(vn.sigma_v), MIN_STD), sigma_omega=max(float(vn.sigma_omega), MIN_STD),
         a1=float(vn.alpha1), a2=float(vn.alpha2), a3=float(vn.alpha3), a4=float(vn.alpha4),
         out_logp=-math.inf if e.outlier_prob is None else math.log(e.outlier_prob),
-        out_k2=float(e.outlier_scale) ** 2)
+        out_k2=float(e.outlier_scale) ** 2, rec_after=int(e.recovery_after),
+        rec_inflate=float(e.recovery_inflate))
     rs = s.sensors.ranges
     arena = build_arena(s)
     if arena is None:

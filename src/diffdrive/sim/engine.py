@@ -596,6 +596,7 @@ def _metrics(ac: loop.Accumulators, st: loop.LoopState, s: Scenario,
                 "dropouts": ac.dropouts.copy(),
                 "outliers_injected": ac.outliers.copy(),
                 "gate_rejections": ac.rejected.copy(),
+                "gate_recoveries": ac.recoveries.copy(),
                 "filter_updates": ac.updates.copy(),
             })
         nees = out["nees_mean"]

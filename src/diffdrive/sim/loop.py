@@ -156,6 +156,8 @@ class EstimationParams(NamedTuple):
     a4: float
     out_logp: float  # log ε of the likelihood's outliers (−inf: a gated reading adds nothing)
     out_k2: float  # κ²: the outliers' covariance is κ² S
+    rec_after: int  # a gate lock-out: this many readings rejected in a row (0: no recovery)
+    rec_inflate: float  # … multiply the pose's P by this (recover_pose)
 
 
 class PFParams(NamedTuple):
@@ -290,7 +292,7 @@ def _est_of(e: EstimationParams, row: Array, o: int) -> EstimationParams:
                             e.wheel_input, e.odometry, e.odo_col, e.odo_density, row[o + 16],
                             row[o + 17],
                             row[o + 18], row[o + 19], row[o + 20], row[o + 21], row[o + 22],
-                            row[o + 23])
+                            row[o + 23], e.rec_after, row[o + 24])
 
 
 @kernel
@@ -383,7 +385,7 @@ def at_dt(lp: LoopParams, rp: ReplayParams, dt: float) -> LoopParams:
                            dt * rp.mb10, dt * rp.mb11, e.qp0 * f, e.qp1 * f, e.qp2 * f, e.qw0,
                            e.qw1, e.qw2, e.qw3, e.c3, e.cA, e.primary, e.wheel_input,
                            e.odometry, e.odo_col, e.odo_density, e.sigma_v, e.sigma_omega, e.a1,
-                           e.a2, e.a3, e.a4, e.out_logp, e.out_k2)
+                           e.a2, e.a3, e.a4, e.out_logp, e.out_k2, e.rec_after, e.rec_inflate)
     return LoopParams(dt, lp.steps, lp.plant, lp.control, est, lp.sensors, lp.rng, lp.lm,
                       lp.walls, lp.envelope, lp.faults, lp.decimate, lp.stream, lp.replay)
 
@@ -436,6 +438,8 @@ class Accumulators(NamedTuple):
     updates: NDArray[np.int64]  # readings offered to a filter (used or rejected)
     loglik: Array  # Σ −½(yᵀS⁻¹y + log det S + m log 2π) of the used readings (replay only)
     unknown: NDArray[np.int64]  # landmark readings of an id not in the map (skipped)
+    streak: NDArray[np.int64]  # pose-level readings rejected by the gate in a row
+    recoveries: NDArray[np.int64]  # covariance inflations after a lock-out (recover_pose)
 
 
 def new_accumulators(n: int) -> Accumulators:
@@ -448,7 +452,8 @@ def new_accumulators(n: int) -> Accumulators:
         V1_inc=np.full(n, -np.inf), last_unsettled=np.full(n, -1, i), e_count=f(n, i),
         e_sum_sq=f(n), e_max=f(n), e_sum_th=f(n), e_sum_nees=f(n), nees_last=f(n),
         nis_sum=f(n), nis_count=f(n, i), repairs=f(n, i), dropouts=f(n, i), outliers=f(n, i),
-        rejected=f(n, i), updates=f(n, i), loglik=f(n), unknown=f(n, i))
+        rejected=f(n, i), updates=f(n, i), loglik=f(n), unknown=f(n, i), streak=f(n, i),
+        recoveries=f(n, i))
 
 
 class Scratch(NamedTuple):
@@ -979,6 +984,25 @@ class Book(NamedTuple):
 LOG_2PI = math.log(2.0 * math.pi)
 
 
+@inline_kernel
+def recover_pose(i: int, est: EstimationParams, P: Array, ac: Accumulators) -> None:
+    """A gate lock-out's way out (estimation.recovery): after ``rec_after`` pose-level readings
+    rejected in a row, P ← rec_inflate · P, counted. A filter whose estimate drifted past its
+    own gate (a slip episode, a kidnapping, a misread it followed) otherwise rejects every later
+    reading for good, since its S = H P Hᵀ + R only shrinks without them; inflating P widens S
+    until a reading passes, and the update then pulls the estimate back. Repeated every
+    ``rec_after`` rejections while they last, so the gate opens geometrically."""
+    ac.streak[i] += 1
+    if est.rec_after <= 0 or ac.streak[i] < est.rec_after:
+        return
+    f = est.rec_inflate
+    for a in range(3):
+        for b in range(3):
+            P[a, b] *= f
+    ac.recoveries[i] += 1
+    ac.streak[i] = 0
+
+
 @kernel
 def _book_gated(i: int, m: int, nis: float, est: EstimationParams, ws: Scratch,
                 ac: Accumulators, bk: Book | None) -> None:
@@ -1124,7 +1148,9 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
             if rc == GATED:
                 ac.rejected[i] += 1
                 _book_gated(i, mu, nis, lp.est, ws, ac, bk)
+                recover_pose(i, est, P, ac)
             elif rc < SKIPPED:
+                ac.streak[i] = 0
                 repaired = repaired or rc == 1
                 _book(i, kb, kind, mu, nis, ws.idx, True, 2 * j, ws, ac, bk)
                 if kind == est.primary:

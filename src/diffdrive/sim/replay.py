@@ -41,7 +41,8 @@ class ReplayRun:
     the pose filter's input and additive process noise of the predict that led to each row;
     nis[kind] (R, T+1) NaN where not updated, y[kind], sd[kind] (R, T+1, m) the innovations and
     √diag S by component (a landmark slot s at components 2s, 2s + 1); rejected, updates (N,)
-    the gate's counts; unknown (N,) landmark readings of ids not in the map, skipped.
+    the gate's counts; unknown (N,) landmark readings of ids not in the map, skipped;
+    recoveries (N,) the gate lock-outs' covariance inflations (estimation.recovery_after).
     """
 
     loglik: Array
@@ -58,6 +59,7 @@ class ReplayRun:
     rejected: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
     updates: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
     unknown: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    recoveries: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 def readings_block(plan: Plan, readings: dict[str, Array], a: int,
@@ -168,4 +170,5 @@ def replay(plan: Plan, inputs: Array, readings: dict[str, Array], *, keep: bool 
             pool.shutdown()
     loglik = np.where(st.alive, ac.loglik, -np.inf)
     return ReplayRun(loglik, st.alive.copy(), x, P, V, PV, u, Q, nis, ys, sds,
-                     ac.rejected.copy(), ac.updates.copy(), ac.unknown.copy())
+                     ac.rejected.copy(), ac.updates.copy(), ac.unknown.copy(),
+                     ac.recoveries.copy())
