@@ -284,7 +284,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("logs", type=Path, nargs="+", help="one or more logs (.csv, .parquet or "
                    "ROS 2 bag folders), fitted jointly")
     p.add_argument("--mapping", default=None, help="the bags' topic mapping (TOML)")
-    p.add_argument("--model", required=True, help="the scenario whose model to fit")
+    p.add_argument("--model", required=True, action="append",
+                   help="the scenario whose model to fit: once for all the logs, or once per "
+                        "log in the logs' order (each log's own map and start; the fitted "
+                        "parameters shared)")
     _overlay_arg(p)
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE", help="override a key of the model's scenario")
@@ -884,14 +887,19 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from diffdrive.report.fmt import OPEN_SIDES
     from diffdrive.sim.output import atomic_output, write_json
 
+    specs: list[str] = args.model
+    if len(specs) not in (1, len(args.logs)):
+        raise UsageError(f"fit: {len(specs)} --model for {len(args.logs)} logs: expected one "
+                         "--model for all the logs, or one per log in their order")
     logs = [_read_log(p, args.mapping) for p in args.logs]
-    scn = load_scenario(args.model, args.overrides)
+    models = [load_scenario(m, args.overrides) for m in specs]
+    scn = models[0]
     if args.params is not None:
         names, where = [n.strip() for n in args.params.split(",") if n.strip()], "--params"
     elif scn.fit is not None and scn.fit.params:
-        names, where = list(scn.fit.params), f"{args.model}: key 'fit.params' ="
+        names, where = list(scn.fit.params), f"{specs[0]}: key 'fit.params' ="
     else:
-        raise UsageError(f"fit: --params not given and {args.model} has no [fit] params: "
+        raise UsageError(f"fit: --params not given and {specs[0]} has no [fit] params: "
                          "expected --params A,B or a [fit] table with params = [\"A\", \"B\"]")
     for n in names:
         if n not in NOISE_PARAMS:
@@ -899,16 +907,20 @@ def cmd_fit(args: argparse.Namespace) -> int:
     out = _prepare_out(args, f"fit-{scn.name}")
     base = scenario_noise(scn)
     start = {n: base[n] * args.start_scale for n in names}
-    before = [estimate_log(lg, scn, start).summary for lg in logs]
-    fit = fit_noise(logs, scn, names, start, method=args.method, intervals=args.intervals)
+    per_log = models * len(logs) if len(models) == 1 else models
+    before = [estimate_log(lg, m, start).summary for lg, m in zip(logs, per_log, strict=True)]
+    fit = fit_noise(logs, per_log, names, start, method=args.method, intervals=args.intervals)
     if not (np.isfinite(fit.loglik) and np.isfinite(fit.value).all()):
         raise LogError(f"fit: {', '.join(str(p) for p in args.logs)}: the log-likelihood at the "
                        f"end is {fit.loglik!r}, expected a finite number; no fitted.toml "
                        "written")
     over = fitted_overrides(fit, scn)
-    fitted = load_scenario(args.model, args.overrides + [
-        f"{k}={json.dumps(v)}" for k, v in over.items()])
-    after_est = [estimate_log(lg, fitted) for lg in logs]
+    fitted_set = [f"{k}={json.dumps(v)}" for k, v in over.items()]
+    fitted_models = [load_scenario(m, args.overrides + fitted_set) for m in specs]
+    fitted = fitted_models[0]  # fitted.toml: the first model with the fitted values
+    after_est = [estimate_log(lg, m, None) for lg, m in
+                 zip(logs, fitted_models * len(logs) if len(specs) == 1 else fitted_models,
+                     strict=True)]
     written = written_values(fit, base)
 
     def kept(n: str, w: float) -> str:
@@ -937,7 +949,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
         if len(names) >= 2 and len(surf) == 2 and set(surf) <= set(names):
             from diffdrive.viz.logs import surface_figure
 
-            a, b, L = likelihood_surface(logs, scn, fit, (surf[0], surf[1]), args.grid)
+            a, b, L = likelihood_surface(logs, per_log, fit, (surf[0], surf[1]), args.grid)
             i, j = names.index(surf[0]), names.index(surf[1])
             surface_figure(a, b, L, (surf[0], surf[1]), (fit.value[i], fit.value[j]), None,
                            tmp / "likelihood_surface.png")
@@ -1003,6 +1015,7 @@ def _lay_overlays(args: argparse.Namespace) -> None:
         from diffdrive.scenario.overlay import check_overlays
 
         spec = args.model if hasattr(args, "model") else args.scenario
+        spec = spec[0] if isinstance(spec, list) else spec  # fit: the first --model
         args.overrides = [*check_overlays(spec, paths), *args.overrides]
 
 

@@ -16,7 +16,7 @@ import pytest
 
 from diffdrive.cli import main
 from diffdrive.datasets.mrclam import MrclamError
-from diffdrive.datasets.mrclam_import import FIT_PARAMS, START_NOISE, import_mrclam
+from diffdrive.datasets.mrclam_import import FIT_PARAMS, RECOVERY_AFTER, START_NOISE, import_mrclam
 from diffdrive.logs.arrays import LANDMARKS
 
 EXCERPT = Path(__file__).resolve().parents[1] / "data" / "mrclam" / "MRCLAM_Dataset6_excerpt"
@@ -110,10 +110,11 @@ def test_the_scenario_is_the_robot_its_map_its_start_and_what_to_fit() -> None:
     s = doc["sensors"]["landmarks"]
     assert s["map"] == [[int(r[0]), r[1], r[2]] for r in lm]
     assert s["enabled"] is True
-    assert (s["sigma_range"], s["sigma_bearing"]) == (0.15, 0.05)
+    assert (s["sigma_range"], s["sigma_range_rel"], s["sigma_bearing"]) == (0.05, 0.03, 0.02)
     rb = doc["robot"]
     assert (rb["inputs"], rb["mode"]) == ("velocity", "kinematic")
-    assert (rb["velocity_noise"]["sigma_v"], rb["velocity_noise"]["sigma_omega"]) == (0.05, 0.2)
+    vn = rb["velocity_noise"]
+    assert (vn["form"], vn["sigma_v"], vn["sigma_omega"]) == ("continuous", 0.02, 0.03)
     gt = np.array(_table(EXCERPT / "Robot1_Groundtruth.dat"))
     t0 = _table(EXCERPT / "Robot1_Odometry.dat")[0][0]
     t_first = float(imp.log.t[0])
@@ -123,6 +124,7 @@ def test_the_scenario_is_the_robot_its_map_its_start_and_what_to_fit() -> None:
                                atol=1e-9)
     est = doc["estimation"]
     assert est["enabled"] and est["pose_filter"] == "ekf" and est["gate_prob"] == 0.99
+    assert est["recovery_after"] == RECOVERY_AFTER > 0
     assert doc["fit"]["params"] == list(FIT_PARAMS) == list(START_NOISE)
     assert {"robot.velocity_noise.sigma_v", "sensors.landmarks.sigma_bearing"} <= set(FIT_PARAMS)
     assert math.isclose(doc["duration"], round(imp.log.t[-1] - imp.log.t[0], 2), abs_tol=0.011)

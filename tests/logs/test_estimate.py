@@ -60,6 +60,7 @@ def test_csv_estimate_identical_and_outputs(tmp_path: Path) -> None:
         assert (out / f).is_file(), f
     summ = json.loads((out / "summary.json").read_text())
     assert set(summ["nis"]) == {"heading", "ranges"}
+    assert summ["max_position_error_filter_m"] >= summ["rmse_position_filter_m"] > 0.0
 
 
 def test_innovations_are_stored_per_step() -> None:

@@ -47,17 +47,25 @@ from diffdrive.datasets.mrclam import MrclamError, MrclamRobotLog, read_mrclam
 from diffdrive.logs.arrays import LANDMARKS, from_arrays
 from diffdrive.logs.format import Log
 
-__all__ = ["DEFAULT_MAX_GAP", "FIT_PARAMS", "SKIP_WORDS", "START_NOISE", "MrclamImport",
-           "check_folder", "import_mrclam", "import_summary", "scenario_text", "write_import"]
+__all__ = ["DEFAULT_MAX_GAP", "FIT_PARAMS", "RECOVERY_AFTER", "SKIP_WORDS", "START_NOISE",
+           "MrclamImport", "check_folder", "import_mrclam", "import_summary", "scenario_text",
+           "write_import"]
 
 Array = NDArray[np.float64]
 
 #: the longest odometry gap imported [s]; the published sets have gaps up to about 1 s
 DEFAULT_MAX_GAP = 5.0
-#: the noise a fit starts from: the FilterPy peer's (issue 22) σ_v [m/s], σ_ω [rad/s],
-#: σ_range [m], σ_bearing [rad]
-START_NOISE = {"robot.velocity_noise.sigma_v": 0.05, "robot.velocity_noise.sigma_omega": 0.2,
-               "sensors.landmarks.sigma_range": 0.15, "sensors.landmarks.sigma_bearing": 0.05}
+#: the noise a fit starts from (a start, not a result): the odometry's white-noise densities
+#: σ_v [m/√s], σ_ω [rad/√s] (robot.velocity_noise.form = "continuous": the pose's variance
+#: grows with the time driven, whatever the rows' spacing), the range's σ_range [m] and its part
+#: growing with the range σ_range_rel, and σ_bearing [rad] (docs/logs.md: the real camera's
+#: σ_r ≈ hypot(0.05, 0.04 ρ), its bearings' 0.006–0.009 rad)
+START_NOISE = {"robot.velocity_noise.sigma_v": 0.02, "robot.velocity_noise.sigma_omega": 0.03,
+               "sensors.landmarks.sigma_range": 0.05, "sensors.landmarks.sigma_range_rel": 0.03,
+               "sensors.landmarks.sigma_bearing": 0.02}
+#: pose-level readings rejected in a row before the filter's P is inflated (a gate lock-out's
+#: way out, estimation.recovery_after)
+RECOVERY_AFTER = 10
 #: what a fit of the imported model learns (the scenario's [fit] params)
 FIT_PARAMS = tuple(START_NOISE)
 #: the model's nominal step [s] (the odometry's median interval is 10 ms); the log's own
@@ -192,7 +200,7 @@ def scenario_text(rec: MrclamRobotLog, log: Log, x0: Array,
     """The scenario of an imported robot, as TOML with comments: the robot with velocity
     inputs (kinematic) starting at ``x0`` (3,), the first Vicon pose; the landmark sensor with
     the dataset's map inline; ``noise`` (START_NOISE's keys, default START_NOISE); the EKF
-    with a 99 % gate; ``[fit] params`` = FIT_PARAMS."""
+    with a 99 % gate and its lock-out recovery (RECOVERY_AFTER); ``[fit] params`` = FIT_PARAMS."""
     n = {**START_NOISE, **(noise or {})}
     span = float(log.t[-1] - log.t[0])
     duration = max(NOMINAL_DT, math.ceil(span / NOMINAL_DT - 1e-9) * NOMINAL_DT)
@@ -219,9 +227,10 @@ inputs = "velocity"  # the odometry's (v, omega), held from each row to the next
 initial_pose = [{_num(x0[0])}, {_num(x0[1])}, {_num(x0[2])}]  # the first Vicon pose [m, m, rad]
 initial_pose_std = [0.0, 0.0, 0.0]
 
-[robot.velocity_noise]  # constant sigmas of the held (v, omega); alpha1-4: speed-proportional
-sigma_v = {_num(n["robot.velocity_noise.sigma_v"])}  # [m/s]
-sigma_omega = {_num(n["robot.velocity_noise.sigma_omega"])}  # [rad/s]
+[robot.velocity_noise]  # white-noise densities of the held (v, omega); alpha1-4: speed-proportional
+form = "continuous"  # the pose's variance grows with the time driven, not with the rows
+sigma_v = {_num(n["robot.velocity_noise.sigma_v"])}  # [m/sqrt(s)]
+sigma_omega = {_num(n["robot.velocity_noise.sigma_omega"])}  # [rad/sqrt(s)]
 
 [controller]
 dynamic = "none"  # a log has no controller; kinematic mode needs this
@@ -235,6 +244,8 @@ enabled = false
 [sensors.landmarks]  # the camera's range and bearing to the landmarks (subjects 6-20)
 enabled = true
 sigma_range = {_num(n["sensors.landmarks.sigma_range"])}  # [m]
+# the range's sigma is hypot(sigma_range, sigma_range_rel * range)
+sigma_range_rel = {_num(n["sensors.landmarks.sigma_range_rel"])}
 sigma_bearing = {_num(n["sensors.landmarks.sigma_bearing"])}  # [rad]
 # the map: [subject, x, y] [m], from Landmark_Groundtruth.dat (its sigmas are about 0.1 mm)
 map = [
@@ -245,6 +256,7 @@ map = [
 enabled = true
 pose_filter = "ekf"
 gate_prob = 0.99  # a reading whose NIS is past the chi2(2) 99 % point is not applied
+recovery_after = {RECOVERY_AFTER}  # that many rejected in a row: P inflated (a lock-out's way out)
 initial_variance_floor = 0.0001  # P0 = 1e-4 I about the first Vicon pose
 process_pose_std = [0.0, 0.0, 0.0]  # the motion noise is the velocity inputs' alone
 

@@ -80,6 +80,12 @@ def _rmse(x: Array, truth: Array | None) -> float | None:
     return float(np.sqrt(np.mean(np.sum((x[:, :2] - truth[:, :2]) ** 2, axis=1))))
 
 
+def _max_error(x: Array, truth: Array | None) -> float | None:
+    if truth is None:
+        return None
+    return float(np.max(np.hypot(x[:, 0] - truth[:, 0], x[:, 1] - truth[:, 1])))
+
+
 def estimate_log(log: Log, model: Scenario, noise: dict[str, Any] | None = None) -> Estimate:
     """Filter and smooth ``log`` with the model ``model`` (noise overrides as in
     :func:`~diffdrive.logs.offline.run_filter`)."""
@@ -99,6 +105,7 @@ def estimate_log(log: Log, model: Scenario, noise: dict[str, Any] | None = None)
         "log_likelihood": float(run.loglik[0]),
         "rmse_position_filter_m": _rmse(x, log.truth),
         "rmse_position_smoother_m": _rmse(xs[0], log.truth),
+        "max_position_error_filter_m": _max_error(x, log.truth),
         "nees_mean_filter": float(np.nanmean(nees)) if log.truth is not None else None,
         "nees_mean_smoother": float(np.nanmean(nees_s)) if log.truth is not None else None,
         # the band of the time average with the series' effective sample count: one run's

@@ -329,17 +329,30 @@ def profile_intervals(loglik: LogLik, th: Array, L0: float, cov: Array,
     return lo, hi, open_ends, int(Lr.size)
 
 
-def log_likelihood(logs: Sequence[Log], model: Scenario, names: Sequence[str],
-                   sigmas: Array) -> Array:
+def models_of(logs: Sequence[Log], model: Scenario | Sequence[Scenario]) -> list[Scenario]:
+    """One model per log: ``model`` for all, or a sequence of them in the logs' order (each
+    log with its own map, start and sensors; the fitted parameters are shared)."""
+    if isinstance(model, Scenario):
+        return [model] * len(logs)
+    models = list(model)
+    if len(models) != len(logs):
+        raise ValueError(f"{len(models)} models for {len(logs)} logs: expected one model for "
+                         "all the logs, or one per log in their order")
+    return models
+
+
+def log_likelihood(logs: Sequence[Log], model: Scenario | Sequence[Scenario],
+                   names: Sequence[str], sigmas: Array) -> Array:
     """Σ over ``logs`` of the offline filter's innovation log-likelihood, for M candidate
-    settings ``sigmas`` (M, p) of the parameters ``names``: (M,)."""
+    settings ``sigmas`` (M, p) of the parameters ``names``: (M,). ``model``: one for all the
+    logs or one per log (:func:`models_of`)."""
     sig = np.atleast_2d(np.asarray(sigmas, dtype=np.float64))
     noise = {n: sig[:, j] for j, n in enumerate(names)}
-    return np.sum([run_filter(log, model, noise, sig.shape[0], keep=False).loglik
-                   for log in logs], axis=0)
+    return np.sum([run_filter(log, m, noise, sig.shape[0], keep=False).loglik
+                   for log, m in zip(logs, models_of(logs, model), strict=True)], axis=0)
 
 
-def likelihood_surface(logs: Sequence[Log], model: Scenario, fit: FitResult,
+def likelihood_surface(logs: Sequence[Log], model: Scenario | Sequence[Scenario], fit: FitResult,
                        pair: tuple[str, str], grid: int = 15,
                        span: float = 1.5) -> tuple[Array, Array, Array]:
     """The log-likelihood over a grid of two fitted parameters ``pair``, the others at their
@@ -354,24 +367,27 @@ def likelihood_surface(logs: Sequence[Log], model: Scenario, fit: FitResult,
     return a, b, log_likelihood(logs, model, names, sig).reshape(A.shape)
 
 
-def fit_noise(logs: Log | Sequence[Log], model: Scenario, params: Sequence[str],
-              start: dict[str, float] | None = None, **options: Any) -> FitResult:
+def fit_noise(logs: Log | Sequence[Log], model: Scenario | Sequence[Scenario],
+              params: Sequence[str], start: dict[str, float] | None = None,
+              **options: Any) -> FitResult:
     """Fit the noise parameters ``params`` (names of
     :data:`~diffdrive.logs.offline.NOISE_PARAMS`) of ``model`` to one or several logs
-    jointly. ``start``: initial σ's (default the model's)."""
+    jointly: one model for all, or one per log (each log's own map, start and sensors, the
+    parameters shared). ``start``: initial σ's (default the first model's)."""
     logs = [logs] if isinstance(logs, Log) else list(logs)
+    models = models_of(logs, model)
     for n in params:
         if n not in NOISE_PARAMS:
             raise KeyError(f"--params {n!r}: expected one of {', '.join(NOISE_PARAMS)}")
-    base = scenario_noise(model)
+    base = scenario_noise(models[0])
     x0 = np.array([max((start or {}).get(n, base[n]), 1e-6) for n in params])
-    for log in logs:  # a likelihood that is not finite at the start has nothing to climb
-        L0 = float(log_likelihood([log], model, params, x0[None])[0])
+    for log, m in zip(logs, models, strict=True):  # a likelihood not finite at the start
+        L0 = float(log_likelihood([log], m, params, x0[None])[0])  # has nothing to climb
         if not math.isfinite(L0):
             raise LogError(f"{log.source}: the log-likelihood at the start σ's is {L0!r}, "
                            "expected a finite number: an input or reading the model cannot "
                            "explain; nothing fitted")
-    return fit_core(lambda th: log_likelihood(logs, model, params, np.exp(th)), params, x0,
+    return fit_core(lambda th: log_likelihood(logs, models, params, np.exp(th)), params, x0,
                     **options)
 
 

@@ -115,7 +115,9 @@ def run_robot(data: list[Path], robot: int, split: float) -> RobotResult:
     est_s = time.perf_counter() - t0
     s = est.summary
     engine = {k: float(s[k]) for k in ("rmse_position_filter_m", "rmse_position_smoother_m",
-                                       "nees_mean_filter", "nees_mean_smoother")}
+                                       "nees_mean_filter", "nees_mean_smoother",
+                                       "max_position_error_filter_m", "gate_recoveries",
+                                       "gate_rejections")}
     landmarks = {int(r[0]): (float(r[1]), float(r[2]))
                  for r in test_model.sensors.landmarks.map}
     peer = {}
@@ -134,7 +136,7 @@ def run_study(data: list[Path], robots: list[int], split: float = SPLIT_S) -> li
 
 HEADER = ["robot", "fit on", "test on", "filter RMSE m", "smoother RMSE m", "filter NEES",
           "smoother NEES", "peer RMSE m", "peer NEES", "peer gated RMSE m", "peer gated NEES",
-          "RMSE / better peer", "fit s"]
+          "RMSE / better peer", "filter max error m", "recoveries", "fit s"]
 
 
 def rows(results: list[RobotResult]) -> list[list[object]]:
@@ -145,7 +147,8 @@ def rows(results: list[RobotResult]) -> list[list[object]]:
                     e["rmse_position_smoother_m"], e["nees_mean_filter"], e["nees_mean_smoother"],
                     p["no_gate"]["position_rmse"], p["no_gate"]["mean_nees"],
                     p["gate_99"]["position_rmse"], p["gate_99"]["mean_nees"],
-                    e["rmse_position_filter_m"] / r.best_peer_rmse, r.fit_seconds])
+                    e["rmse_position_filter_m"] / r.best_peer_rmse,
+                    e["max_position_error_filter_m"], int(e["gate_recoveries"]), r.fit_seconds])
     return out
 
 
