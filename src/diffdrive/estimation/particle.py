@@ -791,8 +791,9 @@ class PoseParticleFilter(ParticleFilter):
     PoseEstimator`).
 
     Args:
-        particles, seeds, resampling, ess_threshold, regularise, bandwidth, collapse_ess,
-            tempering, max_stages, temper_below: as :class:`ParticleFilter`.
+        particles: as :class:`ParticleFilter`, and so are ``seeds``, ``resampling``,
+            ``ess_threshold``, ``regularise``, ``bandwidth``, ``collapse_ess``,
+            ``tempering``, ``max_stages`` and ``temper_below``.
         kinematic: the input is the commanded wheel rates (φ̇_L, φ̇_R) with noise
             (m_L, m_R, s_L, s_R), Q_u (N, 4, 4), rates (u + m)(1 + s) on the exact arc;
             otherwise the input is (v, ω) with Q_u (N, 2, 2), on the Euler step.
