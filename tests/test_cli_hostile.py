@@ -160,7 +160,7 @@ STEPS = [1, 2, 10, 50, 1, 10, 10**9, 10**15]
     data=st.data(),
     dt=st.sampled_from(DTS),
     steps=st.sampled_from(STEPS),
-    runs=st.sampled_from([1, 3, 1, 3, 10**7, 10**12]),
+    runs=st.sampled_from([1, 3, 1, 3, 10**9, 10**12]),  # 10⁹ runs: 320 GB of results
     every_step=st.booleans(),
 )
 def test_hostile_values_end_in_exit_0_or_one_line(tmp_path_factory, capsys, command, preset,
@@ -270,9 +270,11 @@ def test_every_simulating_command_takes_no_budget(tmp_path, monkeypatch):
     names = next(a.choices for a in sub.choices["study"]._actions if a.dest == "name")
     assert "--no-budget" in study
     seen: list[bool] = []
+    outs: list[object] = []
 
-    def check(work: object, enabled: bool = True) -> None:
+    def check(work: object, enabled: bool = True, out: object = None) -> None:
         seen.append(enabled)
+        outs.append(out)  # where the disk is checked: the results folder
         raise _Budgeted
 
     monkeypatch.setattr(cli, "check_budget", check)
@@ -283,9 +285,11 @@ def test_every_simulating_command_takes_no_budget(tmp_path, monkeypatch):
     for i, argv in enumerate(argvs):
         for flag, want in (([], True), (["--no-budget"], False)):
             seen.clear()
+            outs.clear()
             with pytest.raises(_Budgeted):
                 main([*argv, *flag, "--out", str(tmp_path / f"o{i}{want}.csv")])
             assert seen == [want], argv
+            assert outs == [tmp_path / f"o{i}{want}.csv"], argv
     assert not list(tmp_path.iterdir())  # refused before anything was written
 
 

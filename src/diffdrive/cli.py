@@ -111,8 +111,8 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 def _budget_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-budget", action="store_true",
-                   help="run even if the estimated memory or time is over the budget "
-                        "(available memory, one day)")
+                   help="run even if the estimated memory, disk or time is over the budget "
+                        "(available memory, free disk, one day)")
 
 
 def _dask_args(p: argparse.ArgumentParser) -> None:
@@ -362,7 +362,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     scn = load_scenario(args.scenario, args.overrides)
     rows = scn.steps + 1
-    check_budget([work_for(scn, 1, decimate=_run_decimation(rows))], not args.no_budget)
+    check_budget([work_for(scn, 1, decimate=_run_decimation(rows))], not args.no_budget, args.out)
     _warn_theory(scn)
     out = _prepare_out(args, scn.name)
     with atomic_output(out, overwrite=args.overwrite) as tmp:
@@ -523,7 +523,8 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
     _non_negative("seed", args.seed)
     _check_dask(args)
     scn = load_scenario(args.scenario, args.overrides)
-    check_budget([work_for(scn, args.runs, keep=min(args.keep, args.runs))], not args.no_budget)
+    check_budget([work_for(scn, args.runs, keep=min(args.keep, args.runs))], not args.no_budget,
+                 args.out)
     _warn_theory(scn)
     out = _prepare_out(args, f"{scn.name}-mc")
     with _executor(args) as ex, chunk_bar(f"montecarlo {scn.name} x{args.runs}",
@@ -548,7 +549,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     variants = build_variants(args.scenario, args.vary, args.overrides)
     baseline = pick_baseline(variants, args.baseline)
     check_budget([work_for(v.scenario, args.runs, keep=min(args.runs, 20)) for v in variants],
-                 not args.no_budget)
+                 not args.no_budget, args.out)
     for v in variants:
         _warn_theory(v.scenario)
     base = variants[0].scenario
@@ -598,7 +599,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     names = metric_names(scn)
     if args.metric not in names:
         raise UsageError(f"--metric {args.metric!r}: expected one of {', '.join(names)}")
-    check_budget([work_for(scn, args.runs * len(points), keep=0)], not args.no_budget)
+    check_budget([work_for(scn, args.runs * len(points), keep=0)], not args.no_budget, args.out)
     out = _prepare_out(args, f"{scn.name}-sweep")
     # with --out, completed points are kept beside the results folder until it is written:
     # the same command run again after a crash or Ctrl-C resumes from them
@@ -648,7 +649,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         raise UsageError(f"--objective {exc}") from None
     holdout = args.runs if args.holdout is None else args.holdout
     check_budget([work_for(scn, args.runs * args.trials + 2 * holdout + args.runs, keep=0)],
-                 not args.no_budget)
+                 not args.no_budget, args.out)
     storage = args.storage or Path("results") / f"{safe_name(scn.name)}-tune.db"
     storage.parent.mkdir(parents=True, exist_ok=True)
     out = _prepare_out(args, f"{scn.name}-tune")
@@ -719,7 +720,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         if args.name != "mrclam":
             raise
         raise UsageError(str(exc)) from None
-    check_budget(_study_work(args.name, args, prepared), not args.no_budget)
+    check_budget(_study_work(args.name, args, prepared), not args.no_budget, args.out)
     with progress_bar(2, f"study {args.name}", disable=args.quiet, unit="stage") as bar:
         with _executor(args) as ex:
             args.executor = ex  # the paper study's Monte Carlo batches run on it
@@ -750,7 +751,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     scn = load_scenario("paper-straight-ukf")
     check_budget([work_for(scn, 1)] + [w for name, _ in parts
                                        for w in _study_work(name, plain, prepared[name])],
-                 not args.no_budget)
+                 not args.no_budget, args.out)
     texts = []
     t0 = time.perf_counter()
     with atomic_output(out, overwrite=args.overwrite) as tmp:
@@ -820,7 +821,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     from diffdrive.sim.output import atomic_file, atomic_output, claim_output
 
     claim_output(args.out, overwrite=args.overwrite)  # before the run, as every command
-    check_budget([work_for(scn, 1)], not args.no_budget)
+    check_budget([work_for(scn, 1)], not args.no_budget, args.out)
     log = record_log(scn, args.seed)
     if fmt == "bag":
         from diffdrive.logs.bag import write_bag
