@@ -438,7 +438,7 @@ class Accumulators(NamedTuple):
     updates: NDArray[np.int64]  # readings offered to a filter (used or rejected)
     loglik: Array  # Σ −½(yᵀS⁻¹y + log det S + m log 2π) of the used readings (replay only)
     unknown: NDArray[np.int64]  # landmark readings of an id not in the map (skipped)
-    streak: NDArray[np.int64]  # pose-level readings rejected by the gate in a row
+    streak: NDArray[np.int64]  # (N, N_SENSORS) a sensor's readings rejected by the gate in a row
     recoveries: NDArray[np.int64]  # covariance inflations after a lock-out (recover_pose)
 
 
@@ -452,8 +452,8 @@ def new_accumulators(n: int) -> Accumulators:
         V1_inc=np.full(n, -np.inf), last_unsettled=np.full(n, -1, i), e_count=f(n, i),
         e_sum_sq=f(n), e_max=f(n), e_sum_th=f(n), e_sum_nees=f(n), nees_last=f(n),
         nis_sum=f(n), nis_count=f(n, i), repairs=f(n, i), dropouts=f(n, i), outliers=f(n, i),
-        rejected=f(n, i), updates=f(n, i), loglik=f(n), unknown=f(n, i), streak=f(n, i),
-        recoveries=f(n, i))
+        rejected=f(n, i), updates=f(n, i), loglik=f(n), unknown=f(n, i),
+        streak=f((n, N_SENSORS), i), recoveries=f(n, i))
 
 
 class Scratch(NamedTuple):
@@ -985,22 +985,25 @@ LOG_2PI = math.log(2.0 * math.pi)
 
 
 @inline_kernel
-def recover_pose(i: int, est: EstimationParams, P: Array, ac: Accumulators) -> None:
-    """A gate lock-out's way out (estimation.recovery): after ``rec_after`` pose-level readings
-    rejected in a row, P ← rec_inflate · P, counted. A filter whose estimate drifted past its
-    own gate (a slip episode, a kidnapping, a misread it followed) otherwise rejects every later
-    reading for good, since its S = H P Hᵀ + R only shrinks without them; inflating P widens S
-    until a reading passes, and the update then pulls the estimate back. Repeated every
-    ``rec_after`` rejections while they last, so the gate opens geometrically."""
-    ac.streak[i] += 1
-    if est.rec_after <= 0 or ac.streak[i] < est.rec_after:
+def recover_pose(i: int, kind: int, est: EstimationParams, P: Array, ac: Accumulators) -> None:
+    """A gate lock-out's way out (estimation.recovery_after): after ``rec_after`` readings of
+    one pose-level sensor rejected in a row, P ← rec_inflate · P, counted. Per sensor (as
+    robot_localization's rejection thresholds are), since a heading sensor still passing its
+    gate does not bring back a position its range finders no longer accept. A filter whose
+    estimate drifted past its own gate (a slip episode, a kidnapping, a misread it followed)
+    otherwise rejects every later reading for good, since its S = H P Hᵀ + R only shrinks
+    without them; inflating P widens S until a reading passes, and the update then pulls the
+    estimate back. Repeated every ``rec_after`` rejections while they last, so the gate opens
+    geometrically."""
+    ac.streak[i, kind] += 1
+    if est.rec_after <= 0 or ac.streak[i, kind] < est.rec_after:
         return
     f = est.rec_inflate
     for a in range(3):
         for b in range(3):
             P[a, b] *= f
     ac.recoveries[i] += 1
-    ac.streak[i] = 0
+    ac.streak[i, kind] = 0
 
 
 @kernel
@@ -1148,9 +1151,9 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
             if rc == GATED:
                 ac.rejected[i] += 1
                 _book_gated(i, mu, nis, lp.est, ws, ac, bk)
-                recover_pose(i, est, P, ac)
+                recover_pose(i, kind, est, P, ac)
             elif rc < SKIPPED:
-                ac.streak[i] = 0
+                ac.streak[i, kind] = 0
                 repaired = repaired or rc == 1
                 _book(i, kb, kind, mu, nis, ws.idx, True, 2 * j, ws, ac, bk)
                 if kind == est.primary:
