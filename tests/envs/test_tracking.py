@@ -41,11 +41,9 @@ def _col(name: str) -> int:
 def test_check_env(overrides: list[str], action: str) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the checker's warnings are failures here, except
-        # its advice to normalise the action Box: the actions are physical units on purpose
+        # its advice to normalise the action Box: the default actions are physical units
+        # (normalize_actions=True gives [-1, 1]: tests/envs/test_render.py checks it warning-free)
         warnings.filterwarnings("ignore", message=".*symmetric and normalized space")
-        # and its advice against infinite observation bounds: no finite bound holds for every
-        # scenario's reference (the loop bounds the state at 1e6 m, not the reference)
-        warnings.filterwarnings("ignore", message=".*observation space (min|max)imum value")
         check_env(DiffDriveTrackingEnv("paper-straight", overrides, action=action),
                   skip_render_check=True)
 

@@ -16,6 +16,12 @@ Observation (OBS_DIM = 13, float64), the controller's view after the step:
 12    t              time [s]; 0 at the start of an episode
 ====  ============  ===========================================================
 
+Spaces: the observation Box is finite, ±OBS_LIMIT (t: [0, duration]), which a live member
+never nears (the loop stops one whose pose, estimate or velocity passes 1e6, docs/step.md);
+the bounds are there for tools that want finite ones, not as a scale. The action Box is the
+physical one (m/s, rad/s, N m), or [-1, 1] with ``normalize_actions=True``, an action then
+being scaled by the physical bounds before the loop sees it.
+
 Episodes: an episode is the scenario's run, steps 0 … T (T = ``scenario.steps``). It is
 *truncated* when the state reaches step T and *terminated* when the member stops as the loop
 stops it (``diverged`` or ``left_arena``, docs/step.md step 9 and 10).
@@ -59,6 +65,10 @@ ACTIONS = {"velocity": ("v_r", "omega_r"), "torque": ("tau_R", "tau_L"),
            "command": ("v_r", "omega_r", "tau_R", "tau_L")}
 # action bounds where the scenario sets no limit (v_max, omega_max, tau_max)
 DEFAULT_V_BOUND, DEFAULT_OMEGA_BOUND, DEFAULT_TAU_BOUND = 5.0, 5.0, 50.0
+# the observation Box's bound (t aside): finite for gymnasium's checker, and 1000 × the loop's
+# divergence bound (1e6 m, 1e6 m/s), so that no live member's observation comes near it
+OBS_LIMIT = 1e9
+RENDER_MODES = ["rgb_array"]
 
 # reward(true_errors (N, 3) = (e_D, e_L, e_θ) of the true pose, obs (N, OBS_DIM),
 #        action (N, A)) → (N,)
@@ -112,6 +122,24 @@ def _action_space(s: Scenario, action: str, high: Sequence[float] | None) -> spa
         raise ValueError(f"action_high: {list(np.ravel(h))}; expected {len(ACTIONS[action])} "
                          f"positive finite bounds for {ACTIONS[action]}")
     return spaces.Box(-h, h, dtype=np.float64)
+
+
+def _observation_space(s: Scenario) -> spaces.Box:
+    high = np.full(OBS_DIM, OBS_LIMIT)
+    low = -high
+    low[T_INDEX], high[T_INDEX] = 0.0, s.steps * s.dt  # t = k dt, k ≤ T: the same product
+    return spaces.Box(low, high, dtype=np.float64)
+
+
+def _normalized(space: spaces.Box) -> spaces.Box:
+    return spaces.Box(-1.0, 1.0, space.shape, dtype=np.float64)
+
+
+def _fps(dt: float) -> float | int:
+    """Frames per second of real time, one frame an env-step (an int when it is whole, as
+    video writers prefer)."""
+    fps = 1.0 / dt
+    return int(round(fps)) if abs(fps - round(fps)) < 1e-9 * fps else fps
 
 
 class _Episode:
@@ -210,24 +238,42 @@ class DiffDriveTrackingEnv(gym.Env[Array, Array]):
         components: users' components, as for ``simulate``.
         record: keep the episode's trajectory for :meth:`result` (its metrics are always
             there); False saves the (34, T + 1) rows per episode.
+        render_mode: None, or "rgb_array": :meth:`render` returns the 2-D frame
+            (:mod:`diffdrive.envs.render`) as an (H, W, 3) uint8 array. For "human",
+            ``gym.make`` wraps the "rgb_array" frames in gymnasium's HumanRendering (pygame).
+        normalize_actions: the action Box is [-1, 1] per column, an action scaled by the
+            physical bounds (``action_high``, the scenario's limits) before the loop sees it;
+            the reward is given the physical action.
 
     ``reset(seed=s)`` runs the episode of ``simulate(scenario, seeds=[s])``; ``reset()``
     without a seed runs the next episode of the same chain (:func:`episode_seed`).
     :meth:`result` is the finished episode's :class:`Result` (metrics, trajectory).
     """
 
-    metadata: dict[str, Any] = {"render_modes": []}
+    # render_fps: one frame an env-step, so 1 / dt; each instance sets its scenario's
+    metadata: dict[str, Any] = {"render_modes": RENDER_MODES, "render_fps": 100}
 
     def __init__(self, scenario: str | Path | Scenario = "paper-straight",
                  overrides: Sequence[str] = (), action: str = "velocity",
                  reward: RewardFn | None = None, action_high: Sequence[float] | None = None,
-                 components: dict[str, Any] | None = None, record: bool = True) -> None:
+                 components: dict[str, Any] | None = None, record: bool = True,
+                 render_mode: str | None = None, normalize_actions: bool = False) -> None:
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(f"render_mode: {render_mode!r}; expected None or one of "
+                             f"{RENDER_MODES} (gym.make turns 'human' into a window over "
+                             "'rgb_array')")
         self.scenario = _scenario(scenario, overrides)
+        self.render_mode = render_mode
+        self.metadata = {**type(self).metadata, "render_fps": _fps(self.scenario.dt)}
         self._keep = 1 if record else 0
+        physical = _action_space(self.scenario, action, action_high)
+        #: the physical bounds: a normalised action is scaled by them
+        self.action_high = physical.high.copy()
+        self._normalize = bool(normalize_actions)
         # Box is Space[NDArray[Any]] to the type checker; its samples are float64 here
-        self.action_space = _action_space(self.scenario, action,  # type: ignore[assignment]
-                                          action_high)
-        self.observation_space = spaces.Box(-np.inf, np.inf, (OBS_DIM,), dtype=np.float64)
+        self.action_space = (_normalized(physical)  # type: ignore[assignment]
+                             if self._normalize else physical)
+        self.observation_space = _observation_space(self.scenario)  # type: ignore[assignment]
         self.reward_fn: RewardFn = reward if reward is not None else TrackingReward()
         self._cmd = _Commands(action)
         self._components = components
@@ -235,6 +281,8 @@ class DiffDriveTrackingEnv(gym.Env[Array, Array]):
         self._result: Result | None = None
         self._base: int | None = None
         self._episode = 0
+        self._trail: list[tuple[float, float]] = []
+        self._path: Array | None = None  # the reference's (x_d, y_d) over the episode
 
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[Array, dict[str, Any]]:
@@ -248,6 +296,10 @@ class DiffDriveTrackingEnv(gym.Env[Array, Array]):
         s = episode_seed(self._base, self._episode)
         self._ep = _Episode(self.scenario, [s], self._keep, self._components)
         self._result = None
+        if self.render_mode is not None:
+            pose = self._ep.batch.st.pose[0]
+            self._trail = [(float(pose[0]), float(pose[1]))]
+            self._path = _reference_path(self._ep.batch)
         return self._ep.obs[0].copy(), {"seed": s}
 
     def step(self, action: Array) -> tuple[Array, float, bool, bool, dict[str, Any]]:
@@ -257,8 +309,13 @@ class DiffDriveTrackingEnv(gym.Env[Array, Array]):
                                "expected reset() first")
         a = _check_action(action, (1, self._cmd.dim) if np.ndim(action) == 2
                           else (self._cmd.dim,)).reshape(1, -1)
+        if self._normalize:
+            a = a * self.action_high
         cmd = self._cmd(a, ep.obs)
         ep.advance(cmd)
+        if self.render_mode is not None:
+            pose = ep.batch.st.pose[0]
+            self._trail.append((float(pose[0]), float(pose[1])))
         r = float(self.reward_fn(ep.true_errors(), ep.obs, a)[0])
         terminated = not bool(ep.batch.st.alive[0])
         truncated = ep.at_end and not terminated
@@ -268,12 +325,52 @@ class DiffDriveTrackingEnv(gym.Env[Array, Array]):
             info["status"] = str(self._result.status[0])
         return ep.obs[0].copy(), r, terminated, truncated, info
 
+    def render(self) -> NDArray[np.uint8] | None:  # type: ignore[override]
+        """The current frame, (H, W, 3) uint8, with ``render_mode="rgb_array"``: the
+        reference path, the trail of the true pose, the robot (docs/api.md); None without a
+        render mode."""
+        if self.render_mode is None:
+            gym.logger.warn("render() without a render mode returns None; expected "
+                            "render_mode='rgb_array' when the env is made")
+            return None
+        ep = self._ep
+        if ep is None or self._path is None:
+            raise RuntimeError("render() before reset(); expected reset() first")
+        from diffdrive.envs.render import draw_frame
+        from diffdrive.sim.build import build_arena
+        from diffdrive.sim.engine import robot_params
+
+        b = ep.batch
+        t = ep.k * b.lp.dt
+        arena = build_arena(self.scenario)
+        return draw_frame(self._path, np.asarray(self._trail, dtype=np.float64),
+                          b.st.pose[0], _reference_at(b, t), t, robot_params(self.scenario).l,
+                          b.st.xh[0] if b.est else None,
+                          None if arena is None else np.asarray(arena.vertices))
+
     def result(self) -> Result:
         """The finished episode's :class:`Result` (raises while it runs)."""
         if self._result is None:
             raise RuntimeError("result(): the episode has not ended; expected a step that "
                                "returned terminated or truncated")
         return self._result
+
+
+def _reference_at(b: Batch, t: float | Array) -> Array:
+    """(x_d, y_d) of the batch's reference at times ``t``: (2,) or (2, n)."""
+    R = b.refs.ref(np.atleast_1d(np.asarray(t, dtype=np.float64)))
+    xy = np.stack([np.broadcast_to(np.asarray(v, dtype=np.float64), np.shape(R[0]))
+                   for v in R[:2]])
+    return xy[:, 0] if np.ndim(t) == 0 else xy
+
+
+def _reference_path(b: Batch) -> Array:
+    """(n, 2) the reference's positions over the episode, at most MAX_POINTS steps apart
+    evenly (at the loop's own times, k dt)."""
+    from diffdrive.envs.render import MAX_POINTS
+
+    k = np.unique(np.linspace(0, b.T, min(b.T + 1, MAX_POINTS)).round())
+    return _reference_at(b, k * b.lp.dt).T.copy()
 
 
 @dataclass
@@ -290,8 +387,9 @@ class DiffDriveVectorEnv(VectorEnv[Array, Array, Array]):
 
     Args:
         num_envs: N.
-        scenario, overrides, action, reward, action_high, components: as
-            :class:`DiffDriveTrackingEnv`; ``reward`` works on (N, …) arrays.
+        scenario, overrides, action, reward, action_high, components, normalize_actions:
+            as :class:`DiffDriveTrackingEnv`; ``reward`` works on (N, …) arrays.
+        render_mode: None (the vector env draws nothing; a DiffDriveTrackingEnv does).
         autoreset_mode: gymnasium's :class:`~gymnasium.vector.AutoresetMode` (default
             NEXT_STEP): an ended env is reset on the next step (its action ignored, reward 0),
             on the same step (the last observation in ``info["final_obs"]``), or only through
@@ -307,7 +405,11 @@ class DiffDriveVectorEnv(VectorEnv[Array, Array, Array]):
                  overrides: Sequence[str] = (), action: str = "velocity",
                  reward: RewardFn | None = None, action_high: Sequence[float] | None = None,
                  autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
-                 components: dict[str, Any] | None = None) -> None:
+                 components: dict[str, Any] | None = None, render_mode: str | None = None,
+                 normalize_actions: bool = False) -> None:
+        if render_mode is not None:
+            raise ValueError(f"render_mode: {render_mode!r}; the vector env does not render, "
+                             "expected None (DiffDriveTrackingEnv renders 'rgb_array')")
         if not isinstance(num_envs, int | np.integer) or num_envs < 1:
             raise ValueError(f"num_envs: {num_envs!r}; expected a positive integer")
         try:
@@ -319,9 +421,12 @@ class DiffDriveVectorEnv(VectorEnv[Array, Array, Array]):
         self.scenario = _scenario(scenario, overrides)
         self.autoreset_mode = mode
         self.metadata = {"autoreset_mode": mode, "render_modes": []}
-        self.single_action_space = _action_space(self.scenario, action, action_high)
-        self.single_observation_space = spaces.Box(-np.inf, np.inf, (OBS_DIM,),
-                                                   dtype=np.float64)
+        self.render_mode = None
+        physical = _action_space(self.scenario, action, action_high)
+        self.action_high = physical.high.copy()
+        self._normalize = bool(normalize_actions)
+        self.single_action_space = _normalized(physical) if self._normalize else physical
+        self.single_observation_space = _observation_space(self.scenario)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.reward_fn: RewardFn = reward if reward is not None else TrackingReward()
@@ -393,6 +498,8 @@ class DiffDriveVectorEnv(VectorEnv[Array, Array, Array]):
         if not self._cohorts:
             raise RuntimeError("step() before reset(); expected reset() first")
         a = _check_action(actions, (N, self._cmd.dim))
+        if self._normalize:
+            a = a * self.action_high
         mode = self.autoreset_mode
         rew = np.zeros(N)
         term = np.zeros(N, dtype=np.bool_)
