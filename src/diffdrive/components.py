@@ -275,7 +275,7 @@ class Component:
         Raises :class:`ComponentError` (one line naming the law, the step and the error) for
         an error of the law's own (``SystemExit`` included) or a wrong shape."""
         want = (rows, 4 if self.slot == "kinematic" else 2)
-        where = f"the {self.slot} law {self.name!r} at step {k} (t = {t:g} s)"
+        where = f"the {self.slot} law {self.name!r}, called at step {k} (t = {t:g} s),"
         try:
             out = np.asarray(self.target(*args), dtype=np.float64)
         except USER_ERRORS as exc:
@@ -346,7 +346,15 @@ def _pointer(f: Any, slot: str) -> Any:
         return f
     key = (id(f), slot)
     if key not in _POINTERS:
-        _POINTERS[key] = (f, numba.cfunc(_SIGNATURES[slot], cache=True)(f.py_func))
+        try:
+            cf = numba.cfunc(_SIGNATURES[slot], cache=True)(f.py_func)
+        except RuntimeError as exc:
+            if "cannot cache" not in str(exc):
+                raise
+            # a law defined where numba keeps no cache (exec'd code, ``python -c``, stdin):
+            # compiled in each process instead of refused
+            cf = numba.cfunc(_SIGNATURES[slot])(f.py_func)
+        _POINTERS[key] = (f, cf)
     return _POINTERS[key][1]
 
 

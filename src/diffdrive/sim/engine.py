@@ -18,6 +18,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from diffdrive.components import USER_ERRORS, ComponentError, error_line
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sensors.kernels import RANGES, SENSOR_KINDS
 from diffdrive.sim import loop
@@ -180,11 +181,23 @@ def on_threads(pool: ThreadPoolExecutor | None, bounds: NDArray[np.int64], fn: A
         f.result()
 
 
-class _ReferenceBlocks:
-    """The reference in blocks of REFERENCE_BLOCK steps, handed out per chunk as (7, rows)."""
+def user_call(what: str, call: str, k: int, dt: float, fn: Callable[..., Any],
+              *args: Any) -> Any:
+    """``fn(*args)``, a user's object's method at step ``k``; its error (``SystemExit``
+    included) is one line naming the component, the call and the error."""
+    try:
+        return fn(*args)
+    except USER_ERRORS as exc:
+        raise ComponentError(f"{what}: {call} at step {k} (t = {k * dt:g} s) failed "
+                             f"({error_line(exc)}); the protocol is in docs/api.md") from None
 
-    def __init__(self, ref: Any, steps: int, dt: float) -> None:
-        self.ref, self.steps, self.dt = ref, steps, dt
+
+class _ReferenceBlocks:
+    """The reference in blocks of REFERENCE_BLOCK steps, handed out per chunk as (7, rows).
+    ``label`` names a user's reference (its errors are then one line), None a built-in."""
+
+    def __init__(self, ref: Any, steps: int, dt: float, label: str | None = None) -> None:
+        self.ref, self.steps, self.dt, self.label = ref, steps, dt, label
         self.start = -1
         self.values = np.zeros((7, 0))
 
@@ -196,14 +209,41 @@ class _ReferenceBlocks:
             if start != self.start:
                 t = np.arange(start, min(start + REFERENCE_BLOCK, self.steps + 1),
                               dtype=np.float64) * np.float64(self.dt)
-                R = self.ref(t)
-                self.values = np.stack([np.broadcast_to(np.asarray(v, float), t.shape)
-                                        for v in R])
+                if self.label is None:
+                    R = self.ref(t)
+                    self.values = np.stack([np.broadcast_to(np.asarray(v, float), t.shape)
+                                            for v in R])
+                else:
+                    self.values = user_call(f"the reference {self.label!r}",
+                                            f"the call on t = {t[0]:g} … {t[-1]:g} s", start,
+                                            self.dt, _sampled, self.ref, t)
                 self.start = start
             take = min(b, start + self.values.shape[1]) - k
             out[:, k - a:k - a + take] = self.values[:, k - start:k - start + take]
             k += take
         return out
+
+
+def _codes(update: Callable[..., Any], n: int, *args: Any) -> NDArray[np.int64]:
+    """An estimator's update and its (n,) return codes."""
+    rc = np.asarray(update(*args), dtype=np.int64)
+    if rc.shape != (n,):
+        raise ValueError(f"returned shape {rc.shape}, expected ({n},)")
+    return rc
+
+
+def _estimate(f: Any, n: int, dim: int) -> tuple[Array, Array]:
+    """An estimator's x (n, dim) and P (n, dim, dim)."""
+    xs, Ps = np.asarray(f.x, dtype=np.float64), np.asarray(f.P, dtype=np.float64)
+    if xs.shape != (n, dim) or Ps.shape != (n, dim, dim):
+        raise ValueError(f"x has shape {xs.shape} and P {Ps.shape}, expected ({n}, {dim}) and "
+                         f"({n}, {dim}, {dim})")
+    return xs, Ps
+
+
+def _sampled(ref: Any, t: Array) -> Array:
+    """(7, len(t)) of a reference's seven signals (each broadcast to t's shape)."""
+    return np.stack([np.broadcast_to(np.asarray(v, float), t.shape) for v in ref(t)])
 
 
 def _batch_sums(vals: Array, ok: NDArray[np.bool_]) -> tuple[Array, NDArray[np.int64]]:
@@ -324,16 +364,21 @@ class Batch:
         kin, tq = pl.pointers()
         self.laws = (kin, tq, pl.ks, pl.kp, pl.ts, pl.tp, plan.robots)
         if pl.plant is not None:
-            pl.plant.reset(self.st.pose.copy(), self.st.V.copy())
+            self._call("plant", "reset()", 0, pl.plant.reset, self.st.pose.copy(),
+                       self.st.V.copy())
         if pl.pose_est is not None:
-            pl.pose_est.reset(self.st.xh.copy(), self.st.P.copy())
+            self._call("pose_estimator", "reset()", 0, pl.pose_est.reset, self.st.xh.copy(),
+                       self.st.P.copy())
         if pl.vel_est is not None:
-            pl.vel_est.reset(self.st.Vh.copy(), self.st.PV.copy())
+            self._call("velocity_estimator", "reset()", 0, pl.vel_est.reset,
+                       self.st.Vh.copy(), self.st.PV.copy())
         self.models = measurement_models(lp, cs) if (
             pl.pose_est is not None or pl.vel_est is not None) else []
 
         ref = pl.reference if pl.reference is not None else build_reference(s, seeds)
-        self.refs = _ReferenceBlocks(ref, T, s.dt)
+        label = pl.names.get("reference") or (s.reference.function
+                                              if s.reference.kind == "custom" else None)
+        self.refs = _ReferenceBlocks(ref, T, s.dt, label)
         chunk = self.chunk = noise.chunk
         self.eps = np.empty((N, chunk, D))
         faulty = plan.fault_dim > 0
@@ -389,6 +434,12 @@ class Batch:
                 self.sbuf, *self.laws, self.pfs)
         on_threads(self.pool, self.bounds, loop.run_chunk, *args)
 
+    def _call(self, slot: str, call: str, k: int, fn: Callable[..., Any], *args: Any) -> Any:
+        """A user's object's method, its error one line naming it (:func:`user_call`)."""
+        name = self.plug.names.get(slot, slot)
+        return user_call(f"the {slot.replace('_', ' ')} {name!r}", call, k, self.lp.dt, fn,
+                         *args)
+
     def errors(self, kk: int) -> Array:
         """(N, 5) (e_D, e_L, e_θ, v, ω) of row kk of the loaded chunk, from the feedback state."""
         loop.stage_errors(0, self.N, kk, self.lp, self.MP, self.st, self.ref, self.E)
@@ -431,9 +482,7 @@ class Batch:
             return
         step = k + 1
         if pl.plant is not None:
-            out = pl.plant.step(k, CMD[:, [0, 1, 4, 5]], self.pf[kk], self.eps[:, kk])
-            self.PS[:, 0:3], self.PS[:, 3:5], self.PS[:, 5:7] = out.pose, out.V, out.Vg
-            self.PS[:, 7:9] = out.u
+            self._call("plant", "step()", k, self._plant_step, k, kk, CMD)
         else:
             loop.stage_model_plant(0, N, kk, lp, MP, st, self.eps, self.pf, CMD, self.PS)
         loop.stage_accept(0, N, step, lp, MP, self.cs, st, E, self.PS)
@@ -443,14 +492,15 @@ class Batch:
         rho, given = self.rho, False
         if pl.plant is not None and hasattr(pl.plant, "ranges") and sr.enabled \
                 and step % sr.period == 0:  # the plant's own ray cast (MuJoCo's mj_multiRay)
-            rho = np.ascontiguousarray(pl.plant.ranges(self.cs.beams, lp.rng.max_range),
+            rho = np.ascontiguousarray(self._call("plant", "ranges()", step, pl.plant.ranges,
+                                                  self.cs.beams, lp.rng.max_range),
                                        dtype=np.float64)
             given = True
         loop.stage_measure(0, N, step, kk, lp, MP, self.cs, st, ac, self.eps, self.feps, self.Zm,
                            self.code, rho, given, self.ws)
         if pl.vel_est is not None and not lp.plant.kinematic:
-            self._user_filter(pl.vel_est, step, range(0, 3), CMD[:, 4:6].copy(), None,
-                              st.Vh, st.PV, self.VO)
+            self._user_filter("velocity_estimator", pl.vel_est, step, range(0, 3),
+                              CMD[:, 4:6].copy(), None, st.Vh, st.PV, self.VO)
         else:
             loop.stage_velocity(0, N, lp, MP, st, ac, self.Zm, self.code, CMD, self.PS,
                                 self.VO, self.ws, self.nobook)
@@ -461,37 +511,46 @@ class Batch:
                 Qu = np.tile(np.diag([e.qw0, e.qw1, e.qw2, e.qw3]), (N, 1, 1))
             else:
                 Qu = st.PV.copy()
-            self._user_filter(pl.pose_est, step, range(3, 6), self.U.copy(), Qu, st.xh, st.P,
-                              self.PO)
+            self._user_filter("pose_estimator", pl.pose_est, step, range(3, 6),
+                              self.U.copy(), Qu, st.xh, st.P, self.PO)
             self.PO[:, 1] = np.nan
         else:
             loop.stage_pose(0, N, step, lp, MP, self.cs, st, ac, self.Zm, self.code, self.PS,
                             self.VO, self.PO, self.ws, self.nobook, self.pfs, self.pw)
         loop.stage_end(0, N, step, kk, st, ac, self.VO, self.PO, self.stepf, self.stepok)
 
-    def _user_filter(self, f: Any, step: int, kinds: range, u: Array, Qu: Array | None,
-                     x: Array, P: Array, out: Array) -> None:
+    def _plant_step(self, k: int, kk: int, CMD: Array) -> None:
+        """A user's plant's step into the plant rows (a wrong result fails as its call)."""
+        out = self.plug.plant.step(k, CMD[:, [0, 1, 4, 5]], self.pf[kk], self.eps[:, kk])
+        self.PS[:, 0:3], self.PS[:, 3:5], self.PS[:, 5:7] = out.pose, out.V, out.Vg
+        self.PS[:, 7:9] = out.u
+
+    def _user_filter(self, slot: str, f: Any, step: int, kinds: range, u: Array,
+                     Qu: Array | None, x: Array, P: Array, out: Array) -> None:
         """A user's estimator through one step: predict, an update per sensor with readings,
         then its estimate into the loop's state (living members). out[:, 0]: −1 a non-finite
-        estimate, 1 some update repaired its covariance, else 0."""
+        estimate, 1 some update repaired its covariance, else 0. An error of the estimator's
+        (or a result of the wrong shape) is one line naming it and the call."""
         alive = self.st.alive.copy()
         if Qu is None:
             out[:, 1:3] = x  # V̂ before the step (the pose filter's midpoint input)
-            f.predict(step, u, self.lp.dt)
+            self._call(slot, "predict()", step, f.predict, step, u, self.lp.dt)
         else:
-            f.predict(step, u, Qu, self.lp.dt)
+            self._call(slot, "predict()", step, f.predict, step, u, Qu, self.lp.dt)
         repaired = np.zeros(self.N, dtype=bool)
         for kind in kinds:
             have = (self.code[:, kind] == loop.READING) & alive
             if not have.any():
                 continue
             m = self.lp.sensors[kind].dim
-            rc = np.asarray(f.update(step, self.Zm[:, kind, :m].copy(), have,
-                                     self.models[kind]), dtype=np.int64)
+            rc = self._call(slot, f"update() of the {SENSOR_KINDS[kind]} readings", step,
+                            _codes, f.update, self.N, step, self.Zm[:, kind, :m].copy(), have,
+                            self.models[kind])
             self.ac.updates[have] += 1
             self.ac.rejected[have & (rc == 3)] += 1
             repaired |= have & (rc == 1)
-        xs, Ps = np.asarray(f.x, dtype=np.float64), np.asarray(f.P, dtype=np.float64)
+        xs, Ps = self._call(slot, "reading its x and P", step, _estimate, f, self.N,
+                            x.shape[1])
         x[alive] = xs[alive]
         P[alive] = Ps[alive]
         finite = np.isfinite(xs).all(axis=1) & np.isfinite(Ps).all(axis=(1, 2))

@@ -53,6 +53,8 @@ class Plug:
     plant: Any = None
     reference: Any = None  # a reference given as an object: t → the seven signals
     reasons: list[str] = field(default_factory=list)
+    #: slot → how the user's object there is named (a failure's line names it)
+    names: dict[str, str] = field(default_factory=dict)
 
     @property
     def engine(self) -> str:
@@ -123,6 +125,7 @@ def build_plug(s: Scenario, p: RobotParams, seeds: list[int],
             raise ComponentError(f"the {slot.replace('_', ' ')} {label!r}: its factory failed "
                                  f"({error_line(exc)})") from None
         out.reasons.append(f"the {slot.replace('_', ' ')} {label!r} is a Python component")
+        out.names[slot] = label
         return made
 
     e = s.estimation
@@ -140,7 +143,14 @@ def build_plug(s: Scenario, p: RobotParams, seeds: list[int],
         thing = given.pop("reference")
         factory = thing.target if isinstance(thing, Component) else thing
         params = dict(getattr(s.reference, "params", {}) or {})
-        out.reference = factory(Context(s, n, params, robot, float(s.dt), list(seeds)))
+        label = thing.name if isinstance(thing, Component) else getattr(thing, "__name__",
+                                                                         "reference")
+        try:
+            out.reference = factory(Context(s, n, params, robot, float(s.dt), list(seeds)))
+        except USER_ERRORS as exc:
+            raise ComponentError(f"the reference {label!r}: its factory failed "
+                                 f"({error_line(exc)})") from None
+        out.names["reference"] = label
     if given:
         raise ValueError(f"unknown component slot(s) {sorted(given)}")
     return out
