@@ -2,7 +2,8 @@
 
 Exit codes: 0 success, 2 invalid input (one line on stderr naming the file and key) or a run
 refused by the budget (one line naming --no-budget), 1 failure; 130 Ctrl-C, 128 + the signal's
-number for SIGTERM (143) and SIGHUP (129), with nothing written.
+number for SIGTERM (143) and SIGHUP (129), with nothing written. ``--debug`` (before or after
+the command) prints the traceback behind such a line, then the line.
 """
 
 from __future__ import annotations
@@ -109,6 +110,23 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print machine-readable output")
 
 
+def _seed_arg(p: argparse.ArgumentParser, what: str = "base seed") -> None:
+    p.add_argument("--seed", type=int, default=None,
+                   help=f"{what} (default the scenario's; --set seed=N does the same)")
+
+
+def _figures_arg(p: argparse.ArgumentParser, what: str = "skip the figures and the report"
+                 ) -> None:
+    p.add_argument("--no-figures", action="store_true", help=what)
+
+
+def _debug_arg(p: argparse.ArgumentParser, top: bool = False) -> None:
+    # on the top parser and on every command, so that it goes before or after the command;
+    # a command's default is SUPPRESS, so it does not undo a --debug given before it
+    p.add_argument("--debug", action="store_true", default=False if top else argparse.SUPPRESS,
+                   help="on an error, print its traceback too, then the one line")
+
+
 def _budget_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-budget", action="store_true",
                    help="run even if the estimated memory or time is over the budget "
@@ -151,12 +169,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="diffdrive", description=__doc__.splitlines()[0] if __doc__ else "")
     parser.add_argument("--version", action="version", version=f"diffdrive {__version__}",
                         help="print the version and exit")
+    _debug_arg(parser, top=True)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("run", help="run one scenario and write metrics, trajectory, figures")
     _scenario_args(p)
     _common(p)
-    p.add_argument("--no-figures", action="store_true", help="skip the figures and the report")
+    _seed_arg(p, "the run's seed")
+    _figures_arg(p)
     p.add_argument("--animate", action="store_true", help="also write animation.gif")
     _budget_arg(p)
 
@@ -164,7 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
     _scenario_args(p)
     _common(p)
     p.add_argument("--runs", type=int, default=100, help="number of runs (default 100)")
-    p.add_argument("--seed", type=int, default=None, help="base seed (default the scenario's)")
+    _seed_arg(p)
+    _figures_arg(p)
     p.add_argument("--keep", type=int, default=50, help="runs whose trajectories are kept")
     _budget_arg(p)
     _dask_args(p)
@@ -175,7 +196,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vary", action="append", required=True, metavar="KEY=A,B[,C]",
                    help="a key and its values, e.g. controller.kinematic=backstepping,bioinspired")
     p.add_argument("--runs", type=int, default=20, help="runs per variant (default 20)")
-    p.add_argument("--seed", type=int, default=None, help="base seed (default the scenario's)")
+    _seed_arg(p)
+    _figures_arg(p)
     p.add_argument("--baseline", default=None, metavar="NAME",
                    help="the variant the others are paired against, by its value (e.g. "
                         "backstepping) or KEY=VALUE (default the first)")
@@ -189,7 +211,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a swept key: key=a:b:n (linear), key=a..b:n:log, key=v1,v2,...; "
                         "an element of a list as key[i], e.g. robot.initial_pose[1]=3:0:7")
     p.add_argument("--runs", type=int, default=20, help="runs per point (default 20)")
-    p.add_argument("--seed", type=int, default=None, help="base seed (default the scenario's)")
+    _seed_arg(p)
+    _figures_arg(p)
     p.add_argument("--metric", default="final_position_error_m",
                    help="the metric summarised per point (default final_position_error_m)")
     p.add_argument("--stat", default="p95", help="its statistic: mean, std, p5, p50, p95, max")
@@ -211,7 +234,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=20, help="runs per trial (default 20)")
     p.add_argument("--holdout", type=int, default=None,
                    help="held-out runs for the final check (default --runs)")
-    p.add_argument("--seed", type=int, default=None, help="base seed (default the scenario's)")
+    _seed_arg(p)
+    _figures_arg(p)
     p.add_argument("--sampler", default="tpe", help="tpe (default) or cmaes")
     p.add_argument("--storage", type=Path, default=None,
                    help="the study's SQLite file (default results/<scenario>-tune.db); "
@@ -232,6 +256,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="mrclam: seconds of each log to fit on (default 450)")
     _common(p)
     p.add_argument("--runs", type=int, default=None, help="Monte Carlo runs where it applies")
+    _seed_arg(p, "base seed of the study's runs (not mrclam, which replays logs)")
+    _figures_arg(p, "skip the figures and the report (not mrclam)")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE", help="override a scenario key of the study's scenarios")
     _allow_arg(p)
@@ -245,6 +271,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the paper, speed-jump and pset-trials studies, one report")
     _common(p)
+    _seed_arg(p, "base seed of every study's runs")
+    _figures_arg(p, "skip the figures, the animations and the report (the numbers only)")
     _budget_arg(p)
 
     p = sub.add_parser("report", help="write DIR/report.html for a results folder")
@@ -261,8 +289,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="csv (docs/logs.md), parquet (the same layout; needs "
                         "diffdrive[parquet]) or a ROS 2 bag (needs diffdrive[ros]); default "
                         "parquet for an --out ending in .parquet, else csv")
-    p.add_argument("--seed", type=int, default=None, help="the member's seed (default the "
-                   "scenario's)")
+    _seed_arg(p, "the member's seed")
+    _figures_arg(p, "accepted for scripts that pass it to every command: record writes a "
+                 "log, no figures")
     p.add_argument("--overwrite", action="store_true", help="replace an existing log")
     _budget_arg(p)
 
@@ -332,7 +361,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("show", help="print a preset's TOML")
     p.add_argument("name", help="a preset name (see `diffdrive presets`)")
+    for command in _parsers(parser):
+        if command is not parser:
+            _debug_arg(command)
     return parser
+
+
+def _parsers(parser: argparse.ArgumentParser) -> Iterator[argparse.ArgumentParser]:
+    """The parser and every (sub)command's parser under it."""
+    yield parser
+    for a in parser._actions:
+        if isinstance(a, argparse._SubParsersAction):
+            for p in dict.fromkeys(a.choices.values()):  # an alias would list one twice
+                yield from _parsers(p)
 
 
 def _warn_theory(scn: Any) -> None:
@@ -360,7 +401,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from diffdrive.sim.output import atomic_output, write_run
     from diffdrive.sim.progress import progress_bar
 
-    scn = load_scenario(args.scenario, args.overrides)
+    _non_negative("seed", args.seed)
+    scn = load_scenario(args.scenario, [*args.overrides, *_seed_set(args)])
     rows = scn.steps + 1
     check_budget([work_for(scn, 1, decimate=_run_decimation(rows))], not args.no_budget)
     _warn_theory(scn)
@@ -427,11 +469,17 @@ def cmd_presets(args: argparse.Namespace) -> int:
 
 def cmd_show(args: argparse.Namespace) -> int:
     from diffdrive.scenario import preset_text
+    from diffdrive.scenario.loader import no_such_preset
 
     if args.name not in preset_names():
-        raise ScenarioError(f"{args.name}: no such preset (presets: {', '.join(preset_names())})")
+        raise no_such_preset(args.name)
     print(preset_text(args.name), end="")
     return 0
+
+
+def _seed_set(args: argparse.Namespace) -> list[str]:
+    """``--seed S`` as the override ``seed=S`` (recorded in scenario.json with the rest)."""
+    return [] if args.seed is None else [f"seed={args.seed}"]
 
 
 def _positive(name: str, value: int) -> None:
@@ -531,7 +579,7 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
         mc = run_montecarlo(scn, args.runs, args.seed, keep=args.keep, progress=bar,
                             executor=ex, chunk=args.chunk)
     with atomic_output(out, overwrite=args.overwrite) as tmp:
-        write_montecarlo(tmp, mc)
+        write_montecarlo(tmp, mc, figures=not args.no_figures)
     _finish(args, out, {"summary": mc.summary}, montecarlo_text(mc))
     return _report_failures(mc.failures)
 
@@ -570,7 +618,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
         results = run_compare(variants, args.runs, seed, progress=per_variant, executor=ex,
                               chunk=args.chunk)
     with atomic_output(out, overwrite=args.overwrite) as tmp:
-        doc = write_compare(tmp, results, args.scenario, baseline=baseline)
+        doc = write_compare(tmp, results, args.scenario, baseline=baseline,
+                            figures=not args.no_figures)
     _finish(args, out, doc, compare_text(results, baseline))
     return _report_failures([f for _, mc in results for f in mc.failures],
                             [v.label for v, _ in results])
@@ -609,7 +658,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             sw = run_sweep(args.scenario, axes, args.overrides, args.runs, args.seed,
                            args.metric, args.stat, tmp / f"runs.{args.format}", ex, args.chunk,
                            bar, points, checkpoint=partial)
-        doc = write_sweep(tmp, sw)
+        doc = write_sweep(tmp, sw, figures=not args.no_figures)
     if partial is not None:
         shutil.rmtree(partial, ignore_errors=True)
     _finish(args, out, doc, sweep_text(sw))
@@ -658,7 +707,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
                       args.overrides, args.seed, args.sampler, holdout, ex, args.chunk, bar,
                       names)
     with atomic_output(out, overwrite=args.overwrite) as tmp:
-        doc = write_tune(tmp, tn)
+        doc = write_tune(tmp, tn, figures=not args.no_figures)
     _finish(args, out, {**doc, "storage": str(storage)},
             tune_text(tn) + f"study: {storage.resolve()} (run again to resume or extend)")
     return 0
@@ -669,6 +718,15 @@ PAPER_RUNS, PAPER_KEEP = 20, 20
 SPEED_JUMP_POINTS = 12  # run_speed_jump's default sweep of initial errors
 PSET_RUNS = 50
 DEMO_PARTICLES = 500
+DEMO_TITLE = "diffdrive demo: a differential-drive robot tracking a path"
+# what the demo is about, before any number: its report's and its printout's first sentence
+DEMO_INTRO = ("A differential-drive robot tracks a reference path, a straight line and a "
+              "circle, with bioinspired backstepping (Xu, Yang & Gadsden 2020) against "
+              "conventional backstepping, fed the true state or KF+UKF estimates from noisy "
+              "sensors. It then shows the speed jump that a large initial error asks of the "
+              "conventional law and not of the bioinspired one, and a UKF, an EKF and a "
+              "particle filter locating a small robot in a walled arena from two range "
+              "finders and a heading sensor, against the Cramér–Rao bound.")
 
 
 def _study_work(name: str, args: argparse.Namespace, prepared: Any) -> list[Work]:
@@ -707,6 +765,12 @@ def cmd_study(args: argparse.Namespace) -> int:
                                   or args.split is not None):
         raise UsageError(f"study {args.name}: dataset folders, --robots and --split are the "
                          "mrclam study's; expected none")
+    _non_negative("seed", args.seed)
+    if not study.simulates and (args.seed is not None or args.no_figures):
+        flag = "--seed" if args.seed is not None else "--no-figures"
+        raise UsageError(f"study {args.name}: {flag}: this study replays recorded logs (no "
+                         "random numbers to seed) and its figures are its findings; expected "
+                         f"no {flag}")
     if not study.distributed and (args.workers is not None or args.cluster is not None):
         flag = "--workers" if args.workers is not None else "--cluster"
         names = ", ".join(n for n, st in STUDIES.items() if st.distributed)
@@ -726,7 +790,7 @@ def cmd_study(args: argparse.Namespace) -> int:
             result = study.run(prepared, args)
         bar(1)
         with atomic_output(out, overwrite=args.overwrite) as tmp:
-            doc = study.write(tmp, result)
+            doc = study.write(tmp, result, figures=not args.no_figures)
         bar(2)
     _finish(args, out, doc, study.text(result))
     return 0
@@ -741,17 +805,19 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from diffdrive.viz.animation import animate
     from diffdrive.viz.figures import run_figures
 
+    _non_negative("seed", args.seed)
+    figures = not args.no_figures
     out = _prepare_out(args, "demo")
     # the demo's reference particle filter is smaller than the study's (docs/api.md)
-    plain = argparse.Namespace(runs=None, overrides=[], quiet=args.quiet, animate=True,
-                               particles=DEMO_PARTICLES)
+    plain = argparse.Namespace(runs=None, overrides=[], quiet=args.quiet, animate=figures,
+                               particles=DEMO_PARTICLES, seed=args.seed)
     parts = [("paper", "paper"), ("speed-jump", "speed-jump"), ("pset-trials", "pset-trials")]
     prepared = {name: STUDIES[name].prepare(plain) for name, _ in parts}
-    scn = load_scenario("paper-straight-ukf")
+    scn = load_scenario("paper-straight-ukf", _seed_set(args))
     check_budget([work_for(scn, 1)] + [w for name, _ in parts
                                        for w in _study_work(name, plain, prepared[name])],
                  not args.no_budget)
-    texts = []
+    texts = [DEMO_INTRO]
     t0 = time.perf_counter()
     with atomic_output(out, overwrite=args.overwrite) as tmp:
         # one run of the paper's scheme, with its animation
@@ -760,26 +826,27 @@ def cmd_demo(args: argparse.Namespace) -> int:
         run_dir = tmp / "run-paper-straight-ukf"
         run_dir.mkdir()
         write_run(run_dir, res.member_metrics(0), traj, scn.model_dump(mode="json"),
-                  lambda f: run_figures(traj, f, scn.name))
-        p = robot_params(scn)
-        animate(traj, run_dir / "animation.gif", half_track=p.l, wheel_radius=p.r,
-                title=scn.name)
+                  (lambda f: run_figures(traj, f, scn.name)) if figures else None)
+        if figures:
+            p = robot_params(scn)
+            animate(traj, run_dir / "animation.gif", half_track=p.l, wheel_radius=p.r,
+                    title=scn.name)
         with progress_bar(len(parts) + 1, "demo", disable=args.quiet, unit="study") as bar:
             for i, (name, folder) in enumerate(parts):
                 study = STUDIES[name]
                 result = study.run(prepared[name], plain)
                 sub = tmp / folder
                 sub.mkdir()
-                study.write(sub, result)
+                study.write(sub, result, figures=figures)
                 texts.append(f"== {name} ==\n{study.text(result)}")
                 bar(i + 1)
-            report = write_report(tmp, title="diffdrive demo: the seeds' experiments")
+            report = write_report(tmp, title=DEMO_TITLE, intro=DEMO_INTRO) if figures else None
             bar(len(parts) + 1)
-        report_name = report.name
     elapsed = time.perf_counter() - t0
-    doc = {"report": str((out / report_name).resolve()), "seconds": elapsed}
-    _finish(args, out, doc, "\n".join(texts) + f"\ndemo finished in {elapsed:.1f} s\n"
-            f"report: {(out / report_name).resolve()}")
+    page = None if report is None else (out / report.name).resolve()
+    doc = {"report": None if page is None else str(page), "seconds": elapsed}
+    _finish(args, out, doc, "\n".join(texts) + f"\ndemo finished in {elapsed:.1f} s"
+            + ("" if page is None else f"\nreport: {page}"))
     return 0
 
 
@@ -1051,10 +1118,37 @@ def _compiling_line(args: argparse.Namespace) -> None:
               "few minutes; later runs start in seconds", file=sys.stderr, flush=True)
 
 
+def _traceback(exc: BaseException) -> None:
+    """``--debug``: the traceback of the error behind the one line, on stderr, through every
+    exception it was raised from, also those a one-line error hides (``raise … from None``
+    keeps them as the context; a user's component's own error is one of them)."""
+    import traceback
+
+    chain: list[BaseException] = []
+    e: BaseException | None = exc
+    while e is not None and all(e is not c for c in chain):
+        chain.append(e)
+        e = e.__cause__ or e.__context__
+    for i, e in enumerate(reversed(chain)):
+        if i:
+            print("\nwhich led to:\n", file=sys.stderr)
+        print("".join(traceback.format_exception(type(e), e, e.__traceback__, chain=False)),
+              end="", file=sys.stderr)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``diffdrive`` console script."""
+    debug = False
+
+    def fail(exc: BaseException, line: str, code: int = 2) -> int:
+        if debug:
+            _traceback(exc)
+        print(line, file=sys.stderr)
+        return code
+
     try:
         args = build_parser().parse_args(argv)
+        debug = bool(getattr(args, "debug", False))
         _lay_overlays(args)
         with warnings.catch_warnings(), _stop_on_signals(), \
                 allowing(getattr(args, "allow_code", [])):
@@ -1064,20 +1158,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             _compiling_line(args)
             return COMMANDS[args.command](args)
     except (ScenarioError, UsageError, LogError) as exc:
-        print(f"diffdrive: error: {exc}", file=sys.stderr)
-        return 2
+        return fail(exc, f"diffdrive: error: {exc}")
     except BudgetError as exc:
-        print(f"diffdrive: refused: {exc}", file=sys.stderr)
-        return 2
+        return fail(exc, f"diffdrive: refused: {exc}")
     except ComponentError as exc:  # a user's component that failed during the run
-        print(f"diffdrive: error: {exc}; no results were written", file=sys.stderr)
-        return 2
+        return fail(exc, f"diffdrive: error: {exc}; no results were written"
+                    + ("" if debug else " (--debug prints the traceback)"))
     except OutputExistsError as exc:
         what = "is in use by another run" if "in use" in str(exc) else "exists"
         where = str(exc).split(": in use")[0]
-        print(f"diffdrive: error: {where}: the output folder {what}; pass --overwrite to "
-              "replace it", file=sys.stderr)
-        return 2
+        return fail(exc, f"diffdrive: error: {where}: the output folder {what}; pass "
+                    "--overwrite to replace it")
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM / SIGHUP (Stopped)
         from diffdrive.sim.output import clear_pending_stop
 
@@ -1085,18 +1176,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         signum = exc.signum if isinstance(exc, Stopped) else signal.SIGINT
         how = ("interrupted" if signum == signal.SIGINT
                else f"stopped by {signal.Signals(signum).name}")
-        print(f"diffdrive: {how}; no results were written", file=sys.stderr)
-        return 128 + int(signum)
+        return fail(exc, f"diffdrive: {how}; no results were written", 128 + int(signum))
     except MissingExtra as exc:
-        print(f"diffdrive: error: {exc}", file=sys.stderr)
-        return 2
-    except MemoryError:  # past the budget with --no-budget, or a machine busy elsewhere
-        print("diffdrive: error: out of memory; no results were written", file=sys.stderr)
-        return 1
+        return fail(exc, f"diffdrive: error: {exc}")
+    except MemoryError as exc:  # past the budget with --no-budget, or a machine busy elsewhere
+        return fail(exc, "diffdrive: error: out of memory; no results were written", 1)
     except OSError as exc:  # e.g. an output folder that cannot be written
-        print(f"diffdrive: error: {exc.strerror or exc}: {exc.filename or ''}".rstrip(": "),
-              file=sys.stderr)
-        return 1
+        return fail(exc, f"diffdrive: error: {exc.strerror or exc}: {exc.filename or ''}"
+                    .rstrip(": "), 1)
     finally:
         release_claim()  # a run that stopped before writing gives its folder's name back
 

@@ -204,5 +204,15 @@ def test_demo_from_the_console_script(demo_folder):
     assert f"report: {(out / 'report.html').resolve()}" in p.stdout
     for sub in ("paper", "pset-trials", "speed-jump", "run-paper-straight-ukf"):
         assert (out / sub).is_dir()
+    # it says what the robot and the task are, first, and never "the seeds' experiments"
+    import html
+
+    from diffdrive.cli import DEMO_INTRO, DEMO_TITLE
+
+    assert p.stdout.startswith(DEMO_INTRO + "\n")
+    page = html.unescape((out / "report.html").read_text(encoding="utf-8"))
+    assert f"<title>{DEMO_TITLE}</title>" in page
+    assert page.index(f'<p class="intro">{DEMO_INTRO}</p>') < page.index('id="findings"')
+    assert "seeds' experiment" not in page and "Seed 1's experiment" not in page
     if find_chromium() is not None:
         _assert_page_ok(out / "report.html")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -54,6 +55,15 @@ def consistency_summary(c: dict[str, Any]) -> dict[str, Any]:
                     "band_95": [lo, hi],
                     "steps_inside": float(np.mean((v >= lo) & (v <= hi))) if v.size else 0.0}
     return out
+
+
+def identical_runs(metrics: Mapping[str, NDArray[Any]]) -> bool:
+    """Two or more runs, and every metric the same in all of them (NaN equal to NaN): a batch
+    that no randomness reaches, whose further runs repeat the first."""
+    cols = [np.asarray(v, dtype=float) for v in metrics.values()]
+    if not cols or len(cols[0]) < 2:
+        return False
+    return all(np.array_equal(c, np.full_like(c, c[0]), equal_nan=True) for c in cols)
 
 
 PAIRED_CI = "t interval on the paired differences, 95 %"

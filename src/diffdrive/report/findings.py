@@ -15,7 +15,14 @@ from pathlib import Path
 from typing import Any
 
 from diffdrive.report.blocks import ReportInputError, read_json
-from diffdrive.report.fmt import OPEN_SIDES, fmt_number, fmt_p, fmt_quantity, quantity
+from diffdrive.report.fmt import (
+    OPEN_SIDES,
+    few_pairs,
+    fmt_number,
+    fmt_p,
+    fmt_quantity,
+    quantity,
+)
 
 MAX_FINDINGS = 8
 SOURCE = "Xu, Yang & Gadsden 2020"
@@ -158,6 +165,9 @@ def _compare(rel: Path, s: Mapping[str, Any]) -> Iterator[Finding]:
         ci = f"95 % CI {fmt_quantity(lo, q.unit)} to {fmt_quantity(hi, q.unit)}"
         runs = (f"lower in {r['wins']} of {r['n']} paired runs, p {fmt_p(r['p_value'])} "
                 "(Wilcoxon)")
+        if few_pairs(r):  # the rest have no value: say on how few it rests
+            runs += (f"; on {r['n']} of {r['n'] + r.get('n_dropped', 0)} pairs only, the "
+                     "others have no value")
         if lo is not None and hi is not None and lo < 0 < hi:
             what = (f"no clear difference in {q.label}: {'+' if d > 0 else '−'}"
                     f"{fmt_quantity(abs(d), q.unit)} on average ({ci}), {runs}.")

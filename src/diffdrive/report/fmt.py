@@ -114,6 +114,25 @@ def fmt_p(p: Any) -> str:
     return "< 0.001" if p < 1e-3 else f"{p:.2g}"
 
 
+# compare's paired rows (the CLI's table and the report's)
+FEW_PAIRS_NOTE = ("* on fewer than half of the pairs: the metric is not defined in the "
+                  "other runs (a run that never settles has no settling time, a diverged one "
+                  "no final error), so the difference speaks for the runs that have it only")
+
+
+def few_pairs(row: Mapping[str, Any]) -> bool:
+    """A paired row that rests on fewer than half of the pairs (the rest dropped: the metric
+    was not finite in one of the two runs)."""
+    total = int(row["n"]) + int(row.get("n_dropped", 0))
+    return 2 * int(row["n"]) < total
+
+
+def pairs_cell(row: Mapping[str, Any]) -> str:
+    """``50 of 50``; ``12 of 50 *`` for a row on fewer than half (see FEW_PAIRS_NOTE)."""
+    total = int(row["n"]) + int(row.get("n_dropped", 0))
+    return f"{row['n']} of {total}" + (" *" if few_pairs(row) else "")
+
+
 def fmt_value(v: Any) -> str:
     """Any JSON value as short readable text (numbers by :func:`fmt_number`)."""
     if v is None:

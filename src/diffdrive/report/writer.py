@@ -48,11 +48,14 @@ from diffdrive.report.blocks import (
     trajectory_table,
 )
 from diffdrive.report.fmt import (
+    FEW_PAIRS_NOTE,
     caption_from_name,
     display_unit,
+    few_pairs,
     fmt_number,
     fmt_p,
     fmt_quantity,
+    pairs_cell,
     quantity,
 )
 
@@ -183,6 +186,7 @@ def paired_table(paired: Mapping[str, Any]) -> Table:
         rel = r.get("relative")
         rows.append([(str(r["variant"]), False),
                      (f"{q.label} [{unit}]" if unit else q.label, False),
+                     (pairs_cell(r), True),
                      (num(r["mean_diff"]), True), (f"{num(lo)} to {num(hi)}", True),
                      ("–" if rel is None else f"{rel * 100:+.1f} %", True),
                      (f"{r['wins']} / {r['losses']} / {r['ties']}", True),
@@ -191,10 +195,12 @@ def paired_table(paired: Mapping[str, Any]) -> Table:
     return Table(
         f"By how much: each variant minus {paired.get('baseline', 'the baseline')}, run by run "
         "on the same seeds",
-        ["variant", "metric", "mean difference", "95 % CI (paired t)", "relative",
+        ["variant", "metric", "pairs", "mean difference", "95 % CI (paired t)", "relative",
          "lower / higher / tied", "p (Wilcoxon)", "95 % CI if unpaired"], rows,
         note=("Negative is better for every metric here. The paired interval is what the "
-              "shared seeds buy: the unpaired one treats the runs as independent."))
+              "shared seeds buy: the unpaired one treats the runs as independent."
+              + (" " + FEW_PAIRS_NOTE if any(few_pairs(r) for r in paired.get("rows", []))
+                 else "")))
 
 
 def side_by_side(variants: Mapping[str, Mapping[str, Any]],
@@ -325,9 +331,10 @@ def _pset_section(sec: Section, s: Mapping[str, Any]) -> None:
 
 def _paper_section(sec: Section, s: Mapping[str, Any]) -> None:
     sec.kind = "study"
-    sec.subtitle = ("Seed 1's experiment: backstepping and bioinspired laws, each with the true "
-                    "state or KF+UKF estimates fed back, on the same seeds and the same noise "
-                    "(each scenario's comparison follows)")
+    sec.subtitle = ("The paper's experiment (Xu, Yang & Gadsden 2020): backstepping and "
+                    "bioinspired laws, each with the true state or KF+UKF estimates fed back, "
+                    "on the same seeds and the same noise (each scenario's comparison "
+                    "follows)")
     for spec, sc in s.get("scenarios", {}).items():
         if isinstance(sc, Mapping):
             sec.notes.append(Note(f"{sc.get('label', spec)} ({spec}): plant noise "
@@ -469,7 +476,7 @@ def _environment() -> Environment:
     return env
 
 
-def render_page(folder: Path, title: str | None = None) -> str:
+def render_page(folder: Path, title: str | None = None, intro: str | None = None) -> str:
     """The report page of ``folder`` as an HTML string (see :func:`write_report`)."""
     folder = Path(folder)
     if not folder.is_dir():
@@ -495,10 +502,10 @@ def render_page(folder: Path, title: str | None = None) -> str:
     folder_name = None if folder.name.startswith(".") else folder.name
     return _environment().get_template("report.html.j2").render(
         title=title, csp=CSP, version=__version__, stamp=stamp, folder_name=folder_name,
-        findings=found, problems=problems, key_figures=key_figures, top=top)
+        findings=found, problems=problems, key_figures=key_figures, top=top, intro=intro)
 
 
-def write_report(folder: Path, title: str | None = None) -> Path:
+def write_report(folder: Path, title: str | None = None, intro: str | None = None) -> Path:
     """Write ``folder/report.html``, one self-contained page of everything in the folder.
 
     folder: a run (metrics.json, scenario.json, trajectory.csv, figures/*.png), a study
@@ -507,12 +514,13 @@ def write_report(folder: Path, title: str | None = None) -> Path:
         key figures; each section shows its variants side by side, its figures, and its
         tables collapsed. animation.gif is embedded too.
     title: the page title; default the folder's name (and the scenario's, when it differs).
+    intro: a paragraph under the title, before the findings: what was run, in words.
     A file that is missing, malformed or too large becomes a visible note in the page. The
     page is written to a temporary file and renamed into place. Returns its path.
     Raises FileNotFoundError when ``folder`` is not an existing folder.
     """
     folder = Path(folder)
-    page = render_page(folder, title)
+    page = render_page(folder, title, intro)
     out = folder / REPORT_NAME
     fd, tmp = tempfile.mkstemp(prefix=f".{REPORT_NAME}.tmp-", dir=folder)
     try:

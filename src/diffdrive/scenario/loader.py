@@ -149,6 +149,16 @@ def _reject_non_finite(source: str, data: Any, path: str = "") -> None:
                             "time, expected a number, a string or a boolean")
 
 
+def no_such_preset(spec: str, what: str = "no such preset") -> ScenarioError:
+    """The one line for a name that is no preset: the closest preset when one is near (a typo
+    such as paper-stright, or a .toml name of a preset), then the list."""
+    names = preset_names()
+    stem = Path(spec).name.removesuffix(".toml")
+    close = difflib.get_close_matches(stem, names, n=1, cutoff=0.6)
+    hint = f"; did you mean '{close[0]}'?" if close else ""
+    return ScenarioError(f"{spec}: {what}{hint} (presets: {', '.join(names)})")
+
+
 def read_scenario_data(spec: str) -> tuple[dict[str, Any], str]:
     """Read a preset name or a TOML path into a dict. Returns (data, source label)."""
     path = Path(spec)
@@ -157,8 +167,7 @@ def read_scenario_data(spec: str) -> tuple[dict[str, Any], str]:
     if path.is_dir():
         raise ScenarioError(f"{spec}: is a folder; expected a preset name or a TOML file")
     if not path.exists():
-        names = ", ".join(preset_names())
-        raise ScenarioError(f"{spec}: no such file or preset (presets: {names})")
+        raise no_such_preset(spec, "no such file or preset")
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from diffdrive.analysis.stats import consistency_summary, summarize
+from diffdrive.analysis.stats import consistency_summary, identical_runs, summarize
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sim.engine import Result
 from diffdrive.sim.frames import metric_columns
@@ -58,4 +58,18 @@ def run_montecarlo(scenario: Scenario, runs: int, seed: int | None = None, keep:
         summary["engine_reason"] = res.engine_reason
     if "consistency" in res.extras:
         summary["consistency"] = consistency_summary(res.extras["consistency"])
+    if identical_runs(res.metrics):
+        summary["warnings"] = [identical_warning(scenario.name, runs)]
     return MonteCarlo(res, base, summary, members.failures)
+
+
+#: how to give a noise-free scenario a spread (the start's spread: any scenario has one)
+SPREAD_HINT = ("use a preset with noise (paper-straight-ukf, paper-circle-ukf, pset-trial-5) "
+               "or give this one some, e.g. --set 'robot.initial_pose_std=[0.05, 0.05, 0.05]'")
+
+
+def identical_warning(name: str, runs: int, what: str = "runs") -> str:
+    """The line that says a batch's runs all came out the same, and what to do about it."""
+    return (f"all {runs} {what} are identical: {name} has no noise that reaches them (plant, "
+            f"sensors or initial state), so each repeats the first; for a spread, "
+            f"{SPREAD_HINT}")

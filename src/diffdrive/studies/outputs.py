@@ -9,10 +9,17 @@ from typing import Any
 import numpy as np
 
 from diffdrive.report import write_report
-from diffdrive.report.fmt import fmt_p, fmt_quantity, quantity
+from diffdrive.report.fmt import (
+    FEW_PAIRS_NOTE,
+    few_pairs,
+    fmt_p,
+    fmt_quantity,
+    pairs_cell,
+    quantity,
+)
 from diffdrive.sim.output import json_ready, write_csv, write_json
 from diffdrive.studies.compare import Variant, disturbances, paired_table, table_rows
-from diffdrive.studies.montecarlo import MonteCarlo
+from diffdrive.studies.montecarlo import MonteCarlo, identical_warning
 from diffdrive.studies.tables import text, write_table
 
 SUMMARY_METRICS = ("final_position_error_m", "rmse_position_error_m", "max_abs_v_cmd",
@@ -25,6 +32,8 @@ def montecarlo_text(mc: MonteCarlo) -> str:
             f"{s['status_counts']}\n")
     if s.get("engine_reason"):
         head += f"  engine: {s['engine']} ({s['engine_reason']})\n"
+    for w in s.get("warnings", []):
+        head += f"  warning: {w}\n"
     bad = s["metrics"].get("estimator_inconsistent")
     if bad and bad["mean"] > 0:
         head += (f"  warning: the estimator is inconsistent in {bad['mean'] * 100:.0f} % of "
@@ -41,14 +50,18 @@ def montecarlo_text(mc: MonteCarlo) -> str:
     return head + text(["metric", "mean", "std", "p5", "p50", "p95", "max"], rows)
 
 
-def write_montecarlo(folder: Path, mc: MonteCarlo, report: bool = True) -> None:
-    """summary.json, runs.csv, scenario.json, figures/ (spaghetti, envelope) and the report."""
+def write_montecarlo(folder: Path, mc: MonteCarlo, report: bool = True,
+                     figures: bool = True) -> None:
+    """summary.json, runs.csv, scenario.json, figures/ (spaghetti, envelope) and the report
+    (``figures=False``: neither of the last two)."""
     from diffdrive.viz.study_figures import plot_envelopes, plot_spaghetti
 
     r = mc.result
     write_json(folder / "summary.json", mc.summary)
     write_csv(folder / "runs.csv", mc.runs_table())
     write_json(folder / "scenario.json", r.scenario.model_dump(mode="json"))
+    if not figures:
+        return
     figs = folder / "figures"
     figs.mkdir()
     if len(r.kept):  # none with --keep 0, or when the head chunk failed
@@ -105,24 +118,34 @@ def compare_text(results: Sequence[tuple[Variant, MonteCarlo]], baseline: int = 
         for r in p["rows"]:
             q = quantity(r["metric"])
             lo, hi = r["ci95"]
-            prows.append([r["variant"], q.label, fmt_quantity(r["mean_diff"], q.unit),
-                         f"{fmt_quantity(lo, q.unit)} to {fmt_quantity(hi, q.unit)}",
-                         f"{r['wins']}/{r['losses']}/{r['ties']}", fmt_p(r["p_value"])])
-        out += text(["variant", "metric", "mean diff", "95 % CI", "lower/higher/tied", "p"],
-                    prows) + "\n"
+            prows.append([r["variant"], q.label, pairs_cell(r),
+                          fmt_quantity(r["mean_diff"], q.unit),
+                          f"{fmt_quantity(lo, q.unit)} to {fmt_quantity(hi, q.unit)}",
+                          f"{r['wins']}/{r['losses']}/{r['ties']}", fmt_p(r["p_value"])])
+        out += text(["variant", "metric", "pairs", "mean diff", "95 % CI", "lower/higher/tied",
+                     "p"], prows)
+        if any(few_pairs(r) for r in p["rows"]):
+            out += FEW_PAIRS_NOTE + "\n"
+        out += "\n"
     out += text([header[i] for i in keep], [[row[i] for i in keep] for row in rows])
     for v, mc in results:  # as montecarlo says it: a variant off the compiled loop, and why
         if mc.summary.get("engine_reason"):
             out += (f"\n{v.label}: engine {mc.summary['engine']} "
                     f"({mc.summary['engine_reason']})")
+    if all(mc.summary.get("warnings") for _, mc in results):  # every variant: no noise
+        mc0 = results[0][1]
+        out += "\nwarning: " + identical_warning(mc0.summary["scenario"], mc0.summary["runs"],
+                                                 "runs of each variant")
     return out
 
 
 def write_compare(folder: Path, results: Sequence[tuple[Variant, MonteCarlo]],
-                  spec: str, report: bool = True, baseline: int = 0) -> dict[str, Any]:
+                  spec: str, report: bool = True, baseline: int = 0,
+                  figures: bool = True) -> dict[str, Any]:
     """Per-variant runs.csv (variants/<slug>/), the paired differences against the baseline
     (paired.csv, and in summary.json), the side-by-side table (CSV and Markdown), overlaid
-    figures. Returns the numbers for ``--json``."""
+    figures and the report (``figures=False``: neither). Returns the numbers for
+    ``--json``."""
     from diffdrive.viz.study_figures import (
         plot_envelopes,
         plot_overlaid_paths,
@@ -149,6 +172,11 @@ def write_compare(folder: Path, results: Sequence[tuple[Variant, MonteCarlo]],
         write_csv(folder / "paired.csv", paired_columns(doc["paired"]))
     write_json(folder / "summary.json", doc)
     write_json(folder / "scenario.json", results[0][1].result.scenario.model_dump(mode="json"))
+    table = [dict(zip(header, row, strict=True)) for row in rows]
+    numbers = json_ready({"table": table, "baseline": doc["baseline"],
+                          "paired": doc.get("paired")})
+    if not figures:
+        return numbers
     figs = folder / "figures"
     figs.mkdir()
     first = {v.label: mc.result.member_trajectory(0) for v, mc in results}
@@ -164,6 +192,4 @@ def write_compare(folder: Path, results: Sequence[tuple[Variant, MonteCarlo]],
                          "largest wheel torque, run 0")
     if report:
         write_report(folder, title=f"Comparison: {spec}")
-    table = [dict(zip(header, row, strict=True)) for row in rows]
-    return json_ready({"table": table, "baseline": doc["baseline"],
-                       "paired": doc.get("paired")})
+    return numbers

@@ -1,4 +1,4 @@
-"""Seed 2's study: a UKF for a small robot in a walled arena, in five noise trials.
+"""The problem set's study: a UKF for a small robot in a walled arena, in five noise trials.
 
 Each trial is a shipped scenario, ``pset-trial-1`` … ``pset-trial-5`` (docs/presets.md): the
 `ucla-pset` robot drives the open-loop spiral (right wheel 5 rad/s, left ramped from 0 to

@@ -204,17 +204,19 @@ def write_animation(tr: TrialResult, path: Path, run: int = 0) -> Path:
 
 
 def write(folder: Path, summary: dict[str, Any], results: dict[int, TrialResult],
-          animation: bool = False) -> None:
-    """summary.json is written by the caller; this writes the table and the figures."""
+          animation: bool = False, figures: bool = True) -> None:
+    """summary.json is written by the caller; this writes the tables and (unless
+    ``figures`` is False) the figures."""
     header, rows = table(summary)
     write_table(folder, "table", header, rows)
-    figs = folder / "figures"
-    figs.mkdir(exist_ok=True)
     last = results[max(results)]
-    plot_paths(last, figs / "paths_trial5.png")
-    plot_errors(last, figs / "errors_trial5.png")
-    plot_nees(results, figs / "nees.png")
-    plot_rmse_bound(results, figs / "rmse_bound.png")
+    if figures:
+        figs = folder / "figures"
+        figs.mkdir(exist_ok=True)
+        plot_paths(last, figs / "paths_trial5.png")
+        plot_errors(last, figs / "errors_trial5.png")
+        plot_nees(results, figs / "nees.png")
+        plot_rmse_bound(results, figs / "rmse_bound.png")
     header, rows = rmse_table(results)  # a CSV only: 100 rows a trial are data, not a table
     with (folder / "rmse_per_step.csv").open("w", newline="") as fh:
         w = csv.writer(fh)

@@ -2,7 +2,9 @@
 
 A study has four steps, so that the CLI validates everything before any work and writes all
 results atomically: ``prepare(args)`` (validate), ``run(prepared, args)``, ``write(folder,
-result) -> dict`` and ``text(result) -> str``.
+result, figures) -> dict`` and ``text(result) -> str``. ``args.seed`` (``--seed``), when set,
+is the base seed of the study's runs in place of its scenarios' own; ``figures=False``
+(``--no-figures``) writes the numbers without the figures and the report.
 """
 
 from __future__ import annotations
@@ -21,17 +23,26 @@ from diffdrive.studies.tables import text, write_table
 class Study(Protocol):
     #: its runs go to --workers / --cluster (the others run in one process)
     distributed: bool
+    #: it simulates, so --seed and --no-figures apply (mrclam replays recorded logs)
+    simulates: bool
 
     def prepare(self, args: argparse.Namespace) -> Any: ...
     def run(self, prepared: Any, args: argparse.Namespace) -> Any: ...
-    def write(self, folder: Path, result: Any) -> dict[str, Any]: ...
+    def write(self, folder: Path, result: Any, figures: bool = True) -> dict[str, Any]: ...
     def text(self, result: Any) -> str: ...
+
+
+def seed_overrides(args: argparse.Namespace) -> list[str]:
+    """``--seed S`` as the ``seed=S`` override of a study's scenarios (none without it)."""
+    seed = getattr(args, "seed", None)
+    return [] if seed is None else [f"seed={int(seed)}"]
 
 
 class SpeedJumpStudy:
     """Peak |v_cmd|, peak torque and settling time against the initial error, both laws."""
 
     distributed = False
+    simulates = True
 
     def prepare(self, args: argparse.Namespace) -> Any:
         load_scenario("speed-jump", args.overrides)  # validates the overrides
@@ -40,9 +51,9 @@ class SpeedJumpStudy:
     def run(self, prepared: Any, args: argparse.Namespace) -> Any:
         from diffdrive.studies.speed_jump import run_speed_jump
 
-        return run_speed_jump(overrides=args.overrides)
+        return run_speed_jump(overrides=[*args.overrides, *seed_overrides(args)])
 
-    def write(self, folder: Path, result: Any) -> dict[str, Any]:
+    def write(self, folder: Path, result: Any, figures: bool = True) -> dict[str, Any]:
         from diffdrive.report import write_report
         from diffdrive.viz.study_figures import plot_overlaid_paths, plot_sweep
 
@@ -64,6 +75,8 @@ class SpeedJumpStudy:
         }
         write_json(folder / "summary.json", doc)
         write_json(folder / "scenario.json", result.scenario.model_dump(mode="json"))
+        if not figures:
+            return doc
         figs = folder / "figures"
         figs.mkdir()
         e = result.errors
@@ -92,9 +105,10 @@ class SpeedJumpStudy:
 
 
 class PsetStudy:
-    """Seed 2: the range-finder UKF (and EKF) in five noise trials."""
+    """The problem set's range-finder UKF (and EKF, PF, PCRLB) in five noise trials."""
 
     distributed = False
+    simulates = True
 
     def prepare(self, args: argparse.Namespace) -> Any:
         if args.overrides:
@@ -116,17 +130,20 @@ class PsetStudy:
             from diffdrive.scenario import ScenarioError
 
             raise ScenarioError(f"--particles must be 0 or more, got {particles}")
-        return run_study(runs=args.runs or 50,
+        return run_study(runs=args.runs or 50, seed=getattr(args, "seed", None),
                          particles=PF_PARTICLES if particles is None else particles)
 
-    def write(self, folder: Path, result: Any) -> dict[str, Any]:
+    def write(self, folder: Path, result: Any, figures: bool = True) -> dict[str, Any]:
         from diffdrive.report import write_report
         from diffdrive.studies import pset_outputs
 
         summary, results = result
         write_json(folder / "summary.json", summary)
-        pset_outputs.write(folder, summary, results, animation=self.animate)
-        write_report(folder, title="Problem-set trials: range-finder UKF, EKF, PF and the PCRLB")
+        pset_outputs.write(folder, summary, results, animation=self.animate and figures,
+                           figures=figures)
+        if figures:
+            write_report(folder,
+                         title="Problem-set trials: range-finder UKF, EKF, PF and the PCRLB")
         return {"summary": summary}
 
     def text(self, result: Any) -> str:
@@ -143,10 +160,12 @@ PAPER_METRICS = ("final_position_error_m", "rmse_position_error_m", "max_abs_v_c
 
 
 class PaperStudy:
-    """Seed 1's experiment: {backstepping, bioinspired} × {true state, KF+UKF}, on the
-    straight line and the circle, every variant on the same seeds and the same noise."""
+    """The paper's experiment (Xu, Yang & Gadsden 2020): {backstepping, bioinspired} ×
+    {true state, KF+UKF}, on the straight line and the circle, every variant on the same
+    seeds and the same noise."""
 
     distributed = True
+    simulates = True
 
     def prepare(self, args: argparse.Namespace) -> Any:
         from diffdrive.studies.compare import build_variants
@@ -158,7 +177,9 @@ class PaperStudy:
         from diffdrive.studies.compare import run_compare
 
         runs = args.runs or 20
-        return {spec: run_compare(variants, runs, variants[0].scenario.seed,
+        seed = getattr(args, "seed", None)
+        return {spec: run_compare(variants, runs,
+                                  variants[0].scenario.seed if seed is None else int(seed),
                                   executor=getattr(args, "executor", None),
                                   chunk=getattr(args, "chunk", None))
                 for spec, variants in prepared.items()}
@@ -182,7 +203,7 @@ class PaperStudy:
                 rows.append(row)
         return header, rows
 
-    def write(self, folder: Path, result: Any) -> dict[str, Any]:
+    def write(self, folder: Path, result: Any, figures: bool = True) -> dict[str, Any]:
         from diffdrive.report import write_report
         from diffdrive.studies.compare import disturbances, feedback_label
         from diffdrive.studies.outputs import write_compare
@@ -193,7 +214,7 @@ class PaperStudy:
         for spec, res in result.items():
             sub = folder / spec.removesuffix("-ukf")
             sub.mkdir()
-            write_compare(sub, res, spec, report=False)
+            write_compare(sub, res, spec, report=False, figures=figures)
             scn = res[0][0].scenario
             scenarios[spec] = {
                 "label": PAPER_LABELS.get(spec, spec), "folder": sub.name,
@@ -205,7 +226,9 @@ class PaperStudy:
                              for v, mc in res}}
         doc: dict[str, Any] = {"study": "paper", "scenarios": scenarios}
         write_json(folder / "summary.json", doc)
-        write_report(folder, title="Paper study: backstepping vs bioinspired, true state vs KF+UKF")
+        if figures:
+            write_report(folder,
+                         title="Paper study: backstepping vs bioinspired, true state vs KF+UKF")
         return {"summary": doc}
 
     def text(self, result: Any) -> str:
@@ -218,26 +241,28 @@ class PlantGapStudy:
     """The same scenarios on the model plant and on MuJoCo, on common random numbers."""
 
     distributed = False
+    simulates = True
 
     def prepare(self, args: argparse.Namespace) -> Any:
         from diffdrive.studies.plant_gap import case_scenarios
 
-        return case_scenarios(args.overrides)
+        return case_scenarios([*args.overrides, *seed_overrides(args)])
 
     def run(self, prepared: Any, args: argparse.Namespace) -> Any:
         from diffdrive.studies.plant_gap import run_plant_gap
 
         return run_plant_gap(args.runs or 5, prepared=prepared)
 
-    def write(self, folder: Path, result: Any) -> dict[str, Any]:
+    def write(self, folder: Path, result: Any, figures: bool = True) -> dict[str, Any]:
         from diffdrive.report import write_report
         from diffdrive.studies.plant_gap import summary, table, write_figures
 
         write_table(folder, "table", *table(result))
         doc = summary(result)
         write_json(folder / "summary.json", doc)
-        write_figures(folder, result)
-        write_report(folder, title="Plant gap: the model plant against MuJoCo")
+        if figures:
+            write_figures(folder, result)
+            write_report(folder, title="Plant gap: the model plant against MuJoCo")
         return {"summary": doc}
 
     def text(self, result: Any) -> str:
@@ -251,6 +276,7 @@ class MrclamStudy:
     rest (or another), scored against Vicon beside the FilterPy peer (studies/mrclam.py)."""
 
     distributed = False
+    simulates = False  # it replays recorded logs: no seed, and its figures are its findings
 
     def prepare(self, args: argparse.Namespace) -> Any:
         from diffdrive.datasets.mrclam import MrclamError
@@ -282,10 +308,10 @@ class MrclamStudy:
         data, robots, split = prepared
         return run_study(data, robots, split)
 
-    def write(self, folder: Path, result: Any) -> dict[str, Any]:
+    def write(self, folder: Path, result: Any, figures: bool = True) -> dict[str, Any]:
         from diffdrive.studies.mrclam import write
 
-        return write(folder, result)
+        return write(folder, result)  # figures: the CLI refuses --no-figures here
 
     def text(self, result: Any) -> str:
         from diffdrive.studies.mrclam import text

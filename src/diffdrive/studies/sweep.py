@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from diffdrive.analysis.stats import describe
+from diffdrive.analysis.stats import describe, identical_runs
 from diffdrive.scenario import ScenarioError, load_scenario
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sim.noise import derive_seeds
@@ -37,6 +37,7 @@ from diffdrive.studies.distributed import (
     run_batches,
     split_members,
 )
+from diffdrive.studies.montecarlo import identical_warning
 from diffdrive.studies.objective import STATS, Objective, failed_share
 
 GRID_HELP = "key=a:b:n (linear), key=a..b:n:log, or key=v1,v2,..."
@@ -175,6 +176,14 @@ class Sweep:
     seed: int
     rows: list[dict[str, Any]]
     failures: list[ChunkFailure] = field(default_factory=list)
+    identical_points: int = 0  # points whose runs all came out the same
+
+    @property
+    def warnings(self) -> list[str]:
+        """The identical-runs line when every point's runs repeat the first (no noise)."""
+        if self.rows and self.identical_points == len(self.rows):
+            return [identical_warning(self.spec, self.runs, "runs of every point")]
+        return []
 
     def column(self, name: str) -> NDArray[np.float64]:
         return np.array([r[name] for r in self.rows], dtype=float)
@@ -246,9 +255,11 @@ def run_sweep(spec: str, axes: Sequence[Axis], overrides: Sequence[str], runs: i
     writer = RunsWriter(runs_path)
     nxt = 0
     failures: list[ChunkFailure] = []
+    identical = 0
 
     def on_point(b: int, m: Members) -> None:
-        nonlocal objective, nxt
+        nonlocal objective, nxt, identical
+        identical += identical_runs(m.metrics)
         if objective is None and m.metrics:
             if metric not in m.metrics:
                 raise ScenarioError(f"--metric {metric!r}: expected one of "
@@ -299,7 +310,7 @@ def run_sweep(spec: str, axes: Sequence[Axis], overrides: Sequence[str], runs: i
     finally:
         writer.close()
     return Sweep(spec, list(axes), metric, stat, runs, base_seed,
-                 [r for r in rows if r is not None], failures)
+                 [r for r in rows if r is not None], failures, identical)
 
 
 def _groups(pts: Sequence[Point], todo: list[int], runs: int,

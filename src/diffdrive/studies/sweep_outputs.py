@@ -36,7 +36,8 @@ def sweep_summary(sw: Sweep) -> dict[str, Any]:
                                          "highest": b[1] if b else None}
                                 for v, b in zip(sw.axes[0].values if len(keys) > 1
                                                 else ["all"], bnd, strict=True)}},
-            "failed_chunks": [f.line() for f in sw.failures]}
+            "failed_chunks": [f.line() for f in sw.failures],
+            **({"warnings": sw.warnings} if sw.warnings else {})}
 
 
 def sweep_text(sw: Sweep) -> str:
@@ -55,6 +56,8 @@ def sweep_text(sw: Sweep) -> str:
                 + f" ({col} = {best['value']:.6g})\n")
     for line in _boundary_lines(sw):
         out += line + "\n"
+    for w in sw.warnings:
+        out += f"warning: {w}\n"
     return out
 
 
@@ -72,29 +75,31 @@ def _boundary_lines(sw: Sweep) -> list[str]:
             zip(sw.axes[0].values, bnd, strict=True)]
 
 
-def write_sweep(folder: Path, sw: Sweep, report: bool = True) -> dict[str, Any]:
+def write_sweep(folder: Path, sw: Sweep, report: bool = True,
+                figures: bool = True) -> dict[str, Any]:
     """sweep.csv, summary.json, findings.md, figures/ and report.html (runs.* is already
-    there: it streams during the run)."""
+    there: it streams during the run; ``figures=False``: no figures, no report)."""
     from diffdrive.viz.sweep_figures import plot_band, plot_heatmap
 
     cols = {k: np.asarray([r[k] for r in sw.rows], dtype=object) for k in sw.rows[0]}
     write_csv(folder / "sweep.csv", cols)
     summary = sweep_summary(sw)
     write_json(folder / "summary.json", summary)
-    figs = folder / "figures"
-    figs.mkdir()
     col = f"{sw.stat}:{sw.metric}"
-    title = f"{sw.spec}: {col} over {sw.runs} runs per point"
-    if len(sw.axes) == 2:
-        a, b = sw.axes
-        plot_heatmap(a.values, b.values, sw.grid("value"), sw.grid("converged"),
-                     figs / "heatmap.png", a.key, b.key, col,
-                     title + "; white: 50 % of runs converge")
-    elif len(sw.axes) == 1:
-        a = sw.axes[0]
-        stats = {k: sw.column(f"{sw.metric} {k}") for k in ("p5", "p50", "p95", "mean")}
-        plot_band(a.values, stats, sw.column("converged"), figs / f"{sw.metric}.png",
-                  a.key, sw.metric, title, log_x=a.log)
+    if figures:
+        figs = folder / "figures"
+        figs.mkdir()
+        title = f"{sw.spec}: {col} over {sw.runs} runs per point"
+        if len(sw.axes) == 2:
+            a, b = sw.axes
+            plot_heatmap(a.values, b.values, sw.grid("value"), sw.grid("converged"),
+                         figs / "heatmap.png", a.key, b.key, col,
+                         title + "; white: 50 % of runs converge")
+        elif len(sw.axes) == 1:
+            a = sw.axes[0]
+            stats = {k: sw.column(f"{sw.metric} {k}") for k in ("p5", "p50", "p95", "mean")}
+            plot_band(a.values, stats, sw.column("converged"), figs / f"{sw.metric}.png",
+                      a.key, sw.metric, title, log_x=a.log)
     best = summary["best"]
     lines = [f"# Sweep of {sw.spec}", "",
              f"{len(sw.rows)} points, {sw.runs} runs each on the same seeds (common random "
@@ -116,7 +121,7 @@ def write_sweep(folder: Path, sw: Sweep, report: bool = True) -> dict[str, Any]:
         lines += ["", "Failed chunks (their runs have status 'error' in the runs file):", ""]
         lines += ["| failed chunk |", "| --- |"] + [f"| {f.line()} |" for f in sw.failures]
     (folder / "findings.md").write_text("\n".join(lines) + "\n")
-    if report:
+    if report and figures:
         write_report(folder, title=f"Sweep: {sw.spec}")
     return {"summary": summary}
 

@@ -32,10 +32,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from diffdrive._extras import require
+from diffdrive.analysis.stats import identical_runs
 from diffdrive.scenario import ScenarioError, load_scenario
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sim.noise import derive_seeds
 from diffdrive.studies.distributed import Executor, Members, run_members, run_variants
+from diffdrive.studies.montecarlo import identical_warning
 from diffdrive.studies.objective import Objective, failed_share
 
 STUDY_NAME = "diffdrive-tune"
@@ -90,6 +92,7 @@ class Tune:
     holdout_runs: int = 0
     seed: int = 0
     sampler: str = "tpe"
+    warnings: list[str] = field(default_factory=list)
 
 
 def _setup(spec: str, overrides: Sequence[str], params: Sequence[Param], objective: str,
@@ -307,7 +310,11 @@ def run_tune(spec: str, params: Sequence[Param], objective: str | ObjectiveFn,
     best_t = min(done, key=lambda t: t.value)
     best = {p.key: float(best_t.params[p.key]) for p in params}
     best_scn = load_scenario(spec, [*overrides, *_sets(params, best)])
-    b_tune, b_fail, _ = evaluate(base, tune_seeds, fn, executor, chunk)
+    b_tune, b_fail, b_members = evaluate(base, tune_seeds, fn, executor, chunk)
+    # the scenario's own gains on the tuning seeds: runs that all repeat the first mean a
+    # scenario without noise, each trial's statistic one run's value
+    notes = ([identical_warning(base.name, runs, "runs of a trial")]
+             if identical_runs(b_members.metrics) else [])
     b_held, bh_fail, _ = evaluate(base, held_seeds, fn, executor, chunk) if hold else (
         math.nan, math.nan, None)
     t_held, th_fail, _ = evaluate(best_scn, held_seeds, fn, executor, chunk) if hold else (
@@ -336,7 +343,7 @@ def run_tune(spec: str, params: Sequence[Param], objective: str | ObjectiveFn,
                  "tuning_failed": float(best_t.user_attrs.get("failed_share", math.nan)),
                  "held_out": t_held, "held_out_failed": th_fail},
                 imp, best_scn, scenario_toml(spec, overrides, best), ran, before, terms, runs,
-                hold, s0, sampler)
+                hold, s0, sampler, notes)
 
 
 def pareto_mask(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.bool_]:

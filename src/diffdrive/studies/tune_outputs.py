@@ -23,7 +23,8 @@ def tune_summary(tn: Tune) -> dict[str, Any]:
             "params": {p.key: {"lo": p.lo, "hi": p.hi, "log": p.log} for p in tn.params},
             "best": tn.best, "best_value": tn.best_value,
             "check": {"scenario_gains": tn.baseline, "best_gains": tn.held_out},
-            "importances": tn.importances}
+            "importances": tn.importances,
+            **({"warnings": tn.warnings} if tn.warnings else {})}
 
 
 def tune_text(tn: Tune) -> str:
@@ -41,10 +42,14 @@ def tune_text(tn: Tune) -> str:
     if tn.importances:
         lines.append("importances: " + ", ".join(f"{k} {v:.2f}"
                                                  for k, v in tn.importances.items()))
+    lines += [f"warning: {w}" for w in tn.warnings]
     return "\n".join(lines) + "\n"
 
 
-def write_tune(folder: Path, tn: Tune, report: bool = True) -> dict[str, Any]:
+def write_tune(folder: Path, tn: Tune, report: bool = True,
+               figures: bool = True) -> dict[str, Any]:
+    """trials.csv, best.toml, summary.json, findings.md, pareto.csv (two terms), figures/ and
+    report.html (``figures=False``: no figures, no report)."""
     from diffdrive.viz.sweep_figures import plot_history, plot_importances, plot_pareto
 
     cols = {k: np.asarray([r.get(k, np.nan) for r in tn.trials], dtype=object)
@@ -54,12 +59,14 @@ def write_tune(folder: Path, tn: Tune, report: bool = True) -> dict[str, Any]:
     summary = tune_summary(tn)
     write_json(folder / "summary.json", summary)
     figs = folder / "figures"
-    figs.mkdir()
+    if figures:
+        figs.mkdir()
     values = np.array([r["value"] if r["state"] == "complete" else np.nan for r in tn.trials],
                       float)
-    plot_history(values, figs / "history.png", f"{tn.spec}: {tn.objective}",
-                 baseline=tn.baseline["tuning"])
-    if tn.importances:
+    if figures:
+        plot_history(values, figs / "history.png", f"{tn.spec}: {tn.objective}",
+                     baseline=tn.baseline["tuning"])
+    if tn.importances and figures:
         plot_importances(tn.importances, figs / "importances.png",
                          "parameter importances")
     if len(tn.terms) >= 2:
@@ -69,8 +76,9 @@ def write_tune(folder: Path, tn: Tune, report: bool = True) -> dict[str, Any]:
         a, b = np.where(ok, a, np.nan), np.where(ok, b, np.nan)
         front = pareto_mask(a, b)
         if front.any():
-            plot_pareto(a, b, front, figs / "pareto.png", tn.terms[0], tn.terms[1],
-                        "trials and their Pareto front")
+            if figures:
+                plot_pareto(a, b, front, figs / "pareto.png", tn.terms[0], tn.terms[1],
+                            "trials and their Pareto front")
             write_csv(folder / "pareto.csv", {k: v[front] for k, v in cols.items()})
     h, b0 = tn.held_out, tn.baseline
     lines = [f"# Tuning {tn.spec}", "", f"Objective `{tn.objective}`, {len(tn.trials)} trials "
@@ -83,6 +91,6 @@ def write_tune(folder: Path, tn: Tune, report: bool = True) -> dict[str, Any]:
         lines.append(f"| held-out seeds ({tn.holdout_runs} runs) | {h['held_out']:.6g} | "
                      f"{b0['held_out']:.6g} |")
     (folder / "findings.md").write_text("\n".join(lines) + "\n")
-    if report:
+    if report and figures:
         write_report(folder, title=f"Tuning: {tn.spec}")
     return {"summary": summary}
