@@ -129,8 +129,8 @@ def _debug_arg(p: argparse.ArgumentParser, top: bool = False) -> None:
 
 def _budget_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-budget", action="store_true",
-                   help="run even if the estimated memory or time is over the budget "
-                        "(available memory, one day)")
+                   help="run even if the estimated memory, disk or time is over the budget "
+                        "(available memory, free disk, one day)")
 
 
 def _dask_args(p: argparse.ArgumentParser) -> None:
@@ -313,7 +313,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("logs", type=Path, nargs="+", help="one or more logs (.csv, .parquet or "
                    "ROS 2 bag folders), fitted jointly")
     p.add_argument("--mapping", default=None, help="the bags' topic mapping (TOML)")
-    p.add_argument("--model", required=True, help="the scenario whose model to fit")
+    p.add_argument("--model", required=True, action="append",
+                   help="the scenario whose model to fit: once for all the logs, or once per "
+                        "log in the logs' order (each log's own map and start; the fitted "
+                        "parameters shared)")
     _overlay_arg(p)
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE", help="override a key of the model's scenario")
@@ -404,7 +407,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     _non_negative("seed", args.seed)
     scn = load_scenario(args.scenario, [*args.overrides, *_seed_set(args)])
     rows = scn.steps + 1
-    check_budget([work_for(scn, 1, decimate=_run_decimation(rows))], not args.no_budget)
+    check_budget([work_for(scn, 1, decimate=_run_decimation(rows))], not args.no_budget, args.out)
     _warn_theory(scn)
     out = _prepare_out(args, scn.name)
     with atomic_output(out, overwrite=args.overwrite) as tmp:
@@ -571,7 +574,8 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
     _non_negative("seed", args.seed)
     _check_dask(args)
     scn = load_scenario(args.scenario, args.overrides)
-    check_budget([work_for(scn, args.runs, keep=min(args.keep, args.runs))], not args.no_budget)
+    check_budget([work_for(scn, args.runs, keep=min(args.keep, args.runs))], not args.no_budget,
+                 args.out)
     _warn_theory(scn)
     out = _prepare_out(args, f"{scn.name}-mc")
     with _executor(args) as ex, chunk_bar(f"montecarlo {scn.name} x{args.runs}",
@@ -596,7 +600,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     variants = build_variants(args.scenario, args.vary, args.overrides)
     baseline = pick_baseline(variants, args.baseline)
     check_budget([work_for(v.scenario, args.runs, keep=min(args.runs, 20)) for v in variants],
-                 not args.no_budget)
+                 not args.no_budget, args.out)
     for v in variants:
         _warn_theory(v.scenario)
     base = variants[0].scenario
@@ -647,7 +651,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     names = metric_names(scn)
     if args.metric not in names:
         raise UsageError(f"--metric {args.metric!r}: expected one of {', '.join(names)}")
-    check_budget([work_for(scn, args.runs * len(points), keep=0)], not args.no_budget)
+    check_budget([work_for(scn, args.runs * len(points), keep=0)], not args.no_budget, args.out)
     out = _prepare_out(args, f"{scn.name}-sweep")
     # with --out, completed points are kept beside the results folder until it is written:
     # the same command run again after a crash or Ctrl-C resumes from them
@@ -697,7 +701,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         raise UsageError(f"--objective {exc}") from None
     holdout = args.runs if args.holdout is None else args.holdout
     check_budget([work_for(scn, args.runs * args.trials + 2 * holdout + args.runs, keep=0)],
-                 not args.no_budget)
+                 not args.no_budget, args.out)
     storage = args.storage or Path("results") / f"{safe_name(scn.name)}-tune.db"
     storage.parent.mkdir(parents=True, exist_ok=True)
     out = _prepare_out(args, f"{scn.name}-tune")
@@ -783,7 +787,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         if args.name != "mrclam":
             raise
         raise UsageError(str(exc)) from None
-    check_budget(_study_work(args.name, args, prepared), not args.no_budget)
+    check_budget(_study_work(args.name, args, prepared), not args.no_budget, args.out)
     with progress_bar(2, f"study {args.name}", disable=args.quiet, unit="stage") as bar:
         with _executor(args) as ex:
             args.executor = ex  # the paper study's Monte Carlo batches run on it
@@ -816,7 +820,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     scn = load_scenario("paper-straight-ukf", _seed_set(args))
     check_budget([work_for(scn, 1)] + [w for name, _ in parts
                                        for w in _study_work(name, plain, prepared[name])],
-                 not args.no_budget)
+                 not args.no_budget, args.out)
     texts = [DEMO_INTRO]
     t0 = time.perf_counter()
     with atomic_output(out, overwrite=args.overwrite) as tmp:
@@ -887,7 +891,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     from diffdrive.sim.output import atomic_file, atomic_output, claim_output
 
     claim_output(args.out, overwrite=args.overwrite)  # before the run, as every command
-    check_budget([work_for(scn, 1)], not args.no_budget)
+    check_budget([work_for(scn, 1)], not args.no_budget, args.out)
     log = record_log(scn, args.seed)
     if fmt == "bag":
         from diffdrive.logs.bag import write_bag
@@ -951,14 +955,19 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from diffdrive.report.fmt import OPEN_SIDES
     from diffdrive.sim.output import atomic_output, write_json
 
+    specs: list[str] = args.model
+    if len(specs) not in (1, len(args.logs)):
+        raise UsageError(f"fit: {len(specs)} --model for {len(args.logs)} logs: expected one "
+                         "--model for all the logs, or one per log in their order")
     logs = [_read_log(p, args.mapping) for p in args.logs]
-    scn = load_scenario(args.model, args.overrides)
+    models = [load_scenario(m, args.overrides) for m in specs]
+    scn = models[0]
     if args.params is not None:
         names, where = [n.strip() for n in args.params.split(",") if n.strip()], "--params"
     elif scn.fit is not None and scn.fit.params:
-        names, where = list(scn.fit.params), f"{args.model}: key 'fit.params' ="
+        names, where = list(scn.fit.params), f"{specs[0]}: key 'fit.params' ="
     else:
-        raise UsageError(f"fit: --params not given and {args.model} has no [fit] params: "
+        raise UsageError(f"fit: --params not given and {specs[0]} has no [fit] params: "
                          "expected --params A,B or a [fit] table with params = [\"A\", \"B\"]")
     for n in names:
         if n not in NOISE_PARAMS:
@@ -966,16 +975,20 @@ def cmd_fit(args: argparse.Namespace) -> int:
     out = _prepare_out(args, f"fit-{scn.name}")
     base = scenario_noise(scn)
     start = {n: base[n] * args.start_scale for n in names}
-    before = [estimate_log(lg, scn, start).summary for lg in logs]
-    fit = fit_noise(logs, scn, names, start, method=args.method, intervals=args.intervals)
+    per_log = models * len(logs) if len(models) == 1 else models
+    before = [estimate_log(lg, m, start).summary for lg, m in zip(logs, per_log, strict=True)]
+    fit = fit_noise(logs, per_log, names, start, method=args.method, intervals=args.intervals)
     if not (np.isfinite(fit.loglik) and np.isfinite(fit.value).all()):
         raise LogError(f"fit: {', '.join(str(p) for p in args.logs)}: the log-likelihood at the "
                        f"end is {fit.loglik!r}, expected a finite number; no fitted.toml "
                        "written")
     over = fitted_overrides(fit, scn)
-    fitted = load_scenario(args.model, args.overrides + [
-        f"{k}={json.dumps(v)}" for k, v in over.items()])
-    after_est = [estimate_log(lg, fitted) for lg in logs]
+    fitted_set = [f"{k}={json.dumps(v)}" for k, v in over.items()]
+    fitted_models = [load_scenario(m, args.overrides + fitted_set) for m in specs]
+    fitted = fitted_models[0]  # fitted.toml: the first model with the fitted values
+    after_est = [estimate_log(lg, m, None) for lg, m in
+                 zip(logs, fitted_models * len(logs) if len(specs) == 1 else fitted_models,
+                     strict=True)]
     written = written_values(fit, base)
 
     def kept(n: str, w: float) -> str:
@@ -1004,7 +1017,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
         if len(names) >= 2 and len(surf) == 2 and set(surf) <= set(names):
             from diffdrive.viz.logs import surface_figure
 
-            a, b, L = likelihood_surface(logs, scn, fit, (surf[0], surf[1]), args.grid)
+            a, b, L = likelihood_surface(logs, per_log, fit, (surf[0], surf[1]), args.grid)
             i, j = names.index(surf[0]), names.index(surf[1])
             surface_figure(a, b, L, (surf[0], surf[1]), (fit.value[i], fit.value[j]), None,
                            tmp / "likelihood_surface.png")
@@ -1070,6 +1083,7 @@ def _lay_overlays(args: argparse.Namespace) -> None:
         from diffdrive.scenario.overlay import check_overlays
 
         spec = args.model if hasattr(args, "model") else args.scenario
+        spec = spec[0] if isinstance(spec, list) else spec  # fit: the first --model
         args.overrides = [*check_overlays(spec, paths), *args.overrides]
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.stats import chi2, multivariate_normal
 
 from diffdrive.cli import main
 from diffdrive.logs import from_arrays, read, write
@@ -138,6 +139,10 @@ def numpy_ekf(log: Log, s: Scenario, x0: np.ndarray, P0: np.ndarray
     §5.4's α's added to the constant σ's), the pose sensor's updates (H = I, θ residual
     wrapped), and the innovation log-likelihood."""
     vn = s.robot.velocity_noise
+    e = s.estimation
+    gate = math.inf if e.gate_prob is None else float(chi2.ppf(e.gate_prob, 3))
+    eps, kappa = e.outlier_prob, e.outlier_scale
+    streak = 0
     qp = np.asarray(s.estimation.process_pose_std) ** 2
     R = np.diag([s.sensors.pose.sigma_xy ** 2, s.sensors.pose.sigma_xy ** 2,
                  s.sensors.pose.sigma_theta ** 2])
@@ -152,6 +157,8 @@ def numpy_ekf(log: Log, s: Scenario, x0: np.ndarray, P0: np.ndarray
         G = dt * np.array([[math.cos(th), 0], [math.sin(th), 0], [0, 1]])
         M = np.diag([vn.sigma_v ** 2 + vn.alpha1 * v ** 2 + vn.alpha2 * om ** 2,
                      vn.sigma_omega ** 2 + vn.alpha3 * v ** 2 + vn.alpha4 * om ** 2])
+        if vn.form == "continuous":  # densities: the held value's variance over dt is q / dt
+            M = M / dt
         x = x + dt * np.array([v * math.cos(th), v * math.sin(th), om])
         x[2] = wrap(x[2])
         P = F @ P @ F.T + G @ M @ G.T + np.diag(qp) * dt / s.dt
@@ -160,6 +167,18 @@ def numpy_ekf(log: Log, s: Scenario, x0: np.ndarray, P0: np.ndarray
             y = z - x
             y[2] = wrap(y[2])
             S = P + R
+            nis = float(y @ np.linalg.solve(S, y))
+            if nis > gate:  # rejected: the contaminated normal's outlier share, if any
+                if eps is not None:
+                    ll += math.log(eps) + float(multivariate_normal(cov=kappa ** 2 * S).logpdf(y))
+                streak += 1  # a lock-out's recovery: P inflated after a run of rejections
+                if e.recovery_after and streak >= e.recovery_after:
+                    P = P * e.recovery_inflate
+                    streak = 0
+                xs.append(x.copy())
+                Ps.append(P.copy())
+                continue
+            streak = 0
             K = P @ np.linalg.inv(S)
             x = x + K @ y
             x[2] = wrap(x[2])
@@ -172,8 +191,10 @@ def numpy_ekf(log: Log, s: Scenario, x0: np.ndarray, P0: np.ndarray
     return np.array(xs), np.array(Ps), ll
 
 
-def test_the_replay_over_irregular_intervals_is_an_ekf_on_the_held_velocity() -> None:
+@pytest.mark.parametrize("form", ["discrete", "continuous"])
+def test_the_replay_over_irregular_intervals_is_an_ekf_on_the_held_velocity(form: str) -> None:
     s = velocity_model(["estimation.pose_filter=ekf", "robot.velocity_noise.sigma_v=0.05",
+                        f"robot.velocity_noise.form={form}",
                         "robot.velocity_noise.sigma_omega=0.1",
                         "robot.velocity_noise.alpha1=0.01", "robot.velocity_noise.alpha2=0.02",
                         "robot.velocity_noise.alpha3=0.03", "robot.velocity_noise.alpha4=0.04",
@@ -193,6 +214,87 @@ def test_the_replay_over_irregular_intervals_is_an_ekf_on_the_held_velocity() ->
     np.testing.assert_allclose(run.x[0], x, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(run.P[0], P, rtol=1e-9, atol=1e-15)
     assert run.loglik[0] == pytest.approx(ll, rel=1e-9)
+
+
+@pytest.mark.parametrize("form", ["discrete", "continuous"])
+def test_continuous_noise_grows_with_the_time_driven_not_the_rows(form: str) -> None:
+    """Straight along x (θ = 0, ω = 0), no readings: P_xx(T) − P_xx(0) is σ_v² T for white
+    noise of density σ_v² whatever the rows' spacing, and σ_v² Σ Δt² (the textbook's held
+    value) otherwise; P_θθ likewise with σ_ω. Closed forms, rows 10 ms and 50 ms apart."""
+    s = velocity_model(["estimation.pose_filter=ekf", "sensors.pose.enabled=false",
+                        "robot.initial_pose=[0,0,0]", f"robot.velocity_noise.form={form}",
+                        "robot.velocity_noise.sigma_v=0.03",
+                        "robot.velocity_noise.sigma_omega=0.02",
+                        "estimation.process_pose_std=[0,0,0]"])
+    for step in (0.01, 0.05):
+        t = np.arange(0.0, 2.0 + step / 2, step)
+        log = from_arrays(t, np.column_stack([np.full(t.size, 0.2), np.zeros(t.size)]))
+        P = run_filter(log, s).P[0]
+        grown = P[-1] - P[0]
+        dts = np.diff(log.t)
+        drive = 2.0 if form == "continuous" else float((dts ** 2).sum())
+        assert grown[0, 0] == pytest.approx(0.03 ** 2 * drive, rel=1e-9)
+        assert grown[2, 2] == pytest.approx(0.02 ** 2 * drive, rel=1e-9)
+
+
+@pytest.mark.parametrize("eps", [None, 0.02])
+def test_a_gated_reading_adds_the_contaminated_normal_s_outlier_share(eps: float | None
+                                                                       ) -> None:
+    """Readings the 99 % gate rejects (a tenth of them moved by 1 m) add log ε N(y; 0, κ²S) to
+    the likelihood with estimation.outlier_prob = ε, nothing without it: against the numpy
+    EKF's scipy densities."""
+    extra = [] if eps is None else [f"estimation.outlier_prob={eps}",
+                                    "estimation.outlier_scale=5"]
+    s = velocity_model(["estimation.pose_filter=ekf", "estimation.gate_prob=0.99",
+                        "sensors.pose.sigma_xy=0.05", "sensors.pose.sigma_theta=0.02", *extra])
+    t = irregular_times(300, 9)
+    rng = np.random.default_rng(10)
+    U = np.column_stack([0.3 + 0.1 * np.sin(t), 0.4 * np.cos(0.7 * t)])
+    tz = np.sort(rng.uniform(0.0, t[-1], 80))
+    z = np.column_stack([0.3 * tz + rng.normal(0, 0.05, 80), rng.normal(0, 0.05, 80),
+                         rng.normal(0, 0.02, 80)])
+    z[::10, 0] += 1.0
+    log = from_arrays(t, U, {"pose": (tz, z)})
+    run = run_filter(log, s)
+    assert run.plan is not None and run.rejected is not None
+    assert run.rejected[0] >= 8  # the moved readings at least
+    x, P, ll = numpy_ekf(log, s, run.plan.pose[0], run.plan.P0[0])
+    np.testing.assert_allclose(run.x[0], x, rtol=1e-9, atol=1e-12)
+    assert run.loglik[0] == pytest.approx(ll, rel=1e-9)
+
+
+@pytest.mark.parametrize("after", [0, 5])
+def test_a_gate_lock_out_is_recovered_from_by_inflating_p(after: int) -> None:
+    """The pose readings jump by 0.8 m half-way (the robot was moved) and stay there: the 99 %
+    gate then rejects every later reading for good, unless recovery_after rejections in a
+    row inflate P (×4 each time) until one passes; against the numpy EKF with the same rule,
+    and the estimate back on the readings at the end."""
+    s = velocity_model(["estimation.pose_filter=ekf", "estimation.gate_prob=0.99",
+                        f"estimation.recovery_after={after}", "estimation.recovery_inflate=4",
+                        "robot.velocity_noise.sigma_v=0.01",
+                        "robot.velocity_noise.sigma_omega=0.01",
+                        "sensors.pose.sigma_xy=0.02", "sensors.pose.sigma_theta=0.01"])
+    t = irregular_times(600, 11)
+    rng = np.random.default_rng(12)
+    U = np.column_stack([np.full(t.size, 0.3), np.zeros(t.size)])
+    tz = np.sort(rng.uniform(0.0, t[-1], 200))
+    z = np.column_stack([0.3 * tz + rng.normal(0, 0.02, 200), rng.normal(0, 0.02, 200),
+                         rng.normal(0, 0.01, 200)])
+    moved = tz > t[-1] / 2
+    z[moved, 1] += 0.8
+    log = from_arrays(t, U, {"pose": (tz, z)})
+    run = run_filter(log, s)
+    assert run.plan is not None and run.recoveries is not None and run.rejected is not None
+    x, P, _ = numpy_ekf(log, s, run.plan.pose[0], run.plan.P0[0])
+    np.testing.assert_allclose(run.x[0], x, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(run.P[0], P, rtol=1e-9, atol=1e-15)
+    off = abs(run.x[0, -1, 1] - 0.8)
+    if after:
+        assert run.recoveries[0] >= 1 and off < 0.05
+        assert run.rejected[0] < moved.sum() / 2  # not locked out
+    else:
+        assert run.recoveries[0] == 0 and off > 0.7  # locked out: still where it was
+        assert run.rejected[0] >= moved.sum() - 2
 
 
 def test_the_velocity_noise_is_fit_able() -> None:

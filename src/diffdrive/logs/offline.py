@@ -45,7 +45,8 @@ NOISE_PARAMS = (
     "sensors.encoders.sigma_v", "sensors.encoders.sigma_omega", "sensors.wheel_rates.sigma",
     "sensors.gyro.sigma", "sensors.pose.sigma_xy", "sensors.pose.sigma_theta",
     "sensors.heading.sigma", "sensors.ranges.sigma_abs", "sensors.ranges.sigma_rel",
-    "sensors.landmarks.sigma_range", "sensors.landmarks.sigma_bearing",
+    "sensors.landmarks.sigma_range", "sensors.landmarks.sigma_range_rel",
+    "sensors.landmarks.sigma_bearing",
     # the initial covariance: the σ of the initial pose's x and y [m], and of its θ [rad]
     "robot.initial_pose_std.xy", "robot.initial_pose_std.theta",
     # velocity inputs (robot.inputs = "velocity"): constant σ_v [m/s], σ_ω [rad/s], and the
@@ -73,6 +74,7 @@ def scenario_noise(s: Scenario) -> dict[str, float]:
         "sensors.ranges.sigma_abs": float(sn.ranges.sigma_abs),
         "sensors.ranges.sigma_rel": float(sn.ranges.sigma_rel),
         "sensors.landmarks.sigma_range": float(sn.landmarks.sigma_range),
+        "sensors.landmarks.sigma_range_rel": float(sn.landmarks.sigma_range_rel),
         "sensors.landmarks.sigma_bearing": float(sn.landmarks.sigma_bearing),
         "robot.initial_pose_std.xy": float(max(rb.initial_pose_std[0], rb.initial_pose_std[1])),
         "robot.initial_pose_std.theta": float(rb.initial_pose_std[2]),
@@ -117,6 +119,7 @@ class FilterRun:
     updates: NDArray[np.int64] | None = None
     rejected: NDArray[np.int64] | None = None
     unknown: NDArray[np.int64] | None = None
+    recoveries: NDArray[np.int64] | None = None  #: (N,) lock-outs recovered from
 
 
 def check_compatible(log: Log, s: Scenario) -> None:
@@ -221,7 +224,7 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
         dts=np.full(log.steps, float(s.dt)) if dts is None else dts,
         QV=QV, BV=np.array([[est.bv00, est.bv01], [est.bv10, est.bv11]]), plan=plan,
         inputs=np.ascontiguousarray(log.inputs[:-1], dtype=np.float64),
-        updates=r.updates, rejected=r.rejected, unknown=r.unknown)
+        updates=r.updates, rejected=r.rejected, unknown=r.unknown, recoveries=r.recoveries)
     if not kin and keep:
         run.V, run.PV = r.V, r.PV
     for k in r.nis:

@@ -147,12 +147,17 @@ class EstimationParams(NamedTuple):
     wheel_input: bool  # the pose filter moves on the commanded wheel rates (kinematic mode)
     odometry: bool  # velocity inputs: the pose filter moves on the odometry's (v, ω)
     odo_col: int  # velocity inputs in simulation: the odometry's normals in the random row
+    odo_density: bool  # the odometry's σ's are white-noise densities (per √s): var ∝ 1/Δt
     sigma_v: float  # velocity inputs: var(v) = σ_v² + α₁v² + α₂ω²,
     sigma_omega: float  # var(ω) = σ_ω² + α₃v² + α₄ω² (Thrun et al. 2005, §5.4)
     a1: float
     a2: float
     a3: float
     a4: float
+    out_logp: float  # log ε of the likelihood's outliers (−inf: a gated reading adds nothing)
+    out_k2: float  # κ²: the outliers' covariance is κ² S
+    rec_after: int  # a gate lock-out: this many readings rejected in a row (0: no recovery)
+    rec_inflate: float  # … multiply the pose's P by this (recover_pose)
 
 
 class PFParams(NamedTuple):
@@ -284,8 +289,10 @@ def _est_of(e: EstimationParams, row: Array, o: int) -> EstimationParams:
                             row[o + 2], row[o + 3], row[o + 4], row[o + 5], row[o + 6],
                             row[o + 7], row[o + 8], row[o + 9], row[o + 10], row[o + 11],
                             row[o + 12], row[o + 13], row[o + 14], row[o + 15], e.primary,
-                            e.wheel_input, e.odometry, e.odo_col, row[o + 16], row[o + 17],
-                            row[o + 18], row[o + 19], row[o + 20], row[o + 21])
+                            e.wheel_input, e.odometry, e.odo_col, e.odo_density, row[o + 16],
+                            row[o + 17],
+                            row[o + 18], row[o + 19], row[o + 20], row[o + 21], row[o + 22],
+                            row[o + 23], e.rec_after, row[o + 24])
 
 
 @kernel
@@ -312,7 +319,8 @@ def member_params(lp: LoopParams, MP: Array, i: int) -> LoopParams:
     rng = RangeParams(row[g], row[g + 1], row[g + 2], row[g + 3], row[g + 4], row[g + 5],
                       row[g + 6], row[g + 7])
     g = _LANDMARKS_AT
-    lm = LandmarkParams(row[g], row[g + 1], row[g + 2], row[g + 3], row[g + 4], row[g + 5])
+    lm = LandmarkParams(row[g], row[g + 1], row[g + 2], row[g + 3], row[g + 4], row[g + 5],
+                        row[g + 6], row[g + 7])
     return LoopParams(lp.dt, lp.steps, _plant_of(lp.plant, row, 0),
                       _control_of(lp.control, row, 9), _est_of(lp.est, row, 19), sensors, rng,
                       lm, lp.walls, lp.envelope, lp.faults, lp.decimate, lp.stream, lp.replay)
@@ -376,8 +384,8 @@ def at_dt(lp: LoopParams, rp: ReplayParams, dt: float) -> LoopParams:
                            d2 * rp.sq01, d2 * rp.sq11 + QV_FLOOR, dt * rp.mb00, dt * rp.mb01,
                            dt * rp.mb10, dt * rp.mb11, e.qp0 * f, e.qp1 * f, e.qp2 * f, e.qw0,
                            e.qw1, e.qw2, e.qw3, e.c3, e.cA, e.primary, e.wheel_input,
-                           e.odometry, e.odo_col, e.sigma_v, e.sigma_omega, e.a1, e.a2, e.a3,
-                           e.a4)
+                           e.odometry, e.odo_col, e.odo_density, e.sigma_v, e.sigma_omega, e.a1,
+                           e.a2, e.a3, e.a4, e.out_logp, e.out_k2, e.rec_after, e.rec_inflate)
     return LoopParams(dt, lp.steps, lp.plant, lp.control, est, lp.sensors, lp.rng, lp.lm,
                       lp.walls, lp.envelope, lp.faults, lp.decimate, lp.stream, lp.replay)
 
@@ -430,6 +438,8 @@ class Accumulators(NamedTuple):
     updates: NDArray[np.int64]  # readings offered to a filter (used or rejected)
     loglik: Array  # Σ −½(yᵀS⁻¹y + log det S + m log 2π) of the used readings (replay only)
     unknown: NDArray[np.int64]  # landmark readings of an id not in the map (skipped)
+    streak: NDArray[np.int64]  # pose-level readings rejected by the gate in a row
+    recoveries: NDArray[np.int64]  # covariance inflations after a lock-out (recover_pose)
 
 
 def new_accumulators(n: int) -> Accumulators:
@@ -442,7 +452,8 @@ def new_accumulators(n: int) -> Accumulators:
         V1_inc=np.full(n, -np.inf), last_unsettled=np.full(n, -1, i), e_count=f(n, i),
         e_sum_sq=f(n), e_max=f(n), e_sum_th=f(n), e_sum_nees=f(n), nees_last=f(n),
         nis_sum=f(n), nis_count=f(n, i), repairs=f(n, i), dropouts=f(n, i), outliers=f(n, i),
-        rejected=f(n, i), updates=f(n, i), loglik=f(n), unknown=f(n, i))
+        rejected=f(n, i), updates=f(n, i), loglik=f(n), unknown=f(n, i), streak=f(n, i),
+        recoveries=f(n, i))
 
 
 class Scratch(NamedTuple):
@@ -573,12 +584,12 @@ def _pose_update(kind: int, est: EstimationParams, rp: RangeParams, lm: Landmark
         for a in range(mu):
             d = z[a] - zhat[a]
             y[a] = wrap(d) if angm[a] else d
-        _noise(kind, sp, rp, mu, zhat, idx, R)
+        _noise(kind, sp, rp, lm, mu, zhat, idx, R)
         rc, nis = linear_innovation(P, 3, H, mu, R, y, w.S, w.SI, w.C, w.L, w.T)
         if rc < 0:
             return -1, math.nan, mu
         if nis > sp.gate:
-            return GATED, math.nan, mu
+            return GATED, nis, mu
         gain(w.C, 3, w.SI, mu, w.K)
         rc2 = correct_joseph(x, P, 3, w.K, H, R, mu, y, 2, w.A, w.B, w.L)
     else:
@@ -594,13 +605,13 @@ def _pose_update(kind: int, est: EstimationParams, rp: RangeParams, lm: Landmark
         direct = reads_state(kind)
         if not direct:  # R at the predicted reading
             points_mean(Z, 7, mu, Wm, angm, zhat, False)
-        _noise(kind, sp, rp, mu, zhat, idx, R)
+        _noise(kind, sp, rp, lm, mu, zhat, idx, R)
         rc, nis = ukf_innovation(x, X, 7, 3, Z, mu, z, R, Wm, Wc, w.ang3, angm, zhat, w.DX,
                                  w.DZ, y, w.S, w.SI, w.C, w.L, w.T, direct)
         if rc < 0:
             return -1, math.nan, mu
         if nis > sp.gate:
-            return GATED, math.nan, mu
+            return GATED, nis, mu
         gain(w.C, 3, w.SI, mu, w.K)
         rc2 = correct_unscented(x, P, 3, w.K, w.C, mu, y, 2, w.A, w.L)
         rc = max(rc, rc0)
@@ -610,13 +621,13 @@ def _pose_update(kind: int, est: EstimationParams, rp: RangeParams, lm: Landmark
 
 
 @kernel
-def _noise(kind: int, sp: SensorParams, rp: RangeParams, mu: int, zhat: Array, idx: Array,
-           R: Array) -> None:
+def _noise(kind: int, sp: SensorParams, rp: RangeParams, lm: LandmarkParams, mu: int,
+           zhat: Array, idx: Array, R: Array) -> None:
     """The filter's R for the used components (sensors.kernels.reading_sigma²), diagonal."""
     for a in range(mu):
         for b in range(mu):
             R[a, b] = 0.0
-        R[a, a] = reading_sigma(kind, sp, rp, zhat[a], int(idx[a])) ** 2
+        R[a, a] = reading_sigma(kind, sp, rp, lm, zhat[a], int(idx[a])) ** 2
 
 
 @kernel
@@ -890,8 +901,8 @@ def _measure_all(i: int, step: int, kk: int, lp: LoopParams, cs: Constants, st: 
     e = lp.est
     if e.odometry:
         v, om = st.V[i, 0], st.V[i, 1]
-        var_v, var_w = odometry_variances(e, v, om)
-        _velocity_input(i, e, st, reading(v, math.sqrt(var_v), eps[i, kk, e.odo_col]),
+        var_v, var_w = odometry_variances(e, v, om, lp.dt)
+        _velocity_input(i, e, lp.dt, st, reading(v, math.sqrt(var_v), eps[i, kk, e.odo_col]),
                         reading(om, math.sqrt(var_w), eps[i, kk, e.odo_col + 1]))
     fk = feps[i, kk] if lp.faults else feps[0, 0]
     z = ws.z
@@ -973,6 +984,47 @@ class Book(NamedTuple):
 LOG_2PI = math.log(2.0 * math.pi)
 
 
+@inline_kernel
+def recover_pose(i: int, est: EstimationParams, P: Array, ac: Accumulators) -> None:
+    """A gate lock-out's way out (estimation.recovery): after ``rec_after`` pose-level readings
+    rejected in a row, P ← rec_inflate · P, counted. A filter whose estimate drifted past its
+    own gate (a slip episode, a kidnapping, a misread it followed) otherwise rejects every later
+    reading for good, since its S = H P Hᵀ + R only shrinks without them; inflating P widens S
+    until a reading passes, and the update then pulls the estimate back. Repeated every
+    ``rec_after`` rejections while they last, so the gate opens geometrically."""
+    ac.streak[i] += 1
+    if est.rec_after <= 0 or ac.streak[i] < est.rec_after:
+        return
+    f = est.rec_inflate
+    for a in range(3):
+        for b in range(3):
+            P[a, b] *= f
+    ac.recoveries[i] += 1
+    ac.streak[i] = 0
+
+
+@kernel
+def _book_gated(i: int, m: int, nis: float, est: EstimationParams, ws: Scratch,
+                ac: Accumulators, bk: Book | None) -> None:
+    """A reading the gate rejected, in the innovation log-likelihood: its outlier share
+    log ε + log N(y; 0, κ²S) of the contaminated normal (1 − ε) N(0, S) + ε N(0, κ²S)
+    (Box & Tiao 1968) whose inliers the gate passes (docs/logs.md, "Outliers in a fit"):
+    a fit then pays for every reading its σ's push past the gate, where a likelihood without
+    it (ε = 0, out_logp −inf: the reading adds nothing) pays nothing and learns σ's too small.
+    ws.S holds the reading's S (m × m) and ``nis`` its yᵀS⁻¹y. Replay only (``bk``)."""
+    if bk is None or est.out_logp == -math.inf:
+        return
+    L = ws.L
+    logdet = 0.0
+    if cholesky(ws.S, m, L):
+        for a in range(m):
+            logdet += 2.0 * math.log(L[a, a])
+    else:
+        logdet = math.nan
+    ac.loglik[i] += est.out_logp - 0.5 * (nis / est.out_k2 + logdet
+                                          + m * (LOG_2PI + math.log(est.out_k2)))
+
+
 @kernel
 def _book(i: int, kb: int, kind: int, m: int, nis: float, idx: Array, compact: bool,
           o: int, ws: Scratch, ac: Accumulators, bk: Book | None) -> None:
@@ -1043,6 +1095,7 @@ def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm
             return -1, v0, w0
         if rc == GATED:
             ac.rejected[i] += 1
+            _book_gated(i, sp.dim, nis, lp.est, ws, ac, bk)
         else:
             repaired = repaired or rc == 1
             _book(i, kb, kind, sp.dim, nis, ws.idx, False, 0, ws, ac, bk)
@@ -1094,7 +1147,10 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
                 return -1, math.nan
             if rc == GATED:
                 ac.rejected[i] += 1
+                _book_gated(i, mu, nis, lp.est, ws, ac, bk)
+                recover_pose(i, est, P, ac)
             elif rc < SKIPPED:
+                ac.streak[i] = 0
                 repaired = repaired or rc == 1
                 _book(i, kb, kind, mu, nis, ws.idx, True, 2 * j, ws, ac, bk)
                 if kind == est.primary:
@@ -1236,7 +1292,7 @@ def _pf_loglik(kind: int, lp: LoopParams, sp: SensorParams, X: Array, z: Array, 
             y = zb - Zp[j, b]
             if is_angle(kind, b):
                 y = wrap(y)
-            sg = reading_sigma(kind, sp, rp, Zp[j, b], b)
+            sg = reading_sigma(kind, sp, rp, lp.lm, Zp[j, b], b)
             acc += -0.5 * (y / sg) ** 2 - math.log(sg) - 0.5 * LOG_2PI
         ll[j] = acc if acc == acc else -math.inf
 
@@ -1290,7 +1346,7 @@ def _pf_predictive(kind: int, lp: LoopParams, sp: SensorParams, logw: Array, z: 
             for e in range(c + 1):
                 S[c, e] += w * ws.wv[c] * ws.wv[e]
     for c in range(mu):
-        S[c, c] += reading_sigma(kind, sp, rp, zhat[c], int(idx[c])) ** 2
+        S[c, c] += reading_sigma(kind, sp, rp, lp.lm, zhat[c], int(idx[c])) ** 2
         for e in range(c):
             S[e, c] = S[c, e]
     L = ws.L
@@ -1693,24 +1749,37 @@ def new_replay(members: int, rows: int) -> Replay:
 
 
 @kernel
-def _velocity_input(i: int, e: EstimationParams, st: LoopState, v: float, om: float) -> None:
-    """Velocity inputs: V̂ = the logged (v, ω) held over the interval, P_V their noise,
-    diag(σ_v² + α₁v² + α₂ω², σ_ω² + α₃v² + α₄ω²) (the odometry motion model's
-    velocity-proportional variances, Thrun, Burgard & Fox 2005, §5.4, Table 5.3, with the
-    constant σ's added). The pose filter's dynamic-mode predict then takes them: Euler
-    unicycle, Q = G P_V Gᵀ + Q_p, G = ∂f/∂(v, ω) = Δt [[cos θ̂, 0], [sin θ̂, 0], [0, 1]]."""
+def _velocity_input(i: int, e: EstimationParams, dt: float, st: LoopState, v: float,
+                    om: float) -> None:
+    """Velocity inputs: V̂ = the logged (v, ω) held over the interval of ``dt`` s, P_V their
+    noise (:func:`odometry_variances`). The pose filter's dynamic-mode predict then takes them:
+    Euler unicycle, Q = G P_V Gᵀ + Q_p, G = ∂f/∂(v, ω) = Δt [[cos θ̂, 0], [sin θ̂, 0], [0, 1]]."""
     st.Vh[i, 0], st.Vh[i, 1] = v, om
-    st.PV[i, 0, 0], st.PV[i, 1, 1] = odometry_variances(e, v, om)
+    st.PV[i, 0, 0], st.PV[i, 1, 1] = odometry_variances(e, v, om, dt)
     st.PV[i, 0, 1] = st.PV[i, 1, 0] = 0.0
 
 
+#: the shortest interval a density's variance is spread over [s] (a row 0 s after the last
+#: moves nothing: G = 0 there, and var / Δt stays finite)
+ODO_DT_FLOOR = 1e-6
+
+
 @inline_kernel
-def odometry_variances(e: EstimationParams, v: float, om: float) -> tuple[float, float]:
-    """The odometry's (var(v), var(ω)) at (v, ω): σ_v² + α₁v² + α₂ω², σ_ω² + α₃v² + α₄ω²
-    (Thrun, Burgard & Fox 2005, §5.4, with the constant σ's added)."""
+def odometry_variances(e: EstimationParams, v: float, om: float,
+                       dt: float) -> tuple[float, float]:
+    """The odometry's (var(v), var(ω)) at (v, ω) held for ``dt`` s: σ_v² + α₁v² + α₂ω²,
+    σ_ω² + α₃v² + α₄ω² (Thrun, Burgard & Fox 2005, §5.4, Table 5.3, with the constant σ's
+    added). With ``odo_density`` these are the white-noise densities of v and ω (σ's per √s,
+    α's in s) and the held value's variance is them / Δt, so that the pose's variance grows in
+    proportion to the time driven, whatever the rows' spacing (continuous-time noise; the
+    textbook form's G P_V Gᵀ grows with Δt², so 10 ms rows add almost none and 1 s gaps a lot)."""
     v2, w2 = v * v, om * om
-    return (e.sigma_v * e.sigma_v + e.a1 * v2 + e.a2 * w2,
-            e.sigma_omega * e.sigma_omega + e.a3 * v2 + e.a4 * w2)
+    qv = e.sigma_v * e.sigma_v + e.a1 * v2 + e.a2 * w2
+    qw = e.sigma_omega * e.sigma_omega + e.a3 * v2 + e.a4 * w2
+    if e.odo_density:
+        f = 1.0 / max(dt, ODO_DT_FLOOR)
+        return qv * f, qw * f
+    return qv, qw
 
 
 @kernel
@@ -1731,7 +1800,7 @@ def _replay_member(i: int, k0: int, k1: int, lp0: LoopParams, rp: ReplayParams,
         a0, a1 = U[kk, 0], U[kk, 1]
         th = st.xh[i, 2]
         if lp.est.odometry:
-            _velocity_input(i, lp.est, st, a0, a1)
+            _velocity_input(i, lp.est, lp.dt, st, a0, a1)
             rc, v0, w0 = 0, a0, a1
         else:
             rc, v0, w0 = _velocity_filter(i, lp, st, ac, Zr[kk + 1], Cr[kk + 1], a0, a1, a0,
