@@ -892,7 +892,8 @@ def cmd_record(args: argparse.Namespace) -> int:
 
     claim_output(args.out, overwrite=args.overwrite)  # before the run, as every command
     check_budget([work_for(scn, 1)], not args.no_budget, args.out)
-    log = record_log(scn, args.seed)
+    ended: list[str] = []
+    log = record_log(scn, args.seed, ended=ended)
     if fmt == "bag":
         from diffdrive.logs.bag import write_bag
 
@@ -906,6 +907,10 @@ def cmd_record(args: argparse.Namespace) -> int:
             (write_parquet if fmt == "parquet" else write_csv)(log, tmp)
     print(f"record: {log.steps} steps of {scn.name}, sensors "
           f"{', '.join(log.readings) or 'none'}: {args.out.resolve()}")
+    if log.steps < scn.steps:
+        print(f"warning: the run stopped at step {log.steps} of {scn.steps} (t = "
+              f"{log.steps * scn.dt:g} s, status {ended[0] if ended else 'unknown'}): the log "
+              "holds the steps before it")
     return 0
 
 

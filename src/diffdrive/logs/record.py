@@ -14,7 +14,8 @@ from diffdrive.sim import loop
 from diffdrive.sim.engine import Batch
 
 
-def record_log(scenario: Scenario, seed: int | None = None, ros: bool = True) -> Log:
+def record_log(scenario: Scenario, seed: int | None = None, ros: bool = True,
+               ended: list[str] | None = None) -> Log:
     """Run ``scenario`` (one member, its seed or ``seed``) and log its inputs, every sensor's
     readings and the truth. Estimation must be enabled (the sensors are only read then).
 
@@ -23,7 +24,8 @@ def record_log(scenario: Scenario, seed: int | None = None, ros: bool = True) ->
     ranges through float32 (≤ 6e-8 relative), angles through the bag's quaternion (wrapped
     to [−π, π], ≤ 1 ulp), far below any sensor's σ, so the CSV, Parquet and bag of one run
     are the same log and give identical estimates. ``ros=False``: the loop's float64 values
-    as they are (truth θ unwrapped).
+    as they are (truth θ unwrapped). A run that stops early ("diverged", "left_arena") gives
+    the log of its steps so far; ``ended``, if given, gets the run's status appended.
     """
     s = scenario
     if not s.estimation.enabled:
@@ -70,6 +72,8 @@ def record_log(scenario: Scenario, seed: int | None = None, ros: bool = True) ->
             break
         k0 += size
     n = last + 1
+    if ended is not None:
+        ended.append(loop.STATUSES[int(b.st.status[0])])
     log = Log("kinematic" if kin else "dynamic", float(s.dt), t[:n], inputs[:n],
               {k: z[:n] for k, z in readings.items()}, truth[:n], f"record:{s.name}",
               VERSION_TIMED if odometry else VERSION, "velocity" if odometry else "commands")

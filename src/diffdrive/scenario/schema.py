@@ -595,6 +595,17 @@ class EstimationConfig(Strict):
     def _velocity_filter(cls, v: str) -> str:
         return component_name(v, ("kf",), "velocity_estimator")
 
+    @model_validator(mode="after")
+    def _runnable(self) -> EstimationConfig:
+        if self.pose_filter == "pf" and self.particles < 2:
+            raise ValueError(f"particles = {self.particles}: expected at least 2 for "
+                             "pose_filter = \"pf\" (one particle has no spread: its covariance "
+                             "is 0 and the NEES undefined)")
+        if self.recovery_after > 0 and self.gate_prob is None:
+            raise ValueError(f"recovery_after = {self.recovery_after}: expected a gate_prob "
+                             "as well (it recovers from the gate's lock-out)")
+        return self
+
 
 class ArenaConfig(Strict):
     """Walls. A run whose robot leaves them ends with status "left_arena"."""

@@ -1,0 +1,23 @@
+"""Estimation keys that pass their types but cannot run are one line and exit 2."""
+
+from __future__ import annotations
+
+import pytest
+
+from diffdrive.cli import main
+
+
+@pytest.mark.parametrize(("sets", "words"), [
+    (["estimation.pose_filter=pf", "estimation.particles=1"],
+     "particles = 1: expected at least 2 for pose_filter"),
+    (["estimation.recovery_after=3"], "recovery_after = 3: expected a gate_prob"),
+])
+def test_a_key_that_cannot_run_is_one_line(sets: list[str], words: str, tmp_path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    args = ["run", "pset-trial-5", "--out", str(tmp_path / "r")]
+    for s in sets:
+        args += ["--set", s]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and words in err[0], err
+    assert not (tmp_path / "r").exists()
