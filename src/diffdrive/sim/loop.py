@@ -408,159 +408,52 @@ class LoopState(NamedTuple):
     end: NDArray[np.int64]  # (N,) step at which the member stopped, −1 if it did not
 
 
-# The accumulators' columns: the integer counters of a member in one row of Accumulators.counts,
-# its sums and extremes in one row of .sums. Two arrays rather than one per metric, because
-# every stage takes the accumulators and numba passes each array of a tuple as its own
-# struct of pointers, shape and strides: with 29 arrays, two more cost the loop 9 % per core.
-(C_N_RECORDED, C_LAST_UNSETTLED, C_E_COUNT, C_NIS_COUNT, C_REPAIRS, C_DROPOUTS, C_OUTLIERS,
- C_REJECTED, C_UPDATES, C_UNKNOWN, C_RECOVERIES, C_STREAK) = range(12)
-#: counts' width: C_STREAK + kind is the sensor's run of gate rejections (recover_pose)
-N_COUNTS = C_STREAK + N_SENSORS
-(F_SUM_SQ, F_PEAK, F_FINAL, F_MAX_V, F_MAX_W, F_MAX_TAU, F_V_S_MIN, F_V_S_MAX, F_V1_PREV,
- F_V1_INC, F_E_SUM_SQ, F_E_MAX, F_E_SUM_TH, F_E_SUM_NEES, F_NEES_LAST, F_NIS_SUM,
- F_LOGLIK) = range(17)
-N_SUMS = 17
-
-
 class Accumulators(NamedTuple):
-    """Online metrics per member, O(N) memory (docs/step.md, Metrics): counts (N, N_COUNTS)
-    int64 and sums (N, N_SUMS) float64, by the C_* and F_* columns above. The compiled stages
-    index them (``ac.counts[i, C_REJECTED]``); Python reads a metric's column by its name
-    (``ac.rejected``, a view: it may be added to in place).
+    """Online metrics per member, O(N) memory (docs/step.md, Metrics)."""
 
-    The columns: n_recorded, last_unsettled (−1: none), e_count, nis_count, repairs,
-    dropouts, outliers, rejected, updates (readings offered to a filter, used or rejected),
-    unknown (landmark readings of an id not in the map, skipped), recoveries (covariance
-    inflations after a lock-out), and per sensor the readings rejected in a row; sum_sq, peak,
-    final, max_v, max_w, max_tau, v_s_min, v_s_max, V1_prev, V1_inc, e_sum_sq, e_max,
-    e_sum_th, e_sum_nees, nees_last, nis_sum, loglik (Σ −½(yᵀS⁻¹y + log det S + m log 2π) of
-    the used readings, replay only)."""
-
-    counts: NDArray[np.int64]
-    sums: Array
-
-    @property
-    def n_recorded(self) -> NDArray[np.int64]:
-        return self.counts[:, C_N_RECORDED]
-
-    @property
-    def last_unsettled(self) -> NDArray[np.int64]:
-        return self.counts[:, C_LAST_UNSETTLED]
-
-    @property
-    def e_count(self) -> NDArray[np.int64]:
-        return self.counts[:, C_E_COUNT]
-
-    @property
-    def nis_count(self) -> NDArray[np.int64]:
-        return self.counts[:, C_NIS_COUNT]
-
-    @property
-    def repairs(self) -> NDArray[np.int64]:
-        return self.counts[:, C_REPAIRS]
-
-    @property
-    def dropouts(self) -> NDArray[np.int64]:
-        return self.counts[:, C_DROPOUTS]
-
-    @property
-    def outliers(self) -> NDArray[np.int64]:
-        return self.counts[:, C_OUTLIERS]
-
-    @property
-    def rejected(self) -> NDArray[np.int64]:
-        return self.counts[:, C_REJECTED]
-
-    @property
-    def updates(self) -> NDArray[np.int64]:
-        return self.counts[:, C_UPDATES]
-
-    @property
-    def unknown(self) -> NDArray[np.int64]:
-        return self.counts[:, C_UNKNOWN]
-
-    @property
-    def recoveries(self) -> NDArray[np.int64]:
-        return self.counts[:, C_RECOVERIES]
-
-    @property
-    def sum_sq(self) -> Array:
-        return self.sums[:, F_SUM_SQ]
-
-    @property
-    def peak(self) -> Array:
-        return self.sums[:, F_PEAK]
-
-    @property
-    def final(self) -> Array:
-        return self.sums[:, F_FINAL]
-
-    @property
-    def max_v(self) -> Array:
-        return self.sums[:, F_MAX_V]
-
-    @property
-    def max_w(self) -> Array:
-        return self.sums[:, F_MAX_W]
-
-    @property
-    def max_tau(self) -> Array:
-        return self.sums[:, F_MAX_TAU]
-
-    @property
-    def v_s_min(self) -> Array:
-        return self.sums[:, F_V_S_MIN]
-
-    @property
-    def v_s_max(self) -> Array:
-        return self.sums[:, F_V_S_MAX]
-
-    @property
-    def V1_prev(self) -> Array:
-        return self.sums[:, F_V1_PREV]
-
-    @property
-    def V1_inc(self) -> Array:
-        return self.sums[:, F_V1_INC]
-
-    @property
-    def e_sum_sq(self) -> Array:
-        return self.sums[:, F_E_SUM_SQ]
-
-    @property
-    def e_max(self) -> Array:
-        return self.sums[:, F_E_MAX]
-
-    @property
-    def e_sum_th(self) -> Array:
-        return self.sums[:, F_E_SUM_TH]
-
-    @property
-    def e_sum_nees(self) -> Array:
-        return self.sums[:, F_E_SUM_NEES]
-
-    @property
-    def nees_last(self) -> Array:
-        return self.sums[:, F_NEES_LAST]
-
-    @property
-    def nis_sum(self) -> Array:
-        return self.sums[:, F_NIS_SUM]
-
-    @property
-    def loglik(self) -> Array:
-        return self.sums[:, F_LOGLIK]
-
+    n_recorded: NDArray[np.int64]
+    sum_sq: Array
+    peak: Array
+    final: Array
+    max_v: Array
+    max_w: Array
+    max_tau: Array
+    v_s_min: Array
+    v_s_max: Array
+    V1_prev: Array
+    V1_inc: Array
+    last_unsettled: NDArray[np.int64]
+    e_count: NDArray[np.int64]
+    e_sum_sq: Array
+    e_max: Array
+    e_sum_th: Array
+    e_sum_nees: Array
+    nees_last: Array
+    nis_sum: Array
+    nis_count: NDArray[np.int64]
+    repairs: NDArray[np.int64]
+    dropouts: NDArray[np.int64]
+    outliers: NDArray[np.int64]
+    rejected: NDArray[np.int64]
+    updates: NDArray[np.int64]  # readings offered to a filter (used or rejected)
+    loglik: Array  # Σ −½(yᵀS⁻¹y + log det S + m log 2π) of the used readings (replay only)
+    unknown: NDArray[np.int64]  # landmark readings of an id not in the map (skipped)
+    streak: NDArray[np.int64]  # (N, N_SENSORS) a sensor's readings rejected by the gate in a row
+    recoveries: NDArray[np.int64]  # covariance inflations after a lock-out (recover_pose)
 
 
 def new_accumulators(n: int) -> Accumulators:
-    """Zeroed accumulators of n members (last_unsettled −1, V1_prev NaN, V1_inc −inf)."""
-    counts = np.zeros((n, N_COUNTS), dtype=np.int64)
-    counts[:, C_LAST_UNSETTLED] = -1
-    sums = np.zeros((n, N_SUMS))
-    sums[:, F_V1_PREV] = np.nan
-    sums[:, F_V1_INC] = -np.inf
-    return Accumulators(counts, sums)
+    """Zeroed accumulators of n members."""
+    f = np.zeros
+    i = np.int64
+    return Accumulators(
+        n_recorded=f(n, i), sum_sq=f(n), peak=f(n), final=f(n), max_v=f(n), max_w=f(n),
+        max_tau=f(n), v_s_min=f(n), v_s_max=f(n), V1_prev=np.full(n, np.nan),
+        V1_inc=np.full(n, -np.inf), last_unsettled=np.full(n, -1, i), e_count=f(n, i),
+        e_sum_sq=f(n), e_max=f(n), e_sum_th=f(n), e_sum_nees=f(n), nees_last=f(n),
+        nis_sum=f(n), nis_count=f(n, i), repairs=f(n, i), dropouts=f(n, i), outliers=f(n, i),
+        rejected=f(n, i), updates=f(n, i), loglik=f(n), unknown=f(n, i),
+        streak=f((n, N_SENSORS), i), recoveries=f(n, i))
 
 
 class Scratch(NamedTuple):
@@ -900,21 +793,21 @@ def _record(i: int, k: int, kk: int, lp: LoopParams, st: LoopState, ac: Accumula
     V2 = lyapunov_v2(V1, v_r - v, w_r - w)
     perr = math.hypot(ex, ey)
     if alive:
-        ac.sums[i, F_SUM_SQ] += perr * perr
-        ac.counts[i, C_N_RECORDED] += 1
-        ac.sums[i, F_PEAK] = _nmax(ac.sums[i, F_PEAK], perr)
-        ac.sums[i, F_FINAL] = perr
-        ac.sums[i, F_MAX_V] = _nmax(ac.sums[i, F_MAX_V], abs(v_r))
-        ac.sums[i, F_MAX_W] = _nmax(ac.sums[i, F_MAX_W], abs(w_r))
-        ac.sums[i, F_MAX_TAU] = _nmax(ac.sums[i, F_MAX_TAU], _nmax(abs(tau_R), abs(tau_L)))
-        ac.sums[i, F_V_S_MIN] = min(ac.sums[i, F_V_S_MIN], vs)
-        ac.sums[i, F_V_S_MAX] = max(ac.sums[i, F_V_S_MAX], vs)
-        inc = V1 - ac.sums[i, F_V1_PREV]
+        ac.sum_sq[i] += perr * perr
+        ac.n_recorded[i] += 1
+        ac.peak[i] = _nmax(ac.peak[i], perr)
+        ac.final[i] = perr
+        ac.max_v[i] = _nmax(ac.max_v[i], abs(v_r))
+        ac.max_w[i] = _nmax(ac.max_w[i], abs(w_r))
+        ac.max_tau[i] = _nmax(ac.max_tau[i], _nmax(abs(tau_R), abs(tau_L)))
+        ac.v_s_min[i] = min(ac.v_s_min[i], vs)
+        ac.v_s_max[i] = max(ac.v_s_max[i], vs)
+        inc = V1 - ac.V1_prev[i]
         if math.isfinite(inc):
-            ac.sums[i, F_V1_INC] = max(ac.sums[i, F_V1_INC], inc)
-        ac.sums[i, F_V1_PREV] = V1
+            ac.V1_inc[i] = max(ac.V1_inc[i], inc)
+        ac.V1_prev[i] = V1
         if perr > SETTLING_TOLERANCE_M:
-            ac.counts[i, C_LAST_UNSETTLED] = k
+            ac.last_unsettled[i] = k
         if lp.envelope:
             stepf[0, kk, i] = perr
             stepok[0, kk, i] = 1
@@ -924,14 +817,14 @@ def _record(i: int, k: int, kk: int, lp: LoopParams, st: LoopState, ac: Accumula
         e[1] = xh[1] - y
         e[2] = wrap(xh[2] - th)
         nv = nees(e, P, 3, ws.L, ws.A)
-        ac.sums[i, F_NEES_LAST] = nv
+        ac.nees_last[i] = nv
         if alive:
             d2 = e[0] * e[0] + e[1] * e[1]
-            ac.sums[i, F_E_SUM_SQ] += d2
-            ac.sums[i, F_E_MAX] = _nmax(ac.sums[i, F_E_MAX], math.sqrt(d2))
-            ac.sums[i, F_E_SUM_TH] += e[2] * e[2]
-            ac.sums[i, F_E_SUM_NEES] += nv
-            ac.counts[i, C_E_COUNT] += 1
+            ac.e_sum_sq[i] += d2
+            ac.e_max[i] = _nmax(ac.e_max[i], math.sqrt(d2))
+            ac.e_sum_th[i] += e[2] * e[2]
+            ac.e_sum_nees[i] += nv
+            ac.e_count[i] += 1
             stepf[1, kk, i] = nv
             stepok[1, kk, i] = 1
     keep_row = j >= 0 and (k % lp.decimate == 0 or k == T)
@@ -1030,9 +923,9 @@ def _measure_all(i: int, step: int, kk: int, lp: LoopParams, cs: Constants, st: 
             lost, out, b = apply_faults(z, m, fk, sp.fault_col, sp, st.burst[i, kind])
             st.burst[i, kind] = b
             if out:
-                ac.counts[i, C_OUTLIERS] += 1
+                ac.outliers[i] += 1
             if lost:
-                ac.counts[i, C_DROPOUTS] += 1
+                ac.dropouts[i] += 1
                 code[kind] = LOST
                 continue
         if kind == LANDMARKS:
@@ -1065,15 +958,15 @@ def unpack_reading(i: int, kind: int, j: int, Zm: Array, cs: Constants, dim: int
     if kind != LANDMARKS:
         for a in range(dim):
             z[a] = Zm[kind, a]
-        ac.counts[i, C_UPDATES] += 1
+        ac.updates[i] += 1
         return True, 0.0, 0.0
     mark_id = Zm[kind, 1 + 3 * j]
     z[0], z[1] = Zm[kind, 2 + 3 * j], Zm[kind, 3 + 3 * j]
     k = int(mark_id) if (mark_id >= 0.0 and mark_id < cs.marks.shape[0]) else -1
     if k < 0 or k != mark_id or cs.marks[k, 0] != cs.marks[k, 0]:
-        ac.counts[i, C_UNKNOWN] += 1
+        ac.unknown[i] += 1
         return False, math.nan, math.nan
-    ac.counts[i, C_UPDATES] += 1
+    ac.updates[i] += 1
     return True, cs.marks[k, 0], cs.marks[k, 1]
 
 
@@ -1102,15 +995,15 @@ def recover_pose(i: int, kind: int, est: EstimationParams, P: Array, ac: Accumul
     without them; inflating P widens S until a reading passes, and the update then pulls the
     estimate back. Repeated every ``rec_after`` rejections while they last, so the gate opens
     geometrically."""
-    ac.counts[i, C_STREAK + kind] += 1
-    if est.rec_after <= 0 or ac.counts[i, C_STREAK + kind] < est.rec_after:
+    ac.streak[i, kind] += 1
+    if est.rec_after <= 0 or ac.streak[i, kind] < est.rec_after:
         return
     f = est.rec_inflate
     for a in range(3):
         for b in range(3):
             P[a, b] *= f
-    ac.counts[i, C_RECOVERIES] += 1
-    ac.counts[i, C_STREAK + kind] = 0
+    ac.recoveries[i] += 1
+    ac.streak[i, kind] = 0
 
 
 @kernel
@@ -1131,7 +1024,7 @@ def _book_gated(i: int, m: int, nis: float, est: EstimationParams, ws: Scratch,
             logdet += 2.0 * math.log(L[a, a])
     else:
         logdet = math.nan
-    ac.sums[i, F_LOGLIK] += est.out_logp - 0.5 * (nis / est.out_k2 + logdet
+    ac.loglik[i] += est.out_logp - 0.5 * (nis / est.out_k2 + logdet
                                           + m * (LOG_2PI + math.log(est.out_k2)))
 
 
@@ -1151,7 +1044,7 @@ def _book(i: int, kb: int, kind: int, m: int, nis: float, idx: Array, compact: b
             logdet += 2.0 * math.log(L[a, a])
     else:
         logdet = math.nan
-    ac.sums[i, F_LOGLIK] += -0.5 * (nis + logdet + m * LOG_2PI)
+    ac.loglik[i] += -0.5 * (nis + logdet + m * LOG_2PI)
     if kb < 0:
         return
     # several landmark readings in one row: their NIS add up (independent readings)
@@ -1196,7 +1089,7 @@ def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm
         if code[kind] != READING:
             continue
         sp = lp.sensors[kind]
-        ac.counts[i, C_UPDATES] += 1
+        ac.updates[i] += 1
         for a in range(sp.dim):
             z[a] = Zm[kind, a]
         rc, nis = _velocity_update(kind, lp.plant, sp, sp.dim, Vh, PV, z, ws.y, ws.H, ws.R, ws.S,
@@ -1204,7 +1097,7 @@ def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm
         if rc < 0:
             return -1, v0, w0
         if rc == GATED:
-            ac.counts[i, C_REJECTED] += 1
+            ac.rejected[i] += 1
             _book_gated(i, sp.dim, nis, lp.est, ws, ac, bk)
         else:
             repaired = repaired or rc == 1
@@ -1256,17 +1149,17 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
             if rc < 0:
                 return -1, math.nan
             if rc == GATED:
-                ac.counts[i, C_REJECTED] += 1
+                ac.rejected[i] += 1
                 _book_gated(i, mu, nis, lp.est, ws, ac, bk)
                 recover_pose(i, kind, est, P, ac)
             elif rc < SKIPPED:
-                ac.counts[i, C_STREAK + kind] = 0
+                ac.streak[i, kind] = 0
                 repaired = repaired or rc == 1
                 _book(i, kb, kind, mu, nis, ws.idx, True, 2 * j, ws, ac, bk)
                 if kind == est.primary:
                     nis_out = nis
-                    ac.sums[i, F_NIS_SUM] += nis
-                    ac.counts[i, C_NIS_COUNT] += 1
+                    ac.nis_sum[i] += nis
+                    ac.nis_count[i] += 1
     return (1 if repaired else 0), nis_out
 
 
@@ -1485,7 +1378,7 @@ def _pf_stage(i: int, step: int, lp: LoopParams, ac: Accumulators, X: Array, log
         counts[i, 2] += 1
         return True
     if lp.replay:
-        ac.sums[i, F_LOGLIK] += pw.o2[0]
+        ac.loglik[i] += pw.o2[0]
     ess = pw.o2[1]
     if ess < pp.collapse_ess:
         counts[i, 1] += 1
@@ -1615,11 +1508,11 @@ def _pf_filter(i: int, step: int, lp: LoopParams, cs: Constants, st: LoopState,
             rc, nis = _pf_correct(i, step, kind, stages, lp, cs, ac, X, logw, key, counts, z,
                                   lx, ly, pp, pw, ws, bk, kb, 2 * j, given)
             if rc == ALL_ZERO:
-                ac.counts[i, C_REJECTED] += 1
+                ac.rejected[i] += 1
             if kind == est.primary and nis == nis:
                 nis_out = nis
-                ac.sums[i, F_NIS_SUM] += nis
-                ac.counts[i, C_NIS_COUNT] += 1
+                ac.nis_sum[i] += nis
+                ac.nis_count[i] += 1
     _pf_moments(X, logw, pw.w, st.xh[i], st.P[i])
     return 0, nis_out
 
@@ -1679,7 +1572,7 @@ def _estimate_ok(i: int, step: int, st: LoopState, ac: Accumulators, rc: int) ->
         _stop(st.status, st.reason, st.end, st.alive, i, DIVERGED, 3, step)
         return False
     if rc > 0:
-        ac.counts[i, C_REPAIRS] += 1
+        ac.repairs[i] += 1
     return True
 
 
