@@ -995,8 +995,10 @@ def recover_pose(i: int, kind: int, est: EstimationParams, P: Array, ac: Accumul
     without them; inflating P widens S until a reading passes, and the update then pulls the
     estimate back. Repeated every ``rec_after`` rejections while they last, so the gate opens
     geometrically."""
+    if est.rec_after <= 0:
+        return
     ac.streak[i, kind] += 1
-    if est.rec_after <= 0 or ac.streak[i, kind] < est.rec_after:
+    if ac.streak[i, kind] < est.rec_after:
         return
     f = est.rec_inflate
     for a in range(3):
@@ -1153,7 +1155,8 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
                 _book_gated(i, mu, nis, lp.est, ws, ac, bk)
                 recover_pose(i, kind, est, P, ac)
             elif rc < SKIPPED:
-                ac.streak[i, kind] = 0
+                if est.rec_after > 0:  # no store on the hot path when recovery is off
+                    ac.streak[i, kind] = 0
                 repaired = repaired or rc == 1
                 _book(i, kb, kind, mu, nis, ws.idx, True, 2 * j, ws, ac, bk)
                 if kind == est.primary:
