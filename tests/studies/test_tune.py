@@ -158,36 +158,56 @@ def test_a_corrupt_storage_is_one_line_exit_2(tmp_path, capsys, content):
 
 
 OPEN = """
-import sys, time
+import sys
 from pathlib import Path
 from diffdrive.studies.tune import open_study
-start = float(sys.argv[2])
-while time.time() < start:  # both processes past their imports, then at once
-    time.sleep(0.001)
-study = open_study(Path(sys.argv[1]), {"setup": 1}, 0, "tpe")
-print(study.study_name)
+print("ready", flush=True)  # past the imports
+for line in sys.stdin:  # one new file a round, given to both processes at once
+    study = open_study(Path(line.strip()), {"setup": 1}, 0, "tpe")
+    print(study.study_name, flush=True)
 """
+ROUNDS = 8
 
 
 def test_two_processes_creating_one_new_storage_at_once_both_open_it(tmp_path):
-    """Without the creation lock one of the two died in about half the rounds (sqlite3
-    OperationalError: table studies already exists, or the alembic_version UNIQUE
-    constraint); with it, every round both open the one study."""
+    """Two processes, started once, open a new file at once in each of ROUNDS rounds: they
+    wait on stdin, past their imports, and are handed the round's file together. Without the
+    creation lock one of the two died (sqlite3 OperationalError: table studies already
+    exists, or the alembic_version UNIQUE constraint) in 19 of 20 such rounds, and in 4 of 6
+    rounds of fresh processes started on a shared clock 5 s ahead (this test before, 25 s);
+    with it, every round both open the one study. The first round is the processes' first
+    open (cold), the others warm."""
     import os
     from pathlib import Path
 
     src = Path(__file__).resolve().parents[2] / "src"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         [str(src), *filter(None, [os.environ.get("PYTHONPATH")])])}
-    for i in range(4):
-        db = tmp_path / f"t{i}.db"
-        start = time.time() + 5.0
-        ps = [subprocess.Popen([sys.executable, "-c", OPEN, str(db), repr(start)],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                               env=env) for _ in range(2)]
-        outs = [p.communicate(timeout=120) for p in ps]
-        for p, (out, err) in zip(ps, outs, strict=True):
-            assert p.returncode == 0, err
-            assert out.strip() == "diffdrive-tune"
-        with sqlite3.connect(db) as con:
-            assert con.execute("select count(*) from studies").fetchone() == (1,)
+    errs = [(tmp_path / f"err{j}.txt").open("w+") for j in range(2)]
+    ps = [subprocess.Popen([sys.executable, "-c", OPEN], stdin=subprocess.PIPE,
+                           stdout=subprocess.PIPE, stderr=err, text=True, env=env)
+          for err in errs]
+    try:
+        for p in ps:
+            assert p.stdout.readline().strip() == "ready"
+        for i in range(ROUNDS):
+            db = tmp_path / f"t{i}.db"
+            for p in ps:
+                p.stdin.write(f"{db}\n")
+                p.stdin.flush()
+            for p, err in zip(ps, errs, strict=True):
+                line = p.stdout.readline()
+                err.seek(0)
+                assert line.strip() == "diffdrive-tune", (i, err.read()[-2000:])
+            with sqlite3.connect(db) as con:
+                assert con.execute("select count(*) from studies").fetchone() == (1,)
+        for p in ps:
+            p.stdin.close()
+            assert p.wait(timeout=60) == 0
+    finally:
+        for p in ps:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        for err in errs:
+            err.close()
