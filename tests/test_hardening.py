@@ -306,15 +306,27 @@ def test_ctrl_c_leaves_previous_results(tmp_path):
 
 @pytest.mark.slow
 def test_long_run_streams_with_flat_memory(tmp_path):
-    """One hour at 100 Hz (360 000 steps): the trajectory streams to disk, memory stays flat."""
+    """A run 20 % past the length from which the CLI streams (above STREAM_ROWS rows the
+    trajectory goes to disk as it runs, and a copy decimated to about FIGURE_ROWS rows stays
+    for the figures): 1200 s at 100 Hz, 120 001 rows, every one in the CSV, while the
+    process's peak memory grows by less than the trajectory's own float64 arrays would take
+    (rows × columns × 8 B, 19 MB). The warm-up before the measurement is a run of FIGURE_ROWS
+    rows, same noise, with its figures, so that the peak already holds what drawing such a
+    trace takes (matplotlib's rasteriser: some 25 MB for a noisy 20 000-point trace, which a
+    1 s warm-up left to the measured run); what remains is what the length costs. Measured:
+    +6 to 7 MB streamed at 1200 s (+14 MB at 3600 s, the hour this test ran before); a 900 s
+    run, held in memory, +76 MB."""
+    from diffdrive.cli import FIGURE_ROWS, STREAM_ROWS
+
+    warm, long = FIGURE_ROWS // 100, int(1.2 * STREAM_ROWS) // 100  # seconds at dt = 0.01
     script = tmp_path / "long.py"
     script.write_text(
         "import resource, sys\n"
         "from diffdrive.cli import main\n"
-        "main(['run', 'paper-straight', '--set', 'duration=1', '--out', sys.argv[1] + '0',"
-        " '--quiet'])\n"
+        f"main(['run', 'paper-straight', '--set', 'duration={warm}', '--set',"
+        " 'robot.torque_noise_std=0.2', '--out', sys.argv[1] + '0', '--quiet'])\n"
         "r0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
-        "code = main(['run', 'paper-straight', '--set', 'duration=3600', '--set',"
+        f"code = main(['run', 'paper-straight', '--set', 'duration={long}', '--set',"
         " 'robot.torque_noise_std=0.2', '--out', sys.argv[1], '--quiet'])\n"
         "r1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
         "print(code, (r1 - r0) / 1024)\n")
@@ -324,10 +336,13 @@ def test_long_run_streams_with_flat_memory(tmp_path):
     assert p.returncode == 0, p.stderr[-2000:]
     code, growth_mb = p.stdout.split()[-2:]
     assert code == "0"
-    assert float(growth_mb) < 50.0, growth_mb
+    rows = long * 100 + 1
+    assert rows > STREAM_ROWS  # the run streamed
     with (out / "trajectory.csv").open() as fh:
-        n = sum(1 for _ in fh)
-    assert n == 360_002  # header and t = 0 … 3600 s
+        columns = len(next(fh).split(","))
+        n = 1 + sum(1 for _ in fh)
+    assert n == rows + 1  # header and t = 0 … 1200 s
+    assert float(growth_mb) < rows * columns * 8 / 2**20, (growth_mb, columns)
     assert Path(out / "figures" / "path.png").exists()
 
 
