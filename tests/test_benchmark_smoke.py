@@ -3,6 +3,11 @@ is consistent, verdicts are printed; and the JAX baseline agrees with the engine
 
 No timing assertions: the benchmark measures, it does not assert. But a row that failed to
 measure (an ``"error"`` anywhere in the results) fails the test.
+
+The batch sizes of the sweeps are 1 and 100 (``--sizes``), not --quick's 1, 100 and 1000: a
+third size is the same rows once more, and at N = 1000 JAX compiles its loop again for each
+thread setting (about 5 s of the run's 25 s). The every-feature batch stays at --quick's
+N = 1000 (``--sizes`` does not set it).
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 HAVE_JAX = importlib.util.find_spec("jax") is not None
+SIZES = (1, 100)
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +35,8 @@ def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, dict[str, 
     pytest.importorskip("filterpy")
     out = tmp_path_factory.mktemp("bench") / "results.json"
     proc = subprocess.run(
-        [sys.executable, "-m", "benchmarks.run", "--quick", "--json", str(out)],
+        [sys.executable, "-m", "benchmarks.run", "--quick", "--sizes", ",".join(map(str, SIZES)),
+         "--json", str(out)],
         cwd=ROOT, capture_output=True, text=True, timeout=300, check=False,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -50,8 +57,10 @@ def _errors(x: Any, path: str = "") -> list[str]:
     return []
 
 
+@pytest.mark.slow
 def test_no_row_failed(quick_run: tuple[str, dict[str, Any]]) -> None:
     text, res = quick_run
+    assert res["quick"] is True and res["sizes"] == list(SIZES)
     errs = _errors({k: v for k, v in res.items() if k != "errors"})
     assert not errs, errs
     assert res["errors"] == []
@@ -72,16 +81,18 @@ def _check_loop_rows(rows: list[dict[str, Any]], base: float, sizes: set[int]) -
             assert r["numba_threads"] == 1
 
 
+@pytest.mark.slow
 def test_like_for_like_rows(quick_run: tuple[str, dict[str, Any]]) -> None:
     _, res = quick_run
     base = res["baseline"]["us_per_robot_step"]
     assert _positive(base)
     lf = res["like_for_like"]
     assert lf["overrides"] == ["sensors.pose.rate_hz=100"]
-    _check_loop_rows(lf["rows"], base, {1, 100, 1000})
+    _check_loop_rows(lf["rows"], base, set(SIZES))
     assert lf["command"].startswith("python -m benchmarks.run --child loop")
 
 
+@pytest.mark.slow
 def test_jax_rows(quick_run: tuple[str, dict[str, Any]]) -> None:
     text, res = quick_run
     jx = res["jax"]
@@ -89,7 +100,7 @@ def test_jax_rows(quick_run: tuple[str, dict[str, Any]]) -> None:
         assert "skipped" in jx and "JAX: " in text
         return
     rows = jx["rows"]
-    assert {(r["n"], r["threads"]) for r in rows} == {(n, t) for n in (1, 100, 1000)
+    assert {(r["n"], r["threads"]) for r in rows} == {(n, t) for n in SIZES
                                                       for t in ("1", "all")}
     for r in rows:
         assert _positive(r["us_per_robot_step"]) and _positive(r["speedup"])
@@ -98,6 +109,7 @@ def test_jax_rows(quick_run: tuple[str, dict[str, Any]]) -> None:
     assert all(r["cpu_over_wall"] < 1.3 for r in rows if r["threads"] == "1"), rows
 
 
+@pytest.mark.slow
 def test_other_rows(quick_run: tuple[str, dict[str, Any]]) -> None:
     """Each rate is its measured time over its robot-steps, each run's members finished, and
     the peak RSS is a peak (ru_maxrss never falls)."""
@@ -120,6 +132,7 @@ def test_other_rows(quick_run: tuple[str, dict[str, Any]]) -> None:
     assert res["machine"]["cpu"] and res["date"] and res["command"]
 
 
+@pytest.mark.slow
 def test_verdict_lines(quick_run: tuple[str, dict[str, Any]]) -> None:
     text, res = quick_run
     lines = [ln for ln in text.splitlines() if ln.startswith("VERDICT ")]
