@@ -29,7 +29,11 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ["README.md", "docs/api.md", "docs/tutorial.md"]
-SLOW_DOCS = {"README.md", "docs/api.md"}  # their commands and studies take tens of seconds
+# README.md's commands take about 30 s (its pset-trials study alone 13 s); docs/api.md (its
+# studies on 10 runs and 500 particles) 2 s in the suite, 5 s alone, and the tutorial under one:
+# those two run in the quick selection too (-m "not slow"). The blocks run here, once (only
+# tests/envs/test_tracking.py runs api.md's Gymnasium example again, to check what it computes)
+SLOW_DOCS = {"README.md"}
 RUNS = ("python", "bash")
 # what a doc's blocks must leave in their folder: the tutorial's figures
 PRODUCES = {"docs/tutorial.md": ["path.png", "envelope.png", "final-error.png"]}
