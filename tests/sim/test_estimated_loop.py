@@ -143,10 +143,14 @@ def test_pset_cli_writes_summary_and_figures(tmp_path):
     from diffdrive.cli import main
 
     out = tmp_path / "pset"
-    assert main(["study", "pset-trials", "--runs", "10", "--out", str(out), "--quiet"]) == 0
+    # the files are what is checked: the reference PF on 200 particles, not the default 2000
+    # (half the study's time; README's command runs the default, the demo 500)
+    assert main(["study", "pset-trials", "--runs", "10", "--particles", "200", "--out", str(out),
+                 "--quiet"]) == 0
     s = json.loads((out / "summary.json").read_text())
     assert set(s["trials"]) == {"1", "2", "3", "4", "5"}
     for t in s["trials"].values():
+        assert "pf" in t  # the reference particle filter ran, through --particles
         for f in ("ukf", "ekf"):
             for c in ("x", "y", "theta"):
                 assert {"rmse", "max_abs", "nees_mean", "nees_bounds_95"} <= set(t[f][c])
