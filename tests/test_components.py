@@ -100,7 +100,8 @@ def test_cli_bad_component_is_one_line_exit_2(tmp_path: Path, value: str, expect
     '''))
     out = subprocess.run([sys.executable, "-m", "diffdrive.cli", "run", str(scn), "--out",
                           str(tmp_path / "res")], capture_output=True, text=True,
-                         cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(tmp_path)})
+                         cwd=tmp_path, env={**os.environ, "PYTHONPATH": os.pathsep.join(
+                             [str(tmp_path), *filter(None, [os.environ.get("PYTHONPATH")])])})
     assert out.returncode == 2, out.stderr
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1, out.stderr
