@@ -26,6 +26,7 @@ def scenario():  # type: ignore[no-untyped-def]
     return load_scenario("pset-trial-5", list(IDENTIFIABLE_PSET))
 
 
+@pytest.mark.slow  # ten fits and ten fresh filtered logs each: 6 to 8 s
 @pytest.mark.parametrize("process", ["robot.wheel_rate_noise_std", "robot.slip_std"])
 def test_fit_recovers_known_noise_from_ten_logs(scenario, process) -> None:  # type: ignore[no-untyped-def]
     r = recovery_study(scenario, [process, *SENSORS], logs=10, fresh=10, scale=10.0,
