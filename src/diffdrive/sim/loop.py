@@ -437,9 +437,26 @@ class Accumulators(NamedTuple):
     rejected: NDArray[np.int64]
     updates: NDArray[np.int64]  # readings offered to a filter (used or rejected)
     loglik: Array  # Σ −½(yᵀS⁻¹y + log det S + m log 2π) of the used readings (replay only)
-    unknown: NDArray[np.int64]  # landmark readings of an id not in the map (skipped)
-    streak: NDArray[np.int64]  # (N, N_SENSORS) a sensor's readings rejected by the gate in a row
-    recoveries: NDArray[np.int64]  # covariance inflations after a lock-out (recover_pose)
+    # (N, N_EVENTS) by the EV_* columns: the rarer counters in one array, because numba passes
+    # each array of the tuple to every stage as its own struct (two more arrays cost the
+    # like-for-like loop 3–7 % per core)
+    events: NDArray[np.int64]
+
+    @property
+    def unknown(self) -> NDArray[np.int64]:
+        """(N,) landmark readings of an id not in the map (skipped)."""
+        return self.events[:, EV_UNKNOWN]
+
+    @property
+    def recoveries(self) -> NDArray[np.int64]:
+        """(N,) covariance inflations after a gate's lock-out (:func:`recover_pose`)."""
+        return self.events[:, EV_RECOVERIES]
+
+
+#: Accumulators.events' columns: unknown landmark readings, recoveries, then per sensor kind
+#: the readings its gate rejected in a row (EV_STREAK + kind)
+EV_UNKNOWN, EV_RECOVERIES, EV_STREAK = 0, 1, 2
+N_EVENTS = EV_STREAK + N_SENSORS
 
 
 def new_accumulators(n: int) -> Accumulators:
@@ -452,8 +469,7 @@ def new_accumulators(n: int) -> Accumulators:
         V1_inc=np.full(n, -np.inf), last_unsettled=np.full(n, -1, i), e_count=f(n, i),
         e_sum_sq=f(n), e_max=f(n), e_sum_th=f(n), e_sum_nees=f(n), nees_last=f(n),
         nis_sum=f(n), nis_count=f(n, i), repairs=f(n, i), dropouts=f(n, i), outliers=f(n, i),
-        rejected=f(n, i), updates=f(n, i), loglik=f(n), unknown=f(n, i),
-        streak=f((n, N_SENSORS), i), recoveries=f(n, i))
+        rejected=f(n, i), updates=f(n, i), loglik=f(n), events=f((n, N_EVENTS), i))
 
 
 class Scratch(NamedTuple):
@@ -964,7 +980,7 @@ def unpack_reading(i: int, kind: int, j: int, Zm: Array, cs: Constants, dim: int
     z[0], z[1] = Zm[kind, 2 + 3 * j], Zm[kind, 3 + 3 * j]
     k = int(mark_id) if (mark_id >= 0.0 and mark_id < cs.marks.shape[0]) else -1
     if k < 0 or k != mark_id or cs.marks[k, 0] != cs.marks[k, 0]:
-        ac.unknown[i] += 1
+        ac.events[i, EV_UNKNOWN] += 1
         return False, math.nan, math.nan
     ac.updates[i] += 1
     return True, cs.marks[k, 0], cs.marks[k, 1]
@@ -997,15 +1013,15 @@ def recover_pose(i: int, kind: int, est: EstimationParams, P: Array, ac: Accumul
     geometrically."""
     if est.rec_after <= 0:
         return
-    ac.streak[i, kind] += 1
-    if ac.streak[i, kind] < est.rec_after:
+    ac.events[i, EV_STREAK + kind] += 1
+    if ac.events[i, EV_STREAK + kind] < est.rec_after:
         return
     f = est.rec_inflate
     for a in range(3):
         for b in range(3):
             P[a, b] *= f
-    ac.recoveries[i] += 1
-    ac.streak[i, kind] = 0
+    ac.events[i, EV_RECOVERIES] += 1
+    ac.events[i, EV_STREAK + kind] = 0
 
 
 @kernel
@@ -1156,7 +1172,7 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
                 recover_pose(i, kind, est, P, ac)
             elif rc < SKIPPED:
                 if est.rec_after > 0:  # no store on the hot path when recovery is off
-                    ac.streak[i, kind] = 0
+                    ac.events[i, EV_STREAK + kind] = 0
                 repaired = repaired or rc == 1
                 _book(i, kb, kind, mu, nis, ws.idx, True, 2 * j, ws, ac, bk)
                 if kind == est.primary:
