@@ -191,6 +191,18 @@ def numpy_ekf(log: Log, s: Scenario, x0: np.ndarray, P0: np.ndarray
     return np.array(xs), np.array(Ps), ll
 
 
+def curving_log(n: int, m: int, seed: int) -> Log:
+    """n rows at irregular times, a curving (v, ω), and m pose readings at times of their own
+    about the straight line x = 0.3 t (σ 0.05 m, 0.02 rad)."""
+    t = irregular_times(n, seed)
+    rng = np.random.default_rng(seed + 1)
+    U = np.column_stack([0.3 + 0.1 * np.sin(t), 0.4 * np.cos(0.7 * t)])
+    tz = np.sort(rng.uniform(0.0, t[-1], m))
+    z = np.column_stack([0.3 * tz + rng.normal(0, 0.05, m), rng.normal(0, 0.05, m),
+                         rng.normal(0, 0.02, m)])
+    return from_arrays(t, U, {"pose": (tz, z)})
+
+
 @pytest.mark.parametrize("form", ["discrete", "continuous"])
 def test_the_replay_over_irregular_intervals_is_an_ekf_on_the_held_velocity(form: str) -> None:
     s = velocity_model(["estimation.pose_filter=ekf", "robot.velocity_noise.sigma_v=0.05",
@@ -200,13 +212,7 @@ def test_the_replay_over_irregular_intervals_is_an_ekf_on_the_held_velocity(form
                         "robot.velocity_noise.alpha3=0.03", "robot.velocity_noise.alpha4=0.04",
                         "estimation.process_pose_std=[0.001,0.002,0.003]",
                         "sensors.pose.sigma_xy=0.05", "sensors.pose.sigma_theta=0.02"])
-    t = irregular_times(400, 7)
-    rng = np.random.default_rng(8)
-    U = np.column_stack([0.3 + 0.1 * np.sin(t), 0.4 * np.cos(0.7 * t)])
-    tz = np.sort(rng.uniform(0.0, t[-1], 60))
-    z = np.column_stack([0.3 * tz + rng.normal(0, 0.05, 60), rng.normal(0, 0.05, 60),
-                         rng.normal(0, 0.02, 60)])
-    log = from_arrays(t, U, {"pose": (tz, z)})
+    log = curving_log(400, 60, 7)
     assert not np.allclose(np.diff(log.t), np.diff(log.t)[0])  # irregular
     run = run_filter(log, s)
     assert run.plan is not None
@@ -247,14 +253,10 @@ def test_a_gated_reading_adds_the_contaminated_normal_s_outlier_share(eps: float
                                     "estimation.outlier_scale=5"]
     s = velocity_model(["estimation.pose_filter=ekf", "estimation.gate_prob=0.99",
                         "sensors.pose.sigma_xy=0.05", "sensors.pose.sigma_theta=0.02", *extra])
-    t = irregular_times(300, 9)
-    rng = np.random.default_rng(10)
-    U = np.column_stack([0.3 + 0.1 * np.sin(t), 0.4 * np.cos(0.7 * t)])
-    tz = np.sort(rng.uniform(0.0, t[-1], 80))
-    z = np.column_stack([0.3 * tz + rng.normal(0, 0.05, 80), rng.normal(0, 0.05, 80),
-                         rng.normal(0, 0.02, 80)])
-    z[::10, 0] += 1.0
-    log = from_arrays(t, U, {"pose": (tz, z)})
+    log = curving_log(300, 80, 9)
+    pose = log.readings["pose"]
+    read = np.flatnonzero(np.isfinite(pose[:, 0]))
+    pose[read[::10], 0] += 1.0
     run = run_filter(log, s)
     assert run.plan is not None and run.rejected is not None
     assert run.rejected[0] >= 8  # the moved readings at least

@@ -1024,6 +1024,18 @@ def recover_pose(i: int, kind: int, est: EstimationParams, P: Array, ac: Accumul
     ac.events[i, EV_STREAK + kind] = 0
 
 
+@inline_kernel
+def _logdet_S(ws: Scratch, m: int) -> float:
+    """log det of the reading's S (ws.S, m × m) by its Cholesky factor; NaN if not PD."""
+    L = ws.L
+    if not cholesky(ws.S, m, L):
+        return math.nan
+    logdet = 0.0
+    for a in range(m):
+        logdet += 2.0 * math.log(L[a, a])
+    return logdet
+
+
 @kernel
 def _book_gated(i: int, m: int, nis: float, est: EstimationParams, ws: Scratch,
                 ac: Accumulators, bk: Book | None) -> None:
@@ -1035,13 +1047,7 @@ def _book_gated(i: int, m: int, nis: float, est: EstimationParams, ws: Scratch,
     ws.S holds the reading's S (m × m) and ``nis`` its yᵀS⁻¹y. Replay only (``bk``)."""
     if bk is None or est.out_logp == -math.inf:
         return
-    L = ws.L
-    logdet = 0.0
-    if cholesky(ws.S, m, L):
-        for a in range(m):
-            logdet += 2.0 * math.log(L[a, a])
-    else:
-        logdet = math.nan
+    logdet = _logdet_S(ws, m)
     ac.loglik[i] += est.out_logp - 0.5 * (nis / est.out_k2 + logdet
                                           + m * (LOG_2PI + math.log(est.out_k2)))
 
@@ -1055,14 +1061,7 @@ def _book(i: int, kb: int, kind: int, m: int, nis: float, idx: Array, compact: b
     no book (None): numba then compiles this call away."""
     if bk is None:
         return
-    L = ws.L
-    logdet = 0.0
-    if cholesky(ws.S, m, L):
-        for a in range(m):
-            logdet += 2.0 * math.log(L[a, a])
-    else:
-        logdet = math.nan
-    ac.loglik[i] += -0.5 * (nis + logdet + m * LOG_2PI)
+    ac.loglik[i] += -0.5 * (nis + _logdet_S(ws, m) + m * LOG_2PI)
     if kb < 0:
         return
     # several landmark readings in one row: their NIS add up (independent readings)
