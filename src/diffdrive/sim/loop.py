@@ -290,9 +290,8 @@ def _est_of(e: EstimationParams, row: Array, o: int) -> EstimationParams:
                             row[o + 7], row[o + 8], row[o + 9], row[o + 10], row[o + 11],
                             row[o + 12], row[o + 13], row[o + 14], row[o + 15], e.primary,
                             e.wheel_input, e.odometry, e.odo_col, e.odo_density, row[o + 16],
-                            row[o + 17],
-                            row[o + 18], row[o + 19], row[o + 20], row[o + 21], row[o + 22],
-                            row[o + 23], e.rec_after, row[o + 24])
+                            row[o + 17], row[o + 18], row[o + 19], row[o + 20], row[o + 21],
+                            row[o + 22], row[o + 23], e.rec_after, row[o + 24])
 
 
 @kernel
