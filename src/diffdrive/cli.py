@@ -953,6 +953,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
         fitted_overrides,
         fitted_params_toml,
         likelihood_surface,
+        models_of,
         written_values,
     )
     from diffdrive.logs.offline import NOISE_PARAMS, scenario_noise
@@ -980,7 +981,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     out = _prepare_out(args, f"fit-{scn.name}")
     base = scenario_noise(scn)
     start = {n: base[n] * args.start_scale for n in names}
-    per_log = models * len(logs) if len(models) == 1 else models
+    per_log = models_of(logs, models)
     before = [estimate_log(lg, m, start).summary for lg, m in zip(logs, per_log, strict=True)]
     fit = fit_noise(logs, per_log, names, start, method=args.method, intervals=args.intervals)
     if not (np.isfinite(fit.loglik) and np.isfinite(fit.value).all()):
@@ -989,11 +990,10 @@ def cmd_fit(args: argparse.Namespace) -> int:
                        "written")
     over = fitted_overrides(fit, scn)
     fitted_set = [f"{k}={json.dumps(v)}" for k, v in over.items()]
-    fitted_models = [load_scenario(m, args.overrides + fitted_set) for m in specs]
+    fitted_models = models_of(logs, [load_scenario(m, args.overrides + fitted_set)
+                                     for m in specs])
     fitted = fitted_models[0]  # fitted.toml: the first model with the fitted values
-    after_est = [estimate_log(lg, m, None) for lg, m in
-                 zip(logs, fitted_models * len(logs) if len(specs) == 1 else fitted_models,
-                     strict=True)]
+    after_est = [estimate_log(lg, m) for lg, m in zip(logs, fitted_models, strict=True)]
     written = written_values(fit, base)
 
     def kept(n: str, w: float) -> str:

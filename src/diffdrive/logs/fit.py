@@ -330,11 +330,12 @@ def profile_intervals(loglik: LogLik, th: Array, L0: float, cov: Array,
 
 
 def models_of(logs: Sequence[Log], model: Scenario | Sequence[Scenario]) -> list[Scenario]:
-    """One model per log: ``model`` for all, or a sequence of them in the logs' order (each
-    log with its own map, start and sensors; the fitted parameters are shared)."""
-    if isinstance(model, Scenario):
-        return [model] * len(logs)
-    models = list(model)
+    """One model per log: ``model`` (or a sequence of one) for all, or a sequence of them in
+    the logs' order (each log with its own map, start and sensors; the fitted parameters are
+    shared)."""
+    models = [model] if isinstance(model, Scenario) else list(model)
+    if len(models) == 1:
+        return models * len(logs)
     if len(models) != len(logs):
         raise ValueError(f"{len(models)} models for {len(logs)} logs: expected one model for "
                          "all the logs, or one per log in their order")

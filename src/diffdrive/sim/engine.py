@@ -210,9 +210,7 @@ class _ReferenceBlocks:
                 t = np.arange(start, min(start + REFERENCE_BLOCK, self.steps + 1),
                               dtype=np.float64) * np.float64(self.dt)
                 if self.label is None:
-                    R = self.ref(t)
-                    self.values = np.stack([np.broadcast_to(np.asarray(v, float), t.shape)
-                                            for v in R])
+                    self.values = _sampled(self.ref, t)
                 else:
                     self.values = user_call(f"the reference {self.label!r}",
                                             f"the call on t = {t[0]:g} … {t[-1]:g} s", start,
