@@ -339,6 +339,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--intervals", choices=("profile", "curvature"), default="profile",
                    help="95 %% intervals from the likelihood ratio (profile, default; a side "
                         "the logs do not bound stays open) or from the curvature at the optimum")
+    p.add_argument("--correlated-readings", action=argparse.BooleanOptionalAction,
+                   default=None,
+                   help="scale the fitted reading sigmas by the square root of their "
+                        "innovations' integrated autocorrelation time, for readings whose "
+                        "errors persist (default the model's [fit] correlated_readings)")
     _common(p)
 
     p = sub.add_parser("import", help="a dataset's robot as a log and a scenario "
@@ -949,6 +954,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
     from diffdrive.logs.estimate import estimate_log, write_estimate
     from diffdrive.logs.fit import (
+        decorrelated,
         fit_noise,
         fitted_overrides,
         fitted_params_toml,
@@ -988,6 +994,11 @@ def cmd_fit(args: argparse.Namespace) -> int:
         raise LogError(f"fit: {', '.join(str(p) for p in args.logs)}: the log-likelihood at the "
                        f"end is {fit.loglik!r}, expected a finite number; no fitted.toml "
                        "written")
+    correlated = args.correlated_readings
+    if correlated is None:
+        correlated = scn.fit is not None and scn.fit.correlated_readings
+    if correlated:
+        fit = decorrelated(fit, logs, per_log)
     over = fitted_overrides(fit, scn)
     fitted_set = [f"{k}={json.dumps(v)}" for k, v in over.items()]
     fitted_models = models_of(logs, [load_scenario(m, args.overrides + fitted_set)
@@ -1033,9 +1044,12 @@ def cmd_fit(args: argparse.Namespace) -> int:
     if args.json:
         _print_json({"out": str(out), **doc})
         return 0
+    factors = fit.extra.get("correlation_factor", {})
     for n, v in fit.table().items():
+        tau = (f"; ×√{factors[n]:.3g} for correlated readings"
+               if factors.get(n, 1.0) > 1.0 else "")
         print(f"{n}: {v['value']:.6g} (95 % CI {v['ci95_low']:.6g} … {v['ci95_high']:.6g}; "
-              f"start {v['start']:.6g})")
+              f"start {v['start']:.6g}{tau})")
     for w in warnings:
         print(f"warning: {w}")
     print(f"log-likelihood {fit.loglik:.2f} after {fit.evaluations} filter evaluations")

@@ -262,6 +262,9 @@ process_pose_std = [0.0, 0.0, 0.0]  # the motion noise is the velocity inputs' a
 
 [fit]  # what `diffdrive fit` learns when --params is not given
 params = [{", ".join(f'"{p}"' for p in FIT_PARAMS)}]
+# the camera's errors persist over seconds: the fitted reading sigmas are scaled by the
+# square root of their innovations' integrated autocorrelation time
+correlated_readings = true
 """
 
 

@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize
 
+from diffdrive.analysis.stats import effective_samples
 from diffdrive.logs.format import Log, LogError
 from diffdrive.logs.offline import FILTER_KEYS, NOISE_PARAMS, run_filter, scenario_noise
 from diffdrive.scenario.schema import Scenario
@@ -392,7 +393,64 @@ def fit_noise(logs: Log | Sequence[Log], model: Scenario | Sequence[Scenario],
                     **options)
 
 
-#: an open side of an interval, as the CLI and the report say it
+#: the reading σ's a fit can correct for readings whose errors are correlated, and the
+#: innovation components that show it: (sensor kind, the components of a reading, stride)
+CORRELATED_SIGMAS: dict[str, tuple[str, tuple[int, ...], int]] = {
+    "sensors.pose.sigma_xy": ("pose", (0, 1), 3),
+    "sensors.pose.sigma_theta": ("pose", (2,), 3),
+    "sensors.heading.sigma": ("heading", (0,), 1),
+    "sensors.ranges.sigma_abs": ("ranges", (0,), 1),
+    "sensors.ranges.sigma_rel": ("ranges", (0,), 1),
+    "sensors.landmarks.sigma_range": ("landmarks", (0,), 2),
+    "sensors.landmarks.sigma_range_rel": ("landmarks", (0,), 2),
+    "sensors.landmarks.sigma_bearing": ("landmarks", (1,), 2),
+}
+
+
+def correlation_factors(logs: Sequence[Log], model: Scenario | Sequence[Scenario],
+                        names: Sequence[str], values: Array) -> dict[str, float]:
+    """For each reading σ of ``names`` (CORRELATED_SIGMAS) at ``values`` (p,): the integrated
+    autocorrelation time τ of its readings' normalised innovations ν/√S, in the order the
+    filter used them, over ``logs`` (n / :func:`~diffdrive.analysis.stats.effective_samples`,
+    Geyer's initial positive sequence; pooled over the logs by their numbers of readings;
+    at least 1). White readings give τ ≈ 1. A filter that takes correlated readings as
+    independent averages τ of them as if they were τ times as many, and is overconfident by
+    about that factor (docs/logs.md, "Correlated readings")."""
+    models = models_of(logs, model)
+    want = {n: CORRELATED_SIGMAS[n] for n in names if n in CORRELATED_SIGMAS}
+    if not want:
+        return {}
+    noise = {n: float(v) for n, v in zip(names, values, strict=True)}
+    sums = {n: [0.0, 0] for n in want}
+    for log, m in zip(logs, models, strict=True):
+        run = run_filter(log, m, noise, 1)
+        for n, (kind, comps, stride) in want.items():
+            if kind not in run.y:
+                continue
+            z = run.y[kind][0] / run.sd[kind][0]  # (T+1, m): row by row, in the filter's order
+            cols = [c for c in range(z.shape[1]) if c % stride in comps]
+            v = z[:, cols].ravel()
+            v = v[np.isfinite(v)]
+            if v.size >= 4:
+                sums[n][0] += v.size * v.size / effective_samples(v)
+                sums[n][1] += v.size
+    return {n: max(1.0, a / k) if k else 1.0 for n, (a, k) in sums.items()}
+
+
+def decorrelated(fit: FitResult, logs: Sequence[Log],
+                 model: Scenario | Sequence[Scenario]) -> FitResult:
+    """``fit`` with each reading σ scaled by √τ, τ its readings' integrated autocorrelation
+    time at the fit (:func:`correlation_factors`): the σ a filter assuming white readings
+    should take so that its covariance matches its errors, where the maximum-likelihood σ is
+    that of one reading. The estimates, intervals and θ are scaled alike;
+    extra["ml_value"] keeps the fitted σ's and extra["correlation_factor"] the τ's."""
+    f = correlation_factors(logs, model, fit.names, fit.value)
+    k = np.array([math.sqrt(f.get(n, 1.0)) for n in fit.names])
+    extra = {**fit.extra, "ml_value": fit.value.tolist(),
+             "correlation_factor": {n: f[n] for n in fit.names if n in f}}
+    return FitResult(list(fit.names), fit.value * k, fit.lower * k, fit.upper * k,
+                     fit.theta + np.log(k), fit.cov, fit.loglik, fit.start, fit.evaluations,
+                     fit.success, fit.message, extra)
 
 
 def written_values(fit: FitResult, prior: dict[str, float] | None = None) -> Array:

@@ -640,6 +640,9 @@ class FitConfig(Strict):
 
     # noise parameters (names of diffdrive.logs.offline.NOISE_PARAMS, checked by `fit`)
     params: list[str] = []
+    # the fitted reading σ's scaled by √τ, τ the integrated autocorrelation time of their
+    # innovations (diffdrive.logs.fit.decorrelated): for readings whose errors persist
+    correlated_readings: bool = False
 
     @field_validator("params")
     @classmethod

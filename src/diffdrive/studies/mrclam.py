@@ -22,7 +22,7 @@ import numpy as np
 from diffdrive.datasets.mrclam import MrclamError
 from diffdrive.datasets.mrclam_import import MrclamImport, check_folder, import_mrclam
 from diffdrive.logs.estimate import Estimate, estimate_log
-from diffdrive.logs.fit import FitResult, fit_noise, written_values
+from diffdrive.logs.fit import FitResult, decorrelated, fit_noise, written_values
 from diffdrive.logs.offline import scenario_noise
 from diffdrive.scenario import Scenario
 from diffdrive.scenario.loader import validate
@@ -105,6 +105,8 @@ def run_robot(data: list[Path], robot: int, split: float) -> RobotResult:
     params = list(fit_model.fit.params) if fit_model.fit is not None else []
     t0 = time.perf_counter()
     fit: FitResult = fit_noise([fit_imp.log], fit_model, params)
+    if fit_model.fit is not None and fit_model.fit.correlated_readings:
+        fit = decorrelated(fit, [fit_imp.log], fit_model)
     fit_s = time.perf_counter() - t0
     # what fitted_params.toml would hold: the estimates, or the model's value where the log
     # leaves a side open (logs.fit.written_values), as a user's --overlay would lay them
