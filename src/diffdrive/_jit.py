@@ -68,6 +68,7 @@ def flat_args(*arrays: Any) -> tuple[tuple[int, ...], list[Any]]:
 
 # signature pieces of typed_kernel: C-contiguous float and bool arrays, integers, floats
 M2 = "float64[:, ::1]"
+M3 = "float64[:, :, ::1]"
 V1 = "float64[::1]"
 B1 = "boolean[::1]"
 I8 = "int64"

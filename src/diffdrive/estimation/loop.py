@@ -28,6 +28,7 @@ Array = NDArray[np.float64]
 MIN_EIG = 1e-12
 REL_FLOOR = 64.0 * float(np.finfo(np.float64).eps)
 MAX_ESCALATIONS = 6
+LOG_2PI = math.log(2.0 * math.pi)
 
 # pose motion models of the pose filter
 EULER_VELOCITY, ARC_WHEEL_RATES = 0, 1
@@ -551,6 +552,64 @@ def correct_joseph(x: Array, P: Array, n: int, K: Array, H: Array, R: Array, m: 
                 a2 += kr * K[j, k]
             P[i, j] = a1 + a2
     return repair(P, n, L)
+
+
+@typed_kernel(f"int64({V1}, {M2}, {I8}, {M2}, {V1}, {M2}, {M2}, {M2}, {M2})")
+def linear_predict(x: Array, P: Array, n: int, F: Array, bu: Array, Q: Array, A: Array,
+                   B: Array, L: Array) -> int:
+    """Kalman time update in place: x ← F x + b (b = B u, given), P ← F P Fᵀ + Q (repaired if
+    needed). A, B: (≥ n, ≥ n) scratch, L as :func:`repair`'s. Returns the repair code; on −1
+    (non-finite, irreparable) x and P are unchanged."""
+    for i in range(n):  # A = F P
+        for j in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += F[i, k] * P[k, j]
+            A[i, j] = acc
+    for i in range(n):  # B = A Fᵀ + Q
+        for j in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += A[i, k] * F[j, k]
+            B[i, j] = acc + Q[i, j]
+    for i in range(n):  # the new mean in A's first row (A is free again)
+        acc = 0.0
+        for k in range(n):
+            acc += F[i, k] * x[k]
+        v = acc + bu[i]
+        if not math.isfinite(v):
+            return -1
+        A[0, i] = v
+    rc = repair(B, n, L)
+    if rc < 0:
+        return -1
+    for i in range(n):
+        x[i] = A[0, i]
+        for j in range(n):
+            P[i, j] = B[i, j]
+    return rc
+
+
+@typed_kernel(f"Tuple((int64, float64, float64))({V1}, {M2}, {I8}, {M2}, {M2}, {I8}, {V1}, "
+              f"{M2}, {M2}, {M2}, {M2}, {M2}, {M2}, {M2}, {M2})")
+def linear_update(x: Array, P: Array, n: int, H: Array, R: Array, m: int, y: Array, S: Array,
+                  Sinv: Array, C: Array, K: Array, L: Array, tmp: Array, A: Array,
+                  B: Array) -> tuple[int, float, float]:
+    """A Kalman measurement update in place from the innovation y = z − H x (given):
+    :func:`linear_innovation`, :func:`gain`, :func:`correct_joseph` (no angle component), with
+    S, Sinv, C, K holding S, S⁻¹, P Hᵀ and the gain afterwards. Returns (repair code, NIS,
+    log N(y; 0, S) = −(NIS + log det S + m log 2π)/2); on −1 the log-likelihood is NaN."""
+    rc, nis = linear_innovation(P, n, H, m, R, y, S, Sinv, C, L, tmp)
+    if rc < 0:
+        return -1, nis, math.nan
+    logdet = 0.0
+    for a in range(m):  # L is the Cholesky factor of the (repaired) S
+        logdet += 2.0 * math.log(L[a, a])
+    gain(C, n, Sinv, m, K)
+    rc2 = correct_joseph(x, P, n, K, H, R, m, y, -1, A, B, L)
+    if rc2 < 0:
+        return -1, nis, math.nan
+    return (1 if (rc > 0 or rc2 > 0) else 0), nis, -0.5 * (nis + logdet + m * LOG_2PI)
 
 
 @typed_kernel(f"int64({V1}, {M2}, {M2}, {M2}, {I8}, {F8}, {F8}, {F8}, {F8}, {F8}, {M2}, {M2}, "

@@ -15,6 +15,7 @@ docs/api.md ("Coming from FilterPy"). To batch, move to :mod:`diffdrive.estimati
 from diffdrive.estimation.linalg import CovarianceError
 from diffdrive.filterpy.ekf import ExtendedKalmanFilter
 from diffdrive.filterpy.fixed_lag_smoother import FixedLagSmoother
+from diffdrive.filterpy.imm import IMMEstimator
 from diffdrive.filterpy.kalman_filter import (
     KalmanFilter,
     batch_filter,
@@ -36,6 +37,7 @@ __all__ = [
     "CovarianceError",
     "ExtendedKalmanFilter",
     "FixedLagSmoother",
+    "IMMEstimator",
     "JulierSigmaPoints",
     "KalmanFilter",
     "MerweScaledSigmaPoints",
