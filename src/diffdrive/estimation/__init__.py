@@ -10,6 +10,9 @@ kernels (:mod:`diffdrive._jit`). Modules:
 - :mod:`~diffdrive.estimation.ukf`: UKF classes and pure functions; the vectorised model
   convention and the repair / error reporting are described there;
 - :mod:`~diffdrive.estimation.kf`, :mod:`~diffdrive.estimation.ekf`: linear and extended KF;
+- :mod:`~diffdrive.estimation.imm`: the interacting multiple model estimator of linear modes,
+  compiled per member (``IMMEstimator`` batched; ``velocity_modes`` the velocity KF's modes
+  normal, slipping and stuck wheels);
 - :mod:`~diffdrive.estimation.sigma_points`: Merwe, Julier and simplex points;
 - :mod:`~diffdrive.estimation.smoothers`: RTS, unscented RTS and fixed-lag smoothers;
 - :mod:`~diffdrive.estimation.angles`: residual / mean / add hooks for angle components;
@@ -25,6 +28,7 @@ kernels (:mod:`diffdrive._jit`). Modules:
 """
 
 from diffdrive.estimation.ekf import ExtendedKalmanFilter, ekf_predict, ekf_update
+from diffdrive.estimation.imm import IMMEstimator, VelocityModes, velocity_modes
 from diffdrive.estimation.jacobians import (
     unicycle_jacobian_input,
     unicycle_jacobian_state,
@@ -80,6 +84,7 @@ __all__ = [
     "CovarianceError",
     "ExtendedKalmanFilter",
     "FixedLagSmoother",
+    "IMMEstimator",
     "JulierSigmaPoints",
     "KFPrediction",
     "KFUpdate",
@@ -91,6 +96,7 @@ __all__ = [
     "UKFPrediction",
     "UKFUpdate",
     "UnscentedKalmanFilter",
+    "VelocityModes",
     "angle_add",
     "angle_residual",
     "aukf_predict",
@@ -114,6 +120,7 @@ __all__ = [
     "unicycle_step",
     "unscented_transform",
     "urts_smoother",
+    "velocity_modes",
     "erts_smoother",
     "wheel_jacobian_input",
     "wheel_jacobian_state",

@@ -30,6 +30,7 @@ mode-probability and combination kernels of this module on one member.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -270,6 +271,25 @@ def _per_mode(value: ArrayLike, r: int, shape: tuple[int, ...], name: str) -> Ar
     return _f(a)
 
 
+class _PerMode:
+    """A mode model's matrices (r, *shape), stored as a float copy; a shared (*shape) given is
+    every mode's, a scalar s for a square matrix s·I."""
+
+    def __init__(self, shape: Callable[[Any], tuple[int, ...]], doc: str = "") -> None:
+        self._shape = shape
+        self.__doc__ = doc
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+        self.attr = "_" + name
+
+    def __get__(self, obj: Any, objtype: Any = None) -> Any:
+        return self if obj is None else obj.__dict__[self.attr]
+
+    def __set__(self, obj: Any, value: ArrayLike) -> None:
+        obj.__dict__[self.attr] = _per_mode(value, obj.modes, self._shape(obj), self.name)
+
+
 class IMMEstimator:
     """Batched IMM estimator of r linear-Gaussian modes (see the module's docstring).
 
@@ -354,19 +374,11 @@ class IMMEstimator:
             raise ValueError(f"M's rows must sum to 1 (M[i, j] = P(j | i)), got {a.sum(axis=1)}")
         self._M = a
 
-    def _set_model(self, name: str, value: ArrayLike, shape: tuple[int, ...]) -> None:
-        self.__dict__["_" + name] = _per_mode(value, self.modes, shape, name)
-
-    F = property(lambda s: s._F, lambda s, v: s._set_model("F", v, (s.dim_x, s.dim_x)),
-                 doc="(r, n, n) state transitions")
-    B = property(lambda s: s._B, lambda s, v: s._set_model("B", v, (s.dim_x, s.dim_u)),
-                 doc="(r, n, k) control matrices")
-    Q = property(lambda s: s._Q, lambda s, v: s._set_model("Q", v, (s.dim_x, s.dim_x)),
-                 doc="(r, n, n) process noise covariances")
-    H = property(lambda s: s._H, lambda s, v: s._set_model("H", v, (s.dim_z, s.dim_x)),
-                 doc="(r, m, n) measurement matrices")
-    R = property(lambda s: s._R, lambda s, v: s._set_model("R", v, (s.dim_z, s.dim_z)),
-                 doc="(r, m, m) measurement noise covariances")
+    F = _PerMode(lambda s: (s.dim_x, s.dim_x), "(r, n, n) state transitions")
+    B = _PerMode(lambda s: (s.dim_x, s.dim_u), "(r, n, k) control matrices")
+    Q = _PerMode(lambda s: (s.dim_x, s.dim_x), "(r, n, n) process noise covariances")
+    H = _PerMode(lambda s: (s.dim_z, s.dim_x), "(r, m, n) measurement matrices")
+    R = _PerMode(lambda s: (s.dim_z, s.dim_z), "(r, m, m) measurement noise covariances")
 
     # -- per-member state -------------------------------------------------------------------
     def _out(self, a: Any) -> Any:
@@ -457,13 +469,13 @@ class IMMEstimator:
             if ua.shape != (N, k) and ua.size == k:
                 ua = ua.reshape(k)  # a scalar for k = 1, or a FilterPy-style column
             U = _f(np.broadcast_to(ua, (N, k)))
-            B = self._B
+            B = self.B
         X, Pm, mu = self._X.copy(), self._Pm.copy(), self._mu.copy()
         cbar, omega = np.empty_like(self._cbar), np.empty_like(self._omega)
         x, P = np.empty_like(self._x), np.empty_like(self._P)
         rc = np.zeros(N, dtype=np.int64)
         work = imm_work(self.modes, self.dim_x, self.dim_z)
-        _predict_all(X, Pm, mu, self._M, self._F, _f(B), self._Q, U, cbar, omega, x, P, work, rc)
+        _predict_all(X, Pm, mu, self._M, self.F, _f(B), self.Q, U, cbar, omega, x, P, work, rc)
         self._check(rc, self.step + 1, "prediction")
         self.__dict__.update(_X=X, _Pm=Pm, _mu=mu, _cbar=cbar, _omega=omega, _x=x, _P=P)
         self._x_prior, self._P_prior = x.copy(), P.copy()
@@ -482,10 +494,10 @@ class IMMEstimator:
         if z is None:
             return
         N, r, n = self.batch, self.modes, self.dim_x
-        Ha = self._H if H is None else np.asarray(H, dtype=np.float64)
+        Ha = self.H if H is None else np.asarray(H, dtype=np.float64)
         m = Ha.shape[-2]
         Hm = _per_mode(Ha, r, (m, n), "H")
-        Rm = _per_mode(self._R if R is None else R, r, (m, m), "R")
+        Rm = _per_mode(self.R if R is None else R, r, (m, m), "R")
         Rm = _f(0.5 * (Rm + Rm.transpose(0, 2, 1)))
         za = np.asarray(z, dtype=np.float64)
         if za.shape != (N, m) and za.size == m:

@@ -229,9 +229,7 @@ def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
         torque=not plant_kinematic, user_torque=False)
     e = s.estimation
     sens = _sensors(s)
-    # the velocity KF: Q_V = dt² M⁻¹B̄ diag(σ_τ², σ_τ²) (M⁻¹B̄)ᵀ + 1e-9 I
-    MB, tq = torque_noise(s, p)
-    Q_V = (s.dt ** 2) * MB @ np.diag([tq ** 2, tq ** 2]) @ MB.T + QV_FLOOR * np.eye(2)
+    Bv, Q_V = velocity_kf(s, p)
     sm = max(rb.wheel_rate_noise_std if e.wheel_rate_noise_std is None
              else e.wheel_rate_noise_std, MIN_STD)
     ss = max(rb.slip_std if e.slip_std is None else e.slip_std, MIN_STD)
@@ -250,7 +248,6 @@ def loop_params(s: Scenario, p: RobotParams, envelope: bool, decimate: int,
     W[0, :7], W[1, :7] = Wm3, Wc3
     W[2, :WmA.size], W[3, :WcA.size] = WmA, WcA
     qp = np.asarray(e.process_pose_std, float) ** 2
-    Bv = s.dt * MB
     vn = rb.velocity_noise
     est = EstimationParams(
         on=bool(e.enabled), ekf=e.pose_filter == "ekf", nw=nw,
@@ -323,6 +320,14 @@ def torque_noise(s: Scenario, p: RobotParams) -> tuple[Array, float]:
     rb, e = s.robot, s.estimation
     tq = max(rb.torque_noise_std if e.torque_noise_std is None else e.torque_noise_std, MIN_STD)
     return input_matrix(p), float(tq)
+
+
+def velocity_kf(s: Scenario, p: RobotParams | None = None) -> tuple[Array, Array]:
+    """The velocity KF's model (docs/step.md, step 10): V̂ ← V̂ + Bv τ, P_V ← P_V + Q_V with
+    Bv = dt M⁻¹B̄ (2, 2) on (τ_R, τ_L) and Q_V = dt² M⁻¹B̄ diag(σ_τ², σ_τ²) (M⁻¹B̄)ᵀ + 1e-9 I."""
+    MB, tq = torque_noise(s, robot_params(s) if p is None else p)
+    Q_V = (s.dt ** 2) * MB @ np.diag([tq ** 2, tq ** 2]) @ MB.T + QV_FLOOR * np.eye(2)
+    return s.dt * MB, Q_V
 
 
 def replay_params(s: Scenario) -> ReplayParams:
