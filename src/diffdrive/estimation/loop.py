@@ -554,12 +554,12 @@ def correct_joseph(x: Array, P: Array, n: int, K: Array, H: Array, R: Array, m: 
     return repair(P, n, L)
 
 
-@typed_kernel(f"int64({V1}, {M2}, {I8}, {M2}, {V1}, {M2}, {M2}, {M2}, {M2})")
-def linear_predict(x: Array, P: Array, n: int, F: Array, bu: Array, Q: Array, A: Array,
-                   B: Array, L: Array) -> int:
-    """Kalman time update in place: x ← F x + b (b = B u, given), P ← F P Fᵀ + Q (repaired if
-    needed). A, B: (≥ n, ≥ n) scratch, L as :func:`repair`'s. Returns the repair code; on −1
-    (non-finite, irreparable) x and P are unchanged."""
+@typed_kernel(f"int64({M2}, {I8}, {M2}, {M2}, {M2}, {M2}, {M2})")
+def covariance_predict(P: Array, n: int, F: Array, Q: Array, A: Array, B: Array,
+                       L: Array) -> int:
+    """The covariance of a (linearised) time update into B: F P Fᵀ + Q, repaired if needed
+    (P is not changed). A: (≥ n, ≥ n) scratch, L as :func:`repair`'s. Returns the repair
+    code."""
     for i in range(n):  # A = F P
         for j in range(n):
             acc = 0.0
@@ -572,6 +572,18 @@ def linear_predict(x: Array, P: Array, n: int, F: Array, bu: Array, Q: Array, A:
             for k in range(n):
                 acc += A[i, k] * F[j, k]
             B[i, j] = acc + Q[i, j]
+    return repair(B, n, L)
+
+
+@typed_kernel(f"int64({V1}, {M2}, {I8}, {M2}, {V1}, {M2}, {M2}, {M2}, {M2})")
+def linear_predict(x: Array, P: Array, n: int, F: Array, bu: Array, Q: Array, A: Array,
+                   B: Array, L: Array) -> int:
+    """Kalman time update in place: x ← F x + b (b = B u, given), P ← F P Fᵀ + Q
+    (:func:`covariance_predict`). A, B: (≥ n, ≥ n) scratch. Returns the repair code; on −1
+    (non-finite, irreparable) x and P are unchanged."""
+    rc = covariance_predict(P, n, F, Q, A, B, L)
+    if rc < 0:
+        return -1
     for i in range(n):  # the new mean in A's first row (A is free again)
         acc = 0.0
         for k in range(n):
@@ -580,9 +592,6 @@ def linear_predict(x: Array, P: Array, n: int, F: Array, bu: Array, Q: Array, A:
         if not math.isfinite(v):
             return -1
         A[0, i] = v
-    rc = repair(B, n, L)
-    if rc < 0:
-        return -1
     for i in range(n):
         x[i] = A[0, i]
         for j in range(n):
@@ -616,35 +625,20 @@ def linear_update(x: Array, P: Array, n: int, H: Array, R: Array, m: int, y: Arr
               f"{M2})")
 def ekf_predict(x: Array, P: Array, F: Array, Q: Array, model: int, u0: float, u1: float,
                 l: float, r: float, dt: float, A: Array, L: Array, tmp: Array) -> int:
-    """EKF time update in place: x ← f(x, u), P ← F P Fᵀ + Q with F = ∂f/∂x at the posterior
-    (given by the caller). tmp: (≥ 5, 3) scratch."""
+    """EKF time update in place: x ← f(x, u), P ← F P Fᵀ + Q (:func:`covariance_predict`) with
+    F = ∂f/∂x at the posterior (given by the caller). tmp: (≥ 5, 3) scratch."""
     tmp[4, 0], tmp[4, 1], tmp[4, 2] = x[0], x[1], x[2]
     motion(model, tmp, 4, 0, u0, u1, l, r, dt, tmp, 0)
-    for i in range(3):
-        if not math.isfinite(tmp[0, i]):
-            return -1
-    for i in range(3):
-        for j in range(3):
-            acc = 0.0
-            for k in range(3):
-                acc += F[i, k] * P[k, j]
-            A[i, j] = acc
-    for i in range(3):
-        for j in range(3):
-            acc = 0.0
-            for k in range(3):
-                acc += A[i, k] * F[j, k]
-            tmp[1 + i, j] = acc + Q[i, j]
-    for i in range(3):
-        for j in range(3):
-            A[i, j] = tmp[1 + i, j]
-    rc = repair(A, 3, L)
+    x0, x1, x2 = tmp[0, 0], tmp[0, 1], tmp[0, 2]
+    if not (math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2)):
+        return -1
+    rc = covariance_predict(P, 3, F, Q, A, tmp, L)
     if rc < 0:
         return -1
+    x[0], x[1], x[2] = x0, x1, wrap(x2)
     for i in range(3):
-        x[i] = wrap(tmp[0, i]) if i == 2 else tmp[0, i]
         for j in range(3):
-            P[i, j] = A[i, j]
+            P[i, j] = tmp[i, j]
     return rc
 
 
