@@ -66,6 +66,9 @@ START_NOISE = {"robot.velocity_noise.sigma_v": 0.02, "robot.velocity_noise.sigma
 #: pose-level readings rejected in a row before the filter's P is inflated (a gate lock-out's
 #: way out, estimation.recovery_after)
 RECOVERY_AFTER = 10
+#: the share of misreads a fit's likelihood allows (estimation.outlier_prob): with none, a
+#: fit gains by pushing readings past the gate (docs/logs.md, "Outliers in a fit")
+OUTLIER_PROB = 0.02
 #: what a fit of the imported model learns (the scenario's [fit] params)
 FIT_PARAMS = tuple(START_NOISE)
 #: the model's nominal step [s] (the odometry's median interval is 10 ms); the log's own
@@ -257,6 +260,8 @@ enabled = true
 pose_filter = "ekf"
 gate_prob = 0.99  # a reading whose NIS is past the chi2(2) 99 % point is not applied
 recovery_after = {RECOVERY_AFTER}  # that many rejected in a row: P inflated (a lock-out's way out)
+# in a fit, a rejected reading costs its share of the contaminated normal (misread barcodes)
+outlier_prob = {OUTLIER_PROB!r}
 initial_variance_floor = 0.0001  # P0 = 1e-4 I about the first Vicon pose
 process_pose_std = [0.0, 0.0, 0.0]  # the motion noise is the velocity inputs' alone
 
