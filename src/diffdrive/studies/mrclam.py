@@ -56,6 +56,8 @@ class RobotResult:
     estimate: Estimate | None = None
     log: Any = None
     landmarks: Any = None
+    #: the reading σ's scaling for correlated readings (logs.fit.decorrelated): name → τ
+    correlation_factor: dict[str, float] = field(default_factory=dict)
 
     @property
     def best_peer_rmse(self) -> float:
@@ -129,7 +131,7 @@ def run_robot(data: list[Path], robot: int, split: float) -> RobotResult:
                      "mean_nees": float(p["mean_nees"]), "seconds": float(p["seconds"])}
     return RobotResult(robot, fit_on, test_on, {k: float(v) for k, v in noise.items()}, fit_s,
                        est_s, engine, peer, int(test_imp.log.t.size), est, test_imp.log,
-                       landmarks)
+                       landmarks, dict(fit.extra.get("correlation_factor", {})))
 
 
 def run_study(data: list[Path], robots: list[int], split: float = SPLIT_S) -> list[RobotResult]:
@@ -159,7 +161,8 @@ def summary(results: list[RobotResult]) -> dict[str, Any]:
             "bars": {"rmse_share_of_better_peer": PEER_SHARE, "nees_max": NEES_MAX,
                      "smoother_share_of_filter": SMOOTHER_SHARE},
             "robots": [{"robot": r.robot, "fit_on": r.fit_on, "test_on": r.test_on,
-                        "fitted": r.fitted, "fit_seconds": r.fit_seconds,
+                        "fitted": r.fitted, "correlation_factor": r.correlation_factor,
+                        "fit_seconds": r.fit_seconds,
                         "estimate_seconds": r.estimate_seconds, "test_rows": r.test_rows,
                         **r.engine, "peer": r.peer, "best_peer_rmse_m": r.best_peer_rmse,
                         "checks": r.checks()} for r in results]}
