@@ -446,6 +446,9 @@ _TWO_M53 = 2.0 ** -53
 # purposes of a step's streams: the motion's normals, the additive pose noise's, then per
 # resampling e of the step its uniforms (PURPOSE_RESAMPLE + 2e) and jitter (… + 2e + 1)
 PURPOSE_MOTION, PURPOSE_POSE_NOISE, PURPOSE_RESAMPLE = 0, 1, 2
+# augmented MCL's injection (sim/loop.py, _pf_augment): its uniforms, then its normals; far
+# above the resamplings' purposes, whose count per step is bounded by readings × stages
+PURPOSE_INJECT = 1 << 20
 
 
 @kernel

@@ -96,9 +96,21 @@ class StuckWheel(TimeWindow):
     wheel: Literal["left", "right"]
 
 
+class Kidnap(Strict):
+    """The kidnapped robot: at the first step k with t_k ≥ t the true pose is moved by
+    (dx, dy) [m] in the world frame and its heading by dtheta [rad], the filters told nothing
+    (docs/step.md, step 7)."""
+
+    t: NonNegative
+    dx: Bounded
+    dy: Bounded
+    dtheta: Bounded = 0.0
+
+
 class PlantFaults(Strict):
     slip: list[SlipEpisode] = []
     stuck: list[StuckWheel] = []
+    kidnap: list[Kidnap] = []
 
 
 class MujocoConfig(Strict):
@@ -534,6 +546,30 @@ class SensorsConfig(Strict):
         return self
 
 
+class PFConfig(Strict):
+    """[estimation.pf]: augmented MCL for pose_filter = "pf" (Thrun, Burgard & Fox 2005,
+    Table 8.3): w_slow, w_fast are exponential averages, at rates alpha_slow ≪ alpha_fast, of
+    the particles' mean likelihood of each step's readings, and after a step with
+    w_fast < w_slow each particle is replaced with probability 1 − w_fast/w_slow by one drawn
+    from the readings (docs/step.md, "Augmented MCL"). Both 0 (the default): off."""
+
+    alpha_slow: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.0
+    alpha_fast: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.0
+
+    @model_validator(mode="after")
+    def _rates(self) -> PFConfig:
+        a_s, a_f = self.alpha_slow, self.alpha_fast
+        if (a_s == 0.0) != (a_f == 0.0) or a_s >= a_f > 0.0:
+            raise ValueError(f"alpha_slow = {a_s!r}, alpha_fast = {a_f!r}: expected "
+                             "0 < alpha_slow < alpha_fast < 1 (augmented MCL on), or both 0 "
+                             "(off)")
+        return self
+
+    @property
+    def augmented(self) -> bool:
+        return self.alpha_fast > 0.0
+
+
 class EstimationConfig(Strict):
     """Seed 1's scheme: a KF on V from τ and the encoders, a UKF (or EKF) on P from V̂."""
 
@@ -544,6 +580,9 @@ class EstimationConfig(Strict):
     pose_filter: str = "ukf"
     # particles per member of pose_filter = "pf"
     particles: Annotated[int, Field(ge=1, le=1_000_000)] = 2000
+    # pose_filter = "pf": augmented MCL's rates (off by default; ignored by the other filters,
+    # as particles is, so that one scenario compares them)
+    pf: PFConfig = PFConfig()
     # the KF on V, or a user's velocity estimator
     velocity_filter: str = "kf"
     # the user estimators' parameters
@@ -711,6 +750,22 @@ class Scenario(Strict):
             if not walls.contains([x, y]):  # the loop would stop it at once, "left_arena"
                 raise ValueError(f"robot.initial_pose ({x:g}, {y:g}) is outside the arena, "
                                  f"{a.describe()}: expected a start inside the walls")
+        last = (self.steps - 1) * self.dt  # t_k of the last plant step
+        for j, kn in enumerate(self.robot.faults.kidnap):
+            if kn.t > last:
+                raise ValueError(f"robot.faults.kidnap[{j}].t = {kn.t!r}: no plant step starts "
+                                 f"at or after it (the last starts at {last:g} s); expected "
+                                 f"t ≤ duration − dt")
+        if self.robot.faults.kidnap and self.robot.plant not in ("model", "mujoco"):
+            raise ValueError(f"robot.faults.kidnap with robot.plant = {self.robot.plant!r}: a "
+                             "user's plant keeps its own state, which the loop cannot move; "
+                             "expected plant = \"model\" or \"mujoco\"")
+        e = self.estimation
+        if (e.enabled and e.pose_filter == "pf" and e.pf.augmented
+                and not self.sensors.pose.enabled and self.arena is None):
+            raise ValueError(f"estimation.pf.alpha_fast = {e.pf.alpha_fast!r}: augmented MCL "
+                             "draws its new particles from the pose sensor's reading or over "
+                             "the arena; expected sensors.pose.enabled = true or an [arena]")
         if self.reference.kind == "wheel_rates" and self.controller.kinematic != "feedforward":
             raise ValueError('reference.kind = "wheel_rates" is open loop: it needs '
                              'controller.kinematic = "feedforward"')

@@ -347,7 +347,8 @@ def pf_params(s: Scenario) -> PFParams:
     progressive correction (``tempering`` 0/1, on by default: a first reading much narrower
     than the initial spread would otherwise collapse the weights), and the heading reading's
     proposal (``proposal`` 1, the default, or 0 for the bootstrap) where it applies: kinematic
-    mode, the heading sensor on, no additive pose noise."""
+    mode, the heading sensor on, no additive pose noise; augmented MCL at the rates of
+    ``[estimation.pf]`` (off when they are 0)."""
     from diffdrive.estimation.particle import regularisation_bandwidth
 
     e = s.estimation
@@ -363,18 +364,22 @@ def pf_params(s: Scenario) -> PFParams:
                     max_stages=16, scheme=0, pose_noise=pose_noise,
                     ess_threshold=float(opts["ess_threshold"]),
                     reg_h=h if opts["regularise"] else 0.0, stage_h=h, collapse_ess=1.5,
-                    temper_below=0.05)
+                    temper_below=0.05, augmented=e.pf.augmented,
+                    alpha_slow=float(e.pf.alpha_slow), alpha_fast=float(e.pf.alpha_fast))
 
 
 def plant_faults(s: Scenario, a: int, b: int) -> np.ndarray:
-    """(b − a, 4) per step k: left / right stuck (0 or 1) and the slip episodes' left / right
-    ground-speed factors at t = k dt."""
+    """(b − a, 8) per step k: left / right stuck (0 or 1), the slip episodes' left / right
+    ground-speed factors at t = k dt, then the kidnap: 1 at the first step with t_k ≥ t of
+    each ``robot.faults.kidnap`` (else 0) and its jump (dx, dy, dθ) (summed when two fall on
+    one step)."""
     faults = s.robot.faults
-    out = np.zeros((b - a, 4))
-    out[:, 2:] = 1.0
-    if not faults.stuck and not faults.slip:
+    out = np.zeros((b - a, 8))
+    out[:, 2:4] = 1.0
+    if not faults.stuck and not faults.slip and not faults.kidnap:
         return out
-    t = np.arange(a, b) * s.dt
+    k = np.arange(a, b)
+    t = k * s.dt
     for st in faults.stuck:
         on = (st.t_start <= t) & (t < st.t_end)
         out[on, 0 if st.wheel == "left" else 1] = 1.0
@@ -384,5 +389,8 @@ def plant_faults(s: Scenario, a: int, b: int) -> np.ndarray:
             out[on, 2] *= 1.0 - ep.fraction
         if ep.wheel in ("right", "both"):
             out[on, 3] *= 1.0 - ep.fraction
+    for kn in faults.kidnap:  # the first t_k ≥ t: t_k−1 < t, the same products k dt in any chunk
+        on = (t >= kn.t) & ((k - 1) * s.dt < kn.t)
+        out[on, 4] = 1.0
+        out[on, 5:8] += (kn.dx, kn.dy, kn.dtheta)
     return out
-

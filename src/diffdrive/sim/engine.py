@@ -605,7 +605,9 @@ class Batch:
         if self.pfs.pp.on:  # the particle filter's counts per member
             c = self.pfs.counts
             extras["pf"] = {"particles": int(self.pfs.X.shape[1]), "resamples": c[:, 0].copy(),
-                            "collapses": c[:, 1].copy(), "zero_weights": c[:, 2].copy()}
+                            "collapses": c[:, 1].copy(), "zero_weights": c[:, 2].copy(),
+                            "injections": c[:, 3].copy()}
+            metrics["pf_injections"] = c[:, 3].copy()  # augmented MCL's random particles
         if self.env is not None:
             extras["envelope"] = self.env
             extras["t"] = np.arange(T + 1, dtype=np.float64) * np.float64(s.dt)

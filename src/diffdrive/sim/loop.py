@@ -53,6 +53,7 @@ from diffdrive.estimation.loop import (
 )
 from diffdrive.estimation.particle import (
     ALL_ZERO,
+    PURPOSE_INJECT,
     PURPOSE_MOTION,
     PURPOSE_POSE_NOISE,
     PURPOSE_RESAMPLE,
@@ -174,9 +175,12 @@ class PFParams(NamedTuple):
     stage_h: float  # the jitter after a tempering stage's resampling
     collapse_ess: float
     temper_below: float
+    augmented: bool  # augmented MCL (estimation.pf): random particles when w_fast < w_slow
+    alpha_slow: float  # its exponential averages' rates
+    alpha_fast: float
 
 
-NO_PF = PFParams(False, False, False, 1, 0, False, 0.5, 0.0, 0.0, 1.5, 0.05)
+NO_PF = PFParams(False, False, False, 1, 0, False, 0.5, 0.0, 0.0, 1.5, 0.05, False, 0.0, 0.0)
 
 
 class LoopParams(NamedTuple):
@@ -867,10 +871,15 @@ def _model_plant(i: int, kk: int, lp: LoopParams, st: LoopState, eps: Array, pf:
                  v_r: float, w_r: float, tau_R: float,
                  tau_L: float) -> tuple[float, float, float, float, float, float, float, float,
                                         float]:
-    """Step 7: the model plant over [t_k, t_k+1), the command held."""
-    return plant_step(st.pose[i, 0], st.pose[i, 1], st.pose[i, 2], st.V[i, 0], st.V[i, 1],
-                      v_r, w_r, tau_R, tau_L, eps[i, kk], pf[kk, 0] != 0.0, pf[kk, 1] != 0.0,
-                      pf[kk, 2], pf[kk, 3], lp.plant, lp.dt)
+    """Step 7: the model plant over [t_k, t_k+1), the command held; a kidnap at step k
+    (the plant-fault row's column 4, build.plant_faults) adds its jump to the pose."""
+    xn, yn, thn, vn, wn, vgn, wgn, uL, uR = plant_step(
+        st.pose[i, 0], st.pose[i, 1], st.pose[i, 2], st.V[i, 0], st.V[i, 1], v_r, w_r, tau_R,
+        tau_L, eps[i, kk], pf[kk, 0] != 0.0, pf[kk, 1] != 0.0, pf[kk, 2], pf[kk, 3], lp.plant,
+        lp.dt)
+    if pf[kk, 4] != 0.0:
+        xn, yn, thn = xn + pf[kk, 5], yn + pf[kk, 6], thn + pf[kk, 7]
+    return xn, yn, thn, vn, wn, vgn, wgn, uL, uR
 
 
 @stage_kernel
@@ -1190,13 +1199,16 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
 
 class PFState(NamedTuple):
     """The particles of N members: X (N, M, 3), logw (N, M) normalised log-weights, key (N,)
-    each member's stream key, counts (N, 3) resamplings, collapses, all-zero updates; pp the
-    filter's settings (beside LoopParams, which the other filters' kernels take by value)."""
+    each member's stream key, counts (N, 4) resamplings, collapses, all-zero updates and
+    augmented MCL's injected particles; mcl (N, 2) its w_slow, w_fast (0 at the start, as
+    Table 8.3's static variables); pp the filter's settings (beside LoopParams, which the other
+    filters' kernels take by value)."""
 
     X: Array
     logw: Array
     key: NDArray[np.uint64]
     counts: NDArray[np.int64]
+    mcl: Array
     pp: PFParams
 
 
@@ -1229,6 +1241,7 @@ class PFScratch(NamedTuple):
     z: Array  # (READING_WIDTH,) the reading being used (ws.z is the predictive's scratch)
     ev: NDArray[np.int64]  # (1,) resamplings so far in the step
     ang: NDArray[np.bool_]  # (3,) which pose components are angles
+    lk: Array  # (2,) augmented MCL: the step's log mean particle likelihood, its readings
 
 
 @allocating_kernel
@@ -1240,7 +1253,7 @@ def _pf_scratch(M: int, nw: int, B: int) -> PFScratch:
                      np.zeros((4, 4)), np.zeros(3), np.zeros(3), np.zeros((3, 3)),
                      np.zeros((6, 3)), np.zeros((3, 3)), np.zeros(2), np.zeros(M),
                      np.zeros(READING_WIDTH), np.zeros(1, dtype=np.int64),
-                     np.array([False, False, True]))
+                     np.array([False, False, True]), np.zeros(2))
 
 
 def new_pf_scratch(lp: LoopParams, pfs: PFState, beams: Array) -> PFScratch:
@@ -1284,7 +1297,7 @@ def new_pf_state(pp: PFParams, seeds: list[int], particles: int, xh: Array,
     M = int(particles) if pp.on else 1
     keys = np.array([member_key(s) for s in seeds] if pp.on else [0], dtype=np.uint64)
     pfs = PFState(np.zeros((n, M, 3)), np.full((n, M), -math.log(M)), keys,
-                  np.zeros((n, 3), dtype=np.int64), pp)
+                  np.zeros((n, 4), dtype=np.int64), np.zeros((n, 2)), pp)
     if pp.on:
         _pf_initial(pfs, np.ascontiguousarray(xh, dtype=np.float64),
                     np.ascontiguousarray(P, dtype=np.float64))
@@ -1295,26 +1308,33 @@ def new_pf_state(pp: PFParams, seeds: list[int], particles: int, xh: Array,
 def _pf_loglik(kind: int, lp: LoopParams, sp: SensorParams, X: Array, z: Array, lx: float,
                ly: float, cs: Constants, pw: PFScratch) -> None:
     """pw.ll (M,) ← Σ_b log N(z_b; h_b(x_j), R_b) of the particles for the sensor's reading
-    z (dim,) (the sensor's measurement model; unusable components left out, angles wrapped,
-    NaN as −inf); pw.Zp[j, b] the predicted readings h_b(x_j)."""
+    z (dim,) (:func:`_reading_loglik`); pw.Zp[j, b] the predicted readings h_b(x_j)."""
+    for j in range(X.shape[0]):
+        pw.ll[j] = _reading_loglik(kind, lp, sp, X[j, 0], X[j, 1], X[j, 2], z, lx, ly, cs,
+                                   pw.Zp, j)
+
+
+@inline_kernel
+def _reading_loglik(kind: int, lp: LoopParams, sp: SensorParams, x: float, y: float,
+                    th: float, z: Array, lx: float, ly: float, cs: Constants, Zp: Array,
+                    j: int) -> float:
+    """Σ_b log N(z_b; h_b(x), R_b) of the sensor's reading z (dim,) at the pose (x, y, θ)
+    (the sensor's measurement model; unusable components left out, angles wrapped, NaN as
+    −inf); h(x) into Zp[j]."""
     rp = lp.rng
-    M = X.shape[0]
-    Zp, ll = pw.Zp, pw.ll
-    m = sp.dim
-    for j in range(M):
-        expected(kind, X[j, 0], X[j, 1], X[j, 2], lx, ly, sp, rp, lp.lm, cs.cb, cs.sb,
-                 cs.starts, cs.ends, cs.lengths, Zp, j)
-        acc = 0.0
-        for b in range(m):
-            zb = z[b]
-            if not usable(kind, rp, zb):
-                continue
-            y = zb - Zp[j, b]
-            if is_angle(kind, b):
-                y = wrap(y)
-            sg = reading_sigma(kind, sp, rp, lp.lm, Zp[j, b], b)
-            acc += -0.5 * (y / sg) ** 2 - math.log(sg) - 0.5 * LOG_2PI
-        ll[j] = acc if acc == acc else -math.inf
+    expected(kind, x, y, th, lx, ly, sp, rp, lp.lm, cs.cb, cs.sb, cs.starts, cs.ends,
+             cs.lengths, Zp, j)
+    acc = 0.0
+    for b in range(sp.dim):
+        zb = z[b]
+        if not usable(kind, rp, zb):
+            continue
+        r = zb - Zp[j, b]
+        if is_angle(kind, b):
+            r = wrap(r)
+        sg = reading_sigma(kind, sp, rp, lp.lm, Zp[j, b], b)
+        acc += -0.5 * (r / sg) ** 2 - math.log(sg) - 0.5 * LOG_2PI
+    return acc if acc == acc else -math.inf
 
 
 @kernel
@@ -1406,6 +1426,15 @@ def _pf_stage(i: int, step: int, lp: LoopParams, ac: Accumulators, X: Array, log
         h = pp.reg_h
     if h < 0.0:
         return False
+    _pf_resample(i, step, X, logw, key, counts, h, pp, pw)
+    return False
+
+
+@inline_kernel
+def _pf_resample(i: int, step: int, X: Array, logw: Array, key: np.uint64,
+                 counts: NDArray[np.int64], h: float, pp: PFParams, pw: PFScratch) -> None:
+    """The step's next resampling (its e-th: the stream's purposes PURPOSE_RESAMPLE + 2e and
+    + 2e + 1), jitter bandwidth h, counted."""
     purpose = PURPOSE_RESAMPLE + 2 * pw.ev[0]
     pw.ev[0] += 1
     sk = stream_key(key, step, purpose)
@@ -1418,7 +1447,6 @@ def _pf_stage(i: int, step: int, lp: LoopParams, ac: Accumulators, X: Array, log
     _resample_one(X, logw, pw.u, pp.scheme, h, pw.jit, pw.ang, pw.tmp, pw.idx, pw.cum, pw.sx,
                   pw.sP, pw.sL)
     counts[i, 0] += 1
-    return False
 
 
 @kernel
@@ -1455,6 +1483,9 @@ def _pf_correct(i: int, step: int, kind: int, stages: int, lp: LoopParams, cs: C
                         b = o + int(ws.idx[c])
                         bk.y[i, kb, kind, b] = ws.y[c]
                         bk.sd[i, kb, kind, b] = math.sqrt(ws.S[c, c])
+        if stage == 0 and pp.augmented:
+            pw.lk[0] += _pf_mean_likelihood(kind, lp, sp, logw, z, given, pw)
+            pw.lk[1] += 1.0
         lam = left
         if stage < stages - 1:
             for j in range(M):
@@ -1489,6 +1520,8 @@ def _pf_filter(i: int, step: int, lp: LoopParams, cs: Constants, st: LoopState,
     counts = pfs.counts
     dt = lp.dt
     pw.ev[0] = 0
+    if pp.augmented:
+        pw.lk[0], pw.lk[1] = 0.0, 0.0
     Lq = pw.Lq
     for a in range(4):
         for b in range(4):
@@ -1531,7 +1564,161 @@ def _pf_filter(i: int, step: int, lp: LoopParams, cs: Constants, st: LoopState,
                 ac.nis_sum[i] += nis
                 ac.nis_count[i] += 1
     _pf_moments(X, logw, pw.w, st.xh[i], st.P[i])
+    if pp.augmented and pw.lk[1] > 0.0:  # after the moments: x̂_k is the readings' posterior
+        _pf_augment(i, step, lp, cs, X, logw, key, counts, pfs.mcl[i], Zm, code, pp, pw)
     return 0, nis_out
+
+
+@kernel
+def _pf_mean_likelihood(kind: int, lp: LoopParams, sp: SensorParams, logw: Array, z: Array,
+                        given: bool, pw: PFScratch) -> float:
+    """log Σ_j w_j ℓ_j of a reading before its update: its likelihood at every particle
+    (pw.ll, pw.Zp of _pf_loglik, or the heading proposal's weights when ``given``) under the
+    prior weights, each ℓ_j divided by its Gaussian factors' peak Π_b 1/(√(2π) σ_jb), so that
+    ℓ_j = exp(−½ Σ_b (y_jb/σ_jb)²) ≤ 1 whatever the σ's (docs/step.md, "Augmented MCL")."""
+    rp = lp.rng
+    M = logw.shape[0]
+    m = -math.inf
+    c0 = math.log(reading_sigma(kind, sp, rp, lp.lm, 0.0, 0)) + 0.5 * LOG_2PI
+    for j in range(M):
+        c = c0
+        if not given:
+            c = 0.0
+            for b in range(sp.dim):
+                if usable(kind, rp, z[b]):
+                    c += math.log(reading_sigma(kind, sp, rp, lp.lm, pw.Zp[j, b], b)) \
+                        + 0.5 * LOG_2PI
+        a = logw[j] + pw.ll[j] + c
+        pw.lt[j] = a
+        if a == a and a > m:
+            m = a
+    if not (m > -math.inf and m < math.inf):
+        return m if m == math.inf else -math.inf
+    acc = 0.0
+    for j in range(M):
+        a = pw.lt[j]
+        if a == a:
+            acc += math.exp(a - m)
+    return m + math.log(acc)
+
+
+#: augmented MCL's draw of a random particle: the best of INJECT_CANDIDATES poses by the
+#: step's range and landmark readings (a sample ∝ their likelihood), each inside the walls
+#: after at most INJECT_TRIES uniform tries in their bounding box
+INJECT_CANDIDATES = 64
+INJECT_TRIES = 1000
+
+
+@inline_kernel
+def _stream_normal(sk: np.uint64, n: int) -> float:
+    """A standard normal from numbers n, n + 1 of stream ``sk`` (Box & Muller 1958)."""
+    u1 = 1.0 - stream_uniform(sk, n)  # (0, 1]
+    return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * stream_uniform(sk, n + 1))
+
+
+@kernel
+def _candidate_loglik(lp: LoopParams, cs: Constants, x: float, y: float, th: float,
+                      Zm: Array, code: NDArray[np.int64], pw: PFScratch) -> float:
+    """The step's range and landmark readings' log-likelihood at the pose (x, y, θ)
+    (:func:`_reading_loglik`; a landmark of an id outside the map left out)."""
+    acc = 0.0
+    if code[RANGES] == READING:
+        acc += _reading_loglik(RANGES, lp, lp.sensors[RANGES], x, y, th, Zm[RANGES], 0.0, 0.0,
+                               cs, pw.Zp, 0)
+    if code[LANDMARKS] == READING:
+        sp = lp.sensors[LANDMARKS]
+        for j in range(int(Zm[LANDMARKS, 0])):
+            mark_id = Zm[LANDMARKS, 1 + 3 * j]
+            k = int(mark_id) if (mark_id >= 0.0 and mark_id < cs.marks.shape[0]) else -1
+            if k < 0 or k != mark_id or cs.marks[k, 0] != cs.marks[k, 0]:
+                continue
+            pw.z[0], pw.z[1] = Zm[LANDMARKS, 2 + 3 * j], Zm[LANDMARKS, 3 + 3 * j]
+            acc += _reading_loglik(LANDMARKS, lp, sp, x, y, th, pw.z, cs.marks[k, 0],
+                                   cs.marks[k, 1], cs, pw.Zp, 0)
+    return acc
+
+
+@kernel
+def _pf_augment(i: int, step: int, lp: LoopParams, cs: Constants, X: Array, logw: Array,
+                key: np.uint64, counts: NDArray[np.int64], mcl: Array, Zm: Array,
+                code: NDArray[np.int64], pp: PFParams, pw: PFScratch) -> None:
+    """Augmented MCL (Thrun, Burgard & Fox 2005, Table 8.3) after a step with readings:
+    w_slow += α_slow (w_avg − w_slow), w_fast += α_fast (w_avg − w_fast) with w_avg the
+    step's mean particle likelihood (exp pw.lk[0], its readings' product); then, when
+    w_fast < w_slow, the table's resampling: M draws ∝ w (the step's next resampling), each
+    replaced with probability max(0, 1 − w_fast/w_slow) by a pose drawn from the step's
+    readings (sensor resetting, Lenser & Veloso 2000): INJECT_CANDIDATES poses from N(z, R)
+    of the pose sensor's reading, else uniform inside the walls with θ ~ N(z, σ²) of the
+    heading reading (uniform without one), and of them one drawn ∝ the likelihood of the
+    range and landmark readings (weighted reservoir sampling, one uniform a candidate). The
+    member's stream: purpose PURPOSE_INJECT number q decides particle q, purpose
+    PURPOSE_INJECT + 1 + q its candidates' numbers in turn."""
+    w_avg = math.exp(min(pw.lk[0], 700.0))
+    mcl[0] += pp.alpha_slow * (w_avg - mcl[0])
+    mcl[1] += pp.alpha_fast * (w_avg - mcl[1])
+    if not mcl[0] > 0.0:
+        return
+    p = 1.0 - mcl[1] / mcl[0]
+    pose = code[POSE] == READING
+    if not p > 0.0 or not (pose or lp.walls):
+        return
+    _pf_resample(i, step, X, logw, key, counts, pp.reg_h, pp, pw)
+    sk = stream_key(key, step, PURPOSE_INJECT)
+    sp = lp.sensors[POSE]
+    hs = lp.sensors[HEADING]
+    heading = code[HEADING] == READING
+    weigh = code[RANGES] == READING or code[LANDMARKS] == READING
+    K = INJECT_CANDIDATES if weigh else 1
+    x0 = y0 = math.inf
+    x1 = y1 = -math.inf
+    for k in range(cs.starts.shape[0]):  # the walls' bounding box
+        x0, x1 = min(x0, cs.starts[k, 0]), max(x1, cs.starts[k, 0])
+        y0, y1 = min(y0, cs.starts[k, 1]), max(y1, cs.starts[k, 1])
+    n = 0
+    for q in range(X.shape[0]):
+        if stream_uniform(sk, q) >= p:
+            continue
+        sq = stream_key(key, step, PURPOSE_INJECT + 1 + q)
+        c = 0  # the next number of particle q's stream
+        total = -math.inf  # log Σ of the candidates' likelihoods so far
+        chosen = False
+        for _ in range(K):
+            if pose:
+                px = Zm[POSE, 0] + assumed_sigma(sp, 0) * _stream_normal(sq, c)
+                py = Zm[POSE, 1] + assumed_sigma(sp, 1) * _stream_normal(sq, c + 2)
+                pth = wrap(Zm[POSE, 2] + assumed_sigma(sp, 2) * _stream_normal(sq, c + 4))
+                c += 6
+            else:
+                inside = False
+                px = py = 0.0
+                for _t in range(INJECT_TRIES):
+                    px = x0 + (x1 - x0) * stream_uniform(sq, c)
+                    py = y0 + (y1 - y0) * stream_uniform(sq, c + 1)
+                    c += 2
+                    if contains(px, py, cs.starts, cs.ends, cs.lengths, True, ARENA_ATOL):
+                        inside = True
+                        break
+                if not inside:
+                    continue
+                if heading:
+                    pth = wrap(Zm[HEADING, 0] + assumed_sigma(hs, 0) * _stream_normal(sq, c))
+                else:
+                    pth = wrap(math.pi * (2.0 * stream_uniform(sq, c) - 1.0))
+                c += 2
+            ll = _candidate_loglik(lp, cs, px, py, pth, Zm, code, pw) if weigh else 0.0
+            if not ll > -math.inf:
+                c += 1
+                continue
+            total = ll if total == -math.inf else max(total, ll) + math.log1p(
+                math.exp(-abs(total - ll)))
+            u = stream_uniform(sq, c)
+            c += 1
+            if not chosen or math.log(u) < ll - total:  # P = its share of the total so far
+                X[q, 0], X[q, 1], X[q, 2] = px, py, pth
+                chosen = True
+        if chosen:
+            n += 1
+    counts[i, 3] += n
 
 
 @kernel
