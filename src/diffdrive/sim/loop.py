@@ -1465,6 +1465,7 @@ def _pf_correct(i: int, step: int, kind: int, stages: int, lp: LoopParams, cs: C
     left = 1.0
     zero_any = False
     nis = math.nan
+    mu = -1  # the predictive's usable components, −1 while it is not computed
     for stage in range(stages):
         if not left > 0.0:
             break
@@ -1484,8 +1485,7 @@ def _pf_correct(i: int, step: int, kind: int, stages: int, lp: LoopParams, cs: C
                         bk.y[i, kb, kind, b] = ws.y[c]
                         bk.sd[i, kb, kind, b] = math.sqrt(ws.S[c, c])
         if stage == 0 and pp.augmented:
-            pw.lk[0] += _pf_mean_likelihood(kind, lp, sp, logw, z, given, pw)
-            pw.lk[1] += 1.0
+            _pf_explained(kind, lp, sp, cs, X, logw, z, lx, ly, given, nis, mu, pw, ws)
         lam = left
         if stage < stages - 1:
             for j in range(M):
@@ -1569,37 +1569,40 @@ def _pf_filter(i: int, step: int, lp: LoopParams, cs: Constants, st: LoopState,
     return 0, nis_out
 
 
+#: augmented MCL's gate: a reading whose predictive NIS lies within the χ²(m) quantile of
+#: this probability is explained by the particles (MCL_GATE_Z = Φ⁻¹ of it)
+MCL_GATE_PROB = 0.999
+MCL_GATE_Z = 3.090232306167813
+
+
+@inline_kernel
+def chi2_quantile_wh(m: int, z: float) -> float:
+    """The χ²(m) quantile at the standard normal's quantile z, by Wilson & Hilferty (1931):
+    m (1 − 2/(9m) + z √(2/(9m)))³ (within 3 % of the exact one at the 0.999 point, m ≥ 1)."""
+    c = 2.0 / (9.0 * m)
+    return m * (1.0 - c + z * math.sqrt(c)) ** 3
+
+
 @kernel
-def _pf_mean_likelihood(kind: int, lp: LoopParams, sp: SensorParams, logw: Array, z: Array,
-                        given: bool, pw: PFScratch) -> float:
-    """log Σ_j w_j ℓ_j of a reading before its update: its likelihood at every particle
-    (pw.ll, pw.Zp of _pf_loglik, or the heading proposal's weights when ``given``) under the
-    prior weights, each ℓ_j divided by its Gaussian factors' peak Π_b 1/(√(2π) σ_jb), so that
-    ℓ_j = exp(−½ Σ_b (y_jb/σ_jb)²) ≤ 1 whatever the σ's (docs/step.md, "Augmented MCL")."""
-    rp = lp.rng
-    M = logw.shape[0]
-    m = -math.inf
-    c0 = math.log(reading_sigma(kind, sp, rp, lp.lm, 0.0, 0)) + 0.5 * LOG_2PI
-    for j in range(M):
-        c = c0
-        if not given:
-            c = 0.0
-            for b in range(sp.dim):
-                if usable(kind, rp, z[b]):
-                    c += math.log(reading_sigma(kind, sp, rp, lp.lm, pw.Zp[j, b], b)) \
-                        + 0.5 * LOG_2PI
-        a = logw[j] + pw.ll[j] + c
-        pw.lt[j] = a
-        if a == a and a > m:
-            m = a
-    if not (m > -math.inf and m < math.inf):
-        return m if m == math.inf else -math.inf
-    acc = 0.0
-    for j in range(M):
-        a = pw.lt[j]
-        if a == a:
-            acc += math.exp(a - m)
-    return m + math.log(acc)
+def _pf_explained(kind: int, lp: LoopParams, sp: SensorParams, cs: Constants, X: Array,
+                  logw: Array, z: Array, lx: float, ly: float, given: bool, nis: float,
+                  mu: int, pw: PFScratch, ws: Scratch) -> None:
+    """A reading's share of augmented MCL's mean particle likelihood, into pw.lk: the
+    particles' predictive likelihood of it relative to its value on the χ²(m) gate of
+    MCL_GATE_PROB, capped at 1, exp(−½ max(0, NIS − g)), NIS of the predictive moments
+    (:func:`_pf_predictive`: ``nis`` and ``mu`` when the stage computed them, mu < 0 when
+    not; with ``given`` the particles as the heading proposal moved them). A reading without
+    usable components, or whose S does not factorise, adds nothing (docs/step.md,
+    "Augmented MCL")."""
+    if mu < 0:
+        if given:
+            for j in range(X.shape[0]):
+                expected(kind, X[j, 0], X[j, 1], X[j, 2], lx, ly, sp, lp.rng, lp.lm, cs.cb,
+                         cs.sb, cs.starts, cs.ends, cs.lengths, pw.Zp, j)
+        nis, mu = _pf_predictive(kind, lp, sp, logw, z, pw, ws)
+    if mu > 0 and nis == nis:
+        pw.lk[0] += -0.5 * max(0.0, nis - chi2_quantile_wh(mu, MCL_GATE_Z))
+        pw.lk[1] += 1.0
 
 
 #: augmented MCL's draw of a random particle: the best of INJECT_CANDIDATES poses by the
