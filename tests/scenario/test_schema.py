@@ -53,6 +53,42 @@ def test_refused_in_one_line_naming_file_key_and_value(tmp_path, capsys, name, t
     assert not out.exists()
 
 
+KIDNAP = LINE + "[[robot.faults.kidnap]]\n"
+PF_ON = LINE + '[estimation]\nenabled = true\npose_filter = "pf"\n'
+# (name, TOML text, words the one-line message must hold): the kidnap fault and augmented MCL
+BAD_VALUES = [
+    ("kidnap-negative-t", KIDNAP + "t = -1.0\ndx = 1.0\ndy = 0.0\n",
+     ["robot.faults.kidnap.0.t", "-1.0", "greater than or equal to 0"]),
+    ("kidnap-nan", KIDNAP + "t = 0.05\ndx = nan\ndy = 0.0\n",
+     ["robot.faults.kidnap", "dx", "nan", "finite"]),
+    ("kidnap-inf", KIDNAP + "t = 0.05\ndx = 0.0\ndy = inf\n",
+     ["robot.faults.kidnap", "dy", "inf", "finite"]),
+    ("kidnap-missing-dy", KIDNAP + "t = 0.05\ndx = 1.0\n",
+     ["robot.faults.kidnap.0.dy", "missing"]),
+    ("kidnap-after-the-run", KIDNAP + "t = 0.1\ndx = 1.0\ndy = 0.0\n",
+     ["robot.faults.kidnap[0].t", "0.1", "0.09 s", "t ≤ duration − dt"]),
+    ("kidnap-unknown-key", KIDNAP + "t = 0.05\ndx = 1.0\ndy = 0.0\ndz = 1.0\n",
+     ["robot.faults.kidnap.0.dz"]),
+    ("mcl-rates-inverted", PF_ON + "[estimation.pf]\nalpha_slow = 0.3\nalpha_fast = 0.01\n",
+     ["alpha_slow = 0.3", "alpha_fast = 0.01", "0 < alpha_slow < alpha_fast < 1"]),
+    ("mcl-one-rate", PF_ON + "[estimation.pf]\nalpha_fast = 0.3\n",
+     ["alpha_slow = 0.0", "alpha_fast = 0.3", "or both 0"]),
+    ("mcl-rate-one", PF_ON + "[estimation.pf]\nalpha_slow = 0.1\nalpha_fast = 1.0\n",
+     ["estimation.pf.alpha_fast", "1.0", "less than 1"]),
+    ("mcl-rate-negative", PF_ON + "[estimation.pf]\nalpha_slow = -0.1\nalpha_fast = 0.3\n",
+     ["estimation.pf.alpha_slow", "-0.1", "greater than or equal to 0"]),
+    ("mcl-nothing-to-draw-from", PF_ON.replace("[estimation]", "[sensors.pose]\nenabled = "
+                                               "false\n[estimation]")
+     + "[estimation.pf]\nalpha_slow = 0.01\nalpha_fast = 0.3\n",
+     ["estimation.pf.alpha_fast = 0.3", "sensors.pose.enabled = true", "[arena]"]),
+]
+
+
+@pytest.mark.parametrize(("name", "text", "words"), BAD_VALUES, ids=[r[0] for r in BAD_VALUES])
+def test_bad_kidnap_and_mcl_values_are_one_line(tmp_path, capsys, name, text, words):
+    test_refused_in_one_line_naming_file_key_and_value(tmp_path, capsys, name, text, words)
+
+
 @pytest.mark.parametrize("sets", [
     ["sensors.heading.enabled=true", "sensors.heading.sigma=0.01"],
     ["sensors.heading.enabled=false", "sensors.heading.sigma=0.01"],  # off on purpose

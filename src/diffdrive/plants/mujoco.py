@@ -17,7 +17,9 @@ not depend on N, on the thread count or on the other members, to the last bit.
 Faults map to physics and, being on the scenario's timeline, to every member alike: a stuck
 wheel is its joint locked by a damping far above any motor torque (MuJoCo integrates damping
 implicitly, so this is stable); a slip episode scales
-that wheel's friction coefficient by its factor (1 − fraction) over the window.
+that wheel's friction coefficient by its factor (1 − fraction) over the window; a kidnap
+(``robot.faults.kidnap``) moves the chassis in the physics state at the end of its step, its
+position by (dx, dy) and its yaw by dθ (qpos), its world-frame velocity turned by dθ with it.
 """
 
 from __future__ import annotations
@@ -263,7 +265,9 @@ class MujocoPlant:
         Args:
             k: the step index.
             cmd: (N, 4) = (v_r, ω_r, τ_R, τ_L).
-            faults: (4,) = (left stuck, right stuck, left slip factor, right slip factor).
+            faults: (8,) = (left stuck, right stuck, left slip factor, right slip factor,
+                kidnap flag, dx, dy, dθ) (sim.build.plant_faults; a shorter row has no
+                kidnap).
             eps: (N, ≥ 6) the step's standard normals (τ_d in 0, 1; motor noise in 4, 5; the
                 slip columns 2, 3 are unused: the slip is the friction's).
         Returns:
@@ -301,10 +305,39 @@ class MujocoPlant:
                            initial_warmstart=self._warm, state=self._out,
                            sensordata=self._sens)
         self.state = np.ascontiguousarray(self._out[:, -1, :])
+        if len(faults) > 4 and faults[4] != 0.0:
+            self._kidnap(float(faults[5]), float(faults[6]), float(faults[7]))
         self._k = k + 1
         pose, V, Vg = self._read()
         np.maximum(self.max_slip, np.abs(V[:, 0] - Vg[:, 0]), out=self.max_slip)
         return PlantStep(pose, V, Vg, u)
+
+    def _kidnap(self, dx: float, dy: float, dth: float) -> None:
+        """Every member's chassis moved by (dx, dy) and turned by dth about its origin, in the
+        state (qpos; the world-frame linear velocity turned with it, the free joint's angular
+        velocity being in the body frame)."""
+        q = self.state[:, self._qpos0:self._qpos0 + self.model.nq]
+        qd = self.state[:, self._qvel0:self._qvel0 + self.model.nv]
+        c, s = math.cos(dth), math.sin(dth)
+        if self._free:
+            a, b = self._rq, self._rv
+            q[:, a] += dx
+            q[:, a + 1] += dy
+            w, x, y, z = (q[:, a + 3 + j].copy() for j in range(4))
+            ch, sh = math.cos(0.5 * dth), math.sin(0.5 * dth)  # (ch, 0, 0, sh) ⊗ q
+            q[:, a + 3], q[:, a + 4] = ch * w - sh * z, ch * x - sh * y
+            q[:, a + 5], q[:, a + 6] = ch * y + sh * x, ch * z + sh * w
+            vx, vy = qd[:, b].copy(), qd[:, b + 1].copy()
+            qd[:, b], qd[:, b + 1] = c * vx - s * vy, s * vx + c * vy
+        else:
+            m = self.model
+            dof = {int(m.jnt_qposadr[j]): int(m.jnt_dofadr[j]) for j in range(m.njnt)}
+            q[:, self._px] += dx
+            q[:, self._py] += dy
+            q[:, self._pyaw] += dth
+            ix, iy = dof[self._px], dof[self._py]
+            vx, vy = qd[:, ix].copy(), qd[:, iy].copy()
+            qd[:, ix], qd[:, iy] = c * vx - s * vy, s * vx + c * vy
 
     # ------------------------------------------------------------------ sensors
     def ranges(self, beams: Array, max_range: float) -> Array:

@@ -138,6 +138,11 @@ def build_plug(s: Scenario, p: RobotParams, seeds: list[int],
         from diffdrive.plants.mujoco import from_context
 
         given["plant"] = Component("plant", from_context, name="mujoco")
+    if s.robot.faults.kidnap and "plant" in given and not (
+            isinstance(given["plant"], Component) and given["plant"].name == "mujoco"):
+        raise ComponentError("robot.faults.kidnap with a user's plant: it keeps its own state, "
+                             "which the loop cannot move; expected the model or the MuJoCo "
+                             "plant")
     out.plant = obj("plant", s.robot.plant, ("model",), dict(s.robot.plant_params))
     if "reference" in given:  # sampled ahead of the steps: the compiled loop keeps it
         thing = given.pop("reference")
