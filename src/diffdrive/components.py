@@ -182,10 +182,8 @@ class Plant(Protocol):
     """A batched plant. The loop calls ``reset`` once, then ``step`` once per control step
     with the command held over it.
 
-    ``step(k, cmd, faults, eps)``: cmd (N, 4) = (v_r, ω_r, τ_R, τ_L); faults (8,) = (left
-    stuck, right stuck, left slip factor, right slip factor) over this step, then the kidnap
-    columns (flag, dx, dy, dθ), always 0 for a user's plant (a kidnap needs the model or the
-    MuJoCo plant, whose state the loop knows how to move); eps (N, D) the
+    ``step(k, cmd, faults, eps)``: cmd (N, 4) = (v_r, ω_r, τ_R, τ_L); faults (4,) = (left
+    stuck, right stuck, left slip factor, right slip factor) over this step; eps (N, D) the
     step's standard normals (docs/step.md, random-row layout), so that a plant can reuse the
     model plant's disturbance columns on common random numbers.
 

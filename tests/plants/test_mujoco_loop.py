@@ -80,3 +80,28 @@ def test_a_member_on_mujoco_is_the_same_alone_and_in_a_batch() -> None:
     alone = simulate(s, seeds=[4], keep=1)
     for ch in ("x", "y", "theta", "v", "omega"):
         assert np.array_equal(batch.trajectories[ch][:, 1], alone.trajectories[ch][:, 0]), ch
+
+
+@pytest.mark.parametrize("body", ["planar", "free"])
+def test_a_kidnap_moves_the_chassis_by_the_jump(body: str) -> None:
+    """robot.faults.kidnap on MuJoCo: the physics state's chassis is moved before the kidnap's
+    step (k = 51: t_51 the first t_k ≥ 0.505 s), so the pose at t_k is the unkidnapped one
+    plus (dx, dy, dθ) to rounding, the rows before it the same bits; and the robot drives on
+    from there (its body velocity kept)."""
+    from diffdrive.angles import wrap_angle
+
+    base = TURTLE + ["reference.speed=0.15", "robot.plant=mujoco", "duration=0.8",
+                     f"robot.mujoco.body={body}"]
+    jump = (0.2, -0.1, 0.3)
+    a = simulate(load_scenario("paper-circle", base))
+    b = simulate(load_scenario("paper-circle", base + [
+        f"robot.faults.kidnap=[{{t=0.505, dx={jump[0]}, dy={jump[1]}, dtheta={jump[2]}}}]"]))
+    pa, pb = (np.column_stack([r.trajectories[c][:, 0] for c in ("x", "y", "theta")])
+              for r in (a, b))
+    assert np.array_equal(pa[:51], pb[:51])
+    d = pb[51] - pa[51]
+    d[2] = wrap_angle(d[2])
+    assert np.allclose(d, jump, rtol=0.0, atol=1e-9), d
+    for ch in ("v", "omega"):  # the body velocity kept
+        assert b.trajectories[ch][51, 0] == a.trajectories[ch][51, 0], ch
+    assert np.hypot(*(pb[52, :2] - pb[51, :2])) < 5e-3  # on from the moved pose, no snap back

@@ -21,9 +21,9 @@ from diffdrive.studies import pset_bound as pb
 
 PF = ["estimation.pose_filter=pf"]
 MCL = ["estimation.pf.alpha_slow=0.01", "estimation.pf.alpha_fast=0.3"]
-# the largest jump pset-trial-5's 500 × 750 mm arena holds for 3 s after t = 5 s in all 20
-# runs (their spirals span x ∈ [−0.20, 0.10] m, y ∈ [−0.21, 0.07] m then): 0.27 m; 1 m does
-# not fit in it (its diagonal is 0.90 m)
+# near the largest jump pset-trial-5's 500 × 750 mm arena holds for 3 s after t = 5 s in all
+# 20 runs (their spirals span x ∈ [−0.20, 0.10] m, y ∈ [−0.21, 0.07] m then, so dx ≤ 0.15,
+# dy ≤ 0.30): 0.27 m, 5 cm from the walls; 1 m does not fit in it (its diagonal is 0.90 m)
 KIDNAP = "robot.faults.kidnap=[{t=5.0, dx=0.1, dy=0.25}]"
 
 
@@ -42,7 +42,7 @@ def test_the_kidnapped_robot_is_found_again_within_3_s() -> None:
     r = simulate(s, seeds, keep=20)
     assert np.all(r.status == "ok")
     e = _position_error(r)
-    assert np.all(e[50] < 0.02) and np.all(e[51] > 0.2)  # localised, then kidnapped
+    assert np.all(e[49] < 0.02) and np.all(e[50] > 0.2)  # localised, then kidnapped at t_50
     assert int(np.sum(e[80] < 0.02)) >= 19, e[80]
     assert int(np.sum(e[75:81].max(axis=0) < 0.02)) >= 19, e[75:81].max(axis=0)
     assert np.all(r.metrics["pf_injections"] > 0)

@@ -18,8 +18,9 @@ Faults map to physics and, being on the scenario's timeline, to every member ali
 wheel is its joint locked by a damping far above any motor torque (MuJoCo integrates damping
 implicitly, so this is stable); a slip episode scales
 that wheel's friction coefficient by its factor (1 − fraction) over the window; a kidnap
-(``robot.faults.kidnap``) moves the chassis in the physics state at the end of its step, its
-position by (dx, dy) and its yaw by dθ (qpos), its world-frame velocity turned by dθ with it.
+(``robot.faults.kidnap``, :meth:`MujocoPlant.kidnap`) moves the chassis in the physics state
+before its step, its position by (dx, dy) and its yaw by dθ (qpos), its world-frame velocity
+turned by dθ with it.
 """
 
 from __future__ import annotations
@@ -265,9 +266,7 @@ class MujocoPlant:
         Args:
             k: the step index.
             cmd: (N, 4) = (v_r, ω_r, τ_R, τ_L).
-            faults: (8,) = (left stuck, right stuck, left slip factor, right slip factor,
-                kidnap flag, dx, dy, dθ) (sim.build.plant_faults; a shorter row has no
-                kidnap).
+            faults: (4,) = (left stuck, right stuck, left slip factor, right slip factor).
             eps: (N, ≥ 6) the step's standard normals (τ_d in 0, 1; motor noise in 4, 5; the
                 slip columns 2, 3 are unused: the slip is the friction's).
         Returns:
@@ -305,19 +304,19 @@ class MujocoPlant:
                            initial_warmstart=self._warm, state=self._out,
                            sensordata=self._sens)
         self.state = np.ascontiguousarray(self._out[:, -1, :])
-        if len(faults) > 4 and faults[4] != 0.0:
-            self._kidnap(float(faults[5]), float(faults[6]), float(faults[7]))
         self._k = k + 1
         pose, V, Vg = self._read()
         np.maximum(self.max_slip, np.abs(V[:, 0] - Vg[:, 0]), out=self.max_slip)
         return PlantStep(pose, V, Vg, u)
 
-    def _kidnap(self, dx: float, dy: float, dth: float) -> None:
-        """Every member's chassis moved by (dx, dy) and turned by dth about its origin, in the
-        state (qpos; the world-frame linear velocity turned with it, the free joint's angular
-        velocity being in the body frame)."""
-        q = self.state[:, self._qpos0:self._qpos0 + self.model.nq]
-        qd = self.state[:, self._qvel0:self._qvel0 + self.model.nv]
+    def kidnap(self, dx: float, dy: float, dth: float, which: NDArray[np.bool_]) -> None:
+        """The kidnapped robot (``robot.faults.kidnap``): the chassis of the members ``which``
+        (N,) moved by (dx, dy) and turned by dth about its origin, in the physics state between
+        two control steps (qpos; the world-frame linear velocity turned with it, the free
+        joint's angular velocity being in the body frame)."""
+        rows = np.flatnonzero(which)
+        q = self.state[rows, self._qpos0:self._qpos0 + self.model.nq]
+        qd = self.state[rows, self._qvel0:self._qvel0 + self.model.nv]
         c, s = math.cos(dth), math.sin(dth)
         if self._free:
             a, b = self._rq, self._rv
@@ -338,6 +337,8 @@ class MujocoPlant:
             ix, iy = dof[self._px], dof[self._py]
             vx, vy = qd[:, ix].copy(), qd[:, iy].copy()
             qd[:, ix], qd[:, iy] = c * vx - s * vy, s * vx + c * vy
+        self.state[rows, self._qpos0:self._qpos0 + self.model.nq] = q
+        self.state[rows, self._qvel0:self._qvel0 + self.model.nv] = qd
 
     # ------------------------------------------------------------------ sensors
     def ranges(self, beams: Array, max_range: float) -> Array:

@@ -369,17 +369,14 @@ def pf_params(s: Scenario) -> PFParams:
 
 
 def plant_faults(s: Scenario, a: int, b: int) -> np.ndarray:
-    """(b − a, 8) per step k: left / right stuck (0 or 1), the slip episodes' left / right
-    ground-speed factors at t = k dt, then the kidnap: 1 at the first step with t_k ≥ t of
-    each ``robot.faults.kidnap`` (else 0) and its jump (dx, dy, dθ) (summed when two fall on
-    one step)."""
+    """(b − a, 4) per step k: left / right stuck (0 or 1) and the slip episodes' left / right
+    ground-speed factors at t = k dt."""
     faults = s.robot.faults
-    out = np.zeros((b - a, 8))
-    out[:, 2:4] = 1.0
-    if not faults.stuck and not faults.slip and not faults.kidnap:
+    out = np.zeros((b - a, 4))
+    out[:, 2:] = 1.0
+    if not faults.stuck and not faults.slip:
         return out
-    k = np.arange(a, b)
-    t = k * s.dt
+    t = np.arange(a, b) * s.dt
     for st in faults.stuck:
         on = (st.t_start <= t) & (t < st.t_end)
         out[on, 0 if st.wheel == "left" else 1] = 1.0
@@ -389,8 +386,19 @@ def plant_faults(s: Scenario, a: int, b: int) -> np.ndarray:
             out[on, 2] *= 1.0 - ep.fraction
         if ep.wheel in ("right", "both"):
             out[on, 3] *= 1.0 - ep.fraction
-    for kn in faults.kidnap:  # the first t_k ≥ t: t_k−1 < t, the same products k dt in any chunk
-        on = (t >= kn.t) & ((k - 1) * s.dt < kn.t)
-        out[on, 4] = 1.0
-        out[on, 5:8] += (kn.dx, kn.dy, kn.dtheta)
+    return out
+
+
+def kidnaps(s: Scenario) -> dict[int, tuple[float, float, float]]:
+    """``robot.faults.kidnap`` by step: each at the first k with t_k = k dt ≥ t (the loop's own
+    product), its jump (dx, dy, dθ); two on one step add up."""
+    out: dict[int, tuple[float, float, float]] = {}
+    for kn in s.robot.faults.kidnap:
+        k = max(0, math.ceil(kn.t / s.dt))
+        while k > 0 and (k - 1) * s.dt >= kn.t:
+            k -= 1
+        while k * s.dt < kn.t:
+            k += 1
+        dx, dy, dth = out.get(k, (0.0, 0.0, 0.0))
+        out[k] = (dx + kn.dx, dy + kn.dy, dth + kn.dtheta)
     return out

@@ -24,6 +24,7 @@ from diffdrive.sensors.kernels import RANGES, SENSOR_KINDS
 from diffdrive.sim import loop
 from diffdrive.sim.build import (
     build_reference,
+    kidnaps,
     plant_faults,
     robot_params,
     robot_vector,
@@ -294,7 +295,8 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
     """
     b = Batch(scenario, seeds, initial_poses, keep, envelope, stream_to, decimate, components,
               values, scenarios)
-    for k0 in range(0, b.T + 1, b.chunk):
+    k0 = 0
+    while k0 <= b.T:
         size = b.load_chunk(k0)
         if b.plug.engine == "compiled":
             b.compiled_chunk()
@@ -302,6 +304,7 @@ def simulate(scenario: Scenario, seeds: Sequence[int] | None = None,
             for kk in range(size):
                 b.python_step(kk)
         b.close_chunk(progress)
+        k0 += size
     return b.result()
 
 
@@ -378,6 +381,8 @@ class Batch:
                                               if s.reference.kind == "custom" else None)
         self.refs = _ReferenceBlocks(ref, T, s.dt, label)
         chunk = self.chunk = noise.chunk
+        self.kidnaps = kidnaps(s)  # step → jump: a chunk boundary each (load_chunk)
+        self.kidnapped: set[int] = set()
         self.eps = np.empty((N, chunk, D))
         faulty = plan.fault_dim > 0
         self.fgens = [np.random.default_rng(f) for f in fault_seeds(seeds)] if faulty else []
@@ -411,9 +416,18 @@ class Batch:
         self.size = 0
 
     def load_chunk(self, k0: int) -> int:
-        """Draw the random numbers and the reference of steps k0 … (a chunk); its size."""
+        """Draw the random numbers and the reference of steps k0 … (a chunk, which ends
+        before the next kidnap's step); its size. A kidnap at step k0 first moves the living
+        members' true poses (:meth:`kidnap`)."""
         self.k0 = k0
-        size = self.size = min(self.chunk, self.T + 1 - k0)
+        size = min(self.chunk, self.T + 1 - k0)
+        for k in self.kidnaps:
+            if k0 < k < k0 + size:
+                size = k - k0
+        self.size = size
+        if k0 in self.kidnaps and k0 not in self.kidnapped:
+            self.kidnap(*self.kidnaps[k0])
+            self.kidnapped.add(k0)
         for i, gen in enumerate(self.noise.gens):
             gen.standard_normal(out=self.eps[i, :size])
         for i, gen in enumerate(self.fgens):
@@ -423,6 +437,16 @@ class Batch:
         self.ref = self.refs.rows(k0, k0 + size)
         self.pf = plant_faults(self.s, k0, k0 + size)
         return size
+
+    def kidnap(self, dx: float, dy: float, dth: float) -> None:
+        """The kidnapped robot (``robot.faults.kidnap``, docs/step.md): the living members'
+        true poses moved by (dx, dy) and turned by dth, before the step's command, their
+        estimates told nothing; a plant of its own state (MuJoCo's) moves it the same way."""
+        alive = self.st.alive
+        self.st.pose[alive] += (dx, dy, dth)
+        plant = self.plug.plant
+        if plant is not None:
+            plant.kidnap(dx, dy, dth, alive.copy())
 
     def compiled_chunk(self) -> None:
         """The loaded chunk on the compiled loop, member ranges on threads."""

@@ -871,15 +871,10 @@ def _model_plant(i: int, kk: int, lp: LoopParams, st: LoopState, eps: Array, pf:
                  v_r: float, w_r: float, tau_R: float,
                  tau_L: float) -> tuple[float, float, float, float, float, float, float, float,
                                         float]:
-    """Step 7: the model plant over [t_k, t_k+1), the command held; a kidnap at step k
-    (the plant-fault row's column 4, build.plant_faults) adds its jump to the pose."""
-    xn, yn, thn, vn, wn, vgn, wgn, uL, uR = plant_step(
-        st.pose[i, 0], st.pose[i, 1], st.pose[i, 2], st.V[i, 0], st.V[i, 1], v_r, w_r, tau_R,
-        tau_L, eps[i, kk], pf[kk, 0] != 0.0, pf[kk, 1] != 0.0, pf[kk, 2], pf[kk, 3], lp.plant,
-        lp.dt)
-    if pf[kk, 4] != 0.0:
-        xn, yn, thn = xn + pf[kk, 5], yn + pf[kk, 6], thn + pf[kk, 7]
-    return xn, yn, thn, vn, wn, vgn, wgn, uL, uR
+    """Step 7: the model plant over [t_k, t_k+1), the command held."""
+    return plant_step(st.pose[i, 0], st.pose[i, 1], st.pose[i, 2], st.V[i, 0], st.V[i, 1],
+                      v_r, w_r, tau_R, tau_L, eps[i, kk], pf[kk, 0] != 0.0, pf[kk, 1] != 0.0,
+                      pf[kk, 2], pf[kk, 3], lp.plant, lp.dt)
 
 
 @stage_kernel
