@@ -133,7 +133,9 @@ def test_the_stage_is_the_python_filter_on_the_same_numbers(extra: list[str]) ->
     assert pf.resamples.sum() > 0  # the resamplings' numbers were compared too
 
 
-@pytest.mark.parametrize("extra", [[], ["estimation.params.regularise=1"]])
+@pytest.mark.parametrize("extra", [[], ["estimation.params.regularise=1"], [
+    "estimation.pf.alpha_slow=0.01", "estimation.pf.alpha_fast=0.3",
+    "robot.faults.kidnap=[{t=1.5, dx=0.1, dy=0.2}]"]], ids=["plain", "regularised", "mcl"])
 def test_a_recorded_run_replays_to_its_estimates_bit_for_bit(extra: list[str]) -> None:
     from diffdrive.logs.estimate import estimate_log
     from diffdrive.logs.record import record_log
@@ -153,6 +155,8 @@ def test_a_recorded_run_replays_to_its_estimates_bit_for_bit(extra: list[str]) -
     Pe = np.stack([est.P[:, 0, 0], est.P[:, 1, 1], est.P[:, 2, 2], est.P[:, 0, 1]], 1)
     assert np.array_equal(X, est.x)
     assert np.array_equal(Pd, Pe)
+    if "estimation.pf.alpha_fast=0.3" in extra:  # the replay injected as the run did
+        assert r.metrics["pf_injections"][0] > 0
 
 
 def test_the_pf_nees_is_in_its_chi2_band() -> None:

@@ -1600,9 +1600,9 @@ def _pf_explained(kind: int, lp: LoopParams, sp: SensorParams, cs: Constants, X:
         pw.lk[1] += 1.0
 
 
-#: augmented MCL's draw of a random particle: the best of INJECT_CANDIDATES poses by the
-#: step's range and landmark readings (a sample ∝ their likelihood), each inside the walls
-#: after at most INJECT_TRIES uniform tries in their bounding box
+#: augmented MCL's draw of a random particle: one of INJECT_CANDIDATES poses, drawn ∝ the
+#: step's range and landmark readings' likelihood; a candidate inside the walls after at most
+#: INJECT_TRIES uniform tries in their bounding box
 INJECT_CANDIDATES = 64
 INJECT_TRIES = 1000
 
@@ -1705,7 +1705,6 @@ def _pf_augment(i: int, step: int, lp: LoopParams, cs: Constants, X: Array, logw
                 c += 2
             ll = _candidate_loglik(lp, cs, px, py, pth, Zm, code, pw) if weigh else 0.0
             if not ll > -math.inf:
-                c += 1
                 continue
             total = ll if total == -math.inf else max(total, ll) + math.log1p(
                 math.exp(-abs(total - ll)))
