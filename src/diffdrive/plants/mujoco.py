@@ -17,7 +17,10 @@ not depend on N, on the thread count or on the other members, to the last bit.
 Faults map to physics and, being on the scenario's timeline, to every member alike: a stuck
 wheel is its joint locked by a damping far above any motor torque (MuJoCo integrates damping
 implicitly, so this is stable); a slip episode scales
-that wheel's friction coefficient by its factor (1 − fraction) over the window.
+that wheel's friction coefficient by its factor (1 − fraction) over the window; a kidnap
+(``robot.faults.kidnap``, :meth:`MujocoPlant.kidnap`) moves the chassis in the physics state
+before its step, its position by (dx, dy) and its yaw by dθ (qpos), its world-frame velocity
+turned by dθ with it.
 """
 
 from __future__ import annotations
@@ -305,6 +308,37 @@ class MujocoPlant:
         pose, V, Vg = self._read()
         np.maximum(self.max_slip, np.abs(V[:, 0] - Vg[:, 0]), out=self.max_slip)
         return PlantStep(pose, V, Vg, u)
+
+    def kidnap(self, dx: float, dy: float, dth: float, which: NDArray[np.bool_]) -> None:
+        """The kidnapped robot (``robot.faults.kidnap``): the chassis of the members ``which``
+        (N,) moved by (dx, dy) and turned by dth about its origin, in the physics state between
+        two control steps (qpos; the world-frame linear velocity turned with it, the free
+        joint's angular velocity being in the body frame)."""
+        rows = np.flatnonzero(which)
+        q = self.state[rows, self._qpos0:self._qpos0 + self.model.nq]
+        qd = self.state[rows, self._qvel0:self._qvel0 + self.model.nv]
+        c, s = math.cos(dth), math.sin(dth)
+        if self._free:
+            a, b = self._rq, self._rv
+            q[:, a] += dx
+            q[:, a + 1] += dy
+            w, x, y, z = (q[:, a + 3 + j].copy() for j in range(4))
+            ch, sh = math.cos(0.5 * dth), math.sin(0.5 * dth)  # (ch, 0, 0, sh) ⊗ q
+            q[:, a + 3], q[:, a + 4] = ch * w - sh * z, ch * x - sh * y
+            q[:, a + 5], q[:, a + 6] = ch * y + sh * x, ch * z + sh * w
+            vx, vy = qd[:, b].copy(), qd[:, b + 1].copy()
+            qd[:, b], qd[:, b + 1] = c * vx - s * vy, s * vx + c * vy
+        else:
+            m = self.model
+            dof = {int(m.jnt_qposadr[j]): int(m.jnt_dofadr[j]) for j in range(m.njnt)}
+            q[:, self._px] += dx
+            q[:, self._py] += dy
+            q[:, self._pyaw] += dth
+            ix, iy = dof[self._px], dof[self._py]
+            vx, vy = qd[:, ix].copy(), qd[:, iy].copy()
+            qd[:, ix], qd[:, iy] = c * vx - s * vy, s * vx + c * vy
+        self.state[rows, self._qpos0:self._qpos0 + self.model.nq] = q
+        self.state[rows, self._qvel0:self._qvel0 + self.model.nv] = qd
 
     # ------------------------------------------------------------------ sensors
     def ranges(self, beams: Array, max_range: float) -> Array:

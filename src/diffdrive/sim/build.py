@@ -352,7 +352,8 @@ def pf_params(s: Scenario) -> PFParams:
     progressive correction (``tempering`` 0/1, on by default: a first reading much narrower
     than the initial spread would otherwise collapse the weights), and the heading reading's
     proposal (``proposal`` 1, the default, or 0 for the bootstrap) where it applies: kinematic
-    mode, the heading sensor on, no additive pose noise."""
+    mode, the heading sensor on, no additive pose noise; augmented MCL at the rates of
+    ``[estimation.pf]`` (off when they are 0)."""
     from diffdrive.estimation.particle import regularisation_bandwidth
 
     e = s.estimation
@@ -368,7 +369,8 @@ def pf_params(s: Scenario) -> PFParams:
                     max_stages=16, scheme=0, pose_noise=pose_noise,
                     ess_threshold=float(opts["ess_threshold"]),
                     reg_h=h if opts["regularise"] else 0.0, stage_h=h, collapse_ess=1.5,
-                    temper_below=0.05)
+                    temper_below=0.05, augmented=e.pf.augmented,
+                    alpha_slow=float(e.pf.alpha_slow), alpha_fast=float(e.pf.alpha_fast))
 
 
 def plant_faults(s: Scenario, a: int, b: int) -> np.ndarray:
@@ -391,3 +393,17 @@ def plant_faults(s: Scenario, a: int, b: int) -> np.ndarray:
             out[on, 3] *= 1.0 - ep.fraction
     return out
 
+
+def kidnaps(s: Scenario) -> dict[int, tuple[float, float, float]]:
+    """``robot.faults.kidnap`` by step: each at the first k with t_k = k dt ≥ t (the loop's own
+    product), its jump (dx, dy, dθ); two on one step add up."""
+    out: dict[int, tuple[float, float, float]] = {}
+    for kn in s.robot.faults.kidnap:
+        k = max(0, math.ceil(kn.t / s.dt))
+        while k > 0 and (k - 1) * s.dt >= kn.t:
+            k -= 1
+        while k * s.dt < kn.t:
+            k += 1
+        dx, dy, dth = out.get(k, (0.0, 0.0, 0.0))
+        out[k] = (dx + kn.dx, dy + kn.dy, dth + kn.dtheta)
+    return out
