@@ -383,11 +383,12 @@ def ukf_predict(x: np.ndarray, P: np.ndarray, fx: Any, nw: int, Qw: np.ndarray |
 
 
 def ukf_update(x: np.ndarray, P: np.ndarray, z: np.ndarray, h: Any, angles: tuple[int, ...],
-               R_of: Any, alpha: float, beta: float, kappa: float
-               ) -> tuple[np.ndarray, np.ndarray, float]:
+               R_of: Any, alpha: float, beta: float, kappa: float,
+               out: list[Any] | None = None) -> tuple[np.ndarray, np.ndarray, float]:
     """Unscented update on points redrawn from (x, P), n = 3; R_of(ẑ) gives R.
 
-    Returns the posterior (θ wrapped) and the NIS of the innovation.
+    Returns the posterior (θ wrapped) and the NIS of the innovation; appends the innovation
+    and its S to ``out`` when given.
     """
     lam, wm, wc = merwe_weights(3, alpha, beta, kappa)
     X = sigma_points(x, P, lam)
@@ -401,6 +402,8 @@ def ukf_update(x: np.ndarray, P: np.ndarray, z: np.ndarray, h: Any, angles: tupl
         S += wc[i] * np.outer(rz, rz)
         Pxz += wc[i] * np.outer(rx, rz)
     yv = residual(np.asarray(z, float), zm, angles)
+    if out is not None:
+        out.append((yv, S))
     Si = np.linalg.inv(S)
     Kg = Pxz @ Si
     xn = x + Kg @ yv
@@ -408,13 +411,17 @@ def ukf_update(x: np.ndarray, P: np.ndarray, z: np.ndarray, h: Any, angles: tupl
 
 
 def ekf_update(x: np.ndarray, P: np.ndarray, z: np.ndarray, h: Any, H_of: Any,
-               angles: tuple[int, ...], R_of: Any) -> tuple[np.ndarray, np.ndarray, float]:
-    """Extended update, Joseph form; R_of(h(x)) gives R."""
+               angles: tuple[int, ...], R_of: Any, out: list[Any] | None = None
+               ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Extended update, Joseph form; R_of(h(x)) gives R. Appends the innovation and its S to
+    ``out`` when given."""
     zh = h(x)
     H = H_of(x)
     R = R_of(zh)
     yv = residual(np.asarray(z, float), zh, angles)
     S = H @ P @ H.T + R
+    if out is not None:
+        out.append((yv, S))
     Si = np.linalg.inv(S)
     Kg = P @ H.T @ Si
     A = np.eye(len(x)) - Kg @ H
@@ -456,7 +463,9 @@ def run_oracle(scenario: Any, seed: int, initial_pose: Any = None,
     """Run one member of ``scenario`` with ``seed``.
 
     Returns a dict: ``traj`` channel → (steps + 1,) (NaN after the member stopped),
-    ``metrics`` name → float, ``status`` and ``end_step`` (the last recorded step).
+    ``metrics`` name → float, ``status`` and ``end_step`` (the last recorded step), and
+    ``innovations``: every filter update's (step, sensor, y, S), gated or not, in the order
+    of the updates (a range reading's of the beams it used).
     """
     s = scenario
     rb = robot_of(s)
@@ -530,6 +539,7 @@ def run_oracle(scenario: Any, seed: int, initial_pose: Any = None,
 
     # ---- recording
     traj = {c: np.full(T + 1, np.nan) for c in CHANNELS + (EST_CHANNELS if est_on else ())}
+    innovations: list[Any] = []
     acc: dict[str, Any] = {"sq": 0.0, "peak": 0.0, "final": math.nan, "vcmd": 0.0, "wcmd": 0.0,
                            "tau": 0.0, "vs_min": math.inf, "vs_max": -math.inf,
                            "dV1": None, "V1_prev": None, "last_above": -1, "n": 0,
@@ -764,8 +774,10 @@ def run_oracle(scenario: Any, seed: int, initial_pose: Any = None,
             Vh = Vh + dt * (MB @ np.array([tR, tL]))
             PV = PV + QV
 
-            def vel_update(z: np.ndarray, H: np.ndarray, R: np.ndarray) -> None:
+            def vel_update(z: np.ndarray, H: np.ndarray, R: np.ndarray, name: str,
+                           kk: int = kk) -> None:
                 nonlocal Vh, PV
+                innovations.append((kk, name, z - H @ Vh, H @ PV @ H.T + R))
                 xn, Pn, nis = kf_update(Vh, PV, z, H, R)
                 if not gated(nis, len(z)):
                     Vh, PV = xn, Pn
@@ -777,7 +789,8 @@ def run_oracle(scenario: Any, seed: int, initial_pose: Any = None,
                 z = apply_faults("encoders", z)
                 if z is not None:
                     vel_update(z, np.eye(2), np.diag([max(c.sigma_v, MIN_STD) ** 2,
-                                                     max(c.sigma_omega, MIN_STD) ** 2]))
+                                                     max(c.sigma_omega, MIN_STD) ** 2]),
+                               "encoders")
             if due("wheel_rates"):
                 c = sen.wheel_rates
                 wl, wr_ = rb.wheels(vn, wn)
@@ -786,13 +799,14 @@ def run_oracle(scenario: Any, seed: int, initial_pose: Any = None,
                 z = apply_faults("wheel_rates", z)
                 if z is not None:
                     H = np.array([[1.0 / r, -l / r], [1.0 / r, l / r]])
-                    vel_update(z, H, max(c.sigma, MIN_STD) ** 2 * np.eye(2))
+                    vel_update(z, H, max(c.sigma, MIN_STD) ** 2 * np.eye(2), "wheel_rates")
             if due("gyro"):
                 c = sen.gyro
                 z = np.array([vng[1] + c.bias + noise_sigma(c, c.sigma) * mrow[10]])
                 z = apply_faults("gyro", z)
                 if z is not None:
-                    vel_update(z, np.array([[0.0, 1.0]]), np.array([[max(c.sigma, MIN_STD) ** 2]]))
+                    vel_update(z, np.array([[0.0, 1.0]]), np.array([[max(c.sigma, MIN_STD) ** 2]]),
+                               "gyro")
 
         # pose filter: predict
         th0 = float(xh[2])
@@ -838,14 +852,16 @@ def run_oracle(scenario: Any, seed: int, initial_pose: Any = None,
 
         # pose filter: updates
         def update(z: np.ndarray, h: Any, angles: tuple[int, ...], R_of: Any,
-                   H_of: Any, name: str) -> None:
+                   H_of: Any, name: str, kk: int = kk) -> None:
             """One UKF or EKF update with measurement function h(x) and R_of(ẑ)."""
             nonlocal xh, P
+            got: list[Any] = []
             if pose_filter == "ukf":
                 xn, Pn, nis = ukf_update(xh, P, z, h, angles, R_of, est.alpha, est.beta,
-                                         est.kappa)
+                                         est.kappa, got)
             else:
-                xn, Pn, nis = ekf_update(xh, P, z, h, H_of, angles, R_of)
+                xn, Pn, nis = ekf_update(xh, P, z, h, H_of, angles, R_of, got)
+            innovations.append((kk, name, *got[0]))
             rejected = gated(nis, len(z))
             if name == primary and (nis_includes_rejected or not rejected):
                 acc["nis"] += nis
@@ -938,4 +954,5 @@ def run_oracle(scenario: Any, seed: int, initial_pose: Any = None,
             "nis_mean": acc["nis"] / acc["nis_n"] if acc["nis_n"] else math.nan,
             "covariance_repairs": 0, "dropouts": acc["dropouts"],
             "outliers_injected": acc["outliers"], "gate_rejections": acc["gated"]})
-    return {"traj": traj, "metrics": metrics, "status": status, "end_step": end_step}
+    return {"traj": traj, "metrics": metrics, "status": status, "end_step": end_step,
+            "innovations": innovations}

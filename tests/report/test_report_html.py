@@ -248,3 +248,19 @@ def test_formatting() -> None:
                       "s": [{"k": "gps"}], "odd key": None})
     assert text.splitlines() == ['name = "x"', '"odd key" = null', "", "[a]", "b = 1.5", "",
                                  "[a.c]", "d = [1, 2]", "", "[[s]]", 'k = "gps"']
+
+
+def test_a_monte_carlo_counts_its_runs_by_the_fault_found(tmp_path: Path) -> None:
+    """summary.json's categories (the fault detector's codes counted by label) become a
+    table: the metric's label, each label and its runs."""
+    mc = tmp_path / "mc"
+    mc.mkdir()
+    stats = {"mean": 4.045, "std": 0.005, "p5": 4.04, "p50": 4.04, "p95": 4.05, "max": 4.05}
+    (mc / "summary.json").write_text(json.dumps({
+        "runs": 20, "failed": 0, "scenario": "stuck", "metrics": {
+            "fault_detection_time_s": stats},
+        "categories": {"fault_class": {"left wheel stuck": 3, "right wheel stuck": 17}}}))
+    page = _page(mc)
+    assert "Runs by category" in page and ">fault detected at<" in page
+    for text in (">fault found<", ">right wheel stuck<", ">17<", ">left wheel stuck<", ">3<"):
+        assert text in page, text

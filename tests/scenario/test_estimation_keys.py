@@ -11,6 +11,16 @@ from diffdrive.cli import main
     (["estimation.pose_filter=pf", "estimation.particles=1"],
      "particles = 1: expected at least 2 for pose_filter"),
     (["estimation.recovery_after=3"], "recovery_after = 3: expected a gate_prob"),
+    (["estimation.detect.threshold=5"],
+     "detect.threshold = 5.0 is set but the detector is off by default"),
+    (["estimation.detect.enabled=true", "estimation.detect.clip=0.4"],
+     "detect.clip = 0.4 is not above detect.drift = 0.5"),
+    (["estimation.detect.enabled=true", "estimation.enabled=false"],
+     "detect.enabled = true with estimation.enabled = false"),
+    (["estimation.detect.enabled=true", "estimation.detect.drift=-1"],
+     "estimation.detect.drift"),
+    (["estimation.detect.enabled=true", "estimation.detect.threshold=0"],
+     "estimation.detect.threshold"),
 ])
 def test_a_key_that_cannot_run_is_one_line(sets: list[str], words: str, tmp_path,
                                            capsys: pytest.CaptureFixture[str]) -> None:

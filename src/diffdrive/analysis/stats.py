@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -22,15 +22,23 @@ def describe(values: NDArray[Any]) -> dict[str, float]:
             "p5": float(p5), "p50": float(p50), "p95": float(p95), "max": float(v.max())}
 
 
-def summarize(metrics: dict[str, NDArray[Any]], status: NDArray[Any]) -> dict[str, Any]:
-    """The ``summary.json`` of a batch: per metric statistics, run count, failures, statuses."""
+def summarize(metrics: dict[str, NDArray[Any]], status: NDArray[Any],
+              categories: Mapping[str, Sequence[str]] | None = None) -> dict[str, Any]:
+    """The ``summary.json`` of a batch: per metric statistics, run count, failures, statuses.
+    A metric of ``categories`` (name → the label of each code) is counted by label instead,
+    under ``categories``."""
     counts = Counter(str(s) for s in status)
     out: dict[str, Any] = {
         "runs": int(len(status)),
         "failed": int(len(status) - counts.get("ok", 0)),
         "status_counts": dict(sorted(counts.items())),
     }
-    out["metrics"] = {k: describe(v) for k, v in metrics.items()}
+    cats = categories or {}
+    out["metrics"] = {k: describe(v) for k, v in metrics.items() if k not in cats}
+    found = {k: dict(sorted(Counter(cats[k][int(c)] for c in v).items()))
+             for k, v in metrics.items() if k in cats}
+    if found:
+        out["categories"] = found
     return out
 
 

@@ -54,6 +54,10 @@ METRICS: dict[str, Quantity] = {
     "dropouts": Quantity("dropouts", integer=True),
     "outliers_injected": Quantity("outliers injected", integer=True),
     "gate_rejections": Quantity("gate rejections", integer=True),
+    "fault_detection_time_s": Quantity("fault detected at", "s"),
+    "fault_class": Quantity("fault found"),
+    "fault_sensor": Quantity("fault seen by"),
+    "fault_alarms": Quantity("fault alarms", integer=True),
 }
 _SUFFIX_UNITS = (("_m", "m"), ("_s", "s"), ("_rad", "rad"))
 

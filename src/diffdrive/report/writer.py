@@ -267,6 +267,13 @@ def _montecarlo_section(ctx: _Context, sec: Section, s: Mapping[str, Any]) -> No
     sec.subtitle = f"{runs} runs of {s.get('scenario', '?')}, {s.get('failed', 0)} failed"
     sec.details.append(Details("Per-run metrics across the batch",
                                [stats_table(s.get("metrics", {}), runs)]))
+    cats = s.get("categories")
+    if isinstance(cats, Mapping) and cats:  # codes counted by label (the fault detector's)
+        rows = [[(quantity(str(name)).label, False), (str(label), False), (str(n), True)]
+                for name, counts in cats.items() if isinstance(counts, Mapping)
+                for label, n in counts.items()]
+        sec.details.append(Details("Runs by category", [Table(
+            "Runs by category", ["metric", "value", "runs"], rows, kind="kv")]))
     c = s.get("consistency")
     if isinstance(c, Mapping):
         rows = []

@@ -534,6 +534,34 @@ class SensorsConfig(Strict):
         return self
 
 
+class DetectConfig(Strict):
+    """[estimation.detect]: fault detection on the built-in filters' innovations, Page's (1954)
+    two-sided CUSUM on each normalised component (docs/step.md, "Fault detection")."""
+
+    enabled: bool = False
+    # k: the drift subtracted per reading, half the shift [σ] the test is tuned for
+    drift: Annotated[float, Field(ge=0.0, le=1e3, allow_inf_nan=False)] = 0.5
+    # h: an alarm when a statistic exceeds it (20 with k = 0.5: ARL₀ ≈ 3e9 readings)
+    threshold: Annotated[float, Field(gt=0.0, le=1e6, allow_inf_nan=False)] = 20.0
+    # c: the normalised innovation is clipped to ±c, so that one outlier adds at most c − k
+    clip: Annotated[float, Field(gt=0.0)] = 5.0
+    # on a stuck wheel, the velocity filter lets that wheel's rate free until the CUSUM drains
+    switch: bool = False
+
+    @model_validator(mode="after")
+    def _grows(self) -> DetectConfig:
+        given = sorted(self.model_fields_set - {"enabled"})
+        if not self.enabled and "enabled" not in self.model_fields_set and given:
+            raise ValueError(f"detect.{given[0]} = {getattr(self, given[0])!r} is set but the "
+                             "detector is off by default, so it would be ignored: expected "
+                             "detect.enabled = true (or = false to keep it off)")
+        if self.clip <= self.drift:
+            raise ValueError(f"detect.clip = {self.clip:g} is not above detect.drift = "
+                             f"{self.drift:g}: no reading would add to the statistics; "
+                             "expected clip > drift")
+        return self
+
+
 class EstimationConfig(Strict):
     """Seed 1's scheme: a KF on V from τ and the encoders, a UKF (or EKF) on P from V̂."""
 
@@ -584,6 +612,8 @@ class EstimationConfig(Strict):
     # "augmented" (sigma points over [P; w], Wan & van der Merwe 2000); None: additive in
     # dynamic mode, augmented in kinematic mode.
     ukf_noise: Literal["additive", "augmented"] | None = None
+    # fault detection on the innovations (docs/step.md, "Fault detection")
+    detect: DetectConfig = DetectConfig()
 
     @field_validator("pose_filter")
     @classmethod
@@ -601,6 +631,17 @@ class EstimationConfig(Strict):
             raise ValueError(f"particles = {self.particles}: expected at least 2 for "
                              "pose_filter = \"pf\" (one particle has no spread: its covariance "
                              "is 0 and the NEES undefined)")
+        if self.detect.enabled and self.velocity_filter != "kf":
+            raise ValueError(f"detect.enabled = true with velocity_filter = "
+                             f"{self.velocity_filter!r}: expected the built-in \"kf\" (the "
+                             "detector reads the built-in filters' innovations)")
+        if self.detect.enabled and self.pose_filter == "pf":
+            raise ValueError("detect.enabled = true with pose_filter = \"pf\": expected the "
+                             "ukf or the ekf (the detector reads their innovations)")
+        if self.detect.enabled and not self.enabled:
+            raise ValueError("detect.enabled = true with estimation.enabled = false: expected "
+                             "estimation.enabled = true (the detector reads the filters' "
+                             "innovations)")
         if self.recovery_after > 0 and self.gate_prob is None:
             raise ValueError(f"recovery_after = {self.recovery_after}: expected a gate_prob "
                              "as well (it recovers from the gate's lock-out)")

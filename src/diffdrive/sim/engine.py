@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from diffdrive.components import USER_ERRORS, ComponentError, error_line
+from diffdrive.estimation.detect import FAULT_CLASSES
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sensors.kernels import RANGES, SENSOR_KINDS
 from diffdrive.sim import loop
@@ -49,6 +50,10 @@ NEES_BOUND_PER_DOF = 10.0
 GATED_BOUND = 0.5
 # The reference is evaluated in blocks of this many steps (no (steps,) arrays of it).
 REFERENCE_BLOCK = 1024
+#: metrics whose values are codes: name → the label of each code (metrics.json and runs.csv
+#: carry the label, summary.json the count of runs by label)
+CATEGORIES: dict[str, tuple[str, ...]] = {"fault_class": FAULT_CLASSES,
+                                          "fault_sensor": ("none", *SENSOR_KINDS)}
 
 __all__ = ["Batch", "Result", "initial_conditions", "kept_members", "robot_params", "simulate"]
 
@@ -92,7 +97,9 @@ class Result:
         out: dict[str, Any] = {"status": str(self.status[i])}
         for k, v in self.metrics.items():
             val = v[i]
-            if np.issubdtype(v.dtype, np.integer):
+            if k in CATEGORIES:
+                out[k] = CATEGORIES[k][int(val)]
+            elif np.issubdtype(v.dtype, np.integer):
                 out[k] = int(val)
             else:  # a value that does not exist (never settled) is None, never NaN
                 out[k] = float(val) if np.isfinite(val) else None
@@ -357,6 +364,7 @@ class Batch:
         self.pfs = plan.particles(self.st)
         self.pw = loop.new_pf_scratch(lp, self.pfs, cs.beams)
         self.ac = loop.new_accumulators(N)
+        self.dx = plan.detector()
         self.robot = robot_vector(p)
         pl = self.plug
         kin, tq = pl.pointers()
@@ -429,7 +437,7 @@ class Batch:
         args = (self.k0, self.k0 + self.size, self.lp, self.MP, self.cs, self.st, self.ac,
                 self.ref,
                 self.eps, self.feps, self.pf, self.traj, self.slot, self.stepf, self.stepok,
-                self.sbuf, *self.laws, self.pfs)
+                self.sbuf, *self.laws, self.pfs, self.dx)
         on_threads(self.pool, self.bounds, loop.run_chunk, *args)
 
     def _call(self, slot: str, call: str, k: int, fn: Callable[..., Any], *args: Any) -> Any:
@@ -501,7 +509,7 @@ class Batch:
                               CMD[:, 4:6].copy(), None, st.Vh, st.PV, self.VO)
         else:
             loop.stage_velocity(0, N, lp, MP, st, ac, self.Zm, self.code, CMD, self.PS,
-                                self.VO, self.ws, self.nobook)
+                                self.VO, self.ws, self.nobook, self.dx)
         if pl.pose_est is not None:
             loop.stage_pose_input(0, N, lp, MP, st, self.PS, self.VO, self.U)
             if lp.est.wheel_input:
@@ -514,7 +522,7 @@ class Batch:
             self.PO[:, 1] = np.nan
         else:
             loop.stage_pose(0, N, step, lp, MP, self.cs, st, ac, self.Zm, self.code, self.PS,
-                            self.VO, self.PO, self.ws, self.nobook, self.pfs, self.pw)
+                            self.VO, self.PO, self.ws, self.nobook, self.pfs, self.pw, self.dx)
         loop.stage_end(0, N, step, kk, st, ac, self.VO, self.PO, self.stepf, self.stepok)
 
     def _plant_step(self, k: int, kk: int, CMD: Array) -> None:
@@ -587,7 +595,7 @@ class Batch:
         status = np.array([loop.STATUSES[c] for c in st.status], dtype=object)
         reasons = [f"{loop.REASONS[st.reason[m]]} at step {st.end[m]}" if st.status[m] else ""
                    for m in range(N)]
-        metrics = _metrics(self.ac, st, s, self.est)
+        metrics = _metrics(self.ac, st, s, self.est, self.dx if self.dx.on else None)
         if hasattr(self.plug.plant, "metrics"):  # a plant's own per-member metrics, (N,) each
             metrics.update(self.plug.plant.metrics())
         extras: dict[str, Any] = {}
@@ -602,6 +610,10 @@ class Batch:
                     "nis_sensor": (SENSOR_KINDS[lp.est.primary] if lp.est.primary >= 0
                                    else "none"),
                     "nees_runs": nees_n, "nis_runs": nis_n}
+        if self.dx.on:  # the detector's statistics at the end, (N, DET_SLOTS, 2)
+            g = self.dx.G[:, :loop.DET_Q]
+            extras["detect"] = {"cusum": g.reshape(N, -1, 2).copy(),
+                                "components": detect_components()}
         if self.pfs.pp.on:  # the particle filter's counts per member
             c = self.pfs.counts
             extras["pf"] = {"particles": int(self.pfs.X.shape[1]), "resamples": c[:, 0].copy(),
@@ -615,8 +627,15 @@ class Batch:
                       engine_reason=self.plug.reason)
 
 
-def _metrics(ac: loop.Accumulators, st: loop.LoopState, s: Scenario,
-             est: bool) -> dict[str, NDArray[Any]]:
+def detect_components() -> list[str]:
+    """Names of the detector's statistics (Result.extras["detect"]["cusum"]'s second axis):
+    ``encoders[0]`` … ``ranges[15]``, a sensor's component by index."""
+    return [f"{SENSOR_KINDS[kind]}[{a}]" for kind in range(loop.LANDMARKS)
+            for a in range(loop.DET_AT[kind + 1] - loop.DET_AT[kind])]
+
+
+def _metrics(ac: loop.Accumulators, st: loop.LoopState, s: Scenario, est: bool,
+             dx: loop.Detector | None = None) -> dict[str, NDArray[Any]]:
     T = s.steps
     cnt = np.maximum(ac.n_recorded, 1)
     # Settling time: the first t_k after which every recorded error is within the band, i.e.
@@ -655,6 +674,15 @@ def _metrics(ac: loop.Accumulators, st: loop.LoopState, s: Scenario,
                 "gate_rejections": ac.rejected.copy(),
                 "gate_recoveries": ac.recoveries.copy(),
                 "filter_updates": ac.updates.copy(),
+            })
+        if dx is not None:
+            ev = dx.ev
+            first = ev[:, loop.DX_FIRST]
+            out.update({
+                "fault_detection_time_s": np.where(first > 0, first * s.dt, np.nan),
+                "fault_class": ev[:, loop.DX_CLASS].copy(),
+                "fault_sensor": ev[:, loop.DX_SENSOR].copy(),
+                "fault_alarms": ev[:, loop.DX_ALARMS].copy(),
             })
         nees = out["nees_mean"]
         gated = ac.rejected / np.maximum(ac.updates, 1)

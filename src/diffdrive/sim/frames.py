@@ -29,10 +29,15 @@ def _pandas(what: str) -> Any:
 
 def metric_columns(res: Result) -> dict[str, NDArray[Any]]:
     """One (N,) column a quantity: ``seed`` (exact Python ints), ``status``, then every metric.
-    A metric that does not exist for a member (never settled, no update) is NaN."""
+    A metric that does not exist for a member (never settled, no update) is NaN; a code
+    (engine.CATEGORIES: the fault found) is its label."""
+    from diffdrive.sim.engine import CATEGORIES
+
     cols: dict[str, NDArray[Any]] = {"seed": np.asarray(res.seeds, dtype=object),
                                      "status": res.status}
-    cols.update(res.metrics)
+    for k, v in res.metrics.items():
+        cols[k] = (np.array([CATEGORIES[k][int(c)] for c in v], dtype=object)
+                   if k in CATEGORIES else v)
     return cols
 
 

@@ -34,6 +34,14 @@ from diffdrive.control.kernels import (
     shunting_step,
     tracking_error,
 )
+from diffdrive.estimation.detect import (
+    LEFT_STUCK,
+    RIGHT_STUCK,
+    SLIP,
+    cusum_step,
+    free_wheel,
+    wheel_fault,
+)
 from diffdrive.estimation.loop import (
     cholesky,
     correct_joseph,
@@ -85,6 +93,7 @@ from diffdrive.sensors.kernels import (
     POSE,
     RANGES,
     READING_WIDTH,
+    WHEEL_RATES,
     LandmarkParams,
     RangeParams,
     SensorParams,
@@ -1023,6 +1032,107 @@ def recover_pose(i: int, kind: int, est: EstimationParams, P: Array, ac: Accumul
     ac.events[i, EV_STREAK + kind] = 0
 
 
+# The fault detector (estimation.detect) keeps its settings and state beside the loop's, in a
+# Detector handed to the member loop only when it is on: otherwise the member loop gets None
+# and numba compiles the detector away, so that the loop runs as it did without it (an array
+# more in LoopState, five more numbers in EstimationParams, or its settings in LoopParams,
+# each cost the like-for-like loop 4–7 % per core).
+
+
+class Detector(NamedTuple):
+    """The fault detector of N members: whether it runs (``on``) and switches the velocity
+    filter's model on a stuck wheel (``switch``); K (N or 1, 3) each member's drift k,
+    threshold h and clip c; its state G (N, DET_WIDTH) the statistics g⁺, g⁻ of
+    component a of sensor kind at 2 (DET_AT[kind] + a) and the next (encoders 2, wheel rates
+    2, gyro 1, pose 3, heading 1, up to SCRATCH_DIM range beams; the landmarks, several of
+    them in a reading, have none), then the switch's variance q at DET_Q; ev (N, DX_WIDTH)
+    by the DX_* columns: steps run, alarms, the step of the first alarm (0: none), the fault
+    it was taken for (detect.FAULT_CLASSES), the sensor that raised it (kind + 1), the stuck
+    wheel the velocity filter's model holds (LEFT_STUCK, RIGHT_STUCK; 0: none)."""
+
+    on: bool
+    switch: bool
+    K: Array
+    G: Array
+    ev: NDArray[np.int64]
+
+
+DET_AT = (0, 2, 4, 5, 8, 9, 9 + SCRATCH_DIM)
+DET_SLOTS = DET_AT[LANDMARKS]
+DET_Q = 2 * DET_SLOTS
+DET_WIDTH = DET_Q + 1
+DX_STEPS, DX_ALARMS, DX_FIRST, DX_CLASS, DX_SENSOR, DX_HOLD = range(6)
+DX_WIDTH = 6
+
+
+def new_detector(on: bool, switch: bool, K: Array, n: int) -> Detector:
+    """The detector of n members with the settings K (N or 1, 3), its state zeroed (off: a
+    placeholder of one member)."""
+    m = n if on else 1
+    return Detector(bool(on), bool(switch), np.ascontiguousarray(K, dtype=np.float64),
+                    np.zeros((m, DET_WIDTH)), np.zeros((m, DX_WIDTH), dtype=np.int64))
+
+
+@kernel
+def _detect_step(i: int, kf: bool, l: float, r: float, PV: Array, dx: Detector) -> None:
+    """The detector's count of member i's steps (an alarm's step), and with a stuck wheel
+    held in the KF on V (``kf``), that wheel's rate let free in the predict
+    (detect.free_wheel, with the variance of the alarm)."""
+    dx.ev[i, DX_STEPS] += 1
+    hold = dx.ev[i, DX_HOLD]
+    if kf and hold != 0:
+        free_wheel(hold, dx.G[i, DET_Q], l, r, PV)
+
+
+@kernel
+def _detect(i: int, kind: int, m: int, y: Array, S: Array, idx: Array, compact: bool,
+            z: Array, R: Array, l: float, r: float, dx: Detector) -> None:
+    """The fault detector on one reading (estimation.detect; docs/step.md, "Fault
+    detection"): Page's CUSUM (detect.cusum_step, member i's k and c) on each of its m
+    normalised innovation components y_a / √S_aa, gated or not (y, S as the update left
+    them; component idx[a] of the sensor when ``compact``), into member i's statistics
+    dx.G[i]. A statistic above h is an alarm: counted, the first one's step, fault and
+    sensor kept. A wheel sensor's alarm is classified by detect.wheel_fault from its reading
+    z, y and R; any other's is slip (the ground moves otherwise than the wheels the velocity
+    filter tracks). After an alarm the sensor's statistics restart at 0 (Page), except with
+    ``dx.switch`` on a stuck wheel: the velocity filter then holds that wheel free
+    (:func:`_detect_step`) while the velocity level's statistics drain back to 0 (its
+    inflated S makes every r about 0, so the hold lasts some h / k readings), one episode
+    without further alarms."""
+    G, ev = dx.G, dx.ev
+    K = dx.K[i if dx.K.shape[0] > 1 else 0]
+    drift, h, clip = K[0], K[1], K[2]
+    at = DET_AT[kind]
+    alarm = False
+    for a in range(m):
+        c = 2 * (at + (int(idx[a]) if compact else a))
+        up, down = cusum_step(G[i, c], G[i, c + 1], y[a], math.sqrt(S[a, a]), drift, clip)
+        G[i, c], G[i, c + 1] = up, down
+        alarm = alarm or up > h or down > h
+    if kind <= GYRO and ev[i, DX_HOLD] != 0:
+        for c in range(2 * DET_AT[POSE]):
+            if G[i, c] != 0.0:
+                return
+        ev[i, DX_HOLD] = 0
+        return
+    if not alarm:
+        return
+    ev[i, DX_ALARMS] += 1
+    fault, q = SLIP, 0.0
+    if kind <= WHEEL_RATES:
+        fault, q = wheel_fault(kind, z[0], z[1], y[0], y[1], R[0, 0], R[1, 1], l, r)
+    if ev[i, DX_FIRST] == 0:
+        ev[i, DX_FIRST] = ev[i, DX_STEPS]
+        ev[i, DX_CLASS] = fault
+        ev[i, DX_SENSOR] = kind + 1
+    if dx.switch and (fault == LEFT_STUCK or fault == RIGHT_STUCK):
+        ev[i, DX_HOLD] = fault
+        G[i, DET_Q] = q
+        return
+    for c in range(2 * at, 2 * DET_AT[kind + 1]):
+        G[i, c] = 0.0
+
+
 @inline_kernel
 def _logdet_S(ws: Scratch, m: int) -> float:
     """log det of the reading's S (ws.S, m × m) by its Cholesky factor; NaN if not PD."""
@@ -1075,14 +1185,18 @@ def _book(i: int, kb: int, kind: int, m: int, nis: float, idx: Array, compact: b
 @stage_kernel
 def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm: Array,
                      code: NDArray[np.int64], uL: float, uR: float, tau_R: float,
-                     tau_L: float, ws: Scratch, bk: Book | None,
-                     kb: int) -> tuple[int, float, float]:
+                     tau_L: float, ws: Scratch, bk: Book | None, kb: int,
+                     dx: Detector | None = None) -> tuple[int, float, float]:
     """Step 10, the velocity level: the KF on V̂ (predict from τ, update from the wheel
-    sensors), or in kinematic mode V̂ from the commanded wheel rates. Returns (−1 failed, 0, or
-    1 repaired; V̂ before the step)."""
+    sensors), or in kinematic mode V̂ from the commanded wheel rates; with ``dx`` on, the
+    fault detector on its readings (None: compiled away). Returns (−1 failed, 0, or 1
+    repaired; V̂ before the step)."""
     pl = lp.plant
     est = lp.est
     Vh, PV = st.Vh[i], st.PV[i]
+    if dx is not None:
+        if dx.on:
+            _detect_step(i, not (est.odometry or est.wheel_input), pl.l, pl.r, PV, dx)
     if est.odometry:  # V̂, P_V the odometry's, set with the step's readings
         return 0, Vh[0], Vh[1]
     if est.wheel_input:
@@ -1112,6 +1226,9 @@ def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm
                                    ws.SI, ws.C, ws.K, ws.L, ws.T, ws.A, ws.B)
         if rc < 0:
             return -1, v0, w0
+        if dx is not None:
+            if dx.on:
+                _detect(i, kind, sp.dim, ws.y, ws.S, ws.idx, False, z, ws.R, pl.l, pl.r, dx)
         if rc == GATED:
             ac.rejected[i] += 1
             _book_gated(i, sp.dim, nis, lp.est, ws, ac, bk)
@@ -1136,10 +1253,12 @@ def pose_input(lp: LoopParams, st: LoopState, i: int, uL: float, uR: float, v0: 
 @stage_kernel
 def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accumulators,
                  Zm: Array, code: NDArray[np.int64], uL: float, uR: float, v0: float,
-                 w0: float, ws: Scratch, bk: Book | None, kb: int) -> tuple[int, float]:
+                 w0: float, ws: Scratch, bk: Book | None, kb: int,
+                 dx: Detector | None = None) -> tuple[int, float]:
     """Step 10, the pose level: the UKF or EKF's time update, then its updates from the pose,
-    heading and range sensors. Returns (−1 failed, 0, or 1 repaired; the NIS of the primary
-    sensor, NaN if none). The particle filter's is :func:`_pf_filter`."""
+    heading and range sensors (and with ``dx``, as :func:`_velocity_filter`, the fault
+    detector on them). Returns (−1 failed, 0, or 1 repaired; the NIS of the primary sensor,
+    NaN if none). The particle filter's is :func:`_pf_filter`."""
     est = lp.est
     xh, P = st.xh[i], st.P[i]
     W = cs.W
@@ -1164,6 +1283,10 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
                                        cs.ends, cs.lengths, cs.normals, ws)
             if rc < 0:
                 return -1, math.nan
+            if dx is not None:
+                if dx.on and rc != SKIPPED and kind != LANDMARKS:
+                    _detect(i, kind, mu, ws.y, ws.S, ws.idx, True, z, ws.R, lp.plant.l,
+                            lp.plant.r, dx)
             if rc == GATED:
                 ac.rejected[i] += 1
                 _book_gated(i, mu, nis, lp.est, ws, ac, bk)
@@ -1635,10 +1758,10 @@ def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: Loo
                 traj: Array, slot: NDArray[np.int64], stepf: Array,
                 stepok: NDArray[np.uint8], sbuf: Array, ws: Scratch, kin: object, tq: object,
                 ks: Array, kp: Array, ts: Array, tp: Array, robot: Array, Zm: Array,
-                code: NDArray[np.int64], bk: Book | None) -> None:
+                code: NDArray[np.int64], bk: Book | None, dx: Detector | None) -> None:
     """Steps k0 … k1 − 1 of member i (docs/step.md): up to the readings
-    (:func:`_to_readings`), then the velocity and pose filters to k + 1. ``lp`` is member
-    i's own (:func:`member_params`)."""
+    (:func:`_to_readings`), then the velocity and pose filters to k + 1, with the fault
+    detector ``dx`` (None: compiled away). ``lp`` is member i's own (:func:`member_params`)."""
     j = slot[i]
     for k in range(k0, k1):
         kk = k - k0
@@ -1650,10 +1773,11 @@ def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: Loo
         if not on:
             continue
         rc, v0, w0 = _velocity_filter(i, lp, st, ac, Zm, code, uL, uR, tau_R, tau_L, ws, bk,
-                                      -1)
+                                      -1, dx)
         nis = math.nan
         if rc >= 0:
-            rc2, nis = _pose_filter(i, lp, cs, st, ac, Zm, code, uL, uR, v0, w0, ws, bk, -1)
+            rc2, nis = _pose_filter(i, lp, cs, st, ac, Zm, code, uL, uR, v0, w0, ws, bk, -1,
+                                    dx)
             rc = rc2 if rc2 < 0 else max(rc, rc2)
         _estimate_end(i, k + 1, kk, st, ac, rc, nis, stepf, stepok)
 
@@ -1717,7 +1841,7 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array, cs:
               st: LoopState, ac: Accumulators, ref: Array, eps: Array, feps: Array, pf: Array,
               traj: Array, slot: NDArray[np.int64], stepf: Array, stepok: NDArray[np.uint8],
               sbuf: Array, kin: object, tq: object, ks: Array, kp: Array, ts: Array,
-              tp: Array, robot: Array, pfs: PFState) -> None:
+              tp: Array, robot: Array, pfs: PFState, dx: Detector) -> None:
     """Steps k0 … k1 − 1 for members i0 … i1 − 1, one after the other. It releases the GIL,
     so the engine runs disjoint ranges of members on threads. MP (N or 1, MEMBER_WIDTH): the
     members' own numbers (:func:`member_params`).
@@ -1726,7 +1850,8 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array, cs:
     :data:`diffdrive.components.KINEMATIC_SIGNATURE` / ``TORQUE_SIGNATURE``; placeholders
     when the built-in laws run); ks, ts: (N, S) their states; kp, tp: their parameters;
     robot: (N or 1, 5) the members' (m, I, l, r, τ_max). pfs: the particles
-    (:func:`new_pf_state`).
+    (:func:`new_pf_state`). dx: the fault detector (:func:`new_detector`; when it is off
+    the member loop is the one without it).
     """
     ws = _scratch()
     Zm = np.zeros((N_SENSORS, READING_WIDTH))
@@ -1739,10 +1864,16 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array, cs:
                            traj, slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot,
                            Zm, code, bk, pfs, pw)
         return
-    for i in range(i0, i1):  # no book: the readings' booking compiles away (see _book)
+    if dx.on:
+        for i in range(i0, i1):
+            _run_member(i, k0, k1, member_params(lp, MP, i), cs, st, ac, ref, eps, feps, pf,
+                        traj, slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot, Zm,
+                        code, None, dx)
+        return
+    for i in range(i0, i1):  # no book nor detector: both compile away (see _book)
         _run_member(i, k0, k1, member_params(lp, MP, i), cs, st, ac, ref, eps, feps, pf, traj,
                     slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot, Zm, code,
-                    None)
+                    None, None)
 
 
 class Replay(NamedTuple):
@@ -1976,14 +2107,15 @@ def stage_measure(i0: int, i1: int, step: int, kk: int, lp0: LoopParams, MP: Arr
 @kernel_nogil
 def stage_velocity(i0: int, i1: int, lp0: LoopParams, MP: Array, st: LoopState, ac: Accumulators,
                    Zm: Array, code: NDArray[np.int64], CMD: Array, PS: Array,
-                   VO: Array, ws: Scratch, bk: Book | None) -> None:
-    """VO (N, 3): the velocity level's code and V̂ before the step (see _velocity_filter)."""
+                   VO: Array, ws: Scratch, bk: Book | None, dx: Detector) -> None:
+    """VO (N, 3): the velocity level's code and V̂ before the step (see _velocity_filter;
+    the fault detector ``dx`` runs when it is on)."""
     for i in range(i0, i1):
         lp = member_params(lp0, MP, i)
         if st.alive[i]:
             rc, VO[i, 1], VO[i, 2] = _velocity_filter(i, lp, st, ac, Zm[i], code[i], PS[i, 7],
                                                       PS[i, 8], CMD[i, 4], CMD[i, 5], ws,
-                                                      bk, -1)
+                                                      bk, -1, dx)
             VO[i, 0] = rc
 
 
@@ -1991,8 +2123,9 @@ def stage_velocity(i0: int, i1: int, lp0: LoopParams, MP: Array, st: LoopState, 
 def stage_pose(i0: int, i1: int, step: int, lp0: LoopParams, MP: Array, cs: Constants,
                st: LoopState, ac: Accumulators, Zm: Array, code: NDArray[np.int64], PS: Array,
                VO: Array, PO: Array, ws: Scratch, bk: Book, pfs: PFState,
-               pw: PFScratch) -> None:
-    """PO (N, 2): the pose level's code and NIS (see _pose_filter)."""
+               pw: PFScratch, dx: Detector) -> None:
+    """PO (N, 2): the pose level's code and NIS (see _pose_filter; the fault detector ``dx``
+    runs when it is on)."""
     for i in range(i0, i1):
         lp = member_params(lp0, MP, i)
         if st.alive[i] and VO[i, 0] >= 0:
@@ -2002,7 +2135,7 @@ def stage_pose(i0: int, i1: int, step: int, lp0: LoopParams, MP: Array, cs: Cons
                                           u1, ws, bk, -1)
             else:
                 rc, PO[i, 1] = _pose_filter(i, lp, cs, st, ac, Zm[i], code[i], PS[i, 7],
-                                            PS[i, 8], VO[i, 1], VO[i, 2], ws, bk, -1)
+                                            PS[i, 8], VO[i, 1], VO[i, 2], ws, bk, -1, dx)
             PO[i, 0] = rc
 
 

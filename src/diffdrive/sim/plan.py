@@ -72,6 +72,8 @@ class Plan:
         noise_dim, fault_dim: normals per member and step of the plant and sensors, and of
             the faults (0 when no fault is on).
         robots: (N or 1, 5) the members' (m, I, l, r, τ_max), what the torque laws are given.
+        detect: (N or 1, 3) the members' fault detector settings (estimation.detect: drift,
+            threshold, clip; :meth:`detector`).
         rp, RP: the replay's own numbers (:class:`~diffdrive.sim.loop.ReplayParams`: the
             dt-free factors for a log's own intervals, the velocity inputs' noise), and the
             members' rows of them (N or 1, REPLAY_WIDTH).
@@ -99,6 +101,7 @@ class Plan:
     rp: loop.ReplayParams
     RP: Array
     pf: loop.PFParams
+    detect: Array
 
     def state(self, pose: Array, xh: Array) -> loop.LoopState:
         """The loop's state at the start: true poses and estimates (N, 3), copied (the loop
@@ -112,6 +115,13 @@ class Plan:
             PV=self.PV0.copy(), burst=np.zeros((n, loop.N_SENSORS), dtype=np.bool_),
             alive=np.ones(n, dtype=np.bool_), status=np.zeros(n, dtype=np.int64),
             reason=np.zeros(n, dtype=np.int64), end=np.full(n, -1, dtype=np.int64))
+
+    def detector(self) -> loop.Detector:
+        """The fault detector of the batch (estimation.detect; a placeholder when it is off),
+        its state zeroed."""
+        d = self.scenario.estimation.detect
+        on = bool(self.scenario.estimation.enabled and d.enabled)
+        return loop.new_detector(on, d.switch, self.detect, self.n)
 
     def particles(self, st: loop.LoopState) -> loop.PFState:
         """The particle filter's particles about the estimates of ``st`` (a placeholder of one
@@ -203,12 +213,15 @@ def make_plan(scenario: Scenario, seeds: Sequence[int] | None = None,
 
     def own(sc: Scenario, lpi: loop.LoopParams) -> tuple[Array, ...]:
         """A member's numbers: its loop row, start (nominal pose, error σ, P0), true pose
-        spread, P_V floor, initial velocity, robot constants and replay row."""
+        spread, P_V floor, initial velocity, robot constants, replay row and fault detector
+        settings."""
         pose, err, P0 = start_of(sc, unfloored_start)
+        d = sc.estimation.detect
         return (loop.member_row(lpi), pose, err, P0, np.asarray(sc.robot.initial_pose_std, float),
                 np.asarray(sc.estimation.initial_variance_floor, float),
                 np.asarray(sc.robot.initial_velocity, float),
-                robot_vector(robot_params(sc)), loop.replay_row(replay_params(sc)))
+                robot_vector(robot_params(sc)), loop.replay_row(replay_params(sc)),
+                np.array([d.drift, d.threshold, d.clip], dtype=np.float64))
 
     if scenarios is not None and len(scenarios) != N:
         raise PlanError(f"{len(scenarios)} member scenarios, expected {N} (one per seed)")
@@ -230,10 +243,10 @@ def make_plan(scenario: Scenario, seeds: Sequence[int] | None = None,
             members.append(cache[tag][0])
             parts.append(cache[tag][1])
         cols = [np.ascontiguousarray(np.stack(c)) for c in zip(*parts, strict=True)]
-        MP, pose, err, P0, pose_std, floor, V0, robots, RP = cols
+        MP, pose, err, P0, pose_std, floor, V0, robots, RP, det = cols
     else:  # one row of numbers for all; the start per member
-        row, p0, e0, P00, sd0, f0, v0, rob, rrow = own(s, lp)
-        MP, robots, RP = row[None, :], rob[None, :], rrow[None, :]
+        row, p0, e0, P00, sd0, f0, v0, rob, rrow, drow = own(s, lp)
+        MP, robots, RP, det = row[None, :], rob[None, :], rrow[None, :], drow[None, :]
         pose, err, P0, pose_std, V0 = (np.tile(a, (N,) + (1,) * a.ndim)
                                        for a in (p0, e0, P00, sd0, v0))
         floor = np.full(N, float(f0))
@@ -241,7 +254,7 @@ def make_plan(scenario: Scenario, seeds: Sequence[int] | None = None,
     rp = replay_params(s)
     return Plan(s, seeds, robot_params(s), lp, cs, MP, given, members, build_arena(s), pose,
                 pose_std, err, P0, PV0, V0, noise_dim(s),
-                fault_row_dim(s) if any_faults(s) else 0, robots, rp, RP, pf_params(s))
+                fault_row_dim(s) if any_faults(s) else 0, robots, rp, RP, pf_params(s), det)
 
 
 def _check_shared(s: Scenario, si: Scenario, lpi: loop.LoopParams, cs: loop.Constants,
@@ -256,6 +269,9 @@ def _check_shared(s: Scenario, si: Scenario, lpi: loop.LoopParams, cs: loop.Cons
         what = "the reference or the plant's fault timeline"
     elif si.arena != s.arena:
         what = "the arena"
+    elif (si.estimation.detect.enabled, si.estimation.detect.switch) != (
+            s.estimation.detect.enabled, s.estimation.detect.switch):
+        what = "whether the fault detector runs or switches the model"
     if what:
         raise PlanError(f"{', '.join(keys)}: these values change {what}; they cannot differ "
                         "between the members of one batch (run them as separate batches)")

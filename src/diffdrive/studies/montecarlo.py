@@ -18,7 +18,7 @@ import numpy as np
 
 from diffdrive.analysis.stats import consistency_summary, identical_runs, summarize
 from diffdrive.scenario.schema import Scenario
-from diffdrive.sim.engine import Result
+from diffdrive.sim.engine import CATEGORIES, Result
 from diffdrive.sim.frames import metric_columns
 from diffdrive.sim.noise import derive_seeds
 from diffdrive.studies.distributed import ChunkFailure, Executor, run_members
@@ -50,7 +50,7 @@ def run_montecarlo(scenario: Scenario, runs: int, seed: int | None = None, keep:
     members = run_members(scenario, seeds, chunk, executor, keep=min(keep, runs), envelope=True,
                           progress=progress)
     res = members.as_result()
-    summary = summarize(res.metrics, res.status)
+    summary = summarize(res.metrics, res.status, CATEGORIES)
     summary["seed"] = base
     summary["scenario"] = scenario.name
     summary["engine"] = res.engine

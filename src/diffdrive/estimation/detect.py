@@ -1,0 +1,96 @@
+"""Fault detection on a filter's innovations, as compiled kernels on one member's numbers.
+
+A consistent filter's innovation y = z − ẑ of a reading is N(0, S): each component's
+normalised value r_a = y_a / √S_aa is a standard normal, white over the readings. A fault the
+filter does not model (a stuck wheel, slip, a sensor's bias) shifts the mean of some r_a, and
+Page's (1954) two-sided CUSUM on each component notices the shift:
+g⁺ ← max(0, g⁺ + r − k), g⁻ ← max(0, g⁻ − r − k), an alarm when either exceeds h. The drift k
+is half the shift (in σ) it is tuned for; h sets the in-control average run length (Siegmund's
+approximation, ARL₀ ≈ (e^{2kb} − 2kb − 1)/(2k²) readings per one-sided statistic,
+b = h + 1.166). r is clipped to ±c first, so that one outlier, however large, adds at most
+c − k: an alarm then needs h / (c − k) readings in a row far out, which a fault gives and an
+occasional outlier does not.
+
+The component, not the whitened vector S^{-1/2} y: r_a keeps the physical meaning of its
+component (v or ω of the encoders, a wheel's rate), which the classification of a wheel
+sensor's alarm reads (:func:`wheel_fault`). The closed loop (:mod:`diffdrive.sim.loop`) runs
+these per reading when ``estimation.detect`` is on (docs/step.md, "Fault detection").
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from diffdrive._jit import kernel
+from diffdrive.models.kernels import body_to_wheels
+from diffdrive.sensors.kernels import ENCODERS
+
+Array = NDArray[np.float64]
+
+#: what an alarm is taken for (Result.metrics["fault_class"] indexes this)
+FAULT_CLASSES = ("none", "left wheel stuck", "right wheel stuck", "slip", "sensor bias")
+NO_FAULT, LEFT_STUCK, RIGHT_STUCK, SLIP, SENSOR_BIAS = range(len(FAULT_CLASSES))
+#: a wheel reads still when its measured rate is within this many σ of 0
+STILL_SIGMAS = 3.0
+
+
+@kernel
+def cusum_step(g_up: float, g_down: float, y: float, s: float, drift: float,
+               clip: float) -> tuple[float, float]:
+    """One reading of Page's two-sided CUSUM on the normalised innovation r = y / s, clipped
+    to ±clip: (max(0, g⁺ + r − k), max(0, g⁻ − r − k)) with k = ``drift``."""
+    r = min(max(y / s, -clip), clip)
+    up = g_up + r - drift
+    down = g_down - r - drift
+    return (up if up > 0.0 else 0.0), (down if down > 0.0 else 0.0)
+
+
+@kernel
+def wheel_fault(kind: int, z0: float, z1: float, y0: float, y1: float, R00: float,
+                R11: float, l: float, r: float) -> tuple[int, float]:
+    """The fault an alarm of a wheel sensor (encoders (v, ω) or wheel rates (φ̇_L, φ̇_R))
+    points to, from its reading z, innovation y and assumed R (diagonal), and the variance q
+    of a wheel's rate let free (:func:`free_wheel`).
+
+    A wheel is stuck when it reads still (|φ̇| ≤ STILL_SIGMAS σ of its reading) while the
+    filter predicted it turning (|φ̂̇| > STILL_SIGMAS σ) and the other wheel reads turning: a
+    stuck wheel's rate is 0, whatever it was. Any other drift of a wheel sensor (both wheels
+    still, or neither: an offset or scale of the reading) is a sensor bias. Slip cannot show
+    here: the wheel sensors see the wheels, not the ground. q is the square of the largest
+    rate the reading measured or the filter predicted: a stuck wheel moved by as much in one
+    step, and comes back as far."""
+    if kind == ENCODERS:
+        mL, mR = body_to_wheels(z0, z1, l, r)
+        pL, pR = body_to_wheels(z0 - y0, z1 - y1, l, r)
+        varL = (R00 + l * l * R11) / (r * r)
+        varR = varL
+    else:
+        mL, mR = z0, z1
+        pL, pR = z0 - y0, z1 - y1
+        varL, varR = R00, R11
+    t2 = STILL_SIGMAS * STILL_SIGMAS
+    still_L = mL * mL <= t2 * varL
+    still_R = mR * mR <= t2 * varR
+    turning_L = pL * pL > t2 * varL
+    turning_R = pR * pR > t2 * varR
+    q = max(max(mL * mL, mR * mR), max(pL * pL, pR * pR))
+    if still_L and turning_L and not still_R:
+        return LEFT_STUCK, q
+    if still_R and turning_R and not still_L:
+        return RIGHT_STUCK, q
+    return SENSOR_BIAS, q
+
+
+@kernel
+def free_wheel(fault: int, q: float, l: float, r: float, PV: Array) -> None:
+    """P_V += q g gᵀ, g = ∂(v, ω)/∂φ̇ of the stuck wheel's rate, (r/2, ∓r/(2l)) (left, right):
+    the velocity filter's model of a stuck wheel, its rate a random walk of variance q per
+    step, so that the update follows the wheel sensors whatever the wheel does (stops, or
+    turns again) and V̂ keeps up."""
+    g0 = 0.5 * r
+    g1 = (-0.5 if fault == LEFT_STUCK else 0.5) * r / l
+    PV[0, 0] += q * g0 * g0
+    PV[0, 1] += q * g0 * g1
+    PV[1, 0] += q * g0 * g1
+    PV[1, 1] += q * g1 * g1

@@ -1,0 +1,119 @@
+"""Fault detection in the compiled loop (estimation.detect; docs/step.md, "Fault detection"):
+a stuck wheel found, told apart and recovered from; no alarm without a fault; the statistics
+against a numpy CUSUM on the independent oracle's innovations."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+from oracle.loop import run_oracle
+
+from diffdrive.analysis.stats import summarize
+from diffdrive.estimation.detect import FAULT_CLASSES
+from diffdrive.scenario import load_scenario
+from diffdrive.sim.engine import CATEGORIES, simulate
+from diffdrive.sim.noise import derive_seeds
+
+T_STUCK = 4.0  # mid-run on the line at 1 m/s, the robot settled on it
+
+
+def stuck(wheel: str, *sets: str) -> Any:
+    return load_scenario("paper-straight-ukf", [
+        f'robot.faults.stuck=[{{wheel="{wheel}", t_start={T_STUCK}, t_end={T_STUCK + 0.1}}}]',
+        *sets])
+
+
+DETECT = "estimation.detect.enabled=true"
+SWITCH = "estimation.detect.switch=true"
+SEEDS = derive_seeds(0, 20)
+
+
+def test_a_stuck_wheel_is_found_named_and_recovered_from() -> None:
+    """The right wheel stuck for 0.1 s: found within 0.2 s in 20 of 20 runs, from the
+    encoders, as the right wheel; with the model switched the final error stays within 5 cm
+    (without detection it is 0.25–0.33 m: test_detection_alone_changes_nothing)."""
+    res = simulate(stuck("right", DETECT, SWITCH), seeds=SEEDS, keep=1)
+    m = res.metrics
+    delay = m["fault_detection_time_s"] - T_STUCK
+    assert np.all((delay > 0.0) & (delay <= 0.2)), delay
+    assert np.all(m["fault_class"] == FAULT_CLASSES.index("right wheel stuck"))
+    assert np.all(m["fault_sensor"] == 1)  # encoders (kind 0) + 1
+    assert m["final_position_error_m"].max() <= 0.05, m["final_position_error_m"]
+    # metrics.json names the fault; summary.json counts the runs by it
+    one = res.member_metrics(0)
+    assert one["fault_class"] == "right wheel stuck" and one["fault_sensor"] == "encoders"
+    summary = summarize(m, res.status, CATEGORIES)
+    assert summary["categories"]["fault_class"] == {"right wheel stuck": 20}
+    assert "fault_class" not in summary["metrics"]
+
+
+def test_detection_alone_changes_nothing() -> None:
+    """Without the switch the detector only watches: every other metric the same bits as a
+    run without it. It still names the left wheel; the filter, never told, ends 0.2–0.31 m off
+    (docs/model.md)."""
+    on = simulate(stuck("left", DETECT), seeds=SEEDS, keep=0).metrics
+    off = simulate(stuck("left"), seeds=SEEDS, keep=0).metrics
+    assert set(on) - set(off) == {"fault_detection_time_s", "fault_class", "fault_sensor",
+                                  "fault_alarms"}
+    for name, v in off.items():
+        assert np.array_equal(v, on[name], equal_nan=True), name
+    assert np.all(on["fault_class"] == FAULT_CLASSES.index("left wheel stuck"))
+    assert off["final_position_error_m"].min() > 0.15
+
+
+def test_no_alarm_without_a_fault() -> None:
+    """100 fault-free runs of paper-straight-ukf: no alarm. With k = 0.5 and h = 20,
+    Siegmund's ARL₀ ≈ (e^{2kb} − 2kb − 1)/(2k²), b = h + 1.166, is 3.1e9 readings per one-sided
+    statistic; these runs make 100 × (1000 encoder readings × 4 + 100 pose readings × 6)
+    = 4.6e5 statistic-readings, so an alarm here would say the innovations are not what the
+    filter claims. The largest statistic at the end stays far below h."""
+    res = simulate(load_scenario("paper-straight-ukf", [DETECT]), seeds=derive_seeds(0, 100),
+                   keep=0)
+    m = res.metrics
+    assert np.all(m["fault_alarms"] == 0) and np.all(np.isnan(m["fault_detection_time_s"]))
+    assert np.all(m["fault_class"] == 0)
+    assert res.extras["detect"]["cusum"].max() < 10.0
+
+
+def numpy_detector(innovations: list[Any], k: float, h: float, c: float
+                   ) -> tuple[dict[tuple[str, int], list[float]], int, int]:
+    """Page's two-sided CUSUM per sensor component on y_a / √S_aa clipped to ±c, a sensor's
+    statistics restarting at 0 after its alarm: (final (g⁺, g⁻) by (sensor, component),
+    alarms, step of the first)."""
+    g: dict[tuple[str, int], list[float]] = {}
+    alarms, first = 0, 0
+    for step, name, y, S in innovations:
+        r = np.clip(np.asarray(y) / np.sqrt(np.diag(S)), -c, c)
+        hit = False
+        for a, x in enumerate(r):
+            up, down = g.get((name, a), [0.0, 0.0])
+            up, down = max(0.0, up + x - k), max(0.0, down - x - k)
+            g[(name, a)] = [up, down]
+            hit = hit or up > h or down > h
+        if hit:
+            alarms += 1
+            first = first or step
+            for a in range(len(r)):
+                g[(name, a)] = [0.0, 0.0]
+    return g, alarms, first
+
+
+def test_the_statistics_are_page_cusum_on_the_oracle_innovations() -> None:
+    """The engine's statistics at the end, its alarm count and first alarm, against the
+    CUSUM above on the innovations of the oracle (tests/oracle: the loop written again from
+    docs/step.md): a stuck wheel, whose misled pose filter then alarms again and again."""
+    scn = stuck("left", DETECT)
+    seeds = [int(s) for s in SEEDS[:2]]
+    res = simulate(scn, seeds=seeds, keep=0)
+    d = scn.estimation.detect
+    names = res.extras["detect"]["components"]
+    for i, seed in enumerate(seeds):
+        g, alarms, first = numpy_detector(run_oracle(scn, seed)["innovations"], d.drift,
+                                          d.threshold, d.clip)
+        assert alarms > 3 and res.metrics["fault_alarms"][i] == alarms
+        assert res.metrics["fault_detection_time_s"][i] == pytest.approx(first * scn.dt)
+        for (name, a), want in g.items():
+            got = res.extras["detect"]["cusum"][i, names.index(f"{name}[{a}]")]
+            assert got == pytest.approx(want, abs=1e-6), (name, a)
