@@ -117,3 +117,37 @@ def test_the_statistics_are_page_cusum_on_the_oracle_innovations() -> None:
         for (name, a), want in g.items():
             got = res.extras["detect"]["cusum"][i, names.index(f"{name}[{a}]")]
             assert got == pytest.approx(want, abs=1e-6), (name, a)
+
+
+def test_a_slip_episode_is_seen_by_the_gyro_as_slip() -> None:
+    """every-feature's 10 % slip of the right wheel at 6–7 s (its stuck wheel left out): the
+    gyro, which sees the ground turn where the encoders see the wheels, raises the first
+    alarm within 0.25 s in 20 of 20 runs, taken for slip; its dropouts, outliers (50 σ each,
+    clipped to c) and gate raise none before."""
+    res = simulate(load_scenario("every-feature", [DETECT, "robot.faults.stuck=[]"]),
+                   seeds=SEEDS, keep=0)
+    m = res.metrics
+    delay = m["fault_detection_time_s"] - 6.0
+    assert np.all((delay > 0.0) & (delay <= 0.25)), delay
+    assert np.all(m["fault_class"] == FAULT_CLASSES.index("slip"))
+    assert np.all(m["fault_sensor"] == 3)  # gyro (kind 2) + 1
+
+
+def test_the_python_steps_run_the_same_detector() -> None:
+    """The step-by-step loop (users' Python components) hands the stages the same detector:
+    the same bits as the compiled loop, the switch included."""
+    from diffdrive.sim.engine import Batch
+
+    s = stuck("right", DETECT, SWITCH, "duration=5")
+    seeds = [int(x) for x in SEEDS[:2]]
+    a = simulate(s, seeds=seeds)
+    b = Batch(s, seeds)
+    for k0 in range(0, b.T + 1, b.chunk):
+        for kk in range(b.load_chunk(k0)):
+            b.python_step(kk)
+        b.close_chunk()
+    r = b.result()
+    for name, v in a.metrics.items():
+        assert np.array_equal(v, r.metrics[name], equal_nan=True), name
+    assert np.array_equal(a.extras["detect"]["cusum"], r.extras["detect"]["cusum"])
+    assert np.all(a.metrics["fault_class"] == FAULT_CLASSES.index("right wheel stuck"))
