@@ -11,9 +11,9 @@ import pytest
 from oracle.loop import run_oracle
 
 from diffdrive.analysis.stats import summarize
-from diffdrive.estimation.detect import FAULT_CLASSES
+from diffdrive.estimation.detect import CATEGORIES, FAULT_CLASSES
 from diffdrive.scenario import load_scenario
-from diffdrive.sim.engine import CATEGORIES, simulate
+from diffdrive.sim.engine import simulate
 from diffdrive.sim.noise import derive_seeds
 
 T_STUCK = 4.0  # mid-run on the line at 1 m/s, the robot settled on it

@@ -24,13 +24,17 @@ from numpy.typing import NDArray
 
 from diffdrive._jit import kernel
 from diffdrive.models.kernels import body_to_wheels
-from diffdrive.sensors.kernels import ENCODERS
+from diffdrive.sensors.kernels import ENCODERS, SENSOR_KINDS
 
 Array = NDArray[np.float64]
 
 #: what an alarm is taken for (Result.metrics["fault_class"] indexes this)
 FAULT_CLASSES = ("none", "left wheel stuck", "right wheel stuck", "slip", "sensor bias")
 NO_FAULT, LEFT_STUCK, RIGHT_STUCK, SLIP, SENSOR_BIAS = range(len(FAULT_CLASSES))
+#: the detector's metrics whose values are codes: name → the label of each code
+#: (metrics.json and runs.csv carry the label, summary.json the count of runs by label)
+CATEGORIES: dict[str, tuple[str, ...]] = {"fault_class": FAULT_CLASSES,
+                                          "fault_sensor": ("none", *SENSOR_KINDS)}
 #: a wheel reads still when its measured rate is within this many σ of 0
 STILL_SIGMAS = 3.0
 

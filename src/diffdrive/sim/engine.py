@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from diffdrive.components import USER_ERRORS, ComponentError, error_line
-from diffdrive.estimation.detect import FAULT_CLASSES
+from diffdrive.estimation.detect import CATEGORIES
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sensors.kernels import RANGES, SENSOR_KINDS
 from diffdrive.sim import loop
@@ -50,10 +50,6 @@ NEES_BOUND_PER_DOF = 10.0
 GATED_BOUND = 0.5
 # The reference is evaluated in blocks of this many steps (no (steps,) arrays of it).
 REFERENCE_BLOCK = 1024
-#: metrics whose values are codes: name → the label of each code (metrics.json and runs.csv
-#: carry the label, summary.json the count of runs by label)
-CATEGORIES: dict[str, tuple[str, ...]] = {"fault_class": FAULT_CLASSES,
-                                          "fault_sensor": ("none", *SENSOR_KINDS)}
 
 __all__ = ["Batch", "Result", "initial_conditions", "kept_members", "robot_params", "simulate"]
 
@@ -628,8 +624,9 @@ class Batch:
 
 
 def detect_components() -> list[str]:
-    """Names of the detector's statistics (Result.extras["detect"]["cusum"]'s second axis):
-    ``encoders[0]`` … ``ranges[15]``, a sensor's component by index."""
+    """Names of the detector's statistics, the second axis of
+    ``Result.extras["detect"]["cusum"]``: ``encoders[0]`` … ``ranges[15]``, a sensor's
+    component by index."""
     return [f"{SENSOR_KINDS[kind]}[{a}]" for kind in range(loop.LANDMARKS)
             for a in range(loop.DET_AT[kind + 1] - loop.DET_AT[kind])]
 

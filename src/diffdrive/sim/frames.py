@@ -11,6 +11,8 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from diffdrive.estimation.detect import CATEGORIES
+
 if TYPE_CHECKING:
     import pandas as pd
 
@@ -30,9 +32,7 @@ def _pandas(what: str) -> Any:
 def metric_columns(res: Result) -> dict[str, NDArray[Any]]:
     """One (N,) column a quantity: ``seed`` (exact Python ints), ``status``, then every metric.
     A metric that does not exist for a member (never settled, no update) is NaN; a code
-    (engine.CATEGORIES: the fault found) is its label."""
-    from diffdrive.sim.engine import CATEGORIES
-
+    (estimation.detect.CATEGORIES: the fault found) is its label."""
     cols: dict[str, NDArray[Any]] = {"seed": np.asarray(res.seeds, dtype=object),
                                      "status": res.status}
     for k, v in res.metrics.items():

@@ -17,8 +17,9 @@ from typing import Any
 import numpy as np
 
 from diffdrive.analysis.stats import consistency_summary, identical_runs, summarize
+from diffdrive.estimation.detect import CATEGORIES
 from diffdrive.scenario.schema import Scenario
-from diffdrive.sim.engine import CATEGORIES, Result
+from diffdrive.sim.engine import Result
 from diffdrive.sim.frames import metric_columns
 from diffdrive.sim.noise import derive_seeds
 from diffdrive.studies.distributed import ChunkFailure, Executor, run_members

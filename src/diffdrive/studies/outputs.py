@@ -44,8 +44,11 @@ def montecarlo_text(mc: MonteCarlo) -> str:
             head += (f"  mean {key.upper()} {d['mean']:.3f} ({d['dof']} dof), 95 % band "
                      f"[{d['band_95'][0]:.3f}, {d['band_95'][1]:.3f}], "
                      f"{d['steps_inside'] * 100:.0f} % of steps inside\n")
+    for name, counts in s.get("categories", {}).items():  # the fault detector's findings
+        head += f"  {name}: " + ", ".join(f"{n} {label}" for label, n in counts.items()) + "\n"
     rows = [[m, *(s["metrics"][m][k] for k in ("mean", "std", "p5", "p50", "p95", "max"))]
-            for m in SUMMARY_METRICS + tuple(k for k in s["metrics"] if "estimation" in k)
+            for m in SUMMARY_METRICS + tuple(k for k in s["metrics"]
+                                             if "estimation" in k or k.startswith("fault_"))
             if m in s["metrics"]]
     return head + text(["metric", "mean", "std", "p5", "p50", "p95", "max"], rows)
 
