@@ -151,3 +151,18 @@ def test_the_python_steps_run_the_same_detector() -> None:
         assert np.array_equal(v, r.metrics[name], equal_nan=True), name
     assert np.array_equal(a.extras["detect"]["cusum"], r.extras["detect"]["cusum"])
     assert np.all(a.metrics["fault_class"] == FAULT_CLASSES.index("right wheel stuck"))
+
+
+def test_a_member_s_own_threshold_is_its_run_alone() -> None:
+    """The detector's numbers may differ between the members of a batch (a sweep): each
+    member then runs as the batch of its own value alone."""
+    s = stuck("left", DETECT)
+    seeds = [int(x) for x in SEEDS[:2]]
+    both = simulate(s, seeds=seeds * 2, keep=0,
+                    values={"estimation.detect.threshold": [20.0, 20.0, 1e5, 1e5]}).metrics
+    for j, h in ((0, 20.0), (2, 1e5)):
+        alone = simulate(stuck("left", DETECT, f"estimation.detect.threshold={h}"),
+                         seeds=seeds, keep=0).metrics
+        for name, v in alone.items():
+            assert np.array_equal(both[name][j:j + 2], v, equal_nan=True), (h, name)
+    assert np.all(both["fault_alarms"][:2] > 0) and np.all(both["fault_alarms"][2:] == 0)
