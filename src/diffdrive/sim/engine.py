@@ -433,8 +433,11 @@ class Batch:
         args = (self.k0, self.k0 + self.size, self.lp, self.MP, self.cs, self.st, self.ac,
                 self.ref,
                 self.eps, self.feps, self.pf, self.traj, self.slot, self.stepf, self.stepok,
-                self.sbuf, *self.laws, self.pfs, self.dx)
-        on_threads(self.pool, self.bounds, loop.run_chunk, *args)
+                self.sbuf, *self.laws)
+        if self.dx.on:
+            on_threads(self.pool, self.bounds, loop.run_chunk_detect, *args, self.dx)
+        else:
+            on_threads(self.pool, self.bounds, loop.run_chunk, *args, self.pfs)
 
     def _call(self, slot: str, call: str, k: int, fn: Callable[..., Any], *args: Any) -> Any:
         """A user's object's method, its error one line naming it (:func:`user_call`)."""

@@ -1841,7 +1841,7 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array, cs:
               st: LoopState, ac: Accumulators, ref: Array, eps: Array, feps: Array, pf: Array,
               traj: Array, slot: NDArray[np.int64], stepf: Array, stepok: NDArray[np.uint8],
               sbuf: Array, kin: object, tq: object, ks: Array, kp: Array, ts: Array,
-              tp: Array, robot: Array, pfs: PFState, dx: Detector) -> None:
+              tp: Array, robot: Array, pfs: PFState) -> None:
     """Steps k0 … k1 − 1 for members i0 … i1 − 1, one after the other. It releases the GIL,
     so the engine runs disjoint ranges of members on threads. MP (N or 1, MEMBER_WIDTH): the
     members' own numbers (:func:`member_params`).
@@ -1850,8 +1850,7 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array, cs:
     :data:`diffdrive.components.KINEMATIC_SIGNATURE` / ``TORQUE_SIGNATURE``; placeholders
     when the built-in laws run); ks, ts: (N, S) their states; kp, tp: their parameters;
     robot: (N or 1, 5) the members' (m, I, l, r, τ_max). pfs: the particles
-    (:func:`new_pf_state`). dx: the fault detector (:func:`new_detector`; when it is off
-    the member loop is the one without it).
+    (:func:`new_pf_state`). With the fault detector: :func:`run_chunk_detect`.
     """
     ws = _scratch()
     Zm = np.zeros((N_SENSORS, READING_WIDTH))
@@ -1864,16 +1863,29 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array, cs:
                            traj, slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot,
                            Zm, code, bk, pfs, pw)
         return
-    if dx.on:
-        for i in range(i0, i1):
-            _run_member(i, k0, k1, member_params(lp, MP, i), cs, st, ac, ref, eps, feps, pf,
-                        traj, slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot, Zm,
-                        code, None, dx)
-        return
     for i in range(i0, i1):  # no book nor detector: both compile away (see _book)
         _run_member(i, k0, k1, member_params(lp, MP, i), cs, st, ac, ref, eps, feps, pf, traj,
                     slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot, Zm, code,
                     None, None)
+
+
+@kernel_nogil
+def run_chunk_detect(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array,
+                     cs: Constants, st: LoopState, ac: Accumulators, ref: Array, eps: Array,
+                     feps: Array, pf: Array, traj: Array, slot: NDArray[np.int64],
+                     stepf: Array, stepok: NDArray[np.uint8], sbuf: Array, kin: object,
+                     tq: object, ks: Array, kp: Array, ts: Array, tp: Array, robot: Array,
+                     dx: Detector) -> None:
+    """:func:`run_chunk` with the fault detector ``dx`` (:func:`new_detector`; the UKF or
+    EKF: the schema refuses it with the particle filter). An entry of its own, compiled by
+    the first run that detects, so that the loop without it compiles as it did."""
+    ws = _scratch()
+    Zm = np.zeros((N_SENSORS, READING_WIDTH))
+    code = np.zeros(N_SENSORS, dtype=np.int64)
+    for i in range(i0, i1):
+        _run_member(i, k0, k1, member_params(lp, MP, i), cs, st, ac, ref, eps, feps, pf, traj,
+                    slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot, Zm, code,
+                    None, dx)
 
 
 class Replay(NamedTuple):
