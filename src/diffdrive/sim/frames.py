@@ -11,6 +11,8 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from diffdrive.estimation.detect import CATEGORIES
+
 if TYPE_CHECKING:
     import pandas as pd
 
@@ -29,10 +31,13 @@ def _pandas(what: str) -> Any:
 
 def metric_columns(res: Result) -> dict[str, NDArray[Any]]:
     """One (N,) column a quantity: ``seed`` (exact Python ints), ``status``, then every metric.
-    A metric that does not exist for a member (never settled, no update) is NaN."""
+    A metric that does not exist for a member (never settled, no update) is NaN; a code
+    (estimation.detect.CATEGORIES: the fault found) is its label."""
     cols: dict[str, NDArray[Any]] = {"seed": np.asarray(res.seeds, dtype=object),
                                      "status": res.status}
-    cols.update(res.metrics)
+    for k, v in res.metrics.items():
+        cols[k] = (np.array([CATEGORIES[k][int(c)] for c in v], dtype=object)
+                   if k in CATEGORIES else v)
     return cols
 
 

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from diffdrive.analysis.stats import consistency_summary, identical_runs, summarize
+from diffdrive.estimation.detect import CATEGORIES
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sim.engine import Result
 from diffdrive.sim.frames import metric_columns
@@ -50,7 +51,7 @@ def run_montecarlo(scenario: Scenario, runs: int, seed: int | None = None, keep:
     members = run_members(scenario, seeds, chunk, executor, keep=min(keep, runs), envelope=True,
                           progress=progress)
     res = members.as_result()
-    summary = summarize(res.metrics, res.status)
+    summary = summarize(res.metrics, res.status, CATEGORIES)
     summary["seed"] = base
     summary["scenario"] = scenario.name
     summary["engine"] = res.engine
