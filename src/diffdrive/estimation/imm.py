@@ -30,13 +30,13 @@ mode-probability and combination kernels of this module on one member.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from diffdrive._jit import F8, M2, M3, V1, entry, typed_kernel
+from diffdrive.estimation._base import Batched
 from diffdrive.estimation._tcore import CovarianceError
 from diffdrive.estimation.loop import linear_predict, linear_update
 from diffdrive.models.kernels import body_to_wheels, wheels_to_body
@@ -271,17 +271,10 @@ def _per_mode(value: ArrayLike, r: int, shape: tuple[int, ...], name: str) -> Ar
     return _f(a)
 
 
-class _PerMode:
+class _PerMode(Batched):
     """A mode model's matrices (r, *shape), stored as a float copy; a shared (*shape) given is
-    every mode's, a scalar s for a square matrix s·I."""
-
-    def __init__(self, shape: Callable[[Any], tuple[int, ...]], doc: str = "") -> None:
-        self._shape = shape
-        self.__doc__ = doc
-
-    def __set_name__(self, owner: type, name: str) -> None:
-        self.name = name
-        self.attr = "_" + name
+    every mode's, a scalar s for a square matrix s·I (the naming of :class:`Batched`, the
+    storage its own)."""
 
     def __get__(self, obj: Any, objtype: Any = None) -> Any:
         return self if obj is None else obj.__dict__[self.attr]
