@@ -997,6 +997,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     correlated = args.correlated_readings
     if correlated is None:
         correlated = scn.fit is not None and scn.fit.correlated_readings
+    ml_fit = fit  # the likelihood's own optimum, for the surface
     if correlated:
         fit = decorrelated(fit, logs, per_log)
     over = fitted_overrides(fit, scn)
@@ -1033,9 +1034,9 @@ def cmd_fit(args: argparse.Namespace) -> int:
         if len(names) >= 2 and len(surf) == 2 and set(surf) <= set(names):
             from diffdrive.viz.logs import surface_figure
 
-            a, b, L = likelihood_surface(logs, per_log, fit, (surf[0], surf[1]), args.grid)
+            a, b, L = likelihood_surface(logs, per_log, ml_fit, (surf[0], surf[1]), args.grid)
             i, j = names.index(surf[0]), names.index(surf[1])
-            surface_figure(a, b, L, (surf[0], surf[1]), (fit.value[i], fit.value[j]), None,
+            surface_figure(a, b, L, (surf[0], surf[1]), (ml_fit.value[i], ml_fit.value[j]), None,
                            tmp / "likelihood_surface.png")
         write_json(tmp / "summary.json", doc)
         write_estimate(after_est[0], logs[0], tmp, figures=True,
