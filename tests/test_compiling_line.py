@@ -66,3 +66,33 @@ def test_the_cli_says_it_compiles_on_a_cold_cache_only(
     err = capsys.readouterr().err
     assert seen == ["run_chunk"]
     assert (LINE in err) == cold
+
+
+def test_the_rule_is_numbas_own_a_touched_source_keeps_its_cache(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Against numba itself: a module whose cached function numba compiled, its file's time
+    renewed with the same bytes (what a reinstall does), is loaded from the cache by numba and
+    is warm to needs_compile; its bytes changed, numba recompiles and needs_compile says so."""
+    import subprocess
+    import sys
+
+    mod = tmp_path / "tinyloop.py"
+    mod.write_text("import numba\n\n\n@numba.njit(cache=True)\ndef run_chunk(x):\n"
+                   "    return x + 1\n")
+    probe = ("import sys; sys.path.insert(0, sys.argv[1]); import tinyloop; "
+             "tinyloop.run_chunk(1); print(sum(tinyloop.run_chunk.stats.cache_hits.values()))")
+
+    def hits() -> int:
+        out = subprocess.run([sys.executable, "-c", probe, str(tmp_path)], check=True,
+                             capture_output=True, text=True)
+        return int(out.stdout.split()[-1])
+
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)  # the subprocesses inherit this
+    assert hits() == 0 and not _jit.needs_compile(str(mod), "run_chunk")
+    t = mod.stat().st_mtime + 60
+    os.utime(mod, (t, t))  # newer than the index, the same bytes
+    assert not _jit.needs_compile(str(mod), "run_chunk")
+    assert hits() == 1  # numba agrees: loaded from the cache
+    mod.write_text(mod.read_text().replace("x + 1", "x + 2"))
+    assert _jit.needs_compile(str(mod), "run_chunk")
+    assert hits() == 0  # numba agrees: compiled again

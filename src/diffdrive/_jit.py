@@ -92,11 +92,28 @@ def kernel_nogil(f: F) -> F:
     return cast(F, numba.njit(cache=True, error_model="numpy", nogil=True)(f))
 
 
+def _index_stamp(index: Any) -> Any:
+    """The source stamp a numba cache index holds (its layout: the numba version pickled, then
+    the pickled (stamp, overloads)), or None if it is not that (another numba, a bad file)."""
+    import pickle
+
+    try:
+        with open(index, "rb") as f:
+            version = pickle.load(f)
+            stamp, _ = pickle.loads(f.read())
+    except Exception:  # noqa: BLE001 - any unreadable index is simply not a warm cache
+        return None
+    return stamp if version == numba.__version__ else None
+
+
 def needs_compile(source: str, name: str) -> bool:
     """Whether the compiled function ``name`` of the module file ``source`` has no on-disk
-    cache that numba can load (none yet, or older than its source), so that its first call
-    compiles: numba keeps ``<module>.<name>-<line>.py<ver>.nbi`` beside the source (in
-    ``__pycache__``) or under ``NUMBA_CACHE_DIR``."""
+    cache that numba can load, so that its first call compiles: numba keeps
+    ``<module>.<name>-<line>.py<ver>.nbi`` beside the source (in ``__pycache__``) or under
+    ``NUMBA_CACHE_DIR``, and loads it when the stamp inside matches the source's (numba 0.68:
+    the SHA-256 of its bytes, so a reinstall that only renews the file's time keeps the cache).
+    An index whose stamp cannot be read counts when it is newer than the source."""
+    import hashlib
     import os
     from pathlib import Path
 
@@ -106,6 +123,11 @@ def needs_compile(source: str, name: str) -> bool:
     found = list(Path(root).rglob(stem)) if root else list((src.parent / "__pycache__").glob(stem))
     try:
         mtime = src.stat().st_mtime
+        digest = hashlib.sha256(src.read_bytes()).digest()
     except OSError:
         return False
-    return not any(p.stat().st_mtime >= mtime for p in found)
+    for p in found:
+        stamp = _index_stamp(p)
+        if stamp == digest or (stamp is None and p.stat().st_mtime >= mtime):
+            return False
+    return True
