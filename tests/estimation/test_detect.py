@@ -7,11 +7,18 @@ import numpy as np
 import pytest
 
 from diffdrive.estimation.detect import (
+    LEFT_SLIP,
     LEFT_STUCK,
+    RIGHT_SLIP,
     RIGHT_STUCK,
     SENSOR_BIAS,
+    SLIP,
     cusum_step,
     free_wheel,
+    lag_covariance,
+    slip_input,
+    slipping_wheel,
+    stuck_shift,
     wheel_fault,
 )
 from diffdrive.sensors.kernels import ENCODERS, WHEEL_RATES
@@ -100,3 +107,77 @@ def test_a_freed_wheel_adds_its_variance_to_that_wheel_alone(fault: int) -> None
     want[j, j] = q
     assert np.allclose(gained, want, atol=1e-9 * q)
     assert np.array_equal(PV, PV.T)
+
+
+def _ground(uL: float, uR: float, l: float) -> tuple[float, float]:
+    """(v, ω) of the wheels' ground speeds: the unicycle's kinematics, written here."""
+    return 0.5 * (uL + uR), (uR - uL) / (2.0 * l)
+
+
+@pytest.mark.parametrize("uL, uR", [(1.0, 1.2), (0.8, 0.3), (-0.5, -0.7), (-1.0, 0.4),
+                                    (0.6, -0.2)])
+@pytest.mark.parametrize("wheel", ["left", "right"])
+def test_the_gyro_names_the_wheel_that_slips(uL: float, uR: float, wheel: str) -> None:
+    """A wheel losing 20 % of its ground speed: the gyro's ω less the wheels' names it when
+    both wheels turn the same way, forward or back; and the ground's (v, ω) from slip_input,
+    given the gyro's ω exactly, is the slipped kinematics (the other wheel's speed and the
+    gyro)."""
+    l = 0.4
+    gL, gR = (0.8 * uL, uR) if wheel == "left" else (uL, 0.8 * uR)
+    v, w = _ground(uL, uR, l)
+    vg, wg = _ground(gL, gR, l)
+    dw = wg - w
+    got = slipping_wheel(dw, v, w, l, 0.1)
+    if uL * uR < 0:
+        # wheels turning opposite ways: a slip of either turns the ground the same way, so the
+        # gyro cannot tell them apart; the one needing the smaller loss (the faster) is named
+        assert got == (RIGHT_SLIP if abs(uR) >= abs(uL) else LEFT_SLIP)
+    else:
+        assert got == (LEFT_SLIP if wheel == "left" else RIGHT_SLIP)
+    hold = LEFT_SLIP if wheel == "left" else RIGHT_SLIP
+    u0, u1 = slip_input(hold, dw, 0.0, l, v, w, np.zeros((2, 2)), np.zeros((2, 2)))
+    assert (u0, u1) == pytest.approx((vg, wg), abs=1e-12)
+
+
+def test_a_ground_faster_than_both_wheels_names_no_wheel() -> None:
+    """Both wheels forward and the ground turning as if the right wheel were faster than its
+    rate: no slipping wheel explains it (slip only loses speed), so it is slip unnamed."""
+    assert slipping_wheel(-0.1, 1.0, 0.0, 0.5, 0.1) == RIGHT_SLIP
+    assert slipping_wheel(0.1, 1.0, 0.0, 0.5, 0.1) == LEFT_SLIP
+    assert slipping_wheel(0.1, 1.0, 2.5, 0.5, 0.1) == SLIP  # u_L = −0.25, u_R = 2.25
+
+
+@pytest.mark.parametrize("hold", [LEFT_SLIP, RIGHT_SLIP])
+def test_the_slip_input_covariance_is_that_of_its_samples(hold: int) -> None:
+    """slip_input's covariance against 200 000 samples of V̂ ~ N(V, P_V) and the gyro's
+    z ~ N(ω_g, s²) put through u = (v̂ + s l (z − ω̂), z), written here."""
+    rng = np.random.default_rng(3)
+    l, s2 = 0.35, 0.01 ** 2
+    PV = np.array([[4e-4, 1e-4], [1e-4, 9e-4]])
+    V = rng.multivariate_normal([1.0, 0.2], PV, size=200_000)
+    z = 0.15 + 0.01 * rng.standard_normal(200_000)
+    sgn = 1.0 if hold == RIGHT_SLIP else -1.0
+    U = np.column_stack([V[:, 0] + sgn * l * (z - V[:, 1]), z])
+    PU = np.zeros((2, 2))
+    slip_input(hold, -0.05, s2, l, 1.0, 0.2, PV, PU)
+    # 4 standard errors of a sample covariance of 200 000 (about 5e-7 here)
+    assert PU == pytest.approx(np.cov(U.T), rel=0.02, abs=2e-6)
+
+
+@pytest.mark.parametrize("fault", [LEFT_STUCK, RIGHT_STUCK])
+def test_a_stuck_wheel_s_shift_is_its_rate_lost(fault: int) -> None:
+    """stuck_shift is the (v, ω) the wheel's rate √q made, by the kinematics written here."""
+    l, r, rate = 0.3, 0.05, 12.0
+    uL, uR = (rate * r, 0.0) if fault == LEFT_STUCK else (0.0, rate * r)
+    want = _ground(uL, uR, l)
+    assert stuck_shift(fault, rate ** 2, l, r) == pytest.approx(want)
+
+
+def test_the_lag_s_covariance_is_the_pose_error_of_the_shift() -> None:
+    """A velocity shift (Δv, Δω) unmodelled for t at heading θ moves the pose by
+    (Δv t cos θ, Δv t sin θ, Δω t) to first order; lag_covariance adds its outer product."""
+    th, dv, dw, t = 0.7, -0.5, 0.25, 0.05
+    P = np.eye(3) * 1e-4
+    lag_covariance(dv * t, dw * t, th, P)
+    e = np.array([dv * t * np.cos(th), dv * t * np.sin(th), dw * t])
+    assert P == pytest.approx(np.eye(3) * 1e-4 + np.outer(e, e), abs=1e-15)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from oracle.loop import run_oracle
 
-from diffdrive.analysis.stats import summarize
+from diffdrive.analysis.stats import chi2_band, summarize
 from diffdrive.estimation.detect import CATEGORIES, FAULT_CLASSES
 from diffdrive.scenario import load_scenario
 from diffdrive.sim.engine import simulate
@@ -56,7 +56,8 @@ def test_detection_alone_changes_nothing() -> None:
     on = simulate(stuck("left", DETECT), seeds=SEEDS, keep=0).metrics
     off = simulate(stuck("left"), seeds=SEEDS, keep=0).metrics
     assert set(on) - set(off) == {"fault_detection_time_s", "fault_class", "fault_sensor",
-                                  "fault_alarms"}
+                                  "fault_alarms", "fault_switches"}
+    assert np.all(on["fault_switches"] == 0)
     for name, v in off.items():
         assert np.array_equal(v, on[name], equal_nan=True), name
     assert np.all(on["fault_class"] == FAULT_CLASSES.index("left wheel stuck"))
@@ -119,18 +120,67 @@ def test_the_statistics_are_page_cusum_on_the_oracle_innovations() -> None:
             assert got == pytest.approx(want, abs=1e-6), (name, a)
 
 
-def test_a_slip_episode_is_seen_by_the_gyro_as_slip() -> None:
-    """every-feature's 10 % slip of the right wheel at 6–7 s (its stuck wheel left out): the
-    gyro, which sees the ground turn where the encoders see the wheels, raises the first
-    alarm within 0.25 s in 20 of 20 runs, taken for slip; its dropouts, outliers (50 σ each,
-    clipped to c) and gate raise none before."""
-    res = simulate(load_scenario("every-feature", [DETECT, "robot.faults.stuck=[]"]),
-                   seeds=SEEDS, keep=0)
+def test_a_slip_episode_is_seen_by_the_gyro_as_the_right_wheel_s_slip() -> None:
+    """every-feature's slip of the right wheel at 6–7 s (its stuck wheel left out), watched
+    only (no switch): the gyro, which sees the ground turn where the encoders see the
+    wheels, raises the first alarm within 0.25 s in 20 of 20 runs, taken for the right
+    wheel's slip (the ground turns against the right wheel's rate); its dropouts, outliers
+    (50 σ each, clipped to c) and gate raise none before. At a tenth of the slip the same."""
+    for fraction in (0.2, 0.1):
+        res = simulate(load_scenario("every-feature", [
+            DETECT, "estimation.detect.switch=false", "robot.faults.stuck=[]",
+            f"robot.faults.slip=[{{t_start=6.0, t_end=7.0, fraction={fraction}, "
+            'wheel="right"}]']), seeds=SEEDS, keep=0)
+        m = res.metrics
+        delay = m["fault_detection_time_s"] - 6.0
+        assert np.all((delay > 0.0) & (delay <= 0.25)), delay
+        assert np.all(m["fault_class"] == FAULT_CLASSES.index("right wheel slip"))
+        assert np.all(m["fault_sensor"] == 3)  # gyro (kind 2) + 1
+        assert np.all(m["fault_switches"] == 0)
+
+
+def _position_errors(res: Any) -> Any:
+    """(rows, K) the kept members' position estimation errors, and (rows,) the times."""
+    tr = res.trajectories
+    return tr["t"][:, 0], np.hypot(tr["x_hat"] - tr["x"], tr["y_hat"] - tr["y"])
+
+
+def test_a_slip_switches_the_model_and_the_error_stays_within_5_cm() -> None:
+    """every-feature's 20 % slip of the right wheel for 1 s (stuck wheel left out): with the
+    switch, the pose filter takes the ground's motion from the gyro and the left wheel
+    while it lasts (detect.slip_input); the position error stays under 5 cm throughout, so
+    it is under 5 cm within 2 s of the episode's end, in 20 of 20 runs, and the switch is
+    counted (one per run, the hold released after the episode). Without the switch the same
+    runs go beyond 5 cm, every one (measured 9.5–17 cm), and the gate rejects more."""
+    s = ["robot.faults.stuck=[]"]
+    on = simulate(load_scenario("every-feature", s), seeds=SEEDS, keep=20)
+    off = simulate(load_scenario("every-feature", [*s, "estimation.detect.switch=false"]),
+                   seeds=SEEDS, keep=20)
+    t, e_on = _position_errors(on)
+    _, e_off = _position_errors(off)
+    assert e_on.max() < 0.05, e_on.max(axis=0)
+    assert np.all(e_on[t >= 9.0] < 0.05)
+    assert np.all(e_off.max(axis=0) > 0.05), e_off.max(axis=0)
+    assert np.all(on.metrics["fault_switches"] >= 1)
+    assert np.all(on.metrics["fault_class"] == FAULT_CLASSES.index("right wheel slip"))
+    assert on.metrics["gate_rejections"].sum() < off.metrics["gate_rejections"].sum()
+
+
+def test_every_feature_rides_through_its_slip_and_stuck_wheel_consistently() -> None:
+    """The every-feature preset as shipped (20 % slip at 6–7 s, a stuck left wheel at
+    9.5–9.6 s, outliers and dropouts on every sensor, the gate, the detector switching the
+    model): over 20 runs the mean NEES is inside its 95 % χ² band, no run is flagged
+    inconsistent, and no run's position estimate is ever 5 cm off. The switch hands the
+    pose's P the error of the detection's lag (detect.lag_covariance): without it the
+    stuck wheel's 50 ms before its alarm put the NEES at 70 for the rest of the run."""
+    res = simulate(load_scenario("every-feature"), seeds=SEEDS, keep=0)
     m = res.metrics
-    delay = m["fault_detection_time_s"] - 6.0
-    assert np.all((delay > 0.0) & (delay <= 0.25)), delay
-    assert np.all(m["fault_class"] == FAULT_CLASSES.index("slip"))
-    assert np.all(m["fault_sensor"] == 3)  # gyro (kind 2) + 1
+    lo, hi = chi2_band(3, len(SEEDS))  # the band montecarlo's consistency check uses
+    assert lo <= np.mean(m["nees_mean"]) <= hi, (np.mean(m["nees_mean"]), lo, hi)
+    assert np.all(m["estimator_inconsistent"] == 0)
+    assert np.all(m["max_estimation_position_error_m"] <= 0.05), \
+        m["max_estimation_position_error_m"]
+    assert np.all(m["fault_switches"] >= 2)  # the slip's and the stuck wheel's
 
 
 def test_the_python_steps_run_the_same_detector() -> None:

@@ -29,8 +29,10 @@ from diffdrive.sensors.kernels import ENCODERS, SENSOR_KINDS
 Array = NDArray[np.float64]
 
 #: what an alarm is taken for (Result.metrics["fault_class"] indexes this)
-FAULT_CLASSES = ("none", "left wheel stuck", "right wheel stuck", "slip", "sensor bias")
-NO_FAULT, LEFT_STUCK, RIGHT_STUCK, SLIP, SENSOR_BIAS = range(len(FAULT_CLASSES))
+FAULT_CLASSES = ("none", "left wheel stuck", "right wheel stuck", "slip", "sensor bias",
+                 "left wheel slip", "right wheel slip")
+NO_FAULT, LEFT_STUCK, RIGHT_STUCK, SLIP, SENSOR_BIAS, LEFT_SLIP, RIGHT_SLIP = range(
+    len(FAULT_CLASSES))
 #: the detector's metrics whose values are codes: name → the label of each code
 #: (metrics.json and runs.csv carry the label, summary.json the count of runs by label)
 CATEGORIES: dict[str, tuple[str, ...]] = {"fault_class": FAULT_CLASSES,
@@ -98,3 +100,65 @@ def free_wheel(fault: int, q: float, l: float, r: float, PV: Array) -> None:
     PV[0, 1] += q * g0 * g1
     PV[1, 0] += q * g0 * g1
     PV[1, 1] += q * g1 * g1
+
+
+@kernel
+def slipping_wheel(dw: float, v: float, om: float, l: float, r: float) -> int:
+    """The wheel a gyro's alarm points to, from the ground's yaw rate less the wheels'
+    (dw = gyro − ω̂, ω̂ the wheels', the KF on V's) and the wheels' V̂ = (v, ω): a wheel that
+    slips moves the ground by less than its rate, so its side lags. With u_L, u_R the wheels'
+    ground speeds and ω = (u_R − u_L)/(2l), the right wheel losing δ u_R gives dw = −δ u_R/(2l)
+    (against u_R's sign), the left losing δ u_L gives dw = +δ u_L/(2l) (with u_L's). When both
+    fit (the wheels turn opposite ways) the one needing the smaller δ; when neither (dw
+    points to a wheel faster than its rate), SLIP: the ground moved, no wheel named."""
+    uL = v - l * om
+    uR = v + l * om
+    right = dw * uR < 0.0
+    left = dw * uL > 0.0
+    if right and left:
+        return RIGHT_SLIP if abs(uR) >= abs(uL) else LEFT_SLIP
+    if right:
+        return RIGHT_SLIP
+    if left:
+        return LEFT_SLIP
+    return SLIP
+
+
+@kernel
+def slip_input(hold: int, dw: float, s2: float, l: float, u0: float, u1: float, PV: Array,
+               PU: Array) -> tuple[float, float]:
+    """The pose filter's input (v, ω) while a wheel slips (the velocity filter's model
+    switched by the gyro's alarm): the ground's yaw rate ω̂ + dw from the gyro, and its speed
+    from the other wheel, v = u_other ± l ω_ground, i.e. (v̂ + s l dw, ω̂ + dw) with s = +1 for
+    the right wheel slipping, −1 for the left (the kinematics of :func:`slipping_wheel`).
+    Its covariance into PU[:2, :2]: u = A V̂ + b z_g with A = [[1, −s l], [0, 0]],
+    b = (s l, 1), so PU = A P_V Aᵀ + s2 b bᵀ (s2 the gyro's variance). Returns the input."""
+    s = 1.0 if hold == RIGHT_SLIP else -1.0
+    a = PV[0, 0] - 2.0 * s * l * PV[0, 1] + l * l * PV[1, 1]
+    PU[0, 0] = a + l * l * s2
+    PU[0, 1] = s * l * s2
+    PU[1, 0] = s * l * s2
+    PU[1, 1] = s2
+    return u0 + s * l * dw, u1 + dw
+
+
+@kernel
+def stuck_shift(fault: int, q: float, l: float, r: float) -> tuple[float, float]:
+    """The shift of V = (v, ω) a stuck wheel made: its rate √q times g = ∂(v, ω)/∂φ̇ of
+    that wheel (:func:`free_wheel`)."""
+    a = np.sqrt(q)
+    return a * 0.5 * r, a * (-0.5 if fault == LEFT_STUCK else 0.5) * r / l
+
+
+@kernel
+def lag_covariance(dv: float, dw: float, th: float, P: Array) -> None:
+    """P += e eᵀ, e = (dv cos θ, dv sin θ, dw): the pose error of a shift (dv, dω) of the
+    velocity that the filter did not model for a time t (dv = shift_v t, dw = shift_ω t),
+    at heading θ — what a fault did before its alarm, added to the pose's covariance when
+    the model switches, so that the filter owns the error it made while it did not know."""
+    e0 = dv * np.cos(th)
+    e1 = dv * np.sin(th)
+    e = (e0, e1, dw)
+    for a in range(3):
+        for b in range(3):
+            P[a, b] += e[a] * e[b]

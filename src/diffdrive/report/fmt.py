@@ -58,6 +58,7 @@ METRICS: dict[str, Quantity] = {
     "fault_class": Quantity("fault found"),
     "fault_sensor": Quantity("fault seen by"),
     "fault_alarms": Quantity("fault alarms", integer=True),
+    "fault_switches": Quantity("model switches", integer=True),
 }
 _SUFFIX_UNITS = (("_m", "m"), ("_s", "s"), ("_rad", "rad"))
 

@@ -709,6 +709,7 @@ def _metrics(ac: loop.Accumulators, st: loop.LoopState, s: Scenario, est: bool,
                 "fault_class": ev[:, loop.DX_CLASS].copy(),
                 "fault_sensor": ev[:, loop.DX_SENSOR].copy(),
                 "fault_alarms": ev[:, loop.DX_ALARMS].copy(),
+                "fault_switches": ev[:, loop.DX_SWITCHES].copy(),
             })
         nees = out["nees_mean"]
         gated = ac.rejected / np.maximum(ac.updates, 1)

@@ -35,11 +35,18 @@ from diffdrive.control.kernels import (
     tracking_error,
 )
 from diffdrive.estimation.detect import (
+    LEFT_SLIP,
     LEFT_STUCK,
+    NO_FAULT,
+    RIGHT_SLIP,
     RIGHT_STUCK,
     SLIP,
     cusum_step,
     free_wheel,
+    lag_covariance,
+    slip_input,
+    slipping_wheel,
+    stuck_shift,
     wheel_fault,
 )
 from diffdrive.estimation.loop import (
@@ -547,20 +554,29 @@ def new_scratch() -> Scratch:
     return _scratch()
 
 
-@kernel
-def _velocity_update(kind: int, pl: PlantParams, sp: SensorParams, m: int, x: Array, P: Array,
-                     z: Array, y: Array, H: Array, R: Array, S: Array, SI: Array, C: Array,
-                     K: Array, L: Array, T: Array, A: Array, B: Array) -> tuple[int, float]:
-    """A KF update of V̂ from a wheel sensor's z (H of sensors.kernels.velocity_jacobian).
-    Returns (the repair code, or GATED; NIS). It takes the plant's numbers, not LoopParams: a
-    call passes its arguments by value, and the loop's whole parameters cost more to pass than
-    this update costs to run."""
+@inline_kernel
+def _velocity_innovation(kind: int, pl: PlantParams, sp: SensorParams, m: int, x: Array,
+                         P: Array, z: Array, y: Array, H: Array, R: Array, S: Array, SI: Array,
+                         C: Array, L: Array, T: Array) -> tuple[int, float]:
+    """A wheel sensor's or the gyro's innovation y = z − H V̂, its R and S = H P Hᵀ + R
+    (H of sensors.kernels.velocity_jacobian). Returns (repair code of S, NIS)."""
     velocity_jacobian(kind, pl.l, pl.r, H)
     for a in range(m):
         y[a] = z[a] - (H[a, 0] * x[0] + H[a, 1] * x[1])
         for b in range(m):
             R[a, b] = assumed_sigma(sp, a) ** 2 if a == b else 0.0
-    rc, nis = linear_innovation(P, 2, H, m, R, y, S, SI, C, L, T)
+    return linear_innovation(P, 2, H, m, R, y, S, SI, C, L, T)
+
+
+@kernel
+def _velocity_update(kind: int, pl: PlantParams, sp: SensorParams, m: int, x: Array, P: Array,
+                     z: Array, y: Array, H: Array, R: Array, S: Array, SI: Array, C: Array,
+                     K: Array, L: Array, T: Array, A: Array, B: Array) -> tuple[int, float]:
+    """A KF update of V̂ from a wheel sensor's z (:func:`_velocity_innovation`).
+    Returns (the repair code, or GATED; NIS). It takes the plant's numbers, not LoopParams: a
+    call passes its arguments by value, and the loop's whole parameters cost more to pass than
+    this update costs to run."""
+    rc, nis = _velocity_innovation(kind, pl, sp, m, x, P, z, y, H, R, S, SI, C, L, T)
     if rc < 0:
         return -1, nis
     if nis > sp.gate:
@@ -1049,10 +1065,14 @@ class Detector(NamedTuple):
     threshold h and clip c; its state G (N, DET_WIDTH) the statistics g⁺, g⁻ of
     component a of sensor kind at 2 (DET_AT[kind] + a) and the next (encoders 2, wheel rates
     2, gyro 1, pose 3, heading 1, up to SCRATCH_DIM range beams; the landmarks, several of
-    them in a reading, have none), then the switch's variance q at DET_Q; ev (N, DX_WIDTH)
+    them in a reading, have none), then the switch's variance q at DET_Q, the step each
+    statistic was last 0 at (DET_ZERO + its column), a switch's lag not yet in the pose's P
+    (DET_LAG, two columns: :func:`_detect`), each sensor's previous reading's step
+    (DET_PREV + kind); ev (N, DX_WIDTH)
     by the DX_* columns: steps run, alarms, the step of the first alarm (0: none), the fault
-    it was taken for (detect.FAULT_CLASSES), the sensor that raised it (kind + 1), the stuck
-    wheel the velocity filter's model holds (LEFT_STUCK, RIGHT_STUCK; 0: none)."""
+    it was taken for (detect.FAULT_CLASSES), the sensor that raised it (kind + 1), the fault
+    the velocity filter's model holds (LEFT_STUCK, RIGHT_STUCK, LEFT_SLIP, RIGHT_SLIP; 0:
+    none), the model's switches so far."""
 
     on: bool
     switch: bool
@@ -1064,9 +1084,12 @@ class Detector(NamedTuple):
 DET_AT = (0, 2, 4, 5, 8, 9, 9 + SCRATCH_DIM)
 DET_SLOTS = DET_AT[LANDMARKS]
 DET_Q = 2 * DET_SLOTS
-DET_WIDTH = DET_Q + 1
-DX_STEPS, DX_ALARMS, DX_FIRST, DX_CLASS, DX_SENSOR, DX_HOLD = range(6)
-DX_WIDTH = 6
+DET_ZERO = DET_Q + 1  # the step each statistic was last 0 at: Page's estimate of a change's start
+DET_LAG = DET_ZERO + 2 * DET_SLOTS  # a switch's pending (v, ω) shift × its lag in steps
+DET_PREV = DET_LAG + 2  # per sensor kind, the step of its previous reading
+DET_WIDTH = DET_PREV + N_SENSORS
+DX_STEPS, DX_ALARMS, DX_FIRST, DX_CLASS, DX_SENSOR, DX_HOLD, DX_SWITCHES = range(7)
+DX_WIDTH = 7
 
 
 def new_detector(on: bool, switch: bool, K: Array, n: int) -> Detector:
@@ -1084,13 +1107,13 @@ def _detect_step(i: int, kf: bool, l: float, r: float, PV: Array, dx: Detector) 
     (detect.free_wheel, with the variance of the alarm)."""
     dx.ev[i, DX_STEPS] += 1
     hold = dx.ev[i, DX_HOLD]
-    if kf and hold != 0:
+    if kf and (hold == LEFT_STUCK or hold == RIGHT_STUCK):
         free_wheel(hold, dx.G[i, DET_Q], l, r, PV)
 
 
 @kernel
 def _detect(i: int, kind: int, m: int, y: Array, S: Array, idx: Array, compact: bool,
-            z: Array, R: Array, l: float, r: float, dx: Detector) -> None:
+            z: Array, R: Array, l: float, r: float, Vh: Array, dx: Detector) -> int:
     """The fault detector on one reading (estimation.detect; docs/step.md, "Fault
     detection"): Page's CUSUM (detect.cusum_step, member i's k and c) on each of its m
     normalised innovation components y_a / √S_aa, gated or not (y, S as the update left
@@ -1098,43 +1121,118 @@ def _detect(i: int, kind: int, m: int, y: Array, S: Array, idx: Array, compact: 
     dx.G[i]. A statistic above h is an alarm: counted, the first one's step, fault and
     sensor kept. A wheel sensor's alarm is classified by detect.wheel_fault from its reading
     z, y and R; any other's is slip (the ground moves otherwise than the wheels the velocity
-    filter tracks). After an alarm the sensor's statistics restart at 0 (Page), except with
+    filter tracks), the gyro's with the wheel that slips (detect.slipping_wheel, from y and
+    V̂). After an alarm the sensor's statistics restart at 0 (Page), except with
     ``dx.switch`` on a stuck wheel: the velocity filter then holds that wheel free
     (:func:`_detect_step`) while the velocity level's statistics drain back to 0 (its
     inflated S makes every r about 0, so the hold lasts some h / k readings), one episode
-    without further alarms."""
+    without further alarms; and on a wheel's slip: the pose filter then takes the ground's
+    motion from the gyro and the other wheel (detect.slip_input, the gyro's last y kept at
+    DET_Q) while the gyro's statistics, capped at h, stay above 0 (:func:`_slip_gyro`: the
+    gyro then updates no V̂, so its y stays the slip's size until the slip ends, and the
+    statistics drain in some h / k readings after). A switch also hands the pose filter the
+    error its model made before the alarm (detect.lag_covariance): the fault's shift of V
+    times its lag, the steps since the alarming statistic was last 0 (the CUSUM's estimate of
+    the change's start, Basseville & Nikiforov 1993 §2.2). Returns the fault of an alarm,
+    else NO_FAULT."""
     G, ev = dx.G, dx.ev
     K = dx.K[i if dx.K.shape[0] > 1 else 0]
     drift, h, clip = K[0], K[1], K[2]
     at = DET_AT[kind]
     alarm = False
+    now = ev[i, DX_STEPS]
+    start = now
+    rmax = 0.0
     for a in range(m):
         c = 2 * (at + (int(idx[a]) if compact else a))
         up, down = cusum_step(G[i, c], G[i, c + 1], y[a], math.sqrt(S[a, a]), drift, clip)
         G[i, c], G[i, c + 1] = up, down
+        if up == 0.0:
+            G[i, DET_ZERO + c] = ev[i, DX_STEPS]
+        if down == 0.0:
+            G[i, DET_ZERO + c + 1] = ev[i, DX_STEPS]
+        if up > h:
+            start = min(start, int(G[i, DET_ZERO + c]))
+        if down > h:
+            start = min(start, int(G[i, DET_ZERO + c + 1]))
+        if up > h or down > h:
+            rmax = max(rmax, min(abs(y[a]) / math.sqrt(S[a, a]), clip))
         alarm = alarm or up > h or down > h
-    if kind <= GYRO and ev[i, DX_HOLD] != 0:
+    interval = max(now - int(G[i, DET_PREV + kind]), 1)
+    G[i, DET_PREV + kind] = now
+    hold = ev[i, DX_HOLD]
+    if kind <= GYRO and (hold == LEFT_STUCK or hold == RIGHT_STUCK):
         for c in range(2 * DET_AT[POSE]):
             if G[i, c] != 0.0:
-                return
+                return NO_FAULT
         ev[i, DX_HOLD] = 0
-        return
+        return NO_FAULT
+    if kind == GYRO and (hold == LEFT_SLIP or hold == RIGHT_SLIP):
+        return _slip_hold(i, 2 * at, h, y[0], dx)
     if not alarm:
-        return
+        return NO_FAULT
     ev[i, DX_ALARMS] += 1
     fault, q = SLIP, 0.0
     if kind <= WHEEL_RATES:
         fault, q = wheel_fault(kind, z[0], z[1], y[0], y[1], R[0, 0], R[1, 1], l, r)
+    elif kind == GYRO:
+        fault = slipping_wheel(y[0], Vh[0], Vh[1], l, r)
     if ev[i, DX_FIRST] == 0:
         ev[i, DX_FIRST] = ev[i, DX_STEPS]
         ev[i, DX_CLASS] = fault
         ev[i, DX_SENSOR] = kind + 1
+    # the fault's lag: since the statistic was last 0, but no more readings than a shift of
+    # the alarm's size needs to climb from 0 to h (a statistic that wandered above 0 by
+    # chance before the fault would otherwise make it longer than it was)
+    lag = float(min(now - start, interval * math.ceil(h / max(rmax - drift, 1e-3))))
     if dx.switch and (fault == LEFT_STUCK or fault == RIGHT_STUCK):
         ev[i, DX_HOLD] = fault
+        ev[i, DX_SWITCHES] += 1
         G[i, DET_Q] = q
-        return
+        G[i, DET_LAG], G[i, DET_LAG + 1] = stuck_shift(fault, q, l, r)
+        G[i, DET_LAG] *= lag
+        G[i, DET_LAG + 1] *= lag
+        return fault
+    if dx.switch and (fault == LEFT_SLIP or fault == RIGHT_SLIP):
+        ev[i, DX_HOLD] = fault
+        ev[i, DX_SWITCHES] += 1
+        _slip_hold(i, 2 * at, h, y[0], dx)
+        G[i, DET_LAG] = lag * (1.0 if fault == RIGHT_SLIP else -1.0) * l * y[0]
+        G[i, DET_LAG + 1] = lag * y[0]
+        return fault
     for c in range(2 * at, 2 * DET_AT[kind + 1]):
         G[i, c] = 0.0
+    return fault
+
+
+@kernel
+def _slip_hold(i: int, c: int, h: float, dw: float, dx: Detector) -> int:
+    """A gyro reading while the velocity filter's model holds a wheel's slip: its statistics
+    (at c, c + 1) capped at the threshold h, so that they drain in h / k readings once the
+    slip ends, and the hold released when both are 0; dw, the gyro's y against the wheels'
+    ω̂, the slip's size the pose filter's input takes (detect.slip_input). Returns NO_FAULT."""
+    G = dx.G
+    G[i, c] = min(G[i, c], h)
+    G[i, c + 1] = min(G[i, c + 1], h)
+    G[i, DET_Q] = dw
+    if G[i, c] == 0.0 and G[i, c + 1] == 0.0:
+        dx.ev[i, DX_HOLD] = 0
+    return NO_FAULT
+
+
+@kernel
+def _slip_gyro(i: int, pl: PlantParams, sp: SensorParams, Vh: Array, PV: Array, z: Array,
+               ws: Scratch, dx: Detector) -> int:
+    """A gyro reading while a wheel's slip holds (:func:`_detect`): no update of V̂ (the gyro
+    sees the ground, which the slipping wheel does not move as V̂'s wheels say), only its
+    innovation against the wheels' ω̂ for the detector and the slip's size. Returns −1 if
+    its S fails, else 0."""
+    rc, _ = _velocity_innovation(GYRO, pl, sp, 1, Vh, PV, z, ws.y, ws.H, ws.R, ws.S, ws.SI,
+                                 ws.C, ws.L, ws.T)
+    if rc < 0:
+        return -1
+    _detect(i, GYRO, 1, ws.y, ws.S, ws.idx, False, z, ws.R, pl.l, pl.r, Vh, dx)
+    return 0
 
 
 @inline_kernel
@@ -1223,16 +1321,23 @@ def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm
         if code[kind] != READING:
             continue
         sp = lp.sensors[kind]
-        ac.updates[i] += 1
         for a in range(sp.dim):
             z[a] = Zm[kind, a]
+        if dx is not None:
+            if dx.on and kind == GYRO and (dx.ev[i, DX_HOLD] == LEFT_SLIP
+                                           or dx.ev[i, DX_HOLD] == RIGHT_SLIP):
+                if _slip_gyro(i, pl, sp, Vh, PV, z, ws, dx) < 0:
+                    return -1, v0, w0
+                continue
+        ac.updates[i] += 1
         rc, nis = _velocity_update(kind, lp.plant, sp, sp.dim, Vh, PV, z, ws.y, ws.H, ws.R, ws.S,
                                    ws.SI, ws.C, ws.K, ws.L, ws.T, ws.A, ws.B)
         if rc < 0:
             return -1, v0, w0
         if dx is not None:
             if dx.on:
-                _detect(i, kind, sp.dim, ws.y, ws.S, ws.idx, False, z, ws.R, pl.l, pl.r, dx)
+                _detect(i, kind, sp.dim, ws.y, ws.S, ws.idx, False, z, ws.R, pl.l, pl.r, Vh,
+                        dx)
         if rc == GATED:
             ac.rejected[i] += 1
             _book_gated(i, sp.dim, nis, lp.est, ws, ac, bk)
@@ -1267,10 +1372,23 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
     xh, P = st.xh[i], st.P[i]
     W = cs.W
     u0, u1 = pose_input(lp, st, i, uL, uR, v0, w0)
-    rc = _pose_predict(lp.est, lp.plant, lp.dt, xh, P, st.PV[i], xh[2], u0, u1, W[0], W[1],
+    PV = st.PV[i]
+    if dx is not None:
+        if dx.on and (dx.ev[i, DX_HOLD] == LEFT_SLIP or dx.ev[i, DX_HOLD] == RIGHT_SLIP):
+            # a wheel slips: the ground's motion from the gyro and the other wheel
+            u0, u1 = slip_input(dx.ev[i, DX_HOLD], dx.G[i, DET_Q],
+                                assumed_sigma(lp.sensors[GYRO], 0) ** 2, lp.plant.l, u0, u1,
+                                PV, ws.SI)
+            PV = ws.SI
+    rc = _pose_predict(lp.est, lp.plant, lp.dt, xh, P, PV, xh[2], u0, u1, W[0], W[1],
                        W[2], W[3], ws)
     if rc < 0:
         return -1, math.nan
+    if dx is not None:
+        if dx.on and (dx.G[i, DET_LAG] != 0.0 or dx.G[i, DET_LAG + 1] != 0.0):
+            lag_covariance(lp.dt * dx.G[i, DET_LAG], lp.dt * dx.G[i, DET_LAG + 1], xh[2], P)
+            dx.G[i, DET_LAG] = 0.0
+            dx.G[i, DET_LAG + 1] = 0.0
     repaired = rc > 0
     nis_out = math.nan
     z = ws.z
@@ -1290,7 +1408,7 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
             if dx is not None:
                 if dx.on and rc != SKIPPED and kind != LANDMARKS:
                     _detect(i, kind, mu, ws.y, ws.S, ws.idx, True, z, ws.R, lp.plant.l,
-                            lp.plant.r, dx)
+                            lp.plant.r, st.Vh[i], dx)
             if rc == GATED:
                 ac.rejected[i] += 1
                 _book_gated(i, mu, nis, lp.est, ws, ac, bk)
