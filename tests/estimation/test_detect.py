@@ -181,3 +181,13 @@ def test_the_lag_s_covariance_is_the_pose_error_of_the_shift() -> None:
     lag_covariance(dv * t, dw * t, th, P)
     e = np.array([dv * t * np.cos(th), dv * t * np.sin(th), dw * t])
     assert P == pytest.approx(np.eye(3) * 1e-4 + np.outer(e, e), abs=1e-15)
+
+
+def test_a_turn_no_wheel_can_lose_is_no_wheel_s_slip() -> None:
+    """A wheel loses at most its own speed: at rest, or with the gyro's extra turn more than a
+    whole wheel's speed gives (|δω| > |u|/(2l)), no wheel is named."""
+    l = 0.5
+    assert slipping_wheel(-0.05, 0.0, 0.0, l, 0.1) == SLIP  # at rest: a gyro offset
+    # u_R = 0.8 m/s: the right wheel can turn the ground by up to −0.8 rad/s (δ = 1)
+    assert slipping_wheel(-0.7, 0.8, 0.0, l, 0.1) == RIGHT_SLIP  # δ = 0.875
+    assert slipping_wheel(-0.9, 0.8, 0.0, l, 0.1) == SLIP  # δ = 1.125

@@ -216,3 +216,18 @@ def test_a_member_s_own_threshold_is_its_run_alone() -> None:
         for name, v in alone.items():
             assert np.array_equal(both[name][j:j + 2], v, equal_nan=True), (h, name)
     assert np.all(both["fault_alarms"][:2] > 0) and np.all(both["fault_alarms"][2:] == 0)
+
+
+def test_a_biased_gyro_taken_for_slip_is_refuted_by_the_pose_readings() -> None:
+    """every-feature without its faults, the gyro reading 0.1 rad/s too much (10 σ) from the
+    start: at speed that looks like a slip of the right wheel, and the model switches; the
+    pose readings then disagree with the switched input (the ground does not turn as the
+    gyro says) and their alarm ends the hold for good (the gyro's bias: no further switch).
+    The estimate is then back: within 5 cm over the last 5 s of every run (with the slip
+    held on, the robot's estimate ended 4 m off, its pose readings gated out)."""
+    s = load_scenario("every-feature", ["robot.faults.stuck=[]", "robot.faults.slip=[]",
+                                        "sensors.gyro.bias=0.1"])
+    res = simulate(s, seeds=SEEDS[:10], keep=10)
+    t, e = _position_errors(res)
+    assert np.all(e[t >= 5.0] < 0.05), e[t >= 5.0].max(axis=0)
+    assert np.all(res.metrics["fault_switches"] == 1)

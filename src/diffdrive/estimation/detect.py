@@ -108,13 +108,16 @@ def slipping_wheel(dw: float, v: float, om: float, l: float, r: float) -> int:
     (dw = gyro − ω̂, ω̂ the wheels', the KF on V's) and the wheels' V̂ = (v, ω): a wheel that
     slips moves the ground by less than its rate, so its side lags. With u_L, u_R the wheels'
     ground speeds and ω = (u_R − u_L)/(2l), the right wheel losing δ u_R gives dw = −δ u_R/(2l)
-    (against u_R's sign), the left losing δ u_L gives dw = +δ u_L/(2l) (with u_L's). When both
-    fit (the wheels turn opposite ways) the one needing the smaller δ; when neither (dw
-    points to a wheel faster than its rate), SLIP: the ground moved, no wheel named."""
+    (against u_R's sign), the left losing δ u_L gives dw = +δ u_L/(2l) (with u_L's), with
+    0 < δ ≤ 1 (a wheel loses at most its whole speed). When both fit (the wheels turn
+    opposite ways) the one needing the smaller δ; when neither (dw points to a wheel faster
+    than its rate, or more than a wheel can lose: a gyro's offset on a robot at rest), SLIP:
+    the ground moved, no wheel named."""
     uL = v - l * om
     uR = v + l * om
-    right = dw * uR < 0.0
-    left = dw * uL > 0.0
+    # a wheel loses at most its whole speed: δ ≤ 1, |dw| ≤ |u|/(2l)
+    right = dw * uR < 0.0 and 2.0 * l * abs(dw) <= abs(uR)
+    left = dw * uL > 0.0 and 2.0 * l * abs(dw) <= abs(uL)
     if right and left:
         return RIGHT_SLIP if abs(uR) >= abs(uL) else LEFT_SLIP
     if right:

@@ -40,6 +40,7 @@ from diffdrive.estimation.detect import (
     NO_FAULT,
     RIGHT_SLIP,
     RIGHT_STUCK,
+    SENSOR_BIAS,
     SLIP,
     cusum_step,
     free_wheel,
@@ -1072,7 +1073,8 @@ class Detector(NamedTuple):
     by the DX_* columns: steps run, alarms, the step of the first alarm (0: none), the fault
     it was taken for (detect.FAULT_CLASSES), the sensor that raised it (kind + 1), the fault
     the velocity filter's model holds (LEFT_STUCK, RIGHT_STUCK, LEFT_SLIP, RIGHT_SLIP; 0:
-    none), the model's switches so far."""
+    none), the model's switches so far, the step the hold began, whether the pose readings
+    refuted a slip the gyro reported (its alarms are then taken for its own bias)."""
 
     on: bool
     switch: bool
@@ -1088,8 +1090,9 @@ DET_ZERO = DET_Q + 1  # the step each statistic was last 0 at: Page's estimate o
 DET_LAG = DET_ZERO + 2 * DET_SLOTS  # a switch's pending (v, ω) shift × its lag in steps
 DET_PREV = DET_LAG + 2  # per sensor kind, the step of its previous reading
 DET_WIDTH = DET_PREV + N_SENSORS
-DX_STEPS, DX_ALARMS, DX_FIRST, DX_CLASS, DX_SENSOR, DX_HOLD, DX_SWITCHES = range(7)
-DX_WIDTH = 7
+(DX_STEPS, DX_ALARMS, DX_FIRST, DX_CLASS, DX_SENSOR, DX_HOLD, DX_SWITCHES, DX_HOLD_AT,
+ DX_GYRO_OFF) = range(9)
+DX_WIDTH = 9
 
 
 def new_detector(on: bool, switch: bool, K: Array, n: int) -> Detector:
@@ -1169,6 +1172,8 @@ def _detect(i: int, kind: int, m: int, y: Array, S: Array, idx: Array, compact: 
         return NO_FAULT
     if kind == GYRO and (hold == LEFT_SLIP or hold == RIGHT_SLIP):
         return _slip_hold(i, 2 * at, h, y[0], dx)
+    if alarm and kind >= POSE and (hold == LEFT_SLIP or hold == RIGHT_SLIP):
+        _refute_slip(i, hold, l, dx)
     if not alarm:
         return NO_FAULT
     ev[i, DX_ALARMS] += 1
@@ -1176,7 +1181,7 @@ def _detect(i: int, kind: int, m: int, y: Array, S: Array, idx: Array, compact: 
     if kind <= WHEEL_RATES:
         fault, q = wheel_fault(kind, z[0], z[1], y[0], y[1], R[0, 0], R[1, 1], l, r)
     elif kind == GYRO:
-        fault = slipping_wheel(y[0], Vh[0], Vh[1], l, r)
+        fault = SENSOR_BIAS if ev[i, DX_GYRO_OFF] else slipping_wheel(y[0], Vh[0], Vh[1], l, r)
     if ev[i, DX_FIRST] == 0:
         ev[i, DX_FIRST] = ev[i, DX_STEPS]
         ev[i, DX_CLASS] = fault
@@ -1195,6 +1200,7 @@ def _detect(i: int, kind: int, m: int, y: Array, S: Array, idx: Array, compact: 
         return fault
     if dx.switch and (fault == LEFT_SLIP or fault == RIGHT_SLIP):
         ev[i, DX_HOLD] = fault
+        ev[i, DX_HOLD_AT] = now
         ev[i, DX_SWITCHES] += 1
         _slip_hold(i, 2 * at, h, y[0], dx)
         G[i, DET_LAG] = lag * (1.0 if fault == RIGHT_SLIP else -1.0) * l * y[0]
@@ -1203,6 +1209,28 @@ def _detect(i: int, kind: int, m: int, y: Array, S: Array, idx: Array, compact: 
     for c in range(2 * at, 2 * DET_AT[kind + 1]):
         G[i, c] = 0.0
     return fault
+
+
+@kernel
+def _refute_slip(i: int, hold: int, l: float, dx: Detector) -> None:
+    """An alarm of the pose, heading or ranges while a slip the gyro reported holds: under
+    the slip's model the pose readings should agree with the gyro's ground motion, so their
+    alarm says the gyro is off, not the ground (a bias looks like a slip to the velocity
+    level alone). The hold ends; the gyro's later alarms are taken for its bias, with no
+    switch; a first alarm named as a slip from the gyro is renamed its bias; and the pose's
+    P gets the error the held input made (the shift (s l δω, δω) over the hold's steps,
+    detect.lag_covariance after the next predict)."""
+    G, ev = dx.G, dx.ev
+    ev[i, DX_HOLD] = 0
+    ev[i, DX_GYRO_OFF] = 1
+    if ev[i, DX_SENSOR] == GYRO + 1 and (ev[i, DX_CLASS] == LEFT_SLIP
+                                         or ev[i, DX_CLASS] == RIGHT_SLIP):
+        ev[i, DX_CLASS] = SENSOR_BIAS
+    t = float(ev[i, DX_STEPS] - ev[i, DX_HOLD_AT])
+    G[i, DET_LAG] = t * (1.0 if hold == RIGHT_SLIP else -1.0) * l * G[i, DET_Q]
+    G[i, DET_LAG + 1] = t * G[i, DET_Q]
+    for c in range(2 * DET_AT[GYRO], 2 * DET_AT[GYRO + 1]):
+        G[i, c] = 0.0
 
 
 @kernel
