@@ -18,6 +18,7 @@ from diffdrive.logs.format import Log, LogError
 from diffdrive.logs.offline import FilterRun, run_filter
 from diffdrive.scenario.schema import Scenario
 from diffdrive.sim import loop
+from diffdrive.sim.plan import Plan
 
 Array = NDArray[np.float64]
 
@@ -120,6 +121,8 @@ def estimate_log(log: Log, model: Scenario, noise: dict[str, Any] | None = None)
         "unknown_landmark_readings": int(run.unknown[0]) if run.unknown is not None else None,
         "gate_recoveries": int(run.recoveries[0]) if run.recoveries is not None else None,
     }
+    if run.sigma_ratio is not None and run.plan is not None:  # what the adaptive R learnt
+        summary["adapted_sigma_ratio"] = adapted_summary(run.plan, run.sigma_ratio[0])
     if V is not None and Vs is not None and log.truth is not None:
         for tag, a in (("filter", V), ("smoother", Vs)):
             summary[f"rmse_v_{tag}_mps"] = float(np.sqrt(np.mean((a[:, 0] - log.truth[:, 3])
@@ -134,6 +137,16 @@ def estimate_log(log: Log, model: Scenario, noise: dict[str, Any] | None = None)
                                 "band_95": chi2_band(max(dof, 1),
                                                      effective_samples(v[0][ok]))}
     return Estimate(x, P, xs[0], Ps[0], nees, nees_s, run, summary, V, Vs, PVs)
+
+
+def adapted_summary(plan: Plan, ratio: Array) -> dict[str, float]:
+    """The adaptive R's learnt σ over the model's σ at the end of the log, by sensor component
+    (``pose.x``, …; loop.AD_COMPONENTS), of the sensors the filters read: the factor on every
+    part of that component's σ (a range's σ_abs and σ_rel alike)."""
+    from diffdrive.sim.engine import adapted_slots
+
+    pose_level = plan.scenario.estimation.pose_filter in ("ukf", "ekf")
+    return {loop.AD_COMPONENTS[j]: float(ratio[j]) for j in adapted_slots(plan.lp, pose_level)}
 
 
 def landmark_positions(est: Estimate) -> Array | None:

@@ -120,6 +120,9 @@ class FilterRun:
     rejected: NDArray[np.int64] | None = None
     unknown: NDArray[np.int64] | None = None
     recoveries: NDArray[np.int64] | None = None  #: (N,) lock-outs recovered from
+    #: (N, AD_SLOTS) estimation.adaptive's learnt σ over the prior σ at the end, by
+    #: loop.AD_COMPONENTS (None when it is off)
+    sigma_ratio: Array | None = None
 
 
 def check_compatible(log: Log, s: Scenario) -> None:
@@ -224,7 +227,8 @@ def run_filter(log: Log, s: Scenario, noise: dict[str, Any] | None = None, N: in
         dts=np.full(log.steps, float(s.dt)) if dts is None else dts,
         QV=QV, BV=np.array([[est.bv00, est.bv01], [est.bv10, est.bv11]]), plan=plan,
         inputs=np.ascontiguousarray(log.inputs[:-1], dtype=np.float64),
-        updates=r.updates, rejected=r.rejected, unknown=r.unknown, recoveries=r.recoveries)
+        updates=r.updates, rejected=r.rejected, unknown=r.unknown, recoveries=r.recoveries,
+        sigma_ratio=r.sigma_ratio)
     if not kin and keep:
         run.V, run.PV = r.V, r.PV
     for k in r.nis:

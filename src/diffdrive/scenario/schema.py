@@ -598,6 +598,31 @@ class DetectConfig(Strict):
         return self
 
 
+class AdaptiveConfig(Strict):
+    """[estimation.adaptive]: the built-in filters' measurement noise R learnt from their own
+    innovations while they run, per sensor component: Sage & Husa's (1969) estimator with a
+    forgetting factor (diffdrive.estimation.adaptive; docs/model.md, "Adaptive measurement
+    noise"). The sensors' σ's are its prior, R = s R⁰ with s learnt."""
+
+    enabled: bool = False
+    # b: the fading memory's factor, a memory of about 1/(1 − b) readings of a sensor
+    forgetting: Annotated[float, Field(gt=0.0, lt=1.0)] = 0.99
+    # n₀: the prior σ's weight, as this many readings before the first (0: Sage & Husa's d_k)
+    prior_readings: Annotated[float, Field(ge=0.0, le=1e6, allow_inf_nan=False)] = 10.0
+    # the learnt σ stays within [floor, ceiling] × the prior σ
+    floor: Annotated[float, Field(gt=0.0, le=1.0)] = 0.1
+    ceiling: Annotated[float, Field(ge=1.0, le=1e3)] = 10.0
+
+    @model_validator(mode="after")
+    def _grows(self) -> AdaptiveConfig:
+        given = sorted(self.model_fields_set - {"enabled"})
+        if not self.enabled and "enabled" not in self.model_fields_set and given:
+            raise ValueError(f"adaptive.{given[0]} = {getattr(self, given[0])!r} is set but "
+                             "the adaptive noise is off by default, so it would be ignored: "
+                             "expected adaptive.enabled = true (or = false to keep it off)")
+        return self
+
+
 class EstimationConfig(Strict):
     """Seed 1's scheme: a KF on V from τ and the encoders, a UKF (or EKF) on P from V̂."""
 
@@ -653,6 +678,9 @@ class EstimationConfig(Strict):
     ukf_noise: Literal["additive", "augmented"] | None = None
     # fault detection on the innovations (docs/step.md, "Fault detection")
     detect: DetectConfig = DetectConfig()
+    # the measurement noise learnt from the innovations (docs/model.md, "Adaptive measurement
+    # noise")
+    adaptive: AdaptiveConfig = AdaptiveConfig()
 
     @field_validator("pose_filter")
     @classmethod
@@ -681,6 +709,17 @@ class EstimationConfig(Strict):
             raise ValueError("detect.enabled = true with estimation.enabled = false: expected "
                              "estimation.enabled = true (the detector reads the filters' "
                              "innovations)")
+        if self.adaptive.enabled and not self.enabled:
+            raise ValueError("adaptive.enabled = true with estimation.enabled = false: "
+                             "expected estimation.enabled = true (the adaptive noise is the "
+                             "filters')")
+        if self.adaptive.enabled and self.velocity_filter != "kf":
+            raise ValueError(f"adaptive.enabled = true with velocity_filter = "
+                             f"{self.velocity_filter!r}: expected the built-in \"kf\" (the "
+                             "noise is learnt from the built-in filters' innovations)")
+        if self.adaptive.enabled and self.pose_filter == "pf":
+            raise ValueError("adaptive.enabled = true with pose_filter = \"pf\": expected the "
+                             "ukf or the ekf (the noise is learnt from their innovations)")
         if self.recovery_after > 0 and self.gate_prob is None:
             raise ValueError(f"recovery_after = {self.recovery_after}: expected a gate_prob "
                              "as well (it recovers from the gate's lock-out)")

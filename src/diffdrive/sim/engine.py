@@ -364,6 +364,7 @@ class Batch:
         self.pw = loop.new_pf_scratch(lp, self.pfs, cs.beams)
         self.ac = loop.new_accumulators(N)
         self.dx = plan.detector()
+        self.ad = plan.adaptive_noise()
         self.robot = robot_vector(p)
         pl = self.plug
         kin, tq = pl.pointers()
@@ -458,8 +459,8 @@ class Batch:
                 self.ref,
                 self.eps, self.feps, self.pf, self.traj, self.slot, self.stepf, self.stepok,
                 self.sbuf, *self.laws)
-        if self.dx.on:
-            on_threads(self.pool, self.bounds, loop.run_chunk_detect, *args, self.dx)
+        if self.dx.on or self.ad.on:
+            on_threads(self.pool, self.bounds, loop.run_chunk_online, *args, self.dx, self.ad)
         else:
             on_threads(self.pool, self.bounds, loop.run_chunk, *args, self.pfs)
 
@@ -532,7 +533,7 @@ class Batch:
                               CMD[:, 4:6].copy(), None, st.Vh, st.PV, self.VO)
         else:
             loop.stage_velocity(0, N, lp, MP, st, ac, self.Zm, self.code, CMD, self.PS,
-                                self.VO, self.ws, self.nobook, self.dx)
+                                self.VO, self.ws, self.nobook, self.dx, self.ad)
         if pl.pose_est is not None:
             loop.stage_pose_input(0, N, lp, MP, st, self.PS, self.VO, self.U)
             if lp.est.wheel_input:
@@ -545,7 +546,8 @@ class Batch:
             self.PO[:, 1] = np.nan
         else:
             loop.stage_pose(0, N, step, lp, MP, self.cs, st, ac, self.Zm, self.code, self.PS,
-                            self.VO, self.PO, self.ws, self.nobook, self.pfs, self.pw, self.dx)
+                            self.VO, self.PO, self.ws, self.nobook, self.pfs, self.pw, self.dx,
+                            self.ad)
         loop.stage_end(0, N, step, kk, st, ac, self.VO, self.PO, self.stepf, self.stepok)
 
     def _plant_step(self, k: int, kk: int, CMD: Array) -> None:
@@ -619,9 +621,15 @@ class Batch:
         reasons = [f"{loop.REASONS[st.reason[m]]} at step {st.end[m]}" if st.status[m] else ""
                    for m in range(N)]
         metrics = _metrics(self.ac, st, s, self.est, self.dx if self.dx.on else None)
+
         if hasattr(self.plug.plant, "metrics"):  # a plant's own per-member metrics, (N,) each
             metrics.update(self.plug.plant.metrics())
         extras: dict[str, Any] = {}
+        if self.ad.on:  # what the adaptive R learnt: σ over the prior σ per sensor component
+            ratio = np.sqrt(self.ad.s)
+            metrics.update(adapted_metrics(lp, ratio,
+                                           s.estimation.pose_filter in ("ukf", "ekf")))
+            extras["adaptive"] = {"sigma_ratio": ratio, "components": list(loop.AD_COMPONENTS)}
         if self.est:
             dof = lp.sensors[lp.est.primary].dim if lp.est.primary >= 0 else 0
             nees_t, nees_n, nis_t, nis_n = self.nees_t, self.nees_n, self.nis_t, self.nis_n
@@ -650,6 +658,26 @@ class Batch:
         return Result(s, self.seeds, metrics, status, reasons, trajectories, self.kept,
                       extras=extras, end_step=st.end.copy(), engine=self.plug.engine,
                       engine_reason=self.plug.reason)
+
+
+def adapted_slots(lp: loop.LoopParams, pose_level: bool) -> list[int]:
+    """The adaptive R's slots (loop.AD_COMPONENTS) of the sensors the built-in filters read:
+    enabled, the wheel sensors in dynamic mode only, the pose-level ones with ``pose_level``
+    (the built-in pose filter)."""
+    out: list[int] = []
+    for kind in range(loop.N_SENSORS):
+        if not lp.sensors[kind].enabled or (kind <= loop.GYRO and lp.plant.kinematic) or (
+                kind > loop.GYRO and not pose_level):
+            continue
+        out += list(range(loop.AD_AT[kind], loop.AD_AT[kind + 1]))
+    return out
+
+
+def adapted_metrics(lp: loop.LoopParams, ratio: Array, pose_level: bool) -> dict[str, Array]:
+    """The adaptive R's metrics from its σ ratios (N, AD_SLOTS) (√ of the scales):
+    ``adapted_sigma_ratio_<sensor>[_<component>]`` (N,) of each slot of :func:`adapted_slots`."""
+    return {f"adapted_sigma_ratio_{loop.AD_COMPONENTS[j].replace('.', '_')}": ratio[:, j].copy()
+            for j in adapted_slots(lp, pose_level)}
 
 
 def detect_components() -> list[str]:

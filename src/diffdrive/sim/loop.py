@@ -34,6 +34,7 @@ from diffdrive.control.kernels import (
     shunting_step,
     tracking_error,
 )
+from diffdrive.estimation.adaptive import sage_husa_step, scale_sample
 from diffdrive.estimation.detect import (
     LEFT_STUCK,
     RIGHT_STUCK,
@@ -1137,6 +1138,107 @@ def _detect(i: int, kind: int, m: int, y: Array, S: Array, idx: Array, compact: 
         G[i, c] = 0.0
 
 
+# Adaptive measurement noise (estimation.adaptive) is the detector's like: its settings and
+# state in an Adaptive handed to the member loop only when it is on (None otherwise: compiled
+# away). Its state is the scale s of each sensor component's prior R, R = s R⁰: the member
+# row's σ's stay the prior.
+
+
+class Adaptive(NamedTuple):
+    """The adaptive R of N members (estimation.adaptive; estimation.adaptive's module
+    docstring): whether it runs (``on``); K (N or 1, 3) each member's forgetting factor b and
+    the floor and ceiling factors on σ; its state s (N, AD_SLOTS) the scale of each slot's prior
+    R (slot AD_AT[kind] + a for component a of sensor kind: encoders 2, wheel rates 2, gyro 1,
+    pose 3, heading 1, ranges 1 (all beams share one scale: one device, one σ(ρ)), landmarks 2
+    (range, bearing; every landmark's reading)), 1 at the start; w (N, AD_SLOTS) b^(k + n₀)
+    after k readings of the slot (:func:`~diffdrive.estimation.adaptive.sage_husa_step`)."""
+
+    on: bool
+    K: Array
+    s: Array
+    w: Array
+
+
+AD_AT = (0, 2, 4, 5, 8, 9, 10, 12)
+AD_SLOTS = AD_AT[LANDMARKS + 1]
+#: the slots' names, sensor.component (Result.extras["adaptive"]["components"])
+AD_COMPONENTS = ("encoders.v", "encoders.omega", "wheel_rates.left", "wheel_rates.right",
+                 "gyro", "pose.x", "pose.y", "pose.theta", "heading", "ranges",
+                 "landmarks.range", "landmarks.bearing")
+
+
+def new_adaptive(on: bool, settings: Array, n: int) -> Adaptive:
+    """The adaptive R of n members with the settings (N or 1, 4) (b, floor, ceiling, n₀ of
+    estimation.adaptive), every scale 1 and weight b^n₀ (off: a placeholder of one member)."""
+    m = n if on else 1
+    A = np.asarray(settings, dtype=np.float64).reshape(-1, 4)
+    w = np.empty((m, AD_SLOTS))
+    w[:] = (A[:, 0] ** A[:, 3]).reshape(-1, 1)[:m] if on else 1.0
+    return Adaptive(bool(on), np.ascontiguousarray(A[:, :3]), np.ones((m, AD_SLOTS)), w)
+
+
+@inline_kernel
+def _ad_factor(s: Array, j: int, used: bool) -> float:
+    """√s of slot j, the factor on the prior σ (1 for a component the sensor does not have)."""
+    return math.sqrt(s[j]) if used else 1.0
+
+
+@inline_kernel
+def _adapted_sensor(kind: int, sp: SensorParams, s: Array) -> SensorParams:
+    """``sp`` with its assumed σ's R0 … R2 times √s of their slots (the range finders' σ is
+    RangeParams', :func:`_adapted_ranges`)."""
+    at = AD_AT[kind]
+    n = AD_AT[kind + 1] - at if kind != RANGES else 0
+    return SensorParams(sp.enabled, sp.period, sp.dim, sp.sigma0, sp.sigma1, sp.sigma2,
+                        sp.R0 * _ad_factor(s, at, n > 0),
+                        sp.R1 * _ad_factor(s, at + 1, n > 1),
+                        sp.R2 * _ad_factor(s, at + 2, n > 2), sp.bias, sp.noise_col,
+                        sp.fault_col, sp.faults_on, sp.dropout_prob, sp.burst_prob,
+                        sp.burst_leave, sp.outlier_prob, sp.outlier_size, sp.student_t,
+                        sp.position_only, sp.gate)
+
+
+@inline_kernel
+def _adapted_ranges(rp: RangeParams, s: Array) -> RangeParams:
+    """``rp`` with the assumed σ(ρ) = hypot(R_abs, R_rel ρ) times √s of the ranges' slot."""
+    f = math.sqrt(s[AD_AT[RANGES]])
+    return RangeParams(rp.sigma_abs, rp.sigma_rel, rp.R_abs * f, rp.R_rel * f, rp.max_range,
+                       rp.tol, rp.cx, rp.cy)
+
+
+@inline_kernel
+def _adapted_landmarks(lm: LandmarkParams, s: Array) -> LandmarkParams:
+    """``lm`` with the range's assumed part proportional to the range times √s of the
+    landmark range's slot (its constant part is SensorParams' R0, :func:`_adapted_sensor`)."""
+    return LandmarkParams(lm.range_scale, lm.bearing_offset, lm.mount_x, lm.mount_y,
+                          lm.max_range, lm.half_fov, lm.sigma_rel,
+                          lm.R_rel * math.sqrt(s[AD_AT[LANDMARKS]]))
+
+
+@kernel
+def _adapt(i: int, kind: int, m: int, y: Array, S: Array, R: Array, idx: Array,
+           compact: bool, ad: Adaptive) -> None:
+    """Member i's adaptive R after a used reading (not gated; estimation.adaptive): the
+    Sage–Husa step (adaptive.sage_husa_step, member i's b and bounds) of each of its m
+    components' slots on the sample adaptive.scale_sample from y, S and the R the update
+    used (as the update left them; component idx[a] of the sensor when ``compact``). The
+    range beams share one slot: its sample is the mean of the used beams'."""
+    K = ad.K[i if ad.K.shape[0] > 1 else 0]
+    b, lo, hi = K[0], K[1] * K[1], K[2] * K[2]
+    s, w = ad.s[i], ad.w[i]
+    at = AD_AT[kind]
+    if kind == RANGES:
+        acc = 0.0
+        for a in range(m):
+            acc += scale_sample(s[at], y[a], S[a, a], R[a, a])
+        s[at], w[at] = sage_husa_step(s[at], w[at], b, acc / m, lo, hi)
+        return
+    for a in range(m):
+        j = at + (int(idx[a]) if compact else a)
+        s[j], w[j] = sage_husa_step(s[j], w[j], b, scale_sample(s[j], y[a], S[a, a], R[a, a]),
+                                    lo, hi)
+
+
 @inline_kernel
 def _logdet_S(ws: Scratch, m: int) -> float:
     """log det of the reading's S (ws.S, m × m) by its Cholesky factor; NaN if not PD."""
@@ -1190,11 +1292,12 @@ def _book(i: int, kb: int, kind: int, m: int, nis: float, idx: Array, compact: b
 def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm: Array,
                      code: NDArray[np.int64], uL: float, uR: float, tau_R: float,
                      tau_L: float, ws: Scratch, bk: Book | None, kb: int,
-                     dx: Detector | None = None) -> tuple[int, float, float]:
+                     dx: Detector | None = None,
+                     ad: Adaptive | None = None) -> tuple[int, float, float]:
     """Step 10, the velocity level: the KF on V̂ (predict from τ, update from the wheel
     sensors), or in kinematic mode V̂ from the commanded wheel rates; with ``dx`` on, the
-    fault detector on its readings (None: compiled away). Returns (−1 failed, 0, or 1
-    repaired; V̂ before the step)."""
+    fault detector on its readings, with ``ad`` on, their R adapted (None: compiled away).
+    Returns (−1 failed, 0, or 1 repaired; V̂ before the step)."""
     pl = lp.plant
     est = lp.est
     Vh, PV = st.Vh[i], st.PV[i]
@@ -1226,8 +1329,12 @@ def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm
         ac.updates[i] += 1
         for a in range(sp.dim):
             z[a] = Zm[kind, a]
-        rc, nis = _velocity_update(kind, lp.plant, sp, sp.dim, Vh, PV, z, ws.y, ws.H, ws.R, ws.S,
-                                   ws.SI, ws.C, ws.K, ws.L, ws.T, ws.A, ws.B)
+        spu = sp
+        if ad is not None:
+            if ad.on:
+                spu = _adapted_sensor(kind, sp, ad.s[i])
+        rc, nis = _velocity_update(kind, lp.plant, spu, sp.dim, Vh, PV, z, ws.y, ws.H, ws.R,
+                                   ws.S, ws.SI, ws.C, ws.K, ws.L, ws.T, ws.A, ws.B)
         if rc < 0:
             return -1, v0, w0
         if dx is not None:
@@ -1237,6 +1344,9 @@ def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm
             ac.rejected[i] += 1
             _book_gated(i, sp.dim, nis, lp.est, ws, ac, bk)
         else:
+            if ad is not None:
+                if ad.on:
+                    _adapt(i, kind, sp.dim, ws.y, ws.S, ws.R, ws.idx, False, ad)
             repaired = repaired or rc == 1
             _book(i, kb, kind, sp.dim, nis, ws.idx, False, 0, ws, ac, bk)
     return (1 if repaired else 0), v0, w0
@@ -1258,11 +1368,12 @@ def pose_input(lp: LoopParams, st: LoopState, i: int, uL: float, uR: float, v0: 
 def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accumulators,
                  Zm: Array, code: NDArray[np.int64], uL: float, uR: float, v0: float,
                  w0: float, ws: Scratch, bk: Book | None, kb: int,
-                 dx: Detector | None = None) -> tuple[int, float]:
+                 dx: Detector | None = None,
+                 ad: Adaptive | None = None) -> tuple[int, float]:
     """Step 10, the pose level: the UKF or EKF's time update, then its updates from the pose,
-    heading and range sensors (and with ``dx``, as :func:`_velocity_filter`, the fault
-    detector on them). Returns (−1 failed, 0, or 1 repaired; the NIS of the primary sensor,
-    NaN if none). The particle filter's is :func:`_pf_filter`."""
+    heading and range sensors (and with ``dx`` and ``ad``, as :func:`_velocity_filter`, the
+    fault detector on them and their R adapted). Returns (−1 failed, 0, or 1 repaired; the
+    NIS of the primary sensor, NaN if none). The particle filter's is :func:`_pf_filter`."""
     est = lp.est
     xh, P = st.xh[i], st.P[i]
     W = cs.W
@@ -1282,7 +1393,13 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
             known, lx, ly = unpack_reading(i, kind, j, Zm, cs, sp.dim, z, ac)
             if not known:
                 continue
-            rc, nis, mu = _pose_update(kind, lp.est, lp.rng, lp.lm, sp, sp.dim, xh, P, W[0],
+            spu, rpu, lmu = sp, lp.rng, lp.lm
+            if ad is not None:
+                if ad.on:
+                    spu = _adapted_sensor(kind, sp, ad.s[i])
+                    rpu = _adapted_ranges(lp.rng, ad.s[i])
+                    lmu = _adapted_landmarks(lp.lm, ad.s[i])
+            rc, nis, mu = _pose_update(kind, lp.est, rpu, lmu, spu, sp.dim, xh, P, W[0],
                                        W[1], lx, ly, cs.beams, cs.cb, cs.sb, cs.starts,
                                        cs.ends, cs.lengths, cs.normals, ws)
             if rc < 0:
@@ -1298,6 +1415,9 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
             elif rc < SKIPPED:
                 if est.rec_after > 0:  # no store on the hot path when recovery is off
                     ac.events[i, EV_STREAK + kind] = 0
+                if ad is not None:
+                    if ad.on:
+                        _adapt(i, kind, mu, ws.y, ws.S, ws.R, ws.idx, True, ad)
                 repaired = repaired or rc == 1
                 _book(i, kb, kind, mu, nis, ws.idx, True, 2 * j, ws, ac, bk)
                 if kind == est.primary:
@@ -1942,10 +2062,12 @@ def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: Loo
                 traj: Array, slot: NDArray[np.int64], stepf: Array,
                 stepok: NDArray[np.uint8], sbuf: Array, ws: Scratch, kin: object, tq: object,
                 ks: Array, kp: Array, ts: Array, tp: Array, robot: Array, Zm: Array,
-                code: NDArray[np.int64], bk: Book | None, dx: Detector | None) -> None:
+                code: NDArray[np.int64], bk: Book | None, dx: Detector | None,
+                ad: Adaptive | None) -> None:
     """Steps k0 … k1 − 1 of member i (docs/step.md): up to the readings
     (:func:`_to_readings`), then the velocity and pose filters to k + 1, with the fault
-    detector ``dx`` (None: compiled away). ``lp`` is member i's own (:func:`member_params`)."""
+    detector ``dx`` and the adaptive R ``ad`` (None: compiled away). ``lp`` is member i's own
+    (:func:`member_params`)."""
     j = slot[i]
     for k in range(k0, k1):
         kk = k - k0
@@ -1957,11 +2079,11 @@ def _run_member(i: int, k0: int, k1: int, lp: LoopParams, cs: Constants, st: Loo
         if not on:
             continue
         rc, v0, w0 = _velocity_filter(i, lp, st, ac, Zm, code, uL, uR, tau_R, tau_L, ws, bk,
-                                      -1, dx)
+                                      -1, dx, ad)
         nis = math.nan
         if rc >= 0:
             rc2, nis = _pose_filter(i, lp, cs, st, ac, Zm, code, uL, uR, v0, w0, ws, bk, -1,
-                                    dx)
+                                    dx, ad)
             rc = rc2 if rc2 < 0 else max(rc, rc2)
         _estimate_end(i, k + 1, kk, st, ac, rc, nis, stepf, stepok)
 
@@ -2034,7 +2156,7 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array, cs:
     :data:`diffdrive.components.KINEMATIC_SIGNATURE` / ``TORQUE_SIGNATURE``; placeholders
     when the built-in laws run); ks, ts: (N, S) their states; kp, tp: their parameters;
     robot: (N or 1, 5) the members' (m, I, l, r, τ_max). pfs: the particles
-    (:func:`new_pf_state`). With the fault detector: :func:`run_chunk_detect`.
+    (:func:`new_pf_state`). With the fault detector or the adaptive R: :func:`run_chunk_online`.
     """
     ws = _scratch()
     Zm = np.zeros((N_SENSORS, READING_WIDTH))
@@ -2047,29 +2169,31 @@ def run_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array, cs:
                            traj, slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot,
                            Zm, code, bk, pfs, pw)
         return
-    for i in range(i0, i1):  # no book nor detector: both compile away (see _book)
+    for i in range(i0, i1):  # no book, detector nor adaptive R: they compile away (see _book)
         _run_member(i, k0, k1, member_params(lp, MP, i), cs, st, ac, ref, eps, feps, pf, traj,
                     slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot, Zm, code,
-                    None, None)
+                    None, None, None)
 
 
 @kernel_nogil
-def run_chunk_detect(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array,
+def run_chunk_online(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array,
                      cs: Constants, st: LoopState, ac: Accumulators, ref: Array, eps: Array,
                      feps: Array, pf: Array, traj: Array, slot: NDArray[np.int64],
                      stepf: Array, stepok: NDArray[np.uint8], sbuf: Array, kin: object,
                      tq: object, ks: Array, kp: Array, ts: Array, tp: Array, robot: Array,
-                     dx: Detector) -> None:
-    """:func:`run_chunk` with the fault detector ``dx`` (:func:`new_detector`; the UKF or
-    EKF: the schema refuses it with the particle filter). An entry of its own, compiled by
-    the first run that detects, so that the loop without it compiles as it did."""
+                     dx: Detector, ad: Adaptive) -> None:
+    """:func:`run_chunk` with the online states beside the filters: the fault detector ``dx``
+    (:func:`new_detector`) and the adaptive R ``ad`` (:func:`new_adaptive`), each running when
+    it is on (the UKF or EKF: the schema refuses both with the particle filter). An entry of
+    its own, compiled by the first run that detects or adapts, so that the loop without them
+    compiles as it did."""
     ws = _scratch()
     Zm = np.zeros((N_SENSORS, READING_WIDTH))
     code = np.zeros(N_SENSORS, dtype=np.int64)
     for i in range(i0, i1):
         _run_member(i, k0, k1, member_params(lp, MP, i), cs, st, ac, ref, eps, feps, pf, traj,
                     slot, stepf, stepok, sbuf, ws, kin, tq, ks, kp, ts, tp, robot, Zm, code,
-                    None, dx)
+                    None, dx, ad)
 
 
 class Replay(NamedTuple):
@@ -2133,11 +2257,12 @@ def odometry_variances(e: EstimationParams, v: float, om: float,
 def _replay_member(i: int, k0: int, k1: int, lp0: LoopParams, rp: ReplayParams,
                    cs: Constants, st: LoopState, ac: Accumulators, U: Array, DT: Array,
                    Zr: Array, Cr: NDArray[np.int64], keep: bool, out: Replay, bk: Book,
-                   ws: Scratch, pfs: PFState, pw: PFScratch) -> None:
+                   ws: Scratch, pfs: PFState, pw: PFScratch, ad: Adaptive | None) -> None:
     """Rows k0 … k1 − 1 of a log for member i: from row k to k + 1, over the interval
     DT[k − k0] (``lp0`` rebuilt for it, :func:`at_dt`), the input U[k − k0] held (wheel rates,
     torques, or (v, ω)), then the readings Zr[k + 1 − k0] (N_SENSORS, READING_WIDTH)
-    whose codes Cr[k + 1 − k0] (N_SENSORS,) are READING, through the loop's own filter stages."""
+    whose codes Cr[k + 1 − k0] (N_SENSORS,) are READING, through the loop's own filter stages
+    (with the adaptive R ``ad``; None: compiled away)."""
     for k in range(k0, k1):
         if not st.alive[i]:
             return
@@ -2151,7 +2276,7 @@ def _replay_member(i: int, k0: int, k1: int, lp0: LoopParams, rp: ReplayParams,
             rc, v0, w0 = 0, a0, a1
         else:
             rc, v0, w0 = _velocity_filter(i, lp, st, ac, Zr[kk + 1], Cr[kk + 1], a0, a1, a0,
-                                          a1, ws, bk, kb)
+                                          a1, ws, bk, kb, None, ad)
         if rc >= 0:
             if pfs.pp.on:
                 u0, u1 = pose_input(lp, st, i, a0, a1, v0, w0)
@@ -2159,7 +2284,7 @@ def _replay_member(i: int, k0: int, k1: int, lp0: LoopParams, rp: ReplayParams,
                                     u0, u1, ws, bk, kb)
             else:
                 rc2, _ = _pose_filter(i, lp, cs, st, ac, Zr[kk + 1], Cr[kk + 1], a0, a1, v0,
-                                      w0, ws, bk, kb)
+                                      w0, ws, bk, kb, None, ad)
             rc = rc2 if rc2 < 0 else max(rc, rc2)
         if keep:
             u0, u1 = pose_input(lp, st, i, a0, a1, v0, w0)
@@ -2181,18 +2306,19 @@ def _replay_member(i: int, k0: int, k1: int, lp0: LoopParams, rp: ReplayParams,
 def replay_chunk(i0: int, i1: int, k0: int, k1: int, lp: LoopParams, MP: Array,
                  rp: ReplayParams, RP: Array, cs: Constants, st: LoopState, ac: Accumulators,
                  U: Array, DT: Array, Zr: Array, Cr: NDArray[np.int64], keep: bool,
-                 out: Replay, bk: Book, pfs: PFState) -> None:
+                 out: Replay, bk: Book, pfs: PFState, ad: Adaptive | None) -> None:
     """The estimation stages of run_chunk over rows k0 … k1 of a log, for members i0 … i1 − 1
     with their own numbers MP and RP (candidate noise settings of a fit, or one member), row k
     to k + 1 over the interval DT[k − k0]. ``lp`` has ``replay`` set, so every used reading
     adds to ``ac.loglik``. With ``keep``, row r of the chunk goes to row r of ``out`` and
-    ``bk`` (members below their first axis)."""
+    ``bk`` (members below their first axis). ``ad``: the adaptive R, or None (off: the replay
+    then compiles without it)."""
     ws = _scratch()
     pw = _pf_scratch(pfs.X.shape[1], 4 if lp.est.wheel_input else 2, cs.beams.shape[0])
     for i in range(i0, i1):
         _replay_member(i, k0, k1, member_params(lp, MP, i), replay_params_of(rp, RP, i), cs,
                        st, ac, U, DT, Zr, Cr, keep and i < out.x.shape[0], out, bk, ws, pfs,
-                       pw)
+                       pw, ad)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -2303,15 +2429,16 @@ def stage_measure(i0: int, i1: int, step: int, kk: int, lp0: LoopParams, MP: Arr
 @kernel_nogil
 def stage_velocity(i0: int, i1: int, lp0: LoopParams, MP: Array, st: LoopState, ac: Accumulators,
                    Zm: Array, code: NDArray[np.int64], CMD: Array, PS: Array,
-                   VO: Array, ws: Scratch, bk: Book | None, dx: Detector) -> None:
+                   VO: Array, ws: Scratch, bk: Book | None, dx: Detector,
+                   ad: Adaptive) -> None:
     """VO (N, 3): the velocity level's code and V̂ before the step (see _velocity_filter;
-    the fault detector ``dx`` runs when it is on)."""
+    the fault detector ``dx`` and the adaptive R ``ad`` run when they are on)."""
     for i in range(i0, i1):
         lp = member_params(lp0, MP, i)
         if st.alive[i]:
             rc, VO[i, 1], VO[i, 2] = _velocity_filter(i, lp, st, ac, Zm[i], code[i], PS[i, 7],
                                                       PS[i, 8], CMD[i, 4], CMD[i, 5], ws,
-                                                      bk, -1, dx)
+                                                      bk, -1, dx, ad)
             VO[i, 0] = rc
 
 
@@ -2319,9 +2446,9 @@ def stage_velocity(i0: int, i1: int, lp0: LoopParams, MP: Array, st: LoopState, 
 def stage_pose(i0: int, i1: int, step: int, lp0: LoopParams, MP: Array, cs: Constants,
                st: LoopState, ac: Accumulators, Zm: Array, code: NDArray[np.int64], PS: Array,
                VO: Array, PO: Array, ws: Scratch, bk: Book, pfs: PFState,
-               pw: PFScratch, dx: Detector) -> None:
+               pw: PFScratch, dx: Detector, ad: Adaptive) -> None:
     """PO (N, 2): the pose level's code and NIS (see _pose_filter; the fault detector ``dx``
-    runs when it is on)."""
+    and the adaptive R ``ad`` run when they are on)."""
     for i in range(i0, i1):
         lp = member_params(lp0, MP, i)
         if st.alive[i] and VO[i, 0] >= 0:
@@ -2331,7 +2458,7 @@ def stage_pose(i0: int, i1: int, step: int, lp0: LoopParams, MP: Array, cs: Cons
                                           u1, ws, bk, -1)
             else:
                 rc, PO[i, 1] = _pose_filter(i, lp, cs, st, ac, Zm[i], code[i], PS[i, 7],
-                                            PS[i, 8], VO[i, 1], VO[i, 2], ws, bk, -1, dx)
+                                            PS[i, 8], VO[i, 1], VO[i, 2], ws, bk, -1, dx, ad)
             PO[i, 0] = rc
 
 

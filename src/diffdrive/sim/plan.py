@@ -74,6 +74,8 @@ class Plan:
         robots: (N or 1, 5) the members' (m, I, l, r, τ_max), what the torque laws are given.
         detect: (N or 1, 3) the members' fault detector settings (estimation.detect: drift,
             threshold, clip; :meth:`detector`).
+        adaptive: (N or 1, 4) the members' adaptive noise settings (estimation.adaptive:
+            forgetting, floor, ceiling, prior_readings; :meth:`adaptive_noise`).
         rp, RP: the replay's own numbers (:class:`~diffdrive.sim.loop.ReplayParams`: the
             dt-free factors for a log's own intervals, the velocity inputs' noise), and the
             members' rows of them (N or 1, REPLAY_WIDTH).
@@ -102,6 +104,7 @@ class Plan:
     RP: Array
     pf: loop.PFParams
     detect: Array
+    adaptive: Array
 
     def state(self, pose: Array, xh: Array) -> loop.LoopState:
         """The loop's state at the start: true poses and estimates (N, 3), copied (the loop
@@ -122,6 +125,12 @@ class Plan:
         d = self.scenario.estimation.detect
         on = bool(self.scenario.estimation.enabled and d.enabled)
         return loop.new_detector(on, d.switch, self.detect, self.n)
+
+    def adaptive_noise(self) -> loop.Adaptive:
+        """The adaptive R of the batch (estimation.adaptive; a placeholder when it is off),
+        every scale 1."""
+        on = bool(self.scenario.estimation.enabled and self.scenario.estimation.adaptive.enabled)
+        return loop.new_adaptive(on, self.adaptive, self.n)
 
     def particles(self, st: loop.LoopState) -> loop.PFState:
         """The particle filter's particles about the estimates of ``st`` (a placeholder of one
@@ -213,15 +222,18 @@ def make_plan(scenario: Scenario, seeds: Sequence[int] | None = None,
 
     def own(sc: Scenario, lpi: loop.LoopParams) -> tuple[Array, ...]:
         """A member's numbers: its loop row, start (nominal pose, error σ, P0), true pose
-        spread, P_V floor, initial velocity, robot constants, replay row and fault detector
-        settings."""
+        spread, P_V floor, initial velocity, robot constants, replay row, fault detector and
+        adaptive noise settings."""
         pose, err, P0 = start_of(sc, unfloored_start)
         d = sc.estimation.detect
+        a = sc.estimation.adaptive
         return (loop.member_row(lpi), pose, err, P0, np.asarray(sc.robot.initial_pose_std, float),
                 np.asarray(sc.estimation.initial_variance_floor, float),
                 np.asarray(sc.robot.initial_velocity, float),
                 robot_vector(robot_params(sc)), loop.replay_row(replay_params(sc)),
-                np.array([d.drift, d.threshold, d.clip], dtype=np.float64))
+                np.array([d.drift, d.threshold, d.clip], dtype=np.float64),
+                np.array([a.forgetting, a.floor, a.ceiling, a.prior_readings],
+                         dtype=np.float64))
 
     if scenarios is not None and len(scenarios) != N:
         raise PlanError(f"{len(scenarios)} member scenarios, expected {N} (one per seed)")
@@ -243,10 +255,11 @@ def make_plan(scenario: Scenario, seeds: Sequence[int] | None = None,
             members.append(cache[tag][0])
             parts.append(cache[tag][1])
         cols = [np.ascontiguousarray(np.stack(c)) for c in zip(*parts, strict=True)]
-        MP, pose, err, P0, pose_std, floor, V0, robots, RP, det = cols
+        MP, pose, err, P0, pose_std, floor, V0, robots, RP, det, ada = cols
     else:  # one row of numbers for all; the start per member
-        row, p0, e0, P00, sd0, f0, v0, rob, rrow, drow = own(s, lp)
+        row, p0, e0, P00, sd0, f0, v0, rob, rrow, drow, arow = own(s, lp)
         MP, robots, RP, det = row[None, :], rob[None, :], rrow[None, :], drow[None, :]
+        ada = arow[None, :]
         pose, err, P0, pose_std, V0 = (np.tile(a, (N,) + (1,) * a.ndim)
                                        for a in (p0, e0, P00, sd0, v0))
         floor = np.full(N, float(f0))
@@ -254,7 +267,8 @@ def make_plan(scenario: Scenario, seeds: Sequence[int] | None = None,
     rp = replay_params(s)
     return Plan(s, seeds, robot_params(s), lp, cs, MP, given, members, build_arena(s), pose,
                 pose_std, err, P0, PV0, V0, noise_dim(s),
-                fault_row_dim(s) if any_faults(s) else 0, robots, rp, RP, pf_params(s), det)
+                fault_row_dim(s) if any_faults(s) else 0, robots, rp, RP, pf_params(s), det,
+                ada)
 
 
 def _check_shared(s: Scenario, si: Scenario, lpi: loop.LoopParams, cs: loop.Constants,
@@ -272,6 +286,8 @@ def _check_shared(s: Scenario, si: Scenario, lpi: loop.LoopParams, cs: loop.Cons
     elif (si.estimation.detect.enabled, si.estimation.detect.switch) != (
             s.estimation.detect.enabled, s.estimation.detect.switch):
         what = "whether the fault detector runs or switches the model"
+    elif si.estimation.adaptive.enabled != s.estimation.adaptive.enabled:
+        what = "whether the noise is adapted"
     if what:
         raise PlanError(f"{', '.join(keys)}: these values change {what}; they cannot differ "
                         "between the members of one batch (run them as separate batches)")

@@ -42,7 +42,9 @@ class ReplayRun:
     nis[kind] (R, T+1) NaN where not updated, y[kind], sd[kind] (R, T+1, m) the innovations and
     √diag S by component (a landmark slot s at components 2s, 2s + 1); rejected, updates (N,)
     the gate's counts; unknown (N,) landmark readings of ids not in the map, skipped;
-    recoveries (N,) the gate lock-outs' covariance inflations (estimation.recovery_after).
+    recoveries (N,) the gate lock-outs' covariance inflations (estimation.recovery_after);
+    sigma_ratio (N, AD_SLOTS) with estimation.adaptive the learnt σ over the prior σ of each
+    sensor component at the end (loop.AD_COMPONENTS), else None.
     """
 
     loglik: Array
@@ -60,6 +62,7 @@ class ReplayRun:
     updates: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
     unknown: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
     recoveries: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    sigma_ratio: Array | None = None
 
 
 def readings_block(plan: Plan, readings: dict[str, Array], a: int,
@@ -124,6 +127,7 @@ def replay(plan: Plan, inputs: Array, readings: dict[str, Array], *, keep: bool 
     st = plan.state(plan.pose, plan.pose)  # a log starts at the nominal pose
     ac = loop.new_accumulators(N)
     pfs = plan.particles(st)
+    ad = plan.adaptive_noise()
     Rk = max(R, 1)
     rows = T + 1 if keep else 1
     x = np.full((Rk, rows, 3), np.nan)
@@ -153,7 +157,7 @@ def replay(plan: Plan, inputs: Array, readings: dict[str, Array], *, keep: bool 
             out = loop.new_replay(R, k1 - k0 + 1)
             bk = loop.new_book(R, k1 - k0 + 1, loop.SCRATCH_DIM)
             args = (k0, k1, lp, MP, plan.rp, plan.RP, cs, st, ac, U[k0:k1], DT[k0:k1], Zr, Cr,
-                    keep, out, bk, pfs)
+                    keep, out, bk, pfs, ad if ad.on else None)
             on_threads(pool, bounds, loop.replay_chunk, *args)
             if keep:
                 sl = slice(k0 + 1, k1 + 1)
@@ -171,4 +175,4 @@ def replay(plan: Plan, inputs: Array, readings: dict[str, Array], *, keep: bool 
     loglik = np.where(st.alive, ac.loglik, -np.inf)
     return ReplayRun(loglik, st.alive.copy(), x, P, V, PV, u, Q, nis, ys, sds,
                      ac.rejected.copy(), ac.updates.copy(), ac.unknown.copy(),
-                     ac.recoveries.copy())
+                     ac.recoveries.copy(), np.sqrt(ad.s) if ad.on else None)
