@@ -945,6 +945,9 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         if v["mean"] is not None:
             print(f"NIS {kind}: {v['mean']:.2f} over {v['updates']} updates "
                   f"(band {v['band_95'][0]:.2f} … {v['band_95'][1]:.2f})")
+    if "adapted_sigma_ratio" in s:  # estimation.adaptive: the σ's the readings were learnt to have
+        learnt = ", ".join(f"{k} {v:.3g}" for k, v in s["adapted_sigma_ratio"].items())
+        print(f"learnt σ over the model's: {learnt}")
     print(f"results: {out.resolve()}")
     return 0
 

@@ -245,3 +245,20 @@ def test_on_a_log_the_recursion_is_sage_husa_on_the_replay_innovations() -> None
         at = loop.AD_AT[SENSOR_KINDS.index(kind)]
         got = run.sigma_ratio[0, at:at + len(prior)] ** 2
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=0, err_msg=kind)
+
+
+def test_a_member_s_own_forgetting_is_its_run_alone() -> None:
+    """The adaptive R's numbers may differ between the members of a batch (a sweep): each
+    member then runs as the batch of its own value alone."""
+    s = load_scenario("paper-straight-ukf", ["duration=2", ADAPT])
+    seeds = [int(x) for x in SEEDS[:2]]
+    both = simulate(s, seeds=seeds * 2, keep=0,
+                    values={"estimation.adaptive.forgetting": [0.99, 0.99, 0.9, 0.9]}).metrics
+    for j, b in ((0, 0.99), (2, 0.9)):
+        alone = simulate(load_scenario("paper-straight-ukf", [
+            "duration=2", ADAPT, f"estimation.adaptive.forgetting={b}"]), seeds=seeds,
+            keep=0).metrics
+        for name, v in alone.items():
+            assert np.array_equal(both[name][j:j + 2], v, equal_nan=True), (b, name)
+    assert not np.array_equal(both["adapted_sigma_ratio_pose_x"][:2],
+                              both["adapted_sigma_ratio_pose_x"][2:])

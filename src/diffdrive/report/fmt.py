@@ -60,12 +60,16 @@ METRICS: dict[str, Quantity] = {
     "fault_alarms": Quantity("fault alarms", integer=True),
 }
 _SUFFIX_UNITS = (("_m", "m"), ("_s", "s"), ("_rad", "rad"))
+#: the adaptive noise's metrics' prefix (sim.engine.adapted_metrics)
+ADAPTED = "adapted_sigma_ratio_"
 
 
 def quantity(name: str) -> Quantity:
     """The label and unit of a metric (or of any column name)."""
     if name in METRICS:
         return METRICS[name]
+    if name.startswith(ADAPTED):  # estimation.adaptive's, one per sensor component
+        return Quantity(f"learnt σ / prior σ, {name[len(ADAPTED):].replace('_', ' ')}")
     for suffix, unit in _SUFFIX_UNITS:
         if name.endswith(suffix):
             return Quantity(name[: -len(suffix)].replace("_", " "), unit)
