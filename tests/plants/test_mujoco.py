@@ -20,6 +20,7 @@ from diffdrive.plants.mjcf import (  # noqa: E402
     MujocoTrapWarning,
     build_mjcf,
     check,
+    damping_time_constant,
 )
 from diffdrive.plants.mujoco import MujocoPlant  # noqa: E402
 from diffdrive.sensors import WallMap  # noqa: E402
@@ -69,7 +70,7 @@ def test_ranges_match_wallmap_over_1000_poses() -> None:
         if walls.contains(p[None])[0]:
             pts.append(p)
     pose = np.column_stack([np.array(pts), rng.uniform(-math.pi, math.pi, 1000)])
-    plant = MujocoPlant(get_preset("ucla-pset"), MujocoOptions(), 0.01, 1000, walls=walls,
+    plant = MujocoPlant(get_preset("ucla-pset"), PRESETS["ucla-pset"], 0.01, 1000, walls=walls,
                         threads=1, kinematic=True)
     plant.reset(pose, np.zeros((1000, 2)))
     beams = np.array([0.0, 0.5 * math.pi, -2.0, 3.0])
@@ -122,7 +123,9 @@ def test_stuck_wheel_locks_and_slip_episode_shows_on_encoders() -> None:
     s = _run(plant, np.array([[0.0, 0.0, 2.0, 2.0]]), 50, faults=np.array([1.0, 0.0, 1.0, 1.0]))
     left = (s.V[0, 0] - rb.l * s.V[0, 1]) / rb.r
     assert abs(left) < 1e-3  # the left wheel does not turn: the robot pivots about it
-    assert s.V[0, 1] > 0.01 and s.Vg[0, 0] == pytest.approx(rb.l * s.Vg[0, 1], rel=5e-2)
+    # and the ground holds it: the chassis' centre moves at l ω (a lock by damping alone, which
+    # the contact solver does not see, let the wheel slide: 0.199 against l ω = 0.146 at 2 ms)
+    assert s.V[0, 1] > 0.01 and s.Vg[0, 0] == pytest.approx(rb.l * s.Vg[0, 1], rel=1e-2)
     # almost no friction on both wheels while torque is applied: the wheels spin, the body not
     s = _run(plant, np.array([[0.0, 0.0, 20.0, 20.0]]), 50,
              faults=np.array([0.0, 0.0, 0.01, 0.01]))
@@ -131,7 +134,7 @@ def test_stuck_wheel_locks_and_slip_episode_shows_on_encoders() -> None:
 
 def test_dc_motor_saturates_at_no_load_speed() -> None:
     rb = get_preset("turtlebot3-burger")
-    o = MujocoOptions(motor="dc", stall_torque=1.4, no_load_speed=rb.wheel_rate_max)
+    o = TB.with_(no_load_speed=rb.wheel_rate_max)
     plant = MujocoPlant(rb, o, 0.01, 1, threads=1)
     s = _run(plant, np.array([[0.0, 0.0, 1.4, 1.4]]), 300)
     assert s.V[0, 0] / rb.r == pytest.approx(rb.wheel_rate_max, rel=1e-2)
@@ -149,9 +152,10 @@ def test_solref_below_two_timesteps_is_refused_because_mujoco_raises_it() -> Non
     rb = get_preset("xu2020")
     with pytest.raises(ValueError, match="silently raised"):
         check(rb, MujocoOptions(solref=(0.001, 1.0)), 0.01)
-    # the reason: MuJoCo runs 0.5 × timestep exactly as 2 × timestep
+    # the reason: MuJoCo runs 0.25 × timestep exactly as 2 × timestep
     out = []
-    for tc in (0.0005, 0.002):
+    ts = MujocoOptions().timestep
+    for tc in (0.25 * ts, 2.0 * ts):
         m = mujoco.MjModel.from_xml_string(build_mjcf(rb, MujocoOptions(solref=(tc, 1.0))))
         d = mujoco.MjData(m)
         for _ in range(300):
@@ -251,5 +255,131 @@ def test_an_ideal_motor_does_not_enforce_the_wheel_rate_limit() -> None:
         check(rb, MujocoOptions(motor="ideal"), 0.01)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        check(rb, MujocoOptions(motor="dc", stall_torque=1.4, no_load_speed=6.0), 0.01)
+        check(rb, TB.with_(no_load_speed=6.0), 0.01)
         check(rb, MujocoOptions(motor="ideal"), 0.01, kinematic=True)  # servos: limited command
+
+
+# ----------------------------------------------------------------------------- speed settings
+def test_damping_time_constant_is_the_decay_mujoco_shows() -> None:
+    """With the voltage at zero, the dc motors' back-EMF alone brakes a rolling (spinning)
+    TurtleBot: v (ω) decays as exp(−t/τ) with τ = m r²/(2b) (I r²/(2b l²)), b = stall_torque /
+    no_load_speed, at a timestep 1/20 of τ. Slow enough that friction never limits it."""
+    rb = get_preset("turtlebot3-burger")
+    h = 1e-4
+    b = TB.stall_torque / TB.no_load_speed
+    tau_w, what = damping_time_constant(rb, TB)  # the shorter of the two: the yaw's
+    assert what == "ω" and damping_time_constant(rb, MujocoOptions()) == (math.inf, "")
+    tau = {"v": rb.m * rb.r**2 / (2 * b), "ω": tau_w}
+    for what, V, dof in (("v", (0.01, 0.0), 0), ("ω", (0.0, 0.1), 3)):
+        plant = MujocoPlant(rb, TB.with_(timestep=h), 10 * h, 1, threads=1)
+        plant.reset(np.zeros((1, 3)), np.array([V]))
+        m, d = plant.model, mujoco.MjData(plant.model)
+        mujoco.mj_setState(m, d, plant.state[0], mujoco.mjtState.mjSTATE_FULLPHYSICS.value)
+        n = round(tau[what] / h)
+        for _ in range(n):
+            mujoco.mj_step(m, d)  # d.ctrl = 0: no voltage
+        assert d.qvel[dof] / max(V) == pytest.approx(math.exp(-n * h / tau[what]), rel=0.05)
+
+
+def test_a_timestep_above_the_damping_time_constant_warns_and_the_wheels_slip() -> None:
+    """MuJoCo integrates the motors' damping implicitly but solves the contacts without it: at
+    a timestep above τ (1.7 ms on the TurtleBot) the wheels slip against their own motors."""
+    rb = get_preset("turtlebot3-burger")
+    with pytest.warns(MujocoTrapWarning, match="slip against their motors"):
+        check(rb, TB.with_(timestep=0.002), 0.01)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check(rb, TB, 0.01)  # the preset's 1 ms
+    slip = []
+    for h in (0.0005, 0.002):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", MujocoTrapWarning)
+            plant = MujocoPlant(rb, TB.with_(timestep=h), 0.01, 1, threads=1)
+        plant.reset(np.zeros((1, 3)), np.zeros((1, 2)))
+        worst = 0.0
+        for k in range(30):
+            s = plant.step(k, np.array([[0.0, 0.0, 0.03, 0.01]]), NONE, np.zeros((1, 15)))
+            worst = max(worst, abs(s.V[0, 1] - s.Vg[0, 1]))  # the wheels' ω against the body's
+        slip.append(worst)
+    assert slip[1] > 10.0 * slip[0], slip
+
+
+def test_the_wheels_touch_the_ground_only() -> None:
+    """xu2020's spheres (l = r = 1 m) touch each other at the axle's centre; MuJoCo's contact
+    list at rest holds the two wheel–ground contacts and no other."""
+    rb = get_preset("xu2020")
+    m = mujoco.MjModel.from_xml_string(build_mjcf(rb, MujocoOptions()))
+    d = mujoco.MjData(m)
+    for _ in range(200):
+        mujoco.mj_step(m, d)
+    ground = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "ground")
+    pairs = sorted(tuple(sorted((int(c.geom1), int(c.geom2)))) for c in d.contact[:d.ncon])
+    wheels = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"wheel_{s}_geom")
+              for s in ("right", "left")]
+    assert pairs == sorted(tuple(sorted((ground, w))) for w in wheels)
+
+
+def test_the_rollout_hooks_keep_the_physics_and_are_put_back() -> None:
+    """Within HOOKS.held MuJoCo's profiler clock is off (mjData.timer stays at zero) and its
+    warnings are collected; after it, both are as before; the plant's bits do not change."""
+    from diffdrive.plants import mujoco as pm
+
+    rb = get_preset("xu2020")
+    m = mujoco.MjModel.from_xml_string(build_mjcf(rb, MujocoOptions()))
+
+    def timed() -> float:
+        d = mujoco.MjData(m)
+        for _ in range(5):
+            mujoco.mj_step(m, d)
+        return float(d.timer[mujoco.mjtTimer.mjTIMER_STEP].duration)
+
+    warn = mujoco.get_mju_user_warning()
+    assert timed() > 0.0
+    with pm.HOOKS.held(mujoco) as messages:
+        with pm.HOOKS.held(mujoco):
+            pass
+        assert timed() == 0.0  # the inner exit did not put the clock back
+        d = mujoco.MjData(m)
+        d.qvel[0] = 1e11  # above mjMAXVAL: MuJoCo warns
+        mujoco.mj_step(m, d)
+        assert messages and "QVEL" in messages[0]
+    assert timed() > 0.0 and mujoco.get_mju_user_warning() is warn
+    cmd = np.array([[0.0, 0.0, 0.7, 0.4]])
+    a = _run(MujocoPlant(rb, MujocoOptions(), 0.01, 1, threads=1), cmd, 20)
+
+    class Unhooked:
+        @staticmethod
+        def held(mj):
+            return __import__("contextlib").nullcontext([])
+
+    saved, pm.HOOKS = pm.HOOKS, Unhooked()
+    try:
+        b = _run(MujocoPlant(rb, MujocoOptions(), 0.01, 1, threads=1), cmd, 20)
+    finally:
+        pm.HOOKS = saved
+    assert np.array_equal(a.pose, b.pose) and np.array_equal(a.V, b.V)
+
+
+def test_a_diverged_member_stays_diverged_and_writes_no_log(tmp_path, monkeypatch) -> None:
+    """A member whose state MuJoCo calls unstable keeps it (MuJoCo's auto-reset would put it
+    back at the origin, at rest, and the run would go on), the other members do not notice,
+    MuJoCo's warning is one RuntimeWarning, and no MUJOCO_LOG.TXT appears."""
+    monkeypatch.chdir(tmp_path)
+    rb = get_preset("xu2020")
+    pose0, V0 = np.array([[1.0, 2.0, 0.0]] * 2), np.array([[0.5, 0.0]] * 2)
+    runs = []
+    for bad in (True, False):
+        plant = MujocoPlant(rb, MujocoOptions(), 0.01, 2, threads=2)
+        plant.reset(pose0, V0)
+        if bad:
+            plant.state[0, plant._qvel0] = 1e11  # x's rate above mjMAXVAL
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            for k in range(3):
+                out = plant.step(k, np.zeros((2, 4)), NONE, np.zeros((2, 15)))
+        runs.append((out.pose, [str(w.message) for w in caught if w.category is RuntimeWarning]))
+    (bad_pose, bad_warn), (good_pose, good_warn) = runs
+    assert not np.isfinite(bad_pose[0, 0]) or abs(bad_pose[0, 0]) > 1e6  # the loop's bound
+    assert np.array_equal(bad_pose[1], good_pose[1])
+    assert bad_warn and "unstable" in bad_warn[0] and not good_warn
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()

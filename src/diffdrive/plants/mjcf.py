@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 from diffdrive.models.params import RobotParams
 
 __all__ = ["PRESETS", "WALL_GROUP", "MujocoOptions", "MujocoTrapWarning", "build_mjcf",
-           "check", "options_from", "wheel_masses"]
+           "check", "damping_time_constant", "options_from", "servo_gain", "wheel_masses"]
 
 WALL_GROUP = 3  # the walls' geom group: rays see only it, so they never hit the robot
 GRAVITY = 9.81
@@ -45,7 +45,9 @@ class MujocoOptions:
     """The physics plant's settings (the ``[robot.mujoco]`` table, docs/scenario.md).
 
     Attributes:
-        timestep: physics step [s]; the control step must be a whole number of them.
+        timestep: physics step [s]; the control step must be a whole number of them. 2 ms by
+            default; the presets whose actuators damp the wheels (a dc motor, velocity servos)
+            take 1 ms (:func:`damping_time_constant`, docs/model.md).
         body: "planar" (no roll or pitch) or "free" (6 dof, casters optional).
         casters: a frictionless caster sphere in front and behind (free body only).
         caster_clearance: the casters' gap above the ground at rest, in units of r.
@@ -54,7 +56,9 @@ class MujocoOptions:
             :func:`wheel_masses`).
         friction: (sliding, torsional, rolling) of the wheels' contacts.
         solref: (time constant [s], damping ratio) of the contacts; None: (2 timestep, 1).
-        solimp: MuJoCo's (d0, dwidth, width, midpoint, power) impedance.
+        solimp: MuJoCo's (d0, dwidth, width, midpoint, power) impedance. The wheels' sink at
+            rest is about (1 − d0)/d0 · g · tc² (tc the solref time constant): d0 = 0.9975 keeps
+            it at what 0.99 gave with a 1 ms timestep (7 µm on xu2020) at 2 ms.
         cone: friction cone, "elliptic" or "pyramidal".
         impratio: frictional-to-normal impedance ratio.
         integrator: MuJoCo's integrator.
@@ -71,7 +75,7 @@ class MujocoOptions:
         chassis_body: the chassis body's name.
     """
 
-    timestep: float = 0.001
+    timestep: float = 0.002
     body: Literal["planar", "free"] = "planar"
     casters: bool = False
     caster_clearance: float = 0.02
@@ -79,7 +83,7 @@ class MujocoOptions:
     wheel_mass: float | None = None
     friction: tuple[float, float, float] = (1.0, 0.0, 0.0)
     solref: tuple[float, float] | None = None
-    solimp: tuple[float, float, float, float, float] = (0.99, 0.999, 0.001, 0.5, 2.0)
+    solimp: tuple[float, float, float, float, float] = (0.9975, 0.999, 0.001, 0.5, 2.0)
     cone: Literal["elliptic", "pyramidal"] = "elliptic"
     impratio: float = 10.0
     integrator: Literal["Euler", "implicit", "implicitfast", "RK4"] = "implicitfast"
@@ -124,6 +128,37 @@ def wheel_masses(robot: RobotParams, opts: MujocoOptions) -> tuple[float, float,
     return mw, m_c, I_c, 0.5 * mw * r * r
 
 
+def servo_gain(robot: RobotParams, opts: MujocoOptions) -> float:
+    """The velocity servos' gain [N m s/rad] of kinematic mode: ``servo_gain``, else 100 m r²."""
+    return opts.servo_gain if opts.servo_gain is not None else 100.0 * robot.m * robot.r**2
+
+
+def damping_time_constant(robot: RobotParams, opts: MujocoOptions,
+                          kinematic: bool = False) -> tuple[float, str]:
+    """The shortest time constant [s] in which the actuators' velocity gain b [N m s/rad per
+    wheel] damps the robot through rolling wheels, and what it damps ("v" or "ω"); (inf, "")
+    for ideal torque motors.
+
+    A wheel torque −b φ̇ with φ̇ = (v ± l ω)/r is a ground force −b φ̇ / r per wheel, so
+    m v̇ = −(2b/r²) v and I ω̇ = −(2b l²/r²) ω: τ_v = m r² / (2b), τ_ω = I r² / (2b l²).
+    b is the servos' gain in kinematic mode, stall_torque / no_load_speed for the dc motor.
+    MuJoCo integrates that damping implicitly (implicitfast) but solves the contacts with the
+    explicit mass matrix, so with a timestep near or above τ the wheels slip against their
+    own actuators (docs/model.md, "The MuJoCo plant").
+    """
+    if kinematic:
+        b = servo_gain(robot, opts)
+    elif opts.motor == "dc":
+        b = opts.stall_torque / opts.no_load_speed
+    else:
+        return math.inf, ""
+    if not b > 0.0:
+        return math.inf, ""
+    r, l = robot.r, robot.l
+    tau_v, tau_w = robot.m * r * r / (2.0 * b), robot.I * r * r / (2.0 * b * l * l)
+    return (tau_v, "v") if tau_v <= tau_w else (tau_w, "ω")
+
+
 def check(robot: RobotParams, opts: MujocoOptions, dt: float | None = None,
           slip_std: float = 0.0, where: str = "robot.mujoco", kinematic: bool = False) -> None:
     """Refuse the settings that cannot mean what they say; warn about those that silently
@@ -153,6 +188,15 @@ def check(robot: RobotParams, opts: MujocoOptions, dt: float | None = None,
                       f"by {where}.motor = \"ideal\" (the model plant clips the wheel rates); "
                       f"expected motor = \"dc\" with no_load_speed", MujocoTrapWarning,
                       stacklevel=2)
+    tau, what = damping_time_constant(robot, opts, kinematic)
+    if opts.mjcf is None and opts.timestep > tau:  # a user's model has its own actuators
+        act = "velocity servos" if kinematic else "dc motors' back-EMF"
+        warnings.warn(f"{where}.timestep = {opts.timestep:g} s is above the {tau * 1e3:.3g} ms in "
+                      f"which the {act} damp the robot's {what} through the wheels: MuJoCo "
+                      f"solves the contacts without that damping, so the wheels slip against "
+                      f"their motors; expected timestep ≤ {tau:.3g} s (or a smaller "
+                      f"{'servo_gain' if kinematic else 'stall_torque / no_load_speed'})",
+                      MujocoTrapWarning, stacklevel=2)
     if opts.wheel == "cylinder":
         warnings.warn(f"{where}.wheel = \"cylinder\": a cylinder's rim touches the plane at "
                       f"two points whose friction resists turning (scrub), so the yaw tracks "
@@ -227,7 +271,7 @@ def build_mjcf(robot: RobotParams, opts: MujocoOptions, *, kinematic: bool = Fal
                         f'pos="{_f(x)} 0 {_f(cr - r + opts.caster_clearance * r)}" condim="1" '
                         f'{sr}/>')
     if kinematic:
-        kv = opts.servo_gain if opts.servo_gain is not None else 100.0 * robot.m * r * r
+        kv = servo_gain(robot, opts)
         acts = (f'<velocity name="{opts.actuators[0]}" joint="{opts.joints[0]}" kv="{_f(kv)}"/>'
                 f'\n    <velocity name="{opts.actuators[1]}" joint="{opts.joints[1]}" '
                 f'kv="{_f(kv)}"/>')
@@ -242,6 +286,11 @@ def build_mjcf(robot: RobotParams, opts: MujocoOptions, *, kinematic: bool = Fal
     else:
         acts = "\n    ".join(f'<motor name="{a}" joint="{j}" gear="1"/>'
                              for a, j in zip(opts.actuators, opts.joints, strict=True))
+    # the wheels touch the ground only: with l ≤ r (xu2020: l = r = 1 m) the two spheres would
+    # touch each other too, a contact the solver pays for at every step
+    touch = 'contype="0" conaffinity="1"'
+    # a stuck wheel's dry friction (the plant sets it) is as stiff a constraint as the contacts
+    lock = sr.replace("solref=", "solreffriction=").replace("solimp=", "solimpfriction=")
     span = 2.0 * max(10.0, 10.0 * l) if walls is None else 4.0 * float(np.max(np.abs(walls)))
     wall_h = 4.0 * r
     return f"""<mujoco model="diffdrive">
@@ -259,16 +308,16 @@ def build_mjcf(robot: RobotParams, opts: MujocoOptions, *, kinematic: bool = Fal
       {joints}
       {inertial}{casters}
       <body name="right" pos="0 {_f(-l)} 0">
-        <joint name="{opts.joints[0]}" type="hinge" axis="0 1 0"/>
+        <joint name="{opts.joints[0]}" type="hinge" axis="0 1 0" {lock}/>
         {wheel_inertial}
         <geom name="wheel_right_geom" {wgeom} friction="{fr}" condim="3"
-              priority="1"/>
+              priority="1" {touch}/>
       </body>
       <body name="left" pos="0 {_f(l)} 0">
-        <joint name="{opts.joints[1]}" type="hinge" axis="0 1 0"/>
+        <joint name="{opts.joints[1]}" type="hinge" axis="0 1 0" {lock}/>
         {wheel_inertial}
         <geom name="wheel_left_geom" {wgeom} friction="{fr}" condim="3"
-              priority="1"/>
+              priority="1" {touch}/>
       </body>
     </body>
   </worldbody>
@@ -281,12 +330,15 @@ def build_mjcf(robot: RobotParams, opts: MujocoOptions, *, kinematic: bool = Fal
 
 # The robot presets in MuJoCo form (docs/presets.md): the settings a preset runs with when
 # robot.plant = "mujoco" and [robot.mujoco] leaves them unset.
+# A preset whose actuators damp the wheels takes a timestep below damping_time_constant: the
+# servos of kinematic mode damp ucla-pset's yaw in 1.7 ms, the TurtleBot's dc motors its yaw in
+# 1.7 ms as well (2 ms there lets the wheels slip against their motors, docs/model.md).
 PRESETS: dict[str, MujocoOptions] = {
     "xu2020": MujocoOptions(),
-    "ucla-pset": MujocoOptions(),
+    "ucla-pset": MujocoOptions(timestep=0.001),
     "irobot-create": MujocoOptions(),
     # the XL430-W250's envelope: 1.4 N m at stall, no load at the robot's 0.22 m/s
-    "turtlebot3-burger": MujocoOptions(motor="dc", stall_torque=1.4,
+    "turtlebot3-burger": MujocoOptions(timestep=0.001, motor="dc", stall_torque=1.4,
                                        no_load_speed=0.22 / 0.033),
 }
 

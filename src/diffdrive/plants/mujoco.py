@@ -15,8 +15,10 @@ one rollout from its own full physics state with a zero solver warm start, so it
 not depend on N, on the thread count or on the other members, to the last bit.
 
 Faults map to physics and, being on the scenario's timeline, to every member alike: a stuck
-wheel is its joint locked by a damping far above any motor torque (MuJoCo integrates damping
-implicitly, so this is stable); a slip episode scales
+wheel is its joint locked by a dry friction (``frictionloss``) far above any torque, a
+constraint the solver handles together with the contacts, so that the ground holds the wheel
+that the joint holds, and by a damping far above any motor's (MuJoCo integrates damping
+implicitly, so this is stable, and the wheel's rate is zero to rounding); a slip episode scales
 that wheel's friction coefficient by its factor (1 − fraction) over the window; a kidnap
 (``robot.faults.kidnap``, :meth:`MujocoPlant.kidnap`) moves the chassis in the physics state
 before its step, its position by (dx, dy) and its yaw by dθ (qpos), its world-frame velocity
@@ -25,9 +27,14 @@ turned by dθ with it.
 
 from __future__ import annotations
 
+import ctypes
+import glob
 import math
 import os
+import threading
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -51,7 +58,10 @@ if TYPE_CHECKING:
 __all__ = ["MujocoPlant", "from_context", "from_scenario", "import_mujoco"]
 
 Array = NDArray[np.float64]
-_LOCK = 1e9  # damping [N m s/rad] of a locked wheel joint (integrated implicitly)
+# a locked wheel joint: its damping [N m s/rad] (integrated implicitly) and dry friction [N m].
+# The damping alone is not seen by the constraint solver, which takes the light wheel as free to
+# spin: at a 2 ms timestep the ground then let a locked wheel slide at 5 cm/s in a pivot.
+_LOCK = 1e9
 
 
 def import_mujoco() -> Any:
@@ -62,6 +72,70 @@ def import_mujoco() -> Any:
     except ImportError as exc:
         raise ImportError(MISSING) from exc
     return mujoco
+
+
+class _RolloutHooks:
+    """MuJoCo's process-wide hooks, held while the plant's rollouts run and put back by the
+    last one out (counted, so that plants on several threads restore them once).
+
+    * The profiler's clock off: the Python bindings install a clock as ``mjcb_time`` when they
+      load, and MuJoCo then reads it at every stage of every step to fill ``mjData.timer``; on
+      this model that is a quarter of ``mj_step``'s time (docs/performance.md, "The MuJoCo
+      plant"). The plant reads no timer. ``mujoco.set_mjcb_time(None)`` does not clear the
+      pointer (the bindings put their clock back), so it is set to NULL through ctypes; where
+      the library's symbol cannot be found (another layout of the package) the clock stays.
+    * MuJoCo's warnings (a member gone unstable) collected instead of going to its default
+      handler, which writes MUJOCO_LOG.TXT into the working directory.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._depth = 0
+        self._clock: int | None = None
+        self._warn: Any = None
+        self._ptr: ctypes.c_void_p | None = None
+        self._found = False
+        self.messages: list[str] = []
+
+    def _find(self, mj: Any) -> ctypes.c_void_p | None:
+        if not self._found:
+            self._found = True
+            root = os.path.dirname(mj.__file__)
+            names = ("libmujoco.so*", "libmujoco*.dylib", "mujoco.dll")
+            for path in sorted(p for n in names for p in glob.glob(os.path.join(root, n))):
+                try:
+                    self._ptr = ctypes.c_void_p.in_dll(ctypes.CDLL(path), "mjcb_time")
+                    break
+                except (OSError, ValueError):
+                    continue
+        return self._ptr
+
+    @contextmanager
+    def held(self, mj: Any) -> Iterator[list[str]]:
+        """Within: no profiler clock, MuJoCo's warnings appended to the yielded list."""
+        ptr = self._find(mj)
+        with self._lock:
+            if self._depth == 0:
+                self.messages = []
+                self._warn = mj.get_mju_user_warning()
+                mj.set_mju_user_warning(self.messages.append)
+                if ptr is not None:
+                    self._clock = ptr.value
+                    ptr.value = None
+            self._depth += 1
+            messages = self.messages
+        try:
+            yield messages
+        finally:
+            with self._lock:
+                self._depth -= 1
+                if self._depth == 0:
+                    mj.set_mju_user_warning(self._warn)
+                    if ptr is not None:
+                        ptr.value = self._clock
+
+
+HOOKS = _RolloutHooks()
 
 
 def mujoco_ctrl(mj: Any) -> int:
@@ -109,6 +183,10 @@ class MujocoPlant:
             self.model = mj.MjModel.from_xml_string(build_mjcf(robot, opts, kinematic=kinematic,
                                                                walls=verts))
         m = self.model
+        # a member gone unstable keeps its state, which the loop then stops as diverged; MuJoCo
+        # would reset it to the model's rest pose and the run go on from the origin (the flag
+        # is MuJoCo ≥ 3.2.1's)
+        m.opt.disableflags |= int(getattr(mj.mjtDisableBit, "mjDSBL_AUTORESET", 0))
         jid = [mj.mj_name2id(m, mj.mjtObj.mjOBJ_JOINT, j) for j in opts.joints]
         aid = [mj.mj_name2id(m, mj.mjtObj.mjOBJ_ACTUATOR, a) for a in opts.actuators]
         bid = mj.mj_name2id(m, mj.mjtObj.mjOBJ_BODY, opts.chassis_body)
@@ -122,6 +200,7 @@ class MujocoPlant:
         self._wgeom = [int(np.flatnonzero(m.geom_bodyid == m.jnt_bodyid[j])[0]) for j in jid]
         self._mu0 = m.geom_friction[self._wgeom, 0].copy()
         self._damp0 = m.dof_damping[self._wv].copy()
+        self._fric0 = m.dof_frictionloss[self._wv].copy()
         # the chassis' joints: a free joint, or planar slides x, y (z) and a yaw hinge
         root = m.body_jntadr[bid]
         self._free = m.jnt_type[root] == mj.mjtJoint.mjJNT_FREE
@@ -257,6 +336,7 @@ class MujocoPlant:
         m = self.model
         for w, (stuck, slip) in enumerate(((faults[1], faults[3]), (faults[0], faults[2]))):
             m.dof_damping[self._wv[w]] = _LOCK if stuck else self._damp0[w]
+            m.dof_frictionloss[self._wv[w]] = _LOCK if stuck else self._fric0[w]
             f = slip if slip > 0.0 else 1.0
             m.geom_friction[self._wgeom[w], 0] = self._mu0[w] * f
 
@@ -299,10 +379,15 @@ class MujocoPlant:
                 self._ctrl[:, 0, :] = np.clip(tau, -tm, tm)
         self._faults(np.asarray(faults, dtype=np.float64))
         self._ctrl[:, 1:, :] = self._ctrl[:, :1, :]  # the command held over the substeps
-        self._pool.rollout(self._models, self._datas, self.state, self._ctrl,
-                           control_spec=mujoco_ctrl(self._mj), skip_checks=True, nstep=self.nsub,
-                           initial_warmstart=self._warm, state=self._out,
-                           sensordata=self._sens)
+        with HOOKS.held(self._mj) as messages:
+            self._pool.rollout(self._models, self._datas, self.state, self._ctrl,
+                               control_spec=mujoco_ctrl(self._mj), skip_checks=True,
+                               nstep=self.nsub, initial_warmstart=self._warm, state=self._out,
+                               sensordata=self._sens)
+        if messages:
+            warnings.warn(f"MuJoCo at step {k}: {messages[0]} ({len(messages)} warning(s); the "
+                          f"member keeps its state and the loop stops it as diverged)",
+                          RuntimeWarning, stacklevel=2)
         self.state = np.ascontiguousarray(self._out[:, -1, :])
         self._k = k + 1
         pose, V, Vg = self._read()
