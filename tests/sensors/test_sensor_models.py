@@ -90,6 +90,7 @@ def test_the_landmark_range_sigma_grows_with_the_range() -> None:
     np.testing.assert_allclose(m.sigma(z)[:, 1], 0.01, rtol=1e-15)
 
 
+@pytest.mark.slow
 def test_simulated_landmark_ranges_spread_as_their_sigma() -> None:
     """The simulated range's error, binned by range, has the sd hypot(σ_range, σ_rel ρ):
     each bin's sample variance within its χ² 99.9 % band."""

@@ -27,6 +27,7 @@ def _printed_path(out: str) -> Path:
     return Path(line.removeprefix("results: "))
 
 
+@pytest.mark.slow
 def test_runs_started_at_once_with_default_folders_all_keep_their_results(tmp_path):
     procs = {c: _start([*RUN, "--set", f"controller.C2={c}"], tmp_path) for c in (1, 2, 3)}
     paths = {}
@@ -42,6 +43,7 @@ def test_runs_started_at_once_with_default_folders_all_keep_their_results(tmp_pa
     assert not [p for p in (tmp_path / "results").iterdir() if p.name.startswith(".")]
 
 
+@pytest.mark.slow
 def test_runs_started_at_once_on_one_out_exactly_one_wins(tmp_path):
     out = tmp_path / "same"
     procs = {c: _start([*RUN, "--set", f"controller.C2={c}", "--out", str(out)], tmp_path)
@@ -58,6 +60,7 @@ def test_runs_started_at_once_on_one_out_exactly_one_wins(tmp_path):
     assert _printed_path(done[winners[0]][0][0]) == out.resolve()
 
 
+@pytest.mark.slow
 def test_overwrite_runs_at_once_each_complete_and_the_folder_is_whole(tmp_path):
     out = tmp_path / "same"
     procs = {c: _start([*RUN, "--set", f"controller.C2={c}", "--out", str(out), "--overwrite"],

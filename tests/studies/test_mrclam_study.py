@@ -15,6 +15,7 @@ pytest.importorskip("filterpy")
 EXCERPT = Path(__file__).resolve().parents[1] / "data" / "mrclam" / "MRCLAM_Dataset6_excerpt"
 
 
+@pytest.mark.slow
 def test_the_study_fits_on_one_part_and_scores_the_other(tmp_path: Path) -> None:
     from diffdrive.datasets.mrclam_import import import_mrclam
     from diffdrive.studies.mrclam import model_of

@@ -169,6 +169,7 @@ for line in sys.stdin:  # one new file a round, given to both processes at once
 ROUNDS = 8
 
 
+@pytest.mark.slow
 def test_two_processes_creating_one_new_storage_at_once_both_open_it(tmp_path):
     """Two processes, started once, open a new file at once in each of ROUNDS rounds: they
     wait on stdin, past their imports, and are handed the round's file together. Without the

@@ -57,6 +57,7 @@ def _render(tmp_path: Path, sign: float) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_the_replay_is_rendered_at_the_frame_rate_and_follows_the_trajectory(tmp_path):
     fwd = _frames(_render(tmp_path, +1.0))
     assert len(fwd) == 31  # 3 s at 10 frames a second, both ends
