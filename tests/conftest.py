@@ -32,12 +32,13 @@ def demo_folder(tmp_path_factory: pytest.TempPathFactory
 
 # ---------------------------------------------------------------------------------------------
 # On an empty numba cache (CI's clean clone, or sim/loop.py just edited) the suite's first
-# calls compile the loop's entries one after another: about two thirds of a cold run's extra
-# time. numba compiles on one core, so the two groups below (sharing few compiled callees)
-# are compiled side by side in two processes before the first test, and every test then loads
-# them from the cache, as on a warm run. The calls are the public API's, so they compile the
-# signatures the tests use; a group is cold when numba's index for one of its entries is
-# stale (diffdrive._jit.needs_compile, the CLI's own rule). DIFFDRIVE_TEST_WARM=0 turns it off.
+# calls compile the loop's entries one after another, on one core: 155 s of CPU on the
+# development machine, most of a cold run's extra time. The two groups below are compiled side
+# by side in two processes before the first test (90 s of CPU each: the callees they share are
+# compiled by both), and every test then loads them from the cache, as on a warm run. The calls
+# are the public API's, so they compile the signatures the tests use; a group is cold when
+# numba's index of one of its entries is stale (diffdrive._jit.needs_compile, the CLI's own
+# rule). DIFFDRIVE_TEST_WARM=0 turns it off.
 WARM_GROUPS: dict[str, tuple[str, ...]] = {
     "loop": ("run_chunk", "run_chunk_detect"),            # simulate, with and without detection
     "log": ("stage_pose", "replay_chunk", "smooth_run"),  # record_log's stages, estimate_log
@@ -95,7 +96,8 @@ def _cold_groups() -> list[str]:
 
 def pytest_collection_finish(session: pytest.Session) -> None:
     """After collection (whose imports compiled the import-time kernels), before the tests."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+    cores = (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+             else os.cpu_count() or 1)
     if (os.environ.get("DIFFDRIVE_TEST_WARM", "1") == "0" or session.config.option.collectonly
             or len(session.items) < WARM_MIN_ITEMS or cores < 2 or os.name != "posix"):
         return
