@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import site
 import subprocess
 import sys
 import tempfile
@@ -110,10 +111,13 @@ def pytest_collection_finish(session: pytest.Session) -> None:
     if tr is not None:
         tr.write_line(f"numba's cache is cold: compiling the loop's entries ({', '.join(cold)}) "
                       "in parallel processes before the tests")
+    env = {**os.environ}
     src = str(Path(diffdrive.__file__).resolve().parents[1])  # the diffdrive under test
+    # a source tree (not an installed package) goes first on the children's path
+    if src not in {str(Path(p).resolve()) for p in site.getsitepackages()}:
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, [src, os.environ.get("PYTHONPATH")]))
     with tempfile.TemporaryDirectory() as tmp:
-        env = {**os.environ, _LOCK: str(Path(tmp) / "cache.lock"),
-               "PYTHONPATH": os.pathsep.join(filter(None, [src, os.environ.get("PYTHONPATH")]))}
+        env[_LOCK] = str(Path(tmp) / "cache.lock")
         # -c: the child's sys.path starts at ROOT, not at tests/ (whose folders are not packages)
         run = f"import runpy; runpy.run_path({__file__!r}, run_name='__main__')"
         logs = {g: (Path(tmp) / f"{g}.err").open("w+") for g in cold}
@@ -131,6 +135,7 @@ def pytest_collection_finish(session: pytest.Session) -> None:
             if p.returncode != 0 and tr is not None:  # the tests compile them themselves then
                 tr.write_line(f"warming the {g} entries failed (exit {p.returncode}; the tests "
                               f"will compile them): {''.join(last)}", yellow=True)
+
 
 if __name__ == "__main__":
     _warm(sys.argv[1])
