@@ -41,7 +41,7 @@ def demo_folder(tmp_path_factory: pytest.TempPathFactory
 # numba's index of one of its entries is stale (diffdrive._jit.needs_compile, the CLI's own
 # rule). DIFFDRIVE_TEST_WARM=0 turns it off.
 WARM_GROUPS: dict[str, tuple[str, ...]] = {
-    "loop": ("run_chunk", "run_chunk_detect"),            # simulate, with and without detection
+    "loop": ("run_chunk", "run_chunk_online"),            # simulate, with and without detection
     "log": ("stage_pose", "replay_chunk", "smooth_run"),  # record_log's stages, estimate_log
 }
 WARM_MIN_ITEMS = 200  # a few files' worth of tests are not worth waiting for the whole loop
