@@ -8,7 +8,8 @@ innovation likelihood the fit evaluates per candidate (the plan, the readings' l
 compiled replay), best of 5 after a warm-up, against the FilterPy peer
 (:mod:`diffdrive.studies.mrclam_peer`, with its gate), best of 3, on the same rows. ``--fit``
 also times a fit of the imported model's ``[fit] params`` on the logs jointly
-(``logs.fit.fit_noise``, whole, intervals included). Wall times on this machine's 2 cores;
+(``logs.fit.fit_noise``, whole, intervals included), each log with its own robot's model (its
+start pose), as ``study mrclam`` and ``fit`` take them. Wall times on this machine's 2 cores;
 the pass runs one member, so one core.
 """
 
@@ -39,13 +40,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args(argv)
     rows = []
-    logs, model = [], None
+    logs, models = [], []
     for robot in [int(r) for r in a.robots.split(",")]:
         imp = import_mrclam(a.dataset, robot)
         s = model_of(imp)
         log = imp.log
         logs.append(log)
-        model = model or s
+        models.append(s)
         run_filter(log, s, keep=False)  # compiles on a cold cache
         ours = 1e9
         for _ in range(5):
@@ -64,15 +65,18 @@ def main(argv: list[str] | None = None) -> int:
     out: dict[str, object] = {"command": " ".join(["python -m benchmarks.mrclam_speed",
                                                    *(argv if argv is not None else sys.argv[1:])]),
                               "passes": rows}
-    if a.fit and model is not None:
+    if a.fit and models:
+        model = models[0]
         params = list(model.fit.params) if model.fit is not None else []
         t0 = time.perf_counter()
-        f = fit_noise(logs, model, params)
+        f = fit_noise(logs, models, params)
         secs = time.perf_counter() - t0
         out["fit"] = {"params": params, "logs": len(logs), "seconds": secs,
-                      "evaluations": f.evaluations}
+                      "evaluations": f.evaluations, "optimizer": f.message,
+                      "loglik": f.loglik,
+                      "values": dict(zip(params, f.value.tolist(), strict=True))}
         print(f"fit of {', '.join(params)} on {len(logs)} logs jointly: {secs:.1f} s "
-              f"({f.evaluations} filter evaluations)")
+              f"({f.evaluations} filter evaluations; {f.message})")
     if a.json is not None:
         a.json.write_text(json.dumps(out, indent=2) + "\n")
     return 0

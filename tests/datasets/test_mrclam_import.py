@@ -123,7 +123,8 @@ def test_the_scenario_is_the_robot_its_map_its_start_and_what_to_fit() -> None:
                                [np.interp(t_first, gt[:, 0], gt[:, c]) for c in (1, 2)],
                                atol=1e-9)
     est = doc["estimation"]
-    assert est["enabled"] and est["pose_filter"] == "ekf" and est["gate_prob"] == 0.99
+    assert est["enabled"] and est["pose_filter"] == "ekf" and est["soft_gate"]
+    assert "gate_prob" not in est and 0 < est["outlier_prob"] < 0.5
     assert est["recovery_after"] == RECOVERY_AFTER > 0
     assert doc["fit"]["params"] == list(FIT_PARAMS) == list(START_NOISE)
     assert {"robot.velocity_noise.sigma_v", "sensors.landmarks.sigma_bearing"} <= set(FIT_PARAMS)

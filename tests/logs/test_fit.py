@@ -85,6 +85,29 @@ def test_hessian_stencil_is_exact_on_a_quadratic() -> None:
     np.testing.assert_allclose(hessian_from(f, 3, 1e-2), A, rtol=1e-6)
 
 
+def test_hessian_stencil_errs_by_h_squared_off_a_quadratic() -> None:
+    """f(θ) = exp(θ₀ + 2θ₁) + sin(θ₁ θ₂) + θ₀³θ₂: the stencil's gradient and Hessian against
+    the closed forms, their error falling 100-fold as h does 10-fold (O(h²), the mixed terms
+    included)."""
+    th = np.array([0.3, -0.4, 0.7])
+
+    def f(P: np.ndarray) -> np.ndarray:
+        a, b, c = P.T
+        return np.exp(a + 2 * b) + np.sin(b * c) + a ** 3 * c
+
+    a, b, c = th
+    e = np.exp(a + 2 * b)
+    H = np.array([[e + 6 * a * c, 2 * e, 3 * a ** 2],
+                  [2 * e, 4 * e - c * c * np.sin(b * c), np.cos(b * c) - b * c * np.sin(b * c)],
+                  [3 * a ** 2, np.cos(b * c) - b * c * np.sin(b * c), -b * b * np.sin(b * c)]])
+    err = []
+    for h in (1e-2, 1e-3):
+        pts = hessian_stencil(th, h)
+        assert pts.shape == (1 + 2 * 3 + 3 * 2, 3)
+        err.append(np.max(np.abs(hessian_from(f(pts), 3, h) - H)))
+    assert err[1] < 2e-5 and err[0] / err[1] > 50, err
+
+
 def test_fit_recovers_the_range_finders_sigma_on_pset_logs(tmp_path) -> None:  # type: ignore[no-untyped-def]
     """Simulated pset-trial-5 logs with known σ_rel = 0.03: from 10× off, the fit of two logs
     jointly lands within 20 % and its interval covers the truth; the CLI writes a fitted

@@ -81,6 +81,20 @@ def test_a_persistent_range_error_is_scaled_out_of_the_filter(logs: tuple) -> No
     assert lo2 <= dec_nees <= hi2, (dec_nees, lo2, hi2)
 
 
+def test_the_scaling_is_the_filter_that_runs_own(logs: tuple) -> None:
+    """The fixed point σ = σ̂ √τ(σ): the τ's the scaled filter's own innovations give are the
+    ones it was scaled by (within the iteration's 1 %, squared), and a few passes get there."""
+    from diffdrive.logs.fit import correlation_factors
+
+    s, _, bad = logs
+    dec = decorrelated(fit_noise([bad], s, PARAMS), [bad], s)
+    tau = dec.extra["correlation_factor"]
+    again = correlation_factors([bad], s, PARAMS, dec.value)
+    for n in PARAMS:
+        assert again[n] == pytest.approx(tau[n], rel=0.03), (n, again[n], tau[n])
+    assert 1 <= dec.extra["correlation_passes"] <= 12
+
+
 def test_fit_cli_scales_the_written_sigmas(logs: tuple, tmp_path: Path,
                                            capsys: pytest.CaptureFixture[str]) -> None:
     s, _, bad = logs

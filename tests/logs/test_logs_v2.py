@@ -137,7 +137,12 @@ def numpy_ekf(log: Log, s: Scenario, x0: np.ndarray, P0: np.ndarray
     """An EKF of its own: Euler on the held (v, ω) over each row's interval, F = ∂f/∂x and
     G = ∂f/∂(v, ω) at the prior, Q = G diag(var_v, var_ω) Gᵀ + Q_p Δt / dt (Thrun et al. 2005
     §5.4's α's added to the constant σ's), the pose sensor's updates (H = I, θ residual
-    wrapped), and the innovation log-likelihood."""
+    wrapped), and the innovation log-likelihood: with outliers (estimation.outlier_prob = ε)
+    every reading's log[(1 − ε) N(y; 0, S) + ε N(y; 0, κ²S)] from scipy's densities, the gate
+    deciding only what the update does; with estimation.soft_gate the update of a reading of
+    inlier probability w = (1 − ε) N / ((1 − ε) N + ε N_out) is the two hypotheses' moments,
+    x + w K y and w P⁺ + (1 − w) P + w(1 − w) K y (K y)ᵀ (rejected, for the recovery's count,
+    where w < ½)."""
     vn = s.robot.velocity_noise
     e = s.estimation
     gate = math.inf if e.gate_prob is None else float(chi2.ppf(e.gate_prob, 3))
@@ -168,9 +173,22 @@ def numpy_ekf(log: Log, s: Scenario, x0: np.ndarray, P0: np.ndarray
             y[2] = wrap(y[2])
             S = P + R
             nis = float(y @ np.linalg.solve(S, y))
-            if nis > gate:  # rejected: the contaminated normal's outlier share, if any
-                if eps is not None:
-                    ll += math.log(eps) + float(multivariate_normal(cov=kappa ** 2 * S).logpdf(y))
+            l_in = float(multivariate_normal(cov=S).logpdf(y))
+            w = 1.0
+            if eps is not None:
+                l_out = float(multivariate_normal(cov=kappa ** 2 * S).logpdf(y))
+                ll += float(np.logaddexp(math.log1p(-eps) + l_in, math.log(eps) + l_out))
+                w = 1.0 / (1.0 + math.exp(math.log(eps) + l_out - math.log1p(-eps) - l_in))
+            elif nis <= gate:
+                ll += l_in
+            if e.soft_gate:
+                K = P @ np.linalg.inv(S)
+                A = np.eye(3) - K
+                d = K @ y
+                P = w * (A @ P @ A.T + K @ R @ K.T) + (1 - w) * P + w * (1 - w) * np.outer(d, d)
+                x = x + w * d
+                x[2] = wrap(x[2])
+            if (nis > gate) if not e.soft_gate else (w < 0.5):  # rejected
                 streak += 1  # a lock-out's recovery: P inflated after a run of rejections
                 if e.recovery_after and streak >= e.recovery_after:
                     P = P * e.recovery_inflate
@@ -179,13 +197,12 @@ def numpy_ekf(log: Log, s: Scenario, x0: np.ndarray, P0: np.ndarray
                 Ps.append(P.copy())
                 continue
             streak = 0
-            K = P @ np.linalg.inv(S)
-            x = x + K @ y
-            x[2] = wrap(x[2])
-            A = np.eye(3) - K
-            P = A @ P @ A.T + K @ R @ K.T
-            ll += -0.5 * (y @ np.linalg.solve(S, y) + math.log(np.linalg.det(S))
-                          + 3 * math.log(2 * math.pi))
+            if not e.soft_gate:
+                K = P @ np.linalg.inv(S)
+                x = x + K @ y
+                x[2] = wrap(x[2])
+                A = np.eye(3) - K
+                P = A @ P @ A.T + K @ R @ K.T
         xs.append(x.copy())
         Ps.append(P.copy())
     return np.array(xs), np.array(Ps), ll
@@ -243,16 +260,19 @@ def test_continuous_noise_grows_with_the_time_driven_not_the_rows(form: str) -> 
         assert grown[2, 2] == pytest.approx(0.02 ** 2 * drive, rel=1e-9)
 
 
-@pytest.mark.parametrize("eps", [None, 0.02])
-def test_a_gated_reading_adds_the_contaminated_normal_s_outlier_share(eps: float | None
-                                                                       ) -> None:
-    """Readings the 99 % gate rejects (a tenth of them moved by 1 m) add log ε N(y; 0, κ²S) to
-    the likelihood with estimation.outlier_prob = ε, nothing without it: against the numpy
-    EKF's scipy densities."""
+@pytest.mark.parametrize(("eps", "soft"), [(None, False), (0.02, False), (0.02, True)])
+def test_a_gated_reading_adds_the_contaminated_normal_s_density(eps: float | None,
+                                                                soft: bool) -> None:
+    """Readings the 99 % gate rejects (a tenth of them moved by 1 m) add nothing to the
+    likelihood without outliers; with estimation.outlier_prob = ε every reading adds its
+    log[(1 − ε) N(y; 0, S) + ε N(y; 0, κ²S)], and with the soft gate instead of the hard one
+    each update is weighted by the reading's inlier probability: against the numpy EKF's
+    scipy densities."""
     extra = [] if eps is None else [f"estimation.outlier_prob={eps}",
                                     "estimation.outlier_scale=5"]
-    s = velocity_model(["estimation.pose_filter=ekf", "estimation.gate_prob=0.99",
-                        "sensors.pose.sigma_xy=0.05", "sensors.pose.sigma_theta=0.02", *extra])
+    gate = "estimation.soft_gate=true" if soft else "estimation.gate_prob=0.99"
+    s = velocity_model(["estimation.pose_filter=ekf", gate, "sensors.pose.sigma_xy=0.05",
+                        "sensors.pose.sigma_theta=0.02", *extra])
     log = curving_log(300, 80, 9)
     pose = log.readings["pose"]
     read = np.flatnonzero(np.isfinite(pose[:, 0]))
@@ -262,6 +282,7 @@ def test_a_gated_reading_adds_the_contaminated_normal_s_outlier_share(eps: float
     assert run.rejected[0] >= 8  # the moved readings at least
     x, P, ll = numpy_ekf(log, s, run.plan.pose[0], run.plan.P0[0])
     np.testing.assert_allclose(run.x[0], x, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(run.P[0], P, rtol=1e-9, atol=1e-15)
     assert run.loglik[0] == pytest.approx(ll, rel=1e-9)
 
 

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.stats import chi2, multivariate_normal
 
 MIN_STD = 1e-6  # floor of every σ a filter assumes (docs/step.md, notation)
 TWO_PI = 2.0 * math.pi
@@ -536,6 +536,8 @@ def run_oracle(scenario: Any, seed: int, initial_pose: Any = None,
         primary = ("pose" if sen.pose.enabled else "ranges" if sen.ranges.enabled
                    else "heading" if sen.heading.enabled else None)
         gate = None if est.gate_prob is None else est.gate_prob
+        soft = est.soft_gate  # the soft gate: w from the contaminated normal's two densities
+        eps, kappa = est.outlier_prob, est.outlier_scale
 
     # ---- recording
     traj = {c: np.full(T + 1, np.nan) for c in CHANNELS + (EST_CHANNELS if est_on else ())}
@@ -765,6 +767,20 @@ def run_oracle(scenario: Any, seed: int, initial_pose: Any = None,
                 return True
             return False
 
+        def inlier_weight(y: np.ndarray, S: np.ndarray) -> float:
+            """(1 − ε) N(y; 0, S) / ((1 − ε) N(y; 0, S) + ε N(y; 0, κ²S)), scipy's densities."""
+            l_in = math.log1p(-eps) + multivariate_normal(cov=S).logpdf(y)
+            l_out = math.log(eps) + multivariate_normal(cov=kappa ** 2 * S).logpdf(y)
+            return float(np.exp(-np.logaddexp(0.0, l_out - l_in)))
+
+        def mixed(x0: np.ndarray, P0: np.ndarray, xn: np.ndarray, Pn: np.ndarray, w: float,
+                  angle: int | None) -> tuple[np.ndarray, np.ndarray]:
+            """The moments of w N(xn, Pn) + (1 − w) N(x0, P0) (the soft gate's update)."""
+            d = xn - x0
+            if angle is not None:
+                d[angle] = wrap(d[angle])
+            return x0 + w * d, w * Pn + (1.0 - w) * P0 + w * (1.0 - w) * np.outer(d, d)
+
         def noise_sigma(cfg: Any, sigma: float) -> float:
             return sigma if cfg.simulate_noise else 0.0
 
@@ -779,7 +795,11 @@ def run_oracle(scenario: Any, seed: int, initial_pose: Any = None,
                 nonlocal Vh, PV
                 innovations.append((kk, name, z - H @ Vh, H @ PV @ H.T + R))
                 xn, Pn, nis = kf_update(Vh, PV, z, H, R)
-                if not gated(nis, len(z)):
+                if soft:
+                    w = inlier_weight(z - H @ Vh, H @ PV @ H.T + R)
+                    acc["gated"] += w < 0.5
+                    Vh, PV = mixed(Vh, PV, xn, Pn, w, None)
+                elif not gated(nis, len(z)):
                     Vh, PV = xn, Pn
 
             if due("encoders"):
@@ -862,11 +882,15 @@ def run_oracle(scenario: Any, seed: int, initial_pose: Any = None,
             else:
                 xn, Pn, nis = ekf_update(xh, P, z, h, H_of, angles, R_of, got)
             innovations.append((kk, name, *got[0]))
-            rejected = gated(nis, len(z))
+            w = inlier_weight(*got[0]) if soft else 1.0
+            rejected = w < 0.5 if soft else gated(nis, len(z))
+            acc["gated"] += soft and rejected
             if name == primary and (nis_includes_rejected or not rejected):
                 acc["nis"] += nis
                 acc["nis_n"] += 1
-            if rejected:
+            if soft:
+                xn, Pn = mixed(xh, P, xn, Pn, w, 2)
+            elif rejected:
                 return
             xh, P = xn, Pn
             xh = np.array([xh[0], xh[1], wrap(xh[2])])

@@ -283,6 +283,24 @@ def test_sensor_faults_and_nis_gate():
     check(scn, [0, 1, 2, 3], **UKF)
 
 
+@pytest.mark.parametrize("pose_filter", ["ukf", "ekf"])
+def test_the_soft_gate_on_faulty_sensors(pose_filter):
+    """The soft gate (estimation.soft_gate, ε = 0.05, κ = 5) instead of the hard one: every
+    update of the KF on V (encoders with Student-t outliers) and of the pose filter (pose and
+    heading readings with spikes) weighted by its reading's inlier probability, against the
+    oracle's moments of the two hypotheses from scipy's densities; 2 s × 3 seeds. Tolerances:
+    UKF, EKF; the rejections (w < ½) counted exactly."""
+    scn = scenario(
+        "paper-straight-ukf", "duration=2", f"estimation.pose_filter={pose_filter}",
+        "estimation.soft_gate=true", "estimation.outlier_prob=0.05",
+        "estimation.outlier_scale=5", "sensors.pose.rate_hz=50", "sensors.heading.enabled=true",
+        "sensors.pose.faults.outlier_prob=0.1", "sensors.pose.faults.outlier_size=0.5",
+        "sensors.encoders.faults.outlier_prob=0.05", "sensors.encoders.faults.outlier_size=0.2",
+        "sensors.encoders.faults.outlier_kind=student_t",
+        "sensors.heading.faults.outlier_prob=0.1", "sensors.heading.faults.outlier_size=0.3")
+    check(scn, [0, 1, 2], **(UKF if pose_filter == "ukf" else EKF))
+
+
 def test_sensor_faults_on_ranges_and_wheel_rates_with_the_ekf():
     """Faults on the range finders (bursts, fixed spikes), the wheel-rate encoders (dropouts,
     Student-t) and the gyro (dropouts), gated at 0.99, with the EKF in the polygon arena;

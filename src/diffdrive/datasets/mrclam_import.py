@@ -16,7 +16,8 @@ are read by :func:`~diffdrive.datasets.mrclam.read_mrclam`, the log is
 
 and the scenario (:func:`scenario_text`) is the robot with velocity inputs, its first Vicon pose
 as the start, the landmark sensor with the dataset's map inline, the σ's a fit starts from, an
-EKF with a 99 % gate, and a ``[fit]`` table naming what a fit of this model learns.
+EKF with the soft gate (each reading weighted by its inlier probability), and a ``[fit]`` table
+naming what a fit of this model learns.
 
 What the files hold that a log cannot take is skipped and counted (:attr:`MrclamImport.skipped`,
 one line), or refused with one line (:class:`~diffdrive.datasets.mrclam.MrclamError`):
@@ -66,8 +67,10 @@ START_NOISE = {"robot.velocity_noise.sigma_v": 0.02, "robot.velocity_noise.sigma
 #: pose-level readings rejected in a row before the filter's P is inflated (a gate lock-out's
 #: way out, estimation.recovery_after)
 RECOVERY_AFTER = 10
-#: the share of misreads a fit's likelihood allows (estimation.outlier_prob): with none, a
-#: fit gains by pushing readings past the gate (docs/logs.md, "Outliers in a fit")
+#: the share of misreads of the readings' contaminated normal (estimation.outlier_prob): the
+#: soft gate's outliers, and every reading's likelihood in a fit (docs/logs.md, "Outliers in a
+#: fit"; the soft gate makes the likelihood continuous in the σ's, the hard one jumps where a
+#: reading crosses it)
 OUTLIER_PROB = 0.02
 #: what a fit of the imported model learns (the scenario's [fit] params)
 FIT_PARAMS = tuple(START_NOISE)
@@ -203,7 +206,8 @@ def scenario_text(rec: MrclamRobotLog, log: Log, x0: Array,
     """The scenario of an imported robot, as TOML with comments: the robot with velocity
     inputs (kinematic) starting at ``x0`` (3,), the first Vicon pose; the landmark sensor with
     the dataset's map inline; ``noise`` (START_NOISE's keys, default START_NOISE); the EKF
-    with a 99 % gate and its lock-out recovery (RECOVERY_AFTER); ``[fit] params`` = FIT_PARAMS."""
+    with the soft gate of the contaminated normal (OUTLIER_PROB) and its lock-out recovery
+    (RECOVERY_AFTER); ``[fit] params`` = FIT_PARAMS."""
     n = {**START_NOISE, **(noise or {})}
     span = float(log.t[-1] - log.t[0])
     duration = max(NOMINAL_DT, math.ceil(span / NOMINAL_DT - 1e-9) * NOMINAL_DT)
@@ -258,10 +262,12 @@ map = [
 [estimation]
 enabled = true
 pose_filter = "ekf"
-gate_prob = 0.99  # a reading whose NIS is past the chi2(2) 99 % point is not applied
-recovery_after = {RECOVERY_AFTER}  # that many rejected in a row: P inflated (a lock-out's way out)
-# in a fit, a rejected reading costs its share of the contaminated normal (misread barcodes)
+# readings are inliers N(0, S) or, at rate outlier_prob, misreads N(0, 10^2 S) (a
+# contaminated normal): each update is weighted by its reading's inlier probability, and a fit
+# scores every reading by the mixture (continuous in the sigmas)
 outlier_prob = {OUTLIER_PROB!r}
+soft_gate = true
+recovery_after = {RECOVERY_AFTER}  # inlier probability < 1/2 that many times in a row: P inflated
 initial_variance_floor = 0.0001  # P0 = 1e-4 I about the first Vicon pose
 process_pose_std = [0.0, 0.0, 0.0]  # the motion noise is the velocity inputs' alone
 

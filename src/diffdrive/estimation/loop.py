@@ -554,6 +554,83 @@ def correct_joseph(x: Array, P: Array, n: int, K: Array, H: Array, R: Array, m: 
     return repair(P, n, L)
 
 
+# The contaminated normal (1 − ε) N(0, S) + ε N(0, κ² S) of an innovation y (Box & Tiao 1968):
+# an inlier with the filter's S, or with probability ε a misread, κ times as spread. With d =
+# yᵀS⁻¹y its two densities differ only through d and the dimension m, so the log-likelihood of
+# a reading and the posterior odds that it is an inlier are functions of (d, log det S).
+
+
+@typed_kernel(f"float64({F8}, {I8}, {F8}, {F8})")
+def inlier_logit(nis: float, m: int, log_eps: float, k2: float) -> float:
+    """log [(1 − ε) N(y; 0, S) / (ε N(y; 0, κ² S))] for a reading of m components and NIS
+    d = yᵀS⁻¹y: log(1 − ε) − log ε + ½ m log κ² − ½ d (1 − 1/κ²). ``log_eps`` = log ε
+    (−inf: no outliers, +inf), ``k2`` = κ²."""
+    if log_eps == -math.inf:
+        return math.inf
+    return (math.log1p(-math.exp(log_eps)) - log_eps + 0.5 * m * math.log(k2)
+            - 0.5 * nis * (1.0 - 1.0 / k2))
+
+
+@typed_kernel(f"float64({F8}, {I8}, {F8}, {F8})")
+def inlier_probability(nis: float, m: int, log_eps: float, k2: float) -> float:
+    """The posterior probability that a reading is an inlier of the contaminated normal,
+    w = (1 − ε) N / ((1 − ε) N + ε N_out) = 1 / (1 + e^−a), a = :func:`inlier_logit`; 1 without
+    outliers (``log_eps`` = −inf); 0 for a NaN NIS."""
+    a = inlier_logit(nis, m, log_eps, k2)
+    if not a == a:
+        return 0.0
+    if a >= 0.0:
+        return 1.0 / (1.0 + math.exp(-a))
+    e = math.exp(a)
+    return e / (1.0 + e)
+
+
+@typed_kernel(f"float64({F8}, {F8}, {I8}, {F8}, {F8})")
+def contaminated_loglik(nis: float, logdet: float, m: int, log_eps: float,
+                        k2: float) -> float:
+    """log [(1 − ε) N(y; 0, S) + ε N(y; 0, κ² S)] from d = yᵀS⁻¹y and log det S, m components:
+    log(1 − ε) + log N(y; 0, S) + log(1 + e^−a), a = :func:`inlier_logit` (the Gaussian's
+    −½(d + log det S + m log 2π), Harvey 1989 eq. 3.4.7, alone when ``log_eps`` = −inf)."""
+    ln = -0.5 * (nis + logdet + m * LOG_2PI)
+    if log_eps == -math.inf:
+        return ln
+    t = -inlier_logit(nis, m, log_eps, k2)  # log(1 + e^t), without overflow
+    soft = (t if t > 0.0 else 0.0) + math.log1p(math.exp(-abs(t)))
+    return math.log1p(-math.exp(log_eps)) + ln + soft
+
+
+@typed_kernel(f"void({V1}, {M2}, {I8}, {M2})")
+def keep_prior(x: Array, P: Array, n: int, G: Array) -> None:
+    """(x, P) into G: P in its first n rows, x in row n (for :func:`collapse_update`)."""
+    for i in range(n):
+        G[n, i] = x[i]
+        for j in range(n):
+            G[i, j] = P[i, j]
+
+
+@typed_kernel(f"int64({V1}, {M2}, {I8}, {M2}, {F8}, {I8}, {M2})")
+def collapse_update(x: Array, P: Array, n: int, G: Array, w: float, angle_index: int,
+                    L: Array) -> int:
+    """The updated (x, P) and the prior kept in G (:func:`keep_prior`) collapsed into the one
+    Gaussian of the mixture w N(x, P) + (1 − w) N(x₀, P₀), by its moments, into (x, P):
+    x ← x₀ + w Δ, P ← w P + (1 − w) P₀ + w(1 − w) Δ Δᵀ with Δ = x − x₀ = K y. The update of a
+    reading that is an inlier with probability w and otherwise tells nothing of the state: the
+    probabilistic data association filter's with one reading (Bar-Shalom & Tse 1975; Bar-Shalom,
+    Daum & Huang 2009). Component ``angle_index`` wrapped. Returns the repair code
+    of P."""
+    for i in range(n):
+        d = x[i] - G[n, i]
+        G[n + 1, i] = wrap(d) if i == angle_index else d
+    for i in range(n):
+        v = G[n, i] + w * G[n + 1, i]
+        x[i] = wrap(v) if i == angle_index else v
+    c = w * (1.0 - w)
+    for i in range(n):
+        for j in range(n):
+            P[i, j] = w * P[i, j] + (1.0 - w) * G[i, j] + c * G[n + 1, i] * G[n + 1, j]
+    return repair(P, n, L)
+
+
 @typed_kernel(f"int64({M2}, {I8}, {M2}, {M2}, {M2}, {M2}, {M2})")
 def covariance_predict(P: Array, n: int, F: Array, Q: Array, A: Array, B: Array,
                        L: Array) -> int:

@@ -3,8 +3,8 @@
 The parameters are fitted in log space (θ = log σ, so they stay positive and a 10× error is a
 step of 2.3). Candidates run as the members of one offline filter. The default optimiser is a
 saddle-free Newton ascent: each iteration is one batch of θ's Hessian stencil (1 + 2p +
-2p(p−1) members), which gives the log-likelihood, its gradient and its Hessian together; a
-pass over the log costs little more for 33 members than for 9, so its few iterations beat
+p(p−1) members), which gives the log-likelihood, its gradient and its Hessian together; a
+pass over the log costs little more for 31 members than for 11, so its few iterations beat
 L-BFGS-B's many gradient batches (θ and its 2p central-difference neighbours, step h) on long
 logs. Where Newton stops away from a maximum, scipy's L-BFGS-B goes on from there
 (``method="lbfgs"`` runs it alone). The approximate covariance of θ̂ is (−∇²ℓ)⁻¹ at the optimum (the
@@ -35,6 +35,10 @@ CHI2_1_95 = Z95 ** 2  # χ²₁'s 95 % point
 #: Newton stops when its last step gained and its next one promises less than this (in ℓ;
 #: the intervals' cut is χ²₁(0.95)/2 = 1.92 below ℓ̂)
 GAIN_TOL = 1e-3
+#: … and when its last STALL_STEPS steps gained less than STALL_GAIN in ℓ together: a flat
+#: direction crept along with geometrically shrinking gains (a σ running off to 0, where its
+#: part of the likelihood decays as σ²) costs no more batches
+STALL_GAIN, STALL_STEPS = 0.05, 3
 LogLik = Callable[[Array], Array]  # Θ (M, p) log-parameters → (M,) log-likelihood
 
 
@@ -64,29 +68,31 @@ class FitResult:
 
 
 def hessian_stencil(theta: Array, h: float) -> Array:
-    """The points of the central second differences of a p-parameter function: (M, p) with
-    M = 1 + 2p + 2p(p−1) (Abramowitz & Stegun 25.3.23–27)."""
+    """The points of a p-parameter function's gradient and Hessian by central differences
+    (Abramowitz & Stegun 25.3.23–27): θ, θ ± h eᵢ, and θ ± h(eᵢ + eⱼ) for i < j, whose mixed
+    difference (25.3.27) reuses the axes' points: (M, p), M = 1 + 2p + p(p−1), 31 for five
+    parameters where the four-point mixed differences (25.3.26) take 51; both err by O(h²)."""
     p = theta.size
     E = np.eye(p) * h
     pts = [theta] + [theta + s * E[i] for i in range(p) for s in (1, -1)]
-    for i in range(p):
-        for j in range(i + 1, p):
-            pts += [theta + a * E[i] + b * E[j] for a in (1, -1) for b in (1, -1)]
+    pts += [theta + s * (E[i] + E[j]) for i in range(p) for j in range(i + 1, p)
+            for s in (1, -1)]
     return np.array(pts)
 
 
 def hessian_from(f: Array, p: int, h: float) -> Array:
-    """The Hessian from f at :func:`hessian_stencil`'s points."""
+    """The Hessian from f at :func:`hessian_stencil`'s points: ∂²f/∂θᵢ∂θⱼ = [f(θ + heᵢ + heⱼ)
+    + f(θ − heᵢ − heⱼ) − f(θ ± heᵢ) − f(θ ± heⱼ) + 2f(θ)] / 2h² (A & S 25.3.27)."""
     H = np.zeros((p, p))
     f0 = f[0]
+    ax = [f[1 + 2 * i] + f[2 + 2 * i] for i in range(p)]  # f(θ + heᵢ) + f(θ − heᵢ)
     for i in range(p):
-        H[i, i] = (f[1 + 2 * i] - 2 * f0 + f[2 + 2 * i]) / h ** 2
+        H[i, i] = (ax[i] - 2 * f0) / h ** 2
     c = 1 + 2 * p
     for i in range(p):
         for j in range(i + 1, p):
-            fpp, fpm, fmp, fmm = f[c:c + 4]
-            H[i, j] = H[j, i] = (fpp - fpm - fmp + fmm) / (4 * h ** 2)
-            c += 4
+            H[i, j] = H[j, i] = (f[c] + f[c + 1] - ax[i] - ax[j] + 2 * f0) / (2 * h ** 2)
+            c += 2
     return H
 
 
@@ -99,6 +105,7 @@ def _newton(loglik: LogLik, th0: Array, h: float, bounds: tuple[float, float], t
     th = th0.copy()
     best_th, best_L, best_H, g = th0.copy(), np.zeros(0), np.zeros((p, p)), np.zeros(p)
     step, halvings = np.zeros(p), 0
+    gains: list[float] = []  # of the steps taken
     for it in range(maxiter):
         Lt = loglik(hessian_stencil(th, h))
         count[0] += len(Lt)
@@ -114,6 +121,11 @@ def _newton(loglik: LogLik, th0: Array, h: float, bounds: tuple[float, float], t
             return th, Lt, hessian_from(Lt, p, h), False, "non-finite at the start"
         gain = float(Lt[0] - best_L[0]) if best_L.size else math.inf
         best_th, best_L, best_H, halvings = th.copy(), Lt, hessian_from(Lt, p, h), 0
+        gains.append(gain)
+        if len(gains) >= STALL_STEPS and sum(gains[-STALL_STEPS:]) < STALL_GAIN:
+            return (best_th, best_L, best_H, True,
+                    f"converged in {it + 1} iterations (stalled: {STALL_STEPS} steps gained "
+                    f"less than {STALL_GAIN:g})")
         g = np.array([(Lt[1 + 2 * i] - Lt[2 + 2 * i]) / (2 * h) for i in range(p)])
         w, V = np.linalg.eigh(-best_H)
         w = np.maximum(np.abs(w), 1e-8 * max(float(np.max(np.abs(w))), 1e-300))
@@ -196,7 +208,7 @@ def fit_core(loglik: LogLik, names: Sequence[str], start: Array, *, h: float = 1
              intervals: str = "profile") -> FitResult:
     """Maximise ``loglik`` over θ = log σ from ``start`` (σ values, (p,)).
 
-    ``method="newton"`` (default): one batch of 1 + 2p + 2p(p−1) candidates per iteration
+    ``method="newton"`` (default): one batch of 1 + 2p + p(p−1) candidates per iteration
     (:func:`_newton`), few passes over the log; where it stops away from a maximum (not
     negative definite there, or a Newton decrement above 1e-3), L-BFGS-B goes on from its
     best point. ``"lbfgs"``: scipy's L-BFGS-B alone, a 2p + 1 batch per gradient (many more
@@ -214,7 +226,7 @@ def fit_core(loglik: LogLik, names: Sequence[str], start: Array, *, h: float = 1
         inside = (th > bounds[0] + 1e-6) & (th < bounds[1] - 1e-6)  # not pinned at a bound
         decrement = float(np.sum((V.T @ np.where(inside, g, 0.0)) ** 2
                                  / np.maximum(np.abs(w), 1e-12)))
-        flat = msg.endswith("(gain below " + f"{GAIN_TOL:g})")
+        flat = msg.endswith(("(gain below " + f"{GAIN_TOL:g})", f"less than {STALL_GAIN:g})"))
         if not (ok and (flat or (np.all(w > 0) and decrement < 1e-3))):
             # Newton stopped away from a maximum (a non-concave region where its step
             # halving found no gain): L-BFGS-B goes on from its best point
@@ -437,20 +449,49 @@ def correlation_factors(logs: Sequence[Log], model: Scenario | Sequence[Scenario
     return {n: max(1.0, a / k) if k else 1.0 for n, (a, k) in sums.items()}
 
 
-def decorrelated(fit: FitResult, logs: Sequence[Log],
-                 model: Scenario | Sequence[Scenario]) -> FitResult:
-    """``fit`` with each reading σ scaled by √τ, τ its readings' integrated autocorrelation
-    time at the fit (:func:`correlation_factors`): the σ a filter assuming white readings
-    should take so that its covariance matches its errors, where the maximum-likelihood σ is
-    that of one reading. The estimates, intervals and θ are scaled alike;
-    extra["ml_value"] keeps the fitted σ's and extra["correlation_factor"] the τ's."""
-    f = correlation_factors(logs, model, fit.names, fit.value)
-    k = np.array([math.sqrt(f.get(n, 1.0)) for n in fit.names])
-    extra = {**fit.extra, "ml_value": fit.value.tolist(),
-             "correlation_factor": {n: f[n] for n in fit.names if n in f}}
+#: the fixed point of :func:`decorrelated`: stop when no factor √τ moves by more than this
+#: share, or after this many passes
+TAU_RTOL, TAU_PASSES = 0.01, 12
+
+
+def _scaled(fit: FitResult, k: Array, extra: dict[str, Any]) -> FitResult:
+    """``fit`` with its σ's, intervals and θ scaled by k (p,)."""
     return FitResult(list(fit.names), fit.value * k, fit.lower * k, fit.upper * k,
                      fit.theta + np.log(k), fit.cov, fit.loglik, fit.start, fit.evaluations,
                      fit.success, fit.message, extra)
+
+
+def decorrelated(fit: FitResult, logs: Sequence[Log],
+                 model: Scenario | Sequence[Scenario]) -> FitResult:
+    """``fit`` with each reading σ scaled by √τ: the σ a filter assuming white readings should
+    take so that its covariance matches its errors, where the maximum-likelihood σ is that of
+    one reading. τ is its readings' integrated autocorrelation time (:func:`correlation_factors`)
+    in the filter that then runs: the one with the scaled σ's, as the fitted scenario writes
+    them (:func:`written_values`, the first model's σ where the logs leave a side open; the ML
+    value there is wherever the optimiser stopped). A filter that weights its readings less
+    leaves more of a persistent error in its innovations, so τ grows with the σ it is taken at,
+    and σ = σ̂ √τ(σ) is solved by fixed-point iteration from τ(σ̂), one pass of the filter
+    each, until no factor moves by more than TAU_RTOL (at most TAU_PASSES passes;
+    docs/logs.md, "Correlated readings"). The estimates, intervals and θ are scaled alike;
+    extra["ml_value"] keeps the fitted σ's, extra["correlation_factor"] the τ's and
+    extra["correlation_passes"] the passes run."""
+    prior = scenario_noise(models_of(logs, model)[0])
+    k = np.ones(len(fit.names))
+    f: dict[str, float] = {}
+    passes = 0
+    while passes < TAU_PASSES:
+        passes += 1
+        at = written_values(_scaled(fit, k, fit.extra), prior)
+        f = correlation_factors(logs, model, fit.names, at)
+        k_new = np.array([math.sqrt(f.get(n, 1.0)) for n in fit.names])
+        moved = float(np.max(np.abs(k_new / k - 1.0)))
+        k = k_new
+        if moved <= TAU_RTOL:
+            break
+    extra = {**fit.extra, "ml_value": fit.value.tolist(),
+             "correlation_factor": {n: f[n] for n in fit.names if n in f},
+             "correlation_passes": passes}
+    return _scaled(fit, k, extra)
 
 
 def written_values(fit: FitResult, prior: dict[str, float] | None = None) -> Array:

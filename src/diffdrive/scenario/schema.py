@@ -636,10 +636,15 @@ class EstimationConfig(Strict):
     # ε = outlier_prob and κ = outlier_scale; None: nothing (docs/logs.md, "Outliers in a fit").
     outlier_prob: Annotated[float, Field(gt=0.0, lt=0.5)] | None = None
     outlier_scale: Annotated[float, Field(gt=1.0, le=1e3)] = 10.0
+    # The soft gate: every update of the KF on V and of the UKF/EKF weighted by its reading's
+    # posterior inlier probability under that contaminated normal, in place of gate_prob's
+    # all-or-nothing cut (a reading counts as rejected where the probability is below 1/2).
+    # Needs outlier_prob; docs/logs.md, "Outliers in a fit".
+    soft_gate: bool = False
     # A gate lock-out's way out: after this many pose-level readings rejected in a row, the
     # pose filter's P is multiplied by recovery_inflate (again after each further run of as
     # many), so that a reading passes and pulls the estimate back; counted as `recoveries`.
-    # 0: off. Needs gate_prob.
+    # 0: off. Needs gate_prob or soft_gate.
     recovery_after: Annotated[int, Field(ge=0, le=10**9)] = 0
     recovery_inflate: Annotated[float, Field(gt=1.0, le=1e6)] = 4.0
     # The KF's assumed τ_d per wheel [N m]; None: the robot's true torque_noise_std.
@@ -681,9 +686,18 @@ class EstimationConfig(Strict):
             raise ValueError("detect.enabled = true with estimation.enabled = false: expected "
                              "estimation.enabled = true (the detector reads the filters' "
                              "innovations)")
-        if self.recovery_after > 0 and self.gate_prob is None:
+        if self.soft_gate and self.outlier_prob is None:
+            raise ValueError("soft_gate = true without outlier_prob: expected an outlier_prob "
+                             "as well (the soft gate weights a reading by its inlier "
+                             "probability under the outliers' share)")
+        if self.soft_gate and self.gate_prob is not None:
+            raise ValueError(f"soft_gate = true with gate_prob = {self.gate_prob!r}: expected "
+                             "gate_prob unset (the soft gate weights every reading in place "
+                             "of the hard gate's cut)")
+        if self.recovery_after > 0 and self.gate_prob is None and not self.soft_gate:
             raise ValueError(f"recovery_after = {self.recovery_after}: expected a gate_prob "
-                             "as well (it recovers from the gate's lock-out)")
+                             "or soft_gate = true as well (it recovers from the gate's "
+                             "lock-out)")
         return self
 
 

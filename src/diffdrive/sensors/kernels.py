@@ -59,7 +59,7 @@ class SensorParams(NamedTuple):
     outlier_size: float
     student_t: bool
     position_only: bool  # a fixed spike moves x, y only (the pose sensor)
-    gate: float  # χ²(dim) quantile of gate_prob; inf: no gate
+    gate: float  # χ²(dim) quantile of gate_prob; inf: no gate; −1: the soft gate (sim.loop)
 
 
 class RangeParams(NamedTuple):

@@ -43,6 +43,7 @@ from diffdrive.sensors.walls import WallMap
 from diffdrive.sim.loop import (
     NO_PF,
     QV_FLOOR,
+    SOFT_GATE,
     Constants,
     EstimationParams,
     LoopParams,
@@ -175,7 +176,8 @@ def _sensors(s: Scenario) -> tuple[SensorParams, SensorParams, SensorParams, Sen
         if not c.simulate_noise:
             sigma = np.zeros_like(sigma)
         f = c.faults
-        gate = math.inf if e.gate_prob is None else float(chi2.ppf(e.gate_prob, dim))
+        gate = (SOFT_GATE if e.soft_gate else math.inf if e.gate_prob is None
+                else float(chi2.ppf(e.gate_prob, dim)))
         out.append(SensorParams(
             enabled=bool(e.enabled and c.enabled), period=_period(c.rate_hz, s.dt), dim=dim,
             sigma0=float(sigma[0]), sigma1=float(sigma[1]), sigma2=float(sigma[2]),

@@ -44,11 +44,15 @@ from diffdrive.estimation.detect import (
 )
 from diffdrive.estimation.loop import (
     cholesky,
+    collapse_update,
+    contaminated_loglik,
     correct_joseph,
     correct_unscented,
     ekf_predict,
     gain,
+    inlier_probability,
     inverse_from_cholesky,
+    keep_prior,
     linear_innovation,
     merwe_points,
     motion,
@@ -552,7 +556,8 @@ def _velocity_update(kind: int, pl: PlantParams, sp: SensorParams, m: int, x: Ar
                      z: Array, y: Array, H: Array, R: Array, S: Array, SI: Array, C: Array,
                      K: Array, L: Array, T: Array, A: Array, B: Array) -> tuple[int, float]:
     """A KF update of V̂ from a wheel sensor's z (H of sensors.kernels.velocity_jacobian).
-    Returns (the repair code, or GATED; NIS). It takes the plant's numbers, not LoopParams: a
+    Returns (the repair code, or GATED; NIS); the soft gate (sp.gate = SOFT_GATE) gates
+    nothing here (:func:`_soft_gate`). It takes the plant's numbers, not LoopParams: a
     call passes its arguments by value, and the loop's whole parameters cost more to pass than
     this update costs to run."""
     velocity_jacobian(kind, pl.l, pl.r, H)
@@ -563,13 +568,40 @@ def _velocity_update(kind: int, pl: PlantParams, sp: SensorParams, m: int, x: Ar
     rc, nis = linear_innovation(P, 2, H, m, R, y, S, SI, C, L, T)
     if rc < 0:
         return -1, nis
-    if nis > sp.gate:
+    if nis > sp.gate >= 0.0:
         return GATED, nis
     gain(C, 2, SI, m, K)
     rc2 = correct_joseph(x, P, 2, K, H, R, m, y, -1, A, B, L)
     if rc2 < 0:
         return -1, nis
     return (1 if (rc > 0 or rc2 > 0) else 0), nis
+
+
+#: SensorParams.gate of the soft gate (estimation.soft_gate): below any NIS, so that the hard
+#: gate's test ``nis > gate >= 0`` passes every reading
+SOFT_GATE = -1.0
+
+
+@kernel
+def _soft_gate(rc: int, nis: float, m: int, n: int, angle_index: int, x: Array, P: Array,
+               log_eps: float, k2: float, G: Array, L: Array) -> int:
+    """The soft gate (estimation.soft_gate; docs/logs.md, "Outliers in a fit"): the update
+    just made of the n-state (x, P), return code rc, collapsed with the prior kept in G
+    (estimation.loop.keep_prior) by its reading's inlier probability w under the contaminated
+    normal (log ε, κ²; m components, NIS ``nis``): estimation.loop.inlier_probability,
+    collapse_update. Where the hard gate takes a reading whole or not at all, this moves
+    smoothly with the NIS, and so with the σ's a fit varies. Returns the update's code: −1
+    failed, SKIPPED as it was, GATED where w < ½ (counted as rejected), else 0 or 1
+    (repaired)."""
+    if rc < 0 or rc == SKIPPED:
+        return rc
+    w = inlier_probability(nis, m, log_eps, k2)
+    rc3 = collapse_update(x, P, n, G, w, angle_index, L)
+    if rc3 < 0:
+        return -1
+    if w < 0.5:
+        return GATED
+    return 1 if (rc == 1 or rc3 > 0) else 0
 
 
 @kernel
@@ -584,8 +616,8 @@ def _pose_update(kind: int, est: EstimationParams, rp: RangeParams, lm: Landmark
 
     Unusable components (saturated beams) are dropped: the mu used components are
     w.idx[:mu]. Returns (repair code, SKIPPED or GATED; NIS; mu), with the innovation and S
-    left in w.y, w.S. (The parts of LoopParams and Constants it uses, not the tuples: see
-    :func:`_velocity_update`.)
+    left in w.y, w.S. The soft gate gates nothing here (:func:`_soft_gate`). (The parts of
+    LoopParams and Constants it uses, not the tuples: see :func:`_velocity_update`.)
     """
     z, zhat, y, idx, angm, R = w.z, w.zhat, w.y, w.idx, w.angm, w.R
     # the used components, compacted into the first mu slots of z
@@ -616,7 +648,7 @@ def _pose_update(kind: int, est: EstimationParams, rp: RangeParams, lm: Landmark
         rc, nis = linear_innovation(P, 3, H, mu, R, y, w.S, w.SI, w.C, w.L, w.T)
         if rc < 0:
             return -1, math.nan, mu
-        if nis > sp.gate:
+        if nis > sp.gate >= 0.0:
             return GATED, nis, mu
         gain(w.C, 3, w.SI, mu, w.K)
         rc2 = correct_joseph(x, P, 3, w.K, H, R, mu, y, 2, w.A, w.B, w.L)
@@ -638,7 +670,7 @@ def _pose_update(kind: int, est: EstimationParams, rp: RangeParams, lm: Landmark
                                  w.DZ, y, w.S, w.SI, w.C, w.L, w.T, direct)
         if rc < 0:
             return -1, math.nan, mu
-        if nis > sp.gate:
+        if nis > sp.gate >= 0.0:
             return GATED, nis, mu
         gain(w.C, 3, w.SI, mu, w.K)
         rc2 = correct_unscented(x, P, 3, w.K, w.C, mu, y, 2, w.A, w.L)
@@ -1152,29 +1184,30 @@ def _logdet_S(ws: Scratch, m: int) -> float:
 @kernel
 def _book_gated(i: int, m: int, nis: float, est: EstimationParams, ws: Scratch,
                 ac: Accumulators, bk: Book | None) -> None:
-    """A reading the gate rejected, in the innovation log-likelihood: its outlier share
-    log ε + log N(y; 0, κ²S) of the contaminated normal (1 − ε) N(0, S) + ε N(0, κ²S)
-    (Box & Tiao 1968) whose inliers the gate passes (docs/logs.md, "Outliers in a fit"):
-    a fit then pays for every reading its σ's push past the gate, where a likelihood without
-    it (ε = 0, out_logp −inf: the reading adds nothing) pays nothing and learns σ's too small.
-    ws.S holds the reading's S (m × m) and ``nis`` its yᵀS⁻¹y. Replay only (``bk``)."""
+    """A reading the gate rejected, in the innovation log-likelihood: as a used one
+    (:func:`_book`), its density under the contaminated normal (1 − ε) N(0, S) + ε N(0, κ²S)
+    (Box & Tiao 1968; docs/logs.md, "Outliers in a fit"): a fit then pays for every reading
+    its σ's push past the gate, where a likelihood without it (ε = 0, out_logp −inf: the
+    reading adds nothing) pays nothing and learns σ's too small. ws.S holds the reading's S
+    (m × m) and ``nis`` its yᵀS⁻¹y. Replay only (``bk``)."""
     if bk is None or est.out_logp == -math.inf:
         return
-    logdet = _logdet_S(ws, m)
-    ac.loglik[i] += est.out_logp - 0.5 * (nis / est.out_k2 + logdet
-                                          + m * (LOG_2PI + math.log(est.out_k2)))
+    ac.loglik[i] += contaminated_loglik(nis, _logdet_S(ws, m), m, est.out_logp, est.out_k2)
 
 
 @kernel
 def _book(i: int, kb: int, kind: int, m: int, nis: float, idx: Array, compact: bool,
-          o: int, ws: Scratch, ac: Accumulators, bk: Book | None) -> None:
-    """A used reading's share of the innovation log-likelihood,
-    −½(yᵀS⁻¹y + log det S + m log 2π) (Harvey 1989, eq. 3.4.7), from ws.y and ws.S; with
-    kb ≥ 0 its NIS, innovation and √diag S into row kb of the book. The simulation passes
-    no book (None): numba then compiles this call away."""
+          o: int, log_eps: float, k2: float, ws: Scratch, ac: Accumulators,
+          bk: Book | None) -> None:
+    """A used reading's share of the innovation log-likelihood, from ws.y and ws.S:
+    −½(yᵀS⁻¹y + log det S + m log 2π) (Harvey 1989, eq. 3.4.7), or with outliers (log ε =
+    ``log_eps`` > −inf, κ² = ``k2``) the contaminated normal's log[(1 − ε) N(y; 0, S) +
+    ε N(y; 0, κ²S)], whose value does not jump where the gate cuts (docs/logs.md, "Outliers in
+    a fit"); with kb ≥ 0 its NIS, innovation and √diag S into row kb of the book. The
+    simulation passes no book (None): numba then compiles this call away."""
     if bk is None:
         return
-    ac.loglik[i] += -0.5 * (nis + _logdet_S(ws, m) + m * LOG_2PI)
+    ac.loglik[i] += contaminated_loglik(nis, _logdet_S(ws, m), m, log_eps, k2)
     if kb < 0:
         return
     # several landmark readings in one row: their NIS add up (independent readings)
@@ -1226,8 +1259,14 @@ def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm
         ac.updates[i] += 1
         for a in range(sp.dim):
             z[a] = Zm[kind, a]
+        soft = sp.gate < 0.0
+        if soft:  # the soft gate collapses the update with the prior (_soft_gate)
+            keep_prior(Vh, PV, 2, ws.G)
         rc, nis = _velocity_update(kind, lp.plant, sp, sp.dim, Vh, PV, z, ws.y, ws.H, ws.R, ws.S,
                                    ws.SI, ws.C, ws.K, ws.L, ws.T, ws.A, ws.B)
+        if soft:
+            rc = _soft_gate(rc, nis, sp.dim, 2, -1, Vh, PV, est.out_logp, est.out_k2, ws.G,
+                            ws.L)
         if rc < 0:
             return -1, v0, w0
         if dx is not None:
@@ -1238,7 +1277,8 @@ def _velocity_filter(i: int, lp: LoopParams, st: LoopState, ac: Accumulators, Zm
             _book_gated(i, sp.dim, nis, lp.est, ws, ac, bk)
         else:
             repaired = repaired or rc == 1
-            _book(i, kb, kind, sp.dim, nis, ws.idx, False, 0, ws, ac, bk)
+            _book(i, kb, kind, sp.dim, nis, ws.idx, False, 0, est.out_logp, est.out_k2, ws, ac,
+                  bk)
     return (1 if repaired else 0), v0, w0
 
 
@@ -1282,9 +1322,15 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
             known, lx, ly = unpack_reading(i, kind, j, Zm, cs, sp.dim, z, ac)
             if not known:
                 continue
+            soft = sp.gate < 0.0
+            if soft:  # the soft gate collapses the update with the prior (_soft_gate)
+                keep_prior(xh, P, 3, ws.G)
             rc, nis, mu = _pose_update(kind, lp.est, lp.rng, lp.lm, sp, sp.dim, xh, P, W[0],
                                        W[1], lx, ly, cs.beams, cs.cb, cs.sb, cs.starts,
                                        cs.ends, cs.lengths, cs.normals, ws)
+            if soft:
+                rc = _soft_gate(rc, nis, mu, 3, 2, xh, P, est.out_logp, est.out_k2, ws.G,
+                                ws.L)
             if rc < 0:
                 return -1, math.nan
             if dx is not None:
@@ -1299,7 +1345,8 @@ def _pose_filter(i: int, lp: LoopParams, cs: Constants, st: LoopState, ac: Accum
                 if est.rec_after > 0:  # no store on the hot path when recovery is off
                     ac.events[i, EV_STREAK + kind] = 0
                 repaired = repaired or rc == 1
-                _book(i, kb, kind, mu, nis, ws.idx, True, 2 * j, ws, ac, bk)
+                _book(i, kb, kind, mu, nis, ws.idx, True, 2 * j, est.out_logp, est.out_k2, ws,
+                      ac, bk)
                 if kind == est.primary:
                     nis_out = nis
                     ac.nis_sum[i] += nis
