@@ -178,7 +178,8 @@ def numpy_ekf(log: Log, s: Scenario, x0: np.ndarray, P0: np.ndarray
             if eps is not None:
                 l_out = float(multivariate_normal(cov=kappa ** 2 * S).logpdf(y))
                 ll += float(np.logaddexp(math.log1p(-eps) + l_in, math.log(eps) + l_out))
-                w = 1.0 / (1.0 + math.exp(math.log(eps) + l_out - math.log1p(-eps) - l_in))
+                w = float(np.exp(-np.logaddexp(0.0, math.log(eps) + l_out
+                                                - math.log1p(-eps) - l_in)))
             elif nis <= gate:
                 ll += l_in
             if e.soft_gate:
@@ -286,13 +287,16 @@ def test_a_gated_reading_adds_the_contaminated_normal_s_density(eps: float | Non
     assert run.loglik[0] == pytest.approx(ll, rel=1e-9)
 
 
-@pytest.mark.parametrize("after", [0, 5])
-def test_a_gate_lock_out_is_recovered_from_by_inflating_p(after: int) -> None:
+@pytest.mark.parametrize(("after", "soft"), [(0, False), (5, False), (0, True), (5, True)])
+def test_a_gate_lock_out_is_recovered_from_by_inflating_p(after: int, soft: bool) -> None:
     """The pose readings jump by 0.8 m half-way (the robot was moved) and stay there: the 99 %
-    gate then rejects every later reading for good, unless recovery_after rejections in a
-    row inflate P (×4 each time) until one passes; against the numpy EKF with the same rule,
-    and the estimate back on the readings at the end."""
-    s = velocity_model(["estimation.pose_filter=ekf", "estimation.gate_prob=0.99",
+    gate (or the soft gate, whose w is then about 0) then rejects every later reading for
+    good, unless recovery_after rejections in a row inflate P (×4 each time) until one
+    passes; against the numpy EKF with the same rule, and the estimate back on the readings
+    at the end."""
+    gate = (["estimation.soft_gate=true", "estimation.outlier_prob=0.02"] if soft
+            else ["estimation.gate_prob=0.99"])
+    s = velocity_model(["estimation.pose_filter=ekf", *gate,
                         f"estimation.recovery_after={after}", "estimation.recovery_inflate=4",
                         "robot.velocity_noise.sigma_v=0.01",
                         "robot.velocity_noise.sigma_omega=0.01",
