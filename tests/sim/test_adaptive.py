@@ -22,6 +22,7 @@ from diffdrive.sensors.kernels import SENSOR_KINDS
 from diffdrive.sim import loop
 from diffdrive.sim.engine import Batch, Result, simulate
 from diffdrive.sim.noise import derive_seeds
+from sim.test_python_loop import stepped
 
 ADAPT = "estimation.adaptive.enabled=true"
 RUNS = 20
@@ -181,12 +182,7 @@ def test_the_python_steps_adapt_as_the_compiled_loop() -> None:
     s = load_scenario("paper-straight-ukf", ["duration=2", ADAPT])
     seeds = [int(x) for x in SEEDS[:2]]
     a = simulate(s, seeds=seeds)
-    b = Batch(s, seeds)
-    for k0 in range(0, b.T + 1, b.chunk):
-        for kk in range(b.load_chunk(k0)):
-            b.python_step(kk)
-        b.close_chunk()
-    r = b.result()
+    r = stepped(s, seeds)
     for name, v in a.metrics.items():
         assert np.array_equal(v, r.metrics[name], equal_nan=True), name
     assert np.array_equal(a.extras["adaptive"]["sigma_ratio"], r.extras["adaptive"]["sigma_ratio"])

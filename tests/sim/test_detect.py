@@ -15,6 +15,7 @@ from diffdrive.estimation.detect import CATEGORIES, FAULT_CLASSES
 from diffdrive.scenario import load_scenario
 from diffdrive.sim.engine import simulate
 from diffdrive.sim.noise import derive_seeds
+from sim.test_python_loop import stepped
 
 T_STUCK = 4.0  # mid-run on the line at 1 m/s, the robot settled on it
 
@@ -186,17 +187,10 @@ def test_every_feature_rides_through_its_slip_and_stuck_wheel_consistently() -> 
 def test_the_python_steps_run_the_same_detector() -> None:
     """The step-by-step loop (users' Python components) hands the stages the same detector:
     the same bits as the compiled loop, the switch included."""
-    from diffdrive.sim.engine import Batch
-
     s = stuck("right", DETECT, SWITCH, "duration=5")
     seeds = [int(x) for x in SEEDS[:2]]
     a = simulate(s, seeds=seeds)
-    b = Batch(s, seeds)
-    for k0 in range(0, b.T + 1, b.chunk):
-        for kk in range(b.load_chunk(k0)):
-            b.python_step(kk)
-        b.close_chunk()
-    r = b.result()
+    r = stepped(s, seeds)
     for name, v in a.metrics.items():
         assert np.array_equal(v, r.metrics[name], equal_nan=True), name
     assert np.array_equal(a.extras["detect"]["cusum"], r.extras["detect"]["cusum"])
